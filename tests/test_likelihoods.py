@@ -1,0 +1,220 @@
+from __future__ import annotations
+
+import gpytorch
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_bpr.likelihoods import (
+    GPTransitionLikelihood,
+    MLPTransitionLikelihood,
+    TransitionSignal,
+    fit_mlp,
+)
+from torchrl_bpr.synthetic import linear_gaussian_transitions
+
+SIG = TransitionSignal(2, 2, targets=("reward", "next_observation"))
+MATRICES = [torch.eye(2), -torch.eye(2), torch.tensor([[0.0, 1.0], [-1.0, 0.0]])]
+
+
+def datasets(n=60, seed=0):
+    return [linear_gaussian_transitions(A, n, seed=seed + i) for i, A in enumerate(MATRICES)]
+
+
+def closed_form(x_train, y_train, x_test, outputscale, lengthscale, cond_noise, pred_noise):
+    """GP posterior by the textbook formulas (Rasmussen & Williams Eq. 2.25-2.26), float64."""
+    def k(a, b):
+        return outputscale * torch.exp(-((a[:, None] - b[None]) ** 2).sum(-1) / (2 * lengthscale**2))
+    K = k(x_train, x_train) + cond_noise * torch.eye(len(x_train), dtype=torch.float64)
+    ks = k(x_test, x_train)
+    mean = ks @ torch.linalg.solve(K, y_train)
+    var = outputscale - (ks @ torch.linalg.solve(K, ks.T)).diagonal() + pred_noise
+    return mean, var
+
+
+@pytest.mark.parametrize("noise_at", ["conditioning", "prediction"])
+def test_gp_matches_closed_form_and_gpytorch(noise_at):
+    gp = GPTransitionLikelihood.from_datasets(SIG, datasets(), noise_at=noise_at)
+    x = torch.randn(9, SIG.input_dim, dtype=torch.float64)
+    mean, var = gp.predict(x)
+    cond = 0.1 if noise_at == "conditioning" else 1e-6
+    for j in range(3):
+        s = gp.task_state(j)
+        m_ref, v_ref = closed_form(s["train_x"], s["train_y"], x, 1.0, 2.0, cond, 0.1)
+        torch.testing.assert_close(mean[j], m_ref, atol=1e-8, rtol=0)
+        torch.testing.assert_close(var[j], v_ref[:, None].expand_as(var[j]), atol=1e-8, rtol=0)
+        model, likelihood = gp.gpytorch_model(j)
+        xe = x.expand(SIG.target_dim, *x.shape)
+        with torch.no_grad(), gpytorch.settings.max_cholesky_size(10**6):
+            if noise_at == "conditioning":
+                pred = likelihood(model(xe))
+                g_mean, g_var = pred.mean.mT, pred.variance.mT
+            else:
+                pred = model(xe)
+                g_mean, g_var = pred.mean.mT, pred.variance.mT + 0.1
+        torch.testing.assert_close(mean[j], g_mean, atol=1e-8, rtol=0)
+        torch.testing.assert_close(var[j], g_var, atol=1e-8, rtol=0)
+
+
+def test_gp_log_likelihood_is_the_gaussian_density():
+    gp = GPTransitionLikelihood.from_datasets(SIG, datasets())
+    td = linear_gaussian_transitions(MATRICES[1], 5, seed=42)
+    ll = gp.log_likelihood(td)
+    x, y = SIG.split(td, dtype=torch.float64)
+    mean, var = gp.predict(x)
+    ref = torch.distributions.Normal(mean, var.sqrt()).log_prob(y.expand_as(mean)).sum(-1).mT
+    assert ll.shape == (5, 3) and ll.dtype == torch.float64
+    torch.testing.assert_close(ll, ref, atol=1e-10, rtol=0)
+    assert (ll.argmax(-1) == 1).all()
+
+
+def test_gp_above_800_samples_stays_exact():
+    """GPyTorch switches to CG past max_cholesky_size=800; the cached path never does."""
+    sig = TransitionSignal(2, 2, targets=("reward",))
+    gp = GPTransitionLikelihood.from_datasets(sig, [linear_gaussian_transitions(MATRICES[0], 900)])
+    x = torch.randn(4, 4, dtype=torch.float64)
+    mean, var = gp.predict(x)
+    s = gp.task_state(0)
+    m_ref, v_ref = closed_form(s["train_x"], s["train_y"], x, 1.0, 2.0, 0.1, 0.1)
+    torch.testing.assert_close(mean[0], m_ref, atol=1e-8, rtol=0)
+    torch.testing.assert_close(var[0, :, 0], v_ref, atol=1e-8, rtol=0)
+
+
+def test_gp_fitted_hyperparameters_match_gpytorch():
+    gp = GPTransitionLikelihood.from_datasets(
+        SIG, datasets(40)[:1], fit_hyperparameters=True, fit_iterations=30
+    )
+    s = gp.task_state(0)
+    assert s["lengthscale"].shape == (SIG.target_dim,)
+    assert not torch.allclose(s["lengthscale"], torch.full_like(s["lengthscale"], 2.0))
+    x = torch.randn(6, SIG.input_dim, dtype=torch.float64)
+    mean, var = gp.predict(x)
+    model, likelihood = gp.gpytorch_model(0)
+    with torch.no_grad(), gpytorch.settings.max_cholesky_size(10**6):
+        pred = likelihood(model(x.expand(SIG.target_dim, *x.shape)))
+    torch.testing.assert_close(mean[0], pred.mean.mT, atol=1e-8, rtol=0)
+    torch.testing.assert_close(var[0], pred.variance.mT, atol=1e-8, rtol=0)
+
+
+def test_gp_tasks_of_different_sizes():
+    data = [linear_gaussian_transitions(A, n, seed=i) for i, (A, n) in enumerate(
+        zip(MATRICES, (30, 50, 30)))]
+    together = GPTransitionLikelihood.from_datasets(SIG, data)
+    td = linear_gaussian_transitions(MATRICES[2], 7, seed=9)
+    ll = together.log_likelihood(td)
+    for j, d in enumerate(data):
+        alone = GPTransitionLikelihood.from_datasets(SIG, [d]).log_likelihood(td)
+        torch.testing.assert_close(ll[:, j : j + 1], alone, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["gp", "mlp"])
+def test_expand_leaves_existing_tasks_bitwise(kind):
+    data = datasets(80)
+    if kind == "gp":
+        lik = GPTransitionLikelihood.from_datasets(SIG, data[:2])
+    else:
+        lik = MLPTransitionLikelihood.from_datasets(SIG, data[:2], num_cells=(16,), steps=20)
+    td = linear_gaussian_transitions(MATRICES[0], 11, seed=5)
+    before = lik.log_likelihood(td)
+    states = [lik.task_state(j) for j in range(2)]
+    lik.expand(data[2])
+    after = lik.log_likelihood(td)
+    assert lik.num_tasks == 3 and after.shape == (11, 3)
+    assert torch.equal(before, after[:, :2])
+    for j in range(2):
+        for k, v in states[j].items():
+            new = lik.task_state(j)[k]
+            same = all(map(torch.equal, v, new)) if isinstance(v, list) else torch.equal(v, new)
+            assert same, k
+
+
+def test_mlp_batched_equals_loop_over_models():
+    data = datasets(200)
+    lik = MLPTransitionLikelihood.from_datasets(SIG, data, num_cells=(32, 32), steps=30)
+    x = torch.randn(13, SIG.input_dim)
+    batched = lik.predict(x)
+    for j in range(3):
+        s = lik.task_state(j)
+        h = (x - s["x_mean"]) / s["x_std"]
+        for i, (w, b) in enumerate(zip(s["weights"], s["biases"])):
+            h = torch.nn.functional.linear(h, w, b)
+            if i < len(s["weights"]) - 1:
+                h = torch.relu(h)
+        torch.testing.assert_close(batched[j], h * s["y_std"] + s["y_mean"], atol=1e-5, rtol=1e-5)
+
+
+def test_mlp_fixed_and_learned_variance():
+    x = torch.randn(400, 3)
+    y = x[:, :1] * 2 + 0.3 * torch.randn(400, 1)
+    fixed = fit_mlp(x, y, num_cells=(16,), steps=50, variance=0.1)
+    learned = fit_mlp(x, y, num_cells=(16,), steps=1500, variance="learned")
+    assert torch.equal(fixed["variance"], torch.tensor([0.1]))
+    assert 0.03 < learned["variance"].item() < 0.3  # close to the true 0.09
+
+
+def test_mlp_identifies_generating_task():
+    data = datasets(500)
+    lik = MLPTransitionLikelihood.from_datasets(SIG, data, num_cells=(32,), steps=400)
+    for j, A in enumerate(MATRICES):
+        td = linear_gaussian_transitions(A, 20, seed=100 + j)
+        assert (lik.log_likelihood(td).sum(0).argmax() == j).item()
+
+
+def test_discrete_actions_enter_one_hot():
+    sig = TransitionSignal(3, 2, targets=("next_observation",), discrete=True)
+    obs = torch.zeros(4, 3)
+    index = torch.tensor([0, 1, 1, 0])
+    one_hot = torch.nn.functional.one_hot(index, 2)
+    x_index, x_hot = sig.inputs(obs, index), sig.inputs(obs, one_hot.bool())
+    assert torch.equal(x_index, x_hot)
+    assert torch.equal(x_index[:, 3:], one_hot.float())
+    with pytest.raises(ValueError, match="out of range"):
+        sig.inputs(obs, torch.tensor([0, 2, 1, 0]))
+
+
+def test_signal_targets_delta_and_raw():
+    obs, nxt, r = torch.ones(2, 2), torch.full((2, 2), 3.0), torch.tensor([1.0, 2.0])
+    delta = TransitionSignal(2, 1, targets=("next_observation", "reward"))
+    raw = TransitionSignal(2, 1, targets=("next_observation",), delta=False)
+    assert torch.equal(delta.targets_of(obs, r, nxt), torch.tensor([[2.0, 2, 1], [2, 2, 2]]))
+    assert torch.equal(raw.targets_of(obs, None, nxt), nxt)
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: SIG.inputs(torch.zeros(4, 3), torch.zeros(4, 2)), "observation has shape"),
+        (lambda: SIG.inputs(torch.zeros(4, 2), torch.zeros(4, 3)), "action has shape"),
+        (lambda: SIG.targets_of(torch.zeros(4, 2), torch.zeros(4, 2), torch.zeros(4, 2)),
+         "reward has shape"),
+        (lambda: TransitionSignal(2, 2, targets=("state",)), "targets must be"),
+        (lambda: GPTransitionLikelihood(SIG, []), "empty"),
+        (lambda: MLPTransitionLikelihood.from_datasets(SIG, []), "empty"),
+        (lambda: GPTransitionLikelihood.from_datasets(SIG, datasets(10), noise_at="both"),
+         "noise_at"),
+        (lambda: GPTransitionLikelihood.from_datasets(
+            TransitionSignal(3, 2), datasets(10)), "observation has shape"),
+    ],
+)
+def test_bad_input_is_named(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_missing_keys_are_named():
+    gp = GPTransitionLikelihood.from_datasets(SIG, datasets(10))
+    td = linear_gaussian_transitions(MATRICES[0], 3).exclude(("next", "reward"))
+    with pytest.raises(KeyError, match="reward"):
+        gp.log_likelihood(td)
+    with pytest.raises(KeyError, match="lacks"):
+        GPTransitionLikelihood.from_datasets(SIG, [td])
+
+
+def test_as_tensordict_module_writes_the_key():
+    gp = GPTransitionLikelihood.from_datasets(SIG, datasets(20))
+    td = linear_gaussian_transitions(MATRICES[0], 4)
+    out = gp(td)
+    assert out["next", "transition_log_likelihood"].shape == (4, 3)
+    batched = TensorDict({k: v.reshape(2, 2, *v.shape[1:]) for k, v in td.items(True, True)},
+                         batch_size=[2, 2])
+    torch.testing.assert_close(gp.log_likelihood(batched).reshape(4, 3), gp.log_likelihood(td))

@@ -1,0 +1,48 @@
+"""torchrl-bpr: Efficient Bayesian Policy Reuse with a Scalable Observation Model, in TorchRL.
+
+The pieces (see ``docs/concepts.md``):
+
+- :mod:`torchrl_bpr.likelihoods`: the observation model, ``log P_j(y | x)`` for all source tasks.
+- :class:`BeliefTransform`: the belief over source tasks, a torchrl ``Transform``.
+- :class:`BPRActorSelector`: acts with the policy of the most probable source task.
+- :class:`PolicyLibrary`: the source tasks, their policies and models; save, load, expand.
+- :mod:`torchrl_bpr.envs`: the paper's task families (imported on first use).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from .belief import BeliefTransform
+from .library import PolicyLibrary, SourceTask
+from .likelihoods import (
+    GPTransitionLikelihood,
+    MLPTransitionLikelihood,
+    TransitionLikelihood,
+    TransitionSignal,
+)
+from .policies import make_policy
+from .selector import BPRActorSelector
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BPRActorSelector",
+    "BeliefTransform",
+    "GPTransitionLikelihood",
+    "MLPTransitionLikelihood",
+    "PolicyLibrary",
+    "SourceTask",
+    "TransitionLikelihood",
+    "TransitionSignal",
+    "make_policy",
+]
+
+_LAZY = ("envs", "trainers", "baselines")
+
+
+def __getattr__(name):
+    # The env families pull in MuJoCo and Box2D: import them only when asked for.
+    if name in _LAZY:
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

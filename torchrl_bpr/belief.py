@@ -1,0 +1,292 @@
+"""The task belief over source tasks, updated by Bayes' rule after every step (paper Eq. 10)."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Literal
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms.utils import _get_reset
+
+from .likelihoods.base import TransitionLikelihood
+
+
+class BeliefTransform(Transform):
+    """Keeps the belief over n source tasks for every env of a batch.
+
+    After each step the transform asks the likelihood module for ``log P_j(y | x)`` of the
+    observed transition (x = (observation, action), y from (reward, next observation)), adds it
+    to ``log belief`` and renormalises in log space::
+
+        belief_t(j) = P_j(y_t | x_t) belief_{t-1}(j) / sum_j' P_j'(y_t | x_t) belief_{t-1}(j')
+
+    On reset the belief of the envs being reset returns to the prior (uniform by default); the
+    others keep theirs. The belief is declared as state as well as observation, so that batched
+    envs forward it (see torchrl's ``full_state_spec``).
+
+    Args:
+        likelihood: a :class:`~torchrl_bpr.likelihoods.TransitionLikelihood` over the n source tasks.
+
+    Keyword Args:
+        prior: ``[n]`` prior probabilities (default uniform, as the paper).
+        belief_key: where the belief goes (``[*B, n]``, sums to 1).
+        log_likelihood_key: where ``log P_j`` of the last transition goes (``[*B, n]``; zero after
+            a reset).
+        update_every: N0, the number of steps whose likelihoods are multiplied before the
+            belief is updated (paper: 1). A partial block is applied when the episode ends.
+        temperature: likelihood tempering, ``belief * P^temperature`` (1 = Bayes, as the paper).
+        floor: after each update, mix ``floor`` of the uniform distribution into the belief so
+            that a source task ruled out early can recover (0 = off, as the paper).
+        on_nonfinite: ``"raise"`` (default) raises on NaN or inf in the transition; ``"skip"``
+            warns and leaves the belief of that env unchanged for the step.
+        dtype: dtype of the belief (float64 keeps long products exact).
+
+    The transform reads the observation at t from the root tensordict, after all transforms,
+    and the next observation from the base env's output, after the inner transforms only: keep
+    it the outermost transform that changes observations (or give the likelihood raw keys).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> from torchrl_bpr import BeliefTransform
+        >>> from torchrl_bpr.likelihoods import GPTransitionLikelihood, TransitionSignal
+        >>> env = GymEnv("Pendulum-v1")
+        >>> data = env.rollout(50).reshape(-1)
+        >>> sig = TransitionSignal(3, 1, targets=("reward",))
+        >>> gp = GPTransitionLikelihood.from_datasets(sig, [data, data])
+        >>> env = TransformedEnv(env, BeliefTransform(gp))
+        >>> env.rollout(3)["next", "belief"].shape
+        torch.Size([3, 2])
+    """
+
+    def __init__(
+        self,
+        likelihood: TransitionLikelihood,
+        *,
+        prior: torch.Tensor | None = None,
+        belief_key: NestedKey = "belief",
+        log_likelihood_key: NestedKey = "transition_log_likelihood",
+        update_every: int = 1,
+        temperature: float = 1.0,
+        floor: float = 0.0,
+        on_nonfinite: Literal["raise", "skip"] = "raise",
+        dtype: torch.dtype = torch.float64,
+    ):
+        if not isinstance(likelihood, TransitionLikelihood):
+            raise TypeError(
+                f"likelihood must be a TransitionLikelihood, got {type(likelihood).__name__}"
+            )
+        n = likelihood.num_tasks
+        if n < 1:
+            raise ValueError("BeliefTransform needs at least one source task")
+        if int(update_every) != update_every or update_every < 1:
+            raise ValueError(f"update_every must be a positive integer, got {update_every}")
+        if not 0.0 <= floor < 1.0:
+            raise ValueError(f"floor must be in [0, 1), got {floor}")
+        if not temperature > 0:
+            raise ValueError(f"temperature must be positive, got {temperature}")
+        if on_nonfinite not in ("raise", "skip"):
+            raise ValueError(f"on_nonfinite must be 'raise' or 'skip', got {on_nonfinite!r}")
+        if prior is None:
+            prior = torch.full((n,), 1.0 / n, dtype=dtype)
+        prior = torch.as_tensor(prior, dtype=dtype)
+        if prior.shape != (n,) or not torch.isfinite(prior).all() or (prior < 0).any() or (
+            prior.sum() <= 0
+        ):
+            raise ValueError(
+                f"prior must be {n} non-negative finite numbers with a positive sum, got {prior}"
+            )
+        self._pending_key = _suffix(belief_key, "_pending_log_likelihood")
+        self._count_key = _suffix(belief_key, "_steps_since_update")
+        out_keys = [belief_key, log_likelihood_key]
+        if update_every > 1:
+            out_keys += [self._pending_key, self._count_key]
+        super().__init__(in_keys=list(likelihood.in_keys), out_keys=out_keys)
+        self.likelihood = likelihood
+        self.register_buffer("prior", prior / prior.sum())
+        self.belief_key = belief_key
+        self.log_likelihood_key = log_likelihood_key
+        self.update_every = int(update_every)
+        self.temperature = float(temperature)
+        self.floor = float(floor)
+        self.on_nonfinite = on_nonfinite
+        self.num_tasks = n
+
+    # -- specs ---------------------------------------------------------------------------
+    def _state_specs(self, shape, device) -> dict:
+        n, dtype = self.num_tasks, self.prior.dtype
+        specs = {
+            self.belief_key: Bounded(0.0, 1.0, shape=(*shape, n), dtype=dtype, device=device),
+        }
+        if self.update_every > 1:
+            specs[self._pending_key] = Unbounded(shape=(*shape, n), dtype=dtype, device=device)
+            specs[self._count_key] = Bounded(0, self.update_every, shape=(*shape, 1),
+                                             dtype=torch.int64, device=device)
+        return specs
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        sig, lik = self.likelihood.signal, self.likelihood
+        for key, name in ((lik.observation_key, "observation"),):
+            spec = observation_spec.get(key, None)
+            if spec is None:
+                raise KeyError(
+                    f"BeliefTransform: the env has no {name} key {key!r}; its observation keys "
+                    f"are {list(observation_spec.keys(True, True))}"
+                )
+            if spec.shape[-1:] != (sig.observation_dim,):
+                raise ValueError(
+                    f"BeliefTransform: the env's {key!r} spec has shape {tuple(spec.shape)} but the "
+                    f"likelihood was built for observation_dim {sig.observation_dim}"
+                )
+        shape, device = observation_spec.shape, observation_spec.device
+        for key, spec in self._state_specs(shape, device).items():
+            observation_spec[key] = spec
+        observation_spec[self.log_likelihood_key] = Unbounded(
+            shape=(*shape, self.num_tasks), dtype=self.prior.dtype, device=device
+        )
+        return observation_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        sig, key = self.likelihood.signal, self.likelihood.action_key
+        action_spec = input_spec["full_action_spec"].get(key, None)
+        if action_spec is None:
+            raise KeyError(f"BeliefTransform: the env has no action key {key!r}")
+        batch = input_spec.shape
+        one_hot_or_box = action_spec.shape == (*batch, sig.action_dim)
+        index = sig.discrete and getattr(action_spec, "n", None) == sig.action_dim
+        if not (one_hot_or_box or index):
+            raise ValueError(
+                f"BeliefTransform: the env's action spec {type(action_spec).__name__} with shape "
+                f"{tuple(action_spec.shape)} does not fit the likelihood's action_dim "
+                f"{sig.action_dim} (discrete={sig.discrete})"
+            )
+        input_spec = input_spec.clone()
+        state = input_spec["full_state_spec"]
+        if state is None:
+            state = Composite(shape=batch, device=input_spec.device)
+        for k, spec in self._state_specs(batch, input_spec.device).items():
+            state[k] = spec
+        input_spec["full_state_spec"] = state
+        return input_spec
+
+    # -- reset / step --------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        batch, device = tensordict_reset.batch_size, tensordict_reset.device
+        reset = _get_reset("_reset", tensordict) if tensordict is not None else torch.ones(
+            batch, dtype=torch.bool, device=device)
+        mask = reset.reshape(*batch, 1)
+        prior = self.prior.expand(*batch, self.num_tasks)
+        prev = tensordict.get(self.belief_key, None) if tensordict is not None else None
+        belief = prior.clone() if prev is None else torch.where(mask, prior, prev)
+        tensordict_reset.set(self.belief_key, belief)
+        tensordict_reset.set(self.log_likelihood_key, torch.zeros_like(belief))
+        if self.update_every > 1:
+            pending = tensordict.get(self._pending_key, None) if tensordict is not None else None
+            count = tensordict.get(self._count_key, None) if tensordict is not None else None
+            zeros = torch.zeros_like(belief)
+            tensordict_reset.set(self._pending_key,
+                                 zeros if pending is None else torch.where(mask, zeros, pending))
+            zero_count = torch.zeros((*batch, 1), dtype=torch.int64, device=device)
+            tensordict_reset.set(self._count_key, zero_count if count is None else torch.where(
+                mask, zero_count, count))
+        return tensordict_reset
+
+    _reset_on_native_autoreset = _reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        lik = self.likelihood
+        belief = tensordict.get(self.belief_key, None)
+        if belief is None:
+            raise KeyError(
+                f"BeliefTransform: {self.belief_key!r} is missing from the input tensordict; "
+                "reset the env first (env.reset()) or pass the tensordict returned by it"
+            )
+        observation = tensordict.get(lik.observation_key)
+        action = tensordict.get(lik.action_key)
+        reward = next_tensordict.get(_strip_next(lik.reward_key), None) if lik.signal.uses_reward else None
+        next_obs = (next_tensordict.get(_strip_next(lik.next_observation_key), None)
+                    if lik.signal.uses_next_observation else None)
+        ok = self._finite_rows(observation, action, reward, next_obs)
+        log_lik = lik.log_likelihood_from(observation, action, reward, next_obs).to(belief.dtype)
+        if ok is not None:
+            log_lik = torch.where(ok.unsqueeze(-1), log_lik, torch.zeros_like(log_lik))
+        if torch.isnan(log_lik).any() or torch.isposinf(log_lik).any():
+            raise ValueError(
+                f"the likelihood returned NaN or +inf for finite inputs: {log_lik}"
+            )
+        next_tensordict.set(self.log_likelihood_key, log_lik)
+        if self.update_every == 1:
+            next_tensordict.set(self.belief_key, self._bayes(belief, log_lik))
+            return next_tensordict
+        # N0 > 1: multiply the block's likelihoods, update on the N0-th step or at episode end.
+        pending = tensordict.get(self._pending_key) + log_lik
+        count = tensordict.get(self._count_key) + 1
+        done = next_tensordict.get("done", None)
+        apply = count >= self.update_every
+        if done is not None:
+            apply = apply | done.reshape(count.shape).bool()
+        updated = self._bayes(belief, pending)
+        next_tensordict.set(self.belief_key, torch.where(apply, updated, belief))
+        next_tensordict.set(self._pending_key, torch.where(apply, torch.zeros_like(pending), pending))
+        next_tensordict.set(self._count_key, torch.where(apply, torch.zeros_like(count), count))
+        return next_tensordict
+
+    def _bayes(self, belief: torch.Tensor, log_lik: torch.Tensor) -> torch.Tensor:
+        """One Bayes step in log space; rows where every task has zero likelihood stay put."""
+        log_belief = belief.log()
+        logits = log_belief + self.temperature * log_lik
+        impossible = logits.amax(-1, keepdim=True) == float("-inf")
+        posterior = torch.softmax(torch.where(impossible, log_belief, logits), dim=-1)
+        if self.floor > 0:
+            posterior = (1 - self.floor) * posterior + self.floor / self.num_tasks
+        return posterior
+
+    def _finite_rows(self, *tensors: torch.Tensor | None) -> torch.Tensor | None:
+        """None when every entry is finite, else a ``[*B]`` mask of the finite rows (or raise)."""
+        names = ("observation", "action", "reward", "next observation")
+        batch = tensors[0].shape[:-1]
+        total = sum(t.reshape(*batch, -1).double().sum(-1) for t in tensors if t is not None)
+        if torch.isfinite(total).all():
+            return None  # the common case: one reduction, no per-key checks
+        rows = torch.ones(batch, dtype=torch.bool, device=tensors[0].device)
+        bad_keys = []
+        for name, t in zip(names, tensors):
+            if t is None:
+                continue
+            finite = torch.isfinite(t.reshape(*batch, -1).double()).all(-1)
+            if not finite.all():
+                bad_keys.append(name)
+                rows &= finite
+        if not bad_keys:  # the sum overflowed but every value is finite
+            return None
+        message = (
+            f"BeliefTransform: NaN or inf in the transition's {', '.join(bad_keys)} "
+            f"({int((~rows).sum())} of {rows.numel()} envs)"
+        )
+        if self.on_nonfinite == "raise":
+            raise ValueError(message + "; pass on_nonfinite='skip' to keep the belief unchanged")
+        warnings.warn(message + ": the belief of those envs is left unchanged", stacklevel=3)
+        return rows
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise NotImplementedError(
+            "BeliefTransform is an online transform: append it to an env (TransformedEnv); "
+            "use the likelihood module itself to score stored transitions"
+        )
+
+
+def _suffix(key: NestedKey, suffix: str) -> NestedKey:
+    if isinstance(key, tuple):
+        return (*key[:-1], key[-1] + suffix)
+    return key + suffix
+
+
+def _strip_next(key: NestedKey) -> NestedKey:
+    """``("next", k)`` -> ``k``: inside ``_step`` the next tensordict is flat."""
+    if isinstance(key, tuple) and key[0] == "next":
+        return key[1:] if len(key) > 2 else key[1]
+    raise ValueError(f"expected a ('next', ...) key for the next-step entry, got {key!r}")

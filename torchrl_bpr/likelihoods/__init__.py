@@ -1,0 +1,16 @@
+"""Transition likelihoods: the scalable observation model of the paper (Sec. III-A, III-B)."""
+
+from .base import TransitionLikelihood
+from .gp import GPTransitionLikelihood, fit_hyperparameters, make_gpytorch_model
+from .mlp import MLPTransitionLikelihood, fit_mlp
+from .signal import TransitionSignal
+
+__all__ = [
+    "GPTransitionLikelihood",
+    "MLPTransitionLikelihood",
+    "TransitionLikelihood",
+    "TransitionSignal",
+    "fit_hyperparameters",
+    "fit_mlp",
+    "make_gpytorch_model",
+]

@@ -1,0 +1,126 @@
+"""What every transition-likelihood module shares: keys, input checks, batching over tasks."""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from .signal import TransitionSignal
+
+
+class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
+    """The observation model of all n source tasks: ``log P_j(y | x)`` for every task j at once.
+
+    Subclasses hold one model per source task and implement :meth:`_log_likelihood_xy`
+    (x ``[M, input_dim]``, y ``[M, target_dim]`` -> ``[M, n]``), the per-task state
+    (:meth:`task_state`, :meth:`fit_task`) and :meth:`expand`.
+
+    As a TensorDictModule it reads ``observation``, ``action``, ``("next", "reward")`` and
+    ``("next", "observation")`` (those the signal uses) and writes
+    ``("next", "transition_log_likelihood")`` with shape ``[*B, n]``.
+    """
+
+    kind: str = ""
+
+    def __init__(
+        self,
+        signal: TransitionSignal,
+        *,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        reward_key: NestedKey = ("next", "reward"),
+        next_observation_key: NestedKey = ("next", "observation"),
+        out_key: NestedKey = ("next", "transition_log_likelihood"),
+    ):
+        super().__init__()
+        if not isinstance(signal, TransitionSignal):
+            raise TypeError(f"signal must be a TransitionSignal, got {type(signal).__name__}")
+        self.signal = signal
+        self.observation_key = observation_key
+        self.action_key = action_key
+        self.reward_key = reward_key
+        self.next_observation_key = next_observation_key
+        in_keys = [observation_key, action_key]
+        if signal.uses_reward:
+            in_keys.append(reward_key)
+        if signal.uses_next_observation:
+            in_keys.append(next_observation_key)
+        self.in_keys = in_keys
+        self.out_keys = [out_key]
+
+    # -- per-task models -----------------------------------------------------------------
+    @property
+    @abc.abstractmethod
+    def num_tasks(self) -> int: ...
+
+    @abc.abstractmethod
+    def task_state(self, index: int) -> dict[str, Any]:
+        """Everything that defines task ``index``'s model (tensors and plain values)."""
+
+    @abc.abstractmethod
+    def config(self) -> dict[str, Any]:
+        """JSON-serialisable settings shared by all tasks (rebuilds the module with the states)."""
+
+    @abc.abstractmethod
+    def expand(self, model: TensorDictBase | dict) -> TransitionLikelihood:
+        """Add one source task, from its transition data or its task state, in place.
+
+        The existing tasks' models are not refitted or changed. Returns ``self``.
+        """
+
+    @classmethod
+    @abc.abstractmethod
+    def from_task_states(
+        cls, signal: TransitionSignal, states: Sequence[dict], **config
+    ) -> TransitionLikelihood: ...
+
+    # -- evaluation ----------------------------------------------------------------------
+    @abc.abstractmethod
+    def _log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """x ``[M, input_dim]``, y ``[M, target_dim]`` -> ``[M, n]``."""
+
+    def log_likelihood_from(
+        self,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor | None = None,
+        next_observation: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``log P_j(y | x)`` for every task j, from the transition's tensors: ``[*B, n]``."""
+        x = self.signal.inputs(observation, action, dtype=self._dtype)
+        y = self.signal.targets_of(observation, reward, next_observation, dtype=self._dtype)
+        batch = x.shape[:-1]
+        out = self._log_likelihood_xy(x.reshape(-1, x.shape[-1]), y.reshape(-1, y.shape[-1]))
+        return out.reshape(*batch, self.num_tasks)
+
+    def log_likelihood(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``log P_j(y | x)`` for the transitions in ``tensordict``: ``[*B, n]``."""
+        missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
+        if missing:
+            raise KeyError(
+                f"{type(self).__name__} needs the keys {missing}, not found in the tensordict "
+                f"(it has {sorted(map(str, tensordict.keys(include_nested=True, leaves_only=True)))})"
+            )
+        return self.log_likelihood_from(
+            tensordict.get(self.observation_key),
+            tensordict.get(self.action_key),
+            tensordict.get(self.reward_key, None),
+            tensordict.get(self.next_observation_key, None),
+        )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_keys[0], self.log_likelihood(tensordict))
+        return tensordict
+
+    _dtype = torch.float64
+
+    @staticmethod
+    def _check_not_empty(states: Sequence) -> None:
+        if len(states) == 0:
+            raise ValueError(
+                "a transition likelihood needs at least one source task; the library is empty"
+            )

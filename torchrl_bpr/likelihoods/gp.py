@@ -1,0 +1,390 @@
+"""Exact Gaussian-process transition likelihood (paper Sec. III-B, Eq. 3-6).
+
+Each source task j has one GP per output dimension with an RBF kernel
+``k(x, x') = outputscale * exp(-|x - x'|^2 / (2 lengthscale^2))`` and zero prior mean. The
+likelihood of an observed transition is
+
+    log P_j(y | x) = sum_d log N(y_d; mu_jd(x), cov_jd(x) + noise_jd)
+
+with mu and cov the GP posterior of the noise-free function given the task's samples.
+
+Where the paper's 0.1 enters (``noise_at``):
+
+- ``"conditioning"`` (default): the samples are noisy with variance ``noise``; the GP conditions on
+  ``K + noise I`` and the predictive variance of y adds ``noise`` again. This is the standard GP
+  predictive of a noisy observation, GPyTorch's ``likelihood(model(x))``, and the reading of the
+  paper's Eq. 3 (epsilon in the posterior) and Eq. 5 (epsilon_GP added to the variance) with
+  epsilon = epsilon_GP.
+- ``"prediction"``: the GP interpolates its samples (conditions on ``K + jitter I``), and ``noise``
+  is a variance added only at prediction, as the paper's words "a constant additional variance
+  [...] used to enhance generalization" could also mean.
+
+The paper states only epsilon_GP^2 = 0.1, delta = 1, l = 2; its numbers are reproduced here with
+the default. GPyTorch defines (and, with ``fit_hyperparameters=True``, fits) the models; the
+per-step prediction uses one cached Cholesky factor per task (and per output dimension when the
+hyperparameters differ across outputs), checked against GPyTorch's exact predictive in the tests.
+All GP math is float64: transition densities underflow float32.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, Sequence
+
+import gpytorch
+import torch
+from tensordict import TensorDictBase
+
+from .base import TransitionLikelihood
+from .signal import TransitionSignal
+
+NoiseAt = Literal["conditioning", "prediction"]
+_HYPER = ("outputscale", "lengthscale", "noise")
+_LOG_2PI = math.log(2 * math.pi)
+
+
+class _IndependentGP(gpytorch.models.ExactGP):
+    """A batch of independent exact GPs (one per output dimension): zero mean, scaled RBF."""
+
+    def __init__(self, train_x, train_y, likelihood):
+        super().__init__(train_x, train_y, likelihood)
+        batch = train_y.shape[:-1]
+        self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
+        self.covar_module = gpytorch.kernels.ScaleKernel(
+            gpytorch.kernels.RBFKernel(batch_shape=batch), batch_shape=batch
+        )
+
+    def forward(self, x):
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+def make_gpytorch_model(
+    train_x: torch.Tensor,
+    train_y: torch.Tensor,
+    outputscale: torch.Tensor,
+    lengthscale: torch.Tensor,
+    noise: torch.Tensor,
+):
+    """GPyTorch models of one task, one independent GP per output column of ``train_y``.
+
+    Returns ``(model, likelihood)`` in train mode; ``outputscale``, ``lengthscale`` and ``noise``
+    are ``[d_y]`` or ``[1]`` (shared). ``noise`` is the conditioning noise.
+    """
+    dy = train_y.shape[-1]
+    x = train_x.unsqueeze(0).expand(dy, *train_x.shape).contiguous()
+    y = train_y.mT.contiguous()
+    likelihood = gpytorch.likelihoods.GaussianLikelihood(
+        batch_shape=torch.Size([dy]), noise_constraint=gpytorch.constraints.GreaterThan(1e-12)
+    ).to(train_x.dtype)
+    model = _IndependentGP(x, y, likelihood).to(train_x.dtype)
+    model.covar_module.outputscale = outputscale.expand(dy).to(train_x)
+    model.covar_module.base_kernel.lengthscale = lengthscale.expand(dy).reshape(dy, 1, 1).to(train_x)
+    likelihood.noise = noise.expand(dy).reshape(dy, 1).to(train_x)
+    return model, likelihood
+
+
+def fit_hyperparameters(
+    train_x: torch.Tensor,
+    train_y: torch.Tensor,
+    *,
+    outputscale: float = 1.0,
+    lengthscale: float = 2.0,
+    noise: float = 0.1,
+    iterations: int = 100,
+    lr: float = 0.05,
+) -> dict[str, torch.Tensor]:
+    """Type-II maximum likelihood of (outputscale, lengthscale, noise) per output dimension.
+
+    Adam on GPyTorch's exact marginal log-likelihood, started from the given values, with
+    ``max_cholesky_size`` raised so that the fit is exact at any N. Returns ``[d_y]`` tensors.
+    """
+    dy = train_y.shape[-1]
+    one = torch.ones(dy, dtype=torch.float64)
+    model, likelihood = make_gpytorch_model(
+        train_x.double(), train_y.double(), one * outputscale, one * lengthscale, one * noise
+    )
+    model.train()
+    likelihood.train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
+    with gpytorch.settings.max_cholesky_size(10**9):
+        for _ in range(iterations):
+            optimizer.zero_grad()
+            loss = -mll(model(*model.train_inputs), model.train_targets).sum()
+            loss.backward()
+            optimizer.step()
+    with torch.no_grad():
+        return {
+            "outputscale": model.covar_module.outputscale.detach().clone(),
+            "lengthscale": model.covar_module.base_kernel.lengthscale.detach().reshape(dy).clone(),
+            "noise": likelihood.noise.detach().reshape(dy).clone(),
+        }
+
+
+def _fit_state(signal: TransitionSignal, dataset: TensorDictBase, config: dict) -> dict:
+    """A GP task state from transition data: the samples and the (fitted or given) hyperparameters."""
+    x, y = signal.split(dataset, dtype=torch.float64)
+    if config["fit_hyperparameters"]:
+        hyper = fit_hyperparameters(
+            x, y, outputscale=config["outputscale"], lengthscale=config["lengthscale"],
+            noise=config["noise"], iterations=config["fit_iterations"], lr=config["fit_lr"],
+        )
+    else:
+        hyper = {k: torch.tensor([config[k]], dtype=torch.float64) for k in _HYPER}
+    return {"train_x": x, "train_y": y, **hyper}
+
+
+class GPTransitionLikelihood(TransitionLikelihood):
+    """Exact GP observation model of n source tasks, evaluated for all tasks in one call.
+
+    Args:
+        signal: what x and y are (:class:`~torchrl_bpr.likelihoods.TransitionSignal`).
+        states: one dict per task with ``train_x`` ``[N_j, input_dim]``, ``train_y``
+            ``[N_j, target_dim]`` and the hyperparameters ``outputscale``, ``lengthscale``,
+            ``noise`` as ``[1]`` (shared by all outputs) or ``[target_dim]`` tensors.
+            :meth:`from_datasets` makes them from transition data.
+
+    Keyword Args:
+        outputscale, lengthscale, noise: the hyperparameters given to tasks added from data
+            (paper: 1, 2, 0.1).
+        noise_at: where ``noise`` enters, ``"conditioning"`` or ``"prediction"`` (module docstring).
+        jitter: diagonal added in the ``"prediction"`` reading so that K can be factorised.
+        fit_hyperparameters: fit the hyperparameters of tasks added from data by marginal
+            likelihood (GPyTorch), per output dimension, starting from the values above.
+        fit_iterations, fit_lr: the Adam schedule of that fit.
+        observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_bpr.likelihoods import GPTransitionLikelihood, TransitionSignal
+        >>> sig = TransitionSignal(1, 1, targets=("next_observation",))
+        >>> def data(slope):
+        ...     s, a = torch.randn(50, 1), torch.randn(50, 1)
+        ...     return TensorDict(observation=s, action=a,
+        ...                       next=TensorDict(observation=s + slope * a, batch_size=[50]),
+        ...                       batch_size=[50])
+        >>> gp = GPTransitionLikelihood.from_datasets(sig, [data(1.0), data(-1.0)])
+        >>> step = TensorDict(observation=torch.zeros(1), action=torch.ones(1),
+        ...                   next=TensorDict(observation=torch.ones(1)))
+        >>> gp.log_likelihood(step).argmax().item()
+        0
+    """
+
+    kind = "gp"
+
+    def __init__(
+        self,
+        signal: TransitionSignal,
+        states: Sequence[dict],
+        *,
+        outputscale: float = 1.0,
+        lengthscale: float = 2.0,
+        noise: float = 0.1,
+        noise_at: NoiseAt = "conditioning",
+        jitter: float = 1e-6,
+        fit_hyperparameters: bool = False,
+        fit_iterations: int = 100,
+        fit_lr: float = 0.05,
+        **keys,
+    ):
+        super().__init__(signal, **keys)
+        self._config = self._make_config(
+            outputscale=outputscale, lengthscale=lengthscale, noise=noise, noise_at=noise_at,
+            jitter=jitter, fit_hyperparameters=fit_hyperparameters,
+            fit_iterations=fit_iterations, fit_lr=fit_lr,
+        )
+        self._check_not_empty(states)
+        self._states: list[dict] = []
+        # Tasks are grouped by (N, number of hyperparameter sets) so that each group is one
+        # batched computation without padding: expanding the library never changes the
+        # arithmetic of the tasks already in it.
+        self._groups: list[dict] = []
+        for state in states:
+            self._add(state)
+
+    # -- construction --------------------------------------------------------------------
+    @staticmethod
+    def _make_config(
+        outputscale: float = 1.0, lengthscale: float = 2.0, noise: float = 0.1,
+        noise_at: NoiseAt = "conditioning", jitter: float = 1e-6,
+        fit_hyperparameters: bool = False, fit_iterations: int = 100, fit_lr: float = 0.05,
+    ) -> dict:
+        if noise_at not in ("conditioning", "prediction"):
+            raise ValueError(f"noise_at must be 'conditioning' or 'prediction', got {noise_at!r}")
+        for name, value in (("outputscale", outputscale), ("lengthscale", lengthscale),
+                            ("noise", noise), ("jitter", jitter)):
+            if not value > 0:
+                raise ValueError(f"{name} must be positive, got {value}")
+        return dict(
+            outputscale=float(outputscale), lengthscale=float(lengthscale), noise=float(noise),
+            noise_at=noise_at, jitter=float(jitter), fit_hyperparameters=bool(fit_hyperparameters),
+            fit_iterations=int(fit_iterations), fit_lr=float(fit_lr),
+        )
+
+    @classmethod
+    def from_datasets(
+        cls, signal: TransitionSignal, datasets: Sequence[TensorDictBase], **kwargs
+    ) -> GPTransitionLikelihood:
+        """Build from one transition tensordict (batch ``[N_j]``) per source task."""
+        cls._check_not_empty(datasets)
+        names = cls._make_config.__code__.co_varnames[: cls._make_config.__code__.co_argcount]
+        config = cls._make_config(**{k: v for k, v in kwargs.items() if k in names})
+        return cls(signal, [_fit_state(signal, d, config) for d in datasets], **kwargs)
+
+    @classmethod
+    def from_task_states(cls, signal, states, **config) -> GPTransitionLikelihood:
+        return cls(signal, states, **config)
+
+    def fit_task(self, dataset: TensorDictBase) -> dict:
+        """The task state of a new source task from its transitions (fitted if configured)."""
+        return _fit_state(self.signal, dataset, self._config)
+
+    def expand(self, model) -> GPTransitionLikelihood:
+        state = model if isinstance(model, dict) else self.fit_task(model)
+        self._add(state)
+        return self
+
+    def _check_state(self, state: dict) -> dict:
+        missing = [k for k in ("train_x", "train_y", *_HYPER) if k not in state]
+        if missing:
+            raise KeyError(f"GP task state lacks {missing}")
+        x = torch.as_tensor(state["train_x"], dtype=torch.float64)
+        y = torch.as_tensor(state["train_y"], dtype=torch.float64)
+        sig = self.signal
+        if x.ndim != 2 or x.shape[-1] != sig.input_dim:
+            raise ValueError(
+                f"GP train_x has shape {tuple(x.shape)}: expected [N, {sig.input_dim}] for {sig}"
+            )
+        if y.shape != (x.shape[0], sig.target_dim):
+            raise ValueError(
+                f"GP train_y has shape {tuple(y.shape)}: expected [{x.shape[0]}, {sig.target_dim}]"
+            )
+        if x.shape[0] == 0:
+            raise ValueError("a GP task needs at least one training sample")
+        if not (torch.isfinite(x).all() and torch.isfinite(y).all()):
+            raise ValueError("GP training data contains NaN or inf")
+        hyper = {}
+        for k in _HYPER:
+            v = torch.as_tensor(state[k], dtype=torch.float64).reshape(-1)
+            if v.numel() not in (1, sig.target_dim) or not (v > 0).all():
+                raise ValueError(
+                    f"GP {k} must be positive with 1 or {sig.target_dim} entries, got {v.tolist()}"
+                )
+            hyper[k] = v
+        # A shared set may be given per output with equal values: store it shared.
+        sizes = {v.numel() for v in hyper.values()}
+        if sizes == {1, sig.target_dim} and sig.target_dim > 1:
+            hyper = {k: v.expand(sig.target_dim).clone() for k, v in hyper.items()}
+        return {"train_x": x, "train_y": y, **hyper}
+
+    def _add(self, state: dict) -> None:
+        state = self._check_state(state)
+        index = len(self._states)
+        self._states.append(state)
+        N, h = state["train_x"].shape[0], state["outputscale"].numel()
+        cache = self._factorise(state)
+        for group in self._groups:
+            if group["key"] == (N, h):
+                for name, value in cache.items():
+                    group[name] = torch.cat([group[name], value])
+                group["tasks"].append(index)
+                group["index"] = torch.tensor(group["tasks"])
+                return
+        self._groups.append({"key": (N, h), "tasks": [index], "index": torch.tensor([index]),
+                             **cache})
+
+    def _factorise(self, state: dict) -> dict:
+        """The per-task cache: scaled inputs, Cholesky factor of K, K^-1 Y (batch of one)."""
+        x, y = state["train_x"], state["train_y"]
+        os_, ls, noise = state["outputscale"], state["lengthscale"], state["noise"]
+        h = os_.numel()
+        xs = x.unsqueeze(0) / ls.reshape(h, 1, 1)  # [h, N, dx]
+        sq = (xs * xs).sum(-1)  # [h, N]
+        d2 = (sq.unsqueeze(-1) + sq.unsqueeze(-2) - 2 * xs @ xs.mT).clamp_min_(0)
+        K = os_.reshape(h, 1, 1) * torch.exp(-0.5 * d2)
+        cond = noise if self._config["noise_at"] == "conditioning" else torch.full_like(
+            noise, self._config["jitter"])
+        K.diagonal(dim1=-2, dim2=-1).add_(cond.reshape(h, 1))
+        L, info = torch.linalg.cholesky_ex(K)
+        if info.any():
+            raise ValueError(
+                "the GP kernel matrix is not positive definite (duplicate samples with tiny "
+                "noise?): raise `noise` or `jitter`"
+            )
+        # alpha = K^-1 Y: one column block per hyperparameter set ([h, N, d_y] if shared by all
+        # outputs, else [d_y, N, 1] with each output's own factor).
+        rhs = y.unsqueeze(0) if h == 1 else y.mT.unsqueeze(-1)
+        alpha = torch.cholesky_solve(rhs, L)
+        return {
+            "xs": xs.unsqueeze(0), "sq": sq.unsqueeze(0).unsqueeze(-2), "L_T": L.mT.contiguous()[None],
+            "alpha": alpha[None], "lengthscale": ls.reshape(1, h, 1, 1),
+            "outputscale": os_.reshape(1, h, 1), "noise": noise.reshape(1, h, 1),
+        }
+
+    # -- per-task access -----------------------------------------------------------------
+    @property
+    def num_tasks(self) -> int:
+        return len(self._states)
+
+    def task_state(self, index: int) -> dict:
+        return {k: v.clone() for k, v in self._states[index].items()}
+
+    def config(self) -> dict:
+        return dict(self._config)
+
+    def gpytorch_model(self, index: int):
+        """Task ``index`` as GPyTorch models ``(model, likelihood)`` in eval mode (float64).
+
+        With ``noise_at="conditioning"``, ``likelihood(model(x))`` is this module's predictive;
+        with ``"prediction"``, the likelihood's noise is the jitter and ``noise`` is added to
+        ``model(x).variance``. Use it under ``gpytorch.settings.max_cholesky_size(N + 1)`` or
+        above, else GPyTorch silently switches to iterative solves past 800 samples.
+        """
+        s = self._states[index]
+        cond = s["noise"] if self._config["noise_at"] == "conditioning" else torch.full_like(
+            s["noise"], self._config["jitter"])
+        model, likelihood = make_gpytorch_model(
+            s["train_x"], s["train_y"], s["outputscale"], s["lengthscale"], cond
+        )
+        return model.eval(), likelihood.eval()
+
+    # -- evaluation ----------------------------------------------------------------------
+    def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predictive mean and variance of y for every task: two ``[n, M, target_dim]`` tensors.
+
+        The variance includes ``noise`` (it is the variance the likelihood uses).
+        """
+        x = x.to(torch.float64)
+        M, dy = x.shape[0], self.signal.target_dim
+        mean = x.new_empty(self.num_tasks, M, dy)
+        var = x.new_empty(self.num_tasks, M, dy)
+        for group in self._groups:
+            m, v = self._predict_group(group, x)
+            mean[group["index"]] = m
+            var[group["index"]] = v.expand(-1, -1, dy)
+        return mean, var
+
+    def _predict_group(self, g: dict, x: torch.Tensor):
+        xs = x / g["lengthscale"]  # [g, h, M, dx]
+        d2 = ((xs * xs).sum(-1, keepdim=True) + g["sq"] - 2 * xs @ g["xs"].mT).clamp_min_(0)
+        kx = g["outputscale"].unsqueeze(-1) * torch.exp(-0.5 * d2)  # [g, h, M, N]
+        G, h, M = kx.shape[:3]
+        mean = (kx @ g["alpha"]).transpose(1, 2).reshape(G, M, -1)  # [g, M, d_y]
+        # Row form of L^-1 k: solves V L^T = kx (~5x faster than the column form on CPU).
+        v = torch.linalg.solve_triangular(g["L_T"], kx, upper=True, left=False)
+        var_f = (g["outputscale"] - (v * v).sum(-1)).clamp_min_(0)  # [g, h, M]
+        var = (var_f + g["noise"]).transpose(1, 2)  # [g, M, h]
+        return mean, var
+
+    def _log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        out = None
+        for group in self._groups:
+            mean, var = self._predict_group(group, x)
+            ll = -0.5 * (_LOG_2PI + var.log() + (y - mean).square() / var).sum(-1)  # [g, M]
+            if len(self._groups) == 1:
+                return ll.mT
+            if out is None:
+                out = x.new_empty(x.shape[0], self.num_tasks)
+            out[:, group["index"]] = ll.mT
+        return out

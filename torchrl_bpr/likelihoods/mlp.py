@@ -1,0 +1,268 @@
+"""Neural-network transition likelihood (paper Sec. III-B, Eq. 7-9).
+
+Each source task j has an MLP g_j(x) fitted to its samples by mean squared error, and
+
+    log P_j(y | x) = sum_d log N(y_d; g_jd(x), variance_jd)
+
+with a fixed variance (paper: 0.1 on Ant, 1 on Humanoid) or, optionally, a learned one: the
+maximum-likelihood variance of each output given the fitted mean (the mean squared residual).
+Inputs and targets are standardised per task for training; the likelihood is always computed in
+the raw target units, so that the n tasks' log-likelihoods stay comparable.
+
+The n networks share one architecture and are evaluated together: their weights are stacked
+into ``[n, in, out]`` tensors and each layer is one ``baddbmm``, not a Python loop over models.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.modules import MLP
+
+from .base import TransitionLikelihood
+from .signal import TransitionSignal
+
+_ACTIVATIONS = {"relu": (nn.ReLU, torch.relu), "tanh": (nn.Tanh, torch.tanh),
+                "elu": (nn.ELU, nn.functional.elu)}
+_LOG_2PI = math.log(2 * math.pi)
+
+
+def _standardise(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return t.mean(0), t.std(0, unbiased=False).clamp_min(1e-6)
+
+
+def fit_mlp(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    *,
+    num_cells: Sequence[int] = (256, 256),
+    activation: str = "relu",
+    variance: float | str = 0.1,
+    steps: int = 2000,
+    batch_size: int = 256,
+    lr: float = 1e-3,
+    weight_decay: float = 0.0,
+    seed: int = 0,
+) -> dict:
+    """Fit one task's MLP by MSE (``steps`` Adam updates on shuffled minibatches) and return
+    its task state. The budget is counted in updates, not epochs, so that it means the same
+    for 1k and 100k samples.
+
+    ``variance`` is the fixed Gaussian variance or ``"learned"`` (mean squared residual per
+    output on the training data, floored at 1e-6).
+    """
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"unknown activation {activation!r}; choose from {sorted(_ACTIVATIONS)}")
+    if x.ndim != 2 or y.ndim != 2 or x.shape[0] != y.shape[0] or x.shape[0] == 0:
+        raise ValueError(f"fit_mlp needs x [N, dx] and y [N, dy], got {tuple(x.shape)}, {tuple(y.shape)}")
+    if not (torch.isfinite(x).all() and torch.isfinite(y).all()):
+        raise ValueError("MLP training data contains NaN or inf")
+    x, y = x.float(), y.float()
+    generator = torch.Generator().manual_seed(seed)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        net = MLP(in_features=x.shape[1], out_features=y.shape[1], num_cells=list(num_cells),
+                  activation_class=_ACTIVATIONS[activation][0])
+    x_mean, x_std = _standardise(x)
+    y_mean, y_std = _standardise(y)
+    xn, yn = (x - x_mean) / x_std, (y - y_mean) / y_std
+    optim = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
+    n, done = x.shape[0], 0
+    while done < steps:
+        order = torch.randperm(n, generator=generator)
+        for start in range(0, n, batch_size):
+            idx = order[start:start + batch_size]
+            loss = (net(xn[idx]) - yn[idx]).square().mean()
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+            done += 1
+            if done == steps:
+                break
+    linears = [m for m in net.modules() if isinstance(m, nn.Linear)]
+    state = {
+        "weights": [m.weight.detach().clone() for m in linears],
+        "biases": [m.bias.detach().clone() for m in linears],
+        "x_mean": x_mean, "x_std": x_std, "y_mean": y_mean, "y_std": y_std,
+    }
+    if variance == "learned":
+        with torch.no_grad():
+            residual = net(xn) * y_std + y_mean - y
+        state["variance"] = residual.square().mean(0).clamp_min(1e-6)
+    else:
+        if not float(variance) > 0:
+            raise ValueError(f"variance must be positive or 'learned', got {variance!r}")
+        state["variance"] = torch.full((y.shape[1],), float(variance))
+    return state
+
+
+class MLPTransitionLikelihood(TransitionLikelihood):
+    """MLP observation model of n source tasks, all evaluated in one batched call.
+
+    Args:
+        signal: what x and y are.
+        states: one dict per task (see :func:`fit_mlp`): ``weights``/``biases`` lists (torch
+            ``Linear`` layout), ``x_mean``, ``x_std``, ``y_mean``, ``y_std``, ``variance``.
+
+    Keyword Args:
+        num_cells, activation, variance, steps, batch_size, lr, weight_decay, seed: how tasks
+            added from data are fitted (:func:`fit_mlp`); all tasks share the architecture.
+        observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_bpr.likelihoods import MLPTransitionLikelihood, TransitionSignal
+        >>> sig = TransitionSignal(1, 1, targets=("next_observation",))
+        >>> def data(slope):
+        ...     s, a = torch.randn(500, 1), torch.randn(500, 1)
+        ...     return TensorDict(observation=s, action=a,
+        ...                       next=TensorDict(observation=s + slope * a, batch_size=[500]),
+        ...                       batch_size=[500])
+        >>> nn_model = MLPTransitionLikelihood.from_datasets(
+        ...     sig, [data(1.0), data(-1.0)], num_cells=(32,), steps=300)
+        >>> step = TensorDict(observation=torch.zeros(1), action=torch.ones(1),
+        ...                   next=TensorDict(observation=torch.ones(1)))
+        >>> nn_model.log_likelihood(step).argmax().item()
+        0
+    """
+
+    kind = "mlp"
+
+    def __init__(
+        self,
+        signal: TransitionSignal,
+        states: Sequence[dict],
+        *,
+        num_cells: Sequence[int] = (256, 256),
+        activation: str = "relu",
+        variance: float | str = 0.1,
+        steps: int = 2000,
+        batch_size: int = 256,
+        lr: float = 1e-3,
+        weight_decay: float = 0.0,
+        seed: int = 0,
+        **keys,
+    ):
+        super().__init__(signal, **keys)
+        if activation not in _ACTIVATIONS:
+            raise ValueError(f"unknown activation {activation!r}; choose from {sorted(_ACTIVATIONS)}")
+        self._config = dict(
+            num_cells=[int(c) for c in num_cells], activation=activation,
+            variance=variance if variance == "learned" else float(variance), steps=int(steps),
+            batch_size=int(batch_size), lr=float(lr), weight_decay=float(weight_decay),
+            seed=int(seed),
+        )
+        self._act = _ACTIVATIONS[activation][1]
+        self._check_not_empty(states)
+        self._states: list[dict] = []
+        self._stacked: dict[str, list[torch.Tensor] | torch.Tensor] | None = None
+        for state in states:
+            self._add(state)
+
+    @classmethod
+    def from_datasets(cls, signal, datasets: Sequence[TensorDictBase], **kwargs):
+        """Fit one MLP per transition dataset (batch ``[N_j]``)."""
+        cls._check_not_empty(datasets)
+        fit_kwargs = {k: kwargs[k] for k in _FIT_ARGS if k in kwargs}
+        states = [fit_mlp(*signal.split(d), **fit_kwargs) for d in datasets]
+        return cls(signal, states, **kwargs)
+
+    @classmethod
+    def from_task_states(cls, signal, states, **config):
+        return cls(signal, states, **config)
+
+    def fit_task(self, dataset: TensorDictBase) -> dict:
+        """The task state of a new source task fitted on its transitions."""
+        fit_kwargs = {k: self._config[k] for k in _FIT_ARGS}
+        return fit_mlp(*self.signal.split(dataset), **fit_kwargs)
+
+    def expand(self, model) -> MLPTransitionLikelihood:
+        state = model if isinstance(model, dict) else self.fit_task(model)
+        self._add(state)
+        return self
+
+    def _check_state(self, state: dict) -> dict:
+        missing = [k for k in ("weights", "biases", "x_mean", "x_std", "y_mean", "y_std",
+                               "variance") if k not in state]
+        if missing:
+            raise KeyError(f"MLP task state lacks {missing}")
+        sig, cells = self.signal, self._config["num_cells"]
+        sizes = [sig.input_dim, *cells, sig.target_dim]
+        weights = [torch.as_tensor(w, dtype=torch.float32) for w in state["weights"]]
+        biases = [torch.as_tensor(b, dtype=torch.float32) for b in state["biases"]]
+        expected = [(o, i) for i, o in zip(sizes[:-1], sizes[1:])]
+        if [tuple(w.shape) for w in weights] != expected or [tuple(b.shape) for b in biases] != [
+            (o,) for o, _ in expected
+        ]:
+            raise ValueError(
+                f"MLP task weights have shapes {[tuple(w.shape) for w in weights]}; this module's "
+                f"architecture {sizes} needs {expected}"
+            )
+        out = {"weights": weights, "biases": biases}
+        for k, dim in (("x_mean", sig.input_dim), ("x_std", sig.input_dim),
+                       ("y_mean", sig.target_dim), ("y_std", sig.target_dim),
+                       ("variance", sig.target_dim)):
+            v = torch.as_tensor(state[k], dtype=torch.float32).reshape(-1)
+            if v.numel() != dim:
+                raise ValueError(f"MLP task {k} has {v.numel()} entries, expected {dim}")
+            out[k] = v
+        if not (out["variance"] > 0).all() or not (out["x_std"] > 0).all():
+            raise ValueError("MLP task variance and x_std must be positive")
+        return out
+
+    def _add(self, state: dict) -> None:
+        state = self._check_state(state)
+        self._states.append(state)
+        new = {
+            "wt": [w.mT.unsqueeze(0) for w in state["weights"]],  # [1, in, out]
+            "b": [b.reshape(1, 1, -1) for b in state["biases"]],
+            **{k: state[k].reshape(1, 1, -1) for k in ("x_mean", "x_std", "y_mean", "y_std")},
+            "variance": state["variance"].double().reshape(1, 1, -1),
+        }
+        if self._stacked is None:
+            self._stacked = {k: ([t.contiguous() for t in v] if isinstance(v, list) else v)
+                             for k, v in new.items()}
+            return
+        for k, v in new.items():
+            if isinstance(v, list):
+                self._stacked[k] = [torch.cat([a, t]).contiguous() for a, t in zip(self._stacked[k], v)]
+            else:
+                self._stacked[k] = torch.cat([self._stacked[k], v])
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self._states)
+
+    def task_state(self, index: int) -> dict:
+        s = self._states[index]
+        return {k: ([t.clone() for t in v] if isinstance(v, list) else v.clone()) for k, v in s.items()}
+
+    def config(self) -> dict:
+        return dict(self._config)
+
+    def predict(self, x: torch.Tensor) -> torch.Tensor:
+        """Predicted mean of y under every task's network: ``[n, M, target_dim]``."""
+        s = self._stacked
+        h = (x.float().unsqueeze(0) - s["x_mean"]) / s["x_std"]  # [n, M, dx]
+        last = len(s["wt"]) - 1
+        for i, (wt, b) in enumerate(zip(s["wt"], s["b"])):
+            h = torch.baddbmm(b, h, wt)
+            if i < last:
+                h = self._act(h)
+        return h * s["y_std"] + s["y_mean"]
+
+    def _log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        var = self._stacked["variance"]  # [n, 1, d_y], float64
+        r2 = (y.double().unsqueeze(0) - self.predict(x).double()).square()
+        return (-0.5 * (_LOG_2PI + var.log() + r2 / var).sum(-1)).mT  # [M, n]
+
+    _dtype = torch.float32
+
+
+_FIT_ARGS = ("num_cells", "activation", "variance", "steps", "batch_size", "lr", "weight_decay",
+             "seed")

@@ -1,0 +1,120 @@
+"""Acting with the source policy of the most probable source task (paper Alg. 1, line 5)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Literal, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+if TYPE_CHECKING:
+    from .library import PolicyLibrary
+
+
+class BPRActorSelector(TensorDictModuleBase):
+    """Reads ``belief``, writes ``policy_index`` and the chosen source policy's ``action``.
+
+    Each batch element picks its own policy: ``argmax`` of its belief (the paper) or a draw from
+    it (``selection="sample"``). Only the policies that were picked run, each once on the
+    elements that picked it, so a single env costs one policy call.
+
+    Args:
+        policies: a :class:`~torchrl_bpr.PolicyLibrary` or a sequence of policy modules (each
+            reads its ``in_keys`` and writes ``action_key``), in the order of the belief.
+
+    Keyword Args:
+        selection: ``"argmax"`` or ``"sample"``.
+        belief_key, policy_index_key, action_key: tensordict keys.
+        generator: a ``torch.Generator`` for ``selection="sample"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_bpr import BPRActorSelector
+        >>> const = lambda v: TensorDictModule(lambda o: torch.full_like(o, v), ["observation"], ["action"])
+        >>> actor = BPRActorSelector([const(-1.0), const(1.0)])
+        >>> td = TensorDict(observation=torch.zeros(3, 1),
+        ...                 belief=torch.tensor([[0.9, 0.1], [0.2, 0.8], [0.6, 0.4]]), batch_size=[3])
+        >>> actor(td)["action"].squeeze(-1)
+        tensor([-1.,  1., -1.])
+    """
+
+    def __init__(
+        self,
+        policies: PolicyLibrary | Sequence[TensorDictModuleBase],
+        *,
+        selection: Literal["argmax", "sample"] = "argmax",
+        belief_key: NestedKey = "belief",
+        policy_index_key: NestedKey = "policy_index",
+        action_key: NestedKey = "action",
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        policies = list(getattr(policies, "policies", policies))
+        if not policies:
+            raise ValueError("BPRActorSelector needs at least one source policy; the library is empty")
+        if selection not in ("argmax", "sample"):
+            raise ValueError(f"selection must be 'argmax' or 'sample', got {selection!r}")
+        for i, p in enumerate(policies):
+            if action_key not in getattr(p, "out_keys", ()):
+                raise ValueError(f"source policy {i} does not write {action_key!r} (out_keys "
+                                 f"{getattr(p, 'out_keys', None)})")
+        self.policies = nn.ModuleList(policies)
+        produced = {k for p in policies for k in p.out_keys}
+        policy_in = []
+        for p in policies:
+            for k in p.in_keys:
+                if k not in produced and k not in policy_in:
+                    policy_in.append(k)
+        self._policy_in_keys = policy_in
+        self.in_keys = [belief_key, *policy_in]
+        self.out_keys = [policy_index_key, action_key]
+        self.selection = selection
+        self.belief_key = belief_key
+        self.policy_index_key = policy_index_key
+        self.action_key = action_key
+        self.generator = generator
+
+    def select_index(self, belief: torch.Tensor) -> torch.Tensor:
+        """``[*B]`` source-task indices from a ``[*B, n]`` belief."""
+        if belief.shape[-1] != len(self.policies):
+            raise ValueError(
+                f"belief has {belief.shape[-1]} entries but the selector holds "
+                f"{len(self.policies)} policies"
+            )
+        if self.selection == "argmax":
+            return belief.argmax(-1)
+        flat = belief.reshape(-1, belief.shape[-1])
+        return torch.multinomial(flat, 1, generator=self.generator).reshape(belief.shape[:-1])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        belief = tensordict.get(self.belief_key, None)
+        if belief is None:
+            raise KeyError(
+                f"BPRActorSelector reads {self.belief_key!r}, not in the tensordict: append a "
+                "BeliefTransform to the env"
+            )
+        index = self.select_index(belief)
+        inputs = tensordict.select(*self._policy_in_keys, strict=False)
+        if tensordict.batch_dims == 0:
+            action = self.policies[int(index)](inputs).get(self.action_key)
+        else:
+            flat_index, flat_inputs = index.reshape(-1), inputs.reshape(-1)
+            chosen = torch.unique(flat_index).tolist()
+            if len(chosen) == 1:
+                action = self.policies[chosen[0]](flat_inputs).get(self.action_key)
+            else:
+                action = None
+                for j in chosen:
+                    rows = flat_index == j
+                    out = self.policies[j](flat_inputs[rows]).get(self.action_key)
+                    if action is None:
+                        action = out.new_empty((flat_index.shape[0], *out.shape[1:]))
+                    action[rows] = out
+            action = action.reshape(*tensordict.batch_size, *action.shape[1:])
+        tensordict.set(self.policy_index_key, index)
+        tensordict.set(self.action_key, action)
+        return tensordict
