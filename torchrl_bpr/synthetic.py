@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 
@@ -60,6 +60,8 @@ class LinearGaussianEnv(EnvBase):
         self.state_spec = Composite(step_count=Unbounded(shape=(1,), dtype=torch.int64))
         self.action_spec = Bounded(-1.0, 1.0, shape=(a,))
         self.reward_spec = Unbounded(shape=(1,))
+        flag = Categorical(2, shape=(1,), dtype=torch.bool)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone())
         self._gen = torch.Generator()
 
     def _reset(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:

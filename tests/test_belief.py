@@ -1,0 +1,271 @@
+from __future__ import annotations
+
+import functools
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.envs import GymEnv, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_bpr import (
+    BeliefTransform,
+    BPRActorSelector,
+    GPTransitionLikelihood,
+    MLPTransitionLikelihood,
+    TransitionLikelihood,
+    TransitionSignal,
+)
+from torchrl_bpr.synthetic import LinearGaussianEnv, linear_gaussian_transitions
+
+MATRICES = [torch.eye(2), -torch.eye(2), torch.tensor([[0.0, 1.0], [-1.0, 0.0]]),
+            0.5 * torch.eye(2)]
+SIG = TransitionSignal(2, 2, targets=("next_observation",))
+
+
+def random_actor(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDictModule(lambda obs: torch.rand(obs.shape, generator=g) * 2 - 1,
+                            in_keys=["observation"], out_keys=["action"])
+
+
+@functools.lru_cache(maxsize=None)
+def synthetic_likelihood(kind: str):
+    data = [linear_gaussian_transitions(A, 300, seed=i) for i, A in enumerate(MATRICES)]
+    if kind == "gp":
+        return GPTransitionLikelihood.from_datasets(SIG, data, noise=0.01)
+    return MLPTransitionLikelihood.from_datasets(SIG, data, num_cells=(32,), steps=600,
+                                                 variance=0.01)
+
+
+class ConstantLikelihood(TransitionLikelihood):
+    """Returns fixed log-likelihoods: drives the Bayes step to its edge cases."""
+
+    kind = "constant"
+
+    def __init__(self, values, signal=TransitionSignal(3, 1, targets=("reward",))):
+        super().__init__(signal)
+        self.values = torch.as_tensor(values, dtype=torch.float64)
+
+    num_tasks = property(lambda self: self.values.numel())
+    _dtype = torch.float32
+
+    def _log_likelihood_xy(self, x, y):
+        return self.values.expand(x.shape[0], -1)
+
+    def task_state(self, index):
+        return {}
+
+    def config(self):
+        return {}
+
+    def expand(self, model):
+        raise NotImplementedError
+
+    @classmethod
+    def from_task_states(cls, signal, states, **config):
+        raise NotImplementedError
+
+
+@pytest.mark.parametrize("kind", ["gp", "mlp"])
+@pytest.mark.parametrize("true_task", [0, 2])
+def test_belief_concentrates_on_generating_task(kind, true_task):
+    env = TransformedEnv(LinearGaussianEnv(MATRICES[true_task], noise_std=0.05),
+                         BeliefTransform(synthetic_likelihood(kind)))
+    env.set_seed(1)
+    belief = env.rollout(5, random_actor())["next", "belief"]
+    assert belief[-1, true_task] > 0.99, belief
+    torch.testing.assert_close(belief.sum(-1), torch.ones(5, dtype=torch.float64))
+
+
+def test_sequential_updates_equal_one_batched_product():
+    lik = synthetic_likelihood("gp")
+    env = TransformedEnv(LinearGaussianEnv(MATRICES[3], noise_std=0.3), BeliefTransform(lik))
+    env.set_seed(3)
+    traj = env.rollout(8, random_actor())
+    log_lik = lik.log_likelihood(traj)  # [T, n], scored offline from the stored transitions
+    torch.testing.assert_close(log_lik, traj["next", "transition_log_likelihood"])
+    product = torch.softmax(torch.full((4,), 0.25, dtype=torch.float64).log() + log_lik.sum(0), -1)
+    torch.testing.assert_close(traj["next", "belief"][-1], product, atol=1e-12, rtol=0)
+
+
+def test_update_every_n0_steps():
+    lik = synthetic_likelihood("gp")
+    env = TransformedEnv(LinearGaussianEnv(MATRICES[3], noise_std=0.3, max_steps=7),
+                         BeliefTransform(lik, update_every=3))
+    check_env_specs(env, seed=0)
+    env.set_seed(3)
+    traj = env.rollout(7, random_actor())
+    belief, log_lik = traj["next", "belief"], traj["next", "transition_log_likelihood"]
+    prior = torch.full((4,), 0.25, dtype=torch.float64)
+    assert torch.equal(belief[0], prior) and torch.equal(belief[1], prior)
+    after3 = torch.softmax(prior.log() + log_lik[:3].sum(0), -1)
+    torch.testing.assert_close(belief[2], after3)
+    assert torch.equal(belief[3], belief[2]) and torch.equal(belief[4], belief[2])
+    # the episode ends at step 7: the partial block (step 7) is applied then.
+    torch.testing.assert_close(belief[6], torch.softmax(prior.log() + log_lik.sum(0), -1))
+
+
+@pytest.mark.parametrize(
+    "values",
+    [[-1e6, -1e6 + 3, -1e6], [-1e6, 0.0, -2e6], [-1e300, -1e300, -1e300],
+     [float("-inf"), float("-inf"), float("-inf")], [float("-inf"), -5.0, float("-inf")]],
+)
+def test_belief_never_nan_and_sums_to_one(values):
+    env = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(ConstantLikelihood(values)))
+    belief = env.rollout(20)["next", "belief"]
+    assert torch.isfinite(belief).all()
+    torch.testing.assert_close(belief.sum(-1), torch.ones(20, dtype=torch.float64))
+    v = torch.tensor(values, dtype=torch.float64)
+    if torch.isinf(v).all() or (v == v[0]).all():  # all equally (un)likely: nothing learned
+        torch.testing.assert_close(belief[-1], torch.full((3,), 1 / 3, dtype=torch.float64))
+    else:
+        assert belief[-1].argmax() == v.argmax()
+
+
+def test_floor_and_temperature():
+    lik = ConstantLikelihood([0.0, -50.0])
+    floored = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(lik, floor=0.02))
+    assert floored.rollout(30)["next", "belief"][:, 1].min() >= 0.01 - 1e-12
+    tempered = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(lik, temperature=0.01))
+    b = tempered.rollout(1)["next", "belief"][0]
+    torch.testing.assert_close(b, torch.softmax(torch.tensor([0.0, -0.5], dtype=torch.float64), -1))
+
+
+def test_prior_is_used_and_validated():
+    lik = ConstantLikelihood([0.0, 0.0])
+    env = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(lik, prior=torch.tensor([3.0, 1.0])))
+    torch.testing.assert_close(env.reset()["belief"], torch.tensor([0.75, 0.25], dtype=torch.float64))
+    with pytest.raises(ValueError, match="prior"):
+        BeliefTransform(lik, prior=torch.tensor([1.0, -1.0]))
+    with pytest.raises(ValueError, match="prior"):
+        BeliefTransform(lik, prior=torch.tensor([1.0, 1.0, 1.0]))
+
+
+def nan_env(on_nonfinite):
+    lik = GPTransitionLikelihood.from_datasets(
+        SIG, [linear_gaussian_transitions(A, 30) for A in MATRICES[:2]])
+    return TransformedEnv(LinearGaussianEnv(MATRICES[0]), BeliefTransform(lik, on_nonfinite=on_nonfinite))
+
+
+def test_nan_observation_raises_by_name():
+    env = nan_env("raise")
+    td = env.reset()
+    td["observation"][0] = float("nan")
+    td["action"] = torch.zeros(2)
+    with pytest.raises(ValueError, match="NaN or inf in the transition's observation"):
+        env.step(td)
+
+
+def test_nan_observation_skipped_with_warning():
+    env = nan_env("skip")
+    td = env.reset()
+    td["observation"][1] = float("inf")
+    td["action"] = torch.zeros(2)
+    with pytest.warns(UserWarning, match="left unchanged"):
+        out = env.step(td)
+    assert torch.equal(out["next", "belief"], td["belief"])
+    assert torch.equal(out["next", "transition_log_likelihood"], torch.zeros(2, dtype=torch.float64))
+
+
+def test_dimension_mismatch_with_env_specs_is_named():
+    lik = synthetic_likelihood("gp")  # built for 2-D observations and actions
+    with pytest.raises(ValueError, match="observation_dim 2"):
+        TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(lik)).observation_spec
+    wrong_action = GPTransitionLikelihood.from_datasets(
+        TransitionSignal(3, 2, targets=("reward",)),
+        [linear_gaussian_transitions(torch.ones(3, 2), 10)])
+    with pytest.raises(ValueError, match="action_dim 2"):
+        TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(wrong_action)).input_spec
+
+
+def test_step_without_reset_names_the_belief():
+    env = TransformedEnv(LinearGaussianEnv(MATRICES[0]), BeliefTransform(synthetic_likelihood("gp")))
+    td = env.reset().exclude("belief")
+    td["action"] = torch.zeros(2)
+    with pytest.raises(KeyError, match="belief"):
+        env.step(td)
+
+
+# -- torchrl integration ---------------------------------------------------------------------
+def pendulum_likelihood():
+    env = GymEnv("Pendulum-v1")
+    env.set_seed(0)
+    data = env.rollout(60).reshape(-1)
+    sig = TransitionSignal(3, 1, targets=("reward", "next_observation"))
+    return GPTransitionLikelihood.from_datasets(sig, [data[:30], data[30:]])
+
+
+def make_pendulum():
+    return GymEnv("Pendulum-v1")
+
+
+def make_pendulum_with_belief(likelihood):
+    return TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(likelihood))
+
+
+def test_check_env_specs_single_env():
+    env = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(pendulum_likelihood()))
+    check_env_specs(env, seed=0)
+    assert "belief" in env.full_state_spec.keys()
+    assert "belief" in env.observation_spec.keys()
+
+
+def test_parallel_env_inside_outside_and_serial_agree():
+    lik = pendulum_likelihood()
+    outside = TransformedEnv(ParallelEnv(2, make_pendulum), BeliefTransform(lik))
+    inside = ParallelEnv(2, functools.partial(make_pendulum_with_belief, lik))
+    serial = TransformedEnv(SerialEnv(2, make_pendulum), BeliefTransform(lik))
+    beliefs = []
+    try:
+        for env in (outside, inside, serial):
+            check_env_specs(env, seed=0)
+            env.set_seed(7)
+            torch.manual_seed(0)
+            actions = torch.rand(10, 2, 1) * 4 - 2
+            td = env.reset()
+            traj = []
+            for t in range(10):
+                td["action"] = actions[t]
+                td = env.step(td)
+                traj.append(td["next", "belief"])
+                td = td["next"].clone()
+            beliefs.append(torch.stack(traj))
+    finally:
+        for env in (outside, inside, serial):
+            if not env.is_closed:
+                env.close()
+    torch.testing.assert_close(beliefs[0], beliefs[2], atol=1e-9, rtol=0)
+    torch.testing.assert_close(beliefs[1], beliefs[2], atol=1e-9, rtol=0)
+    assert not torch.allclose(beliefs[2][-1], beliefs[2][0])  # the belief moved
+
+
+def test_collector_auto_resets_restore_the_prior():
+    lik = synthetic_likelihood("gp")
+    env = TransformedEnv(SerialEnv(2, functools.partial(LinearGaussianEnv, MATRICES[1],
+                                                        max_steps=6)), BeliefTransform(lik))
+    actor = BPRActorSelector([random_actor(i) for i in range(4)])
+    collector = Collector(env, actor, frames_per_batch=40, total_frames=40)
+    batch = next(iter(collector))
+    collector.shutdown()
+    starts = batch["step_count"].squeeze(-1) == 0
+    prior = torch.full((4,), 0.25, dtype=torch.float64)
+    assert starts.sum() >= 6
+    assert torch.equal(batch["belief"][starts], prior.expand(int(starts.sum()), 4))
+    # within an episode the belief has moved on to the true task
+    assert (batch["next", "belief"][batch["step_count"].squeeze(-1) == 5][:, 1] > 0.99).all()
+
+
+def test_partial_reset_keeps_other_envs_belief():
+    lik = synthetic_likelihood("gp")
+    env = TransformedEnv(SerialEnv(2, functools.partial(LinearGaussianEnv, MATRICES[0])),
+                         BeliefTransform(lik))
+    td = env.reset()
+    td["action"] = torch.rand(2, 2)
+    td = env.step(td)["next"].clone()
+    moved = td["belief"].clone()
+    td["_reset"] = torch.tensor([[True], [False]])
+    td = env.reset(td)
+    assert torch.equal(td["belief"][0], torch.full((4,), 0.25, dtype=torch.float64))
+    assert torch.equal(td["belief"][1], moved[1])

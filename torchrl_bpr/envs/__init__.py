@@ -1,0 +1,43 @@
+"""The paper's five task families as gymnasium envs, and their TorchRL builders.
+
+Importing this package registers the gymnasium ids (``torchrl_bpr/Nav2d-v0``,
+``torchrl_bpr/CartPoleForce-v0``, ``torchrl_bpr/LunarLanderPower-v0``, ``torchrl_bpr/AntNav-v0``,
+``torchrl_bpr/HumanoidNav-v0``). It depends only on gymnasium, mujoco, box2d, torch and torchrl,
+not on the rest of ``torchrl_bpr``.
+
+Examples:
+    >>> from torchrl_bpr import envs
+    >>> info = envs.get_domain("cartpole")
+    >>> env = envs.make("cartpole", **info.sources[0], seed=0)
+    >>> env.action_spec.shape  # one-hot over the two pushes
+    torch.Size([2])
+"""
+
+from __future__ import annotations
+
+from ._domains import DOMAINS, ENV_IDS, DomainInfo, get_domain
+from ._factory import ENTRY_POINTS, make, make_gym, register_envs
+from .ant import AntNavEnv, ant_xml_with_gear
+from .cartpole import CartPoleForceEnv
+from .humanoid import HumanoidNavEnv
+from .lunarlander import LunarLanderPowerEnv
+from .nav2d import Nav2dEnv
+
+register_envs()
+
+__all__ = [
+    "DOMAINS",
+    "ENTRY_POINTS",
+    "ENV_IDS",
+    "AntNavEnv",
+    "CartPoleForceEnv",
+    "DomainInfo",
+    "HumanoidNavEnv",
+    "LunarLanderPowerEnv",
+    "Nav2dEnv",
+    "ant_xml_with_gear",
+    "get_domain",
+    "make",
+    "make_gym",
+    "register_envs",
+]
