@@ -1,0 +1,175 @@
+"""Train the source library of one task family: a policy per source task, its transition samples,
+and the observation model fitted on them, saved as a ``PolicyLibrary``.
+
+    python recipes/train_sources.py --domain nav2d --out zoo/nav2d
+
+For each source task of the domain (``torchrl_bpr.envs.get_domain(D).sources``):
+1. train a policy: TD3 for continuous actions, DQN for CartPole (``torchrl_bpr.trainers``);
+2. evaluate it deterministically in its own task (return, and the rate of reaching the goal);
+3. collect ``--samples`` transitions with exploration noise (the data a transition model is
+   fitted on; the library keeps them all, the model uses the first ``--model-samples``);
+4. expand the library with the task and save it (atomically) after every task, so an
+   interrupted run keeps what it finished and resumes from there.
+
+Writes ``OUT/`` (the library), ``OUT/results.json`` (each source policy's evaluation) and the
+trainer checkpoints and CSV logs under ``--work`` (default ``OUT/../.work-<domain>``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+import torchrl_bpr.envs as envs
+from torchrl_bpr import PolicyLibrary, TransitionSignal
+from torchrl_bpr.trainers import DQNConfig, TD3Config, collect_transitions, train_dqn, train_td3
+
+# -- hyperparameters, per domain: everything a run depends on is here ---------------------------
+DEFAULTS = {
+    # TD3 reached every 2-D Navigation goal after 5k-16k frames (shared/reference/training-notes).
+    "nav2d": dict(algo="td3", frames=16_000, num_cells=(128, 128), eval_max_steps=100,
+                  likelihood="gp", samples=2000, model_samples=200, exploration=0.3,
+                  eval_episodes=10),
+    "cartpole": dict(algo="dqn", frames=40_000, num_cells=(64, 64), eval_max_steps=100,
+                     likelihood="gp", samples=2000, model_samples=200, exploration=0.1,
+                     eval_episodes=10),
+    "lunarlander": dict(algo="td3", frames=300_000, num_cells=(256, 256), eval_max_steps=1000,
+                        likelihood="gp", samples=2000, model_samples=500, exploration=0.1,
+                        eval_episodes=10),
+    "ant": dict(algo="td3", frames=300_000, num_cells=(256, 256), eval_max_steps=100,
+                likelihood="mlp", samples=50_000, model_samples=50_000, exploration=0.1,
+                eval_episodes=10, mlp_variance=0.1),
+    "humanoid": dict(algo="td3", frames=1_000_000, num_cells=(256, 256), eval_max_steps=1000,
+                     likelihood="mlp", samples=50_000, model_samples=50_000, exploration=0.1,
+                     eval_episodes=10, mlp_variance=1.0),
+}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--domain", required=True, choices=sorted(DEFAULTS))
+    p.add_argument("--out", required=True, type=Path, help="library directory to write")
+    p.add_argument("--work", type=Path, default=None, help="checkpoints and logs")
+    p.add_argument("--frames", type=int, default=None, help="training frames per source policy")
+    p.add_argument("--samples", type=int, default=None, help="transitions stored per task")
+    p.add_argument("--model-samples", type=int, default=None,
+                   help="transitions the observation model is fitted on (the first ones)")
+    p.add_argument("--likelihood", choices=["gp", "mlp"], default=None)
+    p.add_argument("--num-cells", type=int, nargs="+", default=None)
+    p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--tasks", type=int, nargs="+", default=None,
+                   help="indices of the source tasks to train (default: all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def trainer_config(algo: str, cfg: dict, args, task_index: int):
+    common = dict(
+        total_frames=cfg["frames"], num_cells=tuple(cfg["num_cells"]),
+        eval_max_steps=cfg["eval_max_steps"], seed=args.seed + 1000 * task_index,
+        num_threads=args.threads,
+    )
+    if algo == "dqn":
+        frames_per_batch = DQNConfig.frames_per_batch
+        return DQNConfig(**common, eval_every=max(frames_per_batch, cfg["frames"] // 4),
+                         checkpoint_every=_multiple(cfg["frames"] // 4, frames_per_batch))
+    frames_per_batch = TD3Config.frames_per_batch
+    return TD3Config(**common, eval_every=max(frames_per_batch, cfg["frames"] // 4),
+                     checkpoint_every=_multiple(cfg["frames"] // 4, frames_per_batch))
+
+
+def _multiple(value: int, base: int) -> int:
+    return max(base, value // base * base)
+
+
+def evaluate(make_env, policy, episodes: int, seed: int) -> dict:
+    """Deterministic episodes of ``policy`` in its own task: returns and goal-reaching rate."""
+    returns, reached, lengths = [], [], []
+    env = make_env()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for e in range(episodes):
+            env.set_seed(seed + e)
+            traj = env.rollout(100_000, policy)
+            returns.append(traj["next", "reward"].sum().item())
+            reached.append(bool(traj["next", "terminated"][-1].item()))
+            lengths.append(traj.shape[0])
+    env.close()
+    return {"mean_return": sum(returns) / episodes, "returns": returns,
+            "terminated_rate": sum(reached) / episodes, "mean_length": sum(lengths) / episodes}
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    info = envs.get_domain(args.domain)
+    cfg = dict(DEFAULTS[args.domain])
+    for key in ("frames", "samples", "model_samples", "likelihood", "num_cells", "eval_episodes"):
+        if getattr(args, key) is not None:
+            cfg[key] = getattr(args, key)
+    cfg["model_samples"] = min(cfg["model_samples"], cfg["samples"])
+    work = args.work or args.out.parent / f".work-{args.domain}"
+    signal = TransitionSignal(info.observation_dim, info.action_dim, targets=info.signal,
+                              discrete=info.discrete_actions)
+    likelihood_config = ({"variance": cfg["mlp_variance"]} if cfg["likelihood"] == "mlp" else {})
+    command = "python recipes/train_sources.py " + " ".join(sys.argv[1:] if argv is None else argv)
+
+    if (args.out / "manifest.json").exists():  # resume: keep the tasks already trained
+        library = PolicyLibrary.load(args.out)
+        if library.domain != args.domain or library.signal != signal:
+            raise ValueError(f"{args.out} holds a library of another domain or signal: {library}")
+    else:
+        library = PolicyLibrary(signal, likelihood=cfg["likelihood"],
+                                likelihood_config=likelihood_config, domain=args.domain)
+    library.metadata.update(command=command, config={k: list(v) if isinstance(v, tuple) else v
+                                                     for k, v in cfg.items()})
+    results_path = args.out / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.exists() else {"sources": []}
+
+    indices = args.tasks if args.tasks is not None else range(len(info.sources))
+    for i in indices:
+        params = info.sources[i]
+        name = f"{args.domain}-{i}"
+        if name in library.names:
+            print(f"[{name}] already in the library, skipped")
+            continue
+        make_env = functools.partial(envs.make, args.domain, **params)
+        tc = trainer_config(cfg["algo"], cfg, args, i)
+        train = train_dqn if cfg["algo"] == "dqn" else train_td3
+        t0 = time.time()
+        result = train(make_env, tc, out_dir=work / name, progress=not args.no_progress)
+        evaluation = evaluate(make_env, result.policy, cfg["eval_episodes"], seed=10_000 + i)
+        data = collect_transitions(make_env, result.policy, cfg["samples"],
+                                   exploration_sigma=cfg["exploration"], seed=args.seed + i)
+        model = library.fit_model(data[: cfg["model_samples"]])
+        entry = {"name": name, "params": params, "frames": result.frames,
+                 "train_wall_seconds": round(result.wall_seconds, 1),
+                 "total_wall_seconds": round(time.time() - t0, 1), **evaluation}
+        library.expand(name, params, result.policy, result.policy_config, data, model=model,
+                       info={k: v for k, v in entry.items() if k != "returns"})
+        library.save(args.out)
+        results["sources"] = [s for s in results["sources"] if s["name"] != name] + [entry]
+        results.update(domain=args.domain, recipe="train_sources", command=command,
+                       config=library.metadata["config"])
+        _write_json(results_path, results)
+        print(f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, goal/termination "
+              f"rate {evaluation['terminated_rate']:.1f}, {result.frames} frames, "
+              f"{entry['total_wall_seconds']:.0f} s")
+    return results
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
+
+
+if __name__ == "__main__":
+    main()
