@@ -108,24 +108,26 @@ def test_gp_tasks_of_different_sizes():
 
 
 @pytest.mark.parametrize("kind", ["gp", "mlp"])
-def test_expand_leaves_existing_tasks_bitwise(kind):
+@pytest.mark.parametrize("targets", [("reward",), ("next_observation",), ("reward", "next_observation")])
+def test_expand_leaves_existing_tasks_bitwise(kind, targets):
+    """Adding tasks (1 -> 2 -> 3) changes neither the first task's state nor its numbers."""
+    sig = TransitionSignal(2, 2, targets=targets)
     data = datasets(80)
     if kind == "gp":
-        lik = GPTransitionLikelihood.from_datasets(SIG, data[:2])
+        lik = GPTransitionLikelihood.from_datasets(sig, data[:1])
     else:
-        lik = MLPTransitionLikelihood.from_datasets(SIG, data[:2], num_cells=(16,), steps=20)
-    td = linear_gaussian_transitions(MATRICES[0], 11, seed=5)
-    before = lik.log_likelihood(td)
-    states = [lik.task_state(j) for j in range(2)]
-    lik.expand(data[2])
-    after = lik.log_likelihood(td)
-    assert lik.num_tasks == 3 and after.shape == (11, 3)
-    assert torch.equal(before, after[:, :2])
-    for j in range(2):
-        for k, v in states[j].items():
-            new = lik.task_state(j)[k]
-            same = all(map(torch.equal, v, new)) if isinstance(v, list) else torch.equal(v, new)
-            assert same, k
+        lik = MLPTransitionLikelihood.from_datasets(sig, data[:1], num_cells=(16,), steps=20)
+    probes = [linear_gaussian_transitions(MATRICES[0], b, seed=5) for b in (1, 11)]
+    before = [lik.log_likelihood(p) for p in probes]
+    state = lik.task_state(0)
+    for d in data[1:]:
+        lik.expand(d)
+        for p, b in zip(probes, before):
+            assert torch.equal(lik.log_likelihood(p)[:, :1], b)
+    assert lik.num_tasks == 3
+    for k, v in state.items():
+        new = lik.task_state(0)[k]
+        assert all(map(torch.equal, v, new)) if isinstance(v, list) else torch.equal(v, new), k
 
 
 def test_mlp_batched_equals_loop_over_models():

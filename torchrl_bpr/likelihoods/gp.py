@@ -370,7 +370,15 @@ class GPTransitionLikelihood(TransitionLikelihood):
         d2 = ((xs * xs).sum(-1, keepdim=True) + g["sq"] - 2 * xs @ g["xs"].mT).clamp_min_(0)
         kx = g["outputscale"].unsqueeze(-1) * torch.exp(-0.5 * d2)  # [g, h, M, N]
         G, h, M = kx.shape[:3]
-        mean = (kx @ g["alpha"]).transpose(1, 2).reshape(G, M, -1)  # [g, M, d_y]
+        alpha = g["alpha"]  # [g, h, N, c]
+        if alpha.shape[-1] == 1:
+            # A matrix-vector product takes a different BLAS path for one task than for a
+            # batch of tasks (not bit-identical); the elementwise form is the same for any batch,
+            # so expanding the library never changes the existing tasks' numbers.
+            mean = (kx * alpha.mT).sum(-1, keepdim=True)
+        else:
+            mean = kx @ alpha
+        mean = mean.transpose(1, 2).reshape(G, M, -1)  # [g, M, d_y]
         # Row form of L^-1 k: solves V L^T = kx (~5x faster than the column form on CPU).
         v = torch.linalg.solve_triangular(g["L_T"], kx, upper=True, left=False)
         var_f = (g["outputscale"] - (v * v).sum(-1)).clamp_min_(0)  # [g, h, M]

@@ -251,7 +251,13 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         h = (x.float().unsqueeze(0) - s["x_mean"]) / s["x_std"]  # [n, M, dx]
         last = len(s["wt"]) - 1
         for i, (wt, b) in enumerate(zip(s["wt"], s["b"])):
-            h = torch.baddbmm(b, h, wt)
+            if wt.shape[-1] == 1:
+                # One output: a matrix-vector product, whose BLAS path for one task differs
+                # from a batch's; the elementwise form keeps every task's numbers independent of
+                # how many tasks the library holds.
+                h = (h * wt.mT).sum(-1, keepdim=True) + b
+            else:
+                h = torch.baddbmm(b, h, wt)
             if i < last:
                 h = self._act(h)
         return h * s["y_std"] + s["y_mean"]

@@ -1,0 +1,54 @@
+"""recipes/train_sources.py in a smoke configuration: trains, saves, resumes."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import torch
+
+from torchrl_bpr import PolicyLibrary
+
+RECIPE = Path(__file__).resolve().parent.parent / "recipes" / "train_sources.py"
+
+
+def load_recipe():
+    spec = importlib.util.spec_from_file_location("train_sources", RECIPE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_train_sources_smoke_and_resume(tmp_path):
+    recipe = load_recipe()
+    out = tmp_path / "zoo" / "nav2d"
+    args = ["--domain", "nav2d", "--out", str(out), "--frames", "400", "--samples", "120",
+            "--model-samples", "60", "--num-cells", "16", "--eval-episodes", "1", "--tasks", "0",
+            "--no-progress"]
+    recipe.main(args)
+    library = PolicyLibrary.load(out)
+    assert library.names == ["nav2d-0"] and library.domain == "nav2d"
+    assert library[0].transitions.shape == (120,)
+    assert library[0].model["train_x"].shape == (60, 4)  # fitted on the first 60 samples
+    results = json.loads((out / "results.json").read_text())
+    assert results["sources"][0]["frames"] == 400
+    # a second run adds the next task and keeps the first bit for bit
+    before = library.likelihood().log_likelihood(library[0].transitions[:10])
+    recipe.main([*args[:-2], "0", "1", "--no-progress"])
+    library = PolicyLibrary.load(out)
+    assert library.names == ["nav2d-0", "nav2d-1"]
+    after = library.likelihood().log_likelihood(library[0].transitions[:10])
+    assert torch.equal(after[:, :1], before)
+    assert [s["name"] for s in json.loads((out / "results.json").read_text())["sources"]] == [
+        "nav2d-0", "nav2d-1"]
+
+
+def test_cartpole_smoke_uses_dqn(tmp_path):
+    recipe = load_recipe()
+    out = tmp_path / "cartpole"
+    recipe.main(["--domain", "cartpole", "--out", str(out), "--frames", "500", "--samples", "50",
+                 "--num-cells", "16", "--eval-episodes", "1", "--tasks", "1", "--no-progress"])
+    library = PolicyLibrary.load(out)
+    assert library[0].policy_config["kind"] == "qvalue"
+    assert library.signal.discrete and library[0].params == {"force": -5.0}
