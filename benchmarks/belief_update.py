@@ -1,0 +1,301 @@
+"""Time one belief update (log-likelihood of a transition under all n source models + Bayes step)
+for torchrl-bpr's likelihood modules and the alternatives a user would otherwise pick, in one run.
+
+    python benchmarks/belief_update.py --out benchmarks/results/belief_update.json
+
+GP rows (exact GP per task and output dimension, RBF, paper hyperparameters):
+- ``ours``: GPTransitionLikelihood (cached Cholesky factor per task, float64, exact at any N);
+- ``gpytorch_loop``: a Python loop over n GPyTorch ExactGP models (one per task, batched over
+  the output dimensions), GPyTorch's default settings;
+- ``gpytorch_batched`` / ``gpytorch_batched_fast_pred_var``: one GPyTorch model batched over
+  (task, output), without and with ``fast_pred_var`` (LOVE).
+MLP rows: ``ours`` (stacked weights, one baddbmm per layer) against ``mlp_loop`` (a Python loop
+over n torchrl MLPs).
+
+Every row reports the median wall time per update (after warm-up) and the largest absolute
+log-likelihood error against a float64 closed-form reference, so that speed never hides an error.
+Ratios are against ``ours`` timed in the same process. Peers too slow or too large for this
+machine are skipped with the reason recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import gpytorch
+import torch
+from torch import nn
+from torchrl.modules import MLP
+
+from torchrl_bpr.likelihoods import GPTransitionLikelihood, MLPTransitionLikelihood, TransitionSignal
+
+# (observation, action, y) dims of the project's envs: Nav2D (s,a,r), LunarLander (s,a,s'),
+# Ant (s,a,r,s'); Humanoid with y = s' (the heavier signal).
+GP_DIMS = {"nav2d": (2, 2, 1), "lunarlander": (8, 2, 8), "ant": (109, 8, 110)}
+MLP_DIMS = {"ant": (109, 8, 110), "humanoid": (352, 17, 352)}
+
+
+def signal_for(obs_dim: int, act_dim: int, y_dim: int) -> TransitionSignal:
+    targets = {1: ("reward",), obs_dim: ("next_observation",),
+               obs_dim + 1: ("reward", "next_observation")}[y_dim]
+    return TransitionSignal(obs_dim, act_dim, targets=targets, delta=False)
+FULL = dict(gp_sizes=(200, 1000, 2000), gp_tasks=(4, 16), batches=(1, 64), mlp_tasks=(4, 64),
+            repeats=30, peer_budget_s=20.0, max_peer_bytes=3e9)
+QUICK = dict(gp_sizes=(50,), gp_tasks=(2,), batches=(1, 3), mlp_tasks=(2,), repeats=2,
+             peer_budget_s=5.0, max_peer_bytes=1e8)
+GP_DOMAINS_QUICK = ("nav2d",)
+
+
+def median_ms(fn, repeats: int, budget_s: float) -> float:
+    fn()  # warm-up (and caches)
+    times = []
+    start = time.perf_counter()
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+        if time.perf_counter() - start > budget_s:
+            break
+    return 1e3 * statistics.median(times)
+
+
+def bayes(log_belief: torch.Tensor, log_lik: torch.Tensor) -> torch.Tensor:
+    return torch.log_softmax(log_belief + log_lik, dim=-1)
+
+
+# -- GP --------------------------------------------------------------------------------------
+def gp_tasks(n, N, obs_dim, act_dim, y_dim, seed=0):
+    """n tasks of smooth random dynamics y = sin(x W_j) + noise, x in the unit-ish cube."""
+    g = torch.Generator().manual_seed(seed)
+    tasks = []
+    for _ in range(n):
+        x = torch.randn(N, obs_dim + act_dim, generator=g, dtype=torch.float64)
+        W = torch.randn(obs_dim + act_dim, y_dim, generator=g, dtype=torch.float64) / math.sqrt(
+            obs_dim + act_dim)
+        y = torch.sin(x @ W) + 0.1 * torch.randn(N, y_dim, generator=g, dtype=torch.float64)
+        tasks.append((x, y, W))
+    return tasks
+
+
+def gp_reference(tasks, x_test, y_test, noise=0.1, lengthscale=2.0):
+    """log N(y; mu, var + noise) by torch.linalg.solve on the full kernel matrix (float64)."""
+    out = []
+    for x, y, _ in tasks:
+        def k(a, b):
+            return torch.exp(-torch.cdist(a, b).square() / (2 * lengthscale**2))
+        K = k(x, x) + noise * torch.eye(len(x), dtype=torch.float64)
+        ks = k(x_test, x)
+        mean = ks @ torch.linalg.solve(K, y)
+        var = 1.0 - (ks * torch.linalg.solve(K, ks.T).T).sum(-1) + noise
+        ll = -0.5 * (math.log(2 * math.pi) + var.log()[:, None] + (y_test - mean).square()
+                     / var[:, None]).sum(-1)
+        out.append(ll)
+    return torch.stack(out, -1)
+
+
+class _ExactGP(gpytorch.models.ExactGP):
+    def __init__(self, x, y, likelihood, batch):
+        super().__init__(x, y, likelihood)
+        self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
+        self.covar_module = gpytorch.kernels.ScaleKernel(
+            gpytorch.kernels.RBFKernel(batch_shape=batch), batch_shape=batch)
+
+    def forward(self, x):
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+def gpytorch_model(xs, ys):
+    """A GPyTorch model batched over the leading dims of ``ys`` [..., N] (paper hyperparameters)."""
+    batch = ys.shape[:-1]
+    likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch).double()
+    model = _ExactGP(xs, ys, likelihood, batch).double()
+    model.covar_module.outputscale = torch.ones(batch, dtype=torch.float64)
+    model.covar_module.base_kernel.lengthscale = torch.full((*batch, 1, 1), 2.0, dtype=torch.float64)
+    likelihood.noise = torch.full((*batch, 1), 0.1, dtype=torch.float64)
+    return model.eval(), likelihood.eval()
+
+
+def gpytorch_log_lik(model, likelihood, x_test, y_test):
+    """[B, *batch] log-likelihoods summed over outputs, from likelihood(model(x))."""
+    with torch.no_grad():
+        pred = likelihood(model(x_test))
+        mean, var = pred.mean, pred.variance  # [*batch, B]
+        ll = -0.5 * (math.log(2 * math.pi) + var.log() + (y_test - mean).square() / var)
+    return ll
+
+
+def bench_gp(cfg, domains, out):
+    for name in domains:
+        obs_dim, act_dim, y_dim = GP_DIMS[name]
+        for N in cfg["gp_sizes"]:
+            for n in cfg["gp_tasks"]:
+                tasks = gp_tasks(n, N, obs_dim, act_dim, y_dim)
+                dx = obs_dim + act_dim
+                states = [{"train_x": x, "train_y": y, "outputscale": torch.ones(1, dtype=torch.float64),
+                           "lengthscale": torch.tensor([2.0], dtype=torch.float64),
+                           "noise": torch.tensor([0.1], dtype=torch.float64)}
+                          for x, y, _ in tasks]
+                ours = GPTransitionLikelihood(signal_for(obs_dim, act_dim, y_dim), states)
+                for B in cfg["batches"]:
+                    g = torch.Generator().manual_seed(1)
+                    x_test = torch.randn(B, dx, generator=g, dtype=torch.float64)
+                    y_test = torch.sin(x_test @ tasks[0][2]) + 0.1 * torch.randn(B, y_dim, generator=g,
+                                                                             dtype=torch.float64)
+                    ref = gp_reference(tasks, x_test, y_test)
+                    log_belief = torch.full((B, n), -math.log(n), dtype=torch.float64)
+                    row = dict(model="gp", domain=name, x_dim=dx, y_dim=y_dim, N=N, n=n, B=B)
+                    rows = []
+
+                    def ours_update():
+                        return bayes(log_belief, ours._log_likelihood_xy(x_test, y_test))
+                    t_ours = median_ms(ours_update, cfg["repeats"], cfg["peer_budget_s"])
+                    err = (ours._log_likelihood_xy(x_test, y_test) - ref).abs().max().item()
+                    rows.append(dict(row, method="ours", median_ms=t_ours, max_abs_ll_error=err))
+
+                    peer_bytes = 8 * n * y_dim * N * N * 3
+                    if peer_bytes > cfg["max_peer_bytes"]:
+                        for m in ("gpytorch_loop", "gpytorch_batched", "gpytorch_batched_fast_pred_var"):
+                            rows.append(dict(row, method=m, skipped=f"needs ~{peer_bytes / 1e9:.0f} GB"))
+                    else:
+                        rows += gp_peers(row, tasks, x_test, y_test, ref, log_belief, cfg)
+                    for r in rows:
+                        if "median_ms" in r:
+                            r["ratio_vs_ours"] = r["median_ms"] / t_ours
+                        out.append(r)
+                        print(_fmt(r), flush=True)
+
+
+def gp_peers(row, tasks, x_test, y_test, ref, log_belief, cfg):
+    n, y_dim, B = row["n"], row["y_dim"], row["B"]
+    rows = []
+    # One GPyTorch model per task (batched over outputs), default settings, in a Python loop.
+    models = []
+    for x, y, _ in tasks:
+        xs = x.expand(y_dim, *x.shape).contiguous()
+        models.append(gpytorch_model(xs, y.mT.contiguous()))
+    xt = x_test.expand(y_dim, *x_test.shape)
+
+    def loop():
+        ll = torch.stack([gpytorch_log_lik(m, lik, xt, y_test.mT).sum(0) for m, lik in models], -1)
+        return bayes(log_belief, ll)
+
+    def loop_ll():
+        return torch.stack([gpytorch_log_lik(m, lik, xt, y_test.mT).sum(0) for m, lik in models], -1)
+
+    rows.append(_peer(row, "gpytorch_loop", loop, loop_ll, ref, cfg))
+    # One model batched over (task, output).
+    X = torch.stack([x for x, _, _ in tasks]).unsqueeze(1).expand(n, y_dim, *tasks[0][0].shape)
+    Y = torch.stack([y.mT for _, y, _ in tasks])
+    batched, blik = gpytorch_model(X.contiguous(), Y.contiguous())
+    xb = x_test.expand(n, y_dim, *x_test.shape)
+
+    def batched_ll():
+        return gpytorch_log_lik(batched, blik, xb, y_test.mT).sum(1).mT
+
+    rows.append(_peer(row, "gpytorch_batched", lambda: bayes(log_belief, batched_ll()), batched_ll,
+                      ref, cfg))
+    fast = lambda: bayes(log_belief, batched_ll())  # noqa: E731
+
+    with gpytorch.settings.fast_pred_var():
+        batched.prediction_strategy = None  # build the LOVE cache under the setting
+        rows.append(_peer(row, "gpytorch_batched_fast_pred_var", fast, batched_ll, ref, cfg))
+    return rows
+
+
+def _peer(row, method, update, log_lik, ref, cfg):
+    try:
+        t = median_ms(update, cfg["repeats"], cfg["peer_budget_s"])
+        err = (log_lik() - ref).abs().max().item()
+    except RuntimeError as e:  # out of memory and the like
+        return dict(row, method=method, skipped=str(e)[:200])
+    return dict(row, method=method, median_ms=t, max_abs_ll_error=err)
+
+
+# -- MLP -------------------------------------------------------------------------------------
+def bench_mlp(cfg, out):
+    for name, (obs_dim, act_dim, y_dim) in MLP_DIMS.items():
+        signal = signal_for(obs_dim, act_dim, y_dim)
+        dx = obs_dim + act_dim
+        for n in cfg["mlp_tasks"]:
+            torch.manual_seed(0)
+            nets = [MLP(in_features=dx, out_features=y_dim, num_cells=[256, 256],
+                        activation_class=nn.ReLU) for _ in range(n)]
+            states = []
+            for net in nets:
+                lin = [m for m in net.modules() if isinstance(m, nn.Linear)]
+                states.append({"weights": [m.weight.detach() for m in lin],
+                               "biases": [m.bias.detach() for m in lin],
+                               "x_mean": torch.zeros(dx), "x_std": torch.ones(dx),
+                               "y_mean": torch.zeros(y_dim), "y_std": torch.ones(y_dim),
+                               "variance": torch.full((y_dim,), 0.1)})
+            ours = MLPTransitionLikelihood(signal, states, num_cells=(256, 256))
+            for B in cfg["batches"]:
+                x = torch.randn(B, dx)
+                y = torch.randn(B, y_dim)
+                log_belief = torch.full((B, n), -math.log(n), dtype=torch.float64)
+
+                def loop_ll():
+                    with torch.no_grad():
+                        means = torch.stack([net(x) for net in nets])  # [n, B, y]
+                    r2 = (y.double() - means.double()).square()
+                    return (-0.5 * (math.log(2 * math.pi * 0.1) + r2 / 0.1).sum(-1)).mT
+
+                ref = loop_ll()
+                row = dict(model="mlp", domain=name, x_dim=dx, y_dim=y_dim, n=n, B=B)
+                with torch.no_grad():
+                    t_ours = median_ms(lambda: bayes(log_belief, ours._log_likelihood_xy(x, y)),
+                                       cfg["repeats"] * 3, cfg["peer_budget_s"])
+                    err = (ours._log_likelihood_xy(x, y) - ref).abs().max().item()
+                    t_loop = median_ms(lambda: bayes(log_belief, loop_ll()), cfg["repeats"] * 3,
+                                       cfg["peer_budget_s"])
+                for r in (dict(row, method="ours", median_ms=t_ours, max_abs_ll_error=err),
+                          dict(row, method="mlp_loop", median_ms=t_loop, max_abs_ll_error=0.0)):
+                    r["ratio_vs_ours"] = r["median_ms"] / t_ours
+                    out.append(r)
+                    print(_fmt(r), flush=True)
+
+
+def _fmt(r):
+    size = f"N={r['N']:>5} " if "N" in r else ""
+    time_s = f"{r['median_ms']:10.3f} ms  x{r['ratio_vs_ours']:8.1f}  err {r['max_abs_ll_error']:.1e}" \
+        if "median_ms" in r else f"skipped: {r['skipped']}"
+    return (f"{r['model']:>3} {r['domain']:>11} {size}n={r['n']:>3} B={r['B']:>3} "
+            f"{r['method']:>31}  {time_s}")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--quick", action="store_true", help="tiny configuration (the tests use it)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--skip-gp", action="store_true")
+    p.add_argument("--skip-mlp", action="store_true")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cfg = QUICK if args.quick else FULL
+    rows: list[dict] = []
+    t0 = time.time()
+    if not args.skip_gp:
+        bench_gp(cfg, GP_DOMAINS_QUICK if args.quick else tuple(GP_DIMS), rows)
+    if not args.skip_mlp:
+        bench_mlp(cfg, rows)
+    result = {
+        "benchmark": "belief_update", "quick": args.quick, "threads": args.threads,
+        "torch": torch.__version__, "gpytorch": gpytorch.__version__,
+        "machine": platform.machine(), "processor": platform.processor(),
+        "command": "python benchmarks/belief_update.py " + " ".join(argv or []),
+        "wall_seconds": round(time.time() - t0, 1), "rows": rows,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main()
