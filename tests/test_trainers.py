@@ -1,0 +1,276 @@
+"""Tests of the source-policy trainers (TD3, DQN) and of collect_transitions.
+
+Tiny networks and a few hundred frames: every test runs in seconds on CPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.checkpoint import Checkpoint
+from torchrl.envs import GymEnv
+
+from torchrl_bpr.policies import make_policy, policy_from_state
+from torchrl_bpr.trainers import (
+    SAMPLE_KEYS,
+    DQNConfig,
+    TD3Config,
+    collect_transitions,
+    train_dqn,
+    train_td3,
+)
+
+PENDULUM = functools.partial(GymEnv, "Pendulum-v1")
+CARTPOLE = functools.partial(GymEnv, "CartPole-v1")
+
+TINY_TD3 = TD3Config(
+    total_frames=400,
+    init_random_frames=200,
+    frames_per_batch=100,
+    checkpoint_every=200,
+    batch_size=32,
+    num_cells=(16,),
+    eval_every=200,
+    eval_episodes=2,
+    eval_max_steps=50,
+    seed=0,
+    num_threads=1,
+)
+TINY_DQN = DQNConfig(
+    total_frames=400,
+    init_random_frames=200,
+    frames_per_batch=100,
+    checkpoint_every=200,
+    batch_size=32,
+    num_cells=(16,),
+    eps_annealing_frames=300,
+    target_update_interval=20,
+    eval_every=200,
+    eval_episodes=2,
+    eval_max_steps=50,
+    seed=0,
+    num_threads=1,
+)
+ALGOS = {
+    "td3": (train_td3, TINY_TD3, PENDULUM),
+    "dqn": (train_dqn, TINY_DQN, CARTPOLE),
+}
+
+
+def _same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+class _CrashAfter:
+    """An env factory that raises on its ``n``-th call: simulates a run killed mid-training."""
+
+    def __init__(self, make_env, n: int):
+        self.make_env, self.n, self.calls = make_env, n, 0
+
+    def __call__(self):
+        self.calls += 1
+        if self.calls >= self.n:
+            raise KeyboardInterrupt("simulated interruption")
+        return self.make_env()
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+class TestTrainer:
+    def test_smoke_result_and_checkpoint(self, algo, tmp_path):
+        train, cfg, make_env = ALGOS[algo]
+        result = train(make_env, cfg, out_dir=tmp_path, progress=False)
+        assert result.frames == cfg.total_frames
+        assert [h["frame"] for h in result.history] == [200, 400]
+        assert set(result.history[0]) == {"frame", "eval_return", "wall"}
+        assert result.eval_return == result.history[-1]["eval_return"]
+        assert result.wall_seconds > 0
+        # one checkpoint is kept (keep_last=1), at the last segment end
+        assert result.checkpoint is not None and Checkpoint.is_checkpoint(result.checkpoint)
+        manifest = Checkpoint.manifest(result.checkpoint)
+        assert manifest["metadata"]["step"] == cfg.total_frames
+        assert {"loss_module", "replay_buffer", "rng", "run_state", "exploration"} <= set(
+            manifest["components"]
+        )
+        assert (tmp_path / "logs" / "scalars" / "eval" / "return.csv").is_file()
+
+    def test_policy_rebuilds_from_config(self, algo):
+        train, cfg, make_env = ALGOS[algo]
+        result = train(make_env, cfg, progress=False)
+        assert result.policy_config["kind"] == ("deterministic" if algo == "td3" else "qvalue")
+        assert result.policy_config["num_cells"] == [16]
+        rebuilt = policy_from_state(result.policy_config, result.policy.state_dict())
+        plain = make_policy(result.policy_config)
+        plain.load_state_dict(result.policy.state_dict(), strict=True)
+        obs_dim = result.policy_config["observation_dim"]
+        td = TensorDict(observation=torch.randn(64, obs_dim), batch_size=[64])
+        expected = result.policy(td.clone())["action"]
+        torch.testing.assert_close(rebuilt(td.clone())["action"], expected, rtol=0, atol=0)
+        torch.testing.assert_close(plain(td.clone())["action"], expected, rtol=0, atol=0)
+
+    def test_same_seed_same_weights(self, algo):
+        train, cfg, make_env = ALGOS[algo]
+        a = train(make_env, cfg, progress=False)
+        b = train(make_env, cfg, progress=False)
+        c = train(make_env, dataclasses.replace(cfg, seed=1), progress=False)
+        assert _same_weights(a.policy, b.policy)
+        assert [h["eval_return"] for h in a.history] == [h["eval_return"] for h in b.history]
+        assert not _same_weights(a.policy, c.policy)
+
+    def test_interrupted_run_resumes_exactly(self, algo, tmp_path):
+        train, cfg, make_env = ALGOS[algo]
+        uninterrupted = train(make_env, cfg, progress=False)
+        # make_env calls: probe, eval env, segment [0, 200), segment [200, 400) -> dies there,
+        # after the checkpoint at frame 200.
+        with pytest.raises(KeyboardInterrupt):
+            train(_CrashAfter(make_env, 4), cfg, out_dir=tmp_path, progress=False)
+        ckpts = sorted((tmp_path / "checkpoints").glob("checkpoint-*"))
+        assert [Checkpoint.manifest(p)["metadata"]["step"] for p in ckpts] == [200]
+        saved_state = Checkpoint.read_component(ckpts[0], "run_state")
+        assert saved_state["frames"] == 200
+
+        resumed = train(make_env, cfg, out_dir=tmp_path, progress=False)
+        assert resumed.frames == cfg.total_frames
+        # the frame-200 evaluation is the restored one (same wall clock), not a re-run
+        assert resumed.history[0] == saved_state["history"][0]
+        assert [h["eval_return"] for h in resumed.history] == [
+            h["eval_return"] for h in uninterrupted.history
+        ]
+        assert _same_weights(resumed.policy, uninterrupted.policy)
+
+    def test_finished_run_resumes_without_training(self, algo, tmp_path):
+        train, cfg, make_env = ALGOS[algo]
+        first = train(make_env, cfg, out_dir=tmp_path, progress=False)
+        again = train(_CrashAfter(make_env, 3), cfg, out_dir=tmp_path, progress=False)
+        assert again.history == first.history and again.frames == first.frames
+        assert _same_weights(again.policy, first.policy)
+
+    def test_resume_rejects_changed_config(self, algo, tmp_path):
+        train, cfg, make_env = ALGOS[algo]
+        train(
+            make_env, dataclasses.replace(cfg, total_frames=200), out_dir=tmp_path, progress=False
+        )
+        with pytest.raises(ValueError, match="lr"):
+            train(make_env, dataclasses.replace(cfg, lr=1e-2), out_dir=tmp_path, progress=False)
+        # resume=False starts over instead
+        fresh = train(make_env, cfg, out_dir=tmp_path, progress=False, resume=False)
+        assert fresh.frames == cfg.total_frames
+
+
+def test_replay_buffer_checkpoint_keeps_filled_rows_and_cursor(tmp_path):
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from torchrl_bpr.trainers._common import FilledReplayBufferAdapter
+
+    def make():
+        return TensorDictReplayBuffer(storage=LazyTensorStorage(10))
+
+    rb = make()
+    rb.extend(TensorDict(x=torch.arange(13.0)[:, None], batch_size=[13]))  # wraps around
+    Checkpoint().register("rb", rb, adapter=FilledReplayBufferAdapter()).save(tmp_path / "c")
+    restored = make()
+    Checkpoint().register("rb", restored, adapter=FilledReplayBufferAdapter()).load(tmp_path / "c")
+    assert len(restored) == len(rb) == 10
+    for buffer in (rb, restored):
+        buffer.extend(TensorDict(x=torch.tensor([[100.0]]), batch_size=[1]))
+    torch.testing.assert_close(restored.storage[:]["x"], rb.storage[:]["x"])
+    torch.manual_seed(0)
+    expected = rb.sample(8)["x"]
+    torch.manual_seed(0)
+    torch.testing.assert_close(restored.sample(8)["x"], expected)
+    # an empty buffer round-trips too
+    empty = make()
+    Checkpoint().register("rb", empty, adapter=FilledReplayBufferAdapter()).save(tmp_path / "e")
+    Checkpoint().register("rb", make(), adapter=FilledReplayBufferAdapter()).load(tmp_path / "e")
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="multiple of frames_per_batch"):
+        TD3Config(total_frames=450, frames_per_batch=100, checkpoint_every=200)
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        DQNConfig(total_frames=400, frames_per_batch=100, checkpoint_every=250)
+    assert TD3Config().to_dict()["num_cells"] == [256, 256]
+
+
+def test_td3_rejects_discrete_env():
+    with pytest.raises(TypeError, match="Bounded"):
+        train_td3(CARTPOLE, TINY_TD3, progress=False)
+
+
+@pytest.mark.parametrize(
+    "make_env,config",
+    [
+        (
+            PENDULUM,
+            {
+                "kind": "deterministic",
+                "observation_dim": 3,
+                "action_dim": 1,
+                "low": [-2.0],
+                "high": [2.0],
+                "num_cells": [8],
+            },
+        ),
+        (CARTPOLE, {"kind": "qvalue", "observation_dim": 4, "num_actions": 2, "num_cells": [8]}),
+    ],
+)
+def test_collect_transitions(make_env, config):
+    torch.manual_seed(123)
+    policy = make_policy(config)
+    rng_before = torch.random.get_rng_state()
+    data = collect_transitions(make_env, policy, 250, exploration_sigma=0.1, seed=7)
+    # the caller's RNG is left alone
+    assert torch.equal(torch.random.get_rng_state(), rng_before)
+    assert data.batch_size == torch.Size([250])
+    assert set(data.keys(include_nested=True, leaves_only=True)) == set(SAMPLE_KEYS)
+    obs_dim = config["observation_dim"]
+    act_dim = config.get("action_dim", config.get("num_actions"))
+    assert data["observation"].shape == (250, obs_dim)
+    assert data["next", "observation"].shape == (250, obs_dim)
+    assert data["action"].shape == (250, act_dim)
+    assert data["next", "reward"].shape == (250, 1)
+    assert data["next", "done"].shape == (250, 1) and data["next", "done"].dtype == torch.bool
+    again = collect_transitions(make_env, policy, 250, exploration_sigma=0.1, seed=7)
+    assert (data == again).all()
+    other = collect_transitions(make_env, policy, 250, exploration_sigma=0.1, seed=8)
+    assert not (data == other).all()
+    # consecutive samples chain within an episode
+    not_done = ~data["next", "done"][:-1, 0]
+    torch.testing.assert_close(
+        data["next", "observation"][:-1][not_done], data["observation"][1:][not_done]
+    )
+
+
+def test_collect_transitions_exploration():
+    config = {
+        "kind": "deterministic",
+        "observation_dim": 3,
+        "action_dim": 1,
+        "low": [-2.0],
+        "high": [2.0],
+        "num_cells": [8],
+    }
+    policy = make_policy(config)
+    greedy = collect_transitions(PENDULUM, policy, 100, exploration_sigma=0.0, seed=0)
+    torch.testing.assert_close(
+        policy(greedy.select("observation").clone())["action"], greedy["action"]
+    )
+    noisy = collect_transitions(PENDULUM, policy, 100, exploration_sigma=0.5, seed=0)
+    assert not torch.allclose(
+        policy(noisy.select("observation").clone())["action"], noisy["action"]
+    )
+    assert noisy["action"].abs().max() <= 2.0
+    # discrete: epsilon=1 is uniform random, so both actions appear
+    qconfig = {"kind": "qvalue", "observation_dim": 4, "num_actions": 2, "num_cells": [8]}
+    data = collect_transitions(CARTPOLE, make_policy(qconfig), 200, exploration_sigma=1.0, seed=0)
+    assert (data["action"].sum(0) > 20).all()
+    with pytest.raises(ValueError, match="epsilon"):
+        collect_transitions(CARTPOLE, make_policy(qconfig), 10, exploration_sigma=1.5)
+
+
+if __name__ == "__main__":
+    pytest.main([__file__, "-q"])

@@ -1,0 +1,39 @@
+"""Source-policy trainers: TD3 (continuous actions), DQN (one-hot discrete actions), and the
+collection of a trained policy's transition samples.
+
+Both trainers return a :class:`TrainResult` whose ``policy`` is
+``torchrl_bpr.policies.make_policy(result.policy_config)`` with trained weights, so a policy
+library can store it as config + ``state_dict``.
+
+Examples:
+    >>> from torchrl.envs import GymEnv
+    >>> from torchrl_bpr.trainers import TD3Config, collect_transitions, train_td3
+    >>> cfg = TD3Config(total_frames=400, init_random_frames=200, frames_per_batch=100,
+    ...                 checkpoint_every=200, batch_size=32, num_cells=(16,),
+    ...                 eval_every=400, eval_episodes=1, eval_max_steps=50)
+    >>> result = train_td3(lambda: GymEnv("Pendulum-v1"), cfg, progress=False)
+    >>> data = collect_transitions(lambda: GymEnv("Pendulum-v1"), result.policy, 100)
+    >>> data.batch_size
+    torch.Size([100])
+"""
+
+from __future__ import annotations
+
+from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult
+from torchrl_bpr.trainers.data import SAMPLE_KEYS, collect_transitions, exploration_module
+from torchrl_bpr.trainers.dqn import DQNConfig, dqn_policy_config, train_dqn
+from torchrl_bpr.trainers.td3 import TD3Config, td3_policy_config, train_td3
+
+__all__ = [
+    "DQNConfig",
+    "OffPolicyConfig",
+    "SAMPLE_KEYS",
+    "TD3Config",
+    "TrainResult",
+    "collect_transitions",
+    "dqn_policy_config",
+    "exploration_module",
+    "td3_policy_config",
+    "train_dqn",
+    "train_td3",
+]

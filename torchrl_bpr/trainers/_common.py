@@ -1,0 +1,548 @@
+"""The off-policy loop shared by the TD3 and DQN source-policy trainers.
+
+Why a plain loop and not :class:`torchrl.trainers.Trainer` / ``TD3Trainer``: the loop below is
+the one of ``pytorch/rl:sota-implementations/td3/td3.py`` (collector batch -> replay buffer ->
+``utd_ratio * frames`` gradient steps -> periodic deterministic evaluation). ``TD3Trainer`` works
+here (once its ``exploration_module`` argument is given, so its weight-sync hook matches the
+collector's policy) and is not faster: on Pendulum-v1 with 256x256 networks, 1 thread, 3000 frames
+and 2200 updates each, it took 23.6 s against 23.9 s for this loop (25.8 s against 27.6 s with the
+runs in the other order): the same ~11 ms per update, which is the networks' own compute. It is
+not used because it is marked experimental (it warns so) and because exact resume needs the
+training environment reset and reseeded at each checkpoint (below), which its collector-driven
+loop does not offer. Everything inside the loop is torchrl:
+:class:`~torchrl.collectors.Collector`, :class:`~torchrl.data.TensorDictReplayBuffer` over
+:class:`~torchrl.data.LazyTensorStorage`, :class:`~torchrl.collectors.Evaluator`,
+:mod:`torchrl.checkpoint` and :mod:`torchrl.record.loggers`.
+
+Checkpoints and exact resume
+----------------------------
+Training runs in *segments* of ``config.checkpoint_every`` frames. Each segment gets a fresh
+collector whose environment is seeded from ``(config.seed, segment start frame)``, and a
+checkpoint (:class:`torchrl.checkpoint.Checkpoint`, written atomically by
+:class:`torchrl.checkpoint.RunCheckpointer`) is taken at every segment end. Because a segment
+never continues an episode of the previous one, nothing about the simulator has to be saved, and a
+run resumed from a checkpoint replays bit-for-bit what the uninterrupted run did (same weights,
+same history). The price is one forced episode cut every ``checkpoint_every`` frames, stored as a
+non-terminal transition (the bootstrap target stays correct). This happens whether or not
+``out_dir`` is given, so the result never depends on whether checkpoints were written.
+
+A checkpoint holds: the loss module (actor, critic(s) and target networks), the optimisers, the
+target-network updater counter, the exploration module (annealed sigma / epsilon), the replay
+buffer contents (only its filled rows, see :class:`FilledReplayBufferAdapter`), the process RNG
+state and the run state (frame and update counters, evaluation history, accumulated wall time).
+Only the newest checkpoint is kept. Resuming with a larger ``total_frames`` trains on; the result
+equals a longer uninterrupted run when the old total was a multiple of ``checkpoint_every``.
+Changing any other training field is refused (``resume=False`` starts over).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.util
+import logging
+import shutil
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.checkpoint import Checkpoint, CheckpointAdapter, GlobalRNGState, RunCheckpointer
+from torchrl.collectors import Collector, Evaluator
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase, ExplorationType, TransformedEnv
+from torchrl.envs.transforms import RewardSum
+from torchrl.modules import AdditiveGaussianModule
+from torchrl.record.loggers import CSVLogger, Logger, generate_exp_name, get_logger
+
+_has_tqdm = importlib.util.find_spec("tqdm") is not None
+if _has_tqdm:
+    from tqdm.auto import tqdm
+
+log = logging.getLogger(__name__)
+
+#: Keys a source-policy transition carries; the replay buffer stores only these (the losses need
+#: ("next", "terminated") to tell termination from time-limit truncation).
+TRANSITION_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+)
+_EPISODE_REWARD = "episode_reward"
+_CHECKPOINT_SUBDIR = "checkpoints"
+# Config fields that may change between a run and its resumption without changing what the
+# first part of the run did.
+_RESUMABLE_FIELDS = {"total_frames", "eval_every", "eval_episodes", "eval_max_steps", "num_threads"}
+
+
+@dataclass
+class OffPolicyConfig:
+    """Hyperparameters shared by the off-policy trainers (:class:`TD3Config`, :class:`DQNConfig`).
+
+    Attributes:
+        total_frames: environment frames to train for.
+        init_random_frames: frames collected with a uniform random policy before learning starts.
+        frames_per_batch: frames per collector batch; the gradient steps of a batch run after it.
+        batch_size: transitions per gradient step.
+        buffer_size: replay-buffer capacity (transitions).
+        num_cells: hidden-layer widths of the actor and critic MLPs.
+        activation: ``"relu"``, ``"tanh"`` or ``"elu"`` (ReLU is ~20% faster on CPU).
+        lr: Adam learning rate.
+        gamma: discount factor.
+        utd_ratio: gradient updates per environment frame.
+        eval_every: frames between deterministic evaluations (one more at the end).
+        eval_episodes: episodes per evaluation, from a fixed seed so evaluations are comparable.
+        eval_max_steps: step cap of an evaluation episode.
+        checkpoint_every: frames per training segment: the training env is reset and reseeded
+            at each segment start, and a checkpoint is written at each segment end when
+            ``out_dir`` is given. Must be a multiple of ``frames_per_batch``.
+        seed: seeds torch, the training environments and the evaluation episodes.
+        num_threads: ``torch.set_num_threads`` value (process-wide); ``None`` leaves torch's
+            setting alone.
+    """
+
+    total_frames: int = 20_000
+    init_random_frames: int = 1000
+    frames_per_batch: int = 200
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    num_cells: tuple[int, ...] = (256, 256)
+    activation: str = "relu"
+    lr: float = 3e-4
+    gamma: float = 0.99
+    utd_ratio: float = 1.0
+    eval_every: int = 5000
+    eval_episodes: int = 5
+    eval_max_steps: int = 1000
+    checkpoint_every: int = 10_000
+    seed: int = 0
+    num_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        self.num_cells = tuple(int(c) for c in self.num_cells)
+        for name in ("total_frames", "checkpoint_every"):
+            value = getattr(self, name)
+            if value <= 0 or value % self.frames_per_batch:
+                raise ValueError(
+                    f"{name}={value} must be a positive multiple of "
+                    f"frames_per_batch={self.frames_per_batch}"
+                )
+        if self.utd_ratio < 0:
+            raise ValueError(f"utd_ratio must be >= 0, got {self.utd_ratio}")
+        if self.eval_every <= 0 or self.eval_episodes <= 0:
+            raise ValueError("eval_every and eval_episodes must be positive")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable copy (tuples become lists)."""
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
+
+
+@dataclass
+class TrainResult:
+    """What a trainer returns.
+
+    Attributes:
+        policy: the trained actor, a :func:`torchrl_bpr.policies.make_policy` module in eval mode.
+        policy_config: the config that rebuilds ``policy`` with ``make_policy``.
+        eval_return: mean return of the final deterministic evaluation.
+        history: one ``{"frame", "eval_return", "wall"}`` dict per evaluation.
+        frames: environment frames trained on.
+        wall_seconds: training wall time, summed over resumed parts.
+        checkpoint: path of the last checkpoint written, if any.
+    """
+
+    policy: TensorDictModule
+    policy_config: dict
+    eval_return: float
+    history: list[dict] = field(default_factory=list)
+    frames: int = 0
+    wall_seconds: float = 0.0
+    checkpoint: Path | None = None
+
+
+@dataclass
+class OffPolicyAgent:
+    """What an algorithm hands to :func:`run_off_policy`.
+
+    Attributes:
+        algo: short name (``"td3"``, ``"dqn"``), used for log and experiment names.
+        policy: the deterministic actor being trained (a ``make_policy`` module).
+        policy_config: its config.
+        exploration_policy: the actor plus its exploration module, used by the collector.
+        update: one gradient step ``(sampled_batch, update_index) -> {name: detached loss}``,
+            including the target-network update when due.
+        exploration_step: called with the number of new frames after every batch (annealing).
+        components: checkpointable state (``state_dict`` objects), e.g. loss module, optimisers.
+    """
+
+    algo: str
+    policy: TensorDictModule
+    policy_config: dict
+    exploration_policy: TensorDictModule
+    update: Callable[[TensorDictBase, int], Mapping[str, torch.Tensor]]
+    exploration_step: Callable[[int], None]
+    components: dict[str, Any]
+
+
+def action_half_range(action_spec: Bounded) -> float | torch.Tensor:
+    """Half-width of a ``Bounded`` action box: a float when all dimensions agree, else a tensor.
+
+    Gaussian noise scales in this package are fractions of it, as in TD3 (Fujimoto et al., 2018,
+    https://arxiv.org/abs/1802.09477, whose code multiplies every noise std by ``max_action``).
+    """
+    half = ((action_spec.space.high - action_spec.space.low) / 2).float()
+    return float(half.flatten()[0]) if bool((half == half.flatten()[0]).all()) else half
+
+
+def gaussian_exploration(action_spec: Bounded, sigma: float) -> AdditiveGaussianModule:
+    """Constant additive Gaussian noise of std ``sigma * half-range``, projected into the bounds."""
+    return AdditiveGaussianModule(
+        spec=action_spec,
+        sigma_init=1.0,
+        sigma_end=1.0,  # constant noise, as in TD3
+        mean=0.0,
+        std=torch.as_tensor(action_half_range(action_spec), dtype=torch.float32)
+        .mul(sigma)
+        .tolist(),
+    )
+
+
+def derive_seed(seed: int, *tags: Any) -> int:
+    """A 31-bit seed derived from ``seed`` and ``tags``, stable across runs and processes.
+
+    Examples:
+        >>> derive_seed(0, "train", 0) == derive_seed(0, "train", 0) != derive_seed(0, "eval")
+        True
+    """
+    text = "/".join(str(t) for t in (seed, *tags))
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little") & 0x7FFFFFFF
+
+
+def evaluate(evaluator: Evaluator, seed: int) -> float:
+    """Mean deterministic return of ``evaluator``'s episodes, seeded so repeats are identical.
+
+    The :class:`~torchrl.collectors.Evaluator` runs under ``ExplorationType.DETERMINISTIC``, so
+    exploration modules are inert; the torch RNG is forked so evaluating does not change training.
+    """
+    with torch.random.fork_rng(devices=[]):
+        episodes = evaluator.evaluate_episodes(seed=seed)
+    return float(episodes["episode_reward"].float().mean())
+
+
+def make_evaluator(env: EnvBase, policy: TensorDictModule, config: OffPolicyConfig) -> Evaluator:
+    """Deterministic-policy :class:`~torchrl.collectors.Evaluator` on ``env`` (thread backend)."""
+    return Evaluator(
+        env,
+        policy,
+        num_trajectories=config.eval_episodes,
+        max_steps=config.eval_max_steps,
+        exploration_type=ExplorationType.DETERMINISTIC,
+    )
+
+
+def make_logger(logger: Logger | str | None, out_dir: Path | None, algo: str) -> Logger | None:
+    """Resolve the ``logger`` argument of the trainers.
+
+    ``None``: a :class:`~torchrl.record.loggers.CSVLogger` writing ``out_dir/logs/scalars/*.csv``
+    when ``out_dir`` is given (CSV files are appended to on resume), else no logger. A string:
+    :func:`~torchrl.record.loggers.get_logger` of that type (``"csv"``, ``"tensorboard"``,
+    ``"wandb"``, ...; ``""`` means none), under a new :func:`generate_exp_name` experiment each
+    call (a resumed run therefore logs to a new experiment; pass a logger to continue one). A
+    :class:`~torchrl.record.loggers.Logger`: used as is.
+    """
+    if isinstance(logger, Logger):
+        return logger
+    if logger is None:
+        if out_dir is None:
+            return None
+        # video_format="pt" keeps the CSV logger free of video dependencies (get_logger's csv
+        # default is mp4, which needs torchcodec).
+        return CSVLogger(exp_name="logs", log_dir=str(out_dir), video_format="pt")
+    if logger == "":
+        return None
+    return get_logger(
+        logger,
+        logger_name=str(out_dir if out_dir is not None else "runs"),
+        experiment_name=generate_exp_name(algo.upper(), "bpr"),
+    )
+
+
+def build_replay_buffer(config: OffPolicyConfig) -> TensorDictReplayBuffer:
+    """Uniform replay over a :class:`~torchrl.data.LazyTensorStorage` of ``config.buffer_size``.
+
+    No batch size is bound: :func:`run_off_policy` samples all the steps of a batch at once.
+    """
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size))
+
+
+class FilledReplayBufferAdapter(CheckpointAdapter):
+    """Checkpoint only the filled rows of a ``LazyTensorStorage`` replay buffer.
+
+    ``ReplayBuffer.dumps`` (torchrl's default adapter) writes the whole preallocated storage, e.g.
+    40 MB for 400 Pendulum frames in a 1M buffer; this adapter writes ``len(buffer)`` rows (as a
+    memory-mapped TensorDict) plus the writer and sampler states, which is all a uniform
+    round-robin buffer needs to continue exactly.
+    """
+
+    adapter_id = "torchrl_bpr.filled_replay_buffer"
+
+    def save(self, component, path, *, args, kwargs):
+        del args, kwargs
+        path.mkdir(parents=True, exist_ok=True)
+        n = len(component)
+        if n:
+            component.storage[:n].memmap(path / "data")
+        torch.save(
+            {
+                "len": n,
+                "writer": component.writer.state_dict(),
+                "sampler": component.sampler.state_dict(),
+            },
+            path / "state.pt",
+        )
+
+    def load(self, component, path, *, map_location, tensor_load_kwargs, args, kwargs):
+        del map_location, tensor_load_kwargs, args, kwargs
+        state = torch.load(path / "state.pt", weights_only=True)
+        component.empty()
+        if state["len"]:
+            data = TensorDict.load_memmap(path / "data").clone()
+            component.storage.set(torch.arange(state["len"]), data)
+        component.writer.load_state_dict(state["writer"])
+        component.sampler.load_state_dict(state["sampler"])
+        return None
+
+
+def _make_train_env(make_env: Callable[[], EnvBase], seed: int) -> EnvBase:
+    env = make_env()
+    if _EPISODE_REWARD not in env.observation_spec.keys():
+        # RewardSum only feeds the training-return log; it is not stored in the replay buffer.
+        env = TransformedEnv(env, RewardSum())
+    env.set_seed(seed)
+    return env
+
+
+def _collector(
+    make_env: Callable[[], EnvBase],
+    policy: TensorDictModule,
+    *,
+    seed: int,
+    frames_per_batch: int,
+    total_frames: int,
+    init_random_frames: int = 0,
+) -> Collector:
+    return Collector(
+        _make_train_env(make_env, seed),
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        init_random_frames=init_random_frames,
+        exploration_type=ExplorationType.RANDOM,
+        auto_register_policy_transforms=False,
+    )
+
+
+def run_off_policy(
+    make_env: Callable[[], EnvBase],
+    config: OffPolicyConfig,
+    agent: OffPolicyAgent,
+    *,
+    out_dir: str | Path | None = None,
+    logger: Logger | str | None = None,
+    progress: bool = True,
+    resume: bool = True,
+) -> TrainResult:
+    """Train ``agent`` off-policy on ``make_env``: the loop behind ``train_td3`` and ``train_dqn``.
+
+    See the module docstring for the segment/checkpoint scheme. ``torch.manual_seed(config.seed)``
+    must have been called by the algorithm *before* building its networks.
+
+    Returns:
+        A :class:`TrainResult` with the trained ``agent.policy``.
+    """
+    out_dir = None if out_dir is None else Path(out_dir)
+    replay_buffer = build_replay_buffer(config)
+    run_state: dict[str, Any] = {"frames": 0, "updates": 0, "history": [], "wall_seconds": 0.0}
+
+    checkpoint = Checkpoint(
+        **agent.components,
+        rng=GlobalRNGState(),
+        run_state=run_state,
+        config={"algo": agent.algo, **config.to_dict()},
+    )
+    checkpoint.register("replay_buffer", replay_buffer, adapter=FilledReplayBufferAdapter())
+    runner = None
+    last_path: Path | None = None
+    if out_dir is not None:
+        ckpt_dir = out_dir / _CHECKPOINT_SUBDIR
+        existing = ckpt_dir.is_dir() and any(ckpt_dir.glob("checkpoint-*"))
+        if existing and not resume:
+            log.warning("resume=False: removing the old checkpoints in %s", ckpt_dir)
+            shutil.rmtree(ckpt_dir)
+            existing = False
+        runner = RunCheckpointer(
+            checkpoint,
+            directory=ckpt_dir,
+            interval=config.checkpoint_every,
+            keep_last=1,
+            resume_path=ckpt_dir if existing else None,
+        )
+        if existing:
+            _check_resumable(runner.resume_path, agent.algo, config)
+            # Restores every component, the RNG state last (RunCheckpointer's contract).
+            runner.restore()
+            last_path = runner.resume_path
+            log.info("%s: resumed from %s at frame %d", agent.algo, last_path, run_state["frames"])
+
+    eval_env = make_env()
+    evaluator = make_evaluator(eval_env, agent.policy, config)
+    eval_seed = derive_seed(config.seed, "eval")
+    exp_logger = make_logger(logger, out_dir, agent.algo)
+    if exp_logger is not None and run_state["frames"] == 0:
+        exp_logger.log_hparams({"algo": agent.algo, **config.to_dict()})
+    pbar = None
+    if progress and _has_tqdm:
+        pbar = tqdm(total=config.total_frames, initial=run_state["frames"], desc=agent.algo)
+    elif progress:
+        log.info("tqdm is not installed: no progress bar")
+
+    def log_scalars(values: Mapping[str, float], step: int) -> None:
+        if exp_logger is not None:
+            for name, value in values.items():
+                exp_logger.log_scalar(name, float(value), step=step)
+
+    wall_at_start = run_state["wall_seconds"]
+    t_start = time.perf_counter()
+    every = config.checkpoint_every
+    try:
+        while run_state["frames"] < config.total_frames:
+            start = run_state["frames"]
+            seg_end = min(config.total_frames, (start // every + 1) * every)
+            collector = _collector(
+                make_env,
+                agent.exploration_policy,
+                seed=derive_seed(config.seed, "train", start),
+                frames_per_batch=config.frames_per_batch,
+                total_frames=seg_end - start,
+                init_random_frames=max(0, config.init_random_frames - start),
+            )
+            t_prev = time.perf_counter()
+            try:
+                for batch in collector:
+                    n = batch.numel()
+                    replay_buffer.extend(batch.reshape(-1).select(*TRANSITION_KEYS))
+                    frames = run_state["frames"] = run_state["frames"] + n
+                    losses = _learn(agent, config, replay_buffer, run_state, n)
+                    agent.exploration_step(n)
+                    scalars = {f"train/{k}": v for k, v in losses.items()}
+                    done = batch["next", "done"].squeeze(-1)
+                    if done.any():
+                        scalars["train/episode_return"] = float(
+                            batch["next", _EPISODE_REWARD][done].mean()
+                        )
+                    now = time.perf_counter()
+                    scalars["train/fps"] = n / max(now - t_prev, 1e-9)  # collection + updates
+                    t_prev = now
+                    log_scalars(scalars, frames)
+                    due = frames // config.eval_every > (frames - n) // config.eval_every
+                    if due or frames >= config.total_frames:
+                        ret = _record_eval(evaluator, eval_seed, run_state, wall_at_start, t_start)
+                        log_scalars({"eval/return": ret}, frames)
+                        if pbar is not None:
+                            pbar.set_postfix(eval_return=f"{ret:.1f}")
+                    if pbar is not None:
+                        pbar.update(n)
+            finally:
+                collector.shutdown()
+            run_state["wall_seconds"] = wall_at_start + time.perf_counter() - t_start
+            if runner is not None:
+                last_path = runner.save(run_state["frames"], force=True) or last_path
+        if not run_state["history"] or run_state["history"][-1]["frame"] != run_state["frames"]:
+            # Defensive: the loop above always ends on an evaluation of the final frame.
+            _record_eval(evaluator, eval_seed, run_state, wall_at_start, t_start)
+    finally:
+        if pbar is not None:
+            pbar.close()
+        evaluator.shutdown()
+        if not eval_env.is_closed:
+            eval_env.close()
+
+    agent.policy.eval()
+    return TrainResult(
+        policy=agent.policy,
+        policy_config=dict(agent.policy_config),
+        eval_return=run_state["history"][-1]["eval_return"],
+        history=[dict(h) for h in run_state["history"]],
+        frames=run_state["frames"],
+        wall_seconds=run_state["wall_seconds"],
+        checkpoint=last_path,
+    )
+
+
+def _learn(
+    agent: OffPolicyAgent,
+    config: OffPolicyConfig,
+    replay_buffer: TensorDictReplayBuffer,
+    run_state: dict[str, Any],
+    new_frames: int,
+) -> dict[str, float]:
+    """The gradient steps owed for ``new_frames`` new frames; mean losses of the batch."""
+    if run_state["frames"] < config.init_random_frames:
+        return {}
+    num_updates = round(new_frames * config.utd_ratio)
+    if num_updates == 0:
+        return {}
+    # One sample call for all the steps of a batch: the buffer does not change between them, so
+    # this is the same i.i.d. uniform sampling as one call per step, with far less overhead.
+    samples = replay_buffer.sample(num_updates * config.batch_size).reshape(
+        num_updates, config.batch_size
+    )
+    totals: dict[str, list[torch.Tensor]] = {}
+    for i in range(num_updates):
+        out = agent.update(samples[i], run_state["updates"])
+        run_state["updates"] += 1
+        for k, v in out.items():
+            totals.setdefault(k, []).append(v)
+    return {k: float(torch.stack(v).mean()) for k, v in totals.items()}
+
+
+def _record_eval(
+    evaluator: Evaluator,
+    seed: int,
+    run_state: dict[str, Any],
+    wall_at_start: float,
+    t_start: float,
+) -> float:
+    ret = evaluate(evaluator, seed)
+    wall = wall_at_start + time.perf_counter() - t_start
+    run_state["history"].append({"frame": run_state["frames"], "eval_return": ret, "wall": wall})
+    log.info("frame %d: eval return %.2f (%.0fs)", run_state["frames"], ret, wall)
+    return ret
+
+
+def _check_resumable(path: Path, algo: str, config: OffPolicyConfig) -> None:
+    saved = Checkpoint.read_component(path, "config", default=None)
+    if saved is None:
+        return
+    saved = dict(saved)
+    if saved.pop("algo", algo) != algo:
+        raise ValueError(
+            f"checkpoint {path} was written by another algorithm; cannot resume {algo}"
+        )
+    current = config.to_dict()
+    changed = {k for k in current if k in saved and saved[k] != current[k]} - _RESUMABLE_FIELDS
+    if changed:
+        raise ValueError(
+            f"cannot resume from {path}: config fields {sorted(changed)} differ from the saved "
+            f"run ({ {k: saved[k] for k in changed} } vs { {k: current[k] for k in changed} }); "
+            "pass resume=False to start over"
+        )

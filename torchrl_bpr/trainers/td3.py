@@ -1,0 +1,211 @@
+"""TD3 source-policy trainer (continuous actions), on :class:`~torchrl.objectives.TD3Loss`.
+
+The agent is the one of ``pytorch/rl:sota-implementations/td3``: a deterministic actor
+(:func:`torchrl_bpr.policies.make_policy`, kind ``"deterministic"``: MLP then
+:class:`~torchrl.modules.TanhModule` into the action bounds), two Q-networks inside
+:class:`~torchrl.objectives.TD3Loss` (clipped double-Q, target policy smoothing), Polyak target
+updates with :class:`~torchrl.objectives.SoftUpdate`, delayed actor updates, and Gaussian
+exploration with :class:`~torchrl.modules.AdditiveGaussianModule`. The loop, checkpoints,
+evaluation and logging are shared with the DQN trainer (:mod:`torchrl_bpr.trainers._common`).
+
+Noise scales are fractions of the action half-range (``max_action`` for symmetric bounds), as in
+the TD3 paper and its reference code: ``exploration_sigma`` is the std of the additive
+exploration noise, ``policy_noise``/``noise_clip`` those of the target-policy smoothing. (torchrl's
+modules take action units; the trainer converts, so Pendulum's bound of 2 gives an exploration std
+of 0.2.)
+
+Measured with the defaults on Pendulum-v1 (one CPU thread, ~85 frames/s while learning): the
+deterministic evaluation return was -1382 / -684 after 5k frames (seeds 0 / 1), and -98 / -152
+after 10k frames (solved from ~7-8k frames on); an untrained actor scores about -1500.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.data import Bounded
+from torchrl.envs import EnvBase
+from torchrl.modules import MLP, ValueOperator
+from torchrl.objectives import SoftUpdate, TD3Loss
+from torchrl.record.loggers import Logger
+
+from torchrl_bpr.policies import _ACTIVATIONS, make_policy
+from torchrl_bpr.trainers._common import (
+    OffPolicyAgent,
+    OffPolicyConfig,
+    TrainResult,
+    action_half_range,
+    gaussian_exploration,
+    run_off_policy,
+)
+
+
+@dataclass
+class TD3Config(OffPolicyConfig):
+    """TD3 hyperparameters; the shared ones are documented on :class:`OffPolicyConfig`.
+
+    Attributes:
+        tau: Polyak factor of the target updates (``target <- (1 - tau) target + tau online``).
+        policy_noise: std of the target-policy smoothing noise (fraction of the half-range).
+        noise_clip: clip of the smoothing noise (fraction of the half-range).
+        exploration_sigma: std of the Gaussian exploration noise (fraction of the half-range).
+        policy_update_delay: critic steps per actor (and target) step.
+        loss_function: critic regression loss, ``"l2"`` (the TD3 paper) or ``"smooth_l1"``.
+        fused_adam: use ``torch.optim.Adam(fused=True)`` (fewer kernel launches per step).
+
+    Examples:
+        >>> TD3Config(total_frames=5000, seed=1).utd_ratio
+        1.0
+    """
+
+    tau: float = 0.005
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    exploration_sigma: float = 0.1
+    policy_update_delay: int = 2
+    loss_function: str = "l2"
+    fused_adam: bool = True
+
+
+def td3_policy_config(env: EnvBase, config: TD3Config) -> dict:
+    """The ``make_policy`` config of a TD3 actor for ``env`` (1-D observation, bounded action)."""
+    obs_spec = env.observation_spec_unbatched["observation"]
+    action_spec = env.action_spec_unbatched
+    if not isinstance(action_spec, Bounded):
+        raise TypeError(f"TD3 needs a Bounded action spec, got {type(action_spec).__name__}")
+    if obs_spec.ndim != 1 or action_spec.ndim != 1:
+        raise ValueError(
+            f"TD3 trainer expects 1-D observation and action, got {obs_spec.shape}, "
+            f"{action_spec.shape}"
+        )
+    return {
+        "kind": "deterministic",
+        "observation_dim": int(obs_spec.shape[-1]),
+        "action_dim": int(action_spec.shape[-1]),
+        "low": [float(x) for x in action_spec.space.low],
+        "high": [float(x) for x in action_spec.space.high],
+        "num_cells": list(config.num_cells),
+        "activation": config.activation,
+    }
+
+
+def train_td3(
+    make_env: Callable[[], EnvBase],
+    config: TD3Config,
+    *,
+    out_dir: str | Path | None = None,
+    logger: Logger | str | None = None,
+    progress: bool = True,
+    resume: bool = True,
+) -> TrainResult:
+    """Train a deterministic source policy with TD3.
+
+    Args:
+        make_env: builds one torchrl env (1-D ``"observation"``, ``Bounded`` ``"action"``);
+            called for each training segment and once for evaluation.
+        config: hyperparameters.
+
+    Keyword Args:
+        out_dir: folder for checkpoints (``out_dir/checkpoints``) and the default CSV logs
+            (``out_dir/logs``). ``None``: nothing is written.
+        logger: a torchrl :class:`~torchrl.record.loggers.Logger`, a ``get_logger`` type name
+            (``"csv"``, ``"tensorboard"``, ``"wandb"``), or ``None`` for CSV in ``out_dir``.
+        progress: show a tqdm progress bar.
+        resume: continue from the checkpoint in ``out_dir`` if there is one; ``False`` deletes
+            it and starts over.
+
+    Returns:
+        :class:`TrainResult`; ``result.policy`` is ``make_policy(result.policy_config)`` with
+        trained weights.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv
+        >>> cfg = TD3Config(total_frames=400, init_random_frames=200, frames_per_batch=100,
+        ...                 checkpoint_every=200, batch_size=32, num_cells=(16,),
+        ...                 eval_every=400, eval_episodes=1, eval_max_steps=50)
+        >>> result = train_td3(lambda: GymEnv("Pendulum-v1"), cfg, progress=False)
+        >>> result.frames, result.policy_config["kind"]
+        (400, 'deterministic')
+    """
+    if config.num_threads is not None:
+        torch.set_num_threads(config.num_threads)
+    torch.manual_seed(config.seed)
+    probe = make_env()
+    try:
+        policy_config = td3_policy_config(probe, config)
+        action_spec = probe.action_spec_unbatched
+    finally:
+        probe.close()
+
+    actor = make_policy(policy_config)
+    half_range = action_half_range(action_spec)
+    obs_dim, act_dim = policy_config["observation_dim"], policy_config["action_dim"]
+    qvalue = ValueOperator(
+        MLP(
+            in_features=obs_dim + act_dim,
+            out_features=1,
+            num_cells=list(config.num_cells),
+            # the critic uses the actor's activation, from the same table make_policy reads
+            activation_class=_ACTIVATIONS[config.activation],
+        ),
+        in_keys=["observation", "action"],
+    )
+    loss = TD3Loss(
+        actor_network=actor,
+        qvalue_network=qvalue,
+        action_spec=action_spec,
+        num_qvalue_nets=2,
+        # TD3Loss takes noise in action units: scale the relative values by the half-range.
+        policy_noise=config.policy_noise * half_range,
+        noise_clip=config.noise_clip * half_range,
+        loss_function=config.loss_function,
+        delay_actor=True,
+        delay_qvalue=True,
+    )
+    loss.make_value_estimator(gamma=config.gamma)
+    target_updater = SoftUpdate(loss, tau=config.tau)
+    adam = {"lr": config.lr, "fused": config.fused_adam}
+    optim_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), **adam)
+    optim_critic = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), **adam)
+    noise = gaussian_exploration(action_spec, config.exploration_sigma)
+    exploration_policy = TensorDictSequential(actor, noise)
+
+    def update(batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
+        loss_q, _ = loss.value_loss(batch)
+        optim_critic.zero_grad(set_to_none=True)
+        loss_q.backward()
+        optim_critic.step()
+        out = {"loss_qvalue": loss_q.detach()}
+        if index % config.policy_update_delay == 0:
+            # actor_loss reads detached critic parameters, so no critic gradient leaks in here.
+            loss_pi, _ = loss.actor_loss(batch)
+            optim_actor.zero_grad(set_to_none=True)
+            loss_pi.backward()
+            optim_actor.step()
+            target_updater.step()
+            out["loss_actor"] = loss_pi.detach()
+        return out
+
+    agent = OffPolicyAgent(
+        algo="td3",
+        policy=actor,
+        policy_config=policy_config,
+        exploration_policy=exploration_policy,
+        update=update,
+        exploration_step=noise.step,
+        components={
+            "loss_module": loss,
+            "optimizer_actor": optim_actor,
+            "optimizer_critic": optim_critic,
+            "target_updater": target_updater,
+            "exploration": noise,
+        },
+    )
+    return run_off_policy(
+        make_env, config, agent, out_dir=out_dir, logger=logger, progress=progress, resume=resume
+    )
