@@ -1,0 +1,306 @@
+"""The interface every policy-reuse method shares, so that one harness runs them all.
+
+A reuse method is a TensorDict module (a torchrl policy) that writes ``"policy_index"`` and
+``"action"`` for every env of a batch, plus four hooks the harness calls between episodes:
+
+- :meth:`ReuseSelector.make_transform`: an env transform the method needs (the method's
+  :class:`~torchrl_bpr.BeliefTransform`; ``None`` for the baselines, which see only returns);
+- :meth:`ReuseSelector.reset`: fresh state for a new target task (belief or gains);
+- :meth:`ReuseSelector.begin_episode`: pick the source policy of the next episode;
+- :meth:`ReuseSelector.end_episode`: learn from the return of the episode that ended.
+
+The per-episode state (the current policy index, gains, belief) lives in the module, one row
+per env of the batch; ``forward`` only reads it, so calling the module (torchrl's collectors
+probe their policy) never changes a choice.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from tensordict.nn import TensorDictModule
+    >>> from torchrl_bpr.baselines import FixedSelector
+    >>> const = lambda v: TensorDictModule(lambda o: torch.full_like(o, v), ["observation"], ["action"])
+    >>> sel = FixedSelector([const(-1.0), const(1.0)], index=torch.tensor([1, 0]))
+    >>> sel.reset(torch.Size([2])); sel.begin_episode(torch.ones(2, dtype=torch.bool))
+    >>> sel(TensorDict(observation=torch.zeros(2, 1), batch_size=[2]))["action"].squeeze(-1)
+    tensor([ 1., -1.])
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.envs.transforms import Transform
+
+__all__ = [
+    "EpisodicSelector",
+    "FixedSelector",
+    "ReuseSelector",
+    "act_with",
+    "argmax_with_ties",
+    "policies_of",
+]
+
+
+def policies_of(library_or_policies) -> list[TensorDictModuleBase]:
+    """The source policies of a :class:`~torchrl_bpr.PolicyLibrary` or a sequence of modules."""
+    policies = list(getattr(library_or_policies, "policies", library_or_policies))
+    if not policies:
+        raise ValueError("a reuse method needs at least one source policy; the library is empty")
+    return policies
+
+
+def argmax_with_ties(
+    scores: torch.Tensor, *, tie_break: str = "random", generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """``argmax`` over the last dim; exact ties broken uniformly at random (or by first index).
+
+    Random tie-breaking matters for the bandit baselines: with zero initial gains every arm
+    ties in the first episode, and ``torch.argmax`` would always try policy 0 first, which
+    favours the targets whose best source happens to be listed first.
+
+    Examples:
+        >>> import torch
+        >>> argmax_with_ties(torch.tensor([[1.0, 3.0, 3.0]]), tie_break="first")
+        tensor([1])
+    """
+    if tie_break not in ("random", "first"):
+        raise ValueError(f"tie_break must be 'random' or 'first', got {tie_break!r}")
+    if tie_break == "first" or scores.numel() == 0:
+        return scores.argmax(-1)
+    best = scores == scores.amax(-1, keepdim=True)
+    flat = best.reshape(-1, scores.shape[-1]).to(torch.float64)
+    return torch.multinomial(flat, 1, generator=generator).reshape(scores.shape[:-1])
+
+
+def act_with(
+    policies: Sequence[TensorDictModuleBase],
+    tensordict: TensorDictBase,
+    index: torch.Tensor,
+    action_key: NestedKey = "action",
+    in_keys: Sequence[NestedKey] | None = None,
+) -> torch.Tensor:
+    """The action of policy ``index[b]`` for every batch element b (each chosen policy runs once)."""
+    # A shallow selection: the policies' intermediate keys ("param") stay out of the caller's td.
+    inputs = tensordict.select(*(in_keys if in_keys is not None else tensordict.keys(True, True)),
+                               strict=False)
+    if tensordict.batch_dims == 0:
+        return policies[int(index)](inputs).get(action_key)
+    flat_index, flat_inputs = index.reshape(-1), inputs.reshape(-1)
+    chosen = torch.unique(flat_index).tolist()
+    if len(chosen) == 1:
+        action = policies[chosen[0]](flat_inputs).get(action_key)
+    else:
+        action = None
+        for j in chosen:
+            rows = flat_index == j
+            out = policies[j](flat_inputs[rows]).get(action_key)
+            if action is None:
+                action = out.new_empty((flat_index.shape[0], *out.shape[1:]))
+            action[rows] = out
+    return action.reshape(*tensordict.batch_size, *action.shape[1:])
+
+
+class ReuseSelector(TensorDictModuleBase):
+    """Base of every reuse method: reads the policies' inputs, writes ``policy_index``, ``action``.
+
+    Subclasses implement :meth:`current_index` (the ``[*B]`` policy index to act with) and the
+    hooks they need. See the module docstring for the protocol the harness follows.
+
+    Args:
+        policies: a :class:`~torchrl_bpr.PolicyLibrary` or a sequence of policy modules, each
+            reading its ``in_keys`` and writing ``action_key``.
+
+    Keyword Args:
+        policy_index_key, action_key: the keys written.
+    """
+
+    #: the name the harness and results files use for the method.
+    name: str = "reuse"
+
+    def __init__(
+        self,
+        policies,
+        *,
+        policy_index_key: NestedKey = "policy_index",
+        action_key: NestedKey = "action",
+    ):
+        super().__init__()
+        policies = policies_of(policies)
+        for i, p in enumerate(policies):
+            if action_key not in getattr(p, "out_keys", ()):
+                raise ValueError(
+                    f"source policy {i} does not write {action_key!r} (out_keys "
+                    f"{getattr(p, 'out_keys', None)})"
+                )
+        self.policies = nn.ModuleList(policies)
+        produced = {k for p in policies for k in p.out_keys}
+        policy_in: list[NestedKey] = []
+        for p in policies:
+            for k in p.in_keys:
+                if k not in produced and k not in policy_in:
+                    policy_in.append(k)
+        self._policy_in_keys = policy_in
+        self.in_keys = list(policy_in)
+        self.out_keys = [policy_index_key, action_key]
+        self.policy_index_key = policy_index_key
+        self.action_key = action_key
+        self.batch_size: torch.Size | None = None
+
+    @property
+    def num_policies(self) -> int:
+        return len(self.policies)
+
+    # -- protocol ------------------------------------------------------------------------
+    def make_transform(self) -> Transform | None:
+        """The env transform this method needs (appended to the target env), or ``None``."""
+        return None
+
+    def reset(self, batch_size: torch.Size | Sequence[int], *, seed: int | None = None) -> None:
+        """Fresh state for ``batch_size`` envs on new target tasks; ``seed`` seeds its draws."""
+        self.batch_size = torch.Size(batch_size)
+        self.generator = torch.Generator()
+        self.generator.manual_seed(0 if seed is None else int(seed))
+
+    def begin_episode(self, mask: torch.Tensor) -> None:
+        """Choose the policy of the next episode of the envs where ``mask`` (``[*B]``) is True."""
+
+    def end_episode(self, mask: torch.Tensor, returns: torch.Tensor) -> None:
+        """Learn from ``returns`` (``[mask.sum()]``, in mask order) of the episodes that ended."""
+
+    def current_index(self, tensordict: TensorDictBase) -> torch.Tensor:
+        raise NotImplementedError
+
+    # -- acting --------------------------------------------------------------------------
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        index = self.current_index(tensordict)
+        action = act_with(self.policies, tensordict, index, self.action_key, self._policy_in_keys)
+        tensordict.set(self.policy_index_key, index)
+        tensordict.set(self.action_key, action)
+        return tensordict
+
+    def _check_state(self, tensordict: TensorDictBase) -> None:
+        if self.batch_size is None:
+            raise RuntimeError(
+                f"{type(self).__name__}: call reset(batch_size) and begin_episode(mask) before "
+                "acting (the harness does)"
+            )
+        if tensordict.batch_size != self.batch_size:
+            raise ValueError(
+                f"{type(self).__name__} holds state for batch {tuple(self.batch_size)} but got a "
+                f"tensordict of batch {tuple(tensordict.batch_size)}"
+            )
+
+
+class EpisodicSelector(ReuseSelector):
+    """A method that picks one source policy per env per episode and keeps it for the episode.
+
+    Subclasses implement :meth:`choose` (``[m]`` indices for the envs starting an episode) and
+    :meth:`update` (learn from the returns of the policies in use). The current choice is the
+    ``index`` buffer (``[*B]``), ``-1`` before the first :meth:`begin_episode`.
+
+    Keyword Args:
+        tie_break: ``"random"`` (default) or ``"first"``; see :func:`argmax_with_ties`.
+    """
+
+    def __init__(self, policies, *, tie_break: str = "random", **keys):
+        super().__init__(policies, **keys)
+        if tie_break not in ("random", "first"):
+            raise ValueError(f"tie_break must be 'random' or 'first', got {tie_break!r}")
+        self.tie_break = tie_break
+        self.register_buffer("index", torch.empty(0, dtype=torch.long), persistent=False)
+
+    def reset(self, batch_size, *, seed: int | None = None) -> None:
+        super().reset(batch_size, seed=seed)
+        self.index = torch.full(self.batch_size, -1, dtype=torch.long)
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        """Fresh per-env learning state (gains, belief); ``self.batch_size`` is set."""
+
+    def begin_episode(self, mask: torch.Tensor) -> None:
+        mask = self._mask(mask)
+        if mask.any():
+            self.index[mask] = self.choose(mask).to(torch.long)
+
+    def end_episode(self, mask: torch.Tensor, returns: torch.Tensor) -> None:
+        mask = self._mask(mask)
+        if not mask.any():
+            return
+        used = self.index[mask]
+        if (used < 0).any():
+            raise RuntimeError("end_episode for an env whose episode never began")
+        returns = torch.as_tensor(returns, dtype=torch.float64).reshape(-1)
+        if returns.shape[0] != int(mask.sum()):
+            raise ValueError(
+                f"end_episode got {returns.shape[0]} returns for {int(mask.sum())} envs"
+            )
+        self.update(mask, used, returns)
+
+    def choose(self, mask: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def update(self, mask: torch.Tensor, used: torch.Tensor, returns: torch.Tensor) -> None:
+        raise NotImplementedError
+
+    def current_index(self, tensordict: TensorDictBase) -> torch.Tensor:
+        self._check_state(tensordict)
+        if (self.index < 0).any():
+            raise RuntimeError(f"{type(self).__name__}: begin_episode was not called for every env")
+        return self.index.clone()
+
+    def _mask(self, mask: torch.Tensor) -> torch.Tensor:
+        if self.batch_size is None:
+            raise RuntimeError(f"{type(self).__name__}: call reset(batch_size) first")
+        mask = torch.as_tensor(mask, dtype=torch.bool)
+        if mask.shape != self.batch_size:
+            mask = mask.reshape(self.batch_size)
+        return mask
+
+    def _argmax(self, scores: torch.Tensor) -> torch.Tensor:
+        return argmax_with_ties(scores, tie_break=self.tie_break, generator=self.generator)
+
+
+class FixedSelector(EpisodicSelector):
+    """Acts with a fixed source policy per env: the oracle, and the evaluation of one policy.
+
+    Args:
+        policies: the source policies.
+
+    Keyword Args:
+        index: ``[*B]`` policy index per env (or an int for all envs); can be set later with
+            :meth:`set_index`, before :meth:`reset`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> p = TensorDictModule(lambda o: o, ["observation"], ["action"])
+        >>> sel = FixedSelector([p, p], index=1)
+        >>> sel.reset([3]); sel.begin_episode(torch.ones(3, dtype=torch.bool)); sel.index
+        tensor([1, 1, 1])
+    """
+
+    name = "fixed"
+
+    def __init__(self, policies, *, index: torch.Tensor | int | None = None, **kwargs):
+        super().__init__(policies, **kwargs)
+        self._fixed = None
+        if index is not None:
+            self.set_index(index)
+
+    def set_index(self, index: torch.Tensor | int) -> None:
+        index = torch.as_tensor(index, dtype=torch.long)
+        if index.numel() and (index.min() < 0 or index.max() >= self.num_policies):
+            raise ValueError(f"policy indices must lie in [0, {self.num_policies}), got {index}")
+        self._fixed = index
+
+    def choose(self, mask: torch.Tensor) -> torch.Tensor:
+        if self._fixed is None:
+            raise RuntimeError("FixedSelector: no index set (set_index)")
+        return self._fixed.expand(self.batch_size)[mask]
+
+    def update(self, mask, used, returns) -> None:
+        pass  # nothing to learn: the choice is fixed

@@ -1,0 +1,153 @@
+"""The method itself behind the reuse interface: a per-step belief and the argmax policy.
+
+The belief is the :class:`~torchrl_bpr.BeliefTransform` on the target env (updated after every
+step from the scalable observation model) and the action comes from
+:class:`~torchrl_bpr.BPRActorSelector`; the episode hooks have nothing to do. The one change to
+the bare transform is :class:`PersistentBeliefTransform`: the paper's Algorithm 1 sets the
+uniform belief once per target task, before its K episodes, and keeps updating it across
+episode boundaries, while ``BeliefTransform`` returns to the prior at every env reset.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_bpr import PolicyLibrary, TransitionSignal, make_policy
+    >>> cfg = {"kind": "deterministic", "observation_dim": 2, "action_dim": 2,
+    ...        "low": [-1.0, -1.0], "high": [1.0, 1.0], "num_cells": [4]}
+    >>> def data(g):
+    ...     s, a = torch.randn(20, 2), torch.rand(20, 2) * 2 - 1
+    ...     r = -(s + a - torch.tensor(g)).norm(dim=-1, keepdim=True)
+    ...     return TensorDict(observation=s, action=a, next=TensorDict(reward=r, batch_size=[20]),
+    ...                       batch_size=[20])
+    >>> lib = PolicyLibrary(TransitionSignal(2, 2, targets=("reward",)))
+    >>> for g in ((3.0, 0.0), (-3.0, 0.0)):
+    ...     _ = lib.expand(str(g), {"goal": g}, make_policy(cfg), cfg, data(g))
+    >>> ours = BeliefSelector(lib)
+    >>> type(ours.make_transform()).__name__, ours.in_keys[0]
+    ('PersistentBeliefTransform', 'belief')
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+
+from ..belief import BeliefTransform
+from ..likelihoods.base import TransitionLikelihood
+from ..selector import BPRActorSelector
+from .base import ReuseSelector
+
+__all__ = ["BeliefSelector", "PersistentBeliefTransform"]
+
+
+class PersistentBeliefTransform(BeliefTransform):
+    """A :class:`~torchrl_bpr.BeliefTransform` whose belief survives episode resets.
+
+    A full reset (``env.reset()``, no ``"_reset"`` mask: a new target task) sets the prior; the
+    partial resets that collectors and ``rollout`` make at episode ends keep each env's belief.
+
+    The carried belief is kept on the transform (``last_belief``, ``[*B, n]``), not in the
+    tensordict: torchrl 0.15's ``EnvBase.maybe_reset`` hides every key but ``"_reset"`` from
+    ``_reset`` (``reset(..., select_reset_only=True)``), so the previous belief cannot come
+    through the data. Keep the transform outside any ``ParallelEnv`` (on the batched env, as
+    the harness does), where that state lives in the main process.
+
+    Keyword Args:
+        carry: keep the belief across episode resets (default ``True``); ``False`` is the
+            parent's behaviour (prior at every reset).
+        **kwargs: the :class:`~torchrl_bpr.BeliefTransform` arguments.
+    """
+
+    def __init__(self, likelihood: TransitionLikelihood, *, carry: bool = True, **kwargs):
+        super().__init__(likelihood, **kwargs)
+        self.carry = bool(carry)
+        self.register_buffer("last_belief", torch.empty(0, dtype=self.prior.dtype),
+                             persistent=False)
+
+    def forget(self) -> None:
+        """Drop the carried belief: the next reset of any kind sets the prior."""
+        self.last_belief = torch.empty(0, dtype=self.prior.dtype)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        episodic = tensordict is not None and tensordict.get("_reset", None) is not None
+        tensordict_reset = super()._reset(tensordict, tensordict_reset)
+        belief = tensordict_reset.get(self.belief_key)
+        if not (self.carry and episodic) or self.last_belief.shape != belief.shape:
+            self.last_belief = belief.detach().clone()  # a new target: start from the prior
+            return tensordict_reset
+        # Envs being reset resume from their last belief; torchrl restores the others.
+        tensordict_reset.set(self.belief_key, self.last_belief.clone())
+        return tensordict_reset
+
+    _reset_on_native_autoreset = _reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict = super()._step(tensordict, next_tensordict)
+        if self.carry:
+            self.last_belief = next_tensordict.get(self.belief_key).detach().clone()
+        return next_tensordict
+
+
+class BeliefSelector(ReuseSelector):
+    """"ours": the scalable-observation-model BPR as a :class:`ReuseSelector`.
+
+    Args:
+        policies: a :class:`~torchrl_bpr.PolicyLibrary` (its likelihood is used unless
+            ``likelihood`` is given) or a sequence of policy modules.
+        likelihood: the observation model over the source tasks (default: the library's).
+
+    Keyword Args:
+        selection: ``"argmax"`` (the paper) or ``"sample"``, as :class:`~torchrl_bpr.BPRActorSelector`.
+        carry_belief: keep the belief across the episodes of a target (Algorithm 1; default).
+        belief_key: the belief's key.
+        **belief_kwargs: more :class:`~torchrl_bpr.BeliefTransform` arguments (``update_every``...).
+    """
+
+    name = "ours"
+
+    def __init__(
+        self,
+        policies,
+        likelihood: TransitionLikelihood | None = None,
+        *,
+        selection: Literal["argmax", "sample"] = "argmax",
+        carry_belief: bool = True,
+        belief_key: NestedKey = "belief",
+        **belief_kwargs,
+    ):
+        super().__init__(policies)
+        if likelihood is None:
+            if not hasattr(policies, "likelihood"):
+                raise ValueError("BeliefSelector needs a likelihood, or a PolicyLibrary to take it from")
+            likelihood = policies.likelihood()
+        if likelihood.num_tasks != self.num_policies:
+            raise ValueError(
+                f"the likelihood has {likelihood.num_tasks} source tasks but there are "
+                f"{self.num_policies} policies"
+            )
+        self.likelihood = likelihood
+        self.carry_belief = bool(carry_belief)
+        self.belief_key = belief_key
+        self.belief_kwargs = dict(belief_kwargs)
+        self.actor = BPRActorSelector(
+            list(self.policies), selection=selection, belief_key=belief_key,
+            policy_index_key=self.policy_index_key, action_key=self.action_key,
+        )
+        self.in_keys = list(self.actor.in_keys)
+
+    def make_transform(self) -> PersistentBeliefTransform:
+        return PersistentBeliefTransform(
+            self.likelihood, carry=self.carry_belief, belief_key=self.belief_key,
+            **self.belief_kwargs,
+        )
+
+    def reset(self, batch_size, *, seed: int | None = None) -> None:
+        super().reset(batch_size, seed=seed)
+        self.actor.generator = self.generator  # for selection="sample"
+
+    def current_index(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return self.actor.select_index(tensordict.get(self.belief_key))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.actor(tensordict)

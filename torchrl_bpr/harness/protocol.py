@@ -1,0 +1,426 @@
+"""The paper's reuse protocol: every method, K episodes per target task, T trials, one harness.
+
+:func:`reuse_experiment` runs, for a library and a list of target tasks:
+
+1. the oracle's evaluation: every source policy on every target (:func:`evaluate_policies`),
+   whose best policy per target is the oracle's choice and the *correct source* of the target;
+2. BPR's performance model: every source policy on every source task
+   (:func:`performance_model`, paper: 100 episodes per pair);
+3. each method on all (target, trial) pairs at once, one batched env of
+   ``n_targets * trials`` sub-envs (:func:`run_episodes`), with fresh state per run;
+
+and :func:`summarise` turns it into the ``methods`` block of ``results.json``.
+
+The correct source is the oracle's choice: what a reuse method should end up acting with,
+defined for every domain without a distance over task parameters of mixed units (Ant's goal
+and gear). The source nearest in parameter space (each parameter scaled by its spread over
+the sources) is recorded beside it (``nearest_source``), and ``correct_source="nearest"``
+switches to it; on the paper's near-target lists the two agree.
+
+Examples:
+    >>> from torchrl_bpr.harness import reuse_experiment, summarise, toy_library
+    >>> lib = toy_library(samples=60)
+    >>> run = reuse_experiment("nav2d", lib, [{"goal": (10.5, 10.0)}, {"goal": (-7.0, -7.5)}],
+    ...                        episodes=2, trials=2, bpr_model_episodes=2, oracle_episodes=1)
+    >>> sorted(summarise(run)), run.correct_source.tolist()
+    (['bpr', 'ops_drl', 'oracle', 'ours', 'pr_drl'], [0, 2])
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import torch
+
+from .. import envs
+from ..baselines import (
+    BeliefSelector,
+    BPRSelector,
+    FixedSelector,
+    OPSDRLSelector,
+    OracleSelector,
+    PRDRLSelector,
+    ReuseSelector,
+    auto_eps_u,
+    default_eps_u,
+    oracle_choice,
+)
+from ..library import LIKELIHOODS
+from ..likelihoods.base import TransitionLikelihood
+from .batched import make_batched_env
+from .runner import EpisodeLog, run_episodes
+from .stats import compare_runs, identification_steps, selection_rates, summarise_returns
+
+__all__ = [
+    "METHODS",
+    "ReuseRun",
+    "evaluate_policies",
+    "nearest_source",
+    "performance_model",
+    "refit_likelihood",
+    "reuse_experiment",
+    "run_info",
+    "summarise",
+]
+
+#: The methods of the paper's comparison, in the order of its tables (plus the oracle).
+METHODS = ("ours", "bpr", "pr_drl", "ops_drl", "oracle")
+
+
+def _policies(library) -> list:
+    return list(getattr(library, "policies", library))
+
+
+def evaluate_policies(
+    domain: str,
+    tasks: Sequence[dict],
+    policies,
+    *,
+    episodes: int,
+    gamma: float = 0.99,
+    seed: int = 0,
+    max_batch: int = 256,
+) -> dict[str, torch.Tensor]:
+    """Every policy on every task, ``episodes`` episodes each, in one batched env.
+
+    Each (task, policy) pair gets ``copies`` sub-envs (as many as ``max_batch`` allows, at most
+    ``episodes``) that play ``ceil(episodes / copies)`` episodes each; the first ``episodes``
+    returns are kept.
+
+    Args:
+        domain: the task family.
+        tasks: task parameters (dicts).
+        policies: a :class:`~torchrl_bpr.PolicyLibrary` or a sequence of policy modules.
+
+    Keyword Args:
+        episodes: episodes per (task, policy) pair.
+        gamma: discount of ``discounted``.
+        seed: seeds the envs.
+        max_batch: the largest batch of sub-envs.
+
+    Returns:
+        ``{"returns": [n_tasks, n_policies, episodes], "discounted": [...], "lengths": [...]}``.
+    """
+    policies = _policies(policies)
+    n_tasks, n_pol = len(tasks), len(policies)
+    pairs = n_tasks * n_pol
+    copies = max(1, min(int(episodes), max_batch // max(pairs, 1)))
+    per_env = math.ceil(episodes / copies)
+    sub_tasks, index = [], []
+    for t in tasks:
+        for j in range(n_pol):
+            sub_tasks += [t] * copies
+            index += [j] * copies
+    env = make_batched_env(domain, sub_tasks, seed=seed)
+    log = run_episodes(env, FixedSelector(policies, index=torch.tensor(index)), per_env,
+                       gamma=gamma, seed=seed)
+
+    def arrange(x):  # [pairs * copies, per_env] -> [n_tasks, n_pol, episodes]
+        return x.reshape(n_tasks, n_pol, copies * per_env)[..., :episodes]
+
+    return {"returns": arrange(log.returns), "discounted": arrange(log.discounted),
+            "lengths": arrange(log.lengths)}
+
+
+def performance_model(
+    domain: str, library, *, episodes: int = 100, gamma: float = 0.99, seed: int = 0,
+    max_batch: int = 256,
+) -> dict:
+    """BPR's table: the discounted return of every source policy on every source task.
+
+    Returns ``{"mean": [n_tasks, n_policies], "std": [...], "undiscounted_mean": [...]}`` over
+    ``episodes`` episodes per pair (paper: 100). The source tasks are ``library.tasks[i].params``.
+    """
+    tasks = [dict(t.params) for t in library.tasks]
+    out = evaluate_policies(domain, tasks, library, episodes=episodes, gamma=gamma, seed=seed,
+                            max_batch=max_batch)
+    d = out["discounted"]
+    return {"mean": d.mean(-1), "std": d.std(-1, unbiased=False),
+            "undiscounted_mean": out["returns"].mean(-1), "episodes": episodes}
+
+
+def nearest_source(domain: str, targets: Sequence[dict], sources: Sequence[dict]) -> torch.Tensor:
+    """``[n_targets]`` index of the source nearest each target in scaled parameter space.
+
+    Each coordinate of ``DomainInfo.as_vector`` is divided by its standard deviation over the
+    sources (1 where they all agree), so goals in metres and gears in hundreds weigh alike.
+
+    Examples:
+        >>> nearest_source("nav2d", [{"goal": (9.0, -7.0)}],
+        ...                [{"goal": (10.0, 10.0)}, {"goal": (8.0, -8.0)}]).tolist()
+        [1]
+    """
+    info = envs.get_domain(domain)
+    t = torch.tensor([info.as_vector(x) for x in targets], dtype=torch.float64)
+    s = torch.tensor([info.as_vector(x) for x in sources], dtype=torch.float64)
+    scale = s.std(0, unbiased=False) if s.shape[0] > 1 else torch.ones(s.shape[1])
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    return torch.cdist(t / scale, s / scale).argmin(-1)
+
+
+@dataclass
+class ReuseRun:
+    """Everything :func:`reuse_experiment` measured (``logs[name]`` has batch ``n_targets * trials``,
+    target-major: run ``i * trials + r`` is target i, trial r)."""
+
+    domain: str
+    targets: list[dict]
+    episodes: int
+    trials: int
+    logs: dict[str, EpisodeLog]
+    oracle_returns: torch.Tensor  # [n_targets, n_policies, oracle_episodes] undiscounted
+    oracle_index: torch.Tensor  # [n_targets]
+    nearest: torch.Tensor  # [n_targets]
+    correct_source: torch.Tensor  # [n_targets]
+    performance: dict | None
+    eps_u: float | None
+    config: dict
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def returns(self, method: str) -> torch.Tensor:
+        """``[n_targets, trials, K]`` undiscounted returns of ``method``."""
+        return self.logs[method].returns.reshape(len(self.targets), self.trials, self.episodes)
+
+    @property
+    def run_correct(self) -> torch.Tensor:
+        """``[n_targets * trials]`` correct source of each run."""
+        return self.correct_source.repeat_interleave(self.trials)
+
+
+def make_selector(
+    method: str,
+    library,
+    *,
+    performance: dict | None = None,
+    eps_u: float | None = None,
+    bpr_selection: str = "expected_return",
+    oracle_index: torch.Tensor | None = None,
+    likelihood: TransitionLikelihood | None = None,
+    belief_kwargs: dict | None = None,
+    tie_break: str = "random",
+) -> ReuseSelector:
+    """The selector of ``method`` (one of :data:`METHODS`) for ``library``."""
+    if method == "ours":
+        return BeliefSelector(library, likelihood, **(belief_kwargs or {}))
+    if method == "bpr":
+        if performance is None or eps_u is None:
+            raise ValueError("BPR needs its performance model and eps_u")
+        return BPRSelector(library, performance["mean"], eps_u=eps_u, selection=bpr_selection,
+                           tie_break=tie_break)
+    if method == "pr_drl":
+        return PRDRLSelector(library, tie_break=tie_break)
+    if method == "ops_drl":
+        return OPSDRLSelector(library, tie_break=tie_break)
+    if method == "oracle":
+        if oracle_index is None:
+            raise ValueError("the oracle needs its per-env policy index")
+        return OracleSelector(library, index=oracle_index)
+    raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
+
+
+def reuse_experiment(
+    domain: str,
+    library,
+    targets: Sequence[dict],
+    *,
+    episodes: int = 10,
+    trials: int = 10,
+    methods: Sequence[str] = METHODS,
+    seed: int = 0,
+    gamma: float = 0.99,
+    bpr_model_episodes: int = 100,
+    eps_u: float | str | None = None,
+    bpr_selection: str = "expected_return",
+    oracle_episodes: int = 5,
+    correct_source: str = "oracle",
+    likelihood: TransitionLikelihood | None = None,
+    belief_kwargs: dict | None = None,
+    tie_break: str = "random",
+    oracle_returns: torch.Tensor | None = None,
+    progress: Callable[[str], Any] | None = None,
+) -> ReuseRun:
+    """Run ``methods`` on every target for ``episodes`` episodes over ``trials`` trials.
+
+    All methods see the same env seeds (``seed``; trial r of target i is sub-env
+    ``i * trials + r``), so their runs are paired.
+
+    Args:
+        domain: the task family.
+        library: the :class:`~torchrl_bpr.PolicyLibrary` of source tasks.
+        targets: the target tasks (parameter dicts).
+
+    Keyword Args:
+        episodes: K (paper: 10).
+        trials: T (paper: 10).
+        methods: any of :data:`METHODS`.
+        seed: seeds envs and the methods' draws.
+        gamma: discount of the returns the episodic baselines learn from.
+        bpr_model_episodes: episodes per (source task, policy) for BPR's model (paper: 100).
+        eps_u: BPR's eps_U; ``None``: :data:`~torchrl_bpr.baselines.EPS_U` of the domain;
+            ``"auto"``: 10% of the spread of the model's means.
+        bpr_selection: BPR's policy choice (see :class:`~torchrl_bpr.baselines.BPRSelector`).
+        oracle_episodes: episodes per (target, policy) in the oracle's evaluation.
+        correct_source: ``"oracle"`` (default) or ``"nearest"`` (see the module docstring).
+        likelihood: replaces the library's observation model for "ours" (sample-size sweeps).
+        belief_kwargs: more arguments of "ours"'s belief transform.
+        tie_break: ``"random"`` or ``"first"``, for the baselines' exact ties.
+        oracle_returns: ``[n_targets, n_policies, E]`` returns of an earlier oracle evaluation
+            of the same targets and library (``ReuseRun.oracle_returns``), to skip it.
+        progress: called with a line of text after each stage (the recipes print it).
+    """
+    say = progress or (lambda _msg: None)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; choose from {METHODS}")
+    if correct_source not in ("oracle", "nearest"):
+        raise ValueError(f"correct_source must be 'oracle' or 'nearest', got {correct_source!r}")
+    targets = [dict(t) for t in targets]
+    if not targets:
+        raise ValueError("no target tasks")
+    n_targets = len(targets)
+    seconds: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    if oracle_returns is None:
+        oracle_returns = evaluate_policies(domain, targets, library, episodes=oracle_episodes,
+                                           gamma=gamma, seed=seed + 1)["returns"]
+        seconds["oracle_evaluation"] = time.perf_counter() - t0
+        say(f"oracle evaluation: {n_targets} targets x {len(library)} policies x "
+            f"{oracle_episodes} episodes in {seconds['oracle_evaluation']:.1f}s")
+    elif tuple(oracle_returns.shape[:2]) != (n_targets, len(library)):
+        raise ValueError(f"oracle_returns has shape {tuple(oracle_returns.shape)}, expected "
+                         f"[{n_targets}, {len(library)}, E]")
+    oracle_index = oracle_choice(oracle_returns.mean(-1))
+    nearest = nearest_source(domain, targets, [t.params for t in library.tasks])
+    correct = oracle_index if correct_source == "oracle" else nearest
+    say(f"oracle choice per target {oracle_index.tolist()} (nearest source "
+        f"{nearest.tolist()}); correct source = {correct_source}")
+
+    performance, eps = None, None
+    if "bpr" in methods:
+        t0 = time.perf_counter()
+        performance = performance_model(domain, library, episodes=bpr_model_episodes,
+                                        gamma=gamma, seed=seed + 2)
+        if eps_u == "auto":
+            eps = auto_eps_u(performance["mean"])
+        elif eps_u is None:
+            eps = default_eps_u(domain, performance["mean"])
+        else:
+            eps = float(eps_u)
+        seconds["bpr_model"] = time.perf_counter() - t0
+        say(f"BPR performance model: {len(library)}x{len(library)} pairs x {bpr_model_episodes} "
+            f"episodes in {seconds['bpr_model']:.1f}s; eps_U = {eps:g}")
+
+    run_tasks = [t for t in targets for _ in range(trials)]
+    run_oracle = oracle_index.repeat_interleave(trials)
+    logs: dict[str, EpisodeLog] = {}
+    for method in methods:
+        t0 = time.perf_counter()
+        selector = make_selector(
+            method, library, performance=performance, eps_u=eps, bpr_selection=bpr_selection,
+            oracle_index=run_oracle, likelihood=likelihood, belief_kwargs=belief_kwargs,
+            tie_break=tie_break,
+        )
+        env = make_batched_env(domain, run_tasks, seed=seed)
+        logs[method] = run_episodes(env, selector, episodes, gamma=gamma, seed=seed)
+        seconds[method] = time.perf_counter() - t0
+        say(f"{method}: {n_targets} targets x {trials} trials x {episodes} episodes in "
+            f"{seconds[method]:.1f}s, mean return {logs[method].returns.mean():.2f}")
+
+    config = dict(episodes=episodes, trials=trials, methods=list(methods), seed=seed,
+                  gamma=gamma, bpr_model_episodes=bpr_model_episodes, eps_u=eps,
+                  bpr_selection=bpr_selection, oracle_episodes=oracle_episodes,
+                  correct_source=correct_source, tie_break=tie_break,
+                  belief_kwargs=dict(belief_kwargs or {}))
+    return ReuseRun(domain=domain, targets=targets, episodes=episodes, trials=trials, logs=logs,
+                    oracle_returns=oracle_returns, oracle_index=oracle_index,
+                    nearest=nearest, correct_source=correct, performance=performance,
+                    eps_u=eps, config=config, seconds=seconds)
+
+
+def summarise(run: ReuseRun, *, seed: int | None = None) -> dict[str, dict]:
+    """The ``methods`` block of ``results.json``: one summary per method run.
+
+    Every method gets :func:`~torchrl_bpr.harness.stats.summarise_returns` and
+    :func:`~torchrl_bpr.harness.stats.selection_rates`; "ours" adds
+    ``identification_steps_median`` (over the identified runs, the usual median; ``None`` if
+    none),
+    ``identification_steps`` per run and ``correct_source_rate`` (the fraction of runs whose
+    belief argmax ends on the correct source and stays there); every other method run beside
+    "ours" gets ``vs_ours``, the paired bootstrap of ours minus it.
+    """
+    seed = run.config.get("seed", 0) if seed is None else seed
+    correct = run.run_correct
+    out: dict[str, dict] = {}
+    for method, log in run.logs.items():
+        summary = summarise_returns(run.returns(method), seed=seed)
+        summary.update(selection_rates(log.policy_index, log.episode, run.episodes, correct))
+        if log.belief is not None:
+            ident = identification_steps(log.belief, log.episode >= 0, correct)
+            found = ident[~ident.isnan()]
+            # The usual median (the mean of the two middle values for an even count), not
+            # torch.median's lower middle value.
+            summary["identification_steps_median"] = (
+                float(found.quantile(0.5)) if found.numel() else None)
+            summary["identification_steps"] = [None if math.isnan(v) else v for v in ident.tolist()]
+            summary["correct_source_rate"] = float((~ident.isnan()).double().mean())
+        summary["seconds"] = run.seconds.get(method)
+        out[method] = summary
+    if "ours" in run.logs:
+        for method in run.logs:
+            if method != "ours":
+                out[method]["vs_ours"] = compare_runs(run.returns("ours"), run.returns(method),
+                                                      seed=seed)
+    return out
+
+
+def run_info(run: ReuseRun) -> dict:
+    """The per-target facts of a run for ``results.json``: the oracle's evaluation and choice,
+    the nearest and the correct source of each target, BPR's model and the stage timings."""
+    perf = run.performance
+    return {
+        "target_params": [{k: list(v) if isinstance(v, tuple) else v for k, v in t.items()}
+                          for t in run.targets],
+        "oracle_choice": run.oracle_index.tolist(),
+        "nearest_source": run.nearest.tolist(),
+        "correct_source": run.correct_source.tolist(),
+        "correct_source_definition": run.config["correct_source"],
+        "oracle_and_nearest_agree": bool((run.oracle_index == run.nearest).all()),
+        "oracle_mean_returns": run.oracle_returns.mean(-1).tolist(),
+        "bpr_performance_model": None if perf is None else {
+            "mean": perf["mean"].tolist(), "std": perf["std"].tolist(),
+            "undiscounted_mean": perf["undiscounted_mean"].tolist(),
+            "episodes": perf["episodes"], "eps_u": run.eps_u,
+        },
+        "stage_seconds": dict(run.seconds),
+    }
+
+
+def refit_likelihood(library, num_samples: int, **config) -> TransitionLikelihood:
+    """The library's observation model refitted on the first ``num_samples`` stored transitions
+    of every source task (the paper's sample-size study, Tables 2 and 4).
+
+    Uses the library's likelihood kind and settings (``config`` overrides them). Raises
+    ``ValueError`` when a task stores fewer transitions, or none.
+
+    Examples:
+        >>> from torchrl_bpr.harness import toy_library
+        >>> lib = toy_library(samples=40)
+        >>> refit_likelihood(lib, 20).num_tasks
+        4
+    """
+    short = [(t.name, None if t.transitions is None else t.transitions.shape[0])
+             for t in library.tasks
+             if t.transitions is None or t.transitions.shape[0] < num_samples]
+    if short:
+        raise ValueError(
+            f"{num_samples} samples requested but these source tasks store fewer transitions: "
+            + ", ".join(f"{name} ({'none' if n is None else n})" for name, n in short)
+            + "; retrain the library with more --samples"
+        )
+    cls = LIKELIHOODS[library.likelihood_kind]
+    data = [t.transitions[:num_samples] for t in library.tasks]
+    return cls.from_datasets(library.signal, data, **{**library.likelihood_config, **config})

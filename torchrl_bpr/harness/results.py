@@ -1,0 +1,189 @@
+"""What the experiment recipes share: loading a library and targets, the ``results.json`` shape
+(``shared/DESIGN.md``), and the paper-style tables.
+
+Examples:
+    >>> from torchrl_bpr.harness.results import format_method_table
+    >>> print(format_method_table({"nav2d": {"ours": {"mean_return": -55.3, "stderr": 1.6}}}))
+    Method         | Our method
+    ---------------+--------------
+    2-D Navigation | -55.30 ± 1.60
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+from .. import envs
+from ..library import PolicyLibrary
+
+__all__ = [
+    "DOMAIN_NAMES",
+    "METHOD_NAMES",
+    "format_method_table",
+    "format_row_table",
+    "load_library",
+    "load_targets",
+    "target_vectors",
+    "validate_results",
+    "write_results",
+]
+
+#: How the paper's tables name the domains and methods.
+DOMAIN_NAMES = {"nav2d": "2-D Navigation", "cartpole": "CartPole", "lunarlander": "LunarLander",
+                "ant": "Ant-Navigation", "humanoid": "Humanoid-Navigation"}
+METHOD_NAMES = {"pr_drl": "PR-DRL", "ops_drl": "OPS-DRL", "bpr": "BPR", "ours": "Our method",
+                "oracle": "Oracle"}
+#: The paper's column order (Table 1), the oracle last.
+TABLE_ORDER = ("pr_drl", "ops_drl", "bpr", "ours", "oracle")
+
+REQUIRED_TOP = {"domain": str, "recipe": str, "episodes": int, "trials": int, "targets": list,
+                "methods": dict, "config": dict, "wall_seconds": (int, float)}
+REQUIRED_METHOD = ("mean_return", "stderr", "per_episode_mean")
+REQUIRED_OURS = ("identification_steps_median", "correct_source_rate")
+
+
+def load_library(domain: str, path: str | os.PathLike | None = None) -> PolicyLibrary:
+    """The source library of ``domain`` (default ``zoo/<domain>``), with a message saying how to
+    train it when it is missing."""
+    path = Path(path) if path is not None else Path("zoo") / domain
+    if not (path / "manifest.json").is_file():
+        raise FileNotFoundError(
+            f"no source library at {path}. Train it first:\n"
+            f"    python recipes/train_sources.py --domain {domain} --out {path}\n"
+            "or pass --library DIR (a directory written by PolicyLibrary.save)"
+        )
+    library = PolicyLibrary.load(path)
+    if library.domain not in (None, domain):
+        raise ValueError(f"{path} holds a {library.domain!r} library, not {domain!r}")
+    return library
+
+
+def load_targets(domain: str, path: str | os.PathLike | None = None) -> list[dict]:
+    """The target tasks: the paper's near targets of ``domain``, or a JSON list from ``path``.
+
+    The file holds a list whose entries are task dicts (``{"goal": [10.5, 10]}``) or flat
+    vectors in ``DomainInfo.param_names`` order (``[10.5, 10]``; Ant: ``[1.1, 1.1, 60]``).
+    """
+    info = envs.get_domain(domain)
+    if path is None:
+        return [dict(t) for t in info.near_targets]
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"cannot read the target tasks from {path}: {err}") from err
+    if not isinstance(data, list) or not data:
+        raise ValueError(f"{path} must hold a non-empty JSON list of target tasks")
+    # The size of each parameter, from the first source task: goal -> 2, gear -> 1, ...
+    sizes = [len(v) if isinstance(v, (list, tuple)) else 1
+             for v in (info.sources[0][n] for n in info.param_names)]
+    targets = []
+    for i, entry in enumerate(data):
+        if isinstance(entry, dict):
+            missing = [n for n in info.param_names if n not in entry]
+            if missing:
+                raise ValueError(f"target {i} in {path} lacks {missing}: {entry}")
+            task = {k: tuple(v) if isinstance(v, list) else v for k, v in entry.items()}
+        else:
+            if not isinstance(entry, list) or len(entry) != sum(sizes):
+                raise ValueError(
+                    f"target {i} in {path} must be a dict or a list of {sum(sizes)} numbers "
+                    f"({', '.join(info.param_names)}), got {entry!r}"
+                )
+            task, at = {}, 0
+            for name, size in zip(info.param_names, sizes):
+                chunk = [float(v) for v in entry[at:at + size]]
+                task[name] = tuple(chunk) if isinstance(info.sources[0][name], (list, tuple)) else chunk[0]
+                at += size
+        targets.append(task)
+    return targets
+
+
+def target_vectors(domain: str, targets: Sequence[dict]) -> list[list[float]]:
+    """Targets as flat lists (``results.json``'s ``targets``)."""
+    info = envs.get_domain(domain)
+    return [list(info.as_vector(t)) for t in targets]
+
+
+def validate_results(results: dict, *, required_methods: Sequence[str] = ()) -> None:
+    """Raise ``ValueError`` listing every way ``results`` departs from the ``results.json`` shape.
+
+    Checks the top-level keys and types, that every method has ``mean_return``, ``stderr`` and
+    ``per_episode_mean`` (``episodes`` entries), that "ours" has
+    ``identification_steps_median`` and ``correct_source_rate``, and that the
+    ``required_methods`` are there.
+    """
+    problems = []
+    for key, kind in REQUIRED_TOP.items():
+        if key not in results:
+            problems.append(f"missing {key!r}")
+        elif not isinstance(results[key], kind) or isinstance(results[key], bool):
+            problems.append(f"{key!r} is {type(results[key]).__name__}, expected {kind}")
+    methods = results.get("methods", {})
+    if isinstance(methods, dict):
+        for name in required_methods:
+            if name not in methods:
+                problems.append(f"methods lacks {name!r}")
+        for name, summary in methods.items():
+            for key in REQUIRED_METHOD:
+                if key not in summary:
+                    problems.append(f"methods[{name!r}] lacks {key!r}")
+            per_episode = summary.get("per_episode_mean")
+            if isinstance(per_episode, list) and isinstance(results.get("episodes"), int) and (
+                    len(per_episode) != results["episodes"]):
+                problems.append(f"methods[{name!r}].per_episode_mean has {len(per_episode)} "
+                                f"entries for {results['episodes']} episodes")
+            if name == "ours" or name.startswith("ours_"):
+                for key in REQUIRED_OURS:
+                    if key not in summary:
+                        problems.append(f"methods[{name!r}] lacks {key!r}")
+    targets = results.get("targets")
+    if isinstance(targets, list) and not all(
+            isinstance(t, list) and all(isinstance(v, (int, float)) for v in t) for t in targets):
+        problems.append("targets must be a list of lists of numbers")
+    if problems:
+        raise ValueError("results do not have the results.json shape: " + "; ".join(problems))
+    json.dumps(results, allow_nan=False)  # must be strict JSON (no NaN)
+
+
+def write_results(results: dict, out_dir: str | os.PathLike, **validate_kwargs) -> Path:
+    """Validate and write ``results`` to ``out_dir/results.json``; returns the path."""
+    validate_results(results, **validate_kwargs)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "results.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(results, indent=1, allow_nan=False))
+    os.replace(tmp, path)
+    return path
+
+
+def _pm(summary: dict) -> str:
+    mean, err = summary.get("mean_return"), summary.get("stderr")
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "-"
+    return f"{mean:.2f} ± {err:.2f}" if err is not None else f"{mean:.2f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    line = lambda cells: " | ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
+    sep = "-+-".join("-" * w for w in widths)
+    return "\n".join([line(header), sep, *(line(r) for r in rows)])
+
+
+def format_method_table(by_domain: dict[str, dict[str, dict]], order: Sequence[str] = TABLE_ORDER) -> str:
+    """The paper's Table 1: a row per domain, a column per method, ``mean ± stderr``."""
+    present = [m for m in order if any(m in methods for methods in by_domain.values())]
+    header = ["Method", *(METHOD_NAMES.get(m, m) for m in present)]
+    rows = [[DOMAIN_NAMES.get(d, d), *(_pm(methods[m]) if m in methods else "-" for m in present)]
+            for d, methods in by_domain.items()]
+    return _table(header, rows)
+
+
+def format_row_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A plain text table (the recipes' detail tables)."""
+    return _table([str(h) for h in header], [[str(c) for c in r] for r in rows])
