@@ -18,6 +18,7 @@ trainer checkpoints and CSV logs under ``--work`` (default ``OUT/../.work-<domai
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -29,26 +30,90 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import torchrl_bpr.envs as envs
 from torchrl_bpr import PolicyLibrary, TransitionSignal
-from torchrl_bpr.trainers import DQNConfig, TD3Config, collect_transitions, train_dqn, train_td3
+from torchrl_bpr.trainers import (
+    DQNConfig,
+    TD3Config,
+    collect_mixed_transitions,
+    train_dqn,
+    train_td3,
+)
 
 # -- hyperparameters, per domain: everything a run depends on is here ---------------------------
+# A policy trains for `frames`; while it does not yet solve its own task (SOLVED) training goes
+# on in steps of `frames // 2`, up to `max_frames`: TD3 and DQN runs of a fixed length solve
+# these tasks at different frame counts per seed (shared/reference/training-notes.md).
+SOLVED = {
+    "nav2d": lambda ev: ev["terminated_rate"] == 1.0,  # reaches the goal in every episode
+    "cartpole": lambda ev: ev["mean_return"] >= 95,  # of 100
+    "lunarlander": lambda ev: ev["mean_return"] >= 200,
+}
 DEFAULTS = {
-    # TD3 reached every 2-D Navigation goal after 5k-16k frames (shared/reference/training-notes).
-    "nav2d": dict(algo="td3", frames=16_000, num_cells=(128, 128), eval_max_steps=100,
-                  likelihood="gp", samples=2000, model_samples=200, exploration=0.3,
-                  eval_episodes=10),
-    "cartpole": dict(algo="dqn", frames=40_000, num_cells=(64, 64), eval_max_steps=100,
-                     likelihood="gp", samples=2000, model_samples=200, exploration=0.1,
-                     eval_episodes=10),
-    "lunarlander": dict(algo="td3", frames=300_000, num_cells=(256, 256), eval_max_steps=1000,
-                        likelihood="gp", samples=2000, model_samples=500, exploration=0.1,
-                        eval_episodes=10),
-    "ant": dict(algo="td3", frames=300_000, num_cells=(256, 256), eval_max_steps=100,
-                likelihood="mlp", samples=50_000, model_samples=50_000, exploration=0.1,
-                eval_episodes=10, mlp_variance=0.1),
-    "humanoid": dict(algo="td3", frames=1_000_000, num_cells=(256, 256), eval_max_steps=1000,
-                     likelihood="mlp", samples=50_000, model_samples=50_000, exploration=0.1,
-                     eval_episodes=10, mlp_variance=1.0),
+    # 2-D Navigation: with lr 1e-3 and 128x128 networks TD3 reached the goal (return -66) by 4k
+    # frames and stayed there to 24k; with lr 3e-4 and 256x256 it found the goal at 4k frames
+    # and lost it again by 8k (both measured here, logs/nav_try.log).
+    "nav2d": dict(
+        algo="td3",
+        frames=8_000,
+        max_frames=32_000,
+        lr=1e-3,
+        num_cells=(128, 128),
+        eval_max_steps=100,
+        likelihood="gp",
+        samples=2000,
+        model_samples=200,
+        exploration=0.3,
+        eval_episodes=10,
+    ),
+    "cartpole": dict(
+        algo="dqn",
+        frames=40_000,
+        max_frames=100_000,
+        num_cells=(64, 64),
+        eval_max_steps=100,
+        likelihood="gp",
+        samples=2000,
+        model_samples=200,
+        exploration=0.1,
+        eval_episodes=10,
+    ),
+    "lunarlander": dict(
+        algo="td3",
+        frames=300_000,
+        max_frames=600_000,
+        num_cells=(256, 256),
+        eval_max_steps=1000,
+        likelihood="gp",
+        samples=2000,
+        model_samples=500,
+        exploration=0.1,
+        eval_episodes=10,
+    ),
+    "ant": dict(
+        algo="td3",
+        frames=300_000,
+        max_frames=300_000,
+        num_cells=(256, 256),
+        eval_max_steps=100,
+        likelihood="mlp",
+        samples=50_000,
+        model_samples=50_000,
+        exploration=0.1,
+        eval_episodes=10,
+        mlp_variance=0.1,
+    ),
+    "humanoid": dict(
+        algo="td3",
+        frames=1_000_000,
+        max_frames=1_000_000,
+        num_cells=(256, 256),
+        eval_max_steps=1000,
+        likelihood="mlp",
+        samples=50_000,
+        model_samples=50_000,
+        exploration=0.1,
+        eval_episodes=10,
+        mlp_variance=1.0,
+    ),
 }
 
 
@@ -58,14 +123,29 @@ def parse_args(argv=None):
     p.add_argument("--out", required=True, type=Path, help="library directory to write")
     p.add_argument("--work", type=Path, default=None, help="checkpoints and logs")
     p.add_argument("--frames", type=int, default=None, help="training frames per source policy")
+    p.add_argument(
+        "--max-frames",
+        type=int,
+        default=None,
+        help="train on (in steps of frames/2) until the policy solves its task, up to this",
+    )
     p.add_argument("--samples", type=int, default=None, help="transitions stored per task")
-    p.add_argument("--model-samples", type=int, default=None,
-                   help="transitions the observation model is fitted on (the first ones)")
+    p.add_argument(
+        "--model-samples",
+        type=int,
+        default=None,
+        help="transitions the observation model is fitted on (the first ones)",
+    )
     p.add_argument("--likelihood", choices=["gp", "mlp"], default=None)
     p.add_argument("--num-cells", type=int, nargs="+", default=None)
     p.add_argument("--eval-episodes", type=int, default=None)
-    p.add_argument("--tasks", type=int, nargs="+", default=None,
-                   help="indices of the source tasks to train (default: all)")
+    p.add_argument(
+        "--tasks",
+        type=int,
+        nargs="+",
+        default=None,
+        help="indices of the source tasks to train (default: all)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     p.add_argument("--no-progress", action="store_true")
@@ -74,21 +154,50 @@ def parse_args(argv=None):
 
 def trainer_config(algo: str, cfg: dict, args, task_index: int):
     common = dict(
-        total_frames=cfg["frames"], num_cells=tuple(cfg["num_cells"]),
-        eval_max_steps=cfg["eval_max_steps"], seed=args.seed + 1000 * task_index,
+        total_frames=cfg["frames"],
+        num_cells=tuple(cfg["num_cells"]),
+        eval_max_steps=cfg["eval_max_steps"],
+        seed=args.seed + 1000 * task_index,
         num_threads=args.threads,
+        **({"lr": cfg["lr"]} if "lr" in cfg else {}),
     )
     if algo == "dqn":
         frames_per_batch = DQNConfig.frames_per_batch
-        return DQNConfig(**common, eval_every=max(frames_per_batch, cfg["frames"] // 4),
-                         checkpoint_every=_multiple(cfg["frames"] // 4, frames_per_batch))
+        return DQNConfig(
+            **common,
+            eval_every=max(frames_per_batch, cfg["frames"] // 4),
+            checkpoint_every=_multiple(cfg["frames"] // 4, frames_per_batch),
+        )
     frames_per_batch = TD3Config.frames_per_batch
-    return TD3Config(**common, eval_every=max(frames_per_batch, cfg["frames"] // 4),
-                     checkpoint_every=_multiple(cfg["frames"] // 4, frames_per_batch))
+    return TD3Config(
+        **common,
+        eval_every=max(frames_per_batch, cfg["frames"] // 4),
+        checkpoint_every=_multiple(cfg["frames"] // 4, frames_per_batch),
+    )
 
 
 def _multiple(value: int, base: int) -> int:
     return max(base, value // base * base)
+
+
+def train_until_solved(make_env, cfg: dict, args, index: int, out_dir: Path):
+    """Train for ``frames``, then on in steps of ``frames / 2`` until solved or ``max_frames``."""
+    tc = trainer_config(cfg["algo"], cfg, args, index)
+    train = train_dqn if cfg["algo"] == "dqn" else train_td3
+    solved = SOLVED.get(args.domain, lambda ev: True)
+    while True:
+        result = train(make_env, tc, out_dir=out_dir, progress=not args.no_progress)
+        evaluation = evaluate(make_env, result.policy, cfg["eval_episodes"], seed=10_000 + index)
+        if solved(evaluation) or tc.total_frames >= cfg["max_frames"]:
+            break
+        print(
+            f"[{args.domain}-{index}] not solved after {tc.total_frames} frames "
+            f"(return {evaluation['mean_return']:.1f}): training on"
+        )
+        more = _multiple(cfg["frames"] // 2, tc.frames_per_batch)
+        tc = dataclasses.replace(tc, total_frames=min(cfg["max_frames"], tc.total_frames + more))
+    evaluation["solved"] = bool(solved(evaluation))
+    return result, evaluation
 
 
 def evaluate(make_env, policy, episodes: int, seed: int) -> dict:
@@ -103,22 +212,36 @@ def evaluate(make_env, policy, episodes: int, seed: int) -> dict:
             reached.append(bool(traj["next", "terminated"][-1].item()))
             lengths.append(traj.shape[0])
     env.close()
-    return {"mean_return": sum(returns) / episodes, "returns": returns,
-            "terminated_rate": sum(reached) / episodes, "mean_length": sum(lengths) / episodes}
+    return {
+        "mean_return": sum(returns) / episodes,
+        "returns": returns,
+        "terminated_rate": sum(reached) / episodes,
+        "mean_length": sum(lengths) / episodes,
+    }
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
     info = envs.get_domain(args.domain)
     cfg = dict(DEFAULTS[args.domain])
-    for key in ("frames", "samples", "model_samples", "likelihood", "num_cells", "eval_episodes"):
+    for key in (
+        "frames",
+        "max_frames",
+        "samples",
+        "model_samples",
+        "likelihood",
+        "num_cells",
+        "eval_episodes",
+    ):
         if getattr(args, key) is not None:
             cfg[key] = getattr(args, key)
     cfg["model_samples"] = min(cfg["model_samples"], cfg["samples"])
+    cfg["max_frames"] = max(cfg["max_frames"], cfg["frames"])
     work = args.work or args.out.parent / f".work-{args.domain}"
-    signal = TransitionSignal(info.observation_dim, info.action_dim, targets=info.signal,
-                              discrete=info.discrete_actions)
-    likelihood_config = ({"variance": cfg["mlp_variance"]} if cfg["likelihood"] == "mlp" else {})
+    signal = TransitionSignal(
+        info.observation_dim, info.action_dim, targets=info.signal, discrete=info.discrete_actions
+    )
+    likelihood_config = {"variance": cfg["mlp_variance"]} if cfg["likelihood"] == "mlp" else {}
     command = "python recipes/train_sources.py " + " ".join(sys.argv[1:] if argv is None else argv)
 
     if (args.out / "manifest.json").exists():  # resume: keep the tasks already trained
@@ -126,42 +249,77 @@ def main(argv=None) -> dict:
         if library.domain != args.domain or library.signal != signal:
             raise ValueError(f"{args.out} holds a library of another domain or signal: {library}")
     else:
-        library = PolicyLibrary(signal, likelihood=cfg["likelihood"],
-                                likelihood_config=likelihood_config, domain=args.domain)
-    library.metadata.update(command=command, config={k: list(v) if isinstance(v, tuple) else v
-                                                     for k, v in cfg.items()})
+        library = PolicyLibrary(
+            signal,
+            likelihood=cfg["likelihood"],
+            likelihood_config=likelihood_config,
+            domain=args.domain,
+        )
+    library.metadata.update(
+        command=command, config={k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()}
+    )
     results_path = args.out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {"sources": []}
 
     indices = args.tasks if args.tasks is not None else range(len(info.sources))
-    for i in indices:
-        params = info.sources[i]
-        name = f"{args.domain}-{i}"
-        if name in library.names:
-            print(f"[{name}] already in the library, skipped")
-            continue
+    todo = [i for i in indices if f"{args.domain}-{i}" not in library.names]
+    for i in sorted(set(indices) - set(todo)):
+        print(f"[{args.domain}-{i}] already in the library, skipped")
+
+    # 1. a policy per new source task (trainer checkpoints make an interrupted run resume)
+    trained = {}
+    for i in todo:
+        name, params = f"{args.domain}-{i}", info.sources[i]
         make_env = functools.partial(envs.make, args.domain, **params)
-        tc = trainer_config(cfg["algo"], cfg, args, i)
-        train = train_dqn if cfg["algo"] == "dqn" else train_td3
         t0 = time.time()
-        result = train(make_env, tc, out_dir=work / name, progress=not args.no_progress)
-        evaluation = evaluate(make_env, result.policy, cfg["eval_episodes"], seed=10_000 + i)
-        data = collect_transitions(make_env, result.policy, cfg["samples"],
-                                   exploration_sigma=cfg["exploration"], seed=args.seed + i)
+        result, evaluation = train_until_solved(make_env, cfg, args, i, work / name)
+        trained[i] = (result, evaluation, time.time() - t0)
+        print(
+            f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, terminated "
+            f"{evaluation['terminated_rate']:.1f}, solved {evaluation['solved']}, "
+            f"{result.frames} frames, {result.wall_seconds:.0f} s"
+        )
+
+    # 2. each new task's samples under every policy of the library, its model, and the library
+    policies = library.policies + [trained[i][0].policy for i in todo]
+    for i in todo:
+        name, params = f"{args.domain}-{i}", info.sources[i]
+        result, evaluation, seconds = trained[i]
+        make_env = functools.partial(envs.make, args.domain, **params)
+        data = collect_mixed_transitions(
+            make_env,
+            policies,
+            cfg["samples"],
+            exploration_sigma=cfg["exploration"],
+            seed=args.seed + i,
+        )
         model = library.fit_model(data[: cfg["model_samples"]])
-        entry = {"name": name, "params": params, "frames": result.frames,
-                 "train_wall_seconds": round(result.wall_seconds, 1),
-                 "total_wall_seconds": round(time.time() - t0, 1), **evaluation}
-        library.expand(name, params, result.policy, result.policy_config, data, model=model,
-                       info={k: v for k, v in entry.items() if k != "returns"})
-        library.save(args.out)
+        entry = {
+            "name": name,
+            "params": params,
+            "frames": result.frames,
+            "train_wall_seconds": round(result.wall_seconds, 1),
+            "total_wall_seconds": round(seconds, 1),
+            **evaluation,
+        }
+        library.expand(
+            name,
+            params,
+            result.policy,
+            result.policy_config,
+            data,
+            model=model,
+            info={k: v for k, v in entry.items() if k != "returns"},
+        )
+        library.save(args.out)  # after every task: a crash loses no finished task
         results["sources"] = [s for s in results["sources"] if s["name"] != name] + [entry]
-        results.update(domain=args.domain, recipe="train_sources", command=command,
-                       config=library.metadata["config"])
+        results.update(
+            domain=args.domain,
+            recipe="train_sources",
+            command=command,
+            config=library.metadata["config"],
+        )
         _write_json(results_path, results)
-        print(f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, goal/termination "
-              f"rate {evaluation['terminated_rate']:.1f}, {result.frames} frames, "
-              f"{entry['total_wall_seconds']:.0f} s")
     return results
 
 

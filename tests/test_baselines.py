@@ -17,7 +17,6 @@ from torchrl_bpr.baselines import (
     FixedSelector,
     OPSDRLSelector,
     OracleSelector,
-    PersistentBeliefTransform,
     PRDRLSelector,
     argmax_with_ties,
     auto_eps_u,
@@ -26,6 +25,7 @@ from torchrl_bpr.baselines import (
     running_mean_update,
     stable_softmax,
 )
+from torchrl_bpr import BeliefTransform
 from torchrl_bpr.harness import goal_policy, make_batched_env, run_episodes, toy_library
 
 ONE = torch.tensor([True])
@@ -233,7 +233,7 @@ def test_selector_protocol_errors():
 @pytest.mark.parametrize("carry", [True, False])
 def test_persistent_belief_carries_over_episode_resets(library, carry):
     env = TransformedEnv(make_batched_env("nav2d", [{"goal": (10.0, 10.0)}] * 2, seed=0),
-                         PersistentBeliefTransform(library.likelihood(), carry=carry))
+                         BeliefTransform(library.likelihood(), carry_over=carry))
     actor = BeliefSelector(library).actor
     with torch.no_grad():
         td = env.rollout(30, actor, break_when_any_done=False)

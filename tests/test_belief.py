@@ -269,3 +269,23 @@ def test_partial_reset_keeps_other_envs_belief():
     td = env.reset(td)
     assert torch.equal(td["belief"][0], torch.full((4,), 0.25, dtype=torch.float64))
     assert torch.equal(td["belief"][1], moved[1])
+
+
+def test_carry_over_keeps_the_belief_across_collector_auto_resets():
+    lik = synthetic_likelihood("gp")
+    transform = BeliefTransform(lik, carry_over=True)
+    env = TransformedEnv(SerialEnv(2, functools.partial(LinearGaussianEnv, MATRICES[1],
+                                                        max_steps=6)), transform)
+    collector = Collector(env, BPRActorSelector([random_actor(i) for i in range(4)]),
+                          frames_per_batch=40, total_frames=40,
+                          auto_register_policy_transforms=False)
+    batch = next(iter(collector))
+    collector.shutdown()
+    steps = batch["step_count"].squeeze(-1)
+    for env_index in range(2):
+        starts = (steps[env_index] == 0).nonzero().reshape(-1)[1:]  # later episodes' first steps
+        assert len(starts) >= 2
+        for t in starts.tolist():
+            assert torch.equal(batch["belief"][env_index, t], batch["next", "belief"][env_index, t - 1])
+    transform.forget()
+    assert torch.equal(env.reset()["belief"], torch.full((2, 4), 0.25, dtype=torch.float64))

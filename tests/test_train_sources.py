@@ -23,7 +23,7 @@ def load_recipe():
 def test_train_sources_smoke_and_resume(tmp_path):
     recipe = load_recipe()
     out = tmp_path / "zoo" / "nav2d"
-    args = ["--domain", "nav2d", "--out", str(out), "--frames", "400", "--samples", "120",
+    args = ["--domain", "nav2d", "--out", str(out), "--frames", "400", "--max-frames", "400", "--samples", "120",
             "--model-samples", "60", "--num-cells", "16", "--eval-episodes", "1", "--tasks", "0",
             "--no-progress"]
     recipe.main(args)
@@ -47,7 +47,7 @@ def test_train_sources_smoke_and_resume(tmp_path):
 def test_cartpole_smoke_uses_dqn(tmp_path):
     recipe = load_recipe()
     out = tmp_path / "cartpole"
-    recipe.main(["--domain", "cartpole", "--out", str(out), "--frames", "500", "--samples", "50",
+    recipe.main(["--domain", "cartpole", "--out", str(out), "--frames", "500", "--max-frames", "500", "--samples", "50",
                  "--num-cells", "16", "--eval-episodes", "1", "--tasks", "1", "--no-progress"])
     library = PolicyLibrary.load(out)
     assert library[0].policy_config["kind"] == "qvalue"

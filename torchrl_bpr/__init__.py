@@ -38,7 +38,7 @@ __all__ = [
     "make_policy",
 ]
 
-_LAZY = ("envs", "trainers", "baselines")
+_LAZY = ("envs", "trainers", "baselines", "harness")
 
 
 def __getattr__(name):

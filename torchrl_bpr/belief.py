@@ -42,6 +42,12 @@ class BeliefTransform(Transform):
             that a source task ruled out early can recover (0 = off, as the paper).
         on_nonfinite: ``"raise"`` (default) raises on NaN or inf in the transition; ``"skip"``
             warns and leaves the belief of that env unchanged for the step.
+        carry_over: keep each env's belief across episode ends (the paper's Algorithm 1 sets
+            the prior once per target task, before its K episodes). A full reset
+            (``env.reset()`` without a ``"_reset"`` mask) or :meth:`forget` starts from the prior
+            again. The carried belief is kept on the transform: torchrl's auto-resets
+            (``maybe_reset``) hide the previous state from ``_reset``. Inside ``ParallelEnv``
+            workers each worker carries its own; :meth:`forget` there does not reach them.
         dtype: dtype of the belief (float64 keeps long products exact).
 
     The transform reads the observation at t from the root tensordict, after all transforms,
@@ -74,6 +80,7 @@ class BeliefTransform(Transform):
         temperature: float = 1.0,
         floor: float = 0.0,
         on_nonfinite: Literal["raise", "skip"] = "raise",
+        carry_over: bool = False,
         dtype: torch.dtype = torch.float64,
     ):
         if not isinstance(likelihood, TransitionLikelihood):
@@ -114,7 +121,13 @@ class BeliefTransform(Transform):
         self.temperature = float(temperature)
         self.floor = float(floor)
         self.on_nonfinite = on_nonfinite
+        self.carry_over = bool(carry_over)
         self.num_tasks = n
+        self.register_buffer("_carried", torch.empty(0, dtype=dtype), persistent=False)
+
+    def forget(self) -> None:
+        """Drop the carried belief (``carry_over=True``): the next reset sets the prior."""
+        self._carried = torch.empty(0, dtype=self.prior.dtype, device=self.prior.device)
 
     # -- specs ---------------------------------------------------------------------------
     def _state_specs(self, shape, device) -> dict:
@@ -182,6 +195,11 @@ class BeliefTransform(Transform):
         prior = self.prior.expand(*batch, self.num_tasks)
         prev = tensordict.get(self.belief_key, None) if tensordict is not None else None
         belief = prior.clone() if prev is None else torch.where(mask, prior, prev)
+        if self.carry_over:
+            episodic = tensordict is not None and tensordict.get("_reset", None) is not None
+            if episodic and self._carried.shape == belief.shape:
+                belief = torch.where(mask, self._carried, belief)  # resume where it ended
+            self._carried = belief.clone()
         tensordict_reset.set(self.belief_key, belief)
         tensordict_reset.set(self.log_likelihood_key, torch.zeros_like(belief))
         if self.update_every > 1:
@@ -220,7 +238,10 @@ class BeliefTransform(Transform):
             )
         next_tensordict.set(self.log_likelihood_key, log_lik)
         if self.update_every == 1:
-            next_tensordict.set(self.belief_key, self._bayes(belief, log_lik))
+            belief = self._bayes(belief, log_lik)
+            next_tensordict.set(self.belief_key, belief)
+            if self.carry_over:
+                self._carried = belief
             return next_tensordict
         # N0 > 1: multiply the block's likelihoods, update on the N0-th step or at episode end.
         pending = tensordict.get(self._pending_key) + log_lik
@@ -229,8 +250,10 @@ class BeliefTransform(Transform):
         apply = count >= self.update_every
         if done is not None:
             apply = apply | done.reshape(count.shape).bool()
-        updated = self._bayes(belief, pending)
-        next_tensordict.set(self.belief_key, torch.where(apply, updated, belief))
+        belief = torch.where(apply, self._bayes(belief, pending), belief)
+        next_tensordict.set(self.belief_key, belief)
+        if self.carry_over:
+            self._carried = belief
         next_tensordict.set(self._pending_key, torch.where(apply, torch.zeros_like(pending), pending))
         next_tensordict.set(self._count_key, torch.where(apply, torch.zeros_like(count), count))
         return next_tensordict

@@ -17,7 +17,7 @@ from .base import EpisodicSelector, FixedSelector, ReuseSelector, act_with, argm
 from .bpr import EPS_U, BPRSelector, auto_eps_u, default_eps_u
 from .ops_drl import OPSDRLSelector
 from .oracle import OracleSelector, oracle_choice
-from .ours import BeliefSelector, PersistentBeliefTransform
+from .ours import BeliefSelector
 from .pr_drl import PRDRLSelector, running_mean_update, stable_softmax
 
 __all__ = [
@@ -29,7 +29,6 @@ __all__ = [
     "OPSDRLSelector",
     "OracleSelector",
     "PRDRLSelector",
-    "PersistentBeliefTransform",
     "ReuseSelector",
     "act_with",
     "argmax_with_ties",

@@ -3,9 +3,8 @@
 The belief is the :class:`~torchrl_bpr.BeliefTransform` on the target env (updated after every
 step from the scalable observation model) and the action comes from
 :class:`~torchrl_bpr.BPRActorSelector`; the episode hooks have nothing to do. The one change to
-the bare transform is :class:`PersistentBeliefTransform`: the paper's Algorithm 1 sets the
-uniform belief once per target task, before its K episodes, and keeps updating it across
-episode boundaries, while ``BeliefTransform`` returns to the prior at every env reset.
+the transform is built with ``carry_over=True``: the paper's Algorithm 1 sets the uniform belief
+once per target task, before its K episodes, and keeps updating it across episode boundaries.
 
 Examples:
     >>> import torch
@@ -22,8 +21,9 @@ Examples:
     >>> for g in ((3.0, 0.0), (-3.0, 0.0)):
     ...     _ = lib.expand(str(g), {"goal": g}, make_policy(cfg), cfg, data(g))
     >>> ours = BeliefSelector(lib)
-    >>> type(ours.make_transform()).__name__, ours.in_keys[0]
-    ('PersistentBeliefTransform', 'belief')
+    >>> t = ours.make_transform()
+    >>> type(t).__name__, t.carry_over, ours.in_keys[0]
+    ('BeliefTransform', True, 'belief')
 """
 
 from __future__ import annotations
@@ -38,55 +38,7 @@ from ..likelihoods.base import TransitionLikelihood
 from ..selector import BPRActorSelector
 from .base import ReuseSelector
 
-__all__ = ["BeliefSelector", "PersistentBeliefTransform"]
-
-
-class PersistentBeliefTransform(BeliefTransform):
-    """A :class:`~torchrl_bpr.BeliefTransform` whose belief survives episode resets.
-
-    A full reset (``env.reset()``, no ``"_reset"`` mask: a new target task) sets the prior; the
-    partial resets that collectors and ``rollout`` make at episode ends keep each env's belief.
-
-    The carried belief is kept on the transform (``last_belief``, ``[*B, n]``), not in the
-    tensordict: torchrl 0.15's ``EnvBase.maybe_reset`` hides every key but ``"_reset"`` from
-    ``_reset`` (``reset(..., select_reset_only=True)``), so the previous belief cannot come
-    through the data. Keep the transform outside any ``ParallelEnv`` (on the batched env, as
-    the harness does), where that state lives in the main process.
-
-    Keyword Args:
-        carry: keep the belief across episode resets (default ``True``); ``False`` is the
-            parent's behaviour (prior at every reset).
-        **kwargs: the :class:`~torchrl_bpr.BeliefTransform` arguments.
-    """
-
-    def __init__(self, likelihood: TransitionLikelihood, *, carry: bool = True, **kwargs):
-        super().__init__(likelihood, **kwargs)
-        self.carry = bool(carry)
-        self.register_buffer("last_belief", torch.empty(0, dtype=self.prior.dtype),
-                             persistent=False)
-
-    def forget(self) -> None:
-        """Drop the carried belief: the next reset of any kind sets the prior."""
-        self.last_belief = torch.empty(0, dtype=self.prior.dtype)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        episodic = tensordict is not None and tensordict.get("_reset", None) is not None
-        tensordict_reset = super()._reset(tensordict, tensordict_reset)
-        belief = tensordict_reset.get(self.belief_key)
-        if not (self.carry and episodic) or self.last_belief.shape != belief.shape:
-            self.last_belief = belief.detach().clone()  # a new target: start from the prior
-            return tensordict_reset
-        # Envs being reset resume from their last belief; torchrl restores the others.
-        tensordict_reset.set(self.belief_key, self.last_belief.clone())
-        return tensordict_reset
-
-    _reset_on_native_autoreset = _reset
-
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        next_tensordict = super()._step(tensordict, next_tensordict)
-        if self.carry:
-            self.last_belief = next_tensordict.get(self.belief_key).detach().clone()
-        return next_tensordict
+__all__ = ["BeliefSelector"]
 
 
 class BeliefSelector(ReuseSelector):
@@ -136,9 +88,9 @@ class BeliefSelector(ReuseSelector):
         )
         self.in_keys = list(self.actor.in_keys)
 
-    def make_transform(self) -> PersistentBeliefTransform:
-        return PersistentBeliefTransform(
-            self.likelihood, carry=self.carry_belief, belief_key=self.belief_key,
+    def make_transform(self) -> BeliefTransform:
+        return BeliefTransform(
+            self.likelihood, carry_over=self.carry_belief, belief_key=self.belief_key,
             **self.belief_kwargs,
         )
 

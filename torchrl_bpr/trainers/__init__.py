@@ -20,7 +20,12 @@ Examples:
 from __future__ import annotations
 
 from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult
-from torchrl_bpr.trainers.data import SAMPLE_KEYS, collect_transitions, exploration_module
+from torchrl_bpr.trainers.data import (
+    SAMPLE_KEYS,
+    collect_mixed_transitions,
+    collect_transitions,
+    exploration_module,
+)
 from torchrl_bpr.trainers.dqn import DQNConfig, dqn_policy_config, train_dqn
 from torchrl_bpr.trainers.td3 import TD3Config, td3_policy_config, train_td3
 
@@ -30,6 +35,7 @@ __all__ = [
     "SAMPLE_KEYS",
     "TD3Config",
     "TrainResult",
+    "collect_mixed_transitions",
     "collect_transitions",
     "dqn_policy_config",
     "exploration_module",

@@ -5,7 +5,7 @@ These are the N samples (s, a, r, s') an observation (transition) model is fitte
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -113,3 +113,45 @@ def collect_transitions(
         finally:
             collector.shutdown()
     return batch.reshape(-1).select(*SAMPLE_KEYS).clone()
+
+
+def collect_mixed_transitions(
+    make_env: Callable[[], EnvBase],
+    policies: Sequence[TensorDictModule],
+    num_samples: int,
+    *,
+    exploration_sigma: float = 0.1,
+    seed: int = 0,
+    max_episode_steps: int | None = None,
+) -> TensorDictBase:
+    """``num_samples`` transitions of a task under every policy of a library, shuffled.
+
+    In a target task the agent acts with whichever source policy its belief favours, so each
+    source task's model has to predict well along the paths of *all* source policies, not only
+    its own: the samples are split evenly among ``policies`` (each with the exploration of
+    :func:`collect_transitions`) and shuffled, so that any prefix is an even mix (the models
+    are fitted on the first N).
+
+    Examples:
+        >>> from torchrl.envs import GymEnv
+        >>> from torchrl_bpr.policies import make_policy
+        >>> cfg = {"kind": "deterministic", "observation_dim": 3, "action_dim": 1,
+        ...        "low": [-2.0], "high": [2.0], "num_cells": [8]}
+        >>> data = collect_mixed_transitions(lambda: GymEnv("Pendulum-v1"),
+        ...                                  [make_policy(cfg), make_policy(cfg)], 51)
+        >>> data.batch_size
+        torch.Size([51])
+    """
+    if not policies:
+        raise ValueError("collect_mixed_transitions needs at least one policy")
+    if num_samples < len(policies):
+        raise ValueError(f"num_samples={num_samples} is fewer than the {len(policies)} policies")
+    share, extra = divmod(num_samples, len(policies))
+    parts = [
+        collect_transitions(make_env, policy, share + (i < extra),
+                            exploration_sigma=exploration_sigma, seed=derive_seed(seed, "mix", i),
+                            max_episode_steps=max_episode_steps)
+        for i, policy in enumerate(policies)
+    ]
+    order = torch.randperm(num_samples, generator=torch.Generator().manual_seed(seed))
+    return torch.cat(parts)[order]
