@@ -59,6 +59,12 @@ DEFAULTS = {
         num_cells=(128, 128),
         eval_max_steps=100,
         likelihood="gp",
+        # The paper's fixed delta = 1, l = 2, eps^2 = 0.1 make the GP overconfident where rewards
+        # of magnitude ~10 are far from its zero prior mean: away from the samples every model
+        # is wrong by several standard deviations and the belief wanders (ours -88 against the
+        # oracle's -66.5 on the 12 targets, identification median 11 steps). Hyperparameters
+        # fitted by marginal likelihood give -69.5, median 1.5 steps (docs/results.md).
+        likelihood_config={"fit_hyperparameters": True, "fit_iterations": 200},
         samples=2000,
         model_samples=200,
         exploration=0.3,
@@ -99,7 +105,7 @@ DEFAULTS = {
         model_samples=50_000,
         exploration=0.1,
         eval_episodes=10,
-        mlp_variance=0.1,
+        likelihood_config={"variance": 0.1},
     ),
     "humanoid": dict(
         algo="td3",
@@ -112,7 +118,7 @@ DEFAULTS = {
         model_samples=50_000,
         exploration=0.1,
         eval_episodes=10,
-        mlp_variance=1.0,
+        likelihood_config={"variance": 1.0},
     ),
 }
 
@@ -241,7 +247,10 @@ def main(argv=None) -> dict:
     signal = TransitionSignal(
         info.observation_dim, info.action_dim, targets=info.signal, discrete=info.discrete_actions
     )
-    likelihood_config = {"variance": cfg["mlp_variance"]} if cfg["likelihood"] == "mlp" else {}
+    # The domain's likelihood settings hold only for its default likelihood kind.
+    likelihood_config = dict(cfg.get("likelihood_config", {}))
+    if cfg["likelihood"] != DEFAULTS[args.domain]["likelihood"]:
+        likelihood_config = {}
     command = "python recipes/train_sources.py " + " ".join(sys.argv[1:] if argv is None else argv)
 
     if (args.out / "manifest.json").exists():  # resume: keep the tasks already trained
