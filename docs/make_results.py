@@ -1,0 +1,131 @@
+"""Write ``docs/results.md`` from the ``results.json`` files under ``docs/results/``.
+
+    python docs/make_results.py            # rewrite docs/results.md
+    python docs/make_results.py --check    # exit 1 if docs/results.md is out of date
+
+Every number on the page comes from a ``results.json`` written by a recipe; the page prints the
+recipe's command beside each table. To refresh a domain: run the command, copy its output folder
+to ``docs/results/<recipe>-<domain>/`` and rerun this script.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DOCS = Path(__file__).resolve().parent
+RESULTS = DOCS / "results"
+PAGE = DOCS / "results.md"
+DOMAIN_NAMES = {"nav2d": "2-D Navigation", "cartpole": "CartPole", "lunarlander": "LunarLander",
+                "ant": "Ant-Navigation", "humanoid": "Humanoid-Navigation"}
+METHOD_NAMES = {"pr_drl": "PR-DRL", "ops_drl": "OPS-DRL", "bpr": "BPR", "ours": "Our method",
+                "oracle": "Oracle"}
+REUSE_ORDER = ["pr_drl", "ops_drl", "bpr", "ours", "oracle"]
+
+
+def load(kind: str) -> list[dict]:
+    runs = []
+    for path in sorted(RESULTS.glob(f"{kind}-*/results.json")):
+        result = json.loads(path.read_text())
+        result["_dir"] = path.parent.relative_to(DOCS).as_posix()
+        runs.append(result)
+    return runs
+
+
+def reuse_section(runs: list[dict]) -> list[str]:
+    lines = ["## Policy reuse on near target tasks (paper Table 1)", ""]
+    if not runs:
+        return lines + ["No reuse results yet.", ""]
+    lines += [
+        "Mean return over all episodes of all target tasks and trials, +- standard error over the",
+        "(target, trial) runs. The oracle is the best source policy per target in hindsight.", "",
+        "| Domain | " + " | ".join(METHOD_NAMES[m] for m in REUSE_ORDER) + " |",
+        "|---|" + "---|" * len(REUSE_ORDER),
+    ]
+    for r in runs:
+        cells = []
+        for m in REUSE_ORDER:
+            s = r["methods"].get(m)
+            cells.append(f"{s['mean_return']:.2f} +- {s['stderr']:.2f}" if s else "-")
+        lines.append(f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} | " + " | ".join(cells) + " |")
+    lines += ["", "What the issue asks of the method, per domain:", "",
+              "| Domain | ours vs oracle (of the oracle's magnitude) | correct source | "
+              "identification steps (median) | ours > BPR > max(PR-DRL, OPS-DRL) |",
+              "|---|---|---|---|---|"]
+    for r in runs:
+        m = r["methods"]
+        gap = abs(m["ours"]["mean_return"] - m["oracle"]["mean_return"]) / abs(m["oracle"]["mean_return"])
+        rank = m["ours"]["mean_return"] > m["bpr"]["mean_return"] > max(
+            m["pr_drl"]["mean_return"], m["ops_drl"]["mean_return"])
+        lines.append(
+            f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} | {100 * gap:.1f}% | "
+            f"{100 * m['ours']['correct_source_rate']:.0f}% | "
+            f"{m['ours']['identification_steps_median']:g} | {'yes' if rank else 'no'} |")
+    lines.append("")
+    for r in runs:
+        c = r["config"]
+        lines += [
+            f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
+            f"`{c['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
+            f"{len(r['targets'])} targets, library `{c['library']}`, {r['wall_seconds']:.0f} s on "
+            "the 2-core CPU machine)", "",
+            "Mean return per episode index:", "",
+            "| episode | " + " | ".join(str(i + 1) for i in range(r["episodes"])) + " |",
+            "|---|" + "---|" * r["episodes"],
+        ]
+        for m in REUSE_ORDER:
+            if m in r["methods"]:
+                per = r["methods"][m]["per_episode_mean"]
+                lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(f"{v:.1f}" for v in per) + " |")
+        lines += ["", f"![returns]({r['_dir']}/returns.png)", f"![belief]({r['_dir']}/belief.png)", ""]
+    return lines
+
+
+ZOO = DOCS.parent / "zoo"
+
+
+def sources_section() -> list[str]:
+    lines = ["## Source libraries (`zoo/`)", "",
+             "Each source policy evaluated deterministically in its own task (10 episodes).", ""]
+    for path in sorted(ZOO.glob("*/results.json")):
+        r = json.loads(path.read_text())
+        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "", f"`{r['command']}`", "",
+                  "| task | parameters | mean return | episodes ending in termination | "
+                  "frames | training wall time (s) |", "|---|---|---|---|---|---|"]
+        for src in r["sources"]:
+            lines.append(f"| {src['name']} | {json.dumps(src['params'])} | {src['mean_return']:.1f} | "
+                         f"{100 * src['terminated_rate']:.0f}% | {src['frames']} | "
+                         f"{src['train_wall_seconds']:.0f} |")
+        lines.append("")
+    return lines
+
+
+def page() -> str:
+    lines = [
+        "# Results", "",
+        "Generated by `python docs/make_results.py` from the `results.json` files in",
+        "`docs/results/`; do not edit by hand. Each table names the command that made it.", "",
+    ]
+    lines += reuse_section(load("reuse"))
+    lines += sources_section()
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--check", action="store_true")
+    args = p.parse_args(argv)
+    text = page()
+    if args.check:
+        if not PAGE.exists() or PAGE.read_text() != text:
+            print("docs/results.md is out of date: run python docs/make_results.py", file=sys.stderr)
+            return 1
+        return 0
+    PAGE.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
