@@ -33,7 +33,11 @@ import torch
 from torch import nn
 from torchrl.modules import MLP
 
-from torchrl_bpr.likelihoods import GPTransitionLikelihood, MLPTransitionLikelihood, TransitionSignal
+from torchrl_bpr.likelihoods import (
+    GPTransitionLikelihood,
+    MLPTransitionLikelihood,
+    TransitionSignal,
+)
 
 # (observation, action, y) dims of the project's envs: Nav2D (s,a,r), LunarLander (s,a,s'),
 # Ant (s,a,r,s'); Humanoid with y = s' (the heavier signal).
@@ -172,7 +176,7 @@ def bench_gp(cfg, domains, out):
 
 
 def gp_peers(row, tasks, x_test, y_test, ref, log_belief, cfg):
-    n, y_dim, B = row["n"], row["y_dim"], row["B"]
+    n, y_dim = row["n"], row["y_dim"]
     rows = []
     # One GPyTorch model per task (batched over outputs), default settings, in a Python loop.
     models = []

@@ -1,0 +1,321 @@
+"""Env steps per second of the full policy-reuse loop in a torchrl ``Collector``, against the
+same env driven by one fixed source policy, in one run.
+
+    python benchmarks/reuse_loop.py --out benchmarks/results/reuse_loop.json
+
+For each domain (nav2d, cartpole, lunarlander, ant) and env batch size B (one env from
+:func:`torchrl_bpr.envs.make` for B = 1; the harness's vectorised
+:func:`~torchrl_bpr.harness.make_batched_env` of B copies of the target task for B > 1):
+
+- ``reuse``: env + :class:`~torchrl_bpr.BeliefTransform` (``carry_over=True``, as the method's
+  Algorithm 1) + :class:`~torchrl_bpr.BPRActorSelector` over a library of n source policies, with
+  GP models (``model="gp"``, N samples per task) and with MLP models (``model="mlp"``);
+- ``fixed_policy``: the same env and target task, no transform, driven by one of those source
+  policies (the one the selector picked most often in the warm-up runs, so that both loops see
+  the same kind of trajectories and about as many resets).
+
+The library is synthetic, so that the benchmark needs no trained zoo: random-weight
+:func:`~torchrl_bpr.make_policy` policies of each domain's dims and architecture, GP models on N
+transitions collected with those policies in their source tasks
+(:func:`~torchrl_bpr.trainers.collect_transitions`), MLP models fitted on the same data with a
+few steps (:meth:`~torchrl_bpr.MLPTransitionLikelihood.from_datasets`). Per-step cost does not
+depend on how good the models or policies are.
+
+Every row has the median steps/s over the repeats (fixed and reuse runs interleaved, so a load
+change on a shared machine hits both), ``ratio_vs_fixed`` (reuse / fixed, target >= 0.8), and a
+per-frame ``breakdown_ms`` (a frame is one step of one env of the batch) from one instrumented run: the base env's ``_step``, the belief
+update (``BeliefTransform._step``) and within it the likelihood call, the policy call (the
+selector) and within it the chosen source policy, and ``other`` = the rest of the collector's
+step (transform plumbing, resets, tensordict bookkeeping). The instrumented run's own total
+(``breakdown_ms["total"]``) sits beside the timed ``ms_per_step``, so the timers' overhead shows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import platform
+import statistics
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import torch
+import torchrl
+from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
+
+from torchrl_bpr import (
+    BeliefTransform,
+    BPRActorSelector,
+    GPTransitionLikelihood,
+    MLPTransitionLikelihood,
+    TransitionSignal,
+    envs,
+    make_policy,
+)
+from torchrl_bpr.harness import make_batched_env
+from torchrl_bpr.trainers import collect_transitions
+
+DOMAINS = ("nav2d", "cartpole", "lunarlander", "ant")
+# Source-policy architectures of recipes/train_sources.py (what the shipped libraries hold).
+POLICY_CELLS = {"nav2d": (128, 128), "cartpole": (64, 64), "lunarlander": (256, 256),
+                "ant": (256, 256)}
+FULL = dict(num_tasks=4, gp_samples=200, mlp_cells=(256, 256), mlp_steps=200, mlp_samples=200,
+            frames=3000, frames_per_batch=100, warmup_frames=300, repeats=5, policy_cells=None,
+            batches=(1, 16))
+QUICK = dict(num_tasks=2, gp_samples=20, mlp_cells=(16,), mlp_steps=2, mlp_samples=20,
+             frames=40, frames_per_batch=20, warmup_frames=20, repeats=1, policy_cells=(16,),
+             batches=(1, 2))
+TARGET_RATIO = 0.8
+
+
+# -- the synthetic library -------------------------------------------------------------------
+def policy_config(domain: str, env, cells) -> dict:
+    info = envs.get_domain(domain)
+    if info.discrete_actions:
+        return {"kind": "qvalue", "observation_dim": info.observation_dim,
+                "num_actions": info.action_dim, "num_cells": list(cells)}
+    space = env.action_spec_unbatched.space
+    return {"kind": "deterministic", "observation_dim": info.observation_dim,
+            "action_dim": info.action_dim, "low": [float(x) for x in space.low],
+            "high": [float(x) for x in space.high], "num_cells": list(cells)}
+
+
+def build_library(domain: str, cfg: dict, seed: int = 0):
+    """(signal, policies, GP likelihood, MLP likelihood, target task) of a synthetic library."""
+    info = envs.get_domain(domain)
+    signal = TransitionSignal(info.observation_dim, info.action_dim, targets=info.signal,
+                              discrete=info.discrete_actions)
+    probe = envs.make(domain, **info.sources[0])
+    pcfg = policy_config(domain, probe, cfg["policy_cells"] or POLICY_CELLS[domain])
+    probe.close()
+    policies, datasets = [], []
+    for j in range(cfg["num_tasks"]):
+        torch.manual_seed(seed + j)
+        policy = make_policy(pcfg).eval()
+        source = info.sources[j % len(info.sources)]
+        n = max(cfg["gp_samples"], cfg["mlp_samples"])
+        data = collect_transitions(functools.partial(envs.make, domain, **source), policy, n,
+                                   seed=seed + j)
+        policies.append(policy)
+        datasets.append(data)
+    gp = GPTransitionLikelihood.from_datasets(signal, [d[: cfg["gp_samples"]] for d in datasets])
+    mlp = MLPTransitionLikelihood.from_datasets(
+        signal, [d[: cfg["mlp_samples"]] for d in datasets], num_cells=cfg["mlp_cells"],
+        steps=cfg["mlp_steps"], batch_size=64)
+    return signal, policies, gp, mlp, info.near_targets[0]
+
+
+# -- the loops -------------------------------------------------------------------------------
+def make_env(domain, target, likelihood=None, seed=0, num_envs=1):
+    """B = 1: :func:`torchrl_bpr.envs.make`; B > 1: the harness's vectorised batch of B copies."""
+    if num_envs == 1:
+        env = envs.make(domain, **target, seed=seed)
+    else:
+        env = make_batched_env(domain, [target] * num_envs, seed=seed)
+    if not isinstance(env, TransformedEnv):
+        env = TransformedEnv(env)
+    transform = None
+    if likelihood is not None:
+        transform = BeliefTransform(likelihood, carry_over=True)
+        env.append_transform(transform)
+    return env, transform
+
+
+def _frames_per_batch(cfg, num_envs):
+    """``frames_per_batch`` rounded to a multiple of the batch (the collector needs one)."""
+    return num_envs * max(1, round(cfg["frames_per_batch"] / num_envs))
+
+
+def run(env, policy, cfg, num_envs=1, on_timed_start=None) -> dict:
+    """Frames/s of ``policy`` on ``env`` in a Collector, after ``warmup_frames`` untimed frames.
+
+    A frame is one step of one env of the batch (B frames per batched step).
+    """
+    fpb = _frames_per_batch(cfg, num_envs)
+    collector = Collector(env, policy, frames_per_batch=fpb, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    it = iter(collector)
+    try:
+        for _ in range(max(1, cfg["warmup_frames"] // fpb)):
+            next(it)
+        batches = max(1, cfg["frames"] // fpb)
+        episodes, index = 0, Counter()
+        if on_timed_start is not None:
+            on_timed_start()
+        t0 = time.perf_counter()
+        for _ in range(batches):
+            batch = next(it)
+            episodes += int(batch["next", "done"].sum())
+            if "policy_index" in batch.keys():
+                index.update(batch["policy_index"].reshape(-1).tolist())
+        seconds = time.perf_counter() - t0
+    finally:
+        collector.shutdown()
+        if not env.is_closed:
+            env.close()
+    frames = batches * fpb
+    return dict(steps_per_s=frames / seconds, frames=frames, seconds=seconds, episodes=episodes,
+                policy_index_counts={str(k): v for k, v in sorted(index.items())})
+
+
+class _Timer:
+    """Wraps a bound method on its instance and adds up the seconds spent in it."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._patched: list[tuple[object, str]] = []
+
+    def wrap(self, obj, name: str, label: str) -> None:
+        inner = getattr(obj, name)
+        self.seconds.setdefault(label, 0.0)
+
+        def timed(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                self.seconds[label] += time.perf_counter() - t
+
+        object.__setattr__(obj, name, timed)  # instance attribute, shadows the method
+        self._patched.append((obj, name))
+
+    def zero(self) -> None:
+        self.seconds = dict.fromkeys(self.seconds, 0.0)
+
+    def restore(self) -> None:
+        for obj, name in self._patched:
+            object.__delattr__(obj, name)
+        self._patched.clear()
+
+
+def profile(env, policy, cfg, num_envs=1, transform=None, sources=()) -> dict:
+    """ms per frame of each part of the loop, from one run with timers on the parts."""
+    timer = _Timer()
+    timer.wrap(env.base_env, "_step", "env_step")
+    timer.wrap(policy, "forward", "policy")
+    if transform is not None:
+        timer.wrap(transform, "_step", "belief_update")
+        timer.wrap(transform.likelihood, "log_likelihood_from", "likelihood")
+        for p in sources:
+            timer.wrap(p, "forward", "source_policy")
+    try:
+        result = run(env, policy, cfg, num_envs, on_timed_start=timer.zero)
+    finally:
+        timer.restore()
+    frames = result["frames"]
+    ms = {k: 1e3 * v / frames for k, v in timer.seconds.items()}
+    total = 1e3 / result["steps_per_s"]
+    ms["other"] = total - ms["env_step"] - ms["policy"] - ms.get("belief_update", 0.0)
+    ms["total"] = total
+    return {k: round(v, 4) for k, v in ms.items()}
+
+
+def _env_for(domain, target, models, num_envs, kind=None):
+    return make_env(domain, target, models.get(kind), num_envs=num_envs)
+
+
+def bench_domain(domain: str, cfg: dict, out: list) -> None:
+    signal, policies, gp, mlp, target = build_library(domain, cfg)
+    models = {"gp": gp, "mlp": mlp}
+    for B in cfg["batches"]:
+        env_for = functools.partial(_env_for, domain, target, models, B)
+
+        # Warm-up runs of the reuse loops; they also pick the fixed policy (the most selected).
+        picked = Counter()
+        for kind in models:
+            env, _ = env_for(kind)
+            counts = run(env, BPRActorSelector(policies), cfg, B)["policy_index_counts"]
+            picked.update({int(k): v for k, v in counts.items()})
+        fixed_index = picked.most_common(1)[0][0]
+        fixed = policies[fixed_index]
+
+        runs = {"fixed_policy": [], "gp": [], "mlp": []}
+        order = list(runs)
+        for r in range(cfg["repeats"]):
+            for name in order[r % 3:] + order[: r % 3]:  # rotate the order between repeats
+                if name == "fixed_policy":
+                    env, _ = env_for()
+                    runs[name].append(run(env, fixed, cfg, B))
+                else:
+                    env, _ = env_for(name)
+                    runs[name].append(run(env, BPRActorSelector(policies), cfg, B))
+
+        env, _ = env_for()
+        breakdown = {"fixed_policy": profile(env, fixed, cfg, B)}
+        for kind in models:
+            env, transform = env_for(kind)
+            breakdown[kind] = profile(env, BPRActorSelector(policies), cfg, B, transform, policies)
+
+        base = dict(domain=domain, n=cfg["num_tasks"], x_dim=signal.input_dim,
+                    y_dim=signal.target_dim, B=B, frames_per_batch=_frames_per_batch(cfg, B),
+                    target=target)
+        fixed_sps = statistics.median(x["steps_per_s"] for x in runs["fixed_policy"])
+        for name, rs in runs.items():
+            sps = statistics.median(x["steps_per_s"] for x in rs)
+            row = dict(base, method="fixed_policy" if name == "fixed_policy" else "reuse",
+                       model=None if name == "fixed_policy" else name,
+                       steps_per_s=sps, ms_per_step=1e3 / sps,
+                       steps_per_s_runs=[round(x["steps_per_s"], 1) for x in rs],
+                       frames_per_run=rs[0]["frames"], episodes_per_run=[x["episodes"] for x in rs],
+                       breakdown_ms=breakdown[name])
+            if name == "fixed_policy":
+                row["fixed_policy_index"] = fixed_index
+            else:
+                if name == "gp":
+                    row["gp_samples"] = cfg["gp_samples"]
+                else:
+                    row["mlp_cells"] = list(cfg["mlp_cells"])
+                row["ratio_vs_fixed"] = sps / fixed_sps
+                row["target_ratio"] = TARGET_RATIO
+                row["meets_target"] = row["ratio_vs_fixed"] >= TARGET_RATIO
+                row["policy_index_counts"] = rs[-1]["policy_index_counts"]
+            out.append(row)
+            print(_fmt(row), flush=True)
+
+
+def _fmt(r):
+    name = r["method"] if r["model"] is None else f"{r['method']}/{r['model']}"
+    ratio = f"  x{r['ratio_vs_fixed']:.2f}" if "ratio_vs_fixed" in r else ""
+    parts = " ".join(f"{k}={v:.3f}" for k, v in r["breakdown_ms"].items())
+    return (f"{r['domain']:>11} B={r['B']:>2} {name:>18} {r['steps_per_s']:9.1f} steps/s{ratio:>8}  "
+            f"[ms/step {parts}]")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--quick", action="store_true", help="tiny configuration (the tests use it)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
+    p.add_argument("--frames", type=int, default=None, help="timed frames per run")
+    p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--batches", type=int, nargs="+", default=None, help="env batch sizes B")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cfg = dict(QUICK if args.quick else FULL)
+    for key in ("frames", "repeats", "batches"):
+        if getattr(args, key) is not None:
+            cfg[key] = getattr(args, key)
+    rows: list[dict] = []
+    t0 = time.time()
+    for domain in args.domains:
+        bench_domain(domain, cfg, rows)
+    result = {
+        "benchmark": "reuse_loop", "quick": args.quick, "threads": args.threads,
+        "config": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
+        "torch": torch.__version__, "torchrl": torchrl.__version__,
+        "machine": platform.machine(), "processor": platform.processor(),
+        "command": "python benchmarks/reuse_loop.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "wall_seconds": round(time.time() - t0, 1), "rows": rows,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main()
