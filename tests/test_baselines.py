@@ -11,6 +11,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 
+from torchrl_bpr import BeliefTransform
 from torchrl_bpr.baselines import (
     BeliefSelector,
     BPRSelector,
@@ -25,7 +26,6 @@ from torchrl_bpr.baselines import (
     running_mean_update,
     stable_softmax,
 )
-from torchrl_bpr import BeliefTransform
 from torchrl_bpr.harness import goal_policy, make_batched_env, run_episodes, toy_library
 
 ONE = torch.tensor([True])

@@ -44,8 +44,8 @@ class ConstantLikelihood(TransitionLikelihood):
 
     kind = "constant"
 
-    def __init__(self, values, signal=TransitionSignal(3, 1, targets=("reward",))):
-        super().__init__(signal)
+    def __init__(self, values):
+        super().__init__(TransitionSignal(3, 1, targets=("reward",)))
         self.values = torch.as_tensor(values, dtype=torch.float64)
 
     num_tasks = property(lambda self: self.values.numel())
@@ -172,12 +172,12 @@ def test_nan_observation_skipped_with_warning():
 def test_dimension_mismatch_with_env_specs_is_named():
     lik = synthetic_likelihood("gp")  # built for 2-D observations and actions
     with pytest.raises(ValueError, match="observation_dim 2"):
-        TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(lik)).observation_spec
+        _ = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(lik)).observation_spec
     wrong_action = GPTransitionLikelihood.from_datasets(
         TransitionSignal(3, 2, targets=("reward",)),
         [linear_gaussian_transitions(torch.ones(3, 2), 10)])
     with pytest.raises(ValueError, match="action_dim 2"):
-        TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(wrong_action)).input_spec
+        _ = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(wrong_action)).input_spec
 
 
 def test_step_without_reset_names_the_belief():

@@ -228,14 +228,16 @@ class BeliefTransform(Transform):
         reward = next_tensordict.get(_strip_next(lik.reward_key), None) if lik.signal.uses_reward else None
         next_obs = (next_tensordict.get(_strip_next(lik.next_observation_key), None)
                     if lik.signal.uses_next_observation else None)
-        ok = self._finite_rows(observation, action, reward, next_obs)
-        log_lik = lik.log_likelihood_from(observation, action, reward, next_obs).to(belief.dtype)
+        x, y = lik.transition_xy(observation, action, reward, next_obs)
+        ok = None
+        if not torch.isfinite(x.sum() + y.sum()):  # one reduction on the common path
+            ok = self._finite_rows(observation, action, reward, next_obs)  # names the keys
+        log_lik = lik.log_likelihood_xy(x, y).to(belief.dtype)
         if ok is not None:
             log_lik = torch.where(ok.unsqueeze(-1), log_lik, torch.zeros_like(log_lik))
-        if torch.isnan(log_lik).any() or torch.isposinf(log_lik).any():
-            raise ValueError(
-                f"the likelihood returned NaN or +inf for finite inputs: {log_lik}"
-            )
+        top = log_lik.max()  # NaN propagates through max
+        if torch.isnan(top) or top == float("inf"):
+            raise ValueError(f"the likelihood returned NaN or +inf for finite inputs: {log_lik}")
         next_tensordict.set(self.log_likelihood_key, log_lik)
         if self.update_every == 1:
             belief = self._bayes(belief, log_lik)
@@ -272,9 +274,6 @@ class BeliefTransform(Transform):
         """None when every entry is finite, else a ``[*B]`` mask of the finite rows (or raise)."""
         names = ("observation", "action", "reward", "next observation")
         batch = tensors[0].shape[:-1]
-        total = sum(t.reshape(*batch, -1).double().sum(-1) for t in tensors if t is not None)
-        if torch.isfinite(total).all():
-            return None  # the common case: one reduction, no per-key checks
         rows = torch.ones(batch, dtype=torch.bool, device=tensors[0].device)
         bad_keys = []
         for name, t in zip(names, tensors):

@@ -83,6 +83,24 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
     def _log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """x ``[M, input_dim]``, y ``[M, target_dim]`` -> ``[M, n]``."""
 
+    def transition_xy(
+        self,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor | None = None,
+        next_observation: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The regression pair of a transition: x ``[*B, input_dim]``, y ``[*B, target_dim]``."""
+        x = self.signal.inputs(observation, action, dtype=self._dtype)
+        y = self.signal.targets_of(observation, reward, next_observation, dtype=self._dtype)
+        return x, y
+
+    def log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``log P_j(y | x)`` for every task j: ``[*B, n]`` from x ``[*B, input_dim]``, y ``[*B, target_dim]``."""
+        batch = x.shape[:-1]
+        out = self._log_likelihood_xy(x.reshape(-1, x.shape[-1]), y.reshape(-1, y.shape[-1]))
+        return out.reshape(*batch, self.num_tasks)
+
     def log_likelihood_from(
         self,
         observation: torch.Tensor,
@@ -91,11 +109,7 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
         next_observation: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``log P_j(y | x)`` for every task j, from the transition's tensors: ``[*B, n]``."""
-        x = self.signal.inputs(observation, action, dtype=self._dtype)
-        y = self.signal.targets_of(observation, reward, next_observation, dtype=self._dtype)
-        batch = x.shape[:-1]
-        out = self._log_likelihood_xy(x.reshape(-1, x.shape[-1]), y.reshape(-1, y.shape[-1]))
-        return out.reshape(*batch, self.num_tasks)
+        return self.log_likelihood_xy(*self.transition_xy(observation, action, reward, next_observation))
 
     def log_likelihood(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``log P_j(y | x)`` for the transitions in ``tensordict``: ``[*B, n]``."""
