@@ -49,9 +49,9 @@ def signal_for(obs_dim: int, act_dim: int, y_dim: int) -> TransitionSignal:
     targets = {1: ("reward",), obs_dim: ("next_observation",),
                obs_dim + 1: ("reward", "next_observation")}[y_dim]
     return TransitionSignal(obs_dim, act_dim, targets=targets, delta=False)
-FULL = dict(gp_sizes=(200, 1000, 2000), gp_tasks=(4, 16), batches=(1, 64), mlp_tasks=(4, 64),
+FULL = dict(ranks=(64, 256), gp_sizes=(200, 1000, 2000), gp_tasks=(4, 16), batches=(1, 64), mlp_tasks=(4, 64),
             repeats=30, peer_budget_s=20.0, max_peer_bytes=3e9)
-QUICK = dict(gp_sizes=(50,), gp_tasks=(2,), batches=(1, 3), mlp_tasks=(2,), repeats=2,
+QUICK = dict(ranks=(16,), gp_sizes=(50,), gp_tasks=(2,), batches=(1, 3), mlp_tasks=(2,), repeats=2,
              peer_budget_s=5.0, max_peer_bytes=1e8)
 GP_DOMAINS_QUICK = ("nav2d",)
 
@@ -146,6 +146,8 @@ def bench_gp(cfg, domains, out):
                            "noise": torch.tensor([0.1], dtype=torch.float64)}
                           for x, y, _ in tasks]
                 ours = GPTransitionLikelihood(signal_for(obs_dim, act_dim, y_dim), states)
+                fast_modes = {r: GPTransitionLikelihood(ours.signal, states, variance_rank=r)
+                              for r in cfg["ranks"] if r < N}
                 for B in cfg["batches"]:
                     g = torch.Generator().manual_seed(1)
                     x_test = torch.randn(B, dx, generator=g, dtype=torch.float64)
@@ -161,6 +163,12 @@ def bench_gp(cfg, domains, out):
                     t_ours = median_ms(ours_update, cfg["repeats"], cfg["peer_budget_s"])
                     err = (ours._log_likelihood_xy(x_test, y_test) - ref).abs().max().item()
                     rows.append(dict(row, method="ours", median_ms=t_ours, max_abs_ll_error=err))
+                    for rank, fast in fast_modes.items():  # the low-rank variance mode
+                        t_fast = median_ms(lambda f=fast: bayes(log_belief, f._log_likelihood_xy(x_test, y_test)),
+                                           cfg["repeats"], cfg["peer_budget_s"])
+                        err = (fast._log_likelihood_xy(x_test, y_test) - ref).abs().max().item()
+                        rows.append(dict(row, method=f"ours_rank{rank}", median_ms=t_fast,
+                                         max_abs_ll_error=err))
 
                     peer_bytes = 8 * n * y_dim * N * N * 3
                     if peer_bytes > cfg["max_peer_bytes"]:

@@ -220,3 +220,20 @@ def test_as_tensordict_module_writes_the_key():
     batched = TensorDict({k: v.reshape(2, 2, *v.shape[1:]) for k, v in td.items(True, True)},
                          batch_size=[2, 2])
     torch.testing.assert_close(gp.log_likelihood(batched).reshape(4, 3), gp.log_likelihood(td))
+
+
+def test_low_rank_variance_mode():
+    """variance_rank: exact when r >= N; close on smooth low-dimensional data; mean unchanged."""
+    sig = TransitionSignal(2, 2, targets=("next_observation",))
+    data = [linear_gaussian_transitions(A, 300, seed=i) for i, A in enumerate(MATRICES)]
+    exact = GPTransitionLikelihood.from_datasets(sig, data)
+    td = linear_gaussian_transitions(MATRICES[1], 50, seed=7)
+    ref = exact.log_likelihood(td)
+    full_rank = GPTransitionLikelihood.from_datasets(sig, data, variance_rank=300)
+    assert torch.equal(full_rank.log_likelihood(td), ref)
+    fast = GPTransitionLikelihood.from_datasets(sig, data, variance_rank=60)
+    x, _ = sig.split(td, dtype=torch.float64)
+    torch.testing.assert_close(fast.predict(x)[0], exact.predict(x)[0], rtol=0, atol=1e-12)
+    assert (fast.log_likelihood(td) - ref).abs().max() < 0.01
+    with pytest.raises(ValueError, match="variance_rank"):
+        GPTransitionLikelihood.from_datasets(sig, data, variance_rank=0)

@@ -152,6 +152,12 @@ class GPTransitionLikelihood(TransitionLikelihood):
         fit_hyperparameters: fit the hyperparameters of tasks added from data by marginal
             likelihood (GPyTorch), per output dimension, starting from the values above.
         fit_iterations, fit_lr: the Adam schedule of that fit.
+        variance_rank: the fast mode for large N. ``None`` (default): exact. An integer r: the
+            predictive variance uses the r leading eigenpairs of each task's kernel matrix and
+            the mean inverse eigenvalue of the rest (``k^T K^-1 k`` split into the leading
+            subspace, exact, and its complement), O(N r) per test point instead of O(N^2);
+            the mean stays exact. Exact again when r >= N. The error is measured by
+            ``benchmarks/belief_update.py`` (rows ``ours_rank<r>``).
         observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
 
     Examples:
@@ -186,13 +192,14 @@ class GPTransitionLikelihood(TransitionLikelihood):
         fit_hyperparameters: bool = False,
         fit_iterations: int = 100,
         fit_lr: float = 0.05,
+        variance_rank: int | None = None,
         **keys,
     ):
         super().__init__(signal, **keys)
         self._config = self._make_config(
             outputscale=outputscale, lengthscale=lengthscale, noise=noise, noise_at=noise_at,
             jitter=jitter, fit_hyperparameters=fit_hyperparameters,
-            fit_iterations=fit_iterations, fit_lr=fit_lr,
+            fit_iterations=fit_iterations, fit_lr=fit_lr, variance_rank=variance_rank,
         )
         self._check_not_empty(states)
         self._states: list[dict] = []
@@ -209,9 +216,12 @@ class GPTransitionLikelihood(TransitionLikelihood):
         outputscale: float = 1.0, lengthscale: float = 2.0, noise: float = 0.1,
         noise_at: NoiseAt = "conditioning", jitter: float = 1e-6,
         fit_hyperparameters: bool = False, fit_iterations: int = 100, fit_lr: float = 0.05,
+        variance_rank: int | None = None,
     ) -> dict:
         if noise_at not in ("conditioning", "prediction"):
             raise ValueError(f"noise_at must be 'conditioning' or 'prediction', got {noise_at!r}")
+        if variance_rank is not None and variance_rank < 1:
+            raise ValueError(f"variance_rank must be a positive integer or None, got {variance_rank}")
         for name, value in (("outputscale", outputscale), ("lengthscale", lengthscale),
                             ("noise", noise), ("jitter", jitter)):
             if not value > 0:
@@ -220,6 +230,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
             outputscale=float(outputscale), lengthscale=float(lengthscale), noise=float(noise),
             noise_at=noise_at, jitter=float(jitter), fit_hyperparameters=bool(fit_hyperparameters),
             fit_iterations=int(fit_iterations), fit_lr=float(fit_lr),
+            variance_rank=None if variance_rank is None else int(variance_rank),
         )
 
     @classmethod
@@ -316,11 +327,23 @@ class GPTransitionLikelihood(TransitionLikelihood):
         # outputs, else [d_y, N, 1] with each output's own factor).
         rhs = y.unsqueeze(0) if h == 1 else y.mT.unsqueeze(-1)
         alpha = torch.cholesky_solve(rhs, L)
-        return {
-            "xs": xs.unsqueeze(0), "sq": sq.unsqueeze(0).unsqueeze(-2), "L_T": L.mT.contiguous()[None],
+        cache = {
+            "xs": xs.unsqueeze(0), "sq": sq.unsqueeze(0).unsqueeze(-2),
             "alpha": alpha[None], "lengthscale": ls.reshape(1, h, 1, 1),
             "outputscale": os_.reshape(1, h, 1), "noise": noise.reshape(1, h, 1),
         }
+        rank = self._config["variance_rank"]
+        N = x.shape[0]
+        if rank is None or rank >= N:
+            cache["L_T"] = L.mT.contiguous()[None]
+            return cache
+        # K = U diag(lam) U^T; k^T K^-1 k = sum_top (u^T k)^2 / lam + (|k|^2 - sum_top (u^T k)^2)
+        # times the mean of 1 / lam over the rest of the spectrum.
+        lam, U = torch.linalg.eigh(K)  # ascending
+        cache["U_top"] = U[..., N - rank:].contiguous()[None]  # [1, h, N, r]
+        cache["inv_lam_top"] = (1.0 / lam[..., N - rank:]).unsqueeze(-2)[None]  # [1, h, 1, r]
+        cache["inv_lam_rest"] = (1.0 / lam[..., : N - rank]).mean(-1, keepdim=True)[None]  # [1, h, 1]
+        return cache
 
     # -- per-task access -----------------------------------------------------------------
     @property
@@ -379,9 +402,15 @@ class GPTransitionLikelihood(TransitionLikelihood):
         else:
             mean = kx @ alpha
         mean = mean.transpose(1, 2).reshape(G, M, -1)  # [g, M, d_y]
-        # Row form of L^-1 k: solves V L^T = kx (~5x faster than the column form on CPU).
-        v = torch.linalg.solve_triangular(g["L_T"], kx, upper=True, left=False)
-        var_f = (g["outputscale"] - (v * v).sum(-1)).clamp_min_(0)  # [g, h, M]
+        if "L_T" in g:
+            # Row form of L^-1 k: solves V L^T = kx (~5x faster than the column form on CPU).
+            v = torch.linalg.solve_triangular(g["L_T"], kx, upper=True, left=False)
+            quad = (v * v).sum(-1)  # k^T K^-1 k, [g, h, M]
+        else:  # variance_rank: the leading eigen-subspace exactly, the rest on average
+            p2 = (kx @ g["U_top"]).square()  # [g, h, M, r]
+            rest = (kx * kx).sum(-1) - p2.sum(-1)
+            quad = (p2 * g["inv_lam_top"]).sum(-1) + rest.clamp_min(0) * g["inv_lam_rest"]
+        var_f = (g["outputscale"] - quad).clamp_min_(0)  # [g, h, M]
         var = (var_f + g["noise"]).transpose(1, 2)  # [g, M, h]
         return mean, var
 
