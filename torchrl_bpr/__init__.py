@@ -38,7 +38,7 @@ __all__ = [
     "make_policy",
 ]
 
-_LAZY = ("envs", "trainers", "baselines", "harness")
+_LAZY = ("envs", "trainers", "baselines", "harness", "continual")
 
 
 def __getattr__(name):

@@ -1,0 +1,281 @@
+"""The continual agent: novelty detection on scripted returns, the learning phase's expansion
+(existing entries bit for bit, through save and load), and recipes/continual.py end to end on
+nav2d with a tiny TD3 budget and a hand-made 2-task library."""
+
+from __future__ import annotations
+
+import doctest
+import functools
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+import torchrl_bpr.continual as continual
+from torchrl_bpr import PolicyLibrary, TransitionSignal, envs
+from torchrl_bpr.continual import (
+    ContinualAgent,
+    LearnedPolicy,
+    NoveltyDetector,
+    TrainerLearner,
+    default_margin,
+    evaluate_policy,
+    novelty_threshold,
+    own_task_returns,
+)
+from torchrl_bpr.harness import goal_policy, goal_policy_config
+from torchrl_bpr.harness.results import validate_results
+from torchrl_bpr.trainers import TD3Config, collect_mixed_transitions
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCES = [(10.0, 10.0), (-9.0, 9.0)]
+FAR, DUPLICATE, NEAR = {"goal": (0.0, 10.0)}, {"goal": (0.0, 10.3)}, {"goal": (10.5, 10.0)}
+
+
+def load_recipe(name: str):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def two_task_library(samples: int = 100) -> PolicyLibrary:
+    """Goals (10, 10) and (-9, 9), hand-made policies, GPs on samples under both policies."""
+    library = PolicyLibrary(TransitionSignal(2, 2, targets=("reward",)), likelihood="gp",
+                            domain="nav2d")
+    policies = [goal_policy(g) for g in SOURCES]
+    for j, goal in enumerate(SOURCES):
+        data = collect_mixed_transitions(functools.partial(envs.make, "nav2d", goal=goal),
+                                         policies, samples, exploration_sigma=0.3, seed=j)
+        library.expand(f"nav2d-{j}", {"goal": goal}, policies[j], goal_policy_config(), data)
+    return library
+
+
+@pytest.fixture(scope="module")
+def library_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("zoo") / "nav2d"
+    two_task_library().save(path)
+    return path
+
+
+class ScriptedLearner:
+    """Returns the hand-made policy of a goal (the target's own, or a fixed one): no training."""
+
+    def __init__(self, goal=None):
+        self.goal = goal
+        self.calls = []
+
+    def __call__(self, make_env, *, seed, out_dir=None):
+        goal = self.goal or make_env.keywords["goal"]
+        self.calls.append({"goal": make_env.keywords["goal"], "seed": seed, "out_dir": out_dir})
+        return LearnedPolicy(goal_policy(goal), goal_policy_config(), frames=0, eval_return=0.0)
+
+
+def probe(n: int = 64) -> TensorDict:
+    g = torch.Generator().manual_seed(1)
+    return TensorDict(
+        observation=torch.rand(n, 2, generator=g) * 24 - 12,
+        action=torch.rand(n, 2, generator=g) * 2 - 1,
+        next=TensorDict(reward=-torch.rand(n, 1, generator=g) * 15, batch_size=[n]),
+        batch_size=[n],
+    )
+
+
+def states(library: PolicyLibrary, count: int | None = None) -> list:
+    return [(t.name, {k: v.clone() for k, v in t.policy.state_dict().items()}, t.model)
+            for t in library.tasks[:count]]
+
+
+def assert_same_entries(a: list, b: list) -> None:
+    assert len(a) == len(b)
+    for (name_a, pol_a, model_a), (name_b, pol_b, model_b) in zip(a, b):
+        assert name_a == name_b
+        assert pol_a.keys() == pol_b.keys() and all(torch.equal(pol_a[k], pol_b[k]) for k in pol_a)
+        assert model_a.keys() == model_b.keys()
+        for k in model_a:
+            va, vb = model_a[k], model_b[k]
+            assert torch.equal(va, vb) if isinstance(va, torch.Tensor) else va == vb
+
+
+# -- novelty detection --------------------------------------------------------------------------
+def test_novelty_detector_on_a_scripted_return_sequence():
+    d = NoveltyDetector(threshold=-316.0, window=2)
+    # A near target (one poor first episode), then a far one, as the nav2d measurements.
+    flags = [d.update(r) for r in (-242.6, -210.5, -210.5, -952.1, -904.3)]
+    # The first poor episode alone does not count; (-210.5 - 952.1) / 2 = -581 < -316 does.
+    assert flags == [False, False, False, True, True]
+    assert d.window_mean == pytest.approx((-952.1 - 904.3) / 2)
+    d.reset()
+    assert d.window_mean is None and d.update(-1000.0) is False  # no decision before k episodes
+    assert d.update(-1000.0) is True
+    one = NoveltyDetector(threshold=50.0, window=1)
+    assert [one.update(r) for r in (60.0, 50.0, 49.9)] == [False, False, True]  # strictly below
+    for bad in (dict(threshold=0.0, window=0), dict(threshold=float("nan"), window=2)):
+        with pytest.raises(ValueError):
+            NoveltyDetector(**bad)
+
+
+def test_threshold_from_the_source_policies_own_returns(library_dir):
+    assert novelty_threshold([-65.8, -53.0, -31.1], 250.0) == pytest.approx(-315.8)
+    assert novelty_threshold(torch.tensor([95.4, 100.0]), 25.0) == pytest.approx(70.4)
+    assert default_margin("nav2d") == 250.0 and default_margin("cartpole") == 25.0
+    assert default_margin("nav2d", margin=3.0) == 3.0
+    assert default_margin("unknown", [-40.0, 80.0]) == 20.0
+    with pytest.raises(ValueError):
+        novelty_threshold([], 1.0)
+    library = PolicyLibrary.load(library_dir)
+    own = own_task_returns("nav2d", library, episodes=1)
+    for j, goal in enumerate(SOURCES):  # nav2d is deterministic: the same as a plain rollout
+        ev = evaluate_policy(functools.partial(envs.make, "nav2d", goal=goal), library[j].policy, 1)
+        assert own[j].item() == pytest.approx(ev["mean_return"], abs=1e-4)
+        assert ev["terminated_rate"] == 1.0
+    agent = ContinualAgent("nav2d", library, ScriptedLearner(), threshold_episodes=1)
+    assert agent.threshold == pytest.approx(own.min().item() - 250.0)
+
+
+# -- the agent ----------------------------------------------------------------------------------
+def test_unknown_target_is_learned_then_reused_and_a_near_duplicate_is_not_relearned(
+        library_dir, tmp_path):
+    library = PolicyLibrary.load(library_dir)
+    learner = ScriptedLearner()
+    agent = ContinualAgent("nav2d", library, learner, samples=100, exploration_sigma=0.3,
+                           threshold_episodes=1, library_dir=tmp_path / "lib",
+                           work_dir=tmp_path / "work", log_dir=tmp_path / "logs", seed=3)
+    far, dup, near = agent.run([FAR, DUPLICATE, NEAR], episodes=5)
+
+    # The far target: two bad reuse episodes, the learning phase, then the new entry.
+    assert far.learned and far.detected_after == 2 and len(learner.calls) == 1
+    assert far.returns[:2].max() < agent.threshold < far.returns[2:].min()
+    assert [e.segment for e in far.episodes] == [0, 0, 1, 1, 1]
+    assert [e.library_size for e in far.episodes] == [2, 2, 3, 3, 3]
+    assert far.correct_source == 2 and far.identification_steps <= 5
+    assert (far.episodes[-1].policy_index == 2).all()
+    alone = evaluate_policy(functools.partial(envs.make, "nav2d", **FAR), goal_policy(FAR["goal"]), 1)
+    assert far.returns[-1].item() == pytest.approx(alone["mean_return"], abs=1e-4)
+    assert learner.calls[0]["out_dir"] == tmp_path / "work" / "learn-0-0"
+    # The near-duplicate and the near target are reused (no learning), from the right entries.
+    assert not dup.learned and dup.correct_source == 2 and (dup.episodes[-1].policy_index == 2).all()
+    # (this small hand-made GP library takes a few tens of steps on (10.5, 10); the zoo's, 1-2)
+    assert not near.learned and near.correct_source == 0 and near.identification_steps < 100
+    assert len(learner.calls) == 1 and len(library) == 3
+    assert dup.returns.min() > agent.threshold
+    # The near target's first episode alone is below the threshold; the k = 2 window is not.
+    assert all(e.window_mean is None or e.window_mean > agent.threshold for e in near.episodes)
+
+    # Events: through the torchrl CSV logger and events.jsonl.
+    kinds = [(e["event"], e.get("to")) for e in agent.events]
+    assert kinds.count(("phase_switch", "learning")) == 1 and kinds.count(("new_entry", None)) == 1
+    assert kinds.index(("phase_switch", "learning")) < kinds.index(("new_entry", None)) < kinds.index(
+        ("phase_switch", "reuse"))
+    lines = (tmp_path / "logs" / "events.jsonl").read_text().splitlines()
+    assert [json.loads(x)["event"] for x in lines] == [e["event"] for e in agent.events]
+    scalars = tmp_path / "logs" / "continual" / "scalars" / "continual"
+    returns_csv = (scalars / "return.csv").read_text().splitlines()
+    assert [float(x.split(",")[1]) for x in returns_csv] == pytest.approx(
+        torch.cat([far.returns, dup.returns, near.returns]).tolist())
+    assert (scalars / "new_entry.csv").read_text().strip() == "2,2.0"
+    json.dumps([r.summary() for r in agent.runs], allow_nan=False)
+
+
+def test_expansion_round_trip_keeps_existing_entries_bit_for_bit(library_dir, tmp_path):
+    library = PolicyLibrary.load(library_dir)
+    x = probe()
+    before = library.likelihood().log_likelihood(x)
+    entries = states(library)
+    agent = ContinualAgent("nav2d", library, ScriptedLearner(), threshold=-316.0, samples=60,
+                           model_samples=40, exploration_sigma=0.3, library_dir=tmp_path / "lib")
+    record = agent.learn(FAR, target_index=0)
+    assert record["index"] == 2 and record["saved_to"] == str(tmp_path / "lib")
+    after = library.likelihood().log_likelihood(x)
+    assert after.shape == (64, 3) and torch.equal(after[:, :2], before)
+    assert_same_entries(states(library, 2), entries)
+
+    loaded = PolicyLibrary.load(tmp_path / "lib")
+    assert loaded.names == ["nav2d-0", "nav2d-1", "nav2d-learned-0"]
+    assert torch.equal(loaded.likelihood().log_likelihood(x), after)
+    assert_same_entries(states(loaded), states(library))
+    new = loaded[2]
+    assert new.params == {"goal": [0.0, 10.0]} and new.info["learned"] is True
+    assert new.transitions.shape == (60,) and new.info["model_samples"] == 40
+    # A second expansion saves again, and the first three entries stay as they were.
+    agent.learn({"goal": (9.0, 0.0)}, target_index=1)
+    again = PolicyLibrary.load(tmp_path / "lib")
+    assert len(again) == 4 and torch.equal(again.likelihood().log_likelihood(x)[:, :3], after)
+    assert torch.equal(PolicyLibrary.load(library_dir).likelihood().log_likelihood(x), before)
+
+
+def test_learning_phases_per_target_are_capped(library_dir):
+    bad = ScriptedLearner(goal=(-9.0, -9.0))  # a "new policy" that does not solve the target
+    agent = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), bad, threshold=-316.0,
+                           samples=60, exploration_sigma=0.3)
+    run = agent.run_target(FAR, episodes=4)
+    assert len(bad.calls) == 1 and len(run.episodes) == 4 and run.returns.max() < agent.threshold
+    agent = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), bad, threshold=-316.0,
+                           samples=60, exploration_sigma=0.3, max_learning_phases=2)
+    run = agent.run_target(FAR, episodes=5)
+    assert len(bad.calls) == 3 and len(run.learning) == 2 and len(agent.library) == 4
+    assert [e.segment for e in run.episodes] == [0, 0, 1, 1, 2]
+
+
+def test_trainer_learner_trains_on_until_solved():
+    cfg = TD3Config(total_frames=200, init_random_frames=100, frames_per_batch=100,
+                    checkpoint_every=100, batch_size=16, num_cells=(8,), eval_every=200,
+                    eval_episodes=1, eval_max_steps=20)
+    make_env = functools.partial(envs.make, "nav2d", goal=(1.0, 1.0))
+    never = TrainerLearner(cfg, solved=lambda ev: False, max_frames=400, eval_episodes=1)
+    out = never(make_env, seed=1)
+    assert out.frames == 400 and out.solved is False and out.policy_config["num_cells"] == [8]
+    once = TrainerLearner(cfg, solved=lambda ev: True, max_frames=400, eval_episodes=1)(
+        make_env, seed=1)
+    assert once.frames == 200 and once.solved is True
+    assert TrainerLearner(cfg, eval_episodes=1).algo == "td3"
+
+
+# -- the recipe ---------------------------------------------------------------------------------
+def test_recipe_end_to_end_on_nav2d(library_dir, tmp_path):
+    targets = tmp_path / "targets.json"
+    targets.write_text(json.dumps([[0, 10]]))
+    out = tmp_path / "out"
+    results = load_recipe("continual").main([
+        "--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
+        "--out", str(out), "--trials", "1", "--episodes", "3", "--smoke", "--frames", "400",
+        "--quiet"])
+    on_disk = json.loads((out / "results.json").read_text())
+    validate_results(on_disk, required_methods=["ours", "bpr", "scratch"])
+    assert on_disk["recipe"] == "continual" and on_disk["targets"] == [[0.0, 10.0]]
+    methods = on_disk["methods"]
+    assert {"ours_fixed", "oracle_fixed"} <= set(methods)
+    for name in ("ours", "bpr", "scratch"):
+        assert len(methods[name]["per_episode_mean"]) == 3 and "final_return" in methods[name]
+    # Plain BPR with the fixed library stays far below the threshold: negative transfer.
+    assert methods["bpr"]["final_return"] < on_disk["threshold"]
+    assert on_disk["threshold"] == pytest.approx(min(on_disk["own_task_returns"]) - 250.0)
+    run = on_disk["runs"][0]
+    assert run["learned"] and run["detected_after"] == 2 and run["library_size_after"] == 3
+    assert run["learning"][0]["frames"] == 400
+    assert methods["scratch"]["training"][0]["frames"] == 400
+    assert on_disk["per_target"][0]["learned_rate"] == 1.0
+    assert on_disk["replay"]["per_target"][0]["learned_entry"] == [2]
+    assert results["config"]["trainer"]["num_cells"] == [16]
+    grown = PolicyLibrary.load(out / "libraries" / "trial-0")
+    source = PolicyLibrary.load(library_dir)
+    x = probe()
+    assert torch.equal(grown.likelihood().log_likelihood(x)[:, :2],
+                       source.likelihood().log_likelihood(x))
+    assert (out / "logs" / "trial-0" / "events.jsonl").is_file()
+    assert len((out / "logs" / "trial-0" / "continual" / "scalars" / "continual" / "return.csv")
+               .read_text().splitlines()) == 3
+    if importlib.util.find_spec("matplotlib") is not None:
+        assert (out / "returns.png").is_file()
+
+
+def test_docstring_examples():
+    result = doctest.testmod(continual, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
+
+
+if __name__ == "__main__":
+    pytest.main([__file__, "-q"])

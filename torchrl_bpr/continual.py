@@ -1,0 +1,801 @@
+"""Continual learning with a growing policy library (paper Section III-C, Algorithm 1, Section V-C).
+
+The :class:`ContinualAgent` faces target tasks one after the other with one library that grows:
+
+1. **Reuse phase.** Fresh uniform belief over the library's tasks; the method itself
+   (:class:`~torchrl_bpr.baselines.BeliefSelector`: a :class:`~torchrl_bpr.BeliefTransform`
+   with ``carry_over=True`` on the target env and :class:`~torchrl_bpr.BPRActorSelector` as the
+   policy) plays episodes inside a torchrl :class:`~torchrl.collectors.Collector`.
+2. **Novelty check** after every episode (:class:`NoveltyDetector`): the mean undiscounted
+   return of the last ``window`` (k) episodes of the phase is compared with a threshold.
+3. **Learning phase** when it is below: a new policy is trained on the target task with the
+   project's trainer (:class:`TrainerLearner`: TD3, or DQN for CartPole); N transitions of the
+   target task are collected under every library policy plus the new one
+   (:func:`~torchrl_bpr.trainers.collect_mixed_transitions`); the library's likelihood fits the
+   new task's model on them (:meth:`~torchrl_bpr.PolicyLibrary.fit_model`) and the task is
+   appended with :meth:`~torchrl_bpr.PolicyLibrary.expand` (plug-and-play: nothing about the
+   existing entries changes, bit for bit). The library is saved (atomically) right after.
+4. **Back to reuse** for the rest of the target's episodes, with a fresh uniform belief over
+   the expanded library (Algorithm 1 starts every reuse phase from the uniform prior), and on
+   to the next target with the expanded library.
+
+Episode accounting: a target gets ``episodes`` (K) *reuse* episodes. The learning phase runs
+between two of them; its training frames are reported (``TargetRun.learning``), not counted as
+episodes. At most ``max_learning_phases`` (default 1) learning phases run per target: a new
+policy that still scores below the threshold is reused, not retrained forever.
+
+Choice of the threshold (:func:`novelty_threshold`, :data:`NOVELTY_MARGIN`). The reference is
+``U_min``, the worst own-task return of the source policies (each policy evaluated on the task
+it was trained for, :func:`own_task_returns`): a reused policy on a target close to one of the
+sources should do about as well as that source's policy does at home, and the least good of
+them bounds what "about as well" can mean. The threshold is ``U_min - margin``, the margin in
+the domain's return units (as BPR's ``eps_U``): what a near target may cost beyond ``U_min`` is
+an absolute amount (steps off the goal, steps not balanced), not a fraction of ``U_min``. The
+margins sit in the gap between what near and far targets cost the library's policies:
+
+- nav2d 250. Measured with ``zoo/nav2d`` (own returns -31 to -66, so a threshold of about
+  -316), k = 2, the method's reuse with the fixed library: the paper's 12 near targets had
+  2-episode mean returns of -41 to -227 (the worst: (-7, -7.5), whose source policy stops
+  just outside the 0.5 goal radius and pays about 2 per step); its 4 far targets -592 to -928.
+  A margin proportional to ``U_min`` (e.g. ``2 U_min``, -132) flagged that near target.
+- cartpole 25 (returns in [0, 100]; about 70 for sources solved at 95+). Measured with
+  ``zoo/cartpole``: near targets 92 to 100; far F' = 8: 29 to 78 per episode (F' = -8 is less
+  far for that library: its -5 policy balances it in most episodes).
+- lunarlander 100 (sources solved at 200+; far targets bring them to about -33, Table 5);
+  ant 100 (returns are costs, about -50 right and -300 wrong; Table 5 BPR -288); humanoid 400
+  (about 1300 right, 340 with BPR on the far targets, Table 5). These three are not measured
+  here yet: check them against the library's near and far returns before relying on them.
+
+Choice of ``window`` (k = :data:`DEFAULT_WINDOW` = 2): one episode can be poor on a near target
+(the belief settles during it), and a learning phase is expensive, so one episode alone should
+not trigger it; two episodes of K = 10 still leave eight for reusing the new entry.
+
+Warm start of the new policy from the most probable source is not done: the trainers
+(:func:`~torchrl_bpr.trainers.train_td3`, :func:`~torchrl_bpr.trainers.train_dqn`) build their
+actor from scratch and take no initial weights.
+
+Examples:
+    >>> from torchrl_bpr.continual import NoveltyDetector, novelty_threshold
+    >>> novelty_threshold([-62.0, -70.0], margin=250.0)
+    -320.0
+    >>> detector = NoveltyDetector(threshold=-320.0, window=2)
+    >>> [detector.update(r) for r in (-60.0, -900.0, -880.0)]
+    [False, True, True]
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import json
+import logging
+import math
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase, ExplorationType, TransformedEnv
+from torchrl.envs.utils import set_exploration_type
+from torchrl.record.loggers import CSVLogger, Logger
+
+from . import envs
+from .baselines import BeliefSelector
+from .baselines.base import ReuseSelector
+from .harness.batched import make_batched_env
+from .harness.protocol import evaluate_policies
+from .harness.stats import identification_steps
+from .library import PolicyLibrary, SourceTask
+from .trainers import (
+    DQNConfig,
+    OffPolicyConfig,
+    TrainResult,
+    collect_mixed_transitions,
+    train_dqn,
+    train_td3,
+)
+from .trainers._common import derive_seed
+
+__all__ = [
+    "DEFAULT_WINDOW",
+    "NOVELTY_MARGIN",
+    "ContinualAgent",
+    "EpisodeRecord",
+    "LearnedPolicy",
+    "NoveltyDetector",
+    "TargetRun",
+    "TrainerLearner",
+    "default_margin",
+    "evaluate_policy",
+    "novelty_threshold",
+    "own_task_returns",
+]
+
+log = logging.getLogger(__name__)
+
+#: ``margin`` of :func:`novelty_threshold` per domain, in return units (see the module docstring).
+NOVELTY_MARGIN: dict[str, float] = {
+    "nav2d": 250.0,
+    "cartpole": 25.0,
+    "lunarlander": 100.0,
+    "ant": 100.0,
+    "humanoid": 400.0,
+}
+#: k, the number of episodes whose mean return is compared with the threshold.
+DEFAULT_WINDOW = 2
+
+
+# -- novelty detection ---------------------------------------------------------------------------
+def novelty_threshold(own_returns: Sequence[float] | torch.Tensor, margin: float) -> float:
+    """``U_min - margin``, ``U_min`` the worst of the source policies' own-task returns.
+
+    Args:
+        own_returns: the mean return of each source policy on its own source task.
+        margin: how far below ``U_min`` the threshold lies, in return units
+            (:data:`NOVELTY_MARGIN`).
+
+    Examples:
+        >>> novelty_threshold([95.5, 100.0], margin=25.0)
+        70.5
+    """
+    own = torch.as_tensor(own_returns, dtype=torch.float64).reshape(-1)
+    if own.numel() == 0 or not torch.isfinite(own).all():
+        raise ValueError(f"own_returns must be finite numbers, got {own_returns}")
+    if margin < 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+    worst = float(own.min())
+    return worst - float(margin)
+
+
+def default_margin(domain: str | None, own_returns=None, margin: float | None = None) -> float:
+    """``margin`` if given, else :data:`NOVELTY_MARGIN` of ``domain``, else a quarter of the
+    largest own-task return's size (at least 1), for a domain without a measured margin.
+
+    Examples:
+        >>> default_margin("nav2d"), default_margin("other", [40.0, 80.0])
+        (250.0, 20.0)
+    """
+    if margin is not None:
+        return float(margin)
+    if domain in NOVELTY_MARGIN:
+        return NOVELTY_MARGIN[domain]
+    if own_returns is None:
+        raise ValueError(f"no novelty margin for domain {domain!r}: pass margin or own returns")
+    own = torch.as_tensor(own_returns, dtype=torch.float64)
+    return max(0.25 * float(own.abs().max()), 1.0)
+
+
+def own_task_returns(
+    domain: str, library: PolicyLibrary, *, episodes: int = 5, seed: int = 0
+) -> torch.Tensor:
+    """``[n]`` mean undiscounted return of each library policy on its own task (the harness's
+    episodes: torchrl ``Collector``, deterministic policy)."""
+    out = []
+    for j, task in enumerate(library.tasks):
+        r = evaluate_policies(domain, [dict(task.params)], [task.policy], episodes=episodes,
+                              seed=derive_seed(seed, "own", j))["returns"]
+        out.append(r.mean())
+    return torch.stack(out).to(torch.float64)
+
+
+class NoveltyDetector:
+    """Flags a task as new when the mean return of the last ``window`` episodes is below ``threshold``.
+
+    Args:
+        threshold: the return below which the task counts as unknown (:func:`novelty_threshold`).
+        window: k, the number of episodes averaged; no decision before k episodes.
+
+    Examples:
+        >>> d = NoveltyDetector(threshold=50.0, window=3)
+        >>> [d.update(r) for r in (90.0, 10.0, 60.0, 30.0)], d.window_mean
+        ([False, False, False, True], 33.333333333333336)
+    """
+
+    def __init__(self, threshold: float, window: int = DEFAULT_WINDOW):
+        if int(window) != window or window < 1:
+            raise ValueError(f"window must be a positive integer, got {window}")
+        if not math.isfinite(threshold):
+            raise ValueError(f"threshold must be finite, got {threshold}")
+        self.threshold = float(threshold)
+        self.window = int(window)
+        self.returns: list[float] = []
+
+    def reset(self) -> None:
+        """Forget the returns (a new reuse phase)."""
+        self.returns = []
+
+    @property
+    def window_mean(self) -> float | None:
+        """Mean of the last ``window`` returns (``None`` before ``window`` episodes)."""
+        if len(self.returns) < self.window:
+            return None
+        return sum(self.returns[-self.window:]) / self.window
+
+    def update(self, episode_return: float) -> bool:
+        """Record one episode's return; ``True`` when the window mean is below the threshold."""
+        self.returns.append(float(episode_return))
+        mean = self.window_mean
+        return mean is not None and mean < self.threshold
+
+
+# -- the learning phase's trainer ----------------------------------------------------------------
+@dataclass
+class LearnedPolicy:
+    """What a learner returns: the new policy and how it was obtained."""
+
+    policy: Any
+    policy_config: dict
+    frames: int
+    eval_return: float
+    evaluation: dict = field(default_factory=dict)
+    solved: bool | None = None
+    wall_seconds: float = 0.0
+
+
+def evaluate_policy(
+    make_env: Callable[[], EnvBase], policy, episodes: int, *, seed: int = 0
+) -> dict:
+    """Deterministic episodes of ``policy`` in ``make_env()``'s task: ``mean_return``,
+    ``returns``, ``terminated_rate`` (goal reached / episode ended by the task), ``mean_length``
+    (as ``recipes/train_sources.py`` evaluates source policies)."""
+    returns, reached, lengths = [], [], []
+    env = make_env()
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for e in range(episodes):
+                env.set_seed(seed + e)
+                traj = env.rollout(100_000, policy)
+                returns.append(float(traj["next", "reward"].sum()))
+                reached.append(bool(traj["next", "terminated"][-1]))
+                lengths.append(int(traj.shape[0]))
+    finally:
+        if not env.is_closed:
+            env.close()
+    return {"mean_return": sum(returns) / episodes, "returns": returns,
+            "terminated_rate": sum(reached) / episodes, "mean_length": sum(lengths) / episodes}
+
+
+@dataclass
+class TrainerLearner:
+    """Trains a new policy on a task with the project's trainers.
+
+    ``config`` is a :class:`~torchrl_bpr.trainers.TD3Config` (continuous actions) or a
+    :class:`~torchrl_bpr.trainers.DQNConfig` (CartPole); its ``seed`` is replaced by the one
+    each call gets. With ``solved`` and ``max_frames``, training goes on in steps of
+    ``extend_frames`` (default half of ``config.total_frames``) until the deterministic
+    evaluation satisfies ``solved`` or ``max_frames`` is reached, as the source policies were
+    trained (``recipes/train_sources.py``); it continues from the trainer's checkpoint (in
+    ``out_dir``, or a temporary folder).
+
+    Attributes:
+        config: the trainer's hyperparameters.
+        solved: ``evaluation dict -> bool`` (see :func:`evaluate_policy`), or ``None``.
+        max_frames: the most frames to train for (default ``config.total_frames``).
+        extend_frames: frames added per extension.
+        eval_episodes: deterministic episodes of the evaluation.
+        progress: the trainer's progress bar.
+    """
+
+    config: OffPolicyConfig
+    solved: Callable[[dict], bool] | None = None
+    max_frames: int | None = None
+    extend_frames: int | None = None
+    eval_episodes: int = 5
+    progress: bool = False
+
+    @property
+    def algo(self) -> str:
+        return "dqn" if isinstance(self.config, DQNConfig) else "td3"
+
+    def __call__(
+        self,
+        make_env: Callable[[], EnvBase],
+        *,
+        seed: int,
+        out_dir: str | Path | None = None,
+    ) -> LearnedPolicy:
+        """Train on ``make_env()``'s task with seed ``seed``; checkpoints go to ``out_dir``."""
+        train = train_dqn if self.algo == "dqn" else train_td3
+        config = dataclasses.replace(self.config, seed=int(seed))
+        max_frames = max(self.max_frames or config.total_frames, config.total_frames)
+        fpb = config.frames_per_batch
+        step = self.extend_frames or config.total_frames // 2
+        step = max(fpb, step // fpb * fpb)
+        start = time.perf_counter()
+        with contextlib.ExitStack() as stack:
+            if out_dir is None and self.solved is not None and max_frames > config.total_frames:
+                out_dir = stack.enter_context(tempfile.TemporaryDirectory(prefix="bpr-learn-"))
+            while True:
+                result: TrainResult = train(make_env, config, out_dir=out_dir,
+                                            progress=self.progress)
+                evaluation = evaluate_policy(make_env, result.policy, self.eval_episodes,
+                                             seed=derive_seed(seed, "evaluate"))
+                solved = None if self.solved is None else bool(self.solved(evaluation))
+                if solved is None or solved or config.total_frames >= max_frames:
+                    break
+                log.info("not solved after %d frames (return %.1f): training on",
+                         config.total_frames, evaluation["mean_return"])
+                config = dataclasses.replace(
+                    config, total_frames=min(max_frames, config.total_frames + step))
+        return LearnedPolicy(
+            policy=result.policy, policy_config=result.policy_config, frames=result.frames,
+            eval_return=float(evaluation["mean_return"]), evaluation=evaluation, solved=solved,
+            wall_seconds=time.perf_counter() - start,
+        )
+
+
+# -- records -------------------------------------------------------------------------------------
+@dataclass
+class EpisodeRecord:
+    """One reuse episode.
+
+    Attributes:
+        episode: index within the target (0-based).
+        segment: the reuse phase it belongs to (0 before the first learning phase, 1 after...).
+        library_size: tasks in the library during the episode.
+        ret: undiscounted return.
+        discounted: discounted return.
+        length: steps.
+        policy_index: ``[length]`` library policy acted with at each step.
+        belief: ``[length, library_size]`` the belief after each step (``None`` without one).
+        window_mean: the novelty detector's window mean after the episode (``None`` before k).
+    """
+
+    episode: int
+    segment: int
+    library_size: int
+    ret: float
+    discounted: float
+    length: int
+    policy_index: torch.Tensor
+    belief: torch.Tensor | None
+    window_mean: float | None = None
+
+
+@dataclass
+class TargetRun:
+    """Everything :meth:`ContinualAgent.run_target` did on one target task.
+
+    Attributes:
+        target_index: position of the target in the agent's sequence.
+        params: the target task's parameters.
+        episodes: the reuse episodes, in order.
+        learning: one dict per learning phase (new entry, frames, evaluation, seconds).
+        detected_after: reuse episodes played when the first learning phase started
+            (``None``: the target was reused without learning).
+        correct_source: the library entry the last reuse phase should identify: the new entry
+            when one was learned, else the hindsight-best library policy on the target.
+        identification_steps: steps of the last reuse phase until the belief's argmax is
+            ``correct_source`` and stays there (NaN if it never settles there).
+        library_size_before / library_size_after: library tasks at the start and at the end.
+    """
+
+    target_index: int
+    params: dict
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+    learning: list[dict] = field(default_factory=list)
+    detected_after: int | None = None
+    correct_source: int | None = None
+    identification_steps: float = float("nan")
+    library_size_before: int = 0
+    library_size_after: int = 0
+    seconds: float = 0.0
+
+    @property
+    def returns(self) -> torch.Tensor:
+        """``[K]`` undiscounted return of each reuse episode."""
+        return torch.tensor([e.ret for e in self.episodes], dtype=torch.float64)
+
+    @property
+    def learned(self) -> bool:
+        return bool(self.learning)
+
+    def segment(self, index: int = -1) -> list[EpisodeRecord]:
+        """The episodes of one reuse phase (default: the last)."""
+        segments = sorted({e.segment for e in self.episodes})
+        if not segments:
+            return []
+        return [e for e in self.episodes if e.segment == segments[index]]
+
+    def summary(self) -> dict:
+        """A JSON-friendly digest (no per-step logs)."""
+        ident = self.identification_steps
+        return {
+            "target_index": self.target_index,
+            "params": _jsonable(self.params),
+            "returns": [e.ret for e in self.episodes],
+            "segments": [e.segment for e in self.episodes],
+            "library_sizes": [e.library_size for e in self.episodes],
+            "window_means": [e.window_mean for e in self.episodes],
+            "learned": self.learned,
+            "detected_after": self.detected_after,
+            "learning": [_jsonable(x) for x in self.learning],
+            "correct_source": self.correct_source,
+            "identification_steps": None if math.isnan(ident) else ident,
+            "library_size_before": self.library_size_before,
+            "library_size_after": self.library_size_after,
+            "seconds": self.seconds,
+        }
+
+
+Learner = Callable[..., LearnedPolicy]
+
+
+# -- the agent -----------------------------------------------------------------------------------
+class ContinualAgent:
+    """Reuse the library on each target, learn and add a new entry when the target is unknown.
+
+    See the module docstring for the loop. The library is expanded **in place** (load a fresh
+    copy per independent run).
+
+    Args:
+        domain: the task family (:mod:`torchrl_bpr.envs`).
+        library: the :class:`~torchrl_bpr.PolicyLibrary` to reuse and grow.
+        learner: ``learner(make_env, *, seed, out_dir) -> LearnedPolicy`` (a
+            :class:`TrainerLearner`, or any callable with that signature).
+
+    Keyword Args:
+        threshold: the novelty threshold; ``None``: :func:`novelty_threshold` of the library's
+            own-task returns (:func:`own_task_returns`) with ``margin``.
+        margin: in return units; default :func:`default_margin` (:data:`NOVELTY_MARGIN`).
+        window: k, episodes averaged by the :class:`NoveltyDetector`.
+        samples: N, transitions of the new task collected for its model (and kept in the library).
+        model_samples: how many of them (the first) the model is fitted on (default all).
+        exploration_sigma: exploration while collecting them (Gaussian std in action units, or
+            epsilon for discrete actions; see :func:`~torchrl_bpr.trainers.collect_transitions`).
+        max_learning_phases: learning phases allowed per target.
+        gamma: discount of the recorded discounted returns.
+        seed: seeds every env, training run and sample collection (derived per target).
+        library_dir: where the library is saved after every expansion (``None``: not saved).
+        work_dir: trainer checkpoints (``work_dir/learn-<target>-<m>``; ``None``: none kept).
+        logger: a torchrl :class:`~torchrl.record.loggers.Logger`; ``None``: a
+            :class:`~torchrl.record.loggers.CSVLogger` in ``log_dir`` if given.
+        log_dir: folder of the default CSV logger and of ``events.jsonl``.
+        belief_kwargs: more :class:`~torchrl_bpr.BeliefTransform` arguments.
+        threshold_episodes: episodes per policy of :func:`own_task_returns`.
+        hindsight_episodes: episodes per policy to find the best library policy of a target
+            that was reused without learning (``correct_source``; 0 skips it).
+        progress: called with a line of text at each event (the recipe prints it).
+    """
+
+    def __init__(
+        self,
+        domain: str,
+        library: PolicyLibrary,
+        learner: Learner,
+        *,
+        threshold: float | None = None,
+        margin: float | None = None,
+        window: int = DEFAULT_WINDOW,
+        samples: int = 2000,
+        model_samples: int | None = None,
+        exploration_sigma: float = 0.1,
+        max_learning_phases: int = 1,
+        gamma: float = 0.99,
+        seed: int = 0,
+        library_dir: str | Path | None = None,
+        work_dir: str | Path | None = None,
+        logger: Logger | None = None,
+        log_dir: str | Path | None = None,
+        belief_kwargs: dict | None = None,
+        threshold_episodes: int = 5,
+        hindsight_episodes: int = 1,
+        progress: Callable[[str], Any] | None = None,
+    ):
+        envs.get_domain(domain)  # a clear error for an unknown domain
+        if len(library) == 0:
+            raise ValueError("the continual agent needs a library with at least one task")
+        if library.domain not in (None, domain):
+            raise ValueError(f"the library is a {library.domain!r} library, not {domain!r}")
+        if samples < 1 or (model_samples is not None and model_samples < 1):
+            raise ValueError("samples and model_samples must be positive")
+        self.domain = domain
+        self.library = library
+        self.learner = learner
+        self.seed = int(seed)
+        self.own_returns: torch.Tensor | None = None
+        self.margin = None if margin is None else float(margin)
+        if threshold is None:
+            self.own_returns = own_task_returns(domain, library, episodes=threshold_episodes,
+                                                seed=derive_seed(self.seed, "threshold"))
+            self.margin = default_margin(domain, self.own_returns, margin)
+            threshold = novelty_threshold(self.own_returns, self.margin)
+        self.detector = NoveltyDetector(threshold, window)
+        self.samples = int(samples)
+        self.model_samples = None if model_samples is None else int(model_samples)
+        self.exploration_sigma = float(exploration_sigma)
+        self.max_learning_phases = int(max_learning_phases)
+        self.gamma = float(gamma)
+        self.library_dir = None if library_dir is None else Path(library_dir)
+        self.work_dir = None if work_dir is None else Path(work_dir)
+        self.log_dir = None if log_dir is None else Path(log_dir)
+        if logger is None and self.log_dir is not None:
+            logger = CSVLogger(exp_name="continual", log_dir=str(self.log_dir), video_format="pt")
+        self.logger = logger
+        self.belief_kwargs = dict(belief_kwargs or {})
+        self.hindsight_episodes = int(hindsight_episodes)
+        self.say = progress or (lambda _msg: None)
+        self.events: list[dict] = []
+        self.runs: list[TargetRun] = []
+        self.episode_count = 0  # reuse episodes over all targets: the loggers' step
+        self._learned = 0
+        if self.logger is not None:  # flat scalars and strings: what every logger accepts
+            self.logger.log_hparams({
+                k: v if isinstance(v, (int, float, str, bool)) else json.dumps(_jsonable(v))
+                for k, v in self.config().items()})
+
+    @property
+    def threshold(self) -> float:
+        return self.detector.threshold
+
+    @property
+    def window(self) -> int:
+        return self.detector.window
+
+    def config(self) -> dict:
+        """The agent's settings (JSON-friendly)."""
+        learner_cfg = getattr(self.learner, "config", None)
+        return {
+            "domain": self.domain, "threshold": self.threshold, "margin": self.margin,
+            "window": self.window, "samples": self.samples, "model_samples": self.model_samples,
+            "exploration_sigma": self.exploration_sigma,
+            "max_learning_phases": self.max_learning_phases, "gamma": self.gamma,
+            "seed": self.seed, "belief_kwargs": dict(self.belief_kwargs),
+            "library_tasks": len(self.library),
+            "own_task_returns": None if self.own_returns is None else self.own_returns.tolist(),
+            "learner": type(self.learner).__name__,
+            "learner_config": learner_cfg.to_dict() if hasattr(learner_cfg, "to_dict") else None,
+        }
+
+    # -- the loop ------------------------------------------------------------------------
+    def run(self, targets: Sequence[dict], episodes: int = 10) -> list[TargetRun]:
+        """:meth:`run_target` on each target in turn, the library growing along the way."""
+        start = len(self.runs)
+        return [self.run_target(t, episodes, target_index=start + i) for i, t in enumerate(targets)]
+
+    def run_target(self, task: dict, episodes: int = 10, *, target_index: int | None = None
+                   ) -> TargetRun:
+        """Play ``episodes`` reuse episodes on ``task``, with a learning phase if it is unknown."""
+        if episodes < 1:
+            raise ValueError(f"episodes must be positive, got {episodes}")
+        i = len(self.runs) if target_index is None else int(target_index)
+        t0 = time.perf_counter()
+        run = TargetRun(target_index=i, params=dict(task), library_size_before=len(self.library))
+        self._event("target_start", target=i, params=_jsonable(task),
+                    library_size=len(self.library))
+        segment = 0
+        while len(run.episodes) < episodes:
+            self.detector.reset()
+            novel = False
+            selector = BeliefSelector(self.library, **self.belief_kwargs)
+            seed = derive_seed(self.seed, "reuse", i, segment)
+            self._event("reuse_phase", target=i, segment=segment, library_size=len(self.library),
+                        episode=len(run.episodes))
+            with contextlib.closing(self._play(task, selector, seed=seed,
+                                               max_episodes=episodes - len(run.episodes))) as eps:
+                for ret, disc, length, index, belief in eps:
+                    flagged = self.detector.update(ret)
+                    record = EpisodeRecord(
+                        episode=len(run.episodes), segment=segment, library_size=len(self.library),
+                        ret=ret, discounted=disc, length=length, policy_index=index,
+                        belief=belief, window_mean=self.detector.window_mean)
+                    run.episodes.append(record)
+                    self._log_episode(i, record)
+                    if flagged and len(run.learning) < self.max_learning_phases:
+                        novel = True
+                        break
+            if not novel:
+                break
+            if run.detected_after is None:
+                run.detected_after = len(run.episodes)
+            self._event("phase_switch", to="learning", target=i, episode=len(run.episodes),
+                        window_mean=self.detector.window_mean, threshold=self.threshold)
+            run.learning.append(self.learn(task, target_index=i,
+                                           window_mean=self.detector.window_mean,
+                                           detected_after=len(run.episodes)))
+            self._event("phase_switch", to="reuse", target=i, episode=len(run.episodes),
+                        library_size=len(self.library))
+            segment += 1
+        self._finish(run, task)
+        run.library_size_after = len(self.library)
+        run.seconds = time.perf_counter() - t0
+        self.runs.append(run)
+        self._event("target_end", target=i, learned=run.learned,
+                    final_return=run.episodes[-1].ret, library_size=len(self.library),
+                    identification_steps=run.summary()["identification_steps"])
+        return run
+
+    def learn(self, task: dict, *, target_index: int, window_mean: float | None = None,
+              detected_after: int | None = None) -> dict:
+        """The learning phase on ``task``: train, collect, fit, expand, save. Returns its record."""
+        t0 = time.perf_counter()
+        m = self._learned
+        make_env = functools.partial(envs.make, self.domain, **task)
+        out_dir = None if self.work_dir is None else self.work_dir / f"learn-{target_index}-{m}"
+        learned = self.learner(make_env, seed=derive_seed(self.seed, "learn", target_index, m),
+                               out_dir=out_dir)
+        t_train = time.perf_counter() - t0
+        data = collect_mixed_transitions(
+            make_env, [*self.library.policies, learned.policy], self.samples,
+            exploration_sigma=self.exploration_sigma,
+            seed=derive_seed(self.seed, "samples", target_index, m))
+        fit_on = data if self.model_samples is None else data[: self.model_samples]
+        model = self.library.fit_model(fit_on)
+        name = self._new_name()
+        info = {
+            "learned": True, "target_index": target_index, "detected_after": detected_after,
+            "window_mean": window_mean, "threshold": self.threshold, "frames": learned.frames,
+            "eval_return": learned.eval_return, "solved": learned.solved,
+            "train_wall_seconds": round(learned.wall_seconds, 2), "samples": self.samples,
+            "model_samples": int(fit_on.shape[0]),
+        }
+        entry: SourceTask = self.library.expand(
+            name, dict(task), learned.policy, learned.policy_config, data, model=model,
+            info=_jsonable(info))
+        index = len(self.library) - 1
+        self._learned += 1
+        saved = None
+        if self.library_dir is not None:
+            saved = str(self.library.save(self.library_dir))
+        record = {**info, "name": entry.name, "index": index, "library_size": len(self.library),
+                  "seconds": time.perf_counter() - t0, "train_seconds": t_train,
+                  "saved_to": saved, "evaluation": learned.evaluation}
+        self._event("new_entry", target=target_index,
+                    **{k: v for k, v in record.items() if k != "evaluation"})
+        if self.logger is not None:
+            step = self.episode_count
+            self.logger.log_scalar("continual/learning_phase", float(target_index), step=step)
+            self.logger.log_scalar("continual/new_entry", float(index), step=step)
+            self.logger.log_scalar("continual/new_policy_eval_return", learned.eval_return,
+                                   step=step)
+            self.logger.log_scalar("continual/learning_frames", float(learned.frames), step=step)
+            self.logger.log_scalar("continual/learning_seconds", record["seconds"], step=step)
+        return record
+
+    # -- internals -----------------------------------------------------------------------
+    def _play(self, task: dict, selector: ReuseSelector, *, seed: int, max_episodes: int
+              ) -> Iterator[tuple[float, float, int, torch.Tensor, torch.Tensor | None]]:
+        """Episodes of ``selector`` on ``task`` in a torchrl Collector, one at a time.
+
+        Yields ``(return, discounted return, length, policy_index [L], belief [L, n] or None)``
+        after each episode. The belief transform keeps the belief across episode ends.
+        """
+        env = make_batched_env(self.domain, [dict(task)], seed=seed)
+        transform = selector.make_transform()
+        if transform is not None:
+            env = TransformedEnv(env, transform)
+        belief_key = getattr(transform, "belief_key", None)
+        one = torch.ones(1, dtype=torch.bool)
+        selector.reset(torch.Size([1]), seed=seed)
+        selector.begin_episode(one)
+        collector = Collector(
+            env, selector, frames_per_batch=1, total_frames=-1,
+            exploration_type=ExplorationType.DETERMINISTIC, auto_register_policy_transforms=False,
+        )
+        iterator = iter(collector)
+        limit = 1_000_000
+        try:
+            done_episodes = 0
+            acc, acc_disc, discount = 0.0, 0.0, 1.0
+            index_log: list[torch.Tensor] = []
+            belief_log: list[torch.Tensor] = []
+            for _ in range(limit):
+                with torch.no_grad():
+                    batch = next(iterator)
+                step = batch.reshape(1)
+                reward = float(step.get(("next", "reward")).reshape(()))
+                acc += reward
+                acc_disc += discount * reward
+                discount *= self.gamma
+                index_log.append(step.get(selector.policy_index_key).reshape(()))
+                if belief_key is not None:
+                    belief_log.append(step.get(("next", belief_key)).reshape(-1).to(torch.float64))
+                if bool(step.get(("next", "done")).reshape(())):
+                    done_episodes += 1
+                    selector.end_episode(one, torch.tensor([acc_disc], dtype=torch.float64))
+                    if done_episodes < max_episodes:
+                        selector.begin_episode(one)
+                    belief = torch.stack(belief_log) if belief_log else None
+                    yield acc, acc_disc, len(index_log), torch.stack(index_log), belief
+                    if done_episodes >= max_episodes:
+                        return
+                    acc, acc_disc, discount = 0.0, 0.0, 1.0
+                    index_log, belief_log = [], []
+            raise RuntimeError(f"{limit} steps without finishing {max_episodes} episodes")
+        finally:
+            collector.shutdown()
+
+    def _finish(self, run: TargetRun, task: dict) -> None:
+        """The correct source of the last reuse phase and its identification steps."""
+        if run.learning:
+            correct = run.learning[-1]["index"]
+        elif self.hindsight_episodes > 0:
+            returns = evaluate_policies(self.domain, [dict(task)], self.library,
+                                        episodes=self.hindsight_episodes,
+                                        seed=derive_seed(self.seed, "hindsight", run.target_index)
+                                        )["returns"]
+            correct = int(returns.mean(-1).argmax(-1)[0])
+        else:
+            return
+        run.correct_source = int(correct)
+        last = run.segment(-1)
+        beliefs = [e.belief for e in last if e.belief is not None]
+        if not beliefs or beliefs[0].shape[-1] <= correct:
+            return
+        belief = torch.cat(beliefs)[None]
+        steps = identification_steps(belief, torch.ones(belief.shape[:2], dtype=torch.bool),
+                                     torch.tensor([correct]))
+        run.identification_steps = float(steps[0])
+
+    def _new_name(self) -> str:
+        k = self._learned
+        while f"{self.domain}-learned-{k}" in self.library.names:
+            k += 1
+        return f"{self.domain}-learned-{k}"
+
+    def _log_episode(self, target_index: int, record: EpisodeRecord) -> None:
+        self.episode_count += 1
+        if self.logger is None:
+            return
+        step = self.episode_count
+        scalars = {
+            "continual/return": record.ret, "continual/discounted_return": record.discounted,
+            "continual/length": record.length, "continual/library_size": record.library_size,
+            "continual/target": target_index, "continual/segment": record.segment,
+            "continual/threshold": self.threshold,
+        }
+        if record.window_mean is not None:
+            scalars["continual/window_mean"] = record.window_mean
+        for name, value in scalars.items():
+            self.logger.log_scalar(name, float(value), step=step)
+
+    def _event(self, kind: str, **data) -> None:
+        event = {"event": kind, "episode_count": self.episode_count, "time": time.time(),
+                 **_jsonable(data)}
+        self.events.append(event)
+        line = json.dumps(event, allow_nan=False, default=str)
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            with open(self.log_dir / "events.jsonl", "a") as f:
+                f.write(line + "\n")
+        experiment = getattr(self.logger, "experiment", None) if self.logger is not None else None
+        if kind in ("phase_switch", "new_entry") and hasattr(experiment, "add_text"):
+            experiment.add_text("continual_events", line + "\n", global_step=len(self.events))
+        if kind in ("phase_switch", "new_entry", "target_end"):
+            self.say(_describe(event))
+
+
+def _describe(event: dict) -> str:
+    kind, t = event["event"], event.get("target")
+    if kind == "phase_switch" and event["to"] == "learning":
+        return (f"[target {t}] episode {event['episode']}: mean return {event['window_mean']:.2f} "
+                f"of the last episodes < threshold {event['threshold']:.2f}: learning phase")
+    if kind == "phase_switch":
+        return f"[target {t}] back to reuse with {event['library_size']} library tasks"
+    if kind == "new_entry":
+        return (f"[target {t}] new entry {event['name']} (index {event['index']}): "
+                f"{event['frames']} frames, eval return {event['eval_return']:.2f}, "
+                f"{event['seconds']:.1f}s" + (f", saved to {event['saved_to']}"
+                                              if event.get("saved_to") else ""))
+    return (f"[target {t}] done: learned {event['learned']}, final return "
+            f"{event['final_return']:.2f}, identification steps {event['identification_steps']}")
+
+
+def _jsonable(obj):
+    """Tuples to lists, tensors to numbers or lists, NaN/inf to None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, torch.Tensor):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
