@@ -18,15 +18,11 @@ trainer checkpoints and CSV logs under ``--work`` (default ``OUT/../.work-<domai
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import json
 import sys
 import time
 from pathlib import Path
-
-import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import torchrl_bpr.envs as envs
 from torchrl_bpr import PolicyLibrary, TransitionSignal
@@ -34,8 +30,7 @@ from torchrl_bpr.trainers import (
     DQNConfig,
     TD3Config,
     collect_mixed_transitions,
-    train_dqn,
-    train_td3,
+    train_until_solved,
 )
 
 # -- hyperparameters, per domain: everything a run depends on is here ---------------------------
@@ -186,44 +181,14 @@ def _multiple(value: int, base: int) -> int:
     return max(base, value // base * base)
 
 
-def train_until_solved(make_env, cfg: dict, args, index: int, out_dir: Path):
+def train_source(make_env, cfg: dict, args, index: int, out_dir: Path):
     """Train for ``frames``, then on in steps of ``frames / 2`` until solved or ``max_frames``."""
-    tc = trainer_config(cfg["algo"], cfg, args, index)
-    train = train_dqn if cfg["algo"] == "dqn" else train_td3
-    solved = SOLVED.get(args.domain, lambda ev: True)
-    while True:
-        result = train(make_env, tc, out_dir=out_dir, progress=not args.no_progress)
-        evaluation = evaluate(make_env, result.policy, cfg["eval_episodes"], seed=10_000 + index)
-        if solved(evaluation) or tc.total_frames >= cfg["max_frames"]:
-            break
-        print(
-            f"[{args.domain}-{index}] not solved after {tc.total_frames} frames "
-            f"(return {evaluation['mean_return']:.1f}): training on"
-        )
-        more = _multiple(cfg["frames"] // 2, tc.frames_per_batch)
-        tc = dataclasses.replace(tc, total_frames=min(cfg["max_frames"], tc.total_frames + more))
-    evaluation["solved"] = bool(solved(evaluation))
-    return result, evaluation
-
-
-def evaluate(make_env, policy, episodes: int, seed: int) -> dict:
-    """Deterministic episodes of ``policy`` in its own task: returns and goal-reaching rate."""
-    returns, reached, lengths = [], [], []
-    env = make_env()
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for e in range(episodes):
-            env.set_seed(seed + e)
-            traj = env.rollout(100_000, policy)
-            returns.append(traj["next", "reward"].sum().item())
-            reached.append(bool(traj["next", "terminated"][-1].item()))
-            lengths.append(traj.shape[0])
-    env.close()
-    return {
-        "mean_return": sum(returns) / episodes,
-        "returns": returns,
-        "terminated_rate": sum(reached) / episodes,
-        "mean_length": sum(lengths) / episodes,
-    }
+    return train_until_solved(
+        make_env, trainer_config(cfg["algo"], cfg, args, index),
+        solved=SOLVED.get(args.domain), max_frames=cfg["max_frames"],
+        extend_frames=cfg["frames"] // 2, eval_episodes=cfg["eval_episodes"],
+        eval_seed=10_000 + index, out_dir=out_dir, progress=not args.no_progress,
+    )
 
 
 def main(argv=None) -> dict:
@@ -281,7 +246,7 @@ def main(argv=None) -> dict:
         name, params = f"{args.domain}-{i}", info.sources[i]
         make_env = functools.partial(envs.make, args.domain, **params)
         t0 = time.time()
-        result, evaluation = train_until_solved(make_env, cfg, args, i, work / name)
+        result, evaluation = train_source(make_env, cfg, args, i, work / name)
         trained[i] = (result, evaluation, time.time() - t0)
         print(
             f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, terminated "

@@ -81,7 +81,6 @@ from typing import Any
 import torch
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, ExplorationType, TransformedEnv
-from torchrl.envs.utils import set_exploration_type
 from torchrl.record.loggers import CSVLogger, Logger
 
 from . import envs
@@ -94,10 +93,9 @@ from .library import PolicyLibrary, SourceTask
 from .trainers import (
     DQNConfig,
     OffPolicyConfig,
-    TrainResult,
     collect_mixed_transitions,
-    train_dqn,
-    train_td3,
+    evaluate_policy,
+    train_until_solved,
 )
 from .trainers._common import derive_seed
 
@@ -237,29 +235,6 @@ class LearnedPolicy:
     wall_seconds: float = 0.0
 
 
-def evaluate_policy(
-    make_env: Callable[[], EnvBase], policy, episodes: int, *, seed: int = 0
-) -> dict:
-    """Deterministic episodes of ``policy`` in ``make_env()``'s task: ``mean_return``,
-    ``returns``, ``terminated_rate`` (goal reached / episode ended by the task), ``mean_length``
-    (as ``recipes/train_sources.py`` evaluates source policies)."""
-    returns, reached, lengths = [], [], []
-    env = make_env()
-    try:
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            for e in range(episodes):
-                env.set_seed(seed + e)
-                traj = env.rollout(100_000, policy)
-                returns.append(float(traj["next", "reward"].sum()))
-                reached.append(bool(traj["next", "terminated"][-1]))
-                lengths.append(int(traj.shape[0]))
-    finally:
-        if not env.is_closed:
-            env.close()
-    return {"mean_return": sum(returns) / episodes, "returns": returns,
-            "terminated_rate": sum(reached) / episodes, "mean_length": sum(lengths) / episodes}
-
-
 @dataclass
 class TrainerLearner:
     """Trains a new policy on a task with the project's trainers.
@@ -300,28 +275,17 @@ class TrainerLearner:
         out_dir: str | Path | None = None,
     ) -> LearnedPolicy:
         """Train on ``make_env()``'s task with seed ``seed``; checkpoints go to ``out_dir``."""
-        train = train_dqn if self.algo == "dqn" else train_td3
         config = dataclasses.replace(self.config, seed=int(seed))
-        max_frames = max(self.max_frames or config.total_frames, config.total_frames)
-        fpb = config.frames_per_batch
-        step = self.extend_frames or config.total_frames // 2
-        step = max(fpb, step // fpb * fpb)
         start = time.perf_counter()
         with contextlib.ExitStack() as stack:
-            if out_dir is None and self.solved is not None and max_frames > config.total_frames:
+            if out_dir is None:
                 out_dir = stack.enter_context(tempfile.TemporaryDirectory(prefix="bpr-learn-"))
-            while True:
-                result: TrainResult = train(make_env, config, out_dir=out_dir,
-                                            progress=self.progress)
-                evaluation = evaluate_policy(make_env, result.policy, self.eval_episodes,
-                                             seed=derive_seed(seed, "evaluate"))
-                solved = None if self.solved is None else bool(self.solved(evaluation))
-                if solved is None or solved or config.total_frames >= max_frames:
-                    break
-                log.info("not solved after %d frames (return %.1f): training on",
-                         config.total_frames, evaluation["mean_return"])
-                config = dataclasses.replace(
-                    config, total_frames=min(max_frames, config.total_frames + step))
+            result, evaluation = train_until_solved(
+                make_env, config, solved=self.solved, max_frames=self.max_frames,
+                extend_frames=self.extend_frames, eval_episodes=self.eval_episodes,
+                eval_seed=derive_seed(seed, "evaluate"), out_dir=out_dir, progress=self.progress,
+            )
+        solved = evaluation["solved"]
         return LearnedPolicy(
             policy=result.policy, policy_config=result.policy_config, frames=result.frames,
             eval_return=float(evaluation["mean_return"]), evaluation=evaluation, solved=solved,

@@ -27,6 +27,7 @@ from torchrl_bpr.trainers.data import (
     exploration_module,
 )
 from torchrl_bpr.trainers.dqn import DQNConfig, dqn_policy_config, train_dqn
+from torchrl_bpr.trainers.solve import evaluate_policy, train_until_solved
 from torchrl_bpr.trainers.td3 import TD3Config, td3_policy_config, train_td3
 
 __all__ = [
@@ -38,8 +39,10 @@ __all__ = [
     "collect_mixed_transitions",
     "collect_transitions",
     "dqn_policy_config",
+    "evaluate_policy",
     "exploration_module",
     "td3_policy_config",
     "train_dqn",
     "train_td3",
+    "train_until_solved",
 ]

@@ -1,0 +1,76 @@
+"""Train a policy until it solves its task: the loop shared by the source recipe
+(``recipes/train_sources.py``) and the continual agent's learning phase."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torchrl.envs import EnvBase, ExplorationType
+from torchrl.envs.utils import set_exploration_type
+
+from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult
+from torchrl_bpr.trainers.dqn import DQNConfig, train_dqn
+from torchrl_bpr.trainers.td3 import train_td3
+
+
+def evaluate_policy(
+    make_env: Callable[[], EnvBase], policy, episodes: int, *, seed: int = 0
+) -> dict:
+    """Deterministic episodes of ``policy`` in ``make_env()``'s task (episode e seeded
+    ``seed + e``): ``mean_return``, ``returns``, ``terminated_rate`` (episodes the task ended:
+    goal reached, or a fall), ``mean_length``."""
+    returns, reached, lengths = [], [], []
+    env = make_env()
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for e in range(episodes):
+                env.set_seed(seed + e)
+                traj = env.rollout(100_000, policy)
+                returns.append(float(traj["next", "reward"].sum()))
+                reached.append(bool(traj["next", "terminated"][-1]))
+                lengths.append(int(traj.shape[0]))
+    finally:
+        if not env.is_closed:
+            env.close()
+    return {"mean_return": sum(returns) / episodes, "returns": returns,
+            "terminated_rate": sum(reached) / episodes, "mean_length": sum(lengths) / episodes}
+
+
+def train_until_solved(
+    make_env: Callable[[], EnvBase],
+    config: OffPolicyConfig,
+    *,
+    solved: Callable[[dict], bool] | None = None,
+    max_frames: int | None = None,
+    extend_frames: int | None = None,
+    eval_episodes: int = 5,
+    eval_seed: int = 0,
+    out_dir: str | Path | None = None,
+    progress: bool = False,
+) -> tuple[TrainResult, dict]:
+    """Train (TD3, or DQN for a :class:`DQNConfig`) for ``config.total_frames``; while the
+    deterministic evaluation does not satisfy ``solved``, train on from the checkpoint in
+    ``out_dir`` in steps of ``extend_frames`` (default half the budget) up to ``max_frames``.
+
+    TD3 and DQN runs of a fixed length solve the same task at different frame counts per
+    seed; this gives each the budget it needs, within a cap. Returns ``(result, evaluation)``
+    with ``evaluation["solved"]`` (``None`` without a ``solved`` criterion).
+    """
+    train = train_dqn if isinstance(config, DQNConfig) else train_td3
+    max_frames = max(max_frames or config.total_frames, config.total_frames)
+    fpb = config.frames_per_batch
+    step = max(fpb, (extend_frames or config.total_frames // 2) // fpb * fpb)
+    if out_dir is None and solved is not None and max_frames > config.total_frames:
+        raise ValueError("training on until solved resumes from a checkpoint: give out_dir")
+    while True:
+        result = train(make_env, config, out_dir=out_dir, progress=progress)
+        evaluation = evaluate_policy(make_env, result.policy, eval_episodes, seed=eval_seed)
+        done = solved is None or solved(evaluation)
+        if done or config.total_frames >= max_frames:
+            break
+        config = dataclasses.replace(config, total_frames=min(max_frames, config.total_frames + step))
+    evaluation["solved"] = None if solved is None else bool(solved(evaluation))
+    return result, evaluation
