@@ -86,6 +86,64 @@ def reuse_section(runs: list[dict]) -> list[str]:
 ZOO = DOCS.parent / "zoo"
 
 
+def sample_size_section(runs: list[dict]) -> list[str]:
+    lines = ["## Observation-model sample size (paper Table 2)", ""]
+    if not runs:
+        return lines + ["No sample-size results yet.", ""]
+    for r in runs:
+        sizes = r["sample_sizes"]
+        m = r["methods"]
+        lines += [
+            f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
+            f"`{r['config']['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
+            f"{len(r['targets'])} targets; the GP refitted on the first N samples of each task)", "",
+            "| N | " + " | ".join(str(n) for n in sizes) + " | oracle |",
+            "|---|" + "---|" * (len(sizes) + 1),
+            "| mean return | " + " | ".join(
+                f"{m[f'ours_n{n}']['mean_return']:.2f} +- {m[f'ours_n{n}']['stderr']:.2f}" for n in sizes)
+            + f" | {m['oracle']['mean_return']:.2f} |",
+            "| identification steps (median) | " + " | ".join(
+                f"{m[f'ours_n{n}']['identification_steps_median']:g}" for n in sizes) + " | |",
+            "| correct source | " + " | ".join(
+                f"{100 * m[f'ours_n{n}']['correct_source_rate']:.0f}%" for n in sizes) + " | |",
+            "", f"![returns]({r['_dir']}/returns.png)", "",
+        ]
+    return lines
+
+
+def continual_section(runs: list[dict]) -> list[str]:
+    lines = ["## Continual learning on far target tasks (paper Table 5)", ""]
+    if not runs:
+        return lines + ["No continual-learning results yet.", ""]
+    lines += [
+        "Final received return (episode K), mean +- standard error over targets and trials.",
+        "`scratch`: a policy trained on the target alone with the same budget; `replay`: the",
+        "grown library reused afresh on every target (no learning).", "",
+        "| Domain | BPR (fixed library) | Our method | scratch | replay | learning phases | "
+        "identification steps (median) |", "|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        m = r["methods"]
+        lines.append(
+            f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} | "
+            f"{m['bpr']['final_return']:.2f} +- {m['bpr']['final_stderr']:.2f} | "
+            f"{m['ours']['final_return']:.2f} +- {m['ours']['final_stderr']:.2f} | "
+            f"{m['scratch']['final_return']:.2f} +- {m['scratch']['final_stderr']:.2f} | "
+            f"{r['replay']['final_return']:.2f} | {100 * m['ours']['learned_rate']:.0f}% of runs | "
+            f"{m['ours']['identification_steps_median']:g} |")
+    lines.append("")
+    for r in runs:
+        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
+                  f"`{r['config']['command']}` (threshold {r['threshold']:.1f}, window "
+                  f"{r['config']['window']} episodes, {r['wall_seconds']:.0f} s)", "",
+                  "| target | BPR | ours | scratch |", "|---|---|---|---|"]
+        for t in r["per_target"]:
+            lines.append(f"| {t['target']} | {t['bpr_final']:.2f} | {t['ours_final']:.2f} | "
+                         f"{t['scratch_final']:.2f} |")
+        lines += ["", f"![returns]({r['_dir']}/returns.png)", ""]
+    return lines
+
+
 def sources_section() -> list[str]:
     lines = ["## Source libraries (`zoo/`)", "",
              "Each source policy evaluated deterministically in its own task (10 episodes).", ""]
@@ -109,6 +167,8 @@ def page() -> str:
         "`docs/results/`; do not edit by hand. Each table names the command that made it.", "",
     ]
     lines += reuse_section(load("reuse"))
+    lines += sample_size_section(load("size"))
+    lines += continual_section(load("continual"))
     lines += sources_section()
     return "\n".join(lines).rstrip() + "\n"
 

@@ -39,9 +39,10 @@ def test_docstring_examples(name):
     assert result.attempted > 0 and result.failed == 0
 
 
-def test_results_page_matches_the_results_files():
-    """docs/results.md is generated from docs/results/*/results.json (no hand-typed numbers)."""
-    spec = importlib.util.spec_from_file_location("make_results", DOCS / "make_results.py")
+@pytest.mark.parametrize("script", ["make_results", "make_performance"])
+def test_generated_pages_match_their_json(script):
+    """docs/results.md and docs/performance.md are generated from JSON (no hand-typed numbers)."""
+    spec = importlib.util.spec_from_file_location(script, DOCS / f"{script}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.main(["--check"]) == 0
