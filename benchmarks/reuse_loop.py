@@ -199,7 +199,7 @@ def profile(env, policy, cfg, num_envs=1, transform=None, sources=()) -> dict:
     timer.wrap(policy, "forward", "policy")
     if transform is not None:
         timer.wrap(transform, "_step", "belief_update")
-        timer.wrap(transform.likelihood, "log_likelihood_from", "likelihood")
+        timer.wrap(transform.likelihood, "log_likelihood_xy", "likelihood")
         for p in sources:
             timer.wrap(p, "forward", "source_policy")
     try:
