@@ -50,7 +50,7 @@ def signal_for(obs_dim: int, act_dim: int, y_dim: int) -> TransitionSignal:
                obs_dim + 1: ("reward", "next_observation")}[y_dim]
     return TransitionSignal(obs_dim, act_dim, targets=targets, delta=False)
 FULL = dict(ranks=(64, 256), gp_sizes=(200, 1000, 2000), gp_tasks=(4, 16), batches=(1, 64), mlp_tasks=(4, 64),
-            repeats=30, peer_budget_s=20.0, max_peer_bytes=3e9)
+            repeats=30, peer_budget_s=20.0, max_peer_bytes=6e9)
 QUICK = dict(ranks=(16,), gp_sizes=(50,), gp_tasks=(2,), batches=(1, 3), mlp_tasks=(2,), repeats=2,
              peer_budget_s=5.0, max_peer_bytes=1e8)
 GP_DOMAINS_QUICK = ("nav2d",)

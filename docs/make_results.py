@@ -111,6 +111,12 @@ def sample_size_section(runs: list[dict]) -> list[str]:
     return lines
 
 
+def _targets(r: dict) -> str:
+    """The paper's far targets, or the targets file a run was given."""
+    cmd = r["config"]["command"].split()
+    return f"targets {cmd[cmd.index('--targets') + 1]}" if "--targets" in cmd else "far targets"
+
+
 def continual_section(runs: list[dict]) -> list[str]:
     lines = ["## Continual learning on far target tasks (paper Table 5)", ""]
     if not runs:
@@ -125,7 +131,7 @@ def continual_section(runs: list[dict]) -> list[str]:
     for r in runs:
         m = r["methods"]
         lines.append(
-            f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} | "
+            f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} ({_targets(r)}) | "
             f"{m['bpr']['final_return']:.2f} +- {m['bpr']['final_stderr']:.2f} | "
             f"{m['ours']['final_return']:.2f} +- {m['ours']['final_stderr']:.2f} | "
             f"{m['scratch']['final_return']:.2f} +- {m['scratch']['final_stderr']:.2f} | "
@@ -133,7 +139,7 @@ def continual_section(runs: list[dict]) -> list[str]:
             f"{m['ours']['identification_steps_median']:g} |")
     lines.append("")
     for r in runs:
-        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
+        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}: {_targets(r)}", "",
                   f"`{r['config']['command']}` (threshold {r['threshold']:.1f}, window "
                   f"{r['config']['window']} episodes, {r['wall_seconds']:.0f} s)", "",
                   "| target | BPR | ours | scratch |", "|---|---|---|---|"]
