@@ -169,7 +169,8 @@ class PolicyLibrary:
         """Write the library to the directory ``path`` atomically.
 
         The files go into a temporary sibling directory that then replaces ``path``: a crash
-        leaves either the old library or the new one, never a mix. Returns ``path``.
+        leaves either the old library or the new one, never a mix. The directory is replaced
+        as a whole: files of others in it do not survive a save. Returns ``path``.
         """
         path = Path(path)
         if path.exists() and not (path / MANIFEST).exists() and any(path.iterdir()):
