@@ -23,9 +23,10 @@ from typing import Any
 
 import gymnasium.envs.mujoco as _gym_mujoco
 import numpy as np
-from gymnasium import spaces
 from gymnasium.envs.mujoco.ant_v5 import AntEnv
 from gymnasium.utils import EzPickle
+
+from ._goal import GoalNavigationMixin
 
 __all__ = ["AntNavEnv", "ant_xml_with_gear"]
 
@@ -53,7 +54,7 @@ def ant_xml_with_gear(gear: float, xml_file: str | os.PathLike = _ANT_XML) -> st
     return ET.tostring(tree.getroot(), encoding="unicode")
 
 
-class AntNavEnv(AntEnv):
+class AntNavEnv(GoalNavigationMixin, AntEnv):
     """Ant that must reach ``goal`` (torso x-y within ``goal_tolerance``) with leg gear ``gear``.
 
     Observation (109, float64; :func:`torchrl_bpr.envs.make` casts it to float32):
@@ -149,28 +150,12 @@ class AntNavEnv(AntEnv):
             reset_noise_scale=reset_noise_scale,
             render_mode=render_mode,
         )
-        obs_size = self.observation_space.shape[0] + 2 * self.goal_in_observation
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_size,), dtype=np.float64)
-        self.observation_structure = {
-            **self.observation_structure,
-            "goal": 2 * self.goal_in_observation,
-        }
-
-    @property
-    def xy(self) -> np.ndarray:
-        """Torso position in the plane (``qpos[:2]``, the free joint of the torso)."""
-        return self.data.qpos[:2].copy()
-
-    def _get_obs(self) -> np.ndarray:
-        obs = super()._get_obs()
-        if self.goal_in_observation:
-            obs = np.concatenate((obs, self.goal))
-        return obs
+        self._add_goal_to_observation_space()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         action = np.clip(action, self.action_space.low, self.action_space.high)
         self.do_simulation(action, self.frame_skip)
-        distance = float(np.linalg.norm(self.xy - self.goal))
+        distance = self.distance()
         ctrl_cost = float(self.control_cost(action))
         contact_cost = float(self.contact_cost)
         reward = -distance - ctrl_cost - contact_cost
@@ -190,6 +175,3 @@ class AntNavEnv(AntEnv):
         if self.render_mode == "human":
             self.render()
         return self._get_obs(), reward, terminated, False, info
-
-    def _get_reset_info(self) -> dict[str, Any]:
-        return {**super()._get_reset_info(), "distance": float(np.linalg.norm(self.xy - self.goal))}

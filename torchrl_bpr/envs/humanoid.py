@@ -17,14 +17,15 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from gymnasium.envs.mujoco.humanoid_v5 import HumanoidEnv
 from gymnasium.utils import EzPickle
+
+from ._goal import GoalNavigationMixin
 
 __all__ = ["HumanoidNavEnv"]
 
 
-class HumanoidNavEnv(HumanoidEnv):
+class HumanoidNavEnv(GoalNavigationMixin, HumanoidEnv):
     """Humanoid that must bring its torso within ``radius`` of ``goal`` without falling.
 
     Observation (352, float64; :func:`torchrl_bpr.envs.make` casts it to float32): Humanoid-v5's
@@ -110,33 +111,17 @@ class HumanoidNavEnv(HumanoidEnv):
             reset_noise_scale=reset_noise_scale,
             render_mode=render_mode,
         )
-        obs_size = self.observation_space.shape[0] + 2 * self.goal_in_observation
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_size,), dtype=np.float64)
-        self.observation_structure = {
-            **self.observation_structure,
-            "goal": 2 * self.goal_in_observation,
-        }
-
-    @property
-    def xy(self) -> np.ndarray:
-        """Torso position in the plane (``qpos[:2]``, the free joint of the torso)."""
-        return self.data.qpos[:2].copy()
+        self._add_goal_to_observation_space()
 
     def reached(self, xy: np.ndarray | None = None) -> bool:
         """Whether ``xy`` (default: the torso) is within ``radius`` of the goal."""
         xy = self.xy if xy is None else np.asarray(xy, dtype=np.float64)
         return bool(np.linalg.norm(xy - self.goal) <= self.radius)
 
-    def _get_obs(self) -> np.ndarray:
-        obs = super()._get_obs()
-        if self.goal_in_observation:
-            obs = np.concatenate((obs, self.goal))
-        return obs
-
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         action = np.clip(action, self.action_space.low, self.action_space.high)
         self.do_simulation(action, self.frame_skip)
-        distance = float(np.linalg.norm(self.xy - self.goal))
+        distance = self.distance()
         reached = distance <= self.radius
         healthy = bool(self.is_healthy)
         alive = float(self.healthy_reward)
@@ -160,6 +145,3 @@ class HumanoidNavEnv(HumanoidEnv):
         if self.render_mode == "human":
             self.render()
         return self._get_obs(), reward, terminated, False, info
-
-    def _get_reset_info(self) -> dict[str, Any]:
-        return {**super()._get_reset_info(), "distance": float(np.linalg.norm(self.xy - self.goal))}
