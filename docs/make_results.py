@@ -15,14 +15,12 @@ import json
 import sys
 from pathlib import Path
 
+from torchrl_bpr.harness.results import DOMAIN_NAMES, METHOD_NAMES
+from torchrl_bpr.harness.results import TABLE_ORDER as REUSE_ORDER
+
 DOCS = Path(__file__).resolve().parent
 RESULTS = DOCS / "results"
 PAGE = DOCS / "results.md"
-DOMAIN_NAMES = {"nav2d": "2-D Navigation", "cartpole": "CartPole", "lunarlander": "LunarLander",
-                "ant": "Ant-Navigation", "humanoid": "Humanoid-Navigation"}
-METHOD_NAMES = {"pr_drl": "PR-DRL", "ops_drl": "OPS-DRL", "bpr": "BPR", "ours": "Our method",
-                "oracle": "Oracle"}
-REUSE_ORDER = ["pr_drl", "ops_drl", "bpr", "ours", "oracle"]
 
 
 def load(kind: str) -> list[dict]:

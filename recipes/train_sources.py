@@ -45,7 +45,10 @@ SOLVED = {
 DEFAULTS = {
     # 2-D Navigation: with lr 1e-3 and 128x128 networks TD3 reached the goal (return -66) by 4k
     # frames and stayed there to 24k; with lr 3e-4 and 256x256 it found the goal at 4k frames
-    # and lost it again by 8k (both measured here, logs/nav_try.log).
+    # and lost it again by 8k (eval/return.csv under --work of
+    #   python recipes/train_sources.py --domain nav2d --tasks 0 --out /tmp/lr --lr 3e-4
+    #       --num-cells 256 256 --frames 40000 --max-frames 40000 --eval-every 4000
+    # and the same with --lr 1e-3 --num-cells 128 128 --frames 24000 --max-frames 24000).
     "nav2d": dict(
         algo="td3",
         frames=8_000,
@@ -139,6 +142,9 @@ def parse_args(argv=None):
     )
     p.add_argument("--likelihood", choices=["gp", "mlp"], default=None)
     p.add_argument("--num-cells", type=int, nargs="+", default=None)
+    p.add_argument("--lr", type=float, default=None, help="learning rate of the trainer")
+    p.add_argument("--eval-every", type=int, default=None,
+                   help="frames between evaluations logged during training (default frames/4)")
     p.add_argument("--eval-episodes", type=int, default=None)
     p.add_argument(
         "--tasks",
@@ -162,18 +168,12 @@ def trainer_config(algo: str, cfg: dict, args, task_index: int):
         num_threads=args.threads,
         **({"lr": cfg["lr"]} if "lr" in cfg else {}),
     )
-    if algo == "dqn":
-        frames_per_batch = DQNConfig.frames_per_batch
-        return DQNConfig(
-            **common,
-            eval_every=max(frames_per_batch, cfg["frames"] // 4),
-            checkpoint_every=_multiple(cfg["frames"] // 4, frames_per_batch),
-        )
-    frames_per_batch = TD3Config.frames_per_batch
-    return TD3Config(
+    cls = DQNConfig if algo == "dqn" else TD3Config
+    fpb = cls.frames_per_batch
+    return cls(
         **common,
-        eval_every=max(frames_per_batch, cfg["frames"] // 4),
-        checkpoint_every=_multiple(cfg["frames"] // 4, frames_per_batch),
+        eval_every=max(fpb, cfg.get("eval_every") or cfg["frames"] // 4),
+        checkpoint_every=_multiple(cfg["frames"] // 4, fpb),
     )
 
 
@@ -203,6 +203,8 @@ def main(argv=None) -> dict:
         "likelihood",
         "num_cells",
         "eval_episodes",
+        "lr",
+        "eval_every",
     ):
         if getattr(args, key) is not None:
             cfg[key] = getattr(args, key)

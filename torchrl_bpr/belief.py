@@ -235,8 +235,8 @@ class BeliefTransform(Transform):
         log_lik = lik.log_likelihood_xy(x, y).to(belief.dtype)
         if ok is not None:
             log_lik = torch.where(ok.unsqueeze(-1), log_lik, torch.zeros_like(log_lik))
-        top = log_lik.max()  # NaN propagates through max
-        if torch.isnan(top) or top == float("inf"):
+        top = log_lik.max()  # NaN propagates through max; one sync for both checks
+        if torch.isnan(top) | (top == float("inf")):
             raise ValueError(f"the likelihood returned NaN or +inf for finite inputs: {log_lik}")
         next_tensordict.set(self.log_likelihood_key, log_lik)
         if self.update_every == 1:
