@@ -41,7 +41,11 @@ from torchrl_bpr.likelihoods import (
 
 # (observation, action, y) dims of the project's envs: Nav2D (s,a,r), LunarLander (s,a,s'),
 # Ant (s,a,r,s'); Humanoid with y = s' (the heavier signal).
-GP_DIMS = {"nav2d": (2, 2, 1), "lunarlander": (8, 2, 8), "ant": (109, 8, 110)}
+GP_DIMS = {"nav2d": (2, 2, 1), "lunarlander": (8, 2, 8), "ant": (109, 8, 110),
+           "lunarlander_env": (8, 2, 8)}
+# "lunarlander_env": transitions of the real LunarLander tasks (random actions, one engine power
+# per task) instead of random inputs; the others draw x from a standard normal, which in 10+
+# dimensions at lengthscale 2 gives a kernel matrix with a flat spectrum (no low-rank structure).
 MLP_DIMS = {"ant": (109, 8, 110), "humanoid": (352, 17, 352)}
 
 
@@ -49,11 +53,11 @@ def signal_for(obs_dim: int, act_dim: int, y_dim: int) -> TransitionSignal:
     targets = {1: ("reward",), obs_dim: ("next_observation",),
                obs_dim + 1: ("reward", "next_observation")}[y_dim]
     return TransitionSignal(obs_dim, act_dim, targets=targets, delta=False)
-FULL = dict(ranks=(64, 256), gp_sizes=(200, 1000, 2000), gp_tasks=(4, 16), batches=(1, 64), mlp_tasks=(4, 64),
+FULL = dict(ranks=(64, 128, 256, "auto"), gp_sizes=(200, 1000, 2000), gp_tasks=(4, 16), batches=(1, 64), mlp_tasks=(4, 64),
             repeats=30, peer_budget_s=20.0, max_peer_bytes=6e9)
-QUICK = dict(ranks=(16,), gp_sizes=(50,), gp_tasks=(2,), batches=(1, 3), mlp_tasks=(2,), repeats=2,
+QUICK = dict(ranks=(16, "auto"), gp_sizes=(50,), gp_tasks=(2,), batches=(1, 3), mlp_tasks=(2,), repeats=2,
              peer_budget_s=5.0, max_peer_bytes=1e8)
-GP_DOMAINS_QUICK = ("nav2d",)
+GP_DOMAINS_QUICK = ("nav2d", "lunarlander_env")
 
 
 def median_ms(fn, repeats: int, budget_s: float) -> float:
@@ -85,6 +89,30 @@ def gp_tasks(n, N, obs_dim, act_dim, y_dim, seed=0):
         y = torch.sin(x @ W) + 0.1 * torch.randn(N, y_dim, generator=g, dtype=torch.float64)
         tasks.append((x, y, W))
     return tasks
+
+
+def lunarlander_tasks(n, N, seed=0):
+    """n LunarLander tasks (engine powers on a grid) of N random-action transitions each, and a
+    held-out target task's transitions: x = (s, a), y = s' - s, as the project's signal."""
+    import torchrl_bpr.envs as envs
+
+    powers = [((i % 4) / 3 - 0.5, (i // 4 % 4) / 3 - 0.5) for i in range(n)]
+
+    def rollouts(power, count, env_seed):
+        env = envs.make("lunarlander", power=power)
+        env.set_seed(env_seed)
+        torch.manual_seed(env_seed)
+        tds, k = [], 0
+        while k < count:
+            td = env.rollout(1000, break_when_any_done=True)
+            tds.append(td)
+            k += td.shape[0]
+        td = torch.cat(tds)[:count]
+        x = torch.cat([td["observation"], td["action"]], -1).double()
+        return x, (td["next", "observation"] - td["observation"]).double()
+
+    tasks = [(*rollouts(p, N, seed + j), None) for j, p in enumerate(powers)]
+    return tasks, rollouts((0.25, 0.1), 64, seed + 999)
 
 
 def gp_reference(tasks, x_test, y_test, noise=0.1, lengthscale=2.0):
@@ -139,20 +167,30 @@ def bench_gp(cfg, domains, out):
         obs_dim, act_dim, y_dim = GP_DIMS[name]
         for N in cfg["gp_sizes"]:
             for n in cfg["gp_tasks"]:
-                tasks = gp_tasks(n, N, obs_dim, act_dim, y_dim)
+                if name == "lunarlander_env":
+                    tasks, (x_target, y_target) = lunarlander_tasks(n, N)
+                else:
+                    tasks = gp_tasks(n, N, obs_dim, act_dim, y_dim)
                 dx = obs_dim + act_dim
                 states = [{"train_x": x, "train_y": y, "outputscale": torch.ones(1, dtype=torch.float64),
                            "lengthscale": torch.tensor([2.0], dtype=torch.float64),
                            "noise": torch.tensor([0.1], dtype=torch.float64)}
                           for x, y, _ in tasks]
                 ours = GPTransitionLikelihood(signal_for(obs_dim, act_dim, y_dim), states)
-                fast_modes = {r: GPTransitionLikelihood(ours.signal, states, variance_rank=r)
-                              for r in cfg["ranks"] if r < N}
+                # The fast mode, certified (recomputes what its bound cannot keep within
+                # 0.01 nat) and not (for the share of transitions that needed recomputing).
+                fast_modes = {r: (GPTransitionLikelihood(ours.signal, states, variance_rank=r),
+                                  GPTransitionLikelihood(ours.signal, states, variance_rank=r,
+                                                         variance_tolerance=None))
+                              for r in cfg["ranks"] if r == "auto" or r < N}
                 for B in cfg["batches"]:
                     g = torch.Generator().manual_seed(1)
-                    x_test = torch.randn(B, dx, generator=g, dtype=torch.float64)
-                    y_test = torch.sin(x_test @ tasks[0][2]) + 0.1 * torch.randn(B, y_dim, generator=g,
-                                                                             dtype=torch.float64)
+                    if name == "lunarlander_env":
+                        x_test, y_test = x_target[:B], y_target[:B]
+                    else:
+                        x_test = torch.randn(B, dx, generator=g, dtype=torch.float64)
+                        y_test = torch.sin(x_test @ tasks[0][2]) + 0.1 * torch.randn(
+                            B, y_dim, generator=g, dtype=torch.float64)
                     ref = gp_reference(tasks, x_test, y_test)
                     log_belief = torch.full((B, n), -math.log(n), dtype=torch.float64)
                     row = dict(model="gp", domain=name, x_dim=dx, y_dim=y_dim, N=N, n=n, B=B)
@@ -163,12 +201,19 @@ def bench_gp(cfg, domains, out):
                     t_ours = median_ms(ours_update, cfg["repeats"], cfg["peer_budget_s"])
                     err = (ours._log_likelihood_xy(x_test, y_test) - ref).abs().max().item()
                     rows.append(dict(row, method="ours", median_ms=t_ours, max_abs_ll_error=err))
-                    for rank, fast in fast_modes.items():  # the low-rank variance mode
+                    for rank, (fast, loose) in fast_modes.items():  # the low-rank variance mode
                         t_fast = median_ms(lambda f=fast: bayes(log_belief, f._log_likelihood_xy(x_test, y_test)),
                                            cfg["repeats"], cfg["peer_budget_s"])
-                        err = (fast._log_likelihood_xy(x_test, y_test) - ref).abs().max().item()
-                        rows.append(dict(row, method=f"ours_rank{rank}", median_ms=t_fast,
-                                         max_abs_ll_error=err))
+                        ll, bound = fast.log_likelihood_and_error_bound_xy(x_test, y_test)
+                        loose_bound = loose.log_likelihood_and_error_bound_xy(x_test, y_test)[1]
+                        rows.append(dict(
+                            row, method=f"ours_rank_{rank}", median_ms=t_fast,
+                            max_abs_ll_error=(ll - ref).abs().max().item(),
+                            max_error_bound=bound.max().item(),
+                            recomputed_fraction=(loose_bound > fast.config()["variance_tolerance"])
+                            .double().mean().item(),
+                            ranks=[gr["key"][2] for gr in fast._groups],
+                        ))
 
                     peer_bytes = 8 * n * y_dim * N * N * 3
                     if peer_bytes > cfg["max_peer_bytes"]:
@@ -229,6 +274,35 @@ def _peer(row, method, update, log_lik, ref, cfg):
     return dict(row, method=method, median_ms=t, max_abs_ll_error=err)
 
 
+def env_step_ms(cfg) -> dict:
+    """Cost of one LunarLander step, torchrl env (as the reuse loop steps it) and raw gymnasium."""
+    import gymnasium as gym
+
+    import torchrl_bpr.envs as envs
+
+    env = envs.make("lunarlander", power=(0.5, 0.0))
+    env.set_seed(0)
+    state = {"td": env.reset()}
+
+    def torchrl_step():
+        td = env.rand_action(state["td"])
+        td = env.step(td)
+        state["td"] = env.reset() if td["next", "done"].item() else env.step_mdp(td)
+
+    raw = gym.make("torchrl_bpr/LunarLanderPower-v0", power=(0.5, 0.0))
+    raw.reset(seed=0)
+    raw.action_space.seed(0)
+
+    def gym_step():
+        *_, terminated, truncated, _ = raw.step(raw.action_space.sample())
+        if terminated or truncated:
+            raw.reset()
+
+    reps = cfg["repeats"] * 30
+    return {"lunarlander_torchrl_env_step_ms": median_ms(torchrl_step, reps, cfg["peer_budget_s"]),
+            "lunarlander_gymnasium_step_ms": median_ms(gym_step, reps, cfg["peer_budget_s"])}
+
+
 # -- MLP -------------------------------------------------------------------------------------
 def bench_mlp(cfg, out):
     for name, (obs_dim, act_dim, y_dim) in MLP_DIMS.items():
@@ -287,14 +361,18 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="tiny configuration (the tests use it)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--skip-gp", action="store_true")
+    p.add_argument("--gp-domains", nargs="+", choices=sorted(GP_DIMS), default=None,
+                   help="GP dims to run (default: all; --quick: nav2d and lunarlander_env)")
     p.add_argument("--skip-mlp", action="store_true")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = QUICK if args.quick else FULL
     rows: list[dict] = []
     t0 = time.time()
+    env_steps = env_step_ms(cfg)
+    print(env_steps, flush=True)
     if not args.skip_gp:
-        bench_gp(cfg, GP_DOMAINS_QUICK if args.quick else tuple(GP_DIMS), rows)
+        bench_gp(cfg, args.gp_domains or (GP_DOMAINS_QUICK if args.quick else tuple(GP_DIMS)), rows)
     if not args.skip_mlp:
         bench_mlp(cfg, rows)
     result = {
@@ -302,7 +380,7 @@ def main(argv=None):
         "torch": torch.__version__, "gpytorch": gpytorch.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
         "command": "python benchmarks/belief_update.py " + " ".join(argv or []),
-        "wall_seconds": round(time.time() - t0, 1), "rows": rows,
+        "wall_seconds": round(time.time() - t0, 1), "env_step": env_steps, "rows": rows,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))

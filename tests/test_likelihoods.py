@@ -235,5 +235,67 @@ def test_low_rank_variance_mode():
     x, _ = sig.split(td, dtype=torch.float64)
     torch.testing.assert_close(fast.predict(x)[0], exact.predict(x)[0], rtol=0, atol=1e-12)
     assert (fast.log_likelihood(td) - ref).abs().max() < 0.01
-    with pytest.raises(ValueError, match="variance_rank"):
-        GPTransitionLikelihood.from_datasets(sig, data, variance_rank=0)
+    for bad in (0, 2.5, "fast", True):
+        with pytest.raises(ValueError, match="variance_rank"):
+            GPTransitionLikelihood.from_datasets(sig, data, variance_rank=bad)
+    with pytest.raises(ValueError, match="variance_tolerance"):
+        GPTransitionLikelihood.from_datasets(sig, data, variance_rank=8, variance_tolerance=0)
+
+
+@pytest.mark.parametrize("noise", [0.1, 1e-3])
+def test_low_rank_error_bound_holds_and_tolerance_is_kept(noise):
+    """The fast mode's error bound covers its true error; with a tolerance the error stays under it
+    (transitions whose bound exceeds it are recomputed exactly, and report a bound of 0)."""
+    sig = TransitionSignal(2, 2, targets=("reward", "next_observation"))
+    data = [linear_gaussian_transitions(A, 400, seed=i) for i, A in enumerate(MATRICES)]
+    kw = dict(noise=noise)
+    exact = GPTransitionLikelihood.from_datasets(sig, data, **kw)
+    td = linear_gaussian_transitions(MATRICES[2], 200, seed=11)
+    x, y = sig.split(td, dtype=torch.float64)
+    ref = exact.log_likelihood_xy(x, y)
+    recomputed_at = {}
+    for rank in (4, 16, 48):
+        loose = GPTransitionLikelihood.from_datasets(sig, data, variance_rank=rank,
+                                                     variance_tolerance=None, **kw)
+        ll, bound = loose.log_likelihood_and_error_bound_xy(x, y)
+        torch.testing.assert_close(ll, loose.log_likelihood_xy(x, y), rtol=0, atol=0)
+        assert ((ll - ref).abs() <= bound + 1e-9).all()
+        assert (bound > 0).all()
+        certified = GPTransitionLikelihood.from_datasets(sig, data, variance_rank=rank,
+                                                         variance_tolerance=0.01, **kw)
+        ll, bound = certified.log_likelihood_and_error_bound_xy(x, y)
+        assert (ll - ref).abs().max() <= 0.01
+        assert (bound <= 0.01).all()
+        recomputed = loose.log_likelihood_and_error_bound_xy(x, y)[1] > 0.01
+        torch.testing.assert_close(ll[recomputed], ref[recomputed], rtol=0, atol=1e-9)
+        recomputed_at[rank] = recomputed.float().mean().item()
+    # At rank 4 the bound is loose enough that transitions are recomputed; a higher rank needs
+    # fewer, and with noise 0.1 almost none. With tiny noise (1e-3) the weight interval of the
+    # rest of the spectrum, [1 / lam_{r+1}, 1 / noise], stays wide and most are recomputed.
+    assert recomputed_at[4] > 0.5 and recomputed_at[48] <= recomputed_at[16] <= recomputed_at[4]
+    if noise == 0.1:
+        assert recomputed_at[48] < 0.1
+
+
+def test_auto_rank_is_low_on_smooth_data_and_exact_on_rough_data():
+    sig = TransitionSignal(2, 2, targets=("next_observation",))
+    smooth = [linear_gaussian_transitions(A, 400, seed=i) for i, A in enumerate(MATRICES)]
+    auto = GPTransitionLikelihood.from_datasets(sig, smooth, variance_rank="auto")
+    ranks = [g["key"][2] for g in auto._groups]
+    assert all(r is not None and r < 400 // 4 for r in ranks)
+    td = linear_gaussian_transitions(MATRICES[0], 50, seed=3)
+    exact = GPTransitionLikelihood.from_datasets(sig, smooth)
+    assert (auto.log_likelihood(td) - exact.log_likelihood(td)).abs().max() <= 0.01
+    # Inputs spread far apart relative to the lengthscale: the spectrum of K is flat, no low
+    # rank captures it, so the tasks stay exact (bit for bit).
+    g = torch.Generator().manual_seed(0)
+    rough_sig = TransitionSignal(8, 2, targets=("reward",), delta=False)
+    rough = [TensorDict(observation=4 * torch.randn(200, 8, generator=g),
+                        action=torch.rand(200, 2, generator=g),
+                        next=TensorDict(reward=torch.randn(200, 1, generator=g),
+                                        observation=torch.zeros(200, 8), batch_size=[200]),
+                        batch_size=[200]) for _ in range(2)]
+    auto = GPTransitionLikelihood.from_datasets(rough_sig, rough, variance_rank="auto")
+    assert [g["key"][2] for g in auto._groups] == [None]
+    exact = GPTransitionLikelihood.from_datasets(rough_sig, rough)
+    assert torch.equal(auto.log_likelihood(rough[0][:20]), exact.log_likelihood(rough[0][:20]))

@@ -41,6 +41,15 @@ from .signal import TransitionSignal
 NoiseAt = Literal["conditioning", "prediction"]
 _HYPER = ("outputscale", "lengthscale", "noise")
 _LOG_2PI = math.log(2 * math.pi)
+# variance_rank="auto": keep the leading eigenpairs until the rest of the spectrum of K lies within
+# this relative spread of its smallest eigenvalue, so that the remaining part of k^T K^-1 k is
+# known to within +-AUTO_SPREAD / 2 of its size (and the error bound is mostly tight enough to
+# certify); beyond N * AUTO_MAX_RANK_FRACTION leading eigenpairs the fast mode would not be
+# faster than the exact triangular solve, and the task stays exact.
+AUTO_SPREAD = 0.2
+AUTO_MAX_RANK_FRACTION = 0.25
+AUTO_RANK_STEP = 64
+_EPS = torch.finfo(torch.float64).eps
 
 
 class _IndependentGP(gpytorch.models.ExactGP):
@@ -152,12 +161,17 @@ class GPTransitionLikelihood(TransitionLikelihood):
         fit_hyperparameters: fit the hyperparameters of tasks added from data by marginal
             likelihood (GPyTorch), per output dimension, starting from the values above.
         fit_iterations, fit_lr: the Adam schedule of that fit.
-        variance_rank: the fast mode for large N. ``None`` (default): exact. An integer r: the
-            predictive variance uses the r leading eigenpairs of each task's kernel matrix and
-            the mean inverse eigenvalue of the rest (``k^T K^-1 k`` split into the leading
-            subspace, exact, and its complement), O(N r) per test point instead of O(N^2);
-            the mean stays exact. Exact again when r >= N. The error is measured by
-            ``benchmarks/belief_update.py`` (rows ``ours_rank<r>``).
+        variance_rank: the fast mode for large N. ``None`` (default): exact. An integer r, or
+            ``"auto"``: the predictive variance uses the r leading eigenpairs of each task's
+            kernel matrix exactly and bounds the rest of ``k^T K^-1 k`` between the smallest and
+            largest inverse eigenvalue it can have, O(N r) per test point instead of O(N^2); the
+            mean stays exact. ``"auto"`` takes the smallest r whose remaining eigenvalues lie
+            within ``AUTO_SPREAD`` of the smallest, rounded up to a multiple of 64 (tasks where
+            that needs more than ``N / 4`` stay exact). Exact when r >= N.
+        variance_tolerance: in the fast mode, the largest log-likelihood error (nats per task and
+            transition) a result may carry. Every fast result comes with a bound on its error
+            (:meth:`log_likelihood_and_error_bound_xy`); transitions whose bound exceeds the
+            tolerance are recomputed exactly. ``None``: never recompute (uncertified, faster).
         observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
 
     Examples:
@@ -192,7 +206,8 @@ class GPTransitionLikelihood(TransitionLikelihood):
         fit_hyperparameters: bool = False,
         fit_iterations: int = 100,
         fit_lr: float = 0.05,
-        variance_rank: int | None = None,
+        variance_rank: int | Literal["auto"] | None = None,
+        variance_tolerance: float | None = 0.01,
         **keys,
     ):
         super().__init__(signal, **keys)
@@ -200,6 +215,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
             outputscale=outputscale, lengthscale=lengthscale, noise=noise, noise_at=noise_at,
             jitter=jitter, fit_hyperparameters=fit_hyperparameters,
             fit_iterations=fit_iterations, fit_lr=fit_lr, variance_rank=variance_rank,
+            variance_tolerance=variance_tolerance,
         )
         self._check_not_empty(states)
         self._states: list[dict] = []
@@ -216,12 +232,19 @@ class GPTransitionLikelihood(TransitionLikelihood):
         outputscale: float = 1.0, lengthscale: float = 2.0, noise: float = 0.1,
         noise_at: NoiseAt = "conditioning", jitter: float = 1e-6,
         fit_hyperparameters: bool = False, fit_iterations: int = 100, fit_lr: float = 0.05,
-        variance_rank: int | None = None,
+        variance_rank: int | Literal["auto"] | None = None, variance_tolerance: float | None = 0.01,
     ) -> dict:
         if noise_at not in ("conditioning", "prediction"):
             raise ValueError(f"noise_at must be 'conditioning' or 'prediction', got {noise_at!r}")
-        if variance_rank is not None and variance_rank < 1:
-            raise ValueError(f"variance_rank must be a positive integer or None, got {variance_rank}")
+        if variance_rank is not None and variance_rank != "auto" and (
+            isinstance(variance_rank, (str, bool)) or int(variance_rank) != variance_rank
+            or variance_rank < 1
+        ):
+            raise ValueError(
+                f"variance_rank must be a positive integer, 'auto' or None, got {variance_rank!r}"
+            )
+        if variance_tolerance is not None and not variance_tolerance > 0:
+            raise ValueError(f"variance_tolerance must be positive or None, got {variance_tolerance}")
         for name, value in (("outputscale", outputscale), ("lengthscale", lengthscale),
                             ("noise", noise), ("jitter", jitter)):
             if not value > 0:
@@ -230,7 +253,8 @@ class GPTransitionLikelihood(TransitionLikelihood):
             outputscale=float(outputscale), lengthscale=float(lengthscale), noise=float(noise),
             noise_at=noise_at, jitter=float(jitter), fit_hyperparameters=bool(fit_hyperparameters),
             fit_iterations=int(fit_iterations), fit_lr=float(fit_lr),
-            variance_rank=None if variance_rank is None else int(variance_rank),
+            variance_rank=variance_rank if variance_rank in (None, "auto") else int(variance_rank),
+            variance_tolerance=None if variance_tolerance is None else float(variance_tolerance),
         )
 
     @classmethod
@@ -292,21 +316,23 @@ class GPTransitionLikelihood(TransitionLikelihood):
     def _add(self, state: dict) -> None:
         state = self._check_state(state)
         index = len(self._states)
-        self._states.append(state)
         N, h = state["train_x"].shape[0], state["outputscale"].numel()
         cache = self._factorise(state)
+        key = (N, h, cache["U_top"].shape[-1] if "U_top" in cache else None)
+        self._states.append(state)
         for group in self._groups:
-            if group["key"] == (N, h):
+            if group["key"] == key:
                 for name, value in cache.items():
                     group[name] = torch.cat([group[name], value])
                 group["tasks"].append(index)
                 group["index"] = torch.tensor(group["tasks"])
                 return
-        self._groups.append({"key": (N, h), "tasks": [index], "index": torch.tensor([index]),
+        self._groups.append({"key": key, "tasks": [index], "index": torch.tensor([index]),
                              **cache})
 
     def _factorise(self, state: dict) -> dict:
-        """The per-task cache: scaled inputs, Cholesky factor of K, K^-1 Y (batch of one)."""
+        """The per-task cache: scaled inputs, Cholesky factor of K, K^-1 Y (batch of one), and in
+        the fast mode the leading eigenpairs of K with the bounds of the rest of its spectrum."""
         x, y = state["train_x"], state["train_y"]
         os_, ls, noise = state["outputscale"], state["lengthscale"], state["noise"]
         h = os_.numel()
@@ -334,15 +360,31 @@ class GPTransitionLikelihood(TransitionLikelihood):
         }
         rank = self._config["variance_rank"]
         N = x.shape[0]
-        if rank is None or rank >= N:
+        if rank is None or (rank != "auto" and rank >= N):
             cache["L_T"] = L.mT.contiguous()[None]
             return cache
-        # K = U diag(lam) U^T; k^T K^-1 k = sum_top (u^T k)^2 / lam + (|k|^2 - sum_top (u^T k)^2)
-        # times the mean of 1 / lam over the rest of the spectrum.
-        lam, U = torch.linalg.eigh(K)  # ascending
+        # K = U diag(lam) U^T, and k^T K^-1 k = sum_i (u_i^T k)^2 / lam_i. The r leading terms are
+        # computed; the rest sum to T / lam' for some lam' in [cond, lam_{r+1}], where
+        # T = |k|^2 - sum_top (u_i^T k)^2 (cond lower-bounds every eigenvalue of K + cond I).
+        lam, U = torch.linalg.eigh(K)  # ascending, [h, N]
+        slack = 16 * N * _EPS * lam[..., -1:]  # eigenvalue error of eigh
+        if rank == "auto":
+            close = lam <= (1 + AUTO_SPREAD) * cond.reshape(h, 1) + slack
+            rank = int(N - close.sum(-1).min())  # the eigenvalues above the spread, worst h
+            # Rounded up to a multiple of AUTO_RANK_STEP so that similar tasks share a group
+            # (one batched product) instead of one group each.
+            rank = min(N, AUTO_RANK_STEP * max(1, math.ceil(rank / AUTO_RANK_STEP)))
+            if rank > AUTO_MAX_RANK_FRACTION * N:
+                cache["L_T"] = L.mT.contiguous()[None]
+                return cache
+        w_lo = 1.0 / (lam[..., N - rank - 1] + slack[..., 0])  # [h]
+        w_hi = 1.0 / cond.reshape(h)
         cache["U_top"] = U[..., N - rank:].contiguous()[None]  # [1, h, N, r]
-        cache["inv_lam_top"] = (1.0 / lam[..., N - rank:]).unsqueeze(-2)[None]  # [1, h, 1, r]
-        cache["inv_lam_rest"] = (1.0 / lam[..., : N - rank]).mean(-1, keepdim=True)[None]  # [1, h, 1]
+        cache["w_top"] = (1.0 / lam[..., N - rank:]).unsqueeze(-2)[None]  # [1, h, 1, r]
+        cache["w_mid"] = (0.5 * (w_lo + w_hi)).reshape(1, h, 1)
+        cache["w_half"] = (0.5 * (w_hi - w_lo)).reshape(1, h, 1)
+        if self._config["variance_tolerance"] is not None:
+            cache["L_T"] = L.mT.contiguous()[None]  # for the exact recomputation
         return cache
 
     # -- per-task access -----------------------------------------------------------------
@@ -376,22 +418,30 @@ class GPTransitionLikelihood(TransitionLikelihood):
     def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Predictive mean and variance of y for every task: two ``[n, M, target_dim]`` tensors.
 
-        The variance includes ``noise`` (it is the variance the likelihood uses).
+        The variance includes ``noise`` (it is the variance the likelihood uses). In the fast
+        mode it is the estimate, never recomputed (certifying needs the observed y).
         """
         x = x.to(torch.float64)
         M, dy = x.shape[0], self.signal.target_dim
         mean = x.new_empty(self.num_tasks, M, dy)
         var = x.new_empty(self.num_tasks, M, dy)
         for group in self._groups:
-            m, v = self._predict_group(group, x)
-            mean[group["index"]] = m
-            var[group["index"]] = v.expand(-1, -1, dy)
+            kx = self._kernel(group, x)
+            mean[group["index"]] = self._mean(group, kx)
+            quad = self._quad_exact(group["L_T"], kx) if "U_top" not in group else \
+                self._quad_low_rank(group, kx)[0]
+            var[group["index"]] = self._variance(group, quad).expand(-1, -1, dy)
         return mean, var
 
-    def _predict_group(self, g: dict, x: torch.Tensor):
+    @staticmethod
+    def _kernel(g: dict, x: torch.Tensor) -> torch.Tensor:
+        """k(x, X_j) for every task of the group: ``[g, h, M, N]``."""
         xs = x / g["lengthscale"]  # [g, h, M, dx]
         d2 = ((xs * xs).sum(-1, keepdim=True) + g["sq"] - 2 * xs @ g["xs"].mT).clamp_min_(0)
-        kx = g["outputscale"].unsqueeze(-1) * torch.exp(-0.5 * d2)  # [g, h, M, N]
+        return g["outputscale"].unsqueeze(-1) * torch.exp(-0.5 * d2)
+
+    @staticmethod
+    def _mean(g: dict, kx: torch.Tensor) -> torch.Tensor:
         G, h, M = kx.shape[:3]
         alpha = g["alpha"]  # [g, h, N, c]
         if alpha.shape[-1] == 1:
@@ -401,27 +451,108 @@ class GPTransitionLikelihood(TransitionLikelihood):
             mean = (kx * alpha.mT).sum(-1, keepdim=True)
         else:
             mean = kx @ alpha
-        mean = mean.transpose(1, 2).reshape(G, M, -1)  # [g, M, d_y]
-        if "L_T" in g:
-            # Row form of L^-1 k: solves V L^T = kx (~5x faster than the column form on CPU).
-            v = torch.linalg.solve_triangular(g["L_T"], kx, upper=True, left=False)
-            quad = (v * v).sum(-1)  # k^T K^-1 k, [g, h, M]
-        else:  # variance_rank: the leading eigen-subspace exactly, the rest on average
-            p2 = (kx @ g["U_top"]).square()  # [g, h, M, r]
-            rest = (kx * kx).sum(-1) - p2.sum(-1)
-            quad = (p2 * g["inv_lam_top"]).sum(-1) + rest.clamp_min(0) * g["inv_lam_rest"]
-        var_f = (g["outputscale"] - quad).clamp_min_(0)  # [g, h, M]
-        var = (var_f + g["noise"]).transpose(1, 2)  # [g, M, h]
-        return mean, var
+        return mean.transpose(1, 2).reshape(G, M, -1)  # [g, M, d_y]
+
+    @staticmethod
+    def _quad_exact(L_T: torch.Tensor, kx: torch.Tensor) -> torch.Tensor:
+        """k^T K^-1 k, ``[..., h, M]``."""
+        # Row form of L^-1 k: solves V L^T = kx (~5x faster than the column form on CPU).
+        v = torch.linalg.solve_triangular(L_T, kx, upper=True, left=False)
+        return (v * v).sum(-1)
+
+    @staticmethod
+    def _quad_low_rank(g: dict, kx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Estimate and error half-width of k^T K^-1 k from the leading eigenpairs: ``[g, h, M]``."""
+        p2 = (kx @ g["U_top"]).square()  # [g, h, M, r]
+        kk = (kx * kx).sum(-1)
+        rest = (kk - p2.sum(-1)).clamp_min(0)  # the squared norm of k outside the leading space
+        quad = (p2 * g["w_top"]).sum(-1) + rest * g["w_mid"]
+        # Rounding of the sums (relative N eps each), scaled by the largest weight.
+        N = kx.shape[-1]
+        half = rest * g["w_half"] + 4 * N * _EPS * kk * (g["w_mid"] + g["w_half"])
+        return quad, half
+
+    @staticmethod
+    def _variance(g: dict, quad: torch.Tensor) -> torch.Tensor:
+        """Predictive variance of y from k^T K^-1 k: ``[g, M, h]``."""
+        return ((g["outputscale"] - quad).clamp_min(0) + g["noise"]).transpose(1, 2)
 
     def _log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        out = None
-        for group in self._groups:
-            mean, var = self._predict_group(group, x)
-            ll = -0.5 * (_LOG_2PI + var.log() + (y - mean).square() / var).sum(-1)  # [g, M]
-            if len(self._groups) == 1:
-                return ll.mT
-            if out is None:
-                out = x.new_empty(x.shape[0], self.num_tasks)
-            out[:, group["index"]] = ll.mT
-        return out
+        return self._log_likelihood_and_bound(x, y, bound=False)[0]
+
+    def log_likelihood_and_error_bound_xy(
+        self, x: torch.Tensor, y: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log-likelihoods ``[..., n]`` and a bound on their absolute error ``[..., n]``.
+
+        The bound is 0 where the result is exact (exact mode, tasks kept exact, transitions
+        recomputed because their fast bound exceeded ``variance_tolerance``) and otherwise the
+        largest error the fast mode's variance interval allows.
+        """
+        x, y = x.to(torch.float64), y.to(torch.float64)
+        if x.shape[:-1] != y.shape[:-1]:
+            raise ValueError(f"x {tuple(x.shape)} and y {tuple(y.shape)} differ in batch shape")
+        ll, bound = self._log_likelihood_and_bound(
+            x.reshape(-1, x.shape[-1]), y.reshape(-1, y.shape[-1]), bound=True)
+        return ll.reshape(*x.shape[:-1], -1), bound.reshape(*x.shape[:-1], -1)
+
+    def _log_likelihood_and_bound(self, x, y, *, bound: bool):
+        tolerance = self._config["variance_tolerance"]
+        ll_out = x.new_empty(x.shape[0], self.num_tasks)
+        bound_out = torch.zeros_like(ll_out) if bound else None
+        for g in self._groups:
+            kx = self._kernel(g, x)
+            res2 = (y - self._mean(g, kx)).square()  # [g, M, d_y]
+            if "U_top" not in g:
+                ll = _gaussian_ll(res2, self._variance(g, self._quad_exact(g["L_T"], kx)))
+                err = None
+            else:
+                quad, half = self._quad_low_rank(g, kx)
+                ll = _gaussian_ll(res2, self._variance(g, quad))
+                need = bound or tolerance is not None
+                err = _ll_error_bound(res2, self._variance(g, quad), self._variance(g, quad + half),
+                                      self._variance(g, quad - half)) if need else None
+                if tolerance is not None:
+                    for j, rows in _rows_over(err, tolerance):  # recompute those exactly
+                        var = self._variance(
+                            {k: g[k][j: j + 1] for k in ("outputscale", "noise")},
+                            self._quad_exact(g["L_T"][j], kx[j][:, rows]).unsqueeze(0))
+                        ll[j, rows] = _gaussian_ll(res2[j: j + 1, rows], var)[0]
+                        err[j, rows] = 0.0
+            ll_out[:, g["index"]] = ll.mT
+            if bound and err is not None:
+                bound_out[:, g["index"]] = err.mT
+        return ll_out, bound_out
+
+
+def _gaussian_ll(res2: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+    """sum_d log N(r_d; 0, var_d) from squared residuals ``[g, M, d_y]`` and ``[g, M, h]``."""
+    return -0.5 * (_LOG_2PI + var.log() + res2 / var).sum(-1)
+
+
+def _ll_error_bound(res2, var, var_lo, var_hi) -> torch.Tensor:
+    """The largest |log N(r; 0, v) - log N(r; 0, var)| over v in [var_lo, var_hi]: ``[g, M]``.
+
+    Per hyperparameter set, f(v) = -(c log v + E / v) / 2 (E the summed squared residuals of the c
+    outputs sharing v) rises up to v = E / c and falls after, so its extremes on the interval are
+    at the clamped peak and at an end.
+    """
+    h = var.shape[-1]
+    E = res2.sum(-1, keepdim=True) if h == 1 else res2
+    c = res2.shape[-1] if h == 1 else 1
+
+    def f(v):
+        return -0.5 * (c * v.log() + E / v)
+
+    peak = torch.minimum(torch.maximum(E / c, var_lo), var_hi)
+    at = f(var)
+    return torch.maximum(f(peak) - at, at - torch.minimum(f(var_lo), f(var_hi))).sum(-1)
+
+
+def _rows_over(err: torch.Tensor, tolerance: float):
+    """(task-in-group, row indices) whose error bound exceeds ``tolerance``; one sync if none."""
+    over = err > tolerance
+    if not over.any():
+        return
+    for j in over.any(-1).nonzero().flatten().tolist():
+        yield j, over[j].nonzero().flatten()
