@@ -25,6 +25,7 @@ import json
 import math
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -46,7 +47,8 @@ GP_DIMS = {"nav2d": (2, 2, 1), "lunarlander": (8, 2, 8), "ant": (109, 8, 110),
 # "lunarlander_env": transitions of the real LunarLander tasks (random actions, one engine power
 # per task) instead of random inputs; the others draw x from a standard normal, which in 10+
 # dimensions at lengthscale 2 gives a kernel matrix with a flat spectrum (no low-rank structure).
-MLP_DIMS = {"ant": (109, 8, 110), "humanoid": (352, 17, 352)}
+MLP_DIMS = {"ant": (109, 8, 110), "humanoid": (352, 17, 352), "humanoid_sar": (352, 17, 1)}
+# "humanoid_sar": the paper's Humanoid signal (s, a, r), y = r.
 
 
 def signal_for(obs_dim: int, act_dim: int, y_dim: int) -> TransitionSignal:
@@ -275,32 +277,38 @@ def _peer(row, method, update, log_lik, ref, cfg):
 
 
 def env_step_ms(cfg) -> dict:
-    """Cost of one LunarLander step, torchrl env (as the reuse loop steps it) and raw gymnasium."""
+    """Cost of one step of LunarLander, Ant and Humanoid (source 0 of each domain), as a torchrl
+    env (as the reuse loop steps it) and in raw gymnasium, random actions."""
     import gymnasium as gym
 
     import torchrl_bpr.envs as envs
 
-    env = envs.make("lunarlander", power=(0.5, 0.0))
-    env.set_seed(0)
-    state = {"td": env.reset()}
+    out = {}
+    for domain in ("lunarlander", "ant", "humanoid"):
+        params = envs.get_domain(domain).sources[0]
+        env = envs.make(domain, **params)
+        env.set_seed(0)
+        state = {"td": env.reset()}
 
-    def torchrl_step():
-        td = env.rand_action(state["td"])
-        td = env.step(td)
-        state["td"] = env.reset() if td["next", "done"].item() else env.step_mdp(td)
+        def torchrl_step(env=env, state=state):
+            td = env.step(env.rand_action(state["td"]))
+            state["td"] = env.reset() if td["next", "done"].any() else env.step_mdp(td)
 
-    raw = gym.make("torchrl_bpr/LunarLanderPower-v0", power=(0.5, 0.0))
-    raw.reset(seed=0)
-    raw.action_space.seed(0)
+        raw = envs.make_gym(domain, **params)
+        raw.reset(seed=0)
+        raw.action_space.seed(0)
 
-    def gym_step():
-        *_, terminated, truncated, _ = raw.step(raw.action_space.sample())
-        if terminated or truncated:
-            raw.reset()
+        def gym_step(raw=raw):
+            *_, terminated, truncated, _ = raw.step(raw.action_space.sample())
+            if terminated or truncated:
+                raw.reset()
 
-    reps = cfg["repeats"] * 30
-    return {"lunarlander_torchrl_env_step_ms": median_ms(torchrl_step, reps, cfg["peer_budget_s"]),
-            "lunarlander_gymnasium_step_ms": median_ms(gym_step, reps, cfg["peer_budget_s"])}
+        reps = cfg["repeats"] * 30
+        out[f"{domain}_torchrl_env_step_ms"] = median_ms(torchrl_step, reps, cfg["peer_budget_s"])
+        out[f"{domain}_gymnasium_step_ms"] = median_ms(gym_step, reps, cfg["peer_budget_s"])
+        env.close()
+        raw.close()
+    return out
 
 
 # -- MLP -------------------------------------------------------------------------------------
@@ -379,7 +387,7 @@ def main(argv=None):
         "benchmark": "belief_update", "quick": args.quick, "threads": args.threads,
         "torch": torch.__version__, "gpytorch": gpytorch.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
-        "command": "python benchmarks/belief_update.py " + " ".join(argv or []),
+        "command": "python benchmarks/belief_update.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "wall_seconds": round(time.time() - t0, 1), "env_step": env_steps, "rows": rows,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -52,9 +52,11 @@ def belief_update(name: str, d: dict | None) -> list[str]:
         "`ranks` the rank of each task group (`None`: kept exact).", ""]
     if "env_step" in d:
         e = d["env_step"]
-        lines += [f"One LunarLander step in the same run: {e['lunarlander_torchrl_env_step_ms']:.3f}"
-                  f" ms as a torchrl env, {e['lunarlander_gymnasium_step_ms']:.3f} ms in raw "
-                  "gymnasium.", ""]
+        domains = [k[: -len("_torchrl_env_step_ms")] for k in e if k.endswith("_torchrl_env_step_ms")]
+        steps = "; ".join(f"{dom} {e[dom + '_torchrl_env_step_ms']:.3f} ms as a torchrl env, "
+                          f"{e[dom + '_gymnasium_step_ms']:.3f} ms in raw gymnasium"
+                          for dom in domains)
+        lines += [f"One env step (random actions) in the same run: {steps}.", ""]
     lines += ["| model | domain (x, y dims) | N | n | B | method | ms | x ours | error | bound "
               "| recomputed | ranks |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in d["rows"]:

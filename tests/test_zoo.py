@@ -12,10 +12,11 @@ import torchrl_bpr.envs as envs
 from torchrl_bpr import PolicyLibrary
 
 ZOO = Path(__file__).resolve().parent.parent / "zoo"
-# (domain, what "solves its own task" means, episodes)
+# domain: (what "solves its own task" means, episodes, least mean return or None)
 COMMITTED = {
-    "nav2d": ("reaches the goal", 10),
-    "cartpole": ("mean return >= 95", 10),
+    "nav2d": ("reaches the goal in every episode", 10, None),
+    "cartpole": ("mean return >= 95", 10, 95.0),
+    "lunarlander": ("mean return >= 200", 10, 200.0),
 }
 
 
@@ -42,14 +43,14 @@ def test_committed_library_policies_solve_their_tasks(domain):
     assert [t.params for t in library.tasks] == [
         {k: list(v) if isinstance(v, tuple) else v for k, v in s.items()} for s in info.sources
     ]
-    _, episodes = COMMITTED[domain]
+    _, episodes, least_return = COMMITTED[domain]
     for task in library.tasks:
         trajs = rollouts(domain, task.params, task.policy, episodes)
-        if domain == "nav2d":
+        if least_return is None:
             assert all(t["next", "terminated"][-1].item() for t in trajs), task.name
         else:
             mean = sum(t["next", "reward"].sum().item() for t in trajs) / episodes
-            assert mean >= 95, (task.name, mean)
+            assert mean >= least_return, (task.name, mean)
     # the observation model scores the library's own samples highest on their own task
     lik = library.likelihood()
     for j, task in enumerate(library.tasks):
