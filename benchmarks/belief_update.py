@@ -279,7 +279,6 @@ def _peer(row, method, update, log_lik, ref, cfg):
 def env_step_ms(cfg) -> dict:
     """Cost of one step of LunarLander, Ant and Humanoid (source 0 of each domain), as a torchrl
     env (as the reuse loop steps it) and in raw gymnasium, random actions."""
-    import gymnasium as gym
 
     import torchrl_bpr.envs as envs
 
