@@ -161,6 +161,17 @@ def sources_section() -> list[str]:
                          f"{100 * src['terminated_rate']:.0f}% | {src['frames']} | "
                          f"{src['train_wall_seconds']:.0f} |")
         lines.append("")
+        if "cross_task_returns" in r:
+            c = r["cross_task_returns"]
+            lines += [f"Cross-task returns: policy (row) in task (column), mean of {c['episodes']} "
+                      "deterministic episodes; the diagonal is each policy in its own task.", "",
+                      "| policy | " + " | ".join(c["tasks"]) + " |",
+                      "|---|" + "---|" * len(c["tasks"])]
+            for name, row in zip(c["policies"], c["mean_return"]):
+                cells = [f"**{v:.1f}**" if i == j else f"{v:.1f}"
+                         for j, v in enumerate(row) for i in [c["policies"].index(name)]]
+                lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            lines.append("")
     return lines
 
 

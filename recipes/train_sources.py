@@ -9,7 +9,8 @@ For each source task of the domain (``torchrl_bpr.envs.get_domain(D).sources``):
 3. collect ``--samples`` transitions with exploration noise (the data a transition model is
    fitted on; the library keeps them all, the model uses the first ``--model-samples``);
 4. expand the library with the task and save it (atomically) after every task, so an
-   interrupted run keeps what it finished and resumes from there.
+   interrupted run keeps what it finished and resumes from there;
+5. evaluate every source policy in every source task (the cross-task return matrix).
 
 Writes ``OUT/`` (the library), ``OUT/results.json`` (each source policy's evaluation) and the
 trainer checkpoints and CSV logs under ``--work`` (default ``OUT/../.work-<domain>``).
@@ -30,6 +31,7 @@ from torchrl_bpr.trainers import (
     DQNConfig,
     TD3Config,
     collect_mixed_transitions,
+    evaluate_policy,
     train_until_solved,
 )
 
@@ -296,7 +298,26 @@ def main(argv=None) -> dict:
             config=library.metadata["config"],
         )
         _write_json(results_path, results)
+
+    # 3. the cross-task return matrix: every source policy in every source task, so that "each
+    # policy solves its own task better than the others' policies do" is measured, not assumed
+    if todo or "cross_task_returns" not in results:
+        results["cross_task_returns"] = cross_task_returns(args.domain, library, cfg["eval_episodes"])
+        _write_json(results_path, results)
     return results
+
+
+def cross_task_returns(domain: str, library: PolicyLibrary, episodes: int) -> dict:
+    """Mean deterministic return of policy i (rows) in task j (columns), same seeds as step 1."""
+    matrix = []
+    for policy in library.policies:
+        row = []
+        for j, task in enumerate(library.tasks):
+            make_env = functools.partial(envs.make, domain, **task.params)
+            row.append(evaluate_policy(make_env, policy, episodes, seed=10_000 + j)["mean_return"])
+        matrix.append(row)
+    return {"policies": library.names, "tasks": library.names, "episodes": episodes,
+            "mean_return": matrix}
 
 
 def _write_json(path: Path, obj) -> None:

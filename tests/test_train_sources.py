@@ -40,8 +40,14 @@ def test_train_sources_smoke_and_resume(tmp_path):
     assert library.names == ["nav2d-0", "nav2d-1"]
     after = library.likelihood().log_likelihood(library[0].transitions[:10])
     assert torch.equal(after[:, :1], before)
-    assert [s["name"] for s in json.loads((out / "results.json").read_text())["sources"]] == [
-        "nav2d-0", "nav2d-1"]
+    results = json.loads((out / "results.json").read_text())
+    assert [s["name"] for s in results["sources"]] == ["nav2d-0", "nav2d-1"]
+    # the cross-task matrix covers the whole library; its diagonal is each source's evaluation
+    cross = results["cross_task_returns"]
+    assert cross["policies"] == cross["tasks"] == ["nav2d-0", "nav2d-1"]
+    assert len(cross["mean_return"]) == 2 and all(len(row) == 2 for row in cross["mean_return"])
+    for i, src in enumerate(results["sources"]):
+        assert cross["mean_return"][i][i] == src["mean_return"]
 
 
 def test_cartpole_smoke_uses_dqn(tmp_path):
