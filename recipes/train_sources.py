@@ -82,10 +82,14 @@ DEFAULTS = {
         exploration=0.1,
         eval_episodes=10,
     ),
+    # LunarLander: evaluated at 200k frames, then every 100k while below 200, up to 500k. The
+    # three sources train independently (seeds per task), so they can run as parallel processes
+    # sharing --work, one --tasks each, and a last run without --tasks assembles the library from
+    # their checkpoints (docs/results.md gives the commands and wall times).
     "lunarlander": dict(
         algo="td3",
-        frames=300_000,
-        max_frames=600_000,
+        frames=200_000,
+        max_frames=500_000,
         num_cells=(256, 256),
         eval_max_steps=1000,
         likelihood="gp",
