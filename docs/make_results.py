@@ -148,12 +148,34 @@ def continual_section(runs: list[dict]) -> list[str]:
     return lines
 
 
+# How a library was actually made, where the recorded command (the last, assembling run) does not
+# tell the whole story.
+SOURCE_NOTES = {
+    "lunarlander": (
+        "Made in two stages on this 2-core machine. The three policies trained as parallel "
+        "processes sharing the checkpoints, `python recipes/train_sources.py --domain "
+        "lunarlander --tasks I --out /tmp/lunar-I --work zoo/.work-lunarlander --frames 200000 "
+        "--max-frames 500000 --threads 1 --no-progress` for I = 0, 1, 2 (about 55-65 frames/s "
+        "each). lunarlander-1 solved its task at 200k frames; 0 and 2 did not and trained on, "
+        "and were stopped by hand at their 300k-frame checkpoints when the session's time ran "
+        "out. The command above then assembled the library from those checkpoints (sampling, "
+        "models, evaluation). **lunarlander-0 and lunarlander-2 do not solve their tasks** "
+        "(criterion: mean return >= 200): 0 hovers until the time limit with the +0.5 main "
+        "engine, 2 lands or crashes inconsistently with the +0.5 lateral booster. Wall times are "
+        "under that 3-process contention."
+    ),
+}
+
+
 def sources_section() -> list[str]:
     lines = ["## Source libraries (`zoo/`)", "",
              "Each source policy evaluated deterministically in its own task (10 episodes).", ""]
     for path in sorted(ZOO.glob("*/results.json")):
         r = json.loads(path.read_text())
-        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "", f"`{r['command']}`", "",
+        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "", f"`{r['command']}`", ""]
+        if r["domain"] in SOURCE_NOTES:
+            lines += [SOURCE_NOTES[r["domain"]], ""]
+        lines += [
                   "| task | parameters | mean return | episodes ending in termination | "
                   "frames | training wall time (s) |", "|---|---|---|---|---|---|"]
         for src in r["sources"]:
