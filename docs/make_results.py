@@ -69,6 +69,7 @@ def reuse_section(runs: list[dict]) -> list[str]:
             f"`{c['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets, library `{c['library']}`, {r['wall_seconds']:.0f} s on "
             "the 2-core CPU machine)", "",
+            *([REUSE_NOTES[r["domain"]], ""] if r["domain"] in REUSE_NOTES else []),
             "Mean return per episode index:", "",
             "| episode | " + " | ".join(str(i + 1) for i in range(r["episodes"])) + " |",
             "|---|" + "---|" * r["episodes"],
@@ -147,6 +148,16 @@ def continual_section(runs: list[dict]) -> list[str]:
         lines += ["", f"![returns]({r['_dir']}/returns.png)", ""]
     return lines
 
+
+REUSE_NOTES = {
+    "lunarlander": (
+        "Read with care: only lunarlander-1 of the three sources solves its task (see the "
+        "source libraries below), so the oracle's best policy is often not the nearest source's, "
+        "and 'correct source' (the oracle's choice) is 74% although the belief finds the nearest "
+        "dynamics. Only 3 trials and 20 BPR model episodes, for time: the standard errors "
+        "overlap and the ranking is not significant."
+    ),
+}
 
 # How a library was actually made, where the recorded command (the last, assembling run) does not
 # tell the whole story.
