@@ -498,8 +498,9 @@ class GPTransitionLikelihood(TransitionLikelihood):
 
     def _log_likelihood_and_bound(self, x, y, *, bound: bool):
         tolerance = self._config["variance_tolerance"]
-        ll_out = x.new_empty(x.shape[0], self.num_tasks)
-        bound_out = torch.zeros_like(ll_out) if bound else None
+        single = len(self._groups) == 1  # the common case: no scatter into an output tensor
+        ll_out = None if single else x.new_empty(x.shape[0], self.num_tasks)
+        bound_out = x.new_zeros(x.shape[0], self.num_tasks) if bound else None
         for g in self._groups:
             kx = self._kernel(g, x)
             res2 = (y - self._mean(g, kx)).square()  # [g, M, d_y]
@@ -519,9 +520,11 @@ class GPTransitionLikelihood(TransitionLikelihood):
                             self._quad_exact(g["L_T"][j], kx[j][:, rows]).unsqueeze(0))
                         ll[j, rows] = _gaussian_ll(res2[j: j + 1, rows], var)[0]
                         err[j, rows] = 0.0
-            ll_out[:, g["index"]] = ll.mT
             if bound and err is not None:
                 bound_out[:, g["index"]] = err.mT
+            if single:
+                return ll.mT, bound_out
+            ll_out[:, g["index"]] = ll.mT
         return ll_out, bound_out
 
 
