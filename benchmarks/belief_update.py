@@ -368,6 +368,7 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="tiny configuration (the tests use it)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--skip-gp", action="store_true")
+    p.add_argument("--note", default="", help="conditions of the run, shown on docs/performance.md")
     p.add_argument("--gp-domains", nargs="+", choices=sorted(GP_DIMS), default=None,
                    help="GP dims to run (default: all; --quick: nav2d and lunarlander_env)")
     p.add_argument("--skip-mlp", action="store_true")
@@ -387,7 +388,8 @@ def main(argv=None):
         "torch": torch.__version__, "gpytorch": gpytorch.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
         "command": "python benchmarks/belief_update.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "wall_seconds": round(time.time() - t0, 1), "env_step": env_steps, "rows": rows,
+        "wall_seconds": round(time.time() - t0, 1), "note": args.note, "env_step": env_steps,
+        "rows": rows,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))

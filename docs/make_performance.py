@@ -50,11 +50,8 @@ def belief_update(name: str, d: dict | None) -> list[str]:
         "0.01 nat): `bound` is the largest error it certified, `recomputed` the share of "
         "(transition, task) pairs whose bound exceeded 0.01 nat and were recomputed exactly, "
         "`ranks` the rank of each task group (`None`: kept exact).", ""]
-    if name == "belief_update_fast_gp" and d["wall_seconds"] > 3000:
-        lines += ["This run shared the 2 cores with three TD3 trainings (the LunarLander library): "
-                  "its absolute times are about 3.5x those of a quiet run (exact GP, N = 2000, "
-                  "n = 4, B = 1: 12.7 ms here, 3.5 ms in `belief_update.json`); compare within "
-                  "the run.", ""]
+    if d.get("note"):
+        lines += [d["note"], ""]
     if "env_step" in d:
         e = d["env_step"]
         domains = [k[: -len("_torchrl_env_step_ms")] for k in e if k.endswith("_torchrl_env_step_ms")]
