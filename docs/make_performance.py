@@ -96,11 +96,21 @@ def reuse_loop(d: dict | None) -> list[str]:
     return lines + [""]
 
 
-def td3(d: dict | None) -> list[str]:
-    lines = ["## TD3 source trainer: frames per second and the return reached", ""]
+TD3_FILES = {
+    "td3_throughput": ("Pendulum and Ant, one seed",
+                       "python benchmarks/td3_throughput.py --out benchmarks/results/td3_throughput.json"),
+    "td3_throughput_pendulum_seeds": (
+        "Pendulum, two seeds, with stable-baselines3",
+        "python benchmarks/td3_throughput.py --seeds 0 1 --envs Pendulum-v1 "
+        "--out benchmarks/results/td3_throughput_pendulum_seeds.json"),
+}
+
+
+def td3(name: str, d: dict | None) -> list[str]:
+    title, command = TD3_FILES[name]
+    lines = [f"## TD3 source trainer ({title}): frames per second and the return reached", ""]
     if d is None:
-        return lines + ["Not run yet: `python benchmarks/td3_throughput.py --out "
-                        "benchmarks/results/td3_throughput.json`.", ""]
+        return lines + [f"Not run yet: `{command}`.", ""]
     lines += _header(d) + ["| env | method | seed | frames | frames/s | x ours | eval return |",
                            "|---|---|---|---|---|---|---|"]
     for r in d["rows"]:
@@ -120,7 +130,8 @@ def page() -> str:
     for name in BELIEF_UPDATE_FILES:
         lines += belief_update(name, _load(name))
     lines += reuse_loop(_load("reuse_loop"))
-    lines += td3(_load("td3_throughput"))
+    for name in TD3_FILES:
+        lines += td3(name, _load(name))
     return "\n".join(lines).rstrip() + "\n"
 
 
