@@ -509,9 +509,10 @@ class GPTransitionLikelihood(TransitionLikelihood):
                 err = None
             else:
                 quad, half = self._quad_low_rank(g, kx)
-                ll = _gaussian_ll(res2, self._variance(g, quad))
+                var = self._variance(g, quad)
+                ll = _gaussian_ll(res2, var)
                 need = bound or tolerance is not None
-                err = _ll_error_bound(res2, self._variance(g, quad), self._variance(g, quad + half),
+                err = _ll_error_bound(res2, var, self._variance(g, quad + half),
                                       self._variance(g, quad - half)) if need else None
                 if tolerance is not None:
                     for j, rows in _rows_over(err, tolerance):  # recompute those exactly
