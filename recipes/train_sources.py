@@ -86,10 +86,17 @@ DEFAULTS = {
     # three sources train independently (seeds per task), so they can run as parallel processes
     # sharing --work, one --tasks each, and a last run without --tasks assembles the library from
     # their checkpoints (docs/results.md gives the commands and wall times).
+    # gamma 0.98, lr 1e-3 and 10k random frames are rl-baselines3-zoo's tuned TD3 settings for
+    # LunarLanderContinuous. With the TD3 paper's gamma 0.99, lr 3e-4 and 1k random frames,
+    # sources 0 and 2 were unsolved at 300k frames (session 2): source 0 hovered to the 1000-step
+    # limit, which a discount of 0.99 makes nearly as good as landing.
     "lunarlander": dict(
         algo="td3",
         frames=200_000,
         max_frames=500_000,
+        gamma=0.98,
+        lr=1e-3,
+        init_random_frames=10_000,
         num_cells=(256, 256),
         eval_max_steps=1000,
         likelihood="gp",
@@ -172,7 +179,7 @@ def trainer_config(algo: str, cfg: dict, args, task_index: int):
         eval_max_steps=cfg["eval_max_steps"],
         seed=args.seed + 1000 * task_index,
         num_threads=args.threads,
-        **({"lr": cfg["lr"]} if "lr" in cfg else {}),
+        **{k: cfg[k] for k in ("lr", "gamma", "init_random_frames") if k in cfg},
     )
     cls = DQNConfig if algo == "dqn" else TD3Config
     fpb = cls.frames_per_batch
