@@ -69,3 +69,21 @@ def test_td3_throughput_quick(tmp_path):
         assert r["fps"] > 0 and r["wall_seconds"] > 0 and r["ours_speedup"] > 0
         assert len(r["eval_returns"]) == result["config"]["eval_episodes"]
         assert math.isfinite(r["eval_return"])
+
+
+def test_td3_step_profile_quick(tmp_path):
+    out = tmp_path / "prof.json"
+    load("td3_step_profile").main(["--quick", "--out", str(out)])
+    result = json.loads(out.read_text())
+    ours = result["rows"]["ours"]
+    assert ours["update_ms"] > 0 and ours["collect_ms_per_frame"] > 0
+    stages = ours["update_stages_ms"]
+    assert {"critic_loss_forward", "actor_loss_forward", "critic_adam_step", "target_update",
+            "backward_and_zero_grad"} <= set(stages)
+    # the stages are parts of the whole step, each timed inside it
+    assert abs(sum(stages.values()) - ours["update_ms"]) < 1e-6 * max(1.0, ours["update_ms"])
+    assert ours["profile_top_ops"] and all(t["self_cpu_ms_per_update"] >= 0
+                                           for t in ours["profile_top_ops"])
+    if "skipped" not in result["rows"]["sb3"]:
+        assert set(result["ours_over_sb3_time"]) == {
+            "collect_ms_per_frame", "sample_ms_per_update", "update_ms", "frame_ms_estimate"}

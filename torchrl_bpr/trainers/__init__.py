@@ -28,7 +28,7 @@ from torchrl_bpr.trainers.data import (
 )
 from torchrl_bpr.trainers.dqn import DQNConfig, dqn_policy_config, train_dqn
 from torchrl_bpr.trainers.solve import evaluate_policy, train_until_solved
-from torchrl_bpr.trainers.td3 import TD3Config, td3_policy_config, train_td3
+from torchrl_bpr.trainers.td3 import TD3Config, make_td3_agent, td3_policy_config, train_td3
 
 __all__ = [
     "DQNConfig",
@@ -41,6 +41,7 @@ __all__ = [
     "dqn_policy_config",
     "evaluate_policy",
     "exploration_module",
+    "make_td3_agent",
     "td3_policy_config",
     "train_dqn",
     "train_td3",

@@ -135,6 +135,22 @@ def train_td3(
     if config.num_threads is not None:
         torch.set_num_threads(config.num_threads)
     torch.manual_seed(config.seed)
+    agent = make_td3_agent(make_env, config)
+    return run_off_policy(
+        make_env, config, agent, out_dir=out_dir, logger=logger, progress=progress, resume=resume
+    )
+
+
+def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPolicyAgent:
+    """The networks, TD3 loss, optimisers and one-gradient-step ``update`` that
+    :func:`train_td3` drives; seed torch before calling it for reproducible weights.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv
+        >>> agent = make_td3_agent(lambda: GymEnv("Pendulum-v1"), TD3Config(num_cells=(16,)))
+        >>> sorted(agent.components)[:2]
+        ['exploration', 'loss_module']
+    """
     probe = make_env()
     try:
         policy_config = td3_policy_config(probe, config)
@@ -191,7 +207,7 @@ def train_td3(
             out["loss_actor"] = loss_pi.detach()
         return out
 
-    agent = OffPolicyAgent(
+    return OffPolicyAgent(
         algo="td3",
         policy=actor,
         policy_config=policy_config,
@@ -205,7 +221,4 @@ def train_td3(
             "target_updater": target_updater,
             "exploration": noise,
         },
-    )
-    return run_off_policy(
-        make_env, config, agent, out_dir=out_dir, logger=logger, progress=progress, resume=resume
     )
