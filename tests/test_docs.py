@@ -21,6 +21,7 @@ DOCTEST_MODULES = [
     "torchrl_bpr.likelihoods.gp",
     "torchrl_bpr.likelihoods.mlp",
     "torchrl_bpr.likelihoods.signal",
+    "torchrl_bpr.trainers.td3",
 ]
 
 
