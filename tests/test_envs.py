@@ -271,14 +271,17 @@ def test_ant_reward_and_goal_termination():
     assert terminated and info["is_success"] and info["distance"] <= 0.2
 
 
-def test_ant_unhealthy_terminates():
-    env = AntNavEnv(goal=(1.0, 1.0), gear=150.0)
+@pytest.mark.parametrize("terminate", [False, True])
+def test_ant_unhealthy_terminates_only_when_asked(terminate):
+    kwargs = {"terminate_when_unhealthy": True} if terminate else {}  # default: no termination
+    env = AntNavEnv(goal=(1.0, 1.0), gear=150.0, **kwargs)
     env.reset(seed=0)
     qpos = env.init_qpos.copy()
     qpos[2] = 1.5  # torso above the healthy range (0.2, 1.0)
     env.set_state(qpos, np.zeros(env.model.nv))
-    _, _, terminated, _, info = env.step(np.zeros(8, dtype=np.float32))
-    assert terminated and not info["is_healthy"] and not info["is_success"]
+    _, reward, terminated, _, info = env.step(np.zeros(8, dtype=np.float32))
+    assert not info["is_healthy"] and not info["is_success"] and reward < 0
+    assert terminated == terminate
 
 
 # --------------------------------------------------------------------------- Humanoid-Navigation

@@ -67,9 +67,13 @@ class AntNavEnv(GoalNavigationMixin, AntEnv):
     ||clip(cfrc_ext, -1, 1)||^2``, the three terms of the paper with Ant's own weights
     (0.5 and 5e-4); no healthy bonus (the paper lists none, and a bonus per step would pay the
     ant for not reaching the goal). Terminated when the torso is within ``goal_tolerance``
-    (0.2) of the goal, or when the ant is unhealthy (torso z outside ``healthy_z_range``,
-    Ant's ``(0.2, 1.0)``, or a non-finite state). The 100-step limit is the ``TimeLimit`` of the
+    (0.2) of the goal, as the paper's task; the 100-step limit is the ``TimeLimit`` of the
     registered id ``"torchrl_bpr/AntNav-v0"``. Actions are clipped to ``[-1, 1]^8``.
+
+    A fall does not end the episode unless ``terminate_when_unhealthy=True`` (then: torso z
+    outside ``healthy_z_range``, Ant's ``(0.2, 1.0)``, or a non-finite state). Every step's
+    reward is negative here, so ending early is worth more than walking: with termination on
+    falls a learner is paid for jumping out of the healthy range instead of reaching the goal.
 
     The gear is set by rewriting the ``gear`` attribute of every ``<motor>`` in gymnasium's
     ``ant.xml`` (:func:`ant_xml_with_gear`), so MuJoCo compiles the model with it:
@@ -83,8 +87,8 @@ class AntNavEnv(GoalNavigationMixin, AntEnv):
         goal_tolerance: termination radius around the goal.
         ctrl_cost_weight: weight of the squared action norm.
         contact_cost_weight: weight of the squared clipped contact forces.
-        healthy_z_range: torso heights outside which the episode terminates.
-        terminate_when_unhealthy: whether a fall terminates the episode.
+        healthy_z_range: torso heights outside which the ant is unhealthy (``info``).
+        terminate_when_unhealthy: whether a fall terminates the episode (off: see above).
         goal_in_observation: append the goal to the observation.
         reset_noise_scale: as Ant-v5 (uniform noise on qpos, Gaussian on qvel).
         render_mode: as gymnasium's MuJoCo envs.
@@ -106,7 +110,7 @@ class AntNavEnv(GoalNavigationMixin, AntEnv):
         ctrl_cost_weight: float = 0.5,
         contact_cost_weight: float = 5e-4,
         healthy_z_range: tuple[float, float] = (0.2, 1.0),
-        terminate_when_unhealthy: bool = True,
+        terminate_when_unhealthy: bool = False,
         goal_in_observation: bool = True,
         reset_noise_scale: float = 0.1,
         render_mode: str | None = None,
