@@ -163,17 +163,21 @@ REUSE_NOTES = {
 # tell the whole story.
 SOURCE_NOTES = {
     "lunarlander": (
-        "Made in two stages on this 2-core machine. The three policies trained as parallel "
-        "processes sharing the checkpoints, `python recipes/train_sources.py --domain "
-        "lunarlander --tasks I --out /tmp/lunar-I --work zoo/.work-lunarlander --frames 200000 "
-        "--max-frames 500000 --threads 1 --no-progress` for I = 0, 1, 2 (about 55-65 frames/s "
-        "each). lunarlander-1 solved its task at 200k frames; 0 and 2 did not and trained on, "
-        "and were stopped by hand at their 300k-frame checkpoints when the session's time ran "
-        "out. The command above then assembled the library from those checkpoints (sampling, "
-        "models, evaluation). **lunarlander-0 and lunarlander-2 do not solve their tasks** "
-        "(criterion: mean return >= 200): 0 hovers until the time limit with the +0.5 main "
-        "engine, 2 lands or crashes inconsistently with the +0.5 lateral booster. Wall times are "
-        "under that 3-process contention."
+        "Made in two stages on this 2-core machine, with rl-baselines3-zoo's TD3 settings for "
+        "LunarLanderContinuous (gamma 0.98, lr 1e-3, 10k random frames; with the TD3 paper's "
+        "0.99, 3e-4 and 1k an earlier library's sources 0 and 2 were unsolved at 300k frames, "
+        "source 0 hovering to the time limit). The three policies trained as parallel processes "
+        "sharing the checkpoints, `python recipes/train_sources.py --domain lunarlander --tasks I "
+        "--out /tmp/lunar-I --work zoo/.work-lunarlander --threads 1 --no-progress` for I = 0, "
+        "1, 2 (30-45 frames/s each with three processes on two cores, ~75 once alone). "
+        "lunarlander-0 solved its task at 200k frames, lunarlander-1 at 300k; lunarlander-2 was "
+        "stopped by hand at its 300k-frame checkpoint when the session's time ran short, and "
+        "the command above assembled the library from the checkpoints (sampling, models, "
+        "evaluation; 37 s). **lunarlander-2 does not solve its task** (criterion: mean return "
+        ">= 200). Its +0.5 on the lateral command leaves only one side booster usable (gymnasium "
+        "fires the left one below -0.5, which `clip(a + 0.5)` never reaches), and at 300k frames "
+        "it still flips or drifts off in most episodes; policy 0 scores better in task 2 than "
+        "policy 2 does."
     ),
 }
 

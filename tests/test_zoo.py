@@ -15,7 +15,7 @@ from torchrl_bpr import PolicyLibrary
 ZOO = Path(__file__).resolve().parent.parent / "zoo"
 # Domains whose every committed source policy solves its task (issue 3's criterion); a domain
 # missing here has sources that were trained to the frame cap and fell short (docs/results.md).
-SOLVED_REQUIRED = {"nav2d", "cartpole"}  # lunarlander: 1 of 3 at 300k frames (issue 3)
+SOLVED_REQUIRED = {"nav2d", "cartpole"}  # lunarlander: 2 of 3 (lunarlander-2 unsolved, issue 3)
 # domain: (what "solves its own task" means, episodes, least mean return or None)
 COMMITTED = {
     "nav2d": ("reaches the goal in every episode", 10, None),
@@ -51,8 +51,7 @@ def test_committed_library_policies_solve_their_tasks(domain):
     recorded = {s["name"]: s for s in json.loads((path / "results.json").read_text())["sources"]}
     for j, task in enumerate(library.tasks):
         # The recipe's evaluation seeds (train_sources.py: 10_000 + task index): the recorded
-        # evaluation must reproduce. (On other seeds returns differ: lunarlander-1 scores 240.5
-        # here and 199.4 on seeds 1234..1243.)
+        # evaluation must reproduce. (On other seeds LunarLander's returns differ by tens.)
         trajs = rollouts(domain, task.params, task.policy, episodes, seed=10_000 + j)
         mean = sum(t["next", "reward"].sum().item() for t in trajs) / episodes
         assert abs(mean - recorded[task.name]["mean_return"]) < 1e-3, (task.name, mean)
