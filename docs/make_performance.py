@@ -33,12 +33,15 @@ BELIEF_UPDATE_FILES = {
     "belief_update": "python benchmarks/belief_update.py --out benchmarks/results/belief_update.json",
     "belief_update_fast_gp": "python benchmarks/belief_update.py --skip-mlp --gp-domains "
     "lunarlander_env lunarlander --out benchmarks/results/belief_update_fast_gp.json",
+    "belief_update_mlp": "python benchmarks/belief_update.py --skip-gp "
+    "--out benchmarks/results/belief_update_mlp.json",
 }
 
 
 def belief_update(name: str, d: dict | None) -> list[str]:
     title = {"belief_update": "all models and peers",
-             "belief_update_fast_gp": "the GP fast mode, on LunarLander data and on random data"}
+             "belief_update_fast_gp": "the GP fast mode, on LunarLander data and on random data",
+             "belief_update_mlp": "MLP models at the MuJoCo dims, beside the env step"}
     lines = [f"## Belief update ({title[name]}): log-likelihood under all n source models + "
              "Bayes step", ""]
     if d is None:
@@ -59,6 +62,7 @@ def belief_update(name: str, d: dict | None) -> list[str]:
                           f"{e[dom + '_gymnasium_step_ms']:.3f} ms in raw gymnasium"
                           for dom in domains)
         lines += [f"One env step (random actions) in the same run: {steps}.", ""]
+        lines += _mlp_share_of_env_step(d)
     lines += ["| model | domain (x, y dims) | N | n | B | method | ms | x ours | error | bound "
               "| recomputed | ranks |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in d["rows"]:
@@ -73,6 +77,20 @@ def belief_update(name: str, d: dict | None) -> list[str]:
                      f"{r['method']} | {r['median_ms']:.3f} | {r['ratio_vs_ours']:.1f} | "
                      f"{r['max_abs_ll_error']:.1e} | {fast} |")
     return lines + [""]
+
+
+def _mlp_share_of_env_step(d: dict) -> list[str]:
+    """Issue 7's measure: ours' MLP update at the paper's Humanoid signal, n = 4, per env step."""
+    step = d["env_step"].get("humanoid_torchrl_env_step_ms")
+    rows = [r for r in d["rows"] if r["model"] == "mlp" and r["domain"] == "humanoid_sar"
+            and r["n"] == 4 and r["method"] == "ours" and "median_ms" in r]
+    if step is None or not rows:
+        return []
+    shares = ", ".join(f"B = {r['B']}: {r['median_ms']:.3f} ms per update, "
+                       f"{100 * r['median_ms'] / r['B'] / step:.1f}% of a step per env"
+                       for r in rows)
+    return [f"MLP update with 4 source models at the paper's Humanoid signal (s, a, r) against "
+            f"one torchrl Humanoid step ({step:.3f} ms): {shares}.", ""]
 
 
 def reuse_loop(d: dict | None) -> list[str]:
