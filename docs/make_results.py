@@ -151,11 +151,10 @@ def continual_section(runs: list[dict]) -> list[str]:
 
 REUSE_NOTES = {
     "lunarlander": (
-        "Read with care: only lunarlander-1 of the three sources solves its task (see the "
-        "source libraries below), so the oracle's best policy is often not the nearest source's, "
-        "and 'correct source' (the oracle's choice) is 74% although the belief finds the nearest "
-        "dynamics. Only 3 trials and 20 BPR model episodes, for time: the standard errors "
-        "overlap and the ranking is not significant."
+        "With the rebuilt library (sources 0 and 1 solve their tasks, source 2 does not): 10 "
+        "trials, 100 BPR model episodes. Because policy 2 is weak, the oracle's best policy is "
+        "policy 0 on two of the nine targets whose nearest source is 2, so 'correct source' "
+        "(the oracle's choice) is not the same as finding the nearest dynamics."
     ),
 }
 
