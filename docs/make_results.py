@@ -152,9 +152,11 @@ def continual_section(runs: list[dict]) -> list[str]:
 REUSE_NOTES = {
     "lunarlander": (
         "With the rebuilt library (sources 0 and 1 solve their tasks, source 2 does not): 10 "
-        "trials, 100 BPR model episodes. Because policy 2 is weak, the oracle's best policy is "
-        "policy 0 on two of the nine targets whose nearest source is 2, so 'correct source' "
-        "(the oracle's choice) is not the same as finding the nearest dynamics."
+        "trials, 100 BPR model episodes. Because policy 2 is weak, the oracle's best policy on "
+        "target (0, 0.45), whose nearest source is 2, is policy 0, so 'correct source' (the "
+        "oracle's choice) is not quite finding the nearest dynamics. Identification takes ~270 "
+        "steps (median): the three tasks' transitions differ only while an engine command falls "
+        "in a range where the added power changes what fires."
     ),
 }
 
