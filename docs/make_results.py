@@ -154,9 +154,8 @@ REUSE_NOTES = {
         "With the rebuilt library (sources 0 and 1 solve their tasks, source 2 does not): 10 "
         "trials, 100 BPR model episodes. Because policy 2 is weak, the oracle's best policy on "
         "target (0, 0.45), whose nearest source is 2, is policy 0, so 'correct source' (the "
-        "oracle's choice) is not quite finding the nearest dynamics. Identification takes ~270 "
-        "steps (median): the three tasks' transitions differ only while an engine command falls "
-        "in a range where the added power changes what fires."
+        "oracle's choice) is not quite finding the nearest dynamics. Identification is slow here "
+        "(median 270 steps, against 1-1.5 on the other domains); why was not investigated."
     ),
 }
 
