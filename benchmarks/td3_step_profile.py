@@ -39,27 +39,24 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torchrl
-from torch import nn
 from torch.profiler import ProfilerActivity, profile
-from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 
 from torchrl_bpr.trainers import TD3Config, make_td3_agent
 from torchrl_bpr.trainers._common import TRANSITION_KEYS, _collector, build_replay_buffer
 
-HYPER = dict(lr=3e-4, gamma=0.99, tau=0.005, policy_delay=2, policy_noise=0.2, noise_clip=0.5,
-             exploration_sigma=0.1)
+# The settings of td3_throughput.py, from that file: one definition of the shared TD3 setup.
+_spec = importlib.util.spec_from_file_location(
+    "td3_throughput", Path(__file__).resolve().with_name("td3_throughput.py"))
+_throughput = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_throughput)
+HYPER = _throughput.HYPER
+_torchrl_env = _throughput._torchrl_env
+sb3_available = _throughput.sb3_available
 FULL = dict(frames=5000, updates=400, collect_frames=2000, batch_size=256, num_cells=(256, 256),
             repeats=5)
 QUICK = dict(frames=300, updates=8, collect_frames=200, batch_size=32, num_cells=(16,),
              repeats=1)
 FRAMES_PER_BATCH = 200
-
-
-def _torchrl_env(env_id: str):
-    env = GymEnv(env_id)
-    if any(s.dtype == torch.float64 for s in env.observation_spec.values(True, True)):
-        env = TransformedEnv(env, DoubleToFloat())
-    return env
 
 
 def _random_transitions(env_id: str, frames: int, seed: int):
@@ -196,29 +193,15 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int) -> dict:
     }
 
 
-def sb3_available() -> bool:
-    return importlib.util.find_spec("stable_baselines3") is not None
-
-
 def profile_sb3(env_id: str, cfg: dict, data: dict, seed: int) -> dict:
     import stable_baselines3
-    from stable_baselines3 import TD3
     from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.noise import NormalActionNoise
 
     env = gym.make(env_id)
-    act_dim = env.action_space.shape[-1]
-    model = TD3(
-        "MlpPolicy", env, learning_rate=HYPER["lr"], buffer_size=cfg["frames"] * 4,
-        learning_starts=0, batch_size=cfg["batch_size"], tau=HYPER["tau"], gamma=HYPER["gamma"],
-        train_freq=1, gradient_steps=0,
-        action_noise=NormalActionNoise(np.zeros(act_dim),
-                                       HYPER["exploration_sigma"] * np.ones(act_dim)),
-        policy_delay=HYPER["policy_delay"], target_policy_noise=HYPER["policy_noise"],
-        target_noise_clip=HYPER["noise_clip"],
-        policy_kwargs=dict(net_arch=list(cfg["num_cells"]), activation_fn=nn.ReLU),
-        seed=seed, device="cpu", verbose=0,
-    )
+    # A buffer with room for the collection rounds, no random warm-up, no updates in learn().
+    model = _throughput.make_sb3_td3(
+        env, {**cfg, "frames": cfg["frames"] * 4, "init_random_frames": 0}, seed,
+        gradient_steps=0)
     model.set_logger(configure(None, []))  # train() logs; learn() would set this up
     rb = model.replay_buffer
     for i in range(len(data["reward"])):

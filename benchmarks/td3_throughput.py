@@ -214,15 +214,14 @@ def sb3_available() -> bool:
     return importlib.util.find_spec("stable_baselines3") is not None
 
 
-def train_sb3(env_id: str, cfg: dict, seed: int):
-    import stable_baselines3
+def make_sb3_td3(env, cfg: dict, seed: int, **overrides):
+    """stable-baselines3's ``TD3`` with the shared settings (``overrides``: e.g. buffer size)."""
     from stable_baselines3 import TD3
     from stable_baselines3.common.noise import NormalActionNoise
 
-    env = gym.make(env_id)
     act_dim = env.action_space.shape[-1]
-    model = TD3(
-        "MlpPolicy", env, learning_rate=HYPER["lr"], buffer_size=cfg["frames"],
+    kwargs = dict(
+        learning_rate=HYPER["lr"], buffer_size=cfg["frames"],
         learning_starts=cfg["init_random_frames"], batch_size=cfg["batch_size"],
         tau=HYPER["tau"], gamma=HYPER["gamma"], train_freq=1, gradient_steps=1,
         # stable-baselines3 adds the noise in its [-1, 1]-normalised action space: fractions of
@@ -234,6 +233,14 @@ def train_sb3(env_id: str, cfg: dict, seed: int):
         policy_kwargs=dict(net_arch=list(cfg["num_cells"]), activation_fn=nn.ReLU),
         seed=seed, device="cpu", verbose=0,
     )
+    return TD3("MlpPolicy", env, **{**kwargs, **overrides})
+
+
+def train_sb3(env_id: str, cfg: dict, seed: int):
+    import stable_baselines3
+
+    env = gym.make(env_id)
+    model = make_sb3_td3(env, cfg, seed)
     model.learn(total_timesteps=cfg["frames"])
     env.close()
 
