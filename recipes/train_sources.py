@@ -88,8 +88,8 @@ DEFAULTS = {
     # their checkpoints (docs/results.md gives the commands and wall times).
     # gamma 0.98, lr 1e-3 and 10k random frames are rl-baselines3-zoo's tuned TD3 settings for
     # LunarLanderContinuous. With the TD3 paper's gamma 0.99, lr 3e-4 and 1k random frames,
-    # sources 0 and 2 were unsolved at 300k frames (session 2): source 0 hovered to the 1000-step
-    # limit, which a discount of 0.99 makes nearly as good as landing.
+    # sources 0 and 2 were unsolved at 300k frames (session 2; source 0 hovered to the 1000-step
+    # limit); with these, source 0 solved at 200k and source 1 at 300k, source 2 not by 400k.
     "lunarlander": dict(
         algo="td3",
         frames=200_000,
