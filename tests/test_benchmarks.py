@@ -80,8 +80,8 @@ def test_td3_step_profile_quick(tmp_path):
     stages = ours["update_stages_ms"]
     assert {"critic_loss_forward", "actor_loss_forward", "critic_adam_step", "target_update",
             "backward_and_zero_grad"} <= set(stages)
-    # the stages are parts of the whole step, each timed inside it
-    assert abs(sum(stages.values()) - ours["update_ms"]) < 1e-6 * max(1.0, ours["update_ms"])
+    # every wrapped method was really called by the trainer's update (the wrapping intercepts it)
+    assert all(stages[k] > 0 for k in stages if k != "backward_and_zero_grad"), stages
     assert ours["profile_top_ops"] and all(t["self_cpu_ms_per_update"] >= 0
                                            for t in ours["profile_top_ops"])
     if "skipped" not in result["rows"]["sb3"]:
