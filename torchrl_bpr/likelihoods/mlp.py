@@ -218,15 +218,10 @@ class MLPTransitionLikelihood(TransitionLikelihood):
     def _add(self, state: dict) -> None:
         state = self._check_state(state)
         self._states.append(state)
-        new = {
-            "wt": [w.mT.unsqueeze(0) for w in state["weights"]],  # [1, in, out]
-            "b": [b.reshape(1, 1, -1) for b in state["biases"]],
-            **{k: state[k].reshape(1, 1, -1) for k in ("x_mean", "x_std", "y_mean", "y_std")},
-            "variance": state["variance"].double().reshape(1, 1, -1),
-        }
+        new = {k: [t.unsqueeze(0) for t in v] if isinstance(v, list) else v.unsqueeze(0)
+               for k, v in _evaluation_tensors(state).items()}
         if self._stacked is None:
-            self._stacked = {k: ([t.contiguous() for t in v] if isinstance(v, list) else v)
-                             for k, v in new.items()}
+            self._stacked = new
             return
         for k, v in new.items():
             if isinstance(v, list):
@@ -245,29 +240,62 @@ class MLPTransitionLikelihood(TransitionLikelihood):
     def config(self) -> dict:
         return dict(self._config)
 
+    def _hidden(self, x: torch.Tensor) -> torch.Tensor:
+        """The last hidden layer of every task's network: ``[n, M, h]`` (``x`` if none)."""
+        s = self._stacked
+        h = x.float().unsqueeze(0).expand(self.num_tasks, -1, -1).contiguous()
+        for wt, b in zip(s["wt"][:-1], s["b"][:-1]):
+            h = self._act(torch.baddbmm(b, h, wt))
+        return h
+
     def predict(self, x: torch.Tensor) -> torch.Tensor:
         """Predicted mean of y under every task's network: ``[n, M, target_dim]``."""
-        s = self._stacked
-        h = (x.float().unsqueeze(0) - s["x_mean"]) / s["x_std"]  # [n, M, dx]
-        last = len(s["wt"]) - 1
-        for i, (wt, b) in enumerate(zip(s["wt"], s["b"])):
-            if wt.shape[-1] == 1:
-                # One output: a matrix-vector product, whose BLAS path for one task differs
-                # from a batch's; the elementwise form keeps every task's numbers independent of
-                # how many tasks the library holds.
-                h = (h * wt.mT).sum(-1, keepdim=True) + b
-            else:
-                h = torch.baddbmm(b, h, wt)
-            if i < last:
-                h = self._act(h)
-        return h * s["y_std"] + s["y_mean"]
+        return self._last_layer(self._stacked["b"][-1], self._hidden(x))
+
+    def _last_layer(self, c: torch.Tensor, h: torch.Tensor, sign: int = 1) -> torch.Tensor:
+        """``c + sign * h @ W_last``, every task at once."""
+        wt = self._stacked["wt"][-1]
+        if wt.shape[-1] == 1:
+            # One output: a matrix-vector product, whose BLAS path for one task differs from a
+            # batch's; the elementwise form keeps every task's numbers independent of how many
+            # tasks the library holds.
+            return c + sign * (h * wt.mT).sum(-1, keepdim=True)
+        return torch.baddbmm(c, h, wt, alpha=sign)
 
     def _log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        var = self._stacked["variance"]  # [n, 1, d_y], float64
-        r2 = (y.double().unsqueeze(0) - self.predict(x).double()).square()
-        return (-0.5 * (_LOG_2PI + var.log() + r2 / var).sum(-1)).mT  # [M, n]
+        # Per step this is the whole cost of the NN belief update, so it is kept to a few batched
+        # ops: the residual y - g(x) comes out of the last layer with the bias folded into y, and
+        # the Gaussian's constants are precomputed (_evaluation_tensors).
+        s = self._stacked
+        residual = self._last_layer(y.float().unsqueeze(0) - s["b"][-1], self._hidden(x), -1)
+        log_lik = (residual.square() * s["neg_half_precision"]).sum(-1) + s["log_norm"]
+        return log_lik.mT.double()  # [M, n]
 
     _dtype = torch.float32
+
+
+def _evaluation_tensors(state: dict) -> dict:
+    """One task's network in the form it is evaluated in: the input standardisation folded into
+    the first layer, the output scaling into the last (``W' = W / x_std``, ``b' = b - W' x_mean``;
+    ``W' <- y_std W'``, ``b' <- y_std b' + y_mean``), weights as ``[in, out]``; and the Gaussian's
+    constants, ``-(d_y log 2 pi + sum log var) / 2`` and ``-1 / (2 var)``.
+
+    Folding is per task, so a task's numbers do not depend on how many tasks the library holds.
+    """
+    wt = [w.mT.clone() for w in state["weights"]]
+    b = [v.clone() for v in state["biases"]]
+    wt[0] = wt[0] / state["x_std"][:, None]
+    b[0] = b[0] - state["x_mean"] @ wt[0]
+    wt[-1] = wt[-1] * state["y_std"]
+    b[-1] = b[-1] * state["y_std"] + state["y_mean"]
+    var = state["variance"].double()
+    log_norm = -0.5 * (var.numel() * _LOG_2PI + var.log().sum())
+    return {
+        "wt": [t.contiguous() for t in wt],  # [in, out]
+        "b": [t.reshape(1, -1) for t in b],
+        "log_norm": log_norm.float().reshape(1),
+        "neg_half_precision": (-0.5 / var).float().reshape(1, -1),
+    }
 
 
 _FIT_ARGS = ("num_cells", "activation", "variance", "steps", "batch_size", "lr", "weight_decay",
