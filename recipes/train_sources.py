@@ -105,10 +105,14 @@ DEFAULTS = {
         exploration=0.1,
         eval_episodes=10,
     ),
+    # Ant-Navigation: a modest budget on 2 CPU cores (~40 frames/s per process with two running):
+    # 100k frames per source, checkpointed every 25k so an interrupted run loses little. The
+    # paper does not give its budget; issue 7 asks only that each source policy does better on
+    # its own task than the others' policies (the cross-task matrix in results.json).
     "ant": dict(
         algo="td3",
-        frames=300_000,
-        max_frames=300_000,
+        frames=100_000,
+        max_frames=100_000,
         num_cells=(256, 256),
         eval_max_steps=100,
         likelihood="mlp",
