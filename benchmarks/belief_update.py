@@ -56,8 +56,9 @@ def signal_for(obs_dim: int, act_dim: int, y_dim: int) -> TransitionSignal:
                obs_dim + 1: ("reward", "next_observation")}[y_dim]
     return TransitionSignal(obs_dim, act_dim, targets=targets, delta=False)
 FULL = dict(ranks=(64, 128, 256, "auto"), gp_sizes=(200, 1000, 2000), gp_tasks=(4, 16), batches=(1, 64), mlp_tasks=(4, 64),
-            repeats=30, peer_budget_s=20.0, max_peer_bytes=6e9)
-QUICK = dict(ranks=(16, "auto"), gp_sizes=(50,), gp_tasks=(2,), batches=(1, 3), mlp_tasks=(2,), repeats=2,
+            mlp_cells=((256, 256),), repeats=30, peer_budget_s=20.0, max_peer_bytes=6e9)
+QUICK = dict(ranks=(16, "auto"), gp_sizes=(50,), gp_tasks=(2,), batches=(1, 3), mlp_tasks=(2,),
+             mlp_cells=((256, 256),), repeats=2,
              peer_budget_s=5.0, max_peer_bytes=1e8)
 GP_DOMAINS_QUICK = ("nav2d", "lunarlander_env")
 
@@ -312,46 +313,52 @@ def env_step_ms(cfg) -> dict:
 
 # -- MLP -------------------------------------------------------------------------------------
 def bench_mlp(cfg, out):
-    for name, (obs_dim, act_dim, y_dim) in MLP_DIMS.items():
-        signal = signal_for(obs_dim, act_dim, y_dim)
-        dx = obs_dim + act_dim
-        for n in cfg["mlp_tasks"]:
-            torch.manual_seed(0)
-            nets = [MLP(in_features=dx, out_features=y_dim, num_cells=[256, 256],
-                        activation_class=nn.ReLU) for _ in range(n)]
-            states = []
-            for net in nets:
-                lin = [m for m in net.modules() if isinstance(m, nn.Linear)]
-                states.append({"weights": [m.weight.detach() for m in lin],
-                               "biases": [m.bias.detach() for m in lin],
-                               "x_mean": torch.zeros(dx), "x_std": torch.ones(dx),
-                               "y_mean": torch.zeros(y_dim), "y_std": torch.ones(y_dim),
-                               "variance": torch.full((y_dim,), 0.1)})
-            ours = MLPTransitionLikelihood(signal, states, num_cells=(256, 256))
-            for B in cfg["batches"]:
-                x = torch.randn(B, dx)
-                y = torch.randn(B, y_dim)
-                log_belief = torch.full((B, n), -math.log(n), dtype=torch.float64)
+    for cells in cfg["mlp_cells"]:
+        for name, (obs_dim, act_dim, y_dim) in MLP_DIMS.items():
+            _bench_mlp_dims(cfg, out, tuple(cells), name, obs_dim, act_dim, y_dim)
 
-                def loop_ll():
-                    with torch.no_grad():
-                        means = torch.stack([net(x) for net in nets])  # [n, B, y]
-                    r2 = (y.double() - means.double()).square()
-                    return (-0.5 * (math.log(2 * math.pi * 0.1) + r2 / 0.1).sum(-1)).mT
 
-                ref = loop_ll()
-                row = dict(model="mlp", domain=name, x_dim=dx, y_dim=y_dim, n=n, B=B)
+def _bench_mlp_dims(cfg, out, cells, name, obs_dim, act_dim, y_dim):
+    signal = signal_for(obs_dim, act_dim, y_dim)
+    dx = obs_dim + act_dim
+    for n in cfg["mlp_tasks"]:
+        torch.manual_seed(0)
+        nets = [MLP(in_features=dx, out_features=y_dim, num_cells=list(cells),
+                    activation_class=nn.ReLU) for _ in range(n)]
+        states = []
+        for net in nets:
+            lin = [m for m in net.modules() if isinstance(m, nn.Linear)]
+            states.append({"weights": [m.weight.detach() for m in lin],
+                           "biases": [m.bias.detach() for m in lin],
+                           "x_mean": torch.zeros(dx), "x_std": torch.ones(dx),
+                           "y_mean": torch.zeros(y_dim), "y_std": torch.ones(y_dim),
+                           "variance": torch.full((y_dim,), 0.1)})
+        ours = MLPTransitionLikelihood(signal, states, num_cells=cells)
+        for B in cfg["batches"]:
+            x = torch.randn(B, dx)
+            y = torch.randn(B, y_dim)
+            log_belief = torch.full((B, n), -math.log(n), dtype=torch.float64)
+
+            def loop_ll():
                 with torch.no_grad():
-                    t_ours = median_ms(lambda: bayes(log_belief, ours._log_likelihood_xy(x, y)),
-                                       cfg["repeats"] * 3, cfg["peer_budget_s"])
-                    err = (ours._log_likelihood_xy(x, y) - ref).abs().max().item()
-                    t_loop = median_ms(lambda: bayes(log_belief, loop_ll()), cfg["repeats"] * 3,
-                                       cfg["peer_budget_s"])
-                for r in (dict(row, method="ours", median_ms=t_ours, max_abs_ll_error=err),
-                          dict(row, method="mlp_loop", median_ms=t_loop, max_abs_ll_error=0.0)):
-                    r["ratio_vs_ours"] = r["median_ms"] / t_ours
-                    out.append(r)
-                    print(_fmt(r), flush=True)
+                    means = torch.stack([net(x) for net in nets])  # [n, B, y]
+                r2 = (y.double() - means.double()).square()
+                return (-0.5 * (math.log(2 * math.pi * 0.1) + r2 / 0.1).sum(-1)).mT
+
+            ref = loop_ll()
+            row = dict(model="mlp", domain=name, x_dim=dx, y_dim=y_dim, n=n, B=B,
+                       num_cells=list(cells))
+            with torch.no_grad():
+                t_ours = median_ms(lambda: bayes(log_belief, ours._log_likelihood_xy(x, y)),
+                                   cfg["repeats"] * 3, cfg["peer_budget_s"])
+                err = (ours._log_likelihood_xy(x, y) - ref).abs().max().item()
+                t_loop = median_ms(lambda: bayes(log_belief, loop_ll()), cfg["repeats"] * 3,
+                                   cfg["peer_budget_s"])
+            for r in (dict(row, method="ours", median_ms=t_ours, max_abs_ll_error=err),
+                      dict(row, method="mlp_loop", median_ms=t_loop, max_abs_ll_error=0.0)):
+                r["ratio_vs_ours"] = r["median_ms"] / t_ours
+                out.append(r)
+                print(_fmt(r), flush=True)
 
 
 def _fmt(r):
@@ -372,9 +379,14 @@ def main(argv=None):
     p.add_argument("--gp-domains", nargs="+", choices=sorted(GP_DIMS), default=None,
                    help="GP dims to run (default: all; --quick: nav2d and lunarlander_env)")
     p.add_argument("--skip-mlp", action="store_true")
+    p.add_argument("--mlp-widths", type=int, nargs="+", default=None,
+                   help="hidden width of the two-layer MLP models, one set of rows each "
+                        "(default 256)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    cfg = QUICK if args.quick else FULL
+    cfg = dict(QUICK if args.quick else FULL)
+    if args.mlp_widths:
+        cfg["mlp_cells"] = tuple((w, w) for w in args.mlp_widths)
     rows: list[dict] = []
     t0 = time.time()
     env_steps = env_step_ms(cfg)

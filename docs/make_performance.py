@@ -67,6 +67,8 @@ def belief_update(name: str, d: dict | None) -> list[str]:
               "| recomputed | ranks |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in d["rows"]:
         dims = f"{r['domain']} ({r['x_dim']}, {r['y_dim']})"
+        if r["model"] == "mlp":
+            dims += f", {_cells(r)}" if r.get("num_cells") else ""
         if "median_ms" not in r:
             lines.append(f"| {r['model']} | {dims} | {r.get('N', '')} | {r['n']} | {r['B']} | "
                          f"{r['method']} | skipped: {r['skipped']} | | | | | |")
@@ -86,11 +88,17 @@ def _mlp_share_of_env_step(d: dict) -> list[str]:
             and r["n"] == 4 and r["method"] == "ours" and "median_ms" in r]
     if step is None or not rows:
         return []
-    shares = ", ".join(f"B = {r['B']}: {r['median_ms']:.3f} ms per update, "
+    shares = ", ".join(f"{_cells(r) + ', ' if 'num_cells' in r else ''}B = {r['B']}: {r['median_ms']:.3f} ms per update, "
                        f"{100 * r['median_ms'] / r['B'] / step:.1f}% of a step per env"
                        for r in rows)
     return [f"MLP update with 4 source models at the paper's Humanoid signal (s, a, r) against "
             f"one torchrl Humanoid step ({step:.3f} ms): {shares}.", ""]
+
+
+def _cells(row: dict) -> str:
+    """The hidden layers of an MLP row ("hidden 256x256"); older rows did not record them."""
+    cells = row.get("num_cells")
+    return f"hidden {'x'.join(map(str, cells))}" if cells else ""
 
 
 def reuse_loop(d: dict | None) -> list[str]:
