@@ -83,6 +83,17 @@ def reuse_section(runs: list[dict]) -> list[str]:
 
 
 ZOO = DOCS.parent / "zoo"
+# Libraries too large to commit (100k transitions per task); their recipe's results.json is
+# copied to docs/results/sources-<domain>/ so that this page does not depend on a local build.
+UNCOMMITTED_LIBRARIES = ("ant", "humanoid")
+
+
+def source_records() -> list[dict]:
+    """The ``results.json`` of every committed library, then of the uncommitted ones."""
+    paths = [p for p in sorted(ZOO.glob("*/results.json"))
+             if p.parent.name not in UNCOMMITTED_LIBRARIES]
+    paths += sorted(RESULTS.glob("sources-*/results.json"))
+    return [json.loads(p.read_text()) for p in paths]
 
 
 def sample_size_section(runs: list[dict]) -> list[str]:
@@ -185,8 +196,7 @@ SOURCE_NOTES = {
 def sources_section() -> list[str]:
     lines = ["## Source libraries (`zoo/`)", "",
              "Each source policy evaluated deterministically in its own task (10 episodes).", ""]
-    for path in sorted(ZOO.glob("*/results.json")):
-        r = json.loads(path.read_text())
+    for r in source_records():
         lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "", f"`{r['command']}`", ""]
         if r["domain"] in SOURCE_NOTES:
             lines += [SOURCE_NOTES[r["domain"]], ""]
