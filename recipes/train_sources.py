@@ -37,8 +37,9 @@ from torchrl_bpr.trainers import (
 
 # -- hyperparameters, per domain: everything a run depends on is here ---------------------------
 # A policy trains for `frames`; while it does not yet solve its own task (SOLVED) training goes
-# on in steps of `frames // 2`, up to `max_frames`: TD3 and DQN runs of a fixed length solve
-# these tasks at different frame counts per seed (shared/reference/training-notes.md).
+# on in steps of `extend_frames` (default `frames // 2`), up to `max_frames`: TD3 and DQN runs
+# of a fixed length solve these tasks at different frame counts per seed
+# (shared/reference/training-notes.md).
 SOLVED = {
     "nav2d": lambda ev: ev["terminated_rate"] == 1.0,  # reaches the goal in every episode
     "cartpole": lambda ev: ev["mean_return"] >= 95,  # of 100
@@ -82,18 +83,21 @@ DEFAULTS = {
         exploration=0.1,
         eval_episodes=10,
     ),
-    # LunarLander: evaluated at 200k frames, then every 100k while below 200, up to 500k. The
-    # three sources train independently (seeds per task), so they can run as parallel processes
+    # LunarLander: the three sources train independently (seeds per task), so they can run as parallel processes
     # sharing --work, one --tasks each, and a last run without --tasks assembles the library from
     # their checkpoints (docs/results.md gives the commands and wall times).
     # gamma 0.98, lr 1e-3 and 10k random frames are rl-baselines3-zoo's tuned TD3 settings for
     # LunarLanderContinuous. With the TD3 paper's gamma 0.99, lr 3e-4 and 1k random frames,
     # sources 0 and 2 were unsolved at 300k frames (session 2; source 0 hovered to the 1000-step
-    # limit); with these, source 0 solved at 200k and source 1 at 300k, source 2 not by 400k.
+    # limit); with these, source 0 solved at 200k and source 1 at 300k. Source 2's evaluation
+    # swings between checkpoints (10 episodes: -26.7 at 300k, -20.8 at 450k, 105.5 at 500k; the
+    # trainer's 5-episode one 147 at 350k, -102 at 400k, 221 at 450k), so past 200k it is
+    # evaluated at every 50k checkpoint and kept at the first that solves, up to 800k.
     "lunarlander": dict(
         algo="td3",
         frames=200_000,
-        max_frames=500_000,
+        max_frames=800_000,
+        extend_frames=50_000,
         gamma=0.98,
         lr=1e-3,
         init_random_frames=10_000,
@@ -203,7 +207,7 @@ def train_source(make_env, cfg: dict, args, index: int, out_dir: Path):
     return train_until_solved(
         make_env, trainer_config(cfg["algo"], cfg, args, index),
         solved=SOLVED.get(args.domain), max_frames=cfg["max_frames"],
-        extend_frames=cfg["frames"] // 2, eval_episodes=cfg["eval_episodes"],
+        extend_frames=cfg.get("extend_frames", cfg["frames"] // 2), eval_episodes=cfg["eval_episodes"],
         eval_seed=10_000 + index, out_dir=out_dir, progress=not args.no_progress,
     )
 
