@@ -299,3 +299,21 @@ def test_auto_rank_is_low_on_smooth_data_and_exact_on_rough_data():
     assert [g["key"][2] for g in auto._groups] == [None]
     exact = GPTransitionLikelihood.from_datasets(rough_sig, rough)
     assert torch.equal(auto.log_likelihood(rough[0][:20]), exact.log_likelihood(rough[0][:20]))
+
+
+def test_mlp_constant_feature_is_only_centred():
+    """A feature constant in a task's data (a goal in the observation) keeps scale 1: another
+    value of it moves the prediction by O(1), not by 1e6."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(300, 3, generator=g)
+    x[:, 2] = 0.7  # constant input
+    y = torch.cat([x[:, :1] * 2, torch.full((300, 1), -1.0)], 1)  # second output constant
+    state = fit_mlp(x, y, num_cells=(16,), steps=200)
+    assert state["x_std"][2].item() == 1.0 and state["y_std"][1].item() == 1.0
+    assert state["x_std"][0].item() != 1.0
+    sig = TransitionSignal(2, 1, targets=("next_observation",), delta=False)
+    lik = MLPTransitionLikelihood(sig, [state], num_cells=(16,))
+    shifted = x[:5].clone()
+    shifted[:, 2] += 1.0
+    moved = (lik.predict(shifted) - lik.predict(x[:5])).abs().max().item()
+    assert 0 < moved < 10

@@ -66,3 +66,22 @@ def test_committed_library_policies_solve_their_tasks(domain):
     for j, task in enumerate(library.tasks):
         ll = lik.log_likelihood(task.transitions[:200]).sum(0)
         assert ll.argmax().item() == j, (task.name, ll)
+
+
+def test_model_check_recipe_on_committed_library(tmp_path):
+    """recipes/model_check.py: the held-out transitions of each nav2d task are most likely
+    under that task's own model (its samples past the 200 the GP was fitted on)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "model_check", ZOO.parent / "recipes" / "model_check.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    out = tmp_path / "check.json"
+    result = recipe.main(["--library", str(ZOO / "nav2d"), "--count", "50", "--out", str(out)])
+    assert result["start"] == 200 and json.loads(out.read_text())["count"] == 50
+    for i, row in enumerate(result["tasks"]):
+        assert row["own_model_most_likely"] > 0.9, row
+        assert max(range(4), key=row["mean_log_likelihood"].__getitem__) == i
+    with pytest.raises(ValueError, match="out of range"):
+        recipe.main(["--library", str(ZOO / "nav2d"), "--start", "1990", "--count", "50"])

@@ -32,7 +32,15 @@ _LOG_2PI = math.log(2 * math.pi)
 
 
 def _standardise(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    return t.mean(0), t.std(0, unbiased=False).clamp_min(1e-6)
+    """Per-feature mean and scale; a feature (near) constant in the data keeps scale 1.
+
+    A task's data can hold features that never vary: the goal, which is in the MuJoCo
+    observations, or contact forces of bodies that never touch anything. Dividing by their
+    ~0 std would blow up any other value by 1e6 (log-likelihoods of -1e12 on the other tasks'
+    data), so, as scikit-learn's StandardScaler, such features are only centred.
+    """
+    std = t.std(0, unbiased=False)
+    return t.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
 
 
 def fit_mlp(
