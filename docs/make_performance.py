@@ -33,7 +33,7 @@ BELIEF_UPDATE_FILES = {
     "belief_update": "python benchmarks/belief_update.py --out benchmarks/results/belief_update.json",
     "belief_update_fast_gp": "python benchmarks/belief_update.py --skip-mlp --gp-domains "
     "lunarlander_env lunarlander --out benchmarks/results/belief_update_fast_gp.json",
-    "belief_update_mlp": "python benchmarks/belief_update.py --skip-gp "
+    "belief_update_mlp": "python benchmarks/belief_update.py --skip-gp --mlp-widths 256 128 "
     "--out benchmarks/results/belief_update_mlp.json",
 }
 
@@ -88,7 +88,7 @@ def _mlp_share_of_env_step(d: dict) -> list[str]:
             and r["n"] == 4 and r["method"] == "ours" and "median_ms" in r]
     if step is None or not rows:
         return []
-    shares = ", ".join(f"{_cells(r) + ', ' if 'num_cells' in r else ''}B = {r['B']}: {r['median_ms']:.3f} ms per update, "
+    shares = "; ".join(f"{_cells(r) + ', ' if 'num_cells' in r else ''}B = {r['B']}: {r['median_ms']:.3f} ms per update, "
                        f"{100 * r['median_ms'] / r['B'] / step:.1f}% of a step per env"
                        for r in rows)
     return [f"MLP update with 4 source models at the paper's Humanoid signal (s, a, r) against "

@@ -137,7 +137,11 @@ DEFAULTS = {
         model_samples=50_000,
         exploration=0.1,
         eval_episodes=10,
-        likelihood_config={"variance": 1.0},
+        # Hidden 128x128 reward models: with 4 of them a belief update costs 0.047 ms, 7.6% of a
+        # torchrl Humanoid step; with 256x256 it is 0.138 ms, 22% (issue 7 asks < 10%;
+        # benchmarks/results/belief_update_mlp.json). The four nets' weights must fit the
+        # core's 2 MB L2: at B = 1 each layer is a matrix-vector product bound by memory.
+        likelihood_config={"variance": 1.0, "num_cells": (128, 128)},
     ),
 }
 
