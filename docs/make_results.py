@@ -33,7 +33,7 @@ def load(kind: str) -> list[dict]:
 
 
 def reuse_section(runs: list[dict]) -> list[str]:
-    lines = ["## Policy reuse on near target tasks (paper Table 1)", ""]
+    lines = ["## Policy reuse on near target tasks (paper Tables 1 and 3)", ""]
     if not runs:
         return lines + ["No reuse results yet.", ""]
     lines += [
@@ -96,8 +96,13 @@ def source_records() -> list[dict]:
     return [json.loads(p.read_text()) for p in paths]
 
 
+def _model_kind(run: dict) -> str:
+    kind = run["config"].get("likelihood")
+    return {"gp": "GP", "mlp": "MLP"}.get(kind, "observation model")
+
+
 def sample_size_section(runs: list[dict]) -> list[str]:
-    lines = ["## Observation-model sample size (paper Table 2)", ""]
+    lines = ["## Observation-model sample size (paper Tables 2 and 4)", ""]
     if not runs:
         return lines + ["No sample-size results yet.", ""]
     for r in runs:
@@ -106,7 +111,8 @@ def sample_size_section(runs: list[dict]) -> list[str]:
         lines += [
             f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
             f"`{r['config']['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
-            f"{len(r['targets'])} targets; the GP refitted on the first N samples of each task)", "",
+            f"{len(r['targets'])} targets; the {_model_kind(r)} refitted on the first N samples of "
+            "each task)", "",
             "| N | " + " | ".join(str(n) for n in sizes) + " | oracle |",
             "|---|" + "---|" * (len(sizes) + 1),
             "| mean return | " + " | ".join(
@@ -161,6 +167,17 @@ def continual_section(runs: list[dict]) -> list[str]:
 
 
 REUSE_NOTES = {
+    "ant": (
+        "MLP observation models (signal (s, a, r, s'), eps^2 = 0.1, 2x256 hidden, fitted on "
+        "50k transitions per task) on the library of 100k-frame TD3 sources (not committed; "
+        "see Source libraries below). The method loses to the oracle mostly in the first "
+        "episode (-103.6 against -82.8) while the belief settles (median 2 steps); after the "
+        "last episode it holds the oracle's policy in 99% of the runs. Models of an earlier "
+        "build of the same library divided the constant goal inputs by a clamped std of 1e-6, "
+        "so every other task's data scored about -1e12 and the goal alone told the tasks "
+        "apart: the method then scored -82.89 (identification median 1 step). With constant "
+        "features only centred, the models judge the dynamics, at a cost of 3.4 points here."
+    ),
     "lunarlander": (
         "With the rebuilt library (sources 0 and 1 solve their tasks, source 2 does not): 10 "
         "trials, 100 BPR model episodes. Because policy 2 is weak, the oracle's best policy on "
@@ -173,6 +190,23 @@ REUSE_NOTES = {
 # How a library was actually made, where the recorded command (the last, assembling run) does not
 # tell the whole story.
 SOURCE_NOTES = {
+    "ant": (
+        "Not committed (351 MB: 100k transitions per task); the command above remakes it. "
+        "A modest budget: 100k TD3 frames per source (the paper gives none), trained as "
+        "parallel processes sharing the checkpoints, `python recipes/train_sources.py --domain "
+        "ant --tasks I --out /tmp/ant-I --work zoo/.work-ant --threads 1 --no-progress`: "
+        "sources 0 and 1 beside a LunarLander run (3 processes on 2 cores, ~40 frames/s each, "
+        "~44 min), then 2 and 3 as a pair (~75-87 frames/s each, ~22 min). The command above "
+        "then assembled the library from the checkpoints in 9 min (sampling 100k transitions "
+        "per task, fitting the MLPs on the first 50k, the cross-task matrix). Every policy "
+        "reaches its goal in 8-10 of 10 episodes and does far better in its own task than any "
+        "other policy. Held-out check, `python recipes/model_check.py --library zoo/ant --count "
+        "2000 --out docs/results/sources-ant/model_check.json` (stored transitions "
+        "50,000-51,999 of each task, which no model was fitted on): the own task's model has "
+        "the highest mean log-likelihood on every task (ant-0: -10.5 against -35.9 to -210; "
+        "ant-3: -190 against -265 to -806) and is the most likely model for 58-92% of single "
+        "transitions; the belief multiplies these over steps."
+    ),
     "lunarlander": (
         "Made in two stages on this 2-core machine, with rl-baselines3-zoo's TD3 settings for "
         "LunarLanderContinuous (gamma 0.98, lr 1e-3, 10k random frames; with the TD3 paper's "
