@@ -96,6 +96,11 @@ def source_records() -> list[dict]:
     return [json.loads(p.read_text()) for p in paths]
 
 
+def _ci(stats: dict) -> str:
+    low, high = stats["ci95"]
+    return f"[{low:.1f}, {high:.1f}]"
+
+
 def _model_kind(run: dict) -> str:
     kind = run["config"].get("likelihood")
     return {"gp": "GP", "mlp": "MLP"}.get(kind, "observation model")
@@ -118,6 +123,8 @@ def sample_size_section(runs: list[dict]) -> list[str]:
             "| mean return | " + " | ".join(
                 f"{m[f'ours_n{n}']['mean_return']:.2f} +- {m[f'ours_n{n}']['stderr']:.2f}" for n in sizes)
             + f" | {m['oracle']['mean_return']:.2f} |",
+            "| 95% CI | " + " | ".join(_ci(m[f"ours_n{n}"]) for n in sizes)
+            + f" | {_ci(m['oracle'])} |",
             "| identification steps (median) | " + " | ".join(
                 f"{m[f'ours_n{n}']['identification_steps_median']:g}" for n in sizes) + " | |",
             "| correct source | " + " | ".join(
