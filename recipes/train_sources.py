@@ -126,10 +126,12 @@ DEFAULTS = {
         eval_episodes=10,
         likelihood_config={"variance": 0.1},
     ),
+    # Humanoid-Navigation: a modest budget too, 150k frames per source (checkpoints every
+    # 37.5k); a first estimate on 2 cores, to be judged by the cross-task matrix.
     "humanoid": dict(
         algo="td3",
-        frames=1_000_000,
-        max_frames=1_000_000,
+        frames=150_000,
+        max_frames=150_000,
         num_cells=(256, 256),
         eval_max_steps=1000,
         likelihood="mlp",
