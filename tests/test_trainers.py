@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 
 import pytest
 import torch
@@ -148,6 +149,16 @@ class TestTrainer:
         again = train(_CrashAfter(make_env, 3), cfg, out_dir=tmp_path, progress=False)
         assert again.history == first.history and again.frames == first.frames
         assert _same_weights(again.policy, first.policy)
+
+    def test_resume_past_total_frames_warns(self, algo, tmp_path, caplog):
+        """A checkpoint beyond total_frames trains nothing; the log says so."""
+        train, cfg, make_env = ALGOS[algo]
+        first = train(make_env, cfg, out_dir=tmp_path, progress=False)
+        with caplog.at_level(logging.WARNING):
+            again = train(make_env, dataclasses.replace(cfg, total_frames=cfg.frames_per_batch),
+                          out_dir=tmp_path, progress=False)
+        assert again.frames == first.frames and _same_weights(again.policy, first.policy)
+        assert any("past total_frames" in r.getMessage() for r in caplog.records)
 
     def test_resume_rejects_changed_config(self, algo, tmp_path):
         train, cfg, make_env = ALGOS[algo]

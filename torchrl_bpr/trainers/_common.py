@@ -402,6 +402,11 @@ def run_off_policy(
             runner.restore()
             last_path = runner.resume_path
             log.info("%s: resumed from %s at frame %d", agent.algo, last_path, run_state["frames"])
+            if run_state["frames"] > config.total_frames:
+                log.warning(
+                    "%s: the checkpoint in %s is at frame %d, past total_frames=%d: nothing is "
+                    "trained and the result is the checkpoint's policy",
+                    agent.algo, ckpt_dir, run_state["frames"], config.total_frames)
 
     eval_env = make_env()
     evaluator = make_evaluator(eval_env, agent.policy, config)
