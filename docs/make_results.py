@@ -190,7 +190,11 @@ REUSE_NOTES = {
         "trials, 100 BPR model episodes. Because policy 2 is weak, the oracle's best policy on "
         "target (0, 0.45), whose nearest source is 2, is policy 0, so 'correct source' (the "
         "oracle's choice) is not quite finding the nearest dynamics. Identification is slow here "
-        "(median 270 steps, against 1-1.5 on the other domains); why was not investigated."
+        "(median 270 steps, against 1-2 on the other domains). A clue, not an explanation: "
+        "on held-out source-task transitions (`python recipes/model_check.py --library "
+        "zoo/lunarlander --count 1000`, samples 500-1499) the own model beats the others by "
+        "only 0.5-1 nat per step on average and is the most likely for 79-90% of single "
+        "steps; on Ant the margins are tens of nats."
     ),
 }
 
