@@ -83,9 +83,9 @@ DEFAULTS = {
         exploration=0.1,
         eval_episodes=10,
     ),
-    # LunarLander: the three sources train independently (seeds per task), so they can run as parallel processes
-    # sharing --work, one --tasks each, and a last run without --tasks assembles the library from
-    # their checkpoints (docs/results.md gives the commands and wall times).
+    # LunarLander: the three sources train independently (seeds per task), so they can run as
+    # parallel processes sharing --work, one --tasks each, and a last run without --tasks
+    # assembles the library from their checkpoints (docs/results.md: commands, wall times).
     # gamma 0.98, lr 1e-3 and 10k random frames are rl-baselines3-zoo's tuned TD3 settings for
     # LunarLanderContinuous. With the TD3 paper's gamma 0.99, lr 3e-4 and 1k random frames,
     # sources 0 and 2 were unsolved at 300k frames (session 2; source 0 hovered to the 1000-step
@@ -109,8 +109,8 @@ DEFAULTS = {
         exploration=0.1,
         eval_episodes=10,
     ),
-    # Ant-Navigation: a modest budget on 2 CPU cores (~40 frames/s per process with two running):
-    # 100k frames per source, checkpointed every 25k so an interrupted run loses little. The
+    # Ant-Navigation: a modest budget on 2 CPU cores (75-87 frames/s per process with two
+    # running, ~40 with three): 100k frames per source, checkpointed every 25k. The
     # paper does not give its budget; issue 7 asks only that each source policy does better on
     # its own task than the others' policies (the cross-task matrix in results.json).
     "ant": dict(
@@ -213,7 +213,8 @@ def train_source(make_env, cfg: dict, args, index: int, out_dir: Path):
     return train_until_solved(
         make_env, trainer_config(cfg["algo"], cfg, args, index),
         solved=SOLVED.get(args.domain), max_frames=cfg["max_frames"],
-        extend_frames=cfg.get("extend_frames", cfg["frames"] // 2), eval_episodes=cfg["eval_episodes"],
+        extend_frames=cfg.get("extend_frames", cfg["frames"] // 2),
+        eval_episodes=cfg["eval_episodes"],
         eval_seed=10_000 + index, out_dir=out_dir, progress=not args.no_progress,
     )
 

@@ -251,7 +251,7 @@ class MLPTransitionLikelihood(TransitionLikelihood):
     def _hidden(self, x: torch.Tensor) -> torch.Tensor:
         """The last hidden layer of every task's network: ``[n, M, h]`` (``x`` if none)."""
         s = self._stacked
-        h = x.float().unsqueeze(0).expand(self.num_tasks, -1, -1).contiguous()
+        h = x.float().unsqueeze(0).expand(self.num_tasks, -1, -1)
         for wt, b in zip(s["wt"][:-1], s["b"][:-1]):
             h = self._act(torch.baddbmm(b, h, wt))
         return h
