@@ -180,7 +180,7 @@ REUSE_NOTES = {
         "see Source libraries below). The method loses to the oracle mostly in the first "
         "episode (-103.6 against -82.8) while the belief settles (median 2 steps); after the "
         "last episode it holds the oracle's policy in 99% of the runs. Models of an earlier "
-        "build of the same library divided the constant goal inputs by a clamped std of 1e-6, "
+        "build of the same library (the code before commit 0d788c5) divided the constant goal inputs by a clamped std of 1e-6, "
         "so every other task's data scored about -1e12 and the goal alone told the tasks "
         "apart: the method then scored -82.89 (identification median 1 step). With constant "
         "features only centred, the models judge the dynamics, at a cost of 3.4 points here."
