@@ -233,7 +233,10 @@ SOURCE_NOTES = {
         ">= 200). Its +0.5 on the lateral command leaves only one side booster usable (gymnasium "
         "fires the left one below -0.5, which `clip(a + 0.5)` never reaches), and at 300k frames "
         "it still flips or drifts off in most episodes; policy 0 scores better in task 2 than "
-        "policy 2 does."
+        "policy 2 does. Trained on to 800k frames (same command, evaluated at every 50k "
+        "checkpoint), it did not solve either: the trainer's 5-episode evaluations swung "
+        "between -102 and 221, the recipe's 10-episode one was 128.2 at 800k; the committed "
+        "library keeps the 300k policy."
     ),
 }
 

@@ -92,7 +92,8 @@ DEFAULTS = {
     # limit); with these, source 0 solved at 200k and source 1 at 300k. Source 2's evaluation
     # swings between checkpoints (10 episodes: -26.7 at 300k, -20.8 at 450k, 105.5 at 500k; the
     # trainer's 5-episode one 147 at 350k, -102 at 400k, 221 at 450k), so past 200k it is
-    # evaluated at every 50k checkpoint and kept at the first that solves, up to 800k.
+    # evaluated at every 50k checkpoint and kept at the first that solves, up to 800k (none
+    # did, session 4: the recipe's evaluation was 128.2 at 800k).
     "lunarlander": dict(
         algo="td3",
         frames=200_000,
