@@ -93,8 +93,10 @@ DEFAULTS = {
     # swings between checkpoints (10 episodes: -26.7 at 300k, -20.8 at 450k, 105.5 at 500k; the
     # trainer's 5-episode one 147 at 350k, -102 at 400k, 221 at 450k), so past 200k it is
     # evaluated at every 50k checkpoint and kept at the first that solves, up to 800k (none
-    # did, session 4: the recipe's evaluation was 128.2 at 800k).
+    # did, session 4: the recipe's evaluation was 128.2 at 800k). So source 2 is retrained from
+    # seed 2001 (seed_offsets: its checkpoints go to <work>/lunarlander-2-seed2001).
     "lunarlander": dict(
+        seed_offsets={2: 1},
         algo="td3",
         frames=200_000,
         max_frames=800_000,
@@ -192,7 +194,7 @@ def trainer_config(algo: str, cfg: dict, args, task_index: int):
         total_frames=cfg["frames"],
         num_cells=tuple(cfg["num_cells"]),
         eval_max_steps=cfg["eval_max_steps"],
-        seed=args.seed + 1000 * task_index,
+        seed=task_seed(cfg, args, task_index),
         num_threads=args.threads,
         **{k: cfg[k] for k in ("lr", "gamma", "init_random_frames") if k in cfg},
     )
@@ -203,6 +205,18 @@ def trainer_config(algo: str, cfg: dict, args, task_index: int):
         eval_every=max(fpb, cfg.get("eval_every") or cfg["frames"] // 4),
         checkpoint_every=_multiple(cfg["frames"] // 4, fpb),
     )
+
+
+def task_seed(cfg: dict, args, index: int) -> int:
+    """The training seed of source ``index``: ``--seed + 1000 * index`` plus the domain's offset."""
+    return args.seed + 1000 * index + cfg.get("seed_offsets", {}).get(index, 0)
+
+
+def run_dir(work: Path, cfg: dict, args, name: str, index: int) -> Path:
+    """Checkpoints of source ``index``; a reseeded source gets its own (its seed is in the name)."""
+    if cfg.get("seed_offsets", {}).get(index, 0) == 0:
+        return work / name
+    return work / f"{name}-seed{task_seed(cfg, args, index)}"
 
 
 def _multiple(value: int, base: int) -> int:
@@ -277,7 +291,8 @@ def main(argv=None) -> dict:
         name, params = f"{args.domain}-{i}", info.sources[i]
         make_env = functools.partial(envs.make, args.domain, **params)
         t0 = time.time()
-        result, evaluation = train_source(make_env, cfg, args, i, work / name)
+        out_dir = run_dir(work, cfg, args, name, i)
+        result, evaluation = train_source(make_env, cfg, args, i, out_dir)
         trained[i] = (result, evaluation, time.time() - t0)
         print(
             f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, terminated "
@@ -302,6 +317,7 @@ def main(argv=None) -> dict:
         entry = {
             "name": name,
             "params": params,
+            "seed": task_seed(cfg, args, i),
             "frames": result.frames,
             "train_wall_seconds": round(result.wall_seconds, 1),
             "total_wall_seconds": round(seconds, 1),

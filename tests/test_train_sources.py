@@ -58,3 +58,16 @@ def test_cartpole_smoke_uses_dqn(tmp_path):
     library = PolicyLibrary.load(out)
     assert library[0].policy_config["kind"] == "qvalue"
     assert library.signal.discrete and library[0].params == {"force": -5.0}
+
+
+def test_reseeded_source_trains_in_its_own_work_dir(tmp_path, monkeypatch):
+    recipe = load_recipe()
+    monkeypatch.setitem(recipe.DEFAULTS, "nav2d", {**recipe.DEFAULTS["nav2d"], "seed_offsets": {1: 7}})
+    out, work = tmp_path / "nav2d", tmp_path / "work"
+    recipe.main(["--domain", "nav2d", "--out", str(out), "--work", str(work), "--frames", "200",
+                 "--max-frames", "200", "--samples", "40", "--model-samples", "20", "--num-cells", "8",
+                 "--eval-episodes", "1", "--tasks", "0", "1", "--no-progress"])
+    # source 1 trains from seed 1007, not 1000, and never resumes the checkpoints of seed 1000
+    assert sorted(p.name for p in work.iterdir()) == ["nav2d-0", "nav2d-1-seed1007"]
+    results = json.loads((out / "results.json").read_text())
+    assert [s["seed"] for s in results["sources"]] == [0, 1007]
