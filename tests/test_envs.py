@@ -316,7 +316,7 @@ def test_humanoid_radius_termination_and_bonus(offset, reached):
     assert info["is_success"] == reached == env.reached()
     assert info["is_healthy"]  # standing: only the goal can end the episode here
     assert terminated == reached
-    expected = 5.0 - info["distance"] + (100.0 if reached else 0.0) + info["reward_contact"]
+    expected = 5.0 - info["distance"] + (1000.0 if reached else 0.0) + info["reward_contact"]
     assert reward == pytest.approx(expected + info["reward_ctrl"])
 
 

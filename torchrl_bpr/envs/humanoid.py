@@ -40,7 +40,8 @@ class HumanoidNavEnv(GoalNavigationMixin, HumanoidEnv):
     - ctrl_cost_weight * ||a||^2 - min(contact_cost_weight * ||cfrc_ext||^2, 10)``: the alive
     bonus, distance, goal bonus, control and impact (contact) costs of the paper, with
     Humanoid's own weights (alive 5, control 0.1, contact 5e-7 capped at 10) and a goal bonus of
-    100. Terminated when the torso x-y is within ``radius`` of the goal or the humanoid falls
+    1000: large enough that reaching the goal is worth more than standing still (the alive bonus
+    is worth at most 5 / (1 - 0.99) = 500 discounted). Terminated when the torso x-y is within ``radius`` of the goal or the humanoid falls
     (torso z outside ``(1.0, 2.0)``). The 1000-step limit is the ``TimeLimit`` of the registered
     id ``"torchrl_bpr/HumanoidNav-v0"``.
 
@@ -72,7 +73,7 @@ class HumanoidNavEnv(GoalNavigationMixin, HumanoidEnv):
         goal: tuple[float, float] = (0.6, 0.6),
         radius: float = 0.4,
         *,
-        goal_bonus: float = 100.0,
+        goal_bonus: float = 1000.0,
         healthy_reward: float = 5.0,
         ctrl_cost_weight: float = 0.1,
         contact_cost_weight: float = 5e-7,
@@ -124,7 +125,7 @@ class HumanoidNavEnv(GoalNavigationMixin, HumanoidEnv):
         distance = self.distance()
         reached = distance <= self.radius
         healthy = bool(self.is_healthy)
-        alive = float(self.healthy_reward)
+        alive = float(self.healthy_reward)  # gymnasium: 0 once unhealthy
         ctrl_cost = float(self.control_cost(action))
         contact_cost = float(self.contact_cost)
         bonus = self.goal_bonus if reached else 0.0
