@@ -248,26 +248,36 @@ def sources_section() -> list[str]:
         lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "", f"`{r['command']}`", ""]
         if r["domain"] in SOURCE_NOTES:
             lines += [SOURCE_NOTES[r["domain"]], ""]
-        lines += [
-                  "| task | parameters | mean return | episodes ending in termination | "
-                  "frames | training wall time (s) |", "|---|---|---|---|---|---|"]
+        goal = any("success_rate" in src for src in r["sources"])
+        lines += ["| task | parameters | mean return | episodes ending in termination | "
+                  + ("reaches the goal | " if goal else "") + "frames | training wall time (s) |",
+                  "|---|---|---|---|" + ("---|" if goal else "") + "---|---|"]
         for src in r["sources"]:
+            reached = (f"{_share(src.get('success_rate'))} | " if goal else "")
             lines.append(f"| {src['name']} | {json.dumps(src['params'])} | {src['mean_return']:.1f} | "
-                         f"{100 * src['terminated_rate']:.0f}% | {src['frames']} | "
+                         f"{100 * src['terminated_rate']:.0f}% | {reached}{src['frames']} | "
                          f"{src['train_wall_seconds']:.0f} |")
         lines.append("")
         if "cross_task_returns" in r:
             c = r["cross_task_returns"]
+            success = c.get("success_rate")
             lines += [f"Cross-task returns: policy (row) in task (column), mean of {c['episodes']} "
-                      "deterministic episodes; the diagonal is each policy in its own task.", "",
-                      "| policy | " + " | ".join(c["tasks"]) + " |",
+                      "deterministic episodes; the diagonal is each policy in its own task"
+                      + (", in brackets the share of episodes reaching the goal." if success else "."),
+                      "", "| policy | " + " | ".join(c["tasks"]) + " |",
                       "|---|" + "---|" * len(c["tasks"])]
-            for name, row in zip(c["policies"], c["mean_return"]):
-                cells = [f"**{v:.1f}**" if i == j else f"{v:.1f}"
-                         for j, v in enumerate(row) for i in [c["policies"].index(name)]]
+            for i, (name, row) in enumerate(zip(c["policies"], c["mean_return"])):
+                cells = []
+                for j, v in enumerate(row):
+                    cell = f"{v:.1f}" + (f" ({_share(success[i][j])})" if success else "")
+                    cells.append(f"**{cell}**" if i == j else cell)
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
             lines.append("")
     return lines
+
+
+def _share(rate) -> str:
+    return "-" if rate is None else f"{100 * rate:.0f}%"
 
 
 def page() -> str:

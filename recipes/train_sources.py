@@ -231,6 +231,7 @@ def train_source(make_env, cfg: dict, args, index: int, out_dir: Path):
         extend_frames=cfg.get("extend_frames", cfg["frames"] // 2),
         eval_episodes=cfg["eval_episodes"],
         eval_seed=10_000 + index, out_dir=out_dir, progress=not args.no_progress,
+        success_key=envs.get_domain(args.domain).success_key,
     )
 
 
@@ -351,16 +352,23 @@ def main(argv=None) -> dict:
 
 
 def cross_task_returns(domain: str, library: PolicyLibrary, episodes: int) -> dict:
-    """Mean deterministic return of policy i (rows) in task j (columns), same seeds as step 1."""
-    matrix = []
+    """Mean deterministic return (and, in the goal domains, the share of episodes reaching the
+    goal) of policy i (rows) in task j (columns), same seeds as step 1."""
+    success_key = envs.get_domain(domain).success_key
+    returns, success = [], []
     for policy in library.policies:
-        row = []
+        returns.append([])
+        success.append([])
         for j, task in enumerate(library.tasks):
             make_env = functools.partial(envs.make, domain, **task.params)
-            row.append(evaluate_policy(make_env, policy, episodes, seed=10_000 + j)["mean_return"])
-        matrix.append(row)
-    return {"policies": library.names, "tasks": library.names, "episodes": episodes,
-            "mean_return": matrix}
+            ev = evaluate_policy(make_env, policy, episodes, seed=10_000 + j, success_key=success_key)
+            returns[-1].append(ev["mean_return"])
+            success[-1].append(ev.get("success_rate"))
+    out = {"policies": library.names, "tasks": library.names, "episodes": episodes,
+           "mean_return": returns}
+    if success_key is not None:
+        out["success_rate"] = success
+    return out
 
 
 def _write_json(path: Path, obj) -> None:

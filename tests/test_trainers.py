@@ -285,3 +285,17 @@ def test_collect_transitions_exploration():
 
 if __name__ == "__main__":
     pytest.main([__file__, "-q"])
+
+
+def test_evaluate_policy_reads_success_from_info():
+    from torchrl_bpr import envs
+    from torchrl_bpr.harness import goal_policy
+    from torchrl_bpr.trainers import evaluate_policy
+
+    make_env = functools.partial(envs.make, "nav2d", goal=(2.0, 0.0))
+    key = envs.get_domain("nav2d").success_key
+    towards = evaluate_policy(make_env, goal_policy((2.0, 0.0), gain=10.0), 2, success_key=key)
+    away = evaluate_policy(make_env, goal_policy((-50.0, 0.0), gain=10.0), 2, success_key=key)
+    assert towards["success_rate"] == 1.0 and towards["mean_length"] < 100
+    assert away["success_rate"] == 0.0 and away["mean_length"] == 100
+    assert "success_rate" not in evaluate_policy(make_env, goal_policy((2.0, 0.0)), 1)

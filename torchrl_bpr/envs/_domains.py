@@ -56,6 +56,8 @@ class DomainInfo:
         action_dim: size of the action (the number of actions for a discrete domain).
         discrete_actions: ``True`` when the gymnasium action space is ``Discrete`` (TorchRL
             exposes it one-hot).
+        success_key: the gymnasium ``info`` entry that says the step reached the goal (the
+            navigation domains' ``"is_success"``), ``None`` where the task has no goal.
 
     Examples:
         >>> from torchrl_bpr.envs import DOMAINS
@@ -74,6 +76,7 @@ class DomainInfo:
     observation_dim: int
     action_dim: int
     discrete_actions: bool = False
+    success_key: str | None = None
 
     def as_vector(self, task: dict[str, Any]) -> tuple[float, ...]:
         """Flattens a task dict to a tuple of floats in ``param_names`` order.
@@ -121,6 +124,7 @@ DOMAINS: dict[str, DomainInfo] = {
         signal=("reward",),
         observation_dim=2,
         action_dim=2,
+        success_key="is_success",
     ),
     "cartpole": DomainInfo(
         name="cartpole",
@@ -174,6 +178,7 @@ DOMAINS: dict[str, DomainInfo] = {
         signal=("reward", "next_observation"),
         observation_dim=109,
         action_dim=8,
+        success_key="is_success",
     ),
     "humanoid": DomainInfo(
         name="humanoid",
@@ -196,6 +201,7 @@ DOMAINS: dict[str, DomainInfo] = {
         signal=("reward",),
         observation_dim=352,
         action_dim=17,
+        success_key="is_success",
     ),
 }
 # fmt: on

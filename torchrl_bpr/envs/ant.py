@@ -170,7 +170,7 @@ class AntNavEnv(GoalNavigationMixin, AntEnv):
             "x_position": self.data.qpos[0],
             "y_position": self.data.qpos[1],
             "distance": distance,
-            "is_success": reached,
+            "is_success": np.bool_(reached),
             "is_healthy": healthy,
             "reward_distance": -distance,
             "reward_ctrl": -ctrl_cost,

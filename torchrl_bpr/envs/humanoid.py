@@ -135,7 +135,7 @@ class HumanoidNavEnv(GoalNavigationMixin, HumanoidEnv):
             "x_position": self.data.qpos[0],
             "y_position": self.data.qpos[1],
             "distance": distance,
-            "is_success": reached,
+            "is_success": np.bool_(reached),
             "is_healthy": healthy,
             "reward_survive": alive,
             "reward_distance": -distance,

@@ -87,5 +87,5 @@ class Nav2dEnv(gym.Env[np.ndarray, np.ndarray]):
         ctrl_cost = self.ctrl_cost_weight * float(np.sum(np.square(action, dtype=np.float64)))
         reward = -distance - ctrl_cost
         terminated = distance <= self.goal_tolerance
-        info = {"distance": distance, "reward_ctrl": -ctrl_cost}
+        info = {"distance": distance, "reward_ctrl": -ctrl_cost, "is_success": np.bool_(terminated)}
         return self._position.copy(), reward, terminated, False, info

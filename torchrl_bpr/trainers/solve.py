@@ -8,7 +8,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
-from torchrl.envs import EnvBase, ExplorationType
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase, ExplorationType, GymLikeEnv
+from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.utils import set_exploration_type
 
 from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult
@@ -17,26 +19,49 @@ from torchrl_bpr.trainers.td3 import train_td3
 
 
 def evaluate_policy(
-    make_env: Callable[[], EnvBase], policy, episodes: int, *, seed: int = 0
+    make_env: Callable[[], EnvBase],
+    policy,
+    episodes: int,
+    *,
+    seed: int = 0,
+    success_key: str | None = None,
 ) -> dict:
     """Deterministic episodes of ``policy`` in ``make_env()``'s task (episode e seeded
     ``seed + e``): ``mean_return``, ``returns``, ``terminated_rate`` (episodes the task ended:
-    goal reached, or a fall), ``mean_length``."""
-    returns, reached, lengths = [], [], []
+    goal reached, or a fall), ``mean_length``; with ``success_key``, the gymnasium ``info``
+    entry that says the goal was reached (``DomainInfo.success_key``), also ``success_rate``
+    (episodes whose last step has it set), read by torchrl's ``default_info_dict_reader``."""
+    returns, ended, succeeded, lengths = [], [], [], []
     env = make_env()
+    if success_key is not None:
+        _read_info_flag(env, success_key)
     try:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for e in range(episodes):
                 env.set_seed(seed + e)
                 traj = env.rollout(100_000, policy)
                 returns.append(float(traj["next", "reward"].sum()))
-                reached.append(bool(traj["next", "terminated"][-1]))
+                ended.append(bool(traj["next", "terminated"][-1]))
                 lengths.append(int(traj.shape[0]))
+                if success_key is not None:
+                    succeeded.append(bool(traj["next", success_key][-1]))
     finally:
         if not env.is_closed:
             env.close()
-    return {"mean_return": sum(returns) / episodes, "returns": returns,
-            "terminated_rate": sum(reached) / episodes, "mean_length": sum(lengths) / episodes}
+    out = {"mean_return": sum(returns) / episodes, "returns": returns,
+           "terminated_rate": sum(ended) / episodes, "mean_length": sum(lengths) / episodes}
+    if success_key is not None:
+        out["success_rate"] = sum(succeeded) / episodes
+    return out
+
+
+def _read_info_flag(env: EnvBase, key: str) -> None:
+    base = getattr(env, "base_env", env)
+    if not isinstance(base, GymLikeEnv):
+        raise TypeError(f"success_key={key!r} needs a gym-like env to read info from, got {type(base)}")
+    # The spec makes reset (whose info lacks the flag) fill False instead of failing.
+    spec = Composite({key: Unbounded((*base.batch_size,), dtype=torch.bool)}, shape=base.batch_size)
+    base.set_info_dict_reader(default_info_dict_reader([key], spec=spec))
 
 
 def train_until_solved(
@@ -50,6 +75,7 @@ def train_until_solved(
     eval_seed: int = 0,
     out_dir: str | Path | None = None,
     progress: bool = False,
+    success_key: str | None = None,
 ) -> tuple[TrainResult, dict]:
     """Train (TD3, or DQN for a :class:`DQNConfig`) for ``config.total_frames``; while the
     deterministic evaluation does not satisfy ``solved``, train on from the checkpoint in
@@ -57,7 +83,8 @@ def train_until_solved(
 
     TD3 and DQN runs of a fixed length solve the same task at different frame counts per
     seed; this gives each the budget it needs, within a cap. Returns ``(result, evaluation)``
-    with ``evaluation["solved"]`` (``None`` without a ``solved`` criterion).
+    with ``evaluation["solved"]`` (``None`` without a ``solved`` criterion); ``success_key``
+    is passed to :func:`evaluate_policy`.
     """
     train = train_dqn if isinstance(config, DQNConfig) else train_td3
     max_frames = max(max_frames or config.total_frames, config.total_frames)
@@ -67,7 +94,9 @@ def train_until_solved(
         raise ValueError("training on until solved resumes from a checkpoint: give out_dir")
     while True:
         result = train(make_env, config, out_dir=out_dir, progress=progress)
-        evaluation = evaluate_policy(make_env, result.policy, eval_episodes, seed=eval_seed)
+        evaluation = evaluate_policy(
+            make_env, result.policy, eval_episodes, seed=eval_seed, success_key=success_key
+        )
         done = solved is None or solved(evaluation)
         if done or config.total_frames >= max_frames:
             break
