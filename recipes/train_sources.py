@@ -130,7 +130,8 @@ DEFAULTS = {
         likelihood_config={"variance": 0.1},
     ),
     # Humanoid-Navigation: a modest budget too, 150k frames per source (checkpoints every
-    # 37.5k); a first estimate on 2 cores, to be judged by the cross-task matrix.
+    # 37.5k): ~41 min per source with two training at once (55-65 frames/s each). With the
+    # goal bonus of 1000 every source reaches its goal by 150k frames (docs/results.md).
     "humanoid": dict(
         algo="td3",
         frames=150_000,
