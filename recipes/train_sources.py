@@ -147,7 +147,11 @@ DEFAULTS = {
         # torchrl Humanoid step; with 256x256 it is 0.138 ms, 22% (issue 7 asks < 10%;
         # benchmarks/results/belief_update_mlp.json). The four nets' weights must fit the
         # core's 2 MB L2: at B = 1 each layer is a matrix-vector product bound by memory.
-        likelihood_config={"variance": 1.0, "num_cells": (128, 128)},
+        # Fitted by the Huber loss (delta 1 reward unit): the goal bonus of 1000 is ~0.5% of
+        # the rewards, and an MSE fit spent itself on it, leaving the everyday rewards (whose
+        # distance term tells the tasks apart) off by ~1 at the median and by 10-180 at the
+        # 99th percentile; the method then scored 387.6 against BPR's 968.4 (session 5).
+        likelihood_config={"variance": 1.0, "num_cells": (128, 128), "huber_delta": 1.0},
     ),
 }
 

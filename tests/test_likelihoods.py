@@ -317,3 +317,25 @@ def test_mlp_constant_feature_is_only_centred():
     shifted[:, 2] += 1.0
     moved = (lik.predict(shifted) - lik.predict(x[:5])).abs().max().item()
     assert 0 < moved < 10
+
+
+def test_mlp_huber_fit_resists_rare_huge_targets():
+    # 1% of the targets carry a +1000 bonus (as Humanoid's goal reward): MSE spends the fit on
+    # them and leaves the everyday targets poorly fitted; Huber fits those far better.
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(4000, 2, generator=g) * 4 - 2
+    y = torch.sin(2 * x[:, :1]) + 0.5 * x[:, 1:]
+    y_bonus = y + 1000.0 * (torch.rand(4000, 1, generator=g) < 0.01).float()
+    clean_x = torch.rand(500, 2, generator=g) * 3.8 - 1.9
+    clean_y = torch.sin(2 * clean_x[:, :1]) + 0.5 * clean_x[:, 1:]
+    signal = TransitionSignal(1, 1, targets=("reward",))
+    median_error = {}
+    for delta in (None, 1.0):
+        state = fit_mlp(x, y_bonus, num_cells=(32, 32), steps=1500, seed=0, huber_delta=delta)
+        model = MLPTransitionLikelihood(signal, [state], num_cells=(32, 32), huber_delta=delta)
+        with torch.no_grad():
+            median_error[delta] = (model.predict(clean_x)[0] - clean_y).abs().median().item()
+    assert median_error[1.0] < 0.25 and median_error[None] > 2.5  # measured: 0.099, 12.4
+    assert model.config()["huber_delta"] == 1.0
+    with pytest.raises(ValueError, match="huber_delta"):
+        fit_mlp(x, y, steps=1, huber_delta=0.0)

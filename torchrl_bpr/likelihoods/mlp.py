@@ -43,6 +43,13 @@ def _standardise(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return t.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
 
 
+def _loss(error: torch.Tensor, delta: torch.Tensor | None) -> torch.Tensor:
+    if delta is None:
+        return error.square().mean()
+    size = error.abs()
+    return torch.where(size <= delta, 0.5 * error.square(), delta * (size - 0.5 * delta)).mean()
+
+
 def fit_mlp(
     x: torch.Tensor,
     y: torch.Tensor,
@@ -55,10 +62,16 @@ def fit_mlp(
     lr: float = 1e-3,
     weight_decay: float = 0.0,
     seed: int = 0,
+    huber_delta: float | None = None,
 ) -> dict:
     """Fit one task's MLP by MSE (``steps`` Adam updates on shuffled minibatches) and return
     its task state. The budget is counted in updates, not epochs, so that it means the same
     for 1k and 100k samples.
+
+    ``huber_delta`` (in the targets' units) fits by the Huber loss instead: quadratic within
+    ``huber_delta`` of the target, linear beyond. Rare huge targets (Humanoid's goal bonus of
+    1000 in ~0.5% of the rewards) then stop dominating the fit, which MSE spends on them while
+    the everyday rewards, whose differences tell the tasks apart, stay fitted only to ~1.
 
     ``variance`` is the fixed Gaussian variance or ``"learned"`` (mean squared residual per
     output on the training data, floored at 1e-6).
@@ -78,13 +91,16 @@ def fit_mlp(
     x_mean, x_std = _standardise(x)
     y_mean, y_std = _standardise(y)
     xn, yn = (x - x_mean) / x_std, (y - y_mean) / y_std
+    if huber_delta is not None and not float(huber_delta) > 0:
+        raise ValueError(f"huber_delta must be positive, got {huber_delta!r}")
+    delta = None if huber_delta is None else float(huber_delta) / y_std  # standardised units
     optim = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
     n, done = x.shape[0], 0
     while done < steps:
         order = torch.randperm(n, generator=generator)
         for start in range(0, n, batch_size):
             idx = order[start:start + batch_size]
-            loss = (net(xn[idx]) - yn[idx]).square().mean()
+            loss = _loss(net(xn[idx]) - yn[idx], delta)
             optim.zero_grad()
             loss.backward()
             optim.step()
@@ -117,7 +133,8 @@ class MLPTransitionLikelihood(TransitionLikelihood):
             ``Linear`` layout), ``x_mean``, ``x_std``, ``y_mean``, ``y_std``, ``variance``.
 
     Keyword Args:
-        num_cells, activation, variance, steps, batch_size, lr, weight_decay, seed: how tasks
+        num_cells, activation, variance, steps, batch_size, lr, weight_decay, seed,
+            huber_delta: how tasks
             added from data are fitted (:func:`fit_mlp`); all tasks share the architecture.
         observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
 
@@ -154,6 +171,7 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         lr: float = 1e-3,
         weight_decay: float = 0.0,
         seed: int = 0,
+        huber_delta: float | None = None,
         **keys,
     ):
         super().__init__(signal, **keys)
@@ -163,7 +181,7 @@ class MLPTransitionLikelihood(TransitionLikelihood):
             num_cells=[int(c) for c in num_cells], activation=activation,
             variance=variance if variance == "learned" else float(variance), steps=int(steps),
             batch_size=int(batch_size), lr=float(lr), weight_decay=float(weight_decay),
-            seed=int(seed),
+            seed=int(seed), huber_delta=None if huber_delta is None else float(huber_delta),
         )
         self._act = _ACTIVATIONS[activation][1]
         self._check_not_empty(states)
@@ -307,4 +325,4 @@ def _evaluation_tensors(state: dict) -> dict:
 
 
 _FIT_ARGS = ("num_cells", "activation", "variance", "steps", "batch_size", "lr", "weight_decay",
-             "seed")
+             "seed", "huber_delta")
