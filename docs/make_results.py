@@ -196,6 +196,18 @@ REUSE_NOTES = {
         "only 0.5-1 nat per step on average and is the most likely for 79-90% of single "
         "steps; on Ant the margins are tens of nats."
     ),
+    "humanoid": (
+        "**The method does not rank first here** (issue 7 stays open). MLP reward models "
+        "(signal (s, a, r), eps^2 = 1, 2x128 hidden, fitted by the Huber loss with delta 1 on "
+        "50k transitions per task) on the library of 150k-frame TD3 sources (not committed). "
+        "It fails on the three targets of source 3 (returns ~190-250 against the oracle's "
+        "~1100: the belief never settles on humanoid-3, whose model is the weakest, most "
+        "likely for only 20% of its own held-out steps) and identifies the others slowly "
+        "(median 84.5 steps, episodes of ~40). Fitted by MSE, as the other domains, the models "
+        "were worse (median error on everyday rewards ~1, 99th percentile 10-180, since the "
+        "goal bonus of 1000 dominates the fit) and the method scored 387.62 (same command at "
+        "commit 5b5860d). Variance 0.1 instead of 1 on the Huber models scored the same, 684.9."
+    ),
 }
 
 # How a library was actually made, where the recorded command (the last, assembling run) does not
@@ -217,6 +229,21 @@ SOURCE_NOTES = {
         "the highest mean log-likelihood on every task (ant-0: -10.5 against -35.9 to -210; "
         "ant-3: -190 against -265 to -806) and is the most likely model for 58-92% of single "
         "transitions; the belief multiplies these over steps."
+    ),
+    "humanoid": (
+        "Not committed (1.1 GB: 100k transitions per task); the command above remakes it. "
+        "A modest budget: 150k TD3 frames per source, trained as parallel pairs sharing the "
+        "checkpoints, `python recipes/train_sources.py --domain humanoid --tasks I --out "
+        "/tmp/humanoid-I --work zoo/.work-humanoid --threads 1 --no-progress` (55-65 frames/s "
+        "each, ~41 min per source); the command above then assembled the library in 10 min. "
+        "Every policy reaches its own goal (10, 10, 10 and 9 of 10 episodes, in ~40 steps) "
+        "and never another's. This needs the goal bonus of 1000 (`docs/envs.md`): with 100, "
+        "standing beat reaching the goal under the discount 0.99, and a 150k-frame policy "
+        "stood ~100 steps and fell anywhere. Held-out check, `python recipes/model_check.py "
+        "--library zoo/humanoid --count 2000 --out docs/results/sources-humanoid/"
+        "model_check.json`: the mean log-likelihoods are dominated by the rare bonus steps, "
+        "which no Huber-fitted model predicts; per step the own model is the most likely for "
+        "20-53% of transitions (chance: 25%)."
     ),
     "lunarlander": (
         "Made in two stages on this 2-core machine, with rl-baselines3-zoo's TD3 settings for "
