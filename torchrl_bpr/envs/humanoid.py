@@ -41,8 +41,8 @@ class HumanoidNavEnv(GoalNavigationMixin, HumanoidEnv):
     bonus, distance, goal bonus, control and impact (contact) costs of the paper, with
     Humanoid's own weights (alive 5, control 0.1, contact 5e-7 capped at 10) and a goal bonus of
     1000: large enough that reaching the goal is worth more than standing still (the alive bonus
-    is worth at most 5 / (1 - 0.99) = 500 discounted). Terminated when the torso x-y is within ``radius`` of the goal or the humanoid falls
-    (torso z outside ``(1.0, 2.0)``). The 1000-step limit is the ``TimeLimit`` of the registered
+    is worth at most 5 / (1 - 0.99) = 500 discounted). Terminated when the torso x-y is within
+    ``radius`` of the goal or the humanoid falls (torso z outside ``(1.0, 2.0)``). The 1000-step limit is the ``TimeLimit`` of the registered
     id ``"torchrl_bpr/HumanoidNav-v0"``.
 
     Args:

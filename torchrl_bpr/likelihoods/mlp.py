@@ -133,9 +133,9 @@ class MLPTransitionLikelihood(TransitionLikelihood):
             ``Linear`` layout), ``x_mean``, ``x_std``, ``y_mean``, ``y_std``, ``variance``.
 
     Keyword Args:
-        num_cells, activation, variance, steps, batch_size, lr, weight_decay, seed,
-            huber_delta: how tasks
-            added from data are fitted (:func:`fit_mlp`); all tasks share the architecture.
+        num_cells, activation, variance, steps, batch_size, lr, weight_decay, seed, huber_delta:
+            how tasks added from data are fitted (:func:`fit_mlp`); all tasks share the
+            architecture.
         observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
 
     Examples:
