@@ -95,7 +95,7 @@ DEFAULTS = {
     # evaluated at every 50k checkpoint and kept at the first that solves, up to 800k (none
     # did, session 4: the recipe's evaluation was 128.2 at 800k). So source 2 is retrained from
     # seed 2001 (seed_offsets: its checkpoints go to <work>/lunarlander-2-seed2001); session 5
-    # got it to 250k+ frames (trainer's evaluations -113 at 200k, 34 at 250k), unsolved so far.
+    # got it to 300k frames (trainer's evaluations -113 at 200k, 34 at 250k, 103 at 300k), unsolved.
     # zoo/lunarlander still holds the seed-2000 policy at 300k frames.
     "lunarlander": dict(
         seed_offsets={2: 1},
