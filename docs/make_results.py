@@ -180,7 +180,8 @@ REUSE_NOTES = {
         "see Source libraries below). The method loses to the oracle mostly in the first "
         "episode (-103.6 against -82.8) while the belief settles (median 2 steps); after the "
         "last episode it holds the oracle's policy in 99% of the runs. Models of an earlier "
-        "build of the same library (the code before commit 0d788c5) divided the constant goal inputs by a clamped std of 1e-6, "
+        "build of the same library (the code before commit 0d788c5) divided the constant goal "
+        "inputs by a clamped std of 1e-6, "
         "so every other task's data scored about -1e12 and the goal alone told the tasks "
         "apart: the method then scored -82.89 (identification median 1 step). With constant "
         "features only centred, the models judge the dynamics, at a cost of 3.4 points here."
@@ -206,7 +207,7 @@ REUSE_NOTES = {
         "(median 84.5 steps, episodes of ~40). Fitted by MSE, as the other domains, the models "
         "were worse (median error on everyday rewards ~1, 99th percentile 10-180, since the "
         "goal bonus of 1000 dominates the fit) and the method scored 387.62 (same command at "
-        "commit 5b5860d). Variance 0.1 instead of 1 on the Huber models scored the same, 684.9."
+        "commit 5b5860d)."
     ),
 }
 

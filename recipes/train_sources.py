@@ -221,9 +221,8 @@ def task_seed(cfg: dict, args, index: int) -> int:
 
 def run_dir(work: Path, cfg: dict, args, name: str, index: int) -> Path:
     """Checkpoints of source ``index``; a reseeded source gets its own (its seed is in the name)."""
-    if cfg.get("seed_offsets", {}).get(index, 0) == 0:
-        return work / name
-    return work / f"{name}-seed{task_seed(cfg, args, index)}"
+    seed = task_seed(cfg, args, index)
+    return work / name if seed == args.seed + 1000 * index else work / f"{name}-seed{seed}"
 
 
 def _multiple(value: int, base: int) -> int:

@@ -283,10 +283,6 @@ def test_collect_transitions_exploration():
         collect_transitions(CARTPOLE, make_policy(qconfig), 10, exploration_sigma=1.5)
 
 
-if __name__ == "__main__":
-    pytest.main([__file__, "-q"])
-
-
 def test_evaluate_policy_reads_success_from_info():
     from torchrl_bpr import envs
     from torchrl_bpr.harness import goal_policy
@@ -299,3 +295,7 @@ def test_evaluate_policy_reads_success_from_info():
     assert towards["success_rate"] == 1.0 and towards["mean_length"] < 100
     assert away["success_rate"] == 0.0 and away["mean_length"] == 100
     assert "success_rate" not in evaluate_policy(make_env, goal_policy((2.0, 0.0)), 1)
+
+
+if __name__ == "__main__":
+    pytest.main([__file__, "-q"])
