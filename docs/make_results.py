@@ -140,6 +140,13 @@ def _targets(r: dict) -> str:
     return f"targets {cmd[cmd.index('--targets') + 1]}" if "--targets" in cmd else "far targets"
 
 
+def _final(method: dict | None) -> str:
+    """A method's final return +- stderr; "not run" for a method the run skipped."""
+    if method is None:
+        return "not run (`--no-scratch`)"
+    return f"{method['final_return']:.2f} +- {method['final_stderr']:.2f}"
+
+
 def continual_section(runs: list[dict]) -> list[str]:
     lines = ["## Continual learning on far target tasks (paper Table 5)", ""]
     if not runs:
@@ -157,7 +164,7 @@ def continual_section(runs: list[dict]) -> list[str]:
             f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} ({_targets(r)}) | "
             f"{m['bpr']['final_return']:.2f} +- {m['bpr']['final_stderr']:.2f} | "
             f"{m['ours']['final_return']:.2f} +- {m['ours']['final_stderr']:.2f} | "
-            f"{m['scratch']['final_return']:.2f} +- {m['scratch']['final_stderr']:.2f} | "
+            f"{_final(m.get('scratch'))} | "
             f"{r['replay']['final_return']:.2f} | {100 * m['ours']['learned_rate']:.0f}% of runs | "
             f"{m['ours']['identification_steps_median']:g} |")
     lines.append("")
@@ -167,8 +174,9 @@ def continual_section(runs: list[dict]) -> list[str]:
                   f"{r['config']['window']} episodes, {r['wall_seconds']:.0f} s)", "",
                   "| target | BPR | ours | scratch |", "|---|---|---|---|"]
         for t in r["per_target"]:
+            scratch = t.get("scratch_final")
             lines.append(f"| {t['target']} | {t['bpr_final']:.2f} | {t['ours_final']:.2f} | "
-                         f"{t['scratch_final']:.2f} |")
+                         f"{'not run' if scratch is None else f'{scratch:.2f}'} |")
         lines += ["", f"![returns]({r['_dir']}/returns.png)", ""]
     return lines
 

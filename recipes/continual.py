@@ -17,7 +17,8 @@ The comparison, as Table 5 (the *final* received return, episode K):
 - ``ours``: the continual agent;
 - ``bpr``: plain BPR with the fixed source library (``torchrl_bpr.baselines.BPRSelector``);
 - ``scratch``: a policy trained on the target alone with the same trainer and budget (its own
-  seed), evaluated for K episodes;
+  seed), evaluated for K episodes (``--no-scratch`` skips it: Table 5 has only BPR and ours,
+  and scratch doubles the training of a trial);
 - extras: ``ours_fixed`` (the method with the fixed library, no learning) and ``oracle_fixed``
   (the best fixed-library policy per target in hindsight): the negative transfer a fixed
   library cannot avoid.
@@ -139,6 +140,8 @@ def parse_args(argv=None):
                    help="how many of them its model is fitted on")
     p.add_argument("--eval-episodes", type=int, default=None)
     p.add_argument("--work", type=Path, default=None, help="trainer checkpoints (default OUT/work)")
+    p.add_argument("--no-scratch", action="store_true",
+                   help="skip the scratch policies (not in Table 5; half a trial's training)")
     p.add_argument("--smoke", action="store_true", help="tiny budgets (tests, a first look)")
     p.add_argument("--threads", type=int, default=THREADS)
     p.add_argument("--no-plots", action="store_true")
@@ -201,7 +204,8 @@ def _median(values):
 
 def plot_continual(path: Path, domain: str, targets, ours, bpr, scratch, detected, *,
                    episodes: int) -> Path | None:
-    """Return per episode on each target: ours, BPR and scratch, learning phases marked."""
+    """Return per episode on each target: ours, BPR and scratch (if run), learning phases
+    marked."""
     if not HAS_MATPLOTLIB:
         return None
     import matplotlib
@@ -219,8 +223,9 @@ def plot_continual(path: Path, domain: str, targets, ours, bpr, scratch, detecte
         ax = axes[i // cols][i % cols]
         ax.plot(x, ours[i].mean(0).tolist(), marker="o", ms=3, label="Our method (continual)")
         ax.plot(x, bpr[i].mean(0).tolist(), marker="s", ms=3, label="BPR (fixed library)")
-        ax.axhline(float(scratch[i].mean()), color="grey", ls="--", lw=1,
-                   label="scratch (trained on the target)")
+        if scratch is not None:
+            ax.axhline(float(scratch[i].mean()), color="grey", ls="--", lw=1,
+                       label="scratch (trained on the target)")
         marked = False
         for d in detected[i]:
             if d is not None:
@@ -316,7 +321,7 @@ def main(argv=None) -> dict:
             replay[i][r] = run
         agent_seconds += time.perf_counter() - t0
         t0 = time.perf_counter()
-        for i, task in enumerate(targets):
+        for i, task in enumerate(targets if not args.no_scratch else []):
             make_env = functools.partial(envs.make, domain, **task)
             learned = learner(make_env, seed=derive_seed(seed_r, "scratch", i),
                               out_dir=work / f"seed-{args.seed}" / f"trial-{r}" / f"scratch-{i}")
@@ -348,20 +353,22 @@ def main(argv=None) -> dict:
         "learning_frames": [x.learning[0]["frames"] if x.learning else None for x in flat],
         "seconds": agent_seconds,
     })
-    scratch_summary = summarise_returns(scratch, seed=args.seed)
-    scratch_summary.update(final_stats(scratch))
-    scratch_summary.update({
-        "training": [scratch_info[i][r] for i in range(len(targets)) for r in range(T)],
-        "seconds": scratch_seconds})
-    methods = {"ours": ours_summary, "bpr": dict(fixed["bpr"]), "scratch": scratch_summary,
-               "ours_fixed": dict(fixed["ours"]), "oracle_fixed": dict(fixed["oracle"])}
+    methods = {"ours": ours_summary, "bpr": dict(fixed["bpr"])}
+    if not args.no_scratch:
+        methods["scratch"] = summarise_returns(scratch, seed=args.seed)
+        methods["scratch"].update(final_stats(scratch))
+        methods["scratch"].update({
+            "training": [scratch_info[i][r] for i in range(len(targets)) for r in range(T)],
+            "seconds": scratch_seconds})
+    methods.update({"ours_fixed": dict(fixed["ours"]), "oracle_fixed": dict(fixed["oracle"])})
     for name, source in (("bpr", "bpr"), ("ours_fixed", "ours"), ("oracle_fixed", "oracle")):
         methods[name].update(final_stats(fixed_run.returns(source)))
         if "vs_ours" in methods[name]:
             methods[name]["vs_ours_fixed"] = methods[name].pop("vs_ours")
-    method_returns = {"bpr": fixed_run.returns("bpr"), "scratch": scratch,
-                      "ours_fixed": fixed_run.returns("ours"),
+    method_returns = {"bpr": fixed_run.returns("bpr"), "ours_fixed": fixed_run.returns("ours"),
                       "oracle_fixed": fixed_run.returns("oracle")}
+    if not args.no_scratch:
+        method_returns["scratch"] = scratch
     for name, returns in method_returns.items():
         methods[name]["vs_ours"] = compare_runs(ours, returns, seed=args.seed)
         methods[name]["final_vs_ours"] = compare_runs(ours[..., -1:], returns[..., -1:],
@@ -398,7 +405,7 @@ def main(argv=None) -> dict:
             "training": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
             "trainer": learner.config.to_dict(), "max_frames": learner.max_frames,
             "smoke": args.smoke, "library": str(lib_path), "library_tasks": library.names,
-            "threads": args.threads,
+            "threads": args.threads, "scratch": not args.no_scratch,
             "command": " ".join(["python", "recipes/continual.py", *(argv or sys.argv[1:])]),
         },
         "threshold": threshold,
@@ -428,23 +435,24 @@ def main(argv=None) -> dict:
     figures = {}
     if not args.no_plots:
         figures["returns"] = plot_continual(
-            args.out / "returns.png", domain, vectors, ours, fixed_run.returns("bpr"), scratch,
-            detected, episodes=K)
+            args.out / "returns.png", domain, vectors, ours, fixed_run.returns("bpr"),
+            None if args.no_scratch else scratch, detected, episodes=K)
     results["figures"] = {k: str(v.name) for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start
-    path = write_results(results, args.out, required_methods=["ours", "bpr", "scratch"])
+    table_methods = ("bpr", "ours") if args.no_scratch else ("bpr", "ours", "scratch")
+    path = write_results(results, args.out, required_methods=list(table_methods))
 
     # 6. Table 5 and the per-target detail
     table = {m: {"mean_return": methods[m]["final_return"], "stderr": methods[m]["final_stderr"]}
-             for m in ("bpr", "ours", "scratch")}
+             for m in table_methods}
     say("\nfinal received return (episode K), mean ± stderr over targets and trials:")
-    say(format_method_table({domain: table}, order=("bpr", "ours", "scratch")))
+    say(format_method_table({domain: table}, order=table_methods))
     rows = []
     for t, rp in zip(per_target, results["replay"]["per_target"]):
         idents = [v for v in t["identification_steps"] if v is not None]
         rows.append([
             t["target"], f"{t['ours_final']:.2f}", f"{t['bpr_final']:.2f}",
-            f"{t['scratch_final']:.2f}", f"{t['learned_rate']:.2f}",
+            f"{t.get('scratch_final', math.nan):.2f}", f"{t['learned_rate']:.2f}",
             ",".join("-" if d is None else str(d) for d in t["detected_after"]),
             "-" if not idents else f"{_median(idents):g}",
             f"{sum(rp['final_return']) / len(rp['final_return']):.2f}",

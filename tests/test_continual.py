@@ -272,6 +272,27 @@ def test_recipe_end_to_end_on_nav2d(library_dir, tmp_path):
         assert (out / "returns.png").is_file()
 
 
+def test_recipe_without_scratch(library_dir, tmp_path):
+    targets = tmp_path / "targets.json"
+    targets.write_text(json.dumps([[0, 10]]))
+    out = tmp_path / "out"
+    load_recipe("continual").main([
+        "--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
+        "--out", str(out), "--trials", "1", "--episodes", "3", "--smoke", "--frames", "400",
+        "--no-scratch", "--no-plots", "--quiet"])
+    on_disk = json.loads((out / "results.json").read_text())
+    validate_results(on_disk, required_methods=["ours", "bpr"])
+    assert "scratch" not in on_disk["methods"] and on_disk["config"]["scratch"] is False
+    assert "scratch_final" not in on_disk["per_target"][0]
+    assert not (out / "work" / "seed-0" / "trial-0" / "scratch-0").exists()
+    assert on_disk["runs"][0]["learned"]  # the agent itself still learns
+    spec = importlib.util.spec_from_file_location("make_results", ROOT / "docs" / "make_results.py")
+    make_results = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_results)
+    page = make_results.continual_section([{**on_disk, "_dir": "x"}])
+    assert any("not run" in line for line in page)
+
+
 def test_docstring_examples():
     result = doctest.testmod(continual, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
