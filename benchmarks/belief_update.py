@@ -10,7 +10,7 @@ GP rows (exact GP per task and output dimension, RBF, paper hyperparameters):
 - ``gpytorch_batched`` / ``gpytorch_batched_fast_pred_var``: one GPyTorch model batched over
   (task, output), without and with ``fast_pred_var`` (LOVE).
 MLP rows: ``ours`` (stacked weights, one baddbmm per layer) against ``mlp_loop`` (a Python loop
-over n torchrl MLPs).
+over n torchrl MLPs); Gaussian noise, or Student's t with ``--mlp-df`` (both sides).
 
 Every row reports the median wall time per update (after warm-up) and the largest absolute
 log-likelihood error against a float64 closed-form reference, so that speed never hides an error.
@@ -312,13 +312,13 @@ def env_step_ms(cfg) -> dict:
 
 
 # -- MLP -------------------------------------------------------------------------------------
-def bench_mlp(cfg, out):
+def bench_mlp(cfg, out, df=None):
     for cells in cfg["mlp_cells"]:
         for name, (obs_dim, act_dim, y_dim) in MLP_DIMS.items():
-            _bench_mlp_dims(cfg, out, tuple(cells), name, obs_dim, act_dim, y_dim)
+            _bench_mlp_dims(cfg, out, tuple(cells), name, obs_dim, act_dim, y_dim, df)
 
 
-def _bench_mlp_dims(cfg, out, cells, name, obs_dim, act_dim, y_dim):
+def _bench_mlp_dims(cfg, out, cells, name, obs_dim, act_dim, y_dim, df=None):
     signal = signal_for(obs_dim, act_dim, y_dim)
     dx = obs_dim + act_dim
     for n in cfg["mlp_tasks"]:
@@ -333,7 +333,7 @@ def _bench_mlp_dims(cfg, out, cells, name, obs_dim, act_dim, y_dim):
                            "x_mean": torch.zeros(dx), "x_std": torch.ones(dx),
                            "y_mean": torch.zeros(y_dim), "y_std": torch.ones(y_dim),
                            "variance": torch.full((y_dim,), 0.1)})
-        ours = MLPTransitionLikelihood(signal, states, num_cells=cells)
+        ours = MLPTransitionLikelihood(signal, states, num_cells=cells, df=df)
         for B in cfg["batches"]:
             x = torch.randn(B, dx)
             y = torch.randn(B, y_dim)
@@ -342,12 +342,15 @@ def _bench_mlp_dims(cfg, out, cells, name, obs_dim, act_dim, y_dim):
             def loop_ll():
                 with torch.no_grad():
                     means = torch.stack([net(x) for net in nets])  # [n, B, y]
+                if df is not None:
+                    noise = torch.distributions.StudentT(df, means.double(), 0.1**0.5)
+                    return noise.log_prob(y.double()).sum(-1).mT
                 r2 = (y.double() - means.double()).square()
                 return (-0.5 * (math.log(2 * math.pi * 0.1) + r2 / 0.1).sum(-1)).mT
 
             ref = loop_ll()
             row = dict(model="mlp", domain=name, x_dim=dx, y_dim=y_dim, n=n, B=B,
-                       num_cells=list(cells))
+                       num_cells=list(cells), df=df)
             with torch.no_grad():
                 t_ours = median_ms(lambda: bayes(log_belief, ours._log_likelihood_xy(x, y)),
                                    cfg["repeats"] * 3, cfg["peer_budget_s"])
@@ -382,6 +385,8 @@ def main(argv=None):
     p.add_argument("--mlp-widths", type=int, nargs="+", default=None,
                    help="hidden width of the two-layer MLP models, one set of rows each "
                         "(default 256)")
+    p.add_argument("--mlp-df", type=float, default=None,
+                   help="Student's t noise with these degrees of freedom (default: Gaussian)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = dict(QUICK if args.quick else FULL)
@@ -394,7 +399,7 @@ def main(argv=None):
     if not args.skip_gp:
         bench_gp(cfg, args.gp_domains or (GP_DOMAINS_QUICK if args.quick else tuple(GP_DIMS)), rows)
     if not args.skip_mlp:
-        bench_mlp(cfg, rows)
+        bench_mlp(cfg, rows, df=args.mlp_df)
     result = {
         "benchmark": "belief_update", "quick": args.quick, "threads": args.threads,
         "torch": torch.__version__, "gpytorch": gpytorch.__version__,

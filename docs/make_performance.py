@@ -35,13 +35,17 @@ BELIEF_UPDATE_FILES = {
     "lunarlander_env lunarlander --out benchmarks/results/belief_update_fast_gp.json",
     "belief_update_mlp": "python benchmarks/belief_update.py --skip-gp --mlp-widths 256 128 "
     "--out benchmarks/results/belief_update_mlp.json",
+    "belief_update_mlp_student_t": "python benchmarks/belief_update.py --skip-gp --mlp-widths "
+    "128 --mlp-df 1 --out benchmarks/results/belief_update_mlp_student_t.json",
 }
 
 
 def belief_update(name: str, d: dict | None) -> list[str]:
     title = {"belief_update": "all models and peers",
              "belief_update_fast_gp": "the GP fast mode, on LunarLander data and on random data",
-             "belief_update_mlp": "MLP models at the MuJoCo dims, beside the env step"}
+             "belief_update_mlp": "MLP models at the MuJoCo dims, beside the env step",
+             "belief_update_mlp_student_t": "MLP models with Student's t noise (df 1, the "
+                                            "Humanoid library's), beside the env step"}
     lines = [f"## Belief update ({title[name]}): log-likelihood under all n source models + "
              "Bayes step", ""]
     if d is None:

@@ -149,11 +149,23 @@ DEFAULTS = {
         # torchrl Humanoid step; with 256x256 it is 0.138 ms, 22% (issue 7 asks < 10%;
         # benchmarks/results/belief_update_mlp.json). The four nets' weights must fit the
         # core's 2 MB L2: at B = 1 each layer is a matrix-vector product bound by memory.
-        # Fitted by the Huber loss (delta 1 reward unit): the goal bonus of 1000 is ~0.5% of
-        # the rewards, and an MSE fit spent itself on it, leaving the everyday rewards (whose
-        # distance term tells the tasks apart) off by ~1 at the median and by 10-180 at the
-        # 99th percentile; the method then scored 387.6 against BPR's 968.4 (session 5).
-        likelihood_config={"variance": 1.0, "num_cells": (128, 128), "huber_delta": 1.0},
+        # The goal bonus of 1000 (on ~2% of the steps, each ending its episode) is what the
+        # rest of the settings are about (issue 7 closing note, session 6):
+        # - Huber loss (delta 0.3 reward units), 30k updates: an MSE fit spent itself on the
+        #   bonus, leaving the everyday rewards (whose distance term tells the tasks apart) off
+        #   by ~1; 2000 updates left humanoid-3 underfitted (median error 0.27, against 0.03).
+        # - fit_episode_ends=False: fitted on the bonus steps, a model predicts 1000 inside its
+        #   own goal region, which a target with a farther goal crosses for a few steps without
+        #   one; those steps pushed the belief off the right source at the end of every
+        #   successful episode.
+        # - Student's t noise (df 1, squared scale 0.01): the bonus step itself, which every
+        #   model now misses alike, then moves the belief by ~0.001 nat instead of ~400.
+        # Reuse (12 targets x 10 trials; exploratory /tmp runs but the first): 680.2 with the
+        # session-5 settings (Gaussian, var 1, Huber 1, 2000 updates); 880.2 Gaussian + episode
+        # ends left out; 933.3 Student's t with them in; 1026.8 both (BPR 968.4). df 1-2,
+        # scale^2 0.003-0.1: 1010-1031.
+        likelihood_config={"variance": 0.01, "df": 1.0, "num_cells": (128, 128),
+                           "huber_delta": 0.3, "steps": 30_000, "fit_episode_ends": False},
     ),
 }
 

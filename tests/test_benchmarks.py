@@ -29,6 +29,15 @@ def test_belief_update_quick(tmp_path):
             assert r["max_abs_ll_error"] < 1e-6  # exact, against the float64 closed form
 
 
+def test_belief_update_student_t_quick(tmp_path):
+    out = tmp_path / "bu_t.json"
+    load("belief_update").main(["--quick", "--skip-gp", "--mlp-df", "1", "--out", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert rows and all(r["df"] == 1.0 for r in rows)
+    for r in rows:  # ours against torch.distributions.StudentT in float64
+        assert r["max_abs_ll_error"] < 1e-3
+
+
 def test_reuse_loop_quick(tmp_path):
     out = tmp_path / "rl.json"
     load("reuse_loop").main(["--quick", "--out", str(out)])

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import math
+
 import gpytorch
 import pytest
 import torch
@@ -317,6 +319,73 @@ def test_mlp_constant_feature_is_only_centred():
     shifted[:, 2] += 1.0
     moved = (lik.predict(shifted) - lik.predict(x[:5])).abs().max().item()
     assert 0 < moved < 10
+
+
+
+def _constant_mlp_state(value: float, variance: float = 1.0) -> dict:
+    """A linear network of (s, a) in R^2 that predicts the reward ``value`` everywhere."""
+    return {"weights": [torch.zeros(1, 2)], "biases": [torch.tensor([value])],
+            "x_mean": torch.zeros(2), "x_std": torch.ones(2), "y_mean": torch.zeros(1),
+            "y_std": torch.ones(1), "variance": torch.tensor([variance])}
+
+
+@pytest.mark.parametrize("df,variance", [(1.0, 0.001), (3.0, 2.0)])
+def test_mlp_student_t_likelihood_matches_torch(df, variance):
+    sig = TransitionSignal(1, 1, targets=("reward",))
+    model = MLPTransitionLikelihood(sig, [_constant_mlp_state(0.5, variance)], num_cells=(),
+                                    df=df)
+    y = torch.tensor([[-1000.0], [0.0], [0.5], [0.53], [4.0]])
+    ours = model.log_likelihood_xy(torch.zeros(5, 2), y)[:, 0]
+    expected = torch.distributions.StudentT(df, 0.5, variance**0.5).log_prob(y[:, 0].double())
+    torch.testing.assert_close(ours, expected, rtol=1e-5, atol=1e-5)
+    assert model.config()["df"] == df
+
+
+def test_mlp_student_t_bounds_one_outliers_evidence():
+    # Two tasks' models predict 0.0 and 0.4; a goal bonus of 1000 arrives that neither predicts.
+    # Under the Gaussian (variance 1) that one step is worth 400 nats to the second model, about
+    # what 5000 everyday steps 0.4 apart give; under Cauchy noise (df 1) it is worth 0.0008.
+    sig = TransitionSignal(1, 1, targets=("reward",))
+    states = [_constant_mlp_state(0.0), _constant_mlp_state(0.4)]
+    x, y = torch.zeros(1, 2), torch.tensor([[1000.0]])
+    gauss = MLPTransitionLikelihood(sig, states, num_cells=()).log_likelihood_xy(x, y)[0]
+    cauchy = MLPTransitionLikelihood(sig, states, num_cells=(), df=1.0)
+    robust = cauchy.log_likelihood_xy(x, y)[0]
+    assert (gauss[1] - gauss[0]).item() == pytest.approx(399.92, rel=1e-4)
+    assert 0 < (robust[1] - robust[0]).item() < 1e-3
+    # an everyday step still favours the model that predicts it
+    near = cauchy.log_likelihood_xy(x, torch.tensor([[0.05]]))[0]
+    assert (near[0] - near[1]).item() == pytest.approx(math.log1p(0.35**2) - math.log1p(0.05**2),
+                                                       rel=1e-4)
+    with pytest.raises(ValueError, match="learned"):
+        MLPTransitionLikelihood(sig, states, num_cells=(), variance="learned", df=1.0)
+    with pytest.raises(ValueError, match="df"):
+        MLPTransitionLikelihood(sig, states, num_cells=(), df=0.0)
+
+
+def test_mlp_can_fit_without_the_steps_that_end_episodes():
+    # A bonus of 1000 on every 20th step, the one that ends its episode (as Humanoid's goal):
+    # left out of the fit, the model predicts the everyday reward there too.
+    g = torch.Generator().manual_seed(0)
+    s, a = torch.randn(400, 1, generator=g), torch.randn(400, 1, generator=g)
+    done = (torch.arange(400) % 20 == 19).reshape(-1, 1)
+    reward = s + a + 1000.0 * done.float()
+    data = TensorDict(observation=s, action=a,
+                      next=TensorDict(observation=s, reward=reward, done=done, batch_size=[400]),
+                      batch_size=[400])
+    sig = TransitionSignal(1, 1, targets=("reward",))
+    kw = dict(num_cells=(16,), steps=300, huber_delta=1.0)
+    model = MLPTransitionLikelihood.from_datasets(sig, [data], fit_episode_ends=False, **kw)
+    expected = fit_mlp(*sig.split(data[~done[:, 0]]), **kw)
+    assert torch.equal(model.task_state(0)["weights"][0], expected["weights"][0])
+    assert torch.equal(model.fit_task(data)["weights"][0], expected["weights"][0])
+    with torch.no_grad():
+        at_ends = model.predict(sig.split(data[done[:, 0]])[0])[0, :, 0]
+    assert at_ends.abs().max() < 10  # the everyday s + a, not the bonus
+    with pytest.raises(KeyError, match="done"):
+        model.fit_task(data.exclude(("next", "done")))
+    with pytest.raises(ValueError, match="nothing left"):
+        model.fit_task(data[done[:, 0]])
 
 
 def test_mlp_huber_fit_resists_rare_huge_targets():

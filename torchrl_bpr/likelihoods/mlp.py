@@ -9,6 +9,17 @@ maximum-likelihood variance of each output given the fitted mean (the mean squar
 Inputs and targets are standardised per task for training; the likelihood is always computed in
 the raw target units, so that the n tasks' log-likelihoods stay comparable.
 
+With ``df`` the noise is Student's t instead (``df`` degrees of freedom, squared scale
+``variance``; ``df -> inf`` is the Gaussian):
+
+    log P_j(y | x) = sum_d [log Gamma((df + 1) / 2) - log Gamma(df / 2) - log(pi df var_d) / 2
+                            - (df + 1) / 2 * log(1 + (y_d - g_jd(x))^2 / (df var_d))].
+
+Its tails are heavy: a step that some models miss by far more than the everyday errors
+(Humanoid's goal bonus of 1000 predicted one step before it comes, a fall) costs them about
+(df + 1) log |error| nats, where under the Gaussian it costs error^2 / (2 var). One such step
+then no longer outweighs hundreds of everyday ones, nor drives the right task's belief to 0.
+
 The n networks share one architecture and are evaluated together: their weights are stacked
 into ``[n, in, out]`` tensors and each layer is one ``baddbmm``, not a Python loop over models.
 """
@@ -43,6 +54,20 @@ def _standardise(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return t.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
 
 
+def _check_noise(huber_delta, variance, df) -> None:
+    if huber_delta is not None and not float(huber_delta) > 0:
+        raise ValueError(f"huber_delta must be positive, got {huber_delta!r}")
+    if df is None:
+        return
+    if not float(df) > 0:
+        raise ValueError(f"df (Student's t degrees of freedom) must be positive, got {df!r}")
+    if variance == "learned":
+        raise ValueError(
+            "variance='learned' is the Gaussian's maximum-likelihood variance (the mean squared "
+            "residual); with df give a fixed squared scale for Student's t"
+        )
+
+
 def _loss(error: torch.Tensor, delta: torch.Tensor | None) -> torch.Tensor:
     if delta is None:
         return error.square().mean()
@@ -73,8 +98,10 @@ def fit_mlp(
     1000 in ~0.5% of the rewards) then stop dominating the fit, which MSE spends on them while
     the everyday rewards, whose differences tell the tasks apart, stay fitted only to ~1.
 
-    ``variance`` is the fixed Gaussian variance or ``"learned"`` (mean squared residual per
-    output on the training data, floored at 1e-6).
+    ``variance`` is the fixed Gaussian variance (with ``df``: Student's t squared scale) or
+    ``"learned"`` (mean squared residual per output on the training data, floored at 1e-6: the
+    Gaussian's maximum-likelihood variance, so not with Student's t ``df`` of
+    :class:`MLPTransitionLikelihood`, which shapes only the likelihood, not the fit).
     """
     if activation not in _ACTIVATIONS:
         raise ValueError(f"unknown activation {activation!r}; choose from {sorted(_ACTIVATIONS)}")
@@ -91,8 +118,7 @@ def fit_mlp(
     x_mean, x_std = _standardise(x)
     y_mean, y_std = _standardise(y)
     xn, yn = (x - x_mean) / x_std, (y - y_mean) / y_std
-    if huber_delta is not None and not float(huber_delta) > 0:
-        raise ValueError(f"huber_delta must be positive, got {huber_delta!r}")
+    _check_noise(huber_delta, variance, None)
     delta = None if huber_delta is None else float(huber_delta) / y_std  # standardised units
     optim = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
     n, done = x.shape[0], 0
@@ -136,6 +162,14 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         num_cells, activation, variance, steps, batch_size, lr, weight_decay, seed, huber_delta:
             how tasks added from data are fitted (:func:`fit_mlp`); all tasks share the
             architecture.
+        df: ``None`` (default, the paper): Gaussian noise of ``variance``; a number: Student's t
+            noise with ``df`` degrees of freedom and squared scale ``variance`` (module
+            docstring), for rewards with rare huge values.
+        fit_episode_ends: fit on every transition (default), or, ``False``, leave out those that
+            end an episode (``("next", "done")``) when fitting a task. Humanoid's goal bonus
+            comes only on such a step: fitted without them, a model predicts the everyday
+            reward also inside its own goal region, which a target task with a farther goal
+            crosses without a bonus, instead of a bonus of 1000 that does not come.
         observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
 
     Examples:
@@ -172,16 +206,20 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         weight_decay: float = 0.0,
         seed: int = 0,
         huber_delta: float | None = None,
+        df: float | None = None,
+        fit_episode_ends: bool = True,
         **keys,
     ):
         super().__init__(signal, **keys)
         if activation not in _ACTIVATIONS:
             raise ValueError(f"unknown activation {activation!r}; choose from {sorted(_ACTIVATIONS)}")
+        _check_noise(huber_delta, variance, df)
         self._config = dict(
             num_cells=[int(c) for c in num_cells], activation=activation,
             variance=variance if variance == "learned" else float(variance), steps=int(steps),
             batch_size=int(batch_size), lr=float(lr), weight_decay=float(weight_decay),
             seed=int(seed), huber_delta=None if huber_delta is None else float(huber_delta),
+            df=None if df is None else float(df), fit_episode_ends=bool(fit_episode_ends),
         )
         self._act = _ACTIVATIONS[activation][1]
         self._check_not_empty(states)
@@ -195,7 +233,8 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         """Fit one MLP per transition dataset (batch ``[N_j]``)."""
         cls._check_not_empty(datasets)
         fit_kwargs = {k: kwargs[k] for k in _FIT_ARGS if k in kwargs}
-        states = [fit_mlp(*signal.split(d), **fit_kwargs) for d in datasets]
+        ends = kwargs.get("fit_episode_ends", True)
+        states = [fit_mlp(*signal.split(_fit_rows(d, ends)), **fit_kwargs) for d in datasets]
         return cls(signal, states, **kwargs)
 
     @classmethod
@@ -205,6 +244,7 @@ class MLPTransitionLikelihood(TransitionLikelihood):
     def fit_task(self, dataset: TensorDictBase) -> dict:
         """The task state of a new source task fitted on its transitions."""
         fit_kwargs = {k: self._config[k] for k in _FIT_ARGS}
+        dataset = _fit_rows(dataset, self._config["fit_episode_ends"])
         return fit_mlp(*self.signal.split(dataset), **fit_kwargs)
 
     def expand(self, model) -> MLPTransitionLikelihood:
@@ -245,7 +285,7 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         state = self._check_state(state)
         self._states.append(state)
         new = {k: [t.unsqueeze(0) for t in v] if isinstance(v, list) else v.unsqueeze(0)
-               for k, v in _evaluation_tensors(state).items()}
+               for k, v in _evaluation_tensors(state, self._config["df"]).items()}
         if self._stacked is None:
             self._stacked = new
             return
@@ -291,20 +331,25 @@ class MLPTransitionLikelihood(TransitionLikelihood):
     def _log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         # Per step this is the whole cost of the NN belief update, so it is kept to a few batched
         # ops: the residual y - g(x) comes out of the last layer with the bias folded into y, and
-        # the Gaussian's constants are precomputed (_evaluation_tensors).
+        # the noise's constants are precomputed (_evaluation_tensors).
         s = self._stacked
         residual = self._last_layer(y.float().unsqueeze(0) - s["b"][-1], self._hidden(x), -1)
-        log_lik = (residual.square() * s["neg_half_precision"]).sum(-1) + s["log_norm"]
+        if self._config["df"] is None:
+            log_lik = (residual.square() * s["neg_half_precision"]).sum(-1) + s["log_norm"]
+        else:
+            log_lik = (torch.log1p(residual.square() * s["inv_df_var"])
+                       * s["neg_half_df1"]).sum(-1) + s["log_norm"]
         return log_lik.mT.double()  # [M, n]
 
     _dtype = torch.float32
 
 
-def _evaluation_tensors(state: dict) -> dict:
+def _evaluation_tensors(state: dict, df: float | None = None) -> dict:
     """One task's network in the form it is evaluated in: the input standardisation folded into
     the first layer, the output scaling into the last (``W' = W / x_std``, ``b' = b - W' x_mean``;
-    ``W' <- y_std W'``, ``b' <- y_std b' + y_mean``), weights as ``[in, out]``; and the Gaussian's
-    constants, ``-(d_y log 2 pi + sum log var) / 2`` and ``-1 / (2 var)``.
+    ``W' <- y_std W'``, ``b' <- y_std b' + y_mean``), weights as ``[in, out]``; and the noise's
+    constants: the log normaliser and ``-1 / (2 var)`` for the Gaussian; for Student's t
+    (``df``) the log normaliser, ``-(df + 1) / 2`` and ``1 / (df var)``.
 
     Folding is per task, so a task's numbers do not depend on how many tasks the library holds.
     """
@@ -315,13 +360,30 @@ def _evaluation_tensors(state: dict) -> dict:
     wt[-1] = wt[-1] * state["y_std"]
     b[-1] = b[-1] * state["y_std"] + state["y_mean"]
     var = state["variance"].double()
-    log_norm = -0.5 * (var.numel() * _LOG_2PI + var.log().sum())
-    return {
-        "wt": [t.contiguous() for t in wt],  # [in, out]
-        "b": [t.reshape(1, -1) for t in b],
-        "log_norm": log_norm.float().reshape(1),
-        "neg_half_precision": (-0.5 / var).float().reshape(1, -1),
-    }
+    out = {"wt": [t.contiguous() for t in wt], "b": [t.reshape(1, -1) for t in b]}  # [in, out]
+    if df is None:
+        log_norm = -0.5 * (var.numel() * _LOG_2PI + var.log().sum())
+        out["neg_half_precision"] = (-0.5 / var).float().reshape(1, -1)
+    else:
+        log_norm = var.numel() * (math.lgamma((df + 1) / 2) - math.lgamma(df / 2)) - 0.5 * (
+            var.numel() * math.log(math.pi * df) + var.log().sum())
+        out["neg_half_df1"] = torch.full((1, var.numel()), -(df + 1) / 2)
+        out["inv_df_var"] = (1.0 / (df * var)).float().reshape(1, -1)
+    out["log_norm"] = log_norm.float().reshape(1)
+    return out
+
+
+def _fit_rows(dataset: TensorDictBase, fit_episode_ends: bool) -> TensorDictBase:
+    """The transitions a task's network is fitted on: all, or those that do not end an episode."""
+    if fit_episode_ends:
+        return dataset
+    done = dataset.get(("next", "done"), None)
+    if done is None:
+        raise KeyError("fit_episode_ends=False needs the transitions' ('next', 'done') entry")
+    keep = ~done.reshape(dataset.shape[0], -1).any(-1)
+    if not keep.any():
+        raise ValueError("every transition ends an episode: nothing left to fit on")
+    return dataset[keep]
 
 
 _FIT_ARGS = ("num_cells", "activation", "variance", "steps", "batch_size", "lr", "weight_decay",
