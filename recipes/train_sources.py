@@ -298,6 +298,11 @@ def main(argv=None) -> dict:
     )
     results_path = args.out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {"sources": []}
+    # A run stopped between a library save (which replaces the directory) and the results
+    # write leaves the library without results.json: its tasks' entries are in their info.
+    recorded = {s["name"] for s in results["sources"]}
+    results["sources"] += [{"name": t.name, "params": t.params, **t.info}
+                           for t in library.tasks if t.name not in recorded]
 
     indices = args.tasks if args.tasks is not None else range(len(info.sources))
     todo = [i for i in indices if f"{args.domain}-{i}" not in library.names]

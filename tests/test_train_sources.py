@@ -48,6 +48,14 @@ def test_train_sources_smoke_and_resume(tmp_path):
     assert len(cross["mean_return"]) == 2 and all(len(row) == 2 for row in cross["mean_return"])
     for i, src in enumerate(results["sources"]):
         assert cross["mean_return"][i][i] == src["mean_return"]
+    # stopped between a library save and the results write: the entries come back from the
+    # library, the cross-task matrix is measured again
+    (out / "results.json").unlink()
+    recipe.main([*args[:-2], "0", "1", "--no-progress"])
+    again = json.loads((out / "results.json").read_text())
+    assert [s["name"] for s in again["sources"]] == ["nav2d-0", "nav2d-1"]
+    assert again["sources"][1]["frames"] == 400 and "cross_task_returns" in again
+    assert again["cross_task_returns"]["mean_return"] == cross["mean_return"]
 
 
 def test_cartpole_smoke_uses_dqn(tmp_path):
