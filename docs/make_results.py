@@ -106,6 +106,12 @@ def _model_kind(run: dict) -> str:
     return {"gp": "GP", "mlp": "MLP"}.get(kind, "observation model")
 
 
+def _left_out(run: dict) -> str:
+    """What of the first N samples a fit left out (``fit_episode_ends=False``)."""
+    config = run["config"].get("likelihood_config") or {}
+    return ", less those that end an episode" if config.get("fit_episode_ends") is False else ""
+
+
 def sample_size_section(runs: list[dict]) -> list[str]:
     lines = ["## Observation-model sample size (paper Tables 2 and 4)", ""]
     if not runs:
@@ -117,7 +123,7 @@ def sample_size_section(runs: list[dict]) -> list[str]:
             f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
             f"`{r['config']['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets; the {_model_kind(r)} refitted on the first N samples of "
-            "each task)", "",
+            f"each task{_left_out(r)})", "",
             "| N | " + " | ".join(str(n) for n in sizes) + " | oracle |",
             "|---|" + "---|" * (len(sizes) + 1),
             "| mean return | " + " | ".join(
