@@ -296,6 +296,7 @@ def main(argv=None) -> dict:
     runs, replay = [[None] * T for _ in targets], [[None] * T for _ in targets]
     scratch_info, events = [[None] * T for _ in targets], []
     agent_seconds = scratch_seconds = 0.0
+    scratch_targets = [] if args.no_scratch else targets
     for r in range(T):
         seed_r = derive_seed(args.seed, "trial", r)
         t0 = time.perf_counter()
@@ -321,7 +322,7 @@ def main(argv=None) -> dict:
             replay[i][r] = run
         agent_seconds += time.perf_counter() - t0
         t0 = time.perf_counter()
-        for i, task in enumerate(targets if not args.no_scratch else []):
+        for i, task in enumerate(scratch_targets):
             make_env = functools.partial(envs.make, domain, **task)
             learned = learner(make_env, seed=derive_seed(seed_r, "scratch", i),
                               out_dir=work / f"seed-{args.seed}" / f"trial-{r}" / f"scratch-{i}")
