@@ -283,7 +283,11 @@ SOURCE_NOTES = {
         "policy 2 does. Trained on to 800k frames (same command, evaluated at every 50k "
         "checkpoint), it did not solve either: the trainer's 5-episode evaluations swung "
         "between -102 and 221, the recipe's 10-episode one was 128.2 at 800k; the committed "
-        "library keeps the 300k policy."
+        "library keeps the 300k policy. Retrained from seed 2001 to 800k frames (`python "
+        "recipes/train_sources.py --domain lunarlander --tasks 2 --out /tmp/lunar-2-seed2001 "
+        "--work zoo/.work-lunarlander --threads 1 --no-progress`, 9788 s of training), it did "
+        "not solve either: the trainer's evaluations swung between -213 and 205, the recipe's "
+        "10-episode one was 20.1 at 800k."
     ),
 }
 

@@ -94,8 +94,10 @@ DEFAULTS = {
     # trainer's 5-episode one 147 at 350k, -102 at 400k, 221 at 450k), so past 200k it is
     # evaluated at every 50k checkpoint and kept at the first that solves, up to 800k (none
     # did, session 4: the recipe's evaluation was 128.2 at 800k). So source 2 is retrained from
-    # seed 2001 (seed_offsets: its checkpoints go to <work>/lunarlander-2-seed2001); session 5
-    # got it to 300k frames (trainer's evaluations -113 at 200k, 34 at 250k, 103 at 300k), unsolved.
+    # seed 2001 (seed_offsets: its checkpoints go to <work>/lunarlander-2-seed2001), to 800k
+    # frames in sessions 5-6: unsolved as well (the trainer's 5-episode evaluations -213 to 205,
+    # the best 205 at 550k; the recipe's 10-episode one 20.1 at 800k). Only the newest
+    # checkpoint is kept, so a policy that solved between evaluations is lost.
     # zoo/lunarlander still holds the seed-2000 policy at 300k frames.
     "lunarlander": dict(
         seed_offsets={2: 1},
