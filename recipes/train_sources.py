@@ -98,9 +98,12 @@ DEFAULTS = {
     # frames in sessions 5-6: unsolved as well (the trainer's 5-episode evaluations -213 to 205,
     # the best 205 at 550k; the recipe's 10-episode one 20.1 at 800k). Only the newest
     # checkpoint is kept, so a policy that solved between evaluations is lost.
-    # zoo/lunarlander still holds the seed-2000 policy at 300k frames.
+    # zoo/lunarlander still holds the seed-2000 policy at 300k frames. keep_best (session 6, not
+    # yet used for a library): a source that never solves comes back as its best-evaluated
+    # policy, not its last.
     "lunarlander": dict(
         seed_offsets={2: 1},
+        keep_best=True,
         algo="td3",
         frames=200_000,
         max_frames=800_000,
@@ -244,14 +247,15 @@ def _multiple(value: int, base: int) -> int:
 
 
 def train_source(make_env, cfg: dict, args, index: int, out_dir: Path):
-    """Train for ``frames``, then on in steps of ``frames / 2`` until solved or ``max_frames``."""
+    """Train for ``frames``, then on in steps of ``frames / 2`` until solved or ``max_frames``
+    (with ``keep_best``, an unsolved source is its best-evaluated policy)."""
     return train_until_solved(
         make_env, trainer_config(cfg["algo"], cfg, args, index),
         solved=SOLVED.get(args.domain), max_frames=cfg["max_frames"],
         extend_frames=cfg.get("extend_frames", cfg["frames"] // 2),
         eval_episodes=cfg["eval_episodes"],
         eval_seed=10_000 + index, out_dir=out_dir, progress=not args.no_progress,
-        success_key=envs.get_domain(args.domain).success_key,
+        success_key=envs.get_domain(args.domain).success_key, keep_best=cfg.get("keep_best", False),
     )
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import logging
 
 import pytest
@@ -295,6 +296,51 @@ def test_evaluate_policy_reads_success_from_info():
     assert towards["success_rate"] == 1.0 and towards["mean_length"] < 100
     assert away["success_rate"] == 0.0 and away["mean_length"] == 100
     assert "success_rate" not in evaluate_policy(make_env, goal_policy((2.0, 0.0)), 1)
+
+
+def test_train_until_solved_keeps_the_best_policy(tmp_path, monkeypatch):
+    # A scripted "trainer" whose policy heads for the goal at 200 and 600 frames and away from
+    # it at 400 (the swings of TD3 on LunarLander): the result is the 600-frame policy if it is
+    # the best, and a resumed run still knows the 200-frame one.
+    import torchrl_bpr.trainers.solve as solve
+    from torchrl_bpr import envs
+    from torchrl_bpr.harness import goal_policy, goal_policy_config
+    from torchrl_bpr.trainers import TrainResult
+
+    goals = {200: (1.0, 1.0), 400: (-1.0, -1.0), 600: (0.5, 0.5)}
+
+    def scripted(make_env, config, out_dir=None, progress=False):
+        frames = config.total_frames
+        return TrainResult(goal_policy(goals[frames]), goal_policy_config(), 0.0, frames=frames)
+
+    monkeypatch.setattr(solve, "train_td3", scripted)
+    make_env = functools.partial(envs.make, "nav2d", goal=(1.0, 1.0))
+    cfg = TD3Config(total_frames=200, frames_per_batch=100)
+    never = lambda ev: False  # noqa: E731
+    result, ev = solve.train_until_solved(make_env, cfg, solved=never, max_frames=400,
+                                          extend_frames=200, eval_episodes=1, out_dir=tmp_path,
+                                          keep_best=True)
+    assert result.frames == 200 and ev["frames"] == 200 and ev["solved"] is False
+    obs = TensorDict(observation=torch.zeros(2))
+    torch.testing.assert_close(result.policy(obs)["action"],
+                               goal_policy((1.0, 1.0))(obs)["action"])
+    log = [json.loads(line) for line in (tmp_path / "evaluations.jsonl").read_text().splitlines()]
+    assert [e["frames"] for e in log] == [200, 400] and log[0]["mean_return"] > log[1]["mean_return"]
+    # resumed to 600 frames: the saved 200-frame best is compared with the new evaluations
+    result, ev = solve.train_until_solved(make_env, dataclasses.replace(cfg, total_frames=600),
+                                          solved=never, max_frames=600, eval_episodes=1,
+                                          out_dir=tmp_path, keep_best=True)
+    assert result.frames == 200
+    # without keep_best the last policy comes back
+    last, ev = solve.train_until_solved(make_env, cfg, solved=never, max_frames=400,
+                                        extend_frames=200, eval_episodes=1, out_dir=tmp_path)
+    assert last.frames == 400
+    with pytest.raises(ValueError, match="out_dir"):
+        solve.train_until_solved(make_env, cfg, keep_best=True)
+    (tmp_path / "best_policy.pt").write_bytes(b"not a policy")
+    with pytest.raises(ValueError, match="best-policy file"):
+        solve.train_until_solved(make_env, cfg, solved=never, eval_episodes=1, out_dir=tmp_path,
+                                 keep_best=True)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from torchrl.envs import EnvBase, ExplorationType, GymLikeEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.utils import set_exploration_type
 
+from torchrl_bpr.policies import make_policy
 from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult
 from torchrl_bpr.trainers.dqn import DQNConfig, train_dqn
 from torchrl_bpr.trainers.td3 import train_td3
@@ -76,6 +78,7 @@ def train_until_solved(
     out_dir: str | Path | None = None,
     progress: bool = False,
     success_key: str | None = None,
+    keep_best: bool = False,
 ) -> tuple[TrainResult, dict]:
     """Train (TD3, or DQN for a :class:`DQNConfig`) for ``config.total_frames``; while the
     deterministic evaluation does not satisfy ``solved``, train on from the checkpoint in
@@ -83,8 +86,15 @@ def train_until_solved(
 
     TD3 and DQN runs of a fixed length solve the same task at different frame counts per
     seed; this gives each the budget it needs, within a cap. Returns ``(result, evaluation)``
-    with ``evaluation["solved"]`` (``None`` without a ``solved`` criterion); ``success_key``
-    is passed to :func:`evaluate_policy`.
+    with ``evaluation["solved"]`` (``None`` without a ``solved`` criterion) and
+    ``evaluation["frames"]``; ``success_key`` is passed to :func:`evaluate_policy`. Every
+    evaluation is appended to ``out_dir/evaluations.jsonl``.
+
+    ``keep_best``: when no evaluation solves, return the policy of the best one (highest mean
+    return) instead of the last. A TD3 run whose return swings between evaluations (LunarLander)
+    would otherwise hand back whatever its last step left; the trainer keeps only its newest
+    checkpoint, so the best policy is saved as ``out_dir/best_policy.pt``, and a resumed run
+    compares against it.
     """
     train = train_dqn if isinstance(config, DQNConfig) else train_td3
     max_frames = max(max_frames or config.total_frames, config.total_frames)
@@ -92,14 +102,59 @@ def train_until_solved(
     step = max(fpb, (extend_frames or config.total_frames // 2) // fpb * fpb)
     if out_dir is None and solved is not None and max_frames > config.total_frames:
         raise ValueError("training on until solved resumes from a checkpoint: give out_dir")
+    if keep_best and out_dir is None:
+        raise ValueError("keep_best saves the best policy next to the checkpoints: give out_dir")
+    best_path = None if out_dir is None else Path(out_dir) / "best_policy.pt"
+    best = _load_best(best_path) if keep_best else None
     while True:
         result = train(make_env, config, out_dir=out_dir, progress=progress)
         evaluation = evaluate_policy(
             make_env, result.policy, eval_episodes, seed=eval_seed, success_key=success_key
         )
+        evaluation["frames"] = result.frames
+        _log_evaluation(out_dir, evaluation)
+        if keep_best and (best is None or evaluation["mean_return"] > best["evaluation"]["mean_return"]):
+            best = {"state_dict": {k: v.clone() for k, v in result.policy.state_dict().items()},
+                    "policy_config": result.policy_config,
+                    "evaluation": evaluation, "frames": result.frames}
+            _save_best(best_path, best)
         done = solved is None or solved(evaluation)
         if done or config.total_frames >= max_frames:
             break
         config = dataclasses.replace(config, total_frames=min(max_frames, config.total_frames + step))
+    if keep_best and not (solved is None or solved(evaluation)) and best["frames"] != result.frames:
+        policy = make_policy(best["policy_config"])
+        policy.load_state_dict(best["state_dict"])
+        result = dataclasses.replace(result, policy=policy.eval(), frames=best["frames"],
+                                     eval_return=best["evaluation"]["mean_return"], checkpoint=None)
+        evaluation = dict(best["evaluation"])
     evaluation["solved"] = None if solved is None else bool(solved(evaluation))
     return result, evaluation
+
+
+def _log_evaluation(out_dir, evaluation: dict) -> None:
+    if out_dir is None:
+        return
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    with open(Path(out_dir) / "evaluations.jsonl", "a") as f:
+        f.write(json.dumps({k: evaluation[k] for k in ("frames", "mean_return", "terminated_rate",
+                                                        "mean_length", "success_rate")
+                            if k in evaluation}) + "\n")
+
+
+def _save_best(path: Path, best: dict) -> None:
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(best, tmp)
+    tmp.replace(path)  # atomic: a crash leaves the old best or the new one
+
+
+def _load_best(path: Path | None) -> dict | None:
+    if path is None or not path.exists():
+        return None
+    try:
+        best = torch.load(path, weights_only=False)
+        if not {"state_dict", "policy_config", "evaluation", "frames"} <= set(best):
+            raise KeyError("missing entries")
+    except Exception as err:
+        raise ValueError(f"{path} is not a best-policy file of train_until_solved: {err}") from err
+    return best
