@@ -174,6 +174,11 @@ def continual_section(runs: list[dict]) -> list[str]:
             f"{r['replay']['final_return']:.2f} | {100 * m['ours']['learned_rate']:.0f}% of runs | "
             f"{m['ours']['identification_steps_median']:g} |")
     lines.append("")
+    missing = [name for domain, name in DOMAIN_NAMES.items()
+               if domain not in {r["domain"] for r in runs}]
+    if missing:
+        lines += [f"Not run yet: {', '.join(missing)} (`python recipes/continual.py --domain D "
+                  "--out DIR`).", ""]
     for r in runs:
         lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}: {_targets(r)}", "",
                   f"`{r['config']['command']}` (threshold {r['threshold']:.1f}, window "
