@@ -116,16 +116,16 @@ def train_until_solved(
         if keep_best and (best is None or evaluation["mean_return"] > best["evaluation"]["mean_return"]):
             best = {"state_dict": {k: v.clone() for k, v in result.policy.state_dict().items()},
                     "policy_config": result.policy_config,
-                    "evaluation": evaluation, "frames": result.frames}
+                    "evaluation": evaluation}
             _save_best(best_path, best)
         done = solved is None or solved(evaluation)
         if done or config.total_frames >= max_frames:
             break
         config = dataclasses.replace(config, total_frames=min(max_frames, config.total_frames + step))
-    if keep_best and not (solved is None or solved(evaluation)) and best["frames"] != result.frames:
+    if keep_best and not (solved is None or solved(evaluation)) and best["evaluation"]["frames"] != result.frames:
         policy = make_policy(best["policy_config"])
         policy.load_state_dict(best["state_dict"])
-        result = dataclasses.replace(result, policy=policy.eval(), frames=best["frames"],
+        result = dataclasses.replace(result, policy=policy.eval(), frames=best["evaluation"]["frames"],
                                      eval_return=best["evaluation"]["mean_return"], checkpoint=None)
         evaluation = dict(best["evaluation"])
     evaluation["solved"] = None if solved is None else bool(solved(evaluation))
@@ -153,7 +153,7 @@ def _load_best(path: Path | None) -> dict | None:
         return None
     try:
         best = torch.load(path, weights_only=False)
-        if not {"state_dict", "policy_config", "evaluation", "frames"} <= set(best):
+        if not {"state_dict", "policy_config", "evaluation"} <= set(best):
             raise KeyError("missing entries")
     except Exception as err:
         raise ValueError(f"{path} is not a best-policy file of train_until_solved: {err}") from err
