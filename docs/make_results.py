@@ -329,7 +329,27 @@ def sources_section() -> list[str]:
                     cells.append(f"**{cell}**" if i == j else cell)
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
             lines.append("")
+        if r["domain"] == "lunarlander":
+            lines += heuristic_lines()
     return lines
+
+
+def heuristic_lines() -> list[str]:
+    """How far apart the LunarLander tasks are for a hand-written controller."""
+    path = RESULTS / "heuristic-lunarlander" / "results.json"
+    if not path.exists():
+        return []
+    h = json.loads(path.read_text())
+    lines = ["How far apart tasks close in parameter are: gymnasium's hand-written lander "
+             "controller with the task's power subtracted from its command "
+             "(`recipes/lunarlander_heuristic.py`; it cannot make up for a part of an engine's "
+             "range that the power takes away, which TD3 learns to do for main -0.5):",
+             "", f"`{h['command']}`", "",
+             "| power | mean return | lowest | episodes >= 200 |", "|---|---|---|---|"]
+    for row in h["powers"]:
+        lines.append(f"| {tuple(row['power'])} | {row['mean_return']:.1f} | "
+                     f"{row['min_return']:.1f} | {row['episodes_at_least_200']} of {h['episodes']} |")
+    return lines + [""]
 
 
 def _share(rate) -> str:

@@ -235,6 +235,26 @@ def test_lunarlander_applied_action_is_clipped_sum():
     np.testing.assert_allclose(info["applied_action"], [1.0, -0.7], atol=1e-6)
 
 
+def test_lunarlander_heuristic_recipe_lands_where_the_power_only_shifts_the_command(tmp_path):
+    """recipes/lunarlander_heuristic.py: gymnasium's controller, with the power subtracted
+    from its command, lands under main +0.5 as in LunarLander-v3 (>= 200 on seed 0); the
+    recipe covers every source and target power once."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "recipes" / "lunarlander_heuristic.py"
+    spec = importlib.util.spec_from_file_location("lunarlander_heuristic", path)
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    out = tmp_path / "heuristic.json"
+    result = recipe.main(["--episodes", "1", "--out", str(out)])
+    by_power = {tuple(row["power"]): row for row in json.loads(out.read_text())["powers"]}
+    assert len(by_power) == len(result["powers"]) == 11
+    assert by_power[(0.5, 0.0)]["mean_return"] >= 200
+    assert by_power[(0.5, 0.0)]["returns"] == recipe.controller_returns((0.5, 0.0), 1)
+
+
 # --------------------------------------------------------------------------- Ant-Navigation
 
 
