@@ -234,6 +234,20 @@ def test_trainer_learner_trains_on_until_solved():
     assert TrainerLearner(cfg, eval_episodes=1).algo == "td3"
 
 
+def test_trainer_learner_reports_training_time_summed_over_resumes(tmp_path):
+    """A continual run restarted from its checkpoints reports what its learning phase cost,
+    not the seconds of the resumed call (which only reloads the finished run)."""
+    cfg = TD3Config(total_frames=200, init_random_frames=100, frames_per_batch=100,
+                    checkpoint_every=100, batch_size=16, num_cells=(8,), eval_every=200,
+                    eval_episodes=1, eval_max_steps=20)
+    make_env = functools.partial(envs.make, "nav2d", goal=(1.0, 1.0))
+    learner = TrainerLearner(cfg, eval_episodes=1)
+    first = learner(make_env, seed=1, out_dir=tmp_path)
+    again = learner(make_env, seed=1, out_dir=tmp_path)
+    assert first.wall_seconds > 0 and again.frames == first.frames == 200
+    assert again.wall_seconds == pytest.approx(first.wall_seconds)
+
+
 # -- the recipe ---------------------------------------------------------------------------------
 def test_recipe_end_to_end_on_nav2d(library_dir, tmp_path):
     targets = tmp_path / "targets.json"

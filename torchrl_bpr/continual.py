@@ -224,7 +224,12 @@ class NoveltyDetector:
 # -- the learning phase's trainer ----------------------------------------------------------------
 @dataclass
 class LearnedPolicy:
-    """What a learner returns: the new policy and how it was obtained."""
+    """What a learner returns: the new policy and how it was obtained.
+
+    ``wall_seconds`` is the training wall time, summed over the runs that a resumed learning
+    phase was split into (:attr:`torchrl_bpr.trainers.TrainResult.wall_seconds`), so that a
+    continual run restarted from its checkpoints reports what its learning phases cost.
+    """
 
     policy: Any
     policy_config: dict
@@ -276,7 +281,6 @@ class TrainerLearner:
     ) -> LearnedPolicy:
         """Train on ``make_env()``'s task with seed ``seed``; checkpoints go to ``out_dir``."""
         config = dataclasses.replace(self.config, seed=int(seed))
-        start = time.perf_counter()
         with contextlib.ExitStack() as stack:
             if out_dir is None:
                 out_dir = stack.enter_context(tempfile.TemporaryDirectory(prefix="bpr-learn-"))
@@ -289,7 +293,7 @@ class TrainerLearner:
         return LearnedPolicy(
             policy=result.policy, policy_config=result.policy_config, frames=result.frames,
             eval_return=float(evaluation["mean_return"]), evaluation=evaluation, solved=solved,
-            wall_seconds=time.perf_counter() - start,
+            wall_seconds=result.wall_seconds,
         )
 
 
@@ -744,7 +748,7 @@ def _describe(event: dict) -> str:
     if kind == "new_entry":
         return (f"[target {t}] new entry {event['name']} (index {event['index']}): "
                 f"{event['frames']} frames, eval return {event['eval_return']:.2f}, "
-                f"{event['seconds']:.1f}s" + (f", saved to {event['saved_to']}"
+                f"{event['train_wall_seconds']:.1f}s of training" + (f", saved to {event['saved_to']}"
                                               if event.get("saved_to") else ""))
     return (f"[target {t}] done: learned {event['learned']}, final return "
             f"{event['final_return']:.2f}, identification steps {event['identification_steps']}")
