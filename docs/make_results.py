@@ -182,7 +182,7 @@ def continual_section(runs: list[dict]) -> list[str]:
     for r in runs:
         lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}: {_targets(r)}", "",
                   f"`{r['config']['command']}` (threshold {r['threshold']:.1f}, window "
-                  f"{r['config']['window']} episodes, {r['wall_seconds']:.0f} s)", "",
+                  f"{r['config']['window']} episodes; {_learning_cost(r)})", "",
                   "| target | BPR | ours | scratch |", "|---|---|---|---|"]
         for t in r["per_target"]:
             scratch = t.get("scratch_final")
@@ -190,6 +190,15 @@ def continual_section(runs: list[dict]) -> list[str]:
                          f"{'not run' if scratch is None else f'{scratch:.2f}'} |")
         lines += ["", f"![returns]({r['_dir']}/returns.png)", ""]
     return lines
+
+
+def _learning_cost(r: dict) -> str:
+    phases = [x for run in r["runs"] for x in run["learning"]]
+    train = sum(x["train_wall_seconds"] for x in phases)
+    # A run restarted from its checkpoints replays the finished parts quickly, so its own wall
+    # time undercounts; the training time of each phase is summed over the restarts.
+    return (f"{len(phases)} learning phase{'' if len(phases) == 1 else 's'}, {train:.0f} s of policy training in all; "
+            f"{r['wall_seconds']:.0f} s wall time of the recipe's last start")
 
 
 REUSE_NOTES = {
