@@ -100,7 +100,10 @@ DEFAULTS = {
     # checkpoint is kept, so a policy that solved between evaluations is lost.
     # zoo/lunarlander still holds the seed-2000 policy at 300k frames. keep_best (session 6, not
     # yet used for a library): a source that never solves comes back as its best-evaluated
-    # policy, not its last.
+    # policy, not its last. Source 2's task is harder than its neighbours: its +0.5 leaves no
+    # command that fires the left booster, and gymnasium's hand-written controller, which lands
+    # at (0, 0.45) in 20 of 20 episodes, lands at (0, 0.5) in 7 of 20, mean -104
+    # (recipes/lunarlander_heuristic.py, on the results page).
     "lunarlander": dict(
         seed_offsets={2: 1},
         keep_best=True,
