@@ -314,13 +314,22 @@ def sources_section() -> list[str]:
         if r["domain"] in SOURCE_NOTES:
             lines += [SOURCE_NOTES[r["domain"]], ""]
         goal = any("success_rate" in src for src in r["sources"])
+        heldout = any("heldout" in src for src in r["sources"])
+        if heldout:
+            lines += ["Held-out: the same policy on other episode seeds (training stopped at the "
+                      "first evaluation that solved, or kept the best, so that one is selected).",
+                      ""]
         lines += ["| task | parameters | mean return | episodes ending in termination | "
-                  + ("reaches the goal | " if goal else "") + "frames | training wall time (s) |",
-                  "|---|---|---|---|" + ("---|" if goal else "") + "---|---|"]
+                  + ("reaches the goal | " if goal else "")
+                  + ("held-out mean return | " if heldout else "")
+                  + "frames | training wall time (s) |",
+                  "|---|---|---|---|" + ("---|" if goal else "") + ("---|" if heldout else "")
+                  + "---|---|"]
         for src in r["sources"]:
             reached = (f"{_share(src.get('success_rate'))} | " if goal else "")
+            held = (f"{_heldout(src.get('heldout'))} | " if heldout else "")
             lines.append(f"| {src['name']} | {json.dumps(src['params'])} | {src['mean_return']:.1f} | "
-                         f"{100 * src['terminated_rate']:.0f}% | {reached}{src['frames']} | "
+                         f"{100 * src['terminated_rate']:.0f}% | {reached}{held}{src['frames']} | "
                          f"{src['train_wall_seconds']:.0f} |")
         lines.append("")
         if "cross_task_returns" in r:
@@ -359,6 +368,13 @@ def heuristic_lines() -> list[str]:
         lines.append(f"| {tuple(row['power'])} | {row['mean_return']:.1f} | "
                      f"{row['min_return']:.1f} | {row['episodes_at_least_200']} of {h['episodes']} |")
     return lines + [""]
+
+
+def _heldout(ev: dict | None) -> str:
+    if ev is None:
+        return "not measured"
+    return f"{ev['mean_return']:.1f}" + ("" if ev.get("solved") is None else
+                                        f" ({'solves' if ev['solved'] else 'does not solve'})")
 
 
 def _share(rate) -> str:

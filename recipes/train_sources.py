@@ -5,7 +5,9 @@ and the observation model fitted on them, saved as a ``PolicyLibrary``.
 
 For each source task of the domain (``torchrl_bpr.envs.get_domain(D).sources``):
 1. train a policy: TD3 for continuous actions, DQN for CartPole (``torchrl_bpr.trainers``);
-2. evaluate it deterministically in its own task (return, and the rate of reaching the goal);
+2. evaluate it deterministically in its own task (return, and the rate of reaching the goal),
+   and once more on held-out episode seeds: training stops at the first evaluation that
+   solves (or, with ``keep_best``, keeps the best one), so that evaluation is a selected one;
 3. collect ``--samples`` transitions with exploration noise (the data a transition model is
    fitted on; the library keeps them all, the model uses the first ``--model-samples``);
 4. expand the library with the task and save it (atomically) after every task, so an
@@ -249,6 +251,18 @@ def _multiple(value: int, base: int) -> int:
     return max(base, value // base * base)
 
 
+def heldout_evaluation(make_env, policy, cfg: dict, args, index: int) -> dict:
+    """The policy's evaluation on episode seeds that chose nothing (``20_000 + index``): the
+    selection evaluation (seeds ``10_000 + index``) decided when training stopped and, with
+    ``keep_best``, which policy was kept, so its return is biased upwards."""
+    ev = evaluate_policy(make_env, policy, cfg["eval_episodes"], seed=20_000 + index,
+                         success_key=envs.get_domain(args.domain).success_key)
+    solved = SOLVED.get(args.domain)
+    ev["solved"] = None if solved is None else bool(solved(ev))
+    return {k: ev[k] for k in ("mean_return", "returns", "terminated_rate", "mean_length",
+                               "success_rate", "solved") if k in ev}
+
+
 def train_source(make_env, cfg: dict, args, index: int, out_dir: Path):
     """Train for ``frames``, then on in steps of ``frames / 2`` until solved or ``max_frames``
     (with ``keep_best``, an unsolved source is its best-evaluated policy)."""
@@ -355,6 +369,7 @@ def main(argv=None) -> dict:
             "train_wall_seconds": round(result.wall_seconds, 1),
             "total_wall_seconds": round(seconds, 1),
             **evaluation,
+            "heldout": heldout_evaluation(make_env, result.policy, cfg, args, i),
         }
         library.expand(
             name,

@@ -47,3 +47,19 @@ def test_generated_pages_match_their_json(script):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.main(["--check"]) == 0
+
+
+def test_results_page_shows_the_held_out_evaluation(monkeypatch):
+    """A source with a held-out evaluation gets its own column; one without says so."""
+    spec = importlib.util.spec_from_file_location("make_results", DOCS / "make_results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    src = {"params": {"force": 5.0}, "mean_return": 201.0, "terminated_rate": 1.0, "frames": 10,
+           "train_wall_seconds": 1.0}
+    record = {"domain": "cartpole", "command": "c", "sources": [
+        {**src, "name": "a", "heldout": {"mean_return": 150.25, "solved": False}},
+        {**src, "name": "b"}]}
+    monkeypatch.setattr(module, "source_records", lambda: [record])
+    rows = [line for line in module.sources_section() if line.startswith("| ")]
+    assert "held-out mean return" in rows[0]
+    assert "| 150.2 (does not solve) |" in rows[1] and "| not measured |" in rows[2]

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 from pathlib import Path
 
 import torch
 
+import torchrl_bpr.envs as envs
 from torchrl_bpr import PolicyLibrary
 
 RECIPE = Path(__file__).resolve().parent.parent / "recipes" / "train_sources.py"
@@ -48,6 +50,12 @@ def test_train_sources_smoke_and_resume(tmp_path):
     assert len(cross["mean_return"]) == 2 and all(len(row) == 2 for row in cross["mean_return"])
     for i, src in enumerate(results["sources"]):
         assert cross["mean_return"][i][i] == src["mean_return"]
+        # the held-out evaluation is the same policy on episode seeds that selected nothing
+        heldout = src["heldout"]
+        assert len(heldout["returns"]) == 1 and heldout["solved"] is (heldout["terminated_rate"] == 1.0)
+        ev = recipe.evaluate_policy(functools.partial(envs.make, "nav2d", **src["params"]),
+                                    library[i].policy, 1, seed=20_000 + i)
+        assert ev["mean_return"] == heldout["mean_return"]
     # stopped between a library save and the results write: the entries come back from the
     # library, the cross-task matrix is measured again
     (out / "results.json").unlink()
