@@ -390,6 +390,21 @@ def main(argv=None) -> dict:
         )
         _write_json(results_path, results)
 
+    # A library made before the held-out evaluation existed gets it now (a few episodes).
+    missing = [j for j, t in enumerate(library.tasks)
+               if not any(s["name"] == t.name and "heldout" in s for s in results["sources"])]
+    for j in missing:
+        task = library.tasks[j]
+        make_env = functools.partial(envs.make, args.domain, **task.params)
+        index = int(task.name.rsplit("-", 1)[1])  # "<domain>-<source index>"
+        heldout = heldout_evaluation(make_env, task.policy, cfg, args, index)
+        for s in results["sources"]:
+            if s["name"] == task.name:
+                s["heldout"] = heldout
+        print(f"[{task.name}] held-out evaluation: mean return {heldout['mean_return']:.1f}")
+    if missing:
+        _write_json(results_path, results)
+
     # 3. the cross-task return matrix: every source policy in every source task, so that "each
     # policy solves its own task better than the others' policies do" is measured, not assumed
     if todo or "cross_task_returns" not in results:

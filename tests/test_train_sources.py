@@ -64,6 +64,13 @@ def test_train_sources_smoke_and_resume(tmp_path):
     assert [s["name"] for s in again["sources"]] == ["nav2d-0", "nav2d-1"]
     assert again["sources"][1]["frames"] == 400 and "cross_task_returns" in again
     assert again["cross_task_returns"]["mean_return"] == cross["mean_return"]
+    # a library recorded before the held-out evaluation existed gets it on the next run
+    for src in again["sources"]:
+        del src["heldout"]
+    (out / "results.json").write_text(json.dumps(again))
+    recipe.main([*args[:-2], "0", "1", "--no-progress"])
+    restored = json.loads((out / "results.json").read_text())
+    assert [s["heldout"] for s in restored["sources"]] == [s["heldout"] for s in results["sources"]]
 
 
 def test_cartpole_smoke_uses_dqn(tmp_path):
