@@ -105,14 +105,17 @@ DEFAULTS = {
     # policy, not its last. Source 2's task is harder than its neighbours: its +0.5 leaves no
     # command that fires the left booster, and gymnasium's hand-written controller, which lands
     # at (0, 0.45) in 20 of 20 episodes, lands at (0, 0.5) in 7 of 20, mean -104
-    # (recipes/lunarlander_heuristic.py, on the results page).
+    # (recipes/lunarlander_heuristic.py, on the results page). Third try, session 7: seed 2002
+    # with keep_best, evaluated every 25k frames past 200k (the held-out evaluation says how
+    # much of the best one is selection). Sources 0 and 1 resume at their solving checkpoints,
+    # so the step changes nothing for them.
     "lunarlander": dict(
-        seed_offsets={2: 1},
+        seed_offsets={2: 2},
         keep_best=True,
         algo="td3",
         frames=200_000,
         max_frames=800_000,
-        extend_frames=50_000,
+        extend_frames=25_000,
         gamma=0.98,
         lr=1e-3,
         init_random_frames=10_000,
