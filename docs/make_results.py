@@ -182,14 +182,29 @@ def continual_section(runs: list[dict]) -> list[str]:
     for r in runs:
         lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}: {_targets(r)}", "",
                   f"`{r['config']['command']}` (threshold {r['threshold']:.1f}, window "
-                  f"{r['config']['window']} episodes; {_learning_cost(r)})", "",
-                  "| target | BPR | ours | scratch |", "|---|---|---|---|"]
+                  f"{r['config']['window']} episodes; {_learning_cost(r)})", ""]
+        if r["domain"] in CONTINUAL_NOTES:
+            lines += [CONTINUAL_NOTES[r["domain"]], ""]
+        lines += ["| target | BPR | ours | scratch |", "|---|---|---|---|"]
         for t in r["per_target"]:
             scratch = t.get("scratch_final")
             lines.append(f"| {t['target']} | {t['bpr_final']:.2f} | {t['ours_final']:.2f} | "
                          f"{'not run' if scratch is None else f'{scratch:.2f}'} |")
         lines += ["", f"![returns]({r['_dir']}/returns.png)", ""]
     return lines
+
+
+CONTINUAL_NOTES = {
+    "ant": (
+        "The threshold is the weakest source's own-task return (ant-3, -150.3 over the recipe's "
+        "episodes) minus a margin of 100. A policy that reaches a goal scores about -25, but "
+        "reusing a source on the first two targets scores -145 to -215, above the threshold, "
+        "so the learning phase started in 1 of those 6 runs; on them the method does no better "
+        "than BPR. Where it learned (the other two targets, every run) the final return is "
+        "-19 to -53. A tighter threshold would learn more often; the runs keep the recipe's "
+        "default margin."
+    ),
+}
 
 
 def _learning_cost(r: dict) -> str:
