@@ -205,12 +205,14 @@ CONTINUAL_NOTES = {
         "default margin."
     ),
     "humanoid": (
-        "One trial. Three of the four new policies reach their goal (TD3 evaluation 1146-1222 "
-        "at 150k frames); the one for target (0.25, -0.6) never learned to stand (every "
-        "evaluation 54, episodes of 18 steps: a failed TD3 seed), yet it was added and then "
-        "chosen, since its model fits the target best. The fixed library's BPR scores 1160 "
-        "there. The same bad entry pulls the replay (the grown library of 8 tasks reused "
-        "afresh) down to 58.6 on target (-0.65, 0.2). A learning phase that trained on until "
+        "One trial. The new policies' evaluations at 150k frames were 1148, 1146, 55 and 392 "
+        "(targets in the table's order; the last swung from 1222 at 112k, and its final "
+        "episode reached the goal). The one for target (0.25, -0.6) never learned to stand "
+        "(every evaluation 54, episodes of 18 steps: a failed TD3 seed), yet it was added and "
+        "then chosen, since its model fits the target best; the fixed library's BPR scores "
+        "1160 there. The replay (the grown library of 8 tasks reused afresh) scores 58.6 and "
+        "183.5 on the targets (-0.65, 0.2) and (0, -0.8), which the learning runs solved. "
+        "A learning phase that trained on until "
         "its policy clears the threshold, or that kept the library policy when the new one is "
         "worse, would avoid both; neither is in the paper or the recipe yet."
     ),
