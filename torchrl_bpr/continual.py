@@ -746,10 +746,10 @@ def _describe(event: dict) -> str:
     if kind == "phase_switch":
         return f"[target {t}] back to reuse with {event['library_size']} library tasks"
     if kind == "new_entry":
+        saved = f", saved to {event['saved_to']}" if event.get("saved_to") else ""
         return (f"[target {t}] new entry {event['name']} (index {event['index']}): "
                 f"{event['frames']} frames, eval return {event['eval_return']:.2f}, "
-                f"{event['train_wall_seconds']:.1f}s of training" + (f", saved to {event['saved_to']}"
-                                              if event.get("saved_to") else ""))
+                f"{event['train_wall_seconds']:.1f}s of training{saved}")
     return (f"[target {t}] done: learned {event['learned']}, final return "
             f"{event['final_return']:.2f}, identification steps {event['identification_steps']}")
 
