@@ -171,7 +171,7 @@ def continual_section(runs: list[dict]) -> list[str]:
             f"{m['bpr']['final_return']:.2f} +- {m['bpr']['final_stderr']:.2f} | "
             f"{m['ours']['final_return']:.2f} +- {m['ours']['final_stderr']:.2f} | "
             f"{_final(m.get('scratch'))} | "
-            f"{r['replay']['final_return']:.2f} | {100 * m['ours']['learned_rate']:.0f}% of runs | "
+            f"{r['replay']['final_return']:.2f} | {_learning_rate(r)} | "
             f"{m['ours']['identification_steps_median']:g} |")
     lines.append("")
     missing = [name for domain, name in DOMAIN_NAMES.items()
@@ -217,6 +217,14 @@ CONTINUAL_NOTES = {
         "worse, would avoid both; neither is in the paper or the recipe yet."
     ),
 }
+
+
+def _learning_rate(r: dict) -> str:
+    """Runs with a learning phase, and how many of them discarded the new policy."""
+    started = sum(bool(run["learning"]) for run in r["runs"]) / len(r["runs"])
+    discarded = sum(run.get("rejected", 0) > 0 for run in r["runs"]) / len(r["runs"])
+    return f"{100 * started:.0f}% of runs" + (
+        f" ({100 * discarded:.0f}% discarded the new policy)" if discarded else "")
 
 
 def _learning_cost(r: dict) -> str:

@@ -84,6 +84,7 @@ MARGIN = None  # threshold = U_min - margin (return units); None -> continual.NO
 THRESHOLD = None  # an absolute threshold instead (overrides MARGIN)
 THRESHOLD_EPISODES = 5  # episodes per source policy on its own task, for U_min
 MAX_LEARNING_PHASES = 1  # per target
+ADMIT_WORSE = False  # True: add a new policy even when it evaluates below the reuse it replaces
 HINDSIGHT_EPISODES = 1  # per library policy, for the correct source of a target reused as is
 BPR_MODEL_EPISODES = 100  # BPR's performance model (paper: 100)
 ORACLE_EPISODES = 5  # the fixed library's hindsight evaluation
@@ -128,6 +129,9 @@ def parse_args(argv=None):
     p.add_argument("--threshold", type=float, default=THRESHOLD)
     p.add_argument("--threshold-episodes", type=int, default=None)
     p.add_argument("--max-learning-phases", type=int, default=MAX_LEARNING_PHASES)
+    p.add_argument("--admit-worse", action="store_true", default=ADMIT_WORSE,
+                   help="expand the library with every new policy, as Algorithm 1, even one "
+                        "that evaluates below the reuse episodes that started its learning phase")
     p.add_argument("--hindsight-episodes", type=int, default=HINDSIGHT_EPISODES)
     p.add_argument("--bpr-model-episodes", type=int, default=None)
     p.add_argument("--oracle-episodes", type=int, default=None)
@@ -304,7 +308,7 @@ def main(argv=None) -> dict:
             domain, PolicyLibrary.load(lib_path), learner, threshold=threshold,
             window=args.window, samples=cfg["samples"], model_samples=cfg["model_samples"],
             exploration_sigma=cfg["exploration"], max_learning_phases=args.max_learning_phases,
-            gamma=args.gamma, seed=seed_r, library_dir=args.out / "libraries" / f"trial-{r}",
+            admit_worse=args.admit_worse, gamma=args.gamma, seed=seed_r, library_dir=args.out / "libraries" / f"trial-{r}",
             work_dir=work / f"seed-{args.seed}" / f"trial-{r}",
             log_dir=args.out / "logs" / f"trial-{r}", hindsight_episodes=args.hindsight_episodes,
             progress=lambda msg, r=r: say(f"trial {r} {msg}"))
@@ -350,6 +354,7 @@ def main(argv=None) -> dict:
                                      "is the new entry (or, without learning, the hindsight-best "
                                      "library policy) and stays there",
         "learned_rate": float(sum(x.learned for x in flat) / len(flat)),
+        "rejected_rate": float(sum(x.rejected > 0 for x in flat) / len(flat)),
         "detected_after": [x.detected_after for x in flat],
         "learning_frames": [x.learning[0]["frames"] if x.learning else None for x in flat],
         "seconds": agent_seconds,
@@ -382,6 +387,7 @@ def main(argv=None) -> dict:
             "target": vec,
             **{f"{m}_final": methods[m]["per_target_final"][i] for m in methods},
             "learned_rate": sum(runs[i][r].learned for r in range(T)) / T,
+            "rejected": [runs[i][r].rejected for r in range(T)],
             "detected_after": detected[i],
             "identification_steps": [runs[i][r].summary()["identification_steps"]
                                      for r in range(T)],
@@ -400,7 +406,7 @@ def main(argv=None) -> dict:
             "seed": args.seed, "gamma": args.gamma, "window": args.window, "margin": margin,
             "threshold": threshold, "threshold_given": args.threshold is not None,
             "threshold_episodes": threshold_episodes,
-            "max_learning_phases": args.max_learning_phases,
+            "max_learning_phases": args.max_learning_phases, "admit_worse": args.admit_worse,
             "hindsight_episodes": args.hindsight_episodes,
             "bpr_model_episodes": bpr_model_episodes, "oracle_episodes": oracle_episodes,
             "training": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
@@ -424,8 +430,7 @@ def main(argv=None) -> dict:
                 "target": vec,
                 "final_return": [replay[i][r].returns[-1].item() for r in range(T)],
                 "correct_source": [replay[i][r].correct_source for r in range(T)],
-                "learned_entry": [runs[i][r].learning[-1]["index"] if runs[i][r].learning
-                                  else None for r in range(T)],
+                "learned_entry": [runs[i][r].new_entry for r in range(T)],
                 "identification_steps": [replay[i][r].summary()["identification_steps"]
                                          for r in range(T)],
             } for i, vec in enumerate(vectors)],

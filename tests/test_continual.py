@@ -64,14 +64,16 @@ def library_dir(tmp_path_factory):
 class ScriptedLearner:
     """Returns the hand-made policy of a goal (the target's own, or a fixed one): no training."""
 
-    def __init__(self, goal=None):
+    def __init__(self, goal=None, eval_return=0.0):
         self.goal = goal
+        self.eval_return = eval_return
         self.calls = []
 
     def __call__(self, make_env, *, seed, out_dir=None):
         goal = self.goal or make_env.keywords["goal"]
         self.calls.append({"goal": make_env.keywords["goal"], "seed": seed, "out_dir": out_dir})
-        return LearnedPolicy(goal_policy(goal), goal_policy_config(), frames=0, eval_return=0.0)
+        return LearnedPolicy(goal_policy(goal), goal_policy_config(), frames=0,
+                             eval_return=self.eval_return)
 
 
 def probe(n: int = 64) -> TensorDict:
@@ -220,6 +222,48 @@ def test_learning_phases_per_target_are_capped(library_dir):
     assert [e.segment for e in run.episodes] == [0, 0, 1, 1, 2]
 
 
+def test_a_new_policy_worse_than_the_reuse_it_replaces_is_discarded(library_dir, tmp_path):
+    """A failed training run (its evaluation below the reuse window that started learning) does
+    not enter the library; ``admit_worse=True`` is Algorithm 1's unconditional expansion."""
+    failed = ScriptedLearner(goal=(-9.0, -9.0), eval_return=-5000.0)
+    agent = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), failed, threshold=-316.0,
+                           samples=60, exploration_sigma=0.3, library_dir=tmp_path / "lib",
+                           log_dir=tmp_path / "logs")
+    far, near = agent.run([FAR, NEAR], episodes=4)
+    assert len(failed.calls) == 1 and len(agent.library) == 2 and not (tmp_path / "lib").exists()
+    assert not far.learned and far.rejected == 1 and far.new_entry is None
+    assert far.detected_after == 2 and [e.segment for e in far.episodes] == [0, 0, 1, 1]
+    assert all(e.library_size == 2 for e in far.episodes)
+    record = far.learning[0]
+    assert record["rejected"] and record["index"] is None and record["eval_return"] == -5000.0
+    assert record["window_mean"] == pytest.approx(far.returns[:2].mean().item())
+    assert far.correct_source in (0, 1)  # the hindsight-best library policy, not a new entry
+    summary = far.summary()
+    assert summary["learned"] is False and summary["rejected"] == 1
+    events = [e["event"] for e in agent.events]
+    assert "rejected_entry" in events and "new_entry" not in events
+    assert (tmp_path / "logs" / "continual" / "scalars" / "continual"
+            / "rejected_policy_eval_return.csv").exists()
+    assert not near.learning
+    # Phases are counted whether admitted or not: the next one gets its own seed and folder.
+    agent.work_dir = tmp_path / "work"
+    assert agent.learn(FAR, target_index=0, window_mean=-100.0)["rejected"]
+    assert failed.calls[1]["seed"] != failed.calls[0]["seed"]
+    assert failed.calls[1]["out_dir"] == tmp_path / "work" / "learn-0-1"
+    assert agent.learn(FAR, target_index=0)["name"] == "nav2d-learned-2"  # no window: admitted
+
+    keep = ScriptedLearner(goal=(-9.0, -9.0), eval_return=-5000.0)
+    agent = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), keep, threshold=-316.0,
+                           samples=60, exploration_sigma=0.3, admit_worse=True)
+    far = agent.run_target(FAR, episodes=4)
+    assert far.learned and far.rejected == 0 and far.new_entry == 2 and len(agent.library) == 3
+    # A learner that does not evaluate (NaN) is admitted.
+    unknown = ScriptedLearner(eval_return=float("nan"))
+    agent = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), unknown, threshold=-316.0,
+                           samples=60, exploration_sigma=0.3)
+    assert agent.run_target(FAR, episodes=3).new_entry == 2
+
+
 def test_trainer_learner_trains_on_until_solved():
     cfg = TD3Config(total_frames=200, init_random_frames=100, frames_per_batch=100,
                     checkpoint_every=100, batch_size=16, num_cells=(8,), eval_every=200,
@@ -256,7 +300,7 @@ def test_recipe_end_to_end_on_nav2d(library_dir, tmp_path):
     results = load_recipe("continual").main([
         "--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
         "--out", str(out), "--trials", "1", "--episodes", "3", "--smoke", "--frames", "400",
-        "--quiet"])
+        "--admit-worse", "--quiet"])  # a 400-frame policy is worse than reuse: keep it anyway
     on_disk = json.loads((out / "results.json").read_text())
     validate_results(on_disk, required_methods=["ours", "bpr", "scratch"])
     assert on_disk["recipe"] == "continual" and on_disk["targets"] == [[0.0, 10.0]]
@@ -273,7 +317,7 @@ def test_recipe_end_to_end_on_nav2d(library_dir, tmp_path):
     assert methods["scratch"]["training"][0]["frames"] == 400
     assert on_disk["per_target"][0]["learned_rate"] == 1.0
     assert on_disk["replay"]["per_target"][0]["learned_entry"] == [2]
-    assert results["config"]["trainer"]["num_cells"] == [16]
+    assert results["config"]["trainer"]["num_cells"] == [16] and results["config"]["admit_worse"]
     grown = PolicyLibrary.load(out / "libraries" / "trial-0")
     source = PolicyLibrary.load(library_dir)
     x = probe()
@@ -299,12 +343,19 @@ def test_recipe_without_scratch(library_dir, tmp_path):
     assert "scratch" not in on_disk["methods"] and on_disk["config"]["scratch"] is False
     assert "scratch_final" not in on_disk["per_target"][0]
     assert not (out / "work" / "seed-0" / "trial-0" / "scratch-0").exists()
-    assert on_disk["runs"][0]["learned"]  # the agent itself still learns
+    # The agent still learns, but its 400-frame policy is worse than the reuse episodes that
+    # started learning, so it is discarded (the default) and the library stays as it was.
+    run = on_disk["runs"][0]
+    assert run["learning"] and not run["learned"] and run["rejected"] == 1
+    assert run["learning"][0]["eval_return"] < run["learning"][0]["window_mean"]
+    assert run["library_size_after"] == 2 and on_disk["replay"]["per_target"][0]["learned_entry"] == [None]
+    assert on_disk["methods"]["ours"]["rejected_rate"] == 1.0 and not on_disk["config"]["admit_worse"]
     spec = importlib.util.spec_from_file_location("make_results", ROOT / "docs" / "make_results.py")
     make_results = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(make_results)
     page = make_results.continual_section([{**on_disk, "_dir": "x"}])
     assert any("not run" in line for line in page)
+    assert any("100% of runs (100% discarded the new policy)" in line for line in page)
 
 
 def test_docstring_examples():

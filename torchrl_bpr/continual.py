@@ -24,6 +24,18 @@ between two of them; its training frames are reported (``TargetRun.learning``), 
 episodes. At most ``max_learning_phases`` (default 1) learning phases run per target: a new
 policy that still scores below the threshold is reused, not retrained forever.
 
+A failed training run does not enter the library (``admit_worse=False``, the default): when the
+new policy's evaluation return is below the window mean of the reuse episodes that started the
+learning phase, the library already did better on this target, so the policy is discarded (the
+phase is recorded with ``"learned": False, "rejected": True``) and reuse goes on with the
+library as it was. Algorithm 1 expands the library unconditionally, as it assumes the learning
+phase finds an optimal policy; a TD3 run that never learns to stand (seen on Humanoid) would
+otherwise be added, and, its transition model being the one that fits the target best, chosen
+on that target and its neighbours ever after: the negative transfer the method is meant to
+avoid. The comparison favours the new policy (its evaluation has no belief to settle; the
+window includes the episode in which the belief settled), so only a clear failure is
+discarded. ``admit_worse=True`` is the paper's unconditional expansion.
+
 Choice of the threshold (:func:`novelty_threshold`, :data:`NOVELTY_MARGIN`). The reference is
 ``U_min``, the worst own-task return of the source policies (each policy evaluated on the task
 it was trained for, :func:`own_task_returns`): a reused policy on a target close to one of the
@@ -361,7 +373,19 @@ class TargetRun:
 
     @property
     def learned(self) -> bool:
-        return bool(self.learning)
+        """Whether a learning phase added an entry (a rejected one does not count)."""
+        return any(x.get("learned", True) for x in self.learning)
+
+    @property
+    def rejected(self) -> int:
+        """Learning phases whose policy was discarded (``ContinualAgent(admit_worse=False)``)."""
+        return sum(bool(x.get("rejected")) for x in self.learning)
+
+    @property
+    def new_entry(self) -> int | None:
+        """Library index of the last entry learned on this target (``None``: none)."""
+        added = [x["index"] for x in self.learning if x.get("learned", True)]
+        return added[-1] if added else None
 
     def segment(self, index: int = -1) -> list[EpisodeRecord]:
         """The episodes of one reuse phase (default: the last)."""
@@ -381,6 +405,7 @@ class TargetRun:
             "library_sizes": [e.library_size for e in self.episodes],
             "window_means": [e.window_mean for e in self.episodes],
             "learned": self.learned,
+            "rejected": self.rejected,
             "detected_after": self.detected_after,
             "learning": [_jsonable(x) for x in self.learning],
             "correct_source": self.correct_source,
@@ -417,6 +442,10 @@ class ContinualAgent:
         exploration_sigma: exploration while collecting them (Gaussian std in action units, or
             epsilon for discrete actions; see :func:`~torchrl_bpr.trainers.collect_transitions`).
         max_learning_phases: learning phases allowed per target.
+        admit_worse: expand the library with a new policy even when its evaluation return is
+            below the window mean that started its learning phase (the paper's Algorithm 1);
+            default ``False``: such a policy is discarded (see the module docstring). A learner
+            that reports a NaN ``eval_return`` (no evaluation) is always admitted.
         gamma: discount of the recorded discounted returns.
         seed: seeds every env, training run and sample collection (derived per target).
         library_dir: where the library is saved after every expansion (``None``: not saved).
@@ -444,6 +473,7 @@ class ContinualAgent:
         model_samples: int | None = None,
         exploration_sigma: float = 0.1,
         max_learning_phases: int = 1,
+        admit_worse: bool = False,
         gamma: float = 0.99,
         seed: int = 0,
         library_dir: str | Path | None = None,
@@ -478,6 +508,7 @@ class ContinualAgent:
         self.model_samples = None if model_samples is None else int(model_samples)
         self.exploration_sigma = float(exploration_sigma)
         self.max_learning_phases = int(max_learning_phases)
+        self.admit_worse = bool(admit_worse)
         self.gamma = float(gamma)
         self.library_dir = None if library_dir is None else Path(library_dir)
         self.work_dir = None if work_dir is None else Path(work_dir)
@@ -491,7 +522,7 @@ class ContinualAgent:
         self.events: list[dict] = []
         self.runs: list[TargetRun] = []
         self.episode_count = 0  # reuse episodes over all targets: the loggers' step
-        self._learned = 0
+        self._phases = 0  # learning phases so far (admitted or not): seeds, work dirs, names
         if self.logger is not None:  # flat scalars and strings: what every logger accepts
             self.logger.log_hparams({
                 k: v if isinstance(v, (int, float, str, bool)) else json.dumps(_jsonable(v))
@@ -512,7 +543,8 @@ class ContinualAgent:
             "domain": self.domain, "threshold": self.threshold, "margin": self.margin,
             "window": self.window, "samples": self.samples, "model_samples": self.model_samples,
             "exploration_sigma": self.exploration_sigma,
-            "max_learning_phases": self.max_learning_phases, "gamma": self.gamma,
+            "max_learning_phases": self.max_learning_phases, "admit_worse": self.admit_worse,
+            "gamma": self.gamma,
             "seed": self.seed, "belief_kwargs": dict(self.belief_kwargs),
             "library_tasks": len(self.library),
             "own_task_returns": None if self.own_returns is None else self.own_returns.tolist(),
@@ -580,33 +612,49 @@ class ContinualAgent:
 
     def learn(self, task: dict, *, target_index: int, window_mean: float | None = None,
               detected_after: int | None = None) -> dict:
-        """The learning phase on ``task``: train, collect, fit, expand, save. Returns its record."""
+        """The learning phase on ``task``: train, collect, fit, expand, save. Returns its record.
+
+        A new policy that evaluates below ``window_mean`` is discarded unless ``admit_worse``
+        (the record then has ``"learned": False, "rejected": True`` and no ``index``).
+        """
         t0 = time.perf_counter()
-        m = self._learned
+        m = self._phases
+        self._phases += 1
         make_env = functools.partial(envs.make, self.domain, **task)
         out_dir = None if self.work_dir is None else self.work_dir / f"learn-{target_index}-{m}"
         learned = self.learner(make_env, seed=derive_seed(self.seed, "learn", target_index, m),
                                out_dir=out_dir)
         t_train = time.perf_counter() - t0
+        info = {
+            "learned": True, "target_index": target_index, "detected_after": detected_after,
+            "window_mean": window_mean, "threshold": self.threshold, "frames": learned.frames,
+            "eval_return": learned.eval_return, "solved": learned.solved,
+            "train_wall_seconds": round(learned.wall_seconds, 2),
+        }
+        if (not self.admit_worse and window_mean is not None
+                and learned.eval_return < window_mean):  # False for a NaN eval_return
+            record = {**info, "learned": False, "rejected": True, "name": None, "index": None,
+                      "library_size": len(self.library), "seconds": time.perf_counter() - t0,
+                      "train_seconds": t_train, "saved_to": None,
+                      "evaluation": learned.evaluation}
+            self._event("rejected_entry", target=target_index,
+                        **{k: v for k, v in record.items() if k != "evaluation"})
+            if self.logger is not None:
+                self.logger.log_scalar("continual/rejected_policy_eval_return",
+                                       learned.eval_return, step=self.episode_count)
+            return record
         data = collect_mixed_transitions(
             make_env, [*self.library.policies, learned.policy], self.samples,
             exploration_sigma=self.exploration_sigma,
             seed=derive_seed(self.seed, "samples", target_index, m))
         fit_on = data if self.model_samples is None else data[: self.model_samples]
         model = self.library.fit_model(fit_on)
-        name = self._new_name()
-        info = {
-            "learned": True, "target_index": target_index, "detected_after": detected_after,
-            "window_mean": window_mean, "threshold": self.threshold, "frames": learned.frames,
-            "eval_return": learned.eval_return, "solved": learned.solved,
-            "train_wall_seconds": round(learned.wall_seconds, 2), "samples": self.samples,
-            "model_samples": int(fit_on.shape[0]),
-        }
+        name = self._new_name(m)
+        info.update(samples=self.samples, model_samples=int(fit_on.shape[0]))
         entry: SourceTask = self.library.expand(
             name, dict(task), learned.policy, learned.policy_config, data, model=model,
             info=_jsonable(info))
         index = len(self.library) - 1
-        self._learned += 1
         saved = None
         if self.library_dir is not None:
             saved = str(self.library.save(self.library_dir))
@@ -680,8 +728,8 @@ class ContinualAgent:
 
     def _finish(self, run: TargetRun, task: dict) -> None:
         """The correct source of the last reuse phase and its identification steps."""
-        if run.learning:
-            correct = run.learning[-1]["index"]
+        if run.new_entry is not None:
+            correct = run.new_entry
         elif self.hindsight_episodes > 0:
             returns = evaluate_policies(self.domain, [dict(task)], self.library,
                                         episodes=self.hindsight_episodes,
@@ -700,8 +748,7 @@ class ContinualAgent:
                                      torch.tensor([correct]))
         run.identification_steps = float(steps[0])
 
-    def _new_name(self) -> str:
-        k = self._learned
+    def _new_name(self, k: int) -> str:
         while f"{self.domain}-learned-{k}" in self.library.names:
             k += 1
         return f"{self.domain}-learned-{k}"
@@ -732,9 +779,10 @@ class ContinualAgent:
             with open(self.log_dir / "events.jsonl", "a") as f:
                 f.write(line + "\n")
         experiment = getattr(self.logger, "experiment", None) if self.logger is not None else None
-        if kind in ("phase_switch", "new_entry") and hasattr(experiment, "add_text"):
+        if kind in ("phase_switch", "new_entry", "rejected_entry") and hasattr(experiment,
+                                                                                "add_text"):
             experiment.add_text("continual_events", line + "\n", global_step=len(self.events))
-        if kind in ("phase_switch", "new_entry", "target_end"):
+        if kind in ("phase_switch", "new_entry", "rejected_entry", "target_end"):
             self.say(_describe(event))
 
 
@@ -748,10 +796,19 @@ def _describe(event: dict) -> str:
     if kind == "new_entry":
         saved = f", saved to {event['saved_to']}" if event.get("saved_to") else ""
         return (f"[target {t}] new entry {event['name']} (index {event['index']}): "
-                f"{event['frames']} frames, eval return {event['eval_return']:.2f}, "
+                f"{event['frames']} frames, eval return {_number(event['eval_return'])}, "
                 f"{event['train_wall_seconds']:.1f}s of training{saved}")
+    if kind == "rejected_entry":
+        return (f"[target {t}] new policy discarded: eval return {event['eval_return']:.2f} "
+                f"below the window mean {event['window_mean']:.2f} that started learning "
+                f"({event['frames']} frames, {event['train_wall_seconds']:.1f}s of training)")
     return (f"[target {t}] done: learned {event['learned']}, final return "
             f"{event['final_return']:.2f}, identification steps {event['identification_steps']}")
+
+
+def _number(value) -> str:
+    """A logged float (``None`` where it was NaN: :func:`_jsonable`)."""
+    return "nan" if value is None else f"{value:.2f}"
 
 
 def _jsonable(obj):
