@@ -11,7 +11,9 @@ reuse episodes; after each one the mean return of the last ``--window`` (k) is c
 the novelty threshold, and below it a learning phase trains a new policy on the target (the
 source policies' trainer and budget, ``recipes/train_sources.py`` DEFAULTS), collects its
 transitions under every library policy, fits its model, expands the library and saves it
-(``OUT/libraries/trial-<r>``), then goes back to reuse with a fresh belief.
+(``OUT/libraries/trial-<r>``), then goes back to reuse with a fresh belief. A new policy that
+evaluates below the window mean that started its learning phase is discarded instead (a failed
+training run; ``--admit-worse`` adds it anyway, as the paper's Algorithm 1).
 
 The comparison, as Table 5 (the *final* received return, episode K):
 - ``ours``: the continual agent;
