@@ -206,15 +206,18 @@ CONTINUAL_NOTES = {
     ),
     "humanoid": (
         "One trial. The new policies' evaluations at 150k frames were 1148, 1146, 55 and 392 "
-        "(targets in the table's order; the last swung from 1222 at 112k, and its final "
-        "episode reached the goal). The one for target (0.25, -0.6) never learned to stand "
-        "(every evaluation 54, episodes of 18 steps: a failed TD3 seed), yet it was added and "
-        "then chosen, since its model fits the target best; the fixed library's BPR scores "
-        "1160 there. The replay (the grown library of 8 tasks reused afresh) scores 58.6 and "
-        "183.5 on the targets (-0.65, 0.2) and (0, -0.8), which the learning runs solved. "
-        "A learning phase that trained on until "
-        "its policy clears the threshold, or that kept the library policy when the new one is "
-        "worse, would avoid both; neither is in the paper or the recipe yet."
+        "(targets in the table's order). The one for target (0.25, -0.6) never learned to "
+        "stand (every evaluation 54, episodes of 18 steps: a failed TD3 seed); the last swung "
+        "from 1222 at 112k to 392. Both evaluate below the reuse episodes that started their "
+        "learning phases (659.7 and 683.9), so the agent discarded them and reused the library "
+        "on those targets: 1159.4 on the first (the fixed library's BPR: 1160.2), 178.2 on the "
+        "second (BPR 197.2). The run before commit 86be858, which added every new policy as "
+        "`--admit-worse` (the paper's Algorithm 1) does and whose training checkpoints this "
+        "run replayed, gave ours 882.39 +- 276.49: the failed policy entered the "
+        "library and, its model fitting the target best, was chosen there (53.7), and the "
+        "replay of that grown library scored 363.2 against 908.1 here. A learning phase that "
+        "trained on until its policy clears the threshold might have kept the second one; "
+        "the recipe's MuJoCo learning phases are a fixed 150k frames."
     ),
 }
 
