@@ -216,8 +216,8 @@ CONTINUAL_NOTES = {
         "run replayed, gave ours 882.39 +- 276.49: the failed policy entered the "
         "library and, its model fitting the target best, was chosen there (53.7), and the "
         "replay of that grown library scored 363.2 against 908.1 here. A learning phase that "
-        "trained on until its policy clears the threshold might have kept the second one; "
-        "the recipe's MuJoCo learning phases are a fixed 150k frames."
+        "trained on until its policy clears the threshold might have kept the second one: "
+        "`--max-frames` above 150k does that (not run yet)."
     ),
 }
 

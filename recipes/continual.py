@@ -139,7 +139,8 @@ def parse_args(argv=None):
     p.add_argument("--oracle-episodes", type=int, default=None)
     p.add_argument("--frames", type=int, default=None, help="training frames of a new policy")
     p.add_argument("--max-frames", type=int, default=None,
-                   help="train on (in steps of frames/2) until solved, up to this")
+                   help="train on (in steps of frames/2) until solved (the source policies' "
+                        "criterion, or for ant and humanoid the novelty threshold), up to this")
     p.add_argument("--num-cells", type=int, nargs="+", default=None)
     p.add_argument("--samples", type=int, default=None, help="N, transitions of a new task")
     p.add_argument("--model-samples", type=int, default=None,
@@ -188,6 +189,11 @@ def make_learner(domain: str, cfg: dict, threads: int | None) -> TrainerLearner:
     return TrainerLearner(config, solved=train_sources.SOLVED.get(domain),
                           max_frames=cfg["max_frames"], extend_frames=cfg["frames"] // 2,
                           eval_episodes=cfg["eval_episodes"])
+
+
+def clears_threshold(threshold: float, evaluation: dict) -> bool:
+    """A learning phase's stopping rule where the domain has no ``SOLVED`` criterion."""
+    return evaluation["mean_return"] >= threshold
 
 
 def final_stats(returns: torch.Tensor) -> dict:
@@ -288,6 +294,10 @@ def main(argv=None) -> dict:
     threshold = args.threshold if args.threshold is not None else novelty_threshold(own, margin)
     say(f"own-task returns {[round(v, 2) for v in own.tolist()]}: threshold {threshold:.2f} "
         f"(margin {margin:g}), window k = {args.window}")
+    if learner.solved is None:
+        # Ant and Humanoid have no "solved" of their own: with --max-frames above --frames, a
+        # new policy trains on until it clears the threshold, the least a new entry should do.
+        learner.solved = functools.partial(clears_threshold, threshold)
 
     # 3. the fixed library: BPR (Table 5), our method without learning, the hindsight oracle
     fixed_run = reuse_experiment(

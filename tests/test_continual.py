@@ -358,6 +358,26 @@ def test_recipe_without_scratch(library_dir, tmp_path):
     assert any("100% of runs (100% discarded the new policy)" in line for line in page)
 
 
+def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rule(
+        library_dir, tmp_path, monkeypatch):
+    """Ant and Humanoid have no SOLVED entry: with --max-frames above --frames, a learning phase
+    trains on until its policy clears the novelty threshold (a 400-frame policy does not)."""
+    recipe = load_recipe("continual")
+    monkeypatch.delitem(recipe.train_sources.SOLVED, "nav2d")
+    targets = tmp_path / "targets.json"
+    targets.write_text(json.dumps([[0, 10]]))
+    out = tmp_path / "out"
+    on_disk = recipe.main([
+        "--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
+        "--out", str(out), "--trials", "1", "--episodes", "3", "--smoke", "--frames", "400",
+        "--max-frames", "800", "--no-scratch", "--no-plots", "--quiet"])
+    phase = on_disk["runs"][0]["learning"][0]
+    assert phase["frames"] == 800 and phase["solved"] is False
+    assert phase["eval_return"] < on_disk["threshold"]
+    assert recipe.clears_threshold(-10.0, {"mean_return": -10.0})
+    assert not recipe.clears_threshold(-10.0, {"mean_return": -10.5})
+
+
 def test_docstring_examples():
     result = doctest.testmod(continual, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
