@@ -779,11 +779,14 @@ class ContinualAgent:
             with open(self.log_dir / "events.jsonl", "a") as f:
                 f.write(line + "\n")
         experiment = getattr(self.logger, "experiment", None) if self.logger is not None else None
-        if kind in ("phase_switch", "new_entry", "rejected_entry") and hasattr(experiment,
-                                                                                "add_text"):
+        if kind in _LIBRARY_EVENTS and hasattr(experiment, "add_text"):
             experiment.add_text("continual_events", line + "\n", global_step=len(self.events))
-        if kind in ("phase_switch", "new_entry", "rejected_entry", "target_end"):
+        if kind in (*_LIBRARY_EVENTS, "target_end"):
             self.say(_describe(event))
+
+
+#: the events that the TensorBoard text log gets and the progress line reports
+_LIBRARY_EVENTS = ("phase_switch", "new_entry", "rejected_entry")
 
 
 def _describe(event: dict) -> str:
