@@ -172,7 +172,7 @@ def continual_section(runs: list[dict]) -> list[str]:
             f"{m['ours']['final_return']:.2f} +- {m['ours']['final_stderr']:.2f} | "
             f"{_final(m.get('scratch'))} | "
             f"{r['replay']['final_return']:.2f} | {_learning_rate(r)} | "
-            f"{m['ours']['identification_steps_median']:g} |")
+            f"{_steps(m['ours']['identification_steps_median'])} |")
     lines.append("")
     missing = [name for domain, name in DOMAIN_NAMES.items()
                if domain not in {r["domain"] for r in runs}]
@@ -195,6 +195,23 @@ def continual_section(runs: list[dict]) -> list[str]:
 
 
 CONTINUAL_NOTES = {
+    "lunarlander": (
+        "One trial. A learning phase trains a fixed 200k frames (`--max-frames 200000`; the "
+        "sources' rule, on until a mean return of 200 up to 800k, would take up to three hours "
+        "a phase here); the new policies evaluate at -102.6 on (0.5, 0.5) and 36.3 on (-0.5, "
+        "0.5). Learning started on both targets because the first two reuse episodes, while "
+        "the belief settled, scored -139/-211 and -264/-140, below the threshold -84.5. "
+        "**Read the final-episode numbers as noise**: single episodes swing by hundreds (ours "
+        "after learning: -260 to 258), and there are 2 targets x 1 trial. Over all 10 episodes "
+        "ours averages -22.9, below BPR's 109.0 and the fixed library's hindsight-best policy "
+        "(103.9): with lunarlander-2 now landing under the +0.5 lateral power, the far targets "
+        "(which share it) are not far from this library, and the new 200k-frame policies are "
+        "worse than it. The same learning phases with the earlier library (lunarlander-2 at "
+        "seed 2000's 300k policy, threshold -36.9) gave ours -23.84 +- 50.95 against BPR "
+        "-187.29 +- 102.12 (final episode), -84.5 against -67.1 over all episodes. The paper: "
+        "ours -24.96 +- 5.29, BPR -33.25 +- 87.71. More trials (about 1.5 CPU-hours of "
+        "training each) would be needed for a comparison."
+    ),
     "ant": (
         "The threshold is the weakest source's own-task return (ant-3, -150.3 over the recipe's "
         "episodes) minus a margin of 100. A policy that reaches a goal scores about -25, but "
@@ -220,6 +237,11 @@ CONTINUAL_NOTES = {
         "`--max-frames` above 150k does that (not run yet)."
     ),
 }
+
+
+def _steps(median) -> str:
+    """An identification median; ``None`` where no run's belief settled on its correct source."""
+    return "never settled" if median is None else f"{median:g}"
 
 
 def _learning_rate(r: dict) -> str:
@@ -253,15 +275,18 @@ REUSE_NOTES = {
         "features only centred, the models judge the dynamics, at a cost of 3.4 points here."
     ),
     "lunarlander": (
-        "With the rebuilt library (sources 0 and 1 solve their tasks, source 2 does not): 10 "
-        "trials, 100 BPR model episodes. Because policy 2 is weak, the oracle's best policy on "
-        "target (0, 0.45), whose nearest source is 2, is policy 0, so 'correct source' (the "
-        "oracle's choice) is not quite finding the nearest dynamics. Identification is slow here "
-        "(median 270 steps, against 1-2 on the other domains). A clue, not an explanation: "
+        "The library of session 8 (sources 0 and 1 solve their tasks; source 2, seed 2002's "
+        "policy, does not: 164.4, held-out 83.4): 10 trials, 100 BPR model episodes. "
+        "On target (0, 0.45), whose nearest source is 2, policy 0 scores 266.5 against "
+        "policy 2's 159.6 in the oracle's evaluation, so 'correct source' (the oracle's "
+        "choice) is policy 0 there, not the nearest dynamics. Identification is slow here "
+        "(median 299.5 steps, against 1-2 on the other domains). A clue, not an explanation: "
         "on held-out source-task transitions (`python recipes/model_check.py --library "
         "zoo/lunarlander --count 1000`, samples 500-1499) the own model beats the others by "
-        "only 0.5-1 nat per step on average and is the most likely for 79-90% of single "
-        "steps; on Ant the margins are tens of nats."
+        "only 0.4-1 nat per step on average and is the most likely for 78-88% of single "
+        "steps; on Ant the margins are tens of nats. With the earlier library (seed 2000's "
+        "300k policy as source 2) ours scored 171.04 against BPR's 132.72 and the oracle's "
+        "179.54."
     ),
     "humanoid": (
         "MLP reward models (signal (s, a, r), 2x128 hidden, 50k transitions per task) on the "
@@ -318,28 +343,29 @@ SOURCE_NOTES = {
         "transitions (chance: 25%; 20-53% with the session-5 models)."
     ),
     "lunarlander": (
-        "Made in two stages on this 2-core machine, with rl-baselines3-zoo's TD3 settings for "
+        "Made on this 2-core machine with rl-baselines3-zoo's TD3 settings for "
         "LunarLanderContinuous (gamma 0.98, lr 1e-3, 10k random frames; with the TD3 paper's "
         "0.99, 3e-4 and 1k an earlier library's sources 0 and 2 were unsolved at 300k frames, "
-        "source 0 hovering to the time limit). The three policies trained as parallel processes "
+        "source 0 hovering to the time limit). The policies trained as separate processes "
         "sharing the checkpoints, `python recipes/train_sources.py --domain lunarlander --tasks I "
         "--out /tmp/lunar-I --work zoo/.work-lunarlander --threads 1 --no-progress` for I = 0, "
-        "1, 2 (30-45 frames/s each with three processes on two cores, ~75 once alone). "
-        "lunarlander-0 solved its task at 200k frames, lunarlander-1 at 300k; lunarlander-2 was "
-        "stopped by hand at its 300k-frame checkpoint when the session's time ran short, and "
-        "the command above assembled the library from the checkpoints (sampling, models, "
-        "evaluation; 37 s). **lunarlander-2 does not solve its task** (criterion: mean return "
-        ">= 200). Its +0.5 on the lateral command leaves only one side booster usable (gymnasium "
-        "fires the left one below -0.5, which `clip(a + 0.5)` never reaches), and at 300k frames "
-        "it still flips or drifts off in most episodes; policy 0 scores better in task 2 than "
-        "policy 2 does. Trained on to 800k frames (same command, evaluated at every 50k "
-        "checkpoint), it did not solve either: the trainer's 5-episode evaluations swung "
-        "between -102 and 221, the recipe's 10-episode one was 128.2 at 800k; the committed "
-        "library keeps the 300k policy. Retrained from seed 2001 to 800k frames (`python "
-        "recipes/train_sources.py --domain lunarlander --tasks 2 --out /tmp/lunar-2-seed2001 "
-        "--work zoo/.work-lunarlander --threads 1 --no-progress`, 9788 s of training), it did "
-        "not solve either: the trainer's evaluations swung between -213 and 205, the recipe's "
-        "10-episode one was 20.1 at 800k."
+        "1, 2 (about 80 frames/s each with two processes on two cores), and the command above "
+        "assembled the library from the checkpoints (sampling, models, evaluations). "
+        "lunarlander-0 solved its task at 200k frames, lunarlander-1 at 300k. "
+        "**lunarlander-2 does not solve its task** (criterion: mean return >= 200) in any of "
+        "three training seeds of 800k frames each. Its +0.5 on the lateral command leaves only "
+        "one side booster usable (gymnasium fires the left one below -0.5, which `clip(a + 0.5)` "
+        "never reaches), and gymnasium's hand-written controller, which lands at (0, 0.45) in "
+        "20 of 20 episodes, lands at (0, 0.5) in 7 of 20 (the table below). Seed 2000 (evaluated "
+        "at every 50k checkpoint past 200k): the recipe's 10-episode evaluation was -26.7 at "
+        "300k and 128.2 at 800k; seed 2001: 20.1 at 800k (the trainer's 5-episode evaluations "
+        "of the two swung between -213 and 221). The library holds seed 2002's policy "
+        "(DEFAULTS `seed_offsets={2: 2}`, `keep_best`, evaluated every 25k frames past 200k; "
+        "10751 s of training): its best evaluation was its last, 164.4 at 800k, and on "
+        "held-out episode seeds it scores 83.4. The earlier library with seed 2000's 300k "
+        "policy (-26.7, held-out -49.7) is in the git history (commit 617d4b9). Sources 0 "
+        "and 1 are the same policies as before; their models changed, since every task's "
+        "transitions are collected under all of the library's policies."
     ),
 }
 

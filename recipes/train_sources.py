@@ -99,16 +99,15 @@ DEFAULTS = {
     # seed 2001 (seed_offsets: its checkpoints go to <work>/lunarlander-2-seed2001), to 800k
     # frames in sessions 5-6: unsolved as well (the trainer's 5-episode evaluations -213 to 205,
     # the best 205 at 550k; the recipe's 10-episode one 20.1 at 800k). Only the newest
-    # checkpoint is kept, so a policy that solved between evaluations is lost.
-    # zoo/lunarlander still holds the seed-2000 policy at 300k frames. keep_best (session 6, not
-    # yet used for a library): a source that never solves comes back as its best-evaluated
-    # policy, not its last. Source 2's task is harder than its neighbours: its +0.5 leaves no
+    # checkpoint is kept, so a policy that solved between evaluations is lost. keep_best
+    # (session 6): a source that never solves comes back as its best-evaluated policy, not its
+    # last. Source 2's task is harder than its neighbours: its +0.5 leaves no
     # command that fires the left booster, and gymnasium's hand-written controller, which lands
     # at (0, 0.45) in 20 of 20 episodes, lands at (0, 0.5) in 7 of 20, mean -104
-    # (recipes/lunarlander_heuristic.py, on the results page). Third try, session 7: seed 2002
-    # with keep_best, evaluated every 25k frames past 200k (the held-out evaluation says how
-    # much of the best one is selection). Sources 0 and 1 resume at their solving checkpoints,
-    # so the step changes nothing for them.
+    # (recipes/lunarlander_heuristic.py, on the results page). Third try, sessions 7-8: seed
+    # 2002 with keep_best, evaluated every 25k frames past 200k, to 800k: unsolved too (best
+    # and last evaluation 164.4 at 800k, 83.4 on held-out seeds); zoo/lunarlander holds it.
+    # Sources 0 and 1 resume at their solving checkpoints, so the step changes nothing for them.
     "lunarlander": dict(
         seed_offsets={2: 2},
         keep_best=True,
