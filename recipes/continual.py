@@ -320,7 +320,8 @@ def main(argv=None) -> dict:
             domain, PolicyLibrary.load(lib_path), learner, threshold=threshold,
             window=args.window, samples=cfg["samples"], model_samples=cfg["model_samples"],
             exploration_sigma=cfg["exploration"], max_learning_phases=args.max_learning_phases,
-            admit_worse=args.admit_worse, gamma=args.gamma, seed=seed_r, library_dir=args.out / "libraries" / f"trial-{r}",
+            admit_worse=args.admit_worse, gamma=args.gamma, seed=seed_r,
+            library_dir=args.out / "libraries" / f"trial-{r}",
             work_dir=work / f"seed-{args.seed}" / f"trial-{r}",
             log_dir=args.out / "logs" / f"trial-{r}", hindsight_episodes=args.hindsight_episodes,
             progress=lambda msg, r=r: say(f"trial {r} {msg}"))
