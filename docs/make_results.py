@@ -207,7 +207,8 @@ CONTINUAL_NOTES = {
         "(103.9): with lunarlander-2 now landing under the +0.5 lateral power, the far targets "
         "(which share it) are not far from this library, and the new 200k-frame policies are "
         "worse than it. The same learning phases with the earlier library (lunarlander-2 at "
-        "seed 2000's 300k policy, threshold -36.9) gave ours -23.84 +- 50.95 against BPR "
+        "seed 2000's 300k policy, threshold -36.9; `git checkout 617d4b9 -- zoo/lunarlander` "
+        "and the command above) gave ours -23.84 +- 50.95 against BPR "
         "-187.29 +- 102.12 (final episode), -84.5 against -67.1 over all episodes. The paper: "
         "ours -24.96 +- 5.29, BPR -33.25 +- 87.71. More trials (about 1.5 CPU-hours of "
         "training each) would be needed for a comparison."
@@ -230,7 +231,8 @@ CONTINUAL_NOTES = {
         "on those targets: 1159.4 on the first (the fixed library's BPR: 1160.2), 178.2 on the "
         "second (BPR 197.2). The run before commit 86be858, which added every new policy as "
         "`--admit-worse` (the paper's Algorithm 1) does and whose training checkpoints this "
-        "run replayed, gave ours 882.39 +- 276.49: the failed policy entered the "
+        "run replayed (the command above with `--admit-worse` repeats it), gave ours "
+        "882.39 +- 276.49: the failed policy entered the "
         "library and, its model fitting the target best, was chosen there (53.7), and the "
         "replay of that grown library scored 363.2 against 908.1 here. A learning phase that "
         "trained on until its policy clears the threshold might have kept the second one: "
@@ -285,7 +287,7 @@ REUSE_NOTES = {
         "zoo/lunarlander --count 1000`, samples 500-1499) the own model beats the others by "
         "only 0.4-1 nat per step on average and is the most likely for 78-88% of single "
         "steps; on Ant the margins are tens of nats. With the earlier library (seed 2000's "
-        "300k policy as source 2) ours scored 171.04 against BPR's 132.72 and the oracle's "
+        "300k policy as source 2, `git checkout 617d4b9 -- zoo/lunarlander`) ours scored 171.04 against BPR's 132.72 and the oracle's "
         "179.54."
     ),
     "humanoid": (
