@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_bpr.belief import DEFAULT_FLOOR
 from torchrl_bpr.harness import METHODS, reuse_experiment, run_info, summarise
 from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_belief, plot_returns
 from torchrl_bpr.harness.results import (
@@ -48,6 +49,7 @@ ORACLE_EPISODES = 5  # episodes per (target, source policy) for the oracle's hin
 CORRECT_SOURCE = "oracle"  # the correct source of a target: the oracle's choice (or "nearest")
 THREADS = 1  # torch threads: the batched env is the bottleneck, and the machine is shared
 BELIEF_PLOT_TARGET = 2  # which target's belief (trial 0) to plot (nav2d: (-8.5, 9), off its source)
+BELIEF_FLOOR = DEFAULT_FLOOR  # per-step prior mass of ours's belief: no one reading locks it
 BELIEF_PLOT_EPISODES = 2  # episodes shown in the belief plot (identification happens early)
 
 
@@ -71,6 +73,8 @@ def parse_args(argv=None):
     p.add_argument("--correct-source", default=CORRECT_SOURCE, choices=["oracle", "nearest"])
     p.add_argument("--belief-target", type=int, default=BELIEF_PLOT_TARGET,
                    help="index of the target whose belief is plotted")
+    p.add_argument("--belief-floor", type=float, default=BELIEF_FLOOR,
+                   help="ours's belief floor (BeliefTransform's floor; 0 is the paper's exact rule)")
     p.add_argument("--threads", type=int, default=THREADS)
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
@@ -116,7 +120,8 @@ def main(argv=None) -> dict:
         methods=args.methods, seed=args.seed, gamma=args.gamma,
         bpr_model_episodes=args.bpr_model_episodes, eps_u=eps_u_arg(args.eps_u),
         bpr_selection=args.bpr_selection, oracle_episodes=args.oracle_episodes,
-        correct_source=args.correct_source, progress=say,
+        correct_source=args.correct_source, belief_kwargs={"floor": args.belief_floor},
+        progress=say,
     )
     methods = summarise(run)
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import importlib
 
-from .belief import BeliefTransform
+from .belief import BeliefTransform, bayes_update
 from .library import PolicyLibrary, SourceTask
 from .likelihoods import (
     GPTransitionLikelihood,
@@ -35,6 +35,7 @@ __all__ = [
     "SourceTask",
     "TransitionLikelihood",
     "TransitionSignal",
+    "bayes_update",
     "make_policy",
 ]
 

@@ -13,6 +13,53 @@ from torchrl.envs.transforms.utils import _get_reset
 
 from .likelihoods.base import TransitionLikelihood
 
+#: Default ``floor``: the per-step probability that the task is redrawn from the prior. It bounds
+#: what any single transition (a sensor glitch of 1e30, a ``-inf`` likelihood) can do: no task's
+#: probability falls below ``floor * prior``, so ``log(1 / floor)`` (about 14 nats) of ordinary
+#: evidence brings back a task that one step ruled out. A million steps between switches, on
+#: average, is a hundred times a target task's K episodes in the paper's longest domains (10^4
+#: steps), so the filter is the paper's product rule in everything but that lower bound;
+#: ``floor=0`` is the paper's exact rule.
+DEFAULT_FLOOR = 1e-6
+#: The rule-out warning: for this many steps in a row, a task with probability 0 ...
+EXCLUSION_PATIENCE = 20
+#: ... explains the transition better than every task with positive probability by this many nats.
+EXCLUSION_MARGIN = 2.3  # a likelihood ratio of 10 a step
+
+
+def bayes_update(
+    belief: torch.Tensor,
+    log_likelihood: torch.Tensor,
+    *,
+    prior: torch.Tensor | None = None,
+    floor: float = DEFAULT_FLOOR,
+    temperature: float = 1.0,
+) -> torch.Tensor:
+    """One step of the belief filter: Bayes' rule in log space, then the floor.
+
+    ``posterior ∝ belief * P^temperature``, then ``(1 - floor) * posterior + floor * prior``
+    (``prior`` defaults to uniform). A row in which every task with positive belief has zero
+    likelihood carries no evidence and keeps its belief (before the floor). This is what
+    :class:`BeliefTransform` applies after each step; ``floor=0`` is the paper's rule.
+
+    Examples:
+        >>> import torch
+        >>> b = torch.tensor([0.5, 0.5], dtype=torch.float64)
+        >>> bayes_update(b, torch.tensor([0.0, -1e30], dtype=torch.float64), floor=0.0)
+        tensor([1., 0.], dtype=torch.float64)
+        >>> bayes_update(b, torch.tensor([0.0, -1e30], dtype=torch.float64))[1].item() > 0
+        True
+    """
+    log_belief = belief.log()
+    logits = log_belief + temperature * log_likelihood
+    impossible = logits.amax(-1, keepdim=True) == float("-inf")
+    posterior = torch.softmax(torch.where(impossible, log_belief, logits), dim=-1)
+    if floor > 0:
+        if prior is None:
+            prior = torch.full_like(posterior, 1.0 / posterior.shape[-1])
+        posterior = (1 - floor) * posterior + floor * prior
+    return posterior
+
 
 class BeliefTransform(Transform):
     """Keeps the belief over n source tasks for every env of a batch.
@@ -38,10 +85,20 @@ class BeliefTransform(Transform):
         update_every: N0, the number of steps whose likelihoods are multiplied before the
             belief is updated (paper: 1). A partial block is applied when the episode ends.
         temperature: likelihood tempering, ``belief * P^temperature`` (1 = Bayes, as the paper).
-        floor: after each update, mix ``floor`` of the uniform distribution into the belief so
-            that a source task ruled out early can recover (0 = off, as the paper).
+        floor: after each update, mix ``floor`` of the prior into the belief: the forward filter
+            of a hidden-Markov model in which the task is redrawn from the prior with
+            probability ``floor`` a step. No task with prior mass falls below ``floor * prior``,
+            so no single transition (an outlier reading, a ``-inf`` likelihood) can lock the
+            belief: about ``log(1 / floor)`` nats of ordinary evidence bring a task back.
+            Default :data:`DEFAULT_FLOOR` (``1e-6``); ``0`` is the paper's exact product rule.
         on_nonfinite: ``"raise"`` (default) raises on NaN or inf in the transition; ``"skip"``
             warns and leaves the belief of that env unchanged for the step.
+
+    The action is scored as the env applies it: a continuous action outside the action spec's
+    box is projected into it (gymnasium's and MuJoCo's envs clip out-of-range actions), and a
+    discrete action must be a valid one-hot or index. A warning is raised (once) when, for
+    :data:`EXCLUSION_PATIENCE` steps in a row, tasks with probability 0 (ruled out by the prior,
+    or underflowed under ``floor=0``) explain the transitions better than every task left.
         carry_over: keep each env's belief across episode ends (the paper's Algorithm 1 sets
             the prior once per target task, before its K episodes). A full reset
             (``env.reset()`` without a ``"_reset"`` mask) or :meth:`forget` starts from the prior
@@ -78,7 +135,7 @@ class BeliefTransform(Transform):
         log_likelihood_key: NestedKey = "transition_log_likelihood",
         update_every: int = 1,
         temperature: float = 1.0,
-        floor: float = 0.0,
+        floor: float = DEFAULT_FLOOR,
         on_nonfinite: Literal["raise", "skip"] = "raise",
         carry_over: bool = False,
         dtype: torch.dtype = torch.float64,
@@ -124,6 +181,15 @@ class BeliefTransform(Transform):
         self.carry_over = bool(carry_over)
         self.num_tasks = n
         self.register_buffer("_carried", torch.empty(0, dtype=dtype), persistent=False)
+        # Bounds of a continuous action box (set with the specs) to score the applied action.
+        self.register_buffer("_action_low", torch.empty(0), persistent=False)
+        self.register_buffer("_action_high", torch.empty(0), persistent=False)
+        self._action_box_unset = True
+        # Consecutive steps in which ruled-out tasks fit better, per env (see the warning).
+        self._track_exclusion = self.floor == 0 or bool((self.prior == 0).any())
+        self.register_buffer("_exclusion_streak", torch.empty(0, dtype=torch.int64),
+                             persistent=False)
+        self._warned_exclusion = False
 
     def forget(self) -> None:
         """Drop the carried belief (``carry_over=True``): the next reset sets the prior."""
@@ -177,6 +243,7 @@ class BeliefTransform(Transform):
                 f"{tuple(action_spec.shape)} does not fit the likelihood's action_dim "
                 f"{sig.action_dim} (discrete={sig.discrete})"
             )
+        self._set_action_box(action_spec)
         input_spec = input_spec.clone()
         state = input_spec["full_state_spec"]
         if state is None:
@@ -185,6 +252,15 @@ class BeliefTransform(Transform):
             state[k] = spec
         input_spec["full_state_spec"] = state
         return input_spec
+
+    def _set_action_box(self, action_spec) -> None:
+        """Keep a continuous action box's bounds: the transition is scored with the action
+        projected into them, as gymnasium and MuJoCo apply it."""
+        self._action_box_unset = False
+        if not self.likelihood.signal.discrete and isinstance(action_spec, Bounded):
+            dim = self.likelihood.signal.action_dim
+            self._action_low = _unbatched(action_spec.space.low, dim)
+            self._action_high = _unbatched(action_spec.space.high, dim)
 
     # -- reset / step --------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -198,8 +274,15 @@ class BeliefTransform(Transform):
         if self.carry_over:
             episodic = tensordict is not None and tensordict.get("_reset", None) is not None
             if episodic and self._carried.shape == belief.shape:
-                belief = torch.where(mask, self._carried, belief)  # resume where it ended
+                # The carried record is every env's belief: the reset ones resume where they
+                # ended, the others keep theirs even when the input lacks them.
+                belief = self._carried.clone()
             self._carried = belief.clone()
+        if self._track_exclusion:
+            streak = self._exclusion_streak
+            self._exclusion_streak = (
+                torch.where(reset.reshape(batch), torch.zeros_like(streak), streak)
+                if streak.shape == batch else torch.zeros(batch, dtype=torch.int64, device=device))
         tensordict_reset.set(self.belief_key, belief)
         tensordict_reset.set(self.log_likelihood_key, torch.zeros_like(belief))
         if self.update_every > 1:
@@ -225,6 +308,12 @@ class BeliefTransform(Transform):
             )
         observation = tensordict.get(lik.observation_key)
         action = tensordict.get(lik.action_key)
+        if self._action_box_unset:  # specs are built lazily: the env may step before
+            parent = self.parent
+            if parent is not None:
+                self._set_action_box(parent.full_action_spec.get(lik.action_key, None))
+        if self._action_low.numel():
+            action = torch.clamp(action, self._action_low.to(action), self._action_high.to(action))
         reward = next_tensordict.get(_strip_next(lik.reward_key), None) if lik.signal.uses_reward else None
         next_obs = (next_tensordict.get(_strip_next(lik.next_observation_key), None)
                     if lik.signal.uses_next_observation else None)
@@ -235,12 +324,24 @@ class BeliefTransform(Transform):
         log_lik = lik.log_likelihood_xy(x, y).to(belief.dtype)
         if ok is not None:
             log_lik = torch.where(ok.unsqueeze(-1), log_lik, torch.zeros_like(log_lik))
-        top = log_lik.max()  # NaN propagates through max; one sync for both checks
-        if torch.isnan(top) | (top == float("inf")):
+        top = log_lik.max()  # NaN propagates through max
+        checks = [torch.isnan(top) | (top == float("inf")), ~(belief.sum(-1) > 0).all()]
+        if self._track_exclusion:
+            checks.append(self._exclusion_check(belief, log_lik))
+        flags = torch.stack(checks).tolist()  # one host sync for every check
+        if flags[0]:
             raise ValueError(f"the likelihood returned NaN or +inf for finite inputs: {log_lik}")
+        if flags[1]:
+            raise ValueError(
+                f"BeliefTransform: the incoming {self.belief_key!r} is not a distribution (a row "
+                "sums to 0 or is NaN); pass the tensordict returned by the env's reset or step")
+        if len(flags) > 2 and flags[2]:
+            self._warn_exclusion()
         next_tensordict.set(self.log_likelihood_key, log_lik)
         if self.update_every == 1:
-            belief = self._bayes(belief, log_lik)
+            updated = self._bayes(belief, log_lik)
+            # A skipped (non-finite) transition leaves the belief exactly as it was.
+            belief = updated if ok is None else torch.where(ok.unsqueeze(-1), updated, belief)
             next_tensordict.set(self.belief_key, belief)
             if self.carry_over:
                 self._carried = belief
@@ -252,6 +353,8 @@ class BeliefTransform(Transform):
         apply = count >= self.update_every
         if done is not None:
             apply = apply | done.reshape(count.shape).bool()
+        if ok is not None:  # a skipped transition neither counts nor updates
+            apply = apply & ok.reshape(count.shape)
         belief = torch.where(apply, self._bayes(belief, pending), belief)
         next_tensordict.set(self.belief_key, belief)
         if self.carry_over:
@@ -261,14 +364,35 @@ class BeliefTransform(Transform):
         return next_tensordict
 
     def _bayes(self, belief: torch.Tensor, log_lik: torch.Tensor) -> torch.Tensor:
-        """One Bayes step in log space; rows where every task has zero likelihood stay put."""
-        log_belief = belief.log()
-        logits = log_belief + self.temperature * log_lik
-        impossible = logits.amax(-1, keepdim=True) == float("-inf")
-        posterior = torch.softmax(torch.where(impossible, log_belief, logits), dim=-1)
-        if self.floor > 0:
-            posterior = (1 - self.floor) * posterior + self.floor / self.num_tasks
-        return posterior
+        return bayes_update(belief, log_lik, prior=self.prior, floor=self.floor,
+                            temperature=self.temperature)
+
+    def _exclusion_check(self, belief: torch.Tensor, log_lik: torch.Tensor) -> torch.Tensor:
+        """Advance the per-env streak of steps that ruled-out tasks fit better; True when a
+        streak reaches :data:`EXCLUSION_PATIENCE` (a 0-d bool tensor, no host sync)."""
+        out = belief <= 0
+        neg_inf = torch.full_like(log_lik, float("-inf"))
+        best_out = torch.where(out, log_lik, neg_inf).amax(-1)
+        best_in = torch.where(out, neg_inf, log_lik).amax(-1)
+        losing = (best_out > best_in + EXCLUSION_MARGIN).reshape(-1)
+        streak = self._exclusion_streak.reshape(-1)
+        if streak.shape != losing.shape:
+            streak = torch.zeros_like(losing, dtype=torch.int64)
+        streak = torch.where(losing, streak + 1, torch.zeros_like(streak))
+        self._exclusion_streak = streak.reshape(belief.shape[:-1])
+        return (streak >= EXCLUSION_PATIENCE).any()
+
+    def _warn_exclusion(self) -> None:
+        if self._warned_exclusion:
+            return
+        self._warned_exclusion = True
+        warnings.warn(
+            f"BeliefTransform: for {EXCLUSION_PATIENCE} steps in a row, source tasks with "
+            f"probability 0 explained the transitions better than every task left in the belief "
+            f"(by more than {EXCLUSION_MARGIN} nats a step): the prior, or floor=0, may have "
+            "ruled out the true task; give every task prior mass or use floor > 0",
+            stacklevel=3,
+        )
 
     def _finite_rows(self, *tensors: torch.Tensor | None) -> torch.Tensor | None:
         """None when every entry is finite, else a ``[*B]`` mask of the finite rows (or raise)."""
@@ -299,6 +423,12 @@ class BeliefTransform(Transform):
             "BeliefTransform is an online transform: append it to an env (TransformedEnv); "
             "use the likelihood module itself to score stored transitions"
         )
+
+
+def _unbatched(bound: torch.Tensor, dim: int) -> torch.Tensor:
+    """``[dim]`` when every batch row of an action bound agrees (a batched env's box), else as is."""
+    rows = bound.reshape(-1, dim)
+    return rows[0].clone() if bool((rows == rows[0]).all()) else bound.clone()
 
 
 def _suffix(key: NestedKey, suffix: str) -> NestedKey:

@@ -48,6 +48,7 @@ from ..baselines import (
     default_eps_u,
     oracle_choice,
 )
+from ..belief import DEFAULT_FLOOR
 from ..library import LIKELIHOODS
 from ..likelihoods.base import TransitionLikelihood
 from .batched import make_batched_env
@@ -334,7 +335,8 @@ def reuse_experiment(
                   gamma=gamma, bpr_model_episodes=bpr_model_episodes, eps_u=eps,
                   bpr_selection=bpr_selection, oracle_episodes=oracle_episodes,
                   correct_source=correct_source, tie_break=tie_break,
-                  belief_kwargs=dict(belief_kwargs or {}))
+                  belief_kwargs=dict(belief_kwargs or {}),
+                  belief_floor=(belief_kwargs or {}).get("floor", DEFAULT_FLOOR))
     return ReuseRun(domain=domain, targets=targets, episodes=episodes, trials=trials, logs=logs,
                     oracle_returns=oracle_returns, oracle_index=oracle_index,
                     nearest=nearest, correct_source=correct, performance=performance,

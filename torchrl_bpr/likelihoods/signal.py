@@ -98,6 +98,13 @@ class TransitionSignal:
                 self.action_dim == 1 and not action.is_floating_point()
             ):
                 action = action.to(dtype)  # already one-hot
+                valid = ((action == 0) | (action == 1)).all(-1) & (action.sum(-1) == 1)
+                if not bool(valid.all()):
+                    raise ValueError(
+                        f"discrete action is not a valid one-hot (a single 1, the rest 0) in "
+                        f"{int((~valid).sum())} of {valid.numel()} rows, e.g. "
+                        f"{action[~valid][0].tolist()}"
+                    )
             elif action.shape in (batch, (*batch, 1)) and not action.is_floating_point():
                 index = action.reshape(batch).long()
                 if index.numel() and (index.min() < 0 or index.max() >= self.action_dim):
