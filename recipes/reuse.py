@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_bpr.belief import DEFAULT_FLOOR
+from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP
 from torchrl_bpr.harness import METHODS, reuse_experiment, run_info, summarise
 from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_belief, plot_returns
 from torchrl_bpr.harness.results import (
@@ -49,7 +49,8 @@ ORACLE_EPISODES = 5  # episodes per (target, source policy) for the oracle's hin
 CORRECT_SOURCE = "oracle"  # the correct source of a target: the oracle's choice (or "nearest")
 THREADS = 1  # torch threads: the batched env is the bottleneck, and the machine is shared
 BELIEF_PLOT_TARGET = 2  # which target's belief (trial 0) to plot (nav2d: (-8.5, 9), off its source)
-BELIEF_FLOOR = DEFAULT_FLOOR  # per-step prior mass of ours's belief: no one reading locks it
+EVIDENCE_CAP = DEFAULT_EVIDENCE_CAP  # ours: the most nats one step moves the belief ("none": paper)
+BELIEF_FLOOR = 0.0  # ours: prior mass mixed into the belief after each step (0: the paper)
 BELIEF_PLOT_EPISODES = 2  # episodes shown in the belief plot (identification happens early)
 
 
@@ -73,12 +74,18 @@ def parse_args(argv=None):
     p.add_argument("--correct-source", default=CORRECT_SOURCE, choices=["oracle", "nearest"])
     p.add_argument("--belief-target", type=int, default=BELIEF_PLOT_TARGET,
                    help="index of the target whose belief is plotted")
+    p.add_argument("--evidence-cap", type=cap_arg, default=EVIDENCE_CAP,
+                   help="ours: BeliefTransform's evidence_cap in nats, or 'none' (the paper's rule)")
     p.add_argument("--belief-floor", type=float, default=BELIEF_FLOOR,
-                   help="ours's belief floor (BeliefTransform's floor; 0 is the paper's exact rule)")
+                   help="ours: BeliefTransform's floor (0 is the paper's rule)")
     p.add_argument("--threads", type=int, default=THREADS)
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
     return p.parse_args(argv)
+
+
+def cap_arg(value):
+    return None if str(value).lower() == "none" else float(value)
 
 
 def eps_u_arg(value):
@@ -120,7 +127,7 @@ def main(argv=None) -> dict:
         methods=args.methods, seed=args.seed, gamma=args.gamma,
         bpr_model_episodes=args.bpr_model_episodes, eps_u=eps_u_arg(args.eps_u),
         bpr_selection=args.bpr_selection, oracle_episodes=args.oracle_episodes,
-        correct_source=args.correct_source, belief_kwargs={"floor": args.belief_floor},
+        correct_source=args.correct_source, belief_kwargs={"evidence_cap": args.evidence_cap, "floor": args.belief_floor},
         progress=say,
     )
     methods = summarise(run)

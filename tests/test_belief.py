@@ -82,7 +82,7 @@ def test_belief_concentrates_on_generating_task(kind, true_task):
 def test_sequential_updates_equal_one_batched_product():
     lik = synthetic_likelihood("gp")
     env = TransformedEnv(LinearGaussianEnv(MATRICES[3], noise_std=0.3),
-                         BeliefTransform(lik, floor=0.0))  # the paper's exact rule
+                         BeliefTransform(lik, evidence_cap=None))  # the paper's exact rule
     env.set_seed(3)
     traj = env.rollout(8, random_actor())
     log_lik = lik.log_likelihood(traj)  # [T, n], scored offline from the stored transitions
@@ -94,7 +94,7 @@ def test_sequential_updates_equal_one_batched_product():
 def test_update_every_n0_steps():
     lik = synthetic_likelihood("gp")
     env = TransformedEnv(LinearGaussianEnv(MATRICES[3], noise_std=0.3, max_steps=7),
-                         BeliefTransform(lik, update_every=3, floor=0.0))
+                         BeliefTransform(lik, update_every=3, evidence_cap=None))
     check_env_specs(env, seed=0)
     env.set_seed(3)
     traj = env.rollout(7, random_actor())

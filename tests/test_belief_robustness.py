@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from torchrl.envs import GymEnv, SerialEnv, Transform, TransformedEnv
 
 from torchrl_bpr import BeliefTransform, PolicyLibrary, TransitionSignal, bayes_update, envs
-from torchrl_bpr.belief import DEFAULT_FLOOR, EXCLUSION_PATIENCE
+from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP, EXCLUSION_PATIENCE
 from torchrl_bpr.synthetic import LinearGaussianEnv
 
 from test_belief import MATRICES, ConstantLikelihood, synthetic_likelihood
@@ -46,11 +46,11 @@ class GlitchAt(Transform):
         return tensordict_reset
 
 
-def glitched_rollout(floor: float | None, steps: int = 40, glitch_step: int = 1):
+def glitched_rollout(paper_rule: bool, steps: int = 40, glitch_step: int = 1):
     """The first step's reward is a glitch; the belief is carried over the target's episodes."""
     library = nav2d_library()
     source = 0
-    kwargs = {"carry_over": True} if floor is None else {"carry_over": True, "floor": floor}
+    kwargs = {"carry_over": True, **({"evidence_cap": None} if paper_rule else {})}
     env = TransformedEnv(envs.make("nav2d", **envs.DOMAINS["nav2d"].sources[source]))
     env.append_transform(GlitchAt(glitch_step))
     env.append_transform(BeliefTransform(library.likelihood(), **kwargs))
@@ -62,7 +62,7 @@ def glitched_rollout(floor: float | None, steps: int = 40, glitch_step: int = 1)
 
 
 def test_one_outlier_reading_does_not_lock_the_belief_by_default():
-    belief, source = glitched_rollout(floor=None)
+    belief, source = glitched_rollout(paper_rule=False)
     assert torch.isfinite(belief).all()
     assert belief[0].argmax() != source  # the glitch favoured another task...
     # ...and the next ordinary steps of the true task bring it back for good.
@@ -70,13 +70,14 @@ def test_one_outlier_reading_does_not_lock_the_belief_by_default():
 
 
 def test_the_papers_exact_rule_stays_available_and_is_locked_by_the_outlier():
-    belief, source = glitched_rollout(floor=0.0)
+    belief, source = glitched_rollout(paper_rule=True)
     assert belief[0, source] == 0  # the glitch ruled the true task out...
-    assert (belief[:, source] == 0).all()  # ...for good: the reason the default has a floor
+    assert (belief[:, source] == 0).all()  # ...for good: the reason the default has a cap
 
 
-def test_default_floor_is_the_documented_one():
-    assert BeliefTransform(ConstantLikelihood([0.0, 0.0])).floor == DEFAULT_FLOOR > 0
+def test_default_evidence_cap_is_the_documented_one():
+    transform = BeliefTransform(ConstantLikelihood([0.0, 0.0]))
+    assert transform.evidence_cap == DEFAULT_EVIDENCE_CAP == 100.0 and transform.floor == 0
 
 
 # -- the action the env applied ------------------------------------------------------------------
@@ -157,7 +158,7 @@ def test_a_prior_that_rules_out_the_task_the_data_supports_warns_once():
 
 def test_no_rule_out_warning_when_the_belief_follows_the_data():
     lik = ConstantLikelihood([0.0, -50.0])
-    env = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(lik, floor=0.0))
+    env = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(lik))
     env.set_seed(0)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
@@ -174,12 +175,13 @@ def streams(max_steps=25):
         st.lists(log_lik_value, min_size=n, max_size=n), min_size=1, max_size=max_steps))
 
 
-def run(stream, floor):
+def run(stream, evidence_cap=DEFAULT_EVIDENCE_CAP, floor=0.0):
     n = len(stream[0])
     belief = torch.full((n,), 1.0 / n, dtype=torch.float64)
     out = []
     for row in stream:
-        belief = bayes_update(belief, torch.tensor(row, dtype=torch.float64), floor=floor)
+        belief = bayes_update(belief, torch.tensor(row, dtype=torch.float64),
+                              evidence_cap=evidence_cap, floor=floor)
         out.append(belief)
     return out
 
@@ -190,37 +192,40 @@ def assert_distribution(belief):
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)
-@given(streams(), st.sampled_from([0.0, DEFAULT_FLOOR, 0.01]))
-def test_the_belief_stays_a_finite_distribution(stream, floor):
-    for belief in run(stream, floor):
+@given(streams(), st.sampled_from([None, DEFAULT_EVIDENCE_CAP, 5.0]), st.sampled_from([0.0, 0.01]))
+def test_the_belief_stays_a_finite_distribution(stream, evidence_cap, floor):
+    for belief in run(stream, evidence_cap, floor):
         assert_distribution(belief)
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)
 @given(streams())
-def test_without_floor_the_belief_is_the_closed_form_product(stream):
+def test_without_cap_the_belief_is_the_closed_form_product(stream):
     values = torch.tensor(stream, dtype=torch.float64)
-    if not (values.abs() <= 1e3).all():
-        return  # where defined: sums of huge or infinite terms have no finite product
     n = values.shape[1]
-    product = torch.softmax(math.log(1.0 / n) + values.sum(0), -1)
-    # Subnormal beliefs (below e^-708) keep fewer digits: relative, not bitwise, agreement.
-    torch.testing.assert_close(run(stream, 0.0)[-1], product, atol=1e-9, rtol=1e-6)
+    log_posteriors = torch.log_softmax(math.log(1.0 / n) + values.cumsum(0), -1)
+    if not (values.abs() <= 1e3).all() or log_posteriors.min() < -700:
+        # Where defined: huge or infinite terms have no finite product, and a belief below
+        # e^-708 is a subnormal float64 that keeps only some of its digits.
+        return
+    torch.testing.assert_close(run(stream, None)[-1], log_posteriors[-1].exp(), atol=1e-12,
+                               rtol=1e-9)
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)
 @given(st.integers(2, 5).flatmap(lambda n: st.tuples(
     st.lists(log_lik_value, min_size=n, max_size=n), st.integers(0, n - 1),
     st.lists(log_lik_value, min_size=n, max_size=n))))
-def test_with_the_default_floor_the_belief_recovers_from_any_single_step(case):
+def test_with_the_default_cap_the_belief_recovers_from_any_single_step(case):
     before, true_task, glitch = case
     n, margin = len(glitch), 1.0
     ordinary = [-margin] * n
     ordinary[true_task] = 0.0
-    # However the belief stood and whatever one step said, ordinary evidence of `margin` nats a
-    # step for the true task makes it the most probable within log(n / floor) / margin steps.
-    bound = math.ceil(math.log(n / DEFAULT_FLOOR) / margin) + 2
-    beliefs = run([before, glitch] + [ordinary] * bound, DEFAULT_FLOOR)
+    # Whatever one step said (after another arbitrary one), each moved the true task at most
+    # `cap` nats behind: ordinary evidence of `margin` nats a step makes it the most probable
+    # again within 2 * cap / margin steps.
+    bound = math.ceil(2 * DEFAULT_EVIDENCE_CAP / margin) + 1
+    beliefs = run([before, glitch] + [ordinary] * bound)
     for belief in beliefs:
         assert_distribution(belief)
     assert beliefs[-1].argmax() == true_task, beliefs[-1]

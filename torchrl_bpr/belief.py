@@ -13,14 +13,13 @@ from torchrl.envs.transforms.utils import _get_reset
 
 from .likelihoods.base import TransitionLikelihood
 
-#: Default ``floor``: the per-step probability that the task is redrawn from the prior. It bounds
-#: what any single transition (a sensor glitch of 1e30, a ``-inf`` likelihood) can do: no task's
-#: probability falls below ``floor * prior``, so ``log(1 / floor)`` (about 14 nats) of ordinary
-#: evidence brings back a task that one step ruled out. A million steps between switches, on
-#: average, is a hundred times a target task's K episodes in the paper's longest domains (10^4
-#: steps), so the filter is the paper's product rule in everything but that lower bound;
-#: ``floor=0`` is the paper's exact rule.
-DEFAULT_FLOOR = 1e-6
+#: Default ``evidence_cap``: the most nats by which one step can move any two tasks apart. Each
+#: step's log-likelihoods are clipped from below at ``max_j log P_j - evidence_cap``, so no
+#: single reading (a sensor glitch of 1e30, a ``-inf`` likelihood) can rule a task out: at most
+#: ``evidence_cap`` nats of ordinary evidence bring it back. 100 nats keeps one step far from
+#: float64's underflow (745 nats), and is above the per-step spread of the models on held-out
+#: source transitions in most steps (docs/robustness.md); ``None`` is the paper's exact rule.
+DEFAULT_EVIDENCE_CAP = 100.0
 #: The rule-out warning: for this many steps in a row, a task with probability 0 ...
 EXCLUSION_PATIENCE = 20
 #: ... explains the transition better than every task with positive probability by this many nats.
@@ -32,24 +31,33 @@ def bayes_update(
     log_likelihood: torch.Tensor,
     *,
     prior: torch.Tensor | None = None,
-    floor: float = DEFAULT_FLOOR,
+    evidence_cap: float | None = DEFAULT_EVIDENCE_CAP,
+    floor: float = 0.0,
     temperature: float = 1.0,
 ) -> torch.Tensor:
-    """One step of the belief filter: Bayes' rule in log space, then the floor.
+    """One step of the belief filter: the evidence cap, Bayes' rule in log space, the floor.
 
-    ``posterior ∝ belief * P^temperature``, then ``(1 - floor) * posterior + floor * prior``
+    ``log P_j`` is clipped from below at ``max_j' log P_j' - evidence_cap`` (``None``: no cap),
+    then ``posterior ∝ belief * P^temperature``, then ``(1 - floor) * posterior + floor * prior``
     (``prior`` defaults to uniform). A row in which every task with positive belief has zero
     likelihood carries no evidence and keeps its belief (before the floor). This is what
-    :class:`BeliefTransform` applies after each step; ``floor=0`` is the paper's rule.
+    :class:`BeliefTransform` applies after each step; ``evidence_cap=None, floor=0`` is the
+    paper's rule.
 
     Examples:
         >>> import torch
         >>> b = torch.tensor([0.5, 0.5], dtype=torch.float64)
-        >>> bayes_update(b, torch.tensor([0.0, -1e30], dtype=torch.float64), floor=0.0)
+        >>> glitch = torch.tensor([0.0, -1e30], dtype=torch.float64)
+        >>> bayes_update(b, glitch, evidence_cap=None)
         tensor([1., 0.], dtype=torch.float64)
-        >>> bayes_update(b, torch.tensor([0.0, -1e30], dtype=torch.float64))[1].item() > 0
-        True
+        >>> bayes_update(b, glitch, evidence_cap=100.0)[1].log().item()  # 100 nats, not 1e30
+        -100.0
     """
+    if evidence_cap is not None:
+        # Relative to the best task, so that huge magnitudes (+-1e300) keep their order.
+        top = log_likelihood.amax(-1, keepdim=True)
+        capped = (log_likelihood - top).clamp(min=-evidence_cap)
+        log_likelihood = torch.where(torch.isfinite(top), capped, log_likelihood)
     log_belief = belief.log()
     logits = log_belief + temperature * log_likelihood
     impossible = logits.amax(-1, keepdim=True) == float("-inf")
@@ -85,12 +93,17 @@ class BeliefTransform(Transform):
         update_every: N0, the number of steps whose likelihoods are multiplied before the
             belief is updated (paper: 1). A partial block is applied when the episode ends.
         temperature: likelihood tempering, ``belief * P^temperature`` (1 = Bayes, as the paper).
+        evidence_cap: the most nats one step can move two tasks apart: each step's
+            log-likelihoods are clipped from below at their maximum minus ``evidence_cap``, so
+            no single transition (an outlier reading, a ``-inf`` likelihood) can rule a task
+            out for good. Default :data:`DEFAULT_EVIDENCE_CAP` (100); ``None`` is the paper's
+            exact product rule.
         floor: after each update, mix ``floor`` of the prior into the belief: the forward filter
             of a hidden-Markov model in which the task is redrawn from the prior with
-            probability ``floor`` a step. No task with prior mass falls below ``floor * prior``,
-            so no single transition (an outlier reading, a ``-inf`` likelihood) can lock the
-            belief: about ``log(1 / floor)`` nats of ordinary evidence bring a task back.
-            Default :data:`DEFAULT_FLOOR` (``1e-6``); ``0`` is the paper's exact product rule.
+            probability ``floor`` a step, so no task falls below ``floor * prior`` (0 = off, as
+            the paper). It also bounds how far the true task can lead, so one strong misleading
+            step can take the lead from it: on 2-D Navigation, whose steps carry 10^4 nats,
+            ``floor=1e-6`` costs ours 15 return points (docs/robustness.md).
         on_nonfinite: ``"raise"`` (default) raises on NaN or inf in the transition; ``"skip"``
             warns and leaves the belief of that env unchanged for the step.
 
@@ -98,7 +111,7 @@ class BeliefTransform(Transform):
     box is projected into it (gymnasium's and MuJoCo's envs clip out-of-range actions), and a
     discrete action must be a valid one-hot or index. A warning is raised (once) when, for
     :data:`EXCLUSION_PATIENCE` steps in a row, tasks with probability 0 (ruled out by the prior,
-    or underflowed under ``floor=0``) explain the transitions better than every task left.
+    or underflowed) explain the transitions better than every task left.
         carry_over: keep each env's belief across episode ends (the paper's Algorithm 1 sets
             the prior once per target task, before its K episodes). A full reset
             (``env.reset()`` without a ``"_reset"`` mask) or :meth:`forget` starts from the prior
@@ -135,7 +148,8 @@ class BeliefTransform(Transform):
         log_likelihood_key: NestedKey = "transition_log_likelihood",
         update_every: int = 1,
         temperature: float = 1.0,
-        floor: float = DEFAULT_FLOOR,
+        evidence_cap: float | None = DEFAULT_EVIDENCE_CAP,
+        floor: float = 0.0,
         on_nonfinite: Literal["raise", "skip"] = "raise",
         carry_over: bool = False,
         dtype: torch.dtype = torch.float64,
@@ -149,6 +163,8 @@ class BeliefTransform(Transform):
             raise ValueError("BeliefTransform needs at least one source task")
         if int(update_every) != update_every or update_every < 1:
             raise ValueError(f"update_every must be a positive integer, got {update_every}")
+        if evidence_cap is not None and not evidence_cap > 0:
+            raise ValueError(f"evidence_cap must be positive or None, got {evidence_cap}")
         if not 0.0 <= floor < 1.0:
             raise ValueError(f"floor must be in [0, 1), got {floor}")
         if not temperature > 0:
@@ -177,6 +193,7 @@ class BeliefTransform(Transform):
         self.update_every = int(update_every)
         self.temperature = float(temperature)
         self.floor = float(floor)
+        self.evidence_cap = None if evidence_cap is None else float(evidence_cap)
         self.on_nonfinite = on_nonfinite
         self.carry_over = bool(carry_over)
         self.num_tasks = n
@@ -364,8 +381,8 @@ class BeliefTransform(Transform):
         return next_tensordict
 
     def _bayes(self, belief: torch.Tensor, log_lik: torch.Tensor) -> torch.Tensor:
-        return bayes_update(belief, log_lik, prior=self.prior, floor=self.floor,
-                            temperature=self.temperature)
+        return bayes_update(belief, log_lik, prior=self.prior, evidence_cap=self.evidence_cap,
+                            floor=self.floor, temperature=self.temperature)
 
     def _exclusion_check(self, belief: torch.Tensor, log_lik: torch.Tensor) -> torch.Tensor:
         """Advance the per-env streak of steps that ruled-out tasks fit better; True when a

@@ -48,7 +48,7 @@ from ..baselines import (
     default_eps_u,
     oracle_choice,
 )
-from ..belief import DEFAULT_FLOOR
+from ..belief import DEFAULT_EVIDENCE_CAP
 from ..library import LIKELIHOODS
 from ..likelihoods.base import TransitionLikelihood
 from .batched import make_batched_env
@@ -336,7 +336,9 @@ def reuse_experiment(
                   bpr_selection=bpr_selection, oracle_episodes=oracle_episodes,
                   correct_source=correct_source, tie_break=tie_break,
                   belief_kwargs=dict(belief_kwargs or {}),
-                  belief_floor=(belief_kwargs or {}).get("floor", DEFAULT_FLOOR))
+                  belief_evidence_cap=(belief_kwargs or {}).get("evidence_cap",
+                                                                DEFAULT_EVIDENCE_CAP),
+                  belief_floor=(belief_kwargs or {}).get("floor", 0.0))
     return ReuseRun(domain=domain, targets=targets, episodes=episodes, trials=trials, logs=logs,
                     oracle_returns=oracle_returns, oracle_index=oracle_index,
                     nearest=nearest, correct_source=correct, performance=performance,
