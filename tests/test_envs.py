@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -396,6 +397,62 @@ def test_make_requires_all_task_params():
         make("ant", goal=(1.0, 1.0))
     with pytest.raises(ValueError, match="valid domains"):
         make("walker", goal=(1.0, 1.0))
+
+
+NAN, INF = float("nan"), float("inf")
+
+
+@pytest.mark.parametrize("cls, kwargs, name", [
+    (Nav2dEnv, {"goal": (NAN, 0.0)}, "goal"),
+    (Nav2dEnv, {"goal": (1.0, 2.0, 3.0)}, "goal"),
+    (Nav2dEnv, {"goal": "far"}, "goal"),
+    (Nav2dEnv, {"goal_tolerance": -0.5}, "goal_tolerance"),
+    (Nav2dEnv, {"ctrl_cost_weight": INF}, "ctrl_cost_weight"),
+    (CartPoleForceEnv, {"force": INF}, "force"),
+    (CartPoleForceEnv, {"force": NAN}, "force"),
+    (CartPoleForceEnv, {"reward_angle": 0.0}, "reward_angle"),
+    (LunarLanderPowerEnv, {"power": (NAN, 0.0)}, "power"),
+    (LunarLanderPowerEnv, {"power": (0.0, -INF)}, "power"),
+    (LunarLanderPowerEnv, {"terrain_seed": -1}, "terrain_seed"),
+    (AntNavEnv, {"gear": 0.0}, "gear"),
+    (AntNavEnv, {"gear": -50.0}, "gear"),
+    (AntNavEnv, {"goal": (INF, 1.0)}, "goal"),
+    (AntNavEnv, {"healthy_z_range": (1.0, 0.2)}, "healthy_z_range"),
+    (AntNavEnv, {"reset_noise_scale": -0.1}, "reset_noise_scale"),
+    (HumanoidNavEnv, {"radius": -1.0}, "radius"),
+    (HumanoidNavEnv, {"radius": NAN}, "radius"),
+    (HumanoidNavEnv, {"goal": (0.6,)}, "goal"),
+    (HumanoidNavEnv, {"goal_bonus": INF}, "goal_bonus"),
+    (HumanoidNavEnv, {"contact_cost_weight": -1.0}, "contact_cost_weight"),
+])
+def test_constructors_refuse_meaningless_parameters(cls, kwargs, name):
+    with pytest.raises(ValueError, match=rf"^{name} must be .*got {re.escape(repr(kwargs[name]))}"):
+        cls(**kwargs)
+
+
+def test_factory_refuses_bad_parameters_at_construction():
+    with pytest.raises(ValueError, match="gear must be a finite number > 0"):
+        make_gym("ant", goal=(1.0, 1.0), gear=-1.0)
+    with pytest.raises(ValueError, match="goal must be 2 finite numbers"):
+        make("nav2d", goal=(NAN, 1.0))
+
+
+def test_check_task_refuses_unknown_missing_and_non_finite_parameters():
+    nav = get_domain("nav2d")
+    assert nav.check_task({"goal": [1, 2]}) == {"goal": (1, 2)}
+    with pytest.raises(ValueError, match=r"unknown \['gaol'\]"):
+        nav.check_task({"goal": [1, 2], "gaol": 3})
+    with pytest.raises(ValueError, match=r"unknown \['goal_tolerance'\]"):
+        nav.check_task({"goal": [1, 2], "goal_tolerance": 3})
+    with pytest.raises(ValueError, match=r"missing \['gear'\]"):
+        get_domain("ant").check_task({"goal": [1, 1]})
+    with pytest.raises(ValueError, match="'goal' must be 2 finite numbers"):
+        nav.check_task({"goal": [NAN, 1]})
+    with pytest.raises(ValueError, match="'force' must be a finite number"):
+        get_domain("cartpole").check_task({"force": [5.0]})
+    for info in DOMAINS.values():
+        for task in info.sources + info.near_targets + info.far_targets:
+            assert info.check_task(task) == task
 
 
 if __name__ == "__main__":

@@ -16,6 +16,8 @@ Examples:
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,6 +80,43 @@ class DomainInfo:
     discrete_actions: bool = False
     success_key: str | None = None
 
+    def check_task(self, task: Any) -> dict[str, Any]:
+        """``task`` as a task dict of this domain: exactly the keys of ``param_names``.
+
+        A key the domain does not have (a typo such as ``"gaol"``, or a constructor option
+        such as ``"goal_tolerance"``) would reach the env constructor, or be dropped from the
+        recorded target, so it is refused. Lists become tuples.
+
+        Raises:
+            ValueError: naming the missing and the unknown keys.
+
+        Examples:
+            >>> from torchrl_bpr.envs import DOMAINS
+            >>> DOMAINS["nav2d"].check_task({"goal": [1, 2]})
+            {'goal': (1, 2)}
+        """
+        if not isinstance(task, dict):
+            raise ValueError(f"a {self.name} task is a dict of {self.param_names}, got {task!r}")
+        missing = [n for n in self.param_names if n not in task]
+        unknown = [k for k in task if k not in self.param_names]
+        if missing or unknown:
+            parts = ([f"missing {missing}"] if missing else []) + (
+                [f"unknown {unknown}"] if unknown else [])
+            raise ValueError(f"a {self.name} task has the parameters {self.param_names}; "
+                             f"{', '.join(parts)} in {task!r}")
+        for name in self.param_names:
+            value, like = task[name], self.sources[0][name]
+            if isinstance(like, (tuple, list)):
+                ok = isinstance(value, (tuple, list)) and len(value) == len(like) and all(
+                    _is_finite_number(v) for v in value)
+                shape = f"{len(like)} finite numbers"
+            else:
+                ok, shape = _is_finite_number(value), "a finite number"
+            if not ok:
+                raise ValueError(f"{self.name} task parameter {name!r} must be {shape}, got "
+                                 f"{value!r}")
+        return {k: tuple(v) if isinstance(v, list) else v for k, v in task.items()}
+
     def as_vector(self, task: dict[str, Any]) -> tuple[float, ...]:
         """Flattens a task dict to a tuple of floats in ``param_names`` order.
 
@@ -96,6 +135,11 @@ class DomainInfo:
             else:
                 out.append(float(value))
         return tuple(out)
+
+
+def _is_finite_number(value: Any) -> bool:
+    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
+            and math.isfinite(value))
 
 
 def _goals(*goals: tuple[float, float]) -> list[dict[str, Any]]:

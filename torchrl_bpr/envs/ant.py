@@ -26,6 +26,7 @@ import numpy as np
 from gymnasium.envs.mujoco.ant_v5 import AntEnv
 from gymnasium.utils import EzPickle
 
+from ._checks import interval, number, vector
 from ._goal import GoalNavigationMixin
 
 __all__ = ["AntNavEnv", "ant_xml_with_gear"]
@@ -115,9 +116,13 @@ class AntNavEnv(GoalNavigationMixin, AntEnv):
         reset_noise_scale: float = 0.1,
         render_mode: str | None = None,
     ) -> None:
-        self.goal = np.asarray(goal, dtype=np.float64).reshape(2)
-        self.gear = float(gear)
-        self.goal_tolerance = float(goal_tolerance)
+        self.goal = vector("goal", goal, 2)
+        self.gear = number("gear", gear, positive=True)
+        self.goal_tolerance = number("goal_tolerance", goal_tolerance, non_negative=True)
+        ctrl_cost_weight = number("ctrl_cost_weight", ctrl_cost_weight, non_negative=True)
+        contact_cost_weight = number("contact_cost_weight", contact_cost_weight, non_negative=True)
+        healthy_z_range = interval("healthy_z_range", healthy_z_range)
+        reset_noise_scale = number("reset_noise_scale", reset_noise_scale, non_negative=True)
         self.goal_in_observation = bool(goal_in_observation)
         # MujocoEnv compiles the model from a file path: write the edited XML to a temporary
         # file (ant.xml has no relative includes or assets, so any folder works) and delete it

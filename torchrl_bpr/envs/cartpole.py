@@ -22,6 +22,8 @@ import numpy as np
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.utils import EzPickle
 
+from ._checks import number
+
 __all__ = ["CartPoleForceEnv"]
 
 
@@ -59,10 +61,12 @@ class CartPoleForceEnv(CartPoleEnv, EzPickle):
         reward_angle: float = 6 * 2 * math.pi / 360,
         render_mode: str | None = None,
     ) -> None:
+        extra_force = number("force", force)
+        reward_angle = number("reward_angle", reward_angle, positive=True)
         CartPoleEnv.__init__(self, render_mode=render_mode)
         EzPickle.__init__(self, force, reward_angle=reward_angle, render_mode=render_mode)
-        self.extra_force = float(force)
-        self.reward_angle = float(reward_angle)
+        self.extra_force = extra_force
+        self.reward_angle = reward_angle
 
     def applied_force(self, action: int) -> float:
         """The total horizontal force on the cart for ``action`` (0: left, 1: right)."""

@@ -20,6 +20,7 @@ import numpy as np
 from gymnasium.envs.mujoco.humanoid_v5 import HumanoidEnv
 from gymnasium.utils import EzPickle
 
+from ._checks import interval, number, vector
 from ._goal import GoalNavigationMixin
 
 __all__ = ["HumanoidNavEnv"]
@@ -83,9 +84,14 @@ class HumanoidNavEnv(GoalNavigationMixin, HumanoidEnv):
         reset_noise_scale: float = 1e-2,
         render_mode: str | None = None,
     ) -> None:
-        self.goal = np.asarray(goal, dtype=np.float64).reshape(2)
-        self.radius = float(radius)
-        self.goal_bonus = float(goal_bonus)
+        self.goal = vector("goal", goal, 2)
+        self.radius = number("radius", radius, positive=True)
+        self.goal_bonus = number("goal_bonus", goal_bonus)
+        healthy_reward = number("healthy_reward", healthy_reward)
+        ctrl_cost_weight = number("ctrl_cost_weight", ctrl_cost_weight, non_negative=True)
+        contact_cost_weight = number("contact_cost_weight", contact_cost_weight, non_negative=True)
+        healthy_z_range = interval("healthy_z_range", healthy_z_range)
+        reset_noise_scale = number("reset_noise_scale", reset_noise_scale, non_negative=True)
         self.goal_in_observation = bool(goal_in_observation)
         HumanoidEnv.__init__(
             self,

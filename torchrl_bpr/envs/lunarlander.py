@@ -26,6 +26,8 @@ from gymnasium.envs.box2d import lunar_lander as _ll
 from gymnasium.envs.box2d.lunar_lander import LunarLander
 from gymnasium.utils import EzPickle
 
+from ._checks import non_negative_int, vector
+
 __all__ = ["LunarLanderPowerEnv"]
 
 
@@ -70,10 +72,12 @@ class LunarLanderPowerEnv(LunarLander):
         terrain_seed: int = 0,
         render_mode: str | None = None,
     ) -> None:
+        checked_power = vector("power", power, 2)
+        checked_seed = non_negative_int("terrain_seed", terrain_seed)
         LunarLander.__init__(self, render_mode=render_mode, continuous=True)
         EzPickle.__init__(self, power, terrain_seed=terrain_seed, render_mode=render_mode)
-        self.power = np.asarray(power, dtype=np.float64).reshape(2)
-        self.terrain_seed = int(terrain_seed)
+        self.power = checked_power
+        self.terrain_seed = checked_seed
         self._in_reset = False
         self._terrain = np.zeros(11)
 

@@ -22,6 +22,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ._checks import number, vector
+
 __all__ = ["Nav2dEnv"]
 
 
@@ -64,9 +66,9 @@ class Nav2dEnv(gym.Env[np.ndarray, np.ndarray]):
         if render_mode is not None:
             raise ValueError("Nav2dEnv has no render modes.")
         self.render_mode = render_mode
-        self.goal = np.asarray(goal, dtype=np.float64).reshape(2)
-        self.ctrl_cost_weight = float(ctrl_cost_weight)
-        self.goal_tolerance = float(goal_tolerance)
+        self.goal = vector("goal", goal, 2)
+        self.ctrl_cost_weight = number("ctrl_cost_weight", ctrl_cost_weight, non_negative=True)
+        self.goal_tolerance = number("goal_tolerance", goal_tolerance, non_negative=True)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self._position = np.zeros(2, dtype=np.float32)
