@@ -69,6 +69,7 @@ from torchrl_bpr.harness.results import (
     format_row_table,
     load_library,
     load_targets,
+    target_params,
     target_vectors,
     write_results,
 )
@@ -414,6 +415,7 @@ def main(argv=None) -> dict:
         "episodes": K,
         "trials": T,
         "targets": vectors,
+        "target_params": target_params(domain, targets),
         "methods": methods,
         "config": {
             "seed": args.seed, "gamma": args.gamma, "window": args.window, "margin": margin,

@@ -32,6 +32,7 @@ from torchrl_bpr.harness.results import (
     format_row_table,
     load_library,
     load_targets,
+    target_params,
     target_vectors,
     write_results,
 )
@@ -128,6 +129,7 @@ def main(argv=None) -> dict:
         "episodes": args.episodes,
         "trials": args.trials,
         "targets": target_vectors(args.domain, targets),
+        "target_params": target_params(args.domain, targets),
         "methods": methods,
         "config": {**run.config, "library": str(args.library or Path("zoo") / args.domain),
                    "library_tasks": library.names, "threads": args.threads,

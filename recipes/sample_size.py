@@ -31,6 +31,7 @@ from torchrl_bpr.harness.results import (
     format_row_table,
     load_library,
     load_targets,
+    target_params,
     target_vectors,
     write_results,
 )
@@ -115,6 +116,7 @@ def main(argv=None) -> dict:
         "episodes": args.episodes,
         "trials": args.trials,
         "targets": target_vectors(args.domain, targets),
+        "target_params": target_params(args.domain, targets),
         "sample_sizes": sizes,
         "methods": methods,
         "config": {**run.config, "methods": list(methods), "sizes": sizes,

@@ -207,6 +207,44 @@ def test_targets_file_formats_and_nearest_source(tmp_path):
                                                                               3, 0, 1, 2, 3]
 
 
+def test_targets_file_refuses_unknown_and_non_finite_parameters(tmp_path):
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps([{"goal": [1, 2], "gaol": 3}]))
+    with pytest.raises(ValueError, match=r"target 0 .*unknown \['gaol'\]"):
+        load_targets("nav2d", f)
+    f.write_text(json.dumps([{"goal": [1, 2]}, {"goal": [1, 2], "goal_tolerance": 5}]))
+    with pytest.raises(ValueError, match=r"target 1 .*unknown \['goal_tolerance'\]"):
+        load_targets("nav2d", f)
+    f.write_text('[[NaN, 1.0]]')
+    with pytest.raises(ValueError, match="'goal' must be 2 finite numbers"):
+        load_targets("nav2d", f)
+    f.write_text(json.dumps([[1.0, "x", 60]]))
+    with pytest.raises(ValueError, match="'goal' must be 2 finite numbers"):
+        load_targets("ant", f)
+
+
+def test_reuse_experiment_refuses_a_target_with_an_unknown_parameter(library_dir):
+    from torchrl_bpr import PolicyLibrary
+
+    with pytest.raises(ValueError, match=r"unknown \['gaol'\]"):
+        reuse_experiment("nav2d", PolicyLibrary.load(library_dir),
+                         [{"goal": (1.0, 2.0), "gaol": 3}], episodes=1, trials=1)
+
+
+def test_results_record_every_target_parameter_by_name(reuse_results, tmp_path):
+    on_disk = json.loads((reuse_results[1] / "results.json").read_text())
+    assert on_disk["target_params"] == [{"goal": t} for t in TARGETS]
+    assert on_disk["targets"] == TARGETS  # the flat vectors stay as they were
+    from torchrl_bpr.harness.results import target_params
+
+    assert target_params("ant", [{"goal": (1.1, 1.1), "gear": 60}]) == [
+        {"goal": [1.1, 1.1], "gear": 60.0}]
+    bad = copy.deepcopy(on_disk)
+    bad["target_params"] = bad["target_params"][:1]
+    with pytest.raises(ValueError, match="target_params"):
+        validate_results(bad)
+
+
 def test_validate_results_names_the_problems(reuse_results):
     results = copy.deepcopy(reuse_results[0])
     validate_results(results, required_methods=["ours"])

@@ -556,6 +556,8 @@ class ContinualAgent:
     def run(self, targets: Sequence[dict], episodes: int = 10) -> list[TargetRun]:
         """:meth:`run_target` on each target in turn, the library growing along the way."""
         start = len(self.runs)
+        info = envs.get_domain(self.domain)
+        targets = [info.check_task(dict(t)) for t in targets]  # all of them, before the first runs
         return [self.run_target(t, episodes, target_index=start + i) for i, t in enumerate(targets)]
 
     def run_target(self, task: dict, episodes: int = 10, *, target_index: int | None = None

@@ -277,7 +277,7 @@ def reuse_experiment(
         raise ValueError(f"unknown methods {unknown}; choose from {METHODS}")
     if correct_source not in ("oracle", "nearest"):
         raise ValueError(f"correct_source must be 'oracle' or 'nearest', got {correct_source!r}")
-    targets = [dict(t) for t in targets]
+    targets = [envs.get_domain(domain).check_task(dict(t)) for t in targets]
     if not targets:
         raise ValueError("no target tasks")
     n_targets = len(targets)

@@ -27,6 +27,8 @@ __all__ = [
     "format_row_table",
     "load_library",
     "load_targets",
+    "read_manifest",
+    "target_params",
     "target_vectors",
     "validate_results",
     "write_results",
@@ -46,16 +48,39 @@ REQUIRED_METHOD = ("mean_return", "stderr", "per_episode_mean")
 REQUIRED_OURS = ("identification_steps_median", "correct_source_rate")
 
 
-def load_library(domain: str, path: str | os.PathLike | None = None) -> PolicyLibrary:
-    """The source library of ``domain`` (default ``zoo/<domain>``), with a message saying how to
-    train it when it is missing."""
-    path = Path(path) if path is not None else Path("zoo") / domain
-    if not (path / "manifest.json").is_file():
+def read_manifest(domain: str | None, path: str | os.PathLike | None = None) -> dict:
+    """The manifest of the library at ``path`` (default ``zoo/<domain>``), without loading its
+    files: the recipes check their flags against it before any work.
+
+    Raises:
+        FileNotFoundError: no library there, with a message saying how to train it.
+        ValueError: an unreadable manifest, or a library of another domain than ``domain``
+            (``None``: any).
+    """
+    path = Path(path) if path is not None else Path("zoo") / str(domain)
+    manifest_path = path / "manifest.json"
+    if not manifest_path.is_file():
         raise FileNotFoundError(
             f"no source library at {path}. Train it first:\n"
             f"    python recipes/train_sources.py --domain {domain} --out {path}\n"
             "or pass --library DIR (a directory written by PolicyLibrary.save)"
         )
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{manifest_path} is corrupt: {err}") from err
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("tasks"), list):
+        raise ValueError(f"{manifest_path} is not a policy library manifest")
+    if domain is not None and manifest.get("domain") not in (None, domain):
+        raise ValueError(f"{path} holds a {manifest['domain']!r} library, not {domain!r}")
+    return manifest
+
+
+def load_library(domain: str, path: str | os.PathLike | None = None) -> PolicyLibrary:
+    """The source library of ``domain`` (default ``zoo/<domain>``), with a message saying how to
+    train it when it is missing."""
+    path = Path(path) if path is not None else Path("zoo") / domain
+    read_manifest(domain, path)
     library = PolicyLibrary.load(path)
     if library.domain not in (None, domain):
         raise ValueError(f"{path} holds a {library.domain!r} library, not {domain!r}")
@@ -82,12 +107,7 @@ def load_targets(domain: str, path: str | os.PathLike | None = None) -> list[dic
              for v in (info.sources[0][n] for n in info.param_names)]
     targets = []
     for i, entry in enumerate(data):
-        if isinstance(entry, dict):
-            missing = [n for n in info.param_names if n not in entry]
-            if missing:
-                raise ValueError(f"target {i} in {path} lacks {missing}: {entry}")
-            task = {k: tuple(v) if isinstance(v, list) else v for k, v in entry.items()}
-        else:
+        if not isinstance(entry, dict):
             if not isinstance(entry, list) or len(entry) != sum(sizes):
                 raise ValueError(
                     f"target {i} in {path} must be a dict or a list of {sum(sizes)} numbers "
@@ -95,9 +115,18 @@ def load_targets(domain: str, path: str | os.PathLike | None = None) -> list[dic
                 )
             task, at = {}, 0
             for name, size in zip(info.param_names, sizes):
-                chunk = [float(v) for v in entry[at:at + size]]
-                task[name] = tuple(chunk) if isinstance(info.sources[0][name], (list, tuple)) else chunk[0]
+                chunk = entry[at:at + size]
+                task[name] = chunk if isinstance(info.sources[0][name], (list, tuple)) else chunk[0]
                 at += size
+            entry = task
+        try:
+            task = info.check_task(entry)
+        except ValueError as err:
+            raise ValueError(f"target {i} in {path}: {err}") from None
+        # Vectors hold floats (a JSON 60 is the gear 60.0); a dict keeps the numbers it gives.
+        if not isinstance(data[i], dict):
+            task = {k: tuple(map(float, v)) if isinstance(v, tuple) else float(v)
+                    for k, v in task.items()}
         targets.append(task)
     return targets
 
@@ -106,6 +135,23 @@ def target_vectors(domain: str, targets: Sequence[dict]) -> list[list[float]]:
     """Targets as flat lists (``results.json``'s ``targets``)."""
     info = envs.get_domain(domain)
     return [list(info.as_vector(t)) for t in targets]
+
+
+def target_params(domain: str, targets: Sequence[dict]) -> list[dict]:
+    """Targets as parameter dicts (``results.json``'s ``target_params``): the flat vectors of
+    ``targets`` do not say which number is which parameter.
+
+    Examples:
+        >>> target_params("ant", [{"goal": (1.1, 1.1), "gear": 60}])
+        [{'goal': [1.1, 1.1], 'gear': 60.0}]
+    """
+    info = envs.get_domain(domain)
+    out = []
+    for task in targets:
+        task = info.check_task(dict(task))
+        out.append({k: [float(x) for x in v] if isinstance(v, (tuple, list)) else float(v)
+                    for k, v in task.items()})
+    return out
 
 
 def validate_results(results: dict, *, required_methods: Sequence[str] = ()) -> None:
@@ -144,6 +190,11 @@ def validate_results(results: dict, *, required_methods: Sequence[str] = ()) -> 
     if isinstance(targets, list) and not all(
             isinstance(t, list) and all(isinstance(v, (int, float)) for v in t) for t in targets):
         problems.append("targets must be a list of lists of numbers")
+    params = results.get("target_params")
+    if params is not None and (not isinstance(params, list) or not all(
+            isinstance(t, dict) for t in params) or (
+            isinstance(targets, list) and len(params) != len(targets))):
+        problems.append("target_params must be a list of parameter dicts, one per target")
     if problems:
         raise ValueError("results do not have the results.json shape: " + "; ".join(problems))
     json.dumps(results, allow_nan=False)  # must be strict JSON (no NaN)
