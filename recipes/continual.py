@@ -61,7 +61,7 @@ from torchrl_bpr.continual import (
     novelty_threshold,
     own_task_returns,
 )
-from torchrl_bpr.harness import compare_runs, reuse_experiment, run_info, summarise
+from torchrl_bpr.harness import cli, compare_runs, reuse_experiment, run_info, summarise
 from torchrl_bpr.harness.plots import HAS_MATPLOTLIB
 from torchrl_bpr.harness.protocol import evaluate_policies
 from torchrl_bpr.harness.results import (
@@ -119,42 +119,54 @@ train_sources = _sibling("train_sources")
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--domain", required=True, choices=sorted(train_sources.DEFAULTS))
-    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument("--out", required=True, type=cli.output_dir, help="output directory")
     p.add_argument("--library", type=Path, default=None, help="source library (default zoo/DOMAIN)")
     p.add_argument("--targets", type=Path, default=None,
                    help="JSON list of target tasks, in order; default: the paper's far targets")
-    p.add_argument("--episodes", type=int, default=EPISODES, help="K")
-    p.add_argument("--trials", type=int, default=TRIALS)
-    p.add_argument("--seed", type=int, default=SEED)
-    p.add_argument("--gamma", type=float, default=GAMMA)
-    p.add_argument("--window", type=int, default=WINDOW, help="k")
-    p.add_argument("--margin", type=float, default=MARGIN)
-    p.add_argument("--threshold", type=float, default=THRESHOLD)
-    p.add_argument("--threshold-episodes", type=int, default=None)
-    p.add_argument("--max-learning-phases", type=int, default=MAX_LEARNING_PHASES)
+    p.add_argument("--episodes", type=cli.positive_int, default=EPISODES, help="K")
+    p.add_argument("--trials", type=cli.positive_int, default=TRIALS)
+    p.add_argument("--seed", type=cli.non_negative_int, default=SEED)
+    p.add_argument("--gamma", type=cli.discount, default=GAMMA)
+    p.add_argument("--window", type=cli.positive_int, default=WINDOW, help="k")
+    p.add_argument("--margin", type=cli.finite_float, default=MARGIN)
+    p.add_argument("--threshold", type=cli.finite_float, default=THRESHOLD)
+    p.add_argument("--threshold-episodes", type=cli.positive_int, default=None)
+    p.add_argument("--max-learning-phases", type=cli.non_negative_int,
+                   default=MAX_LEARNING_PHASES)
     p.add_argument("--admit-worse", action="store_true", default=ADMIT_WORSE,
                    help="expand the library with every new policy, as Algorithm 1, even one "
                         "that evaluates below the reuse episodes that started its learning phase")
-    p.add_argument("--hindsight-episodes", type=int, default=HINDSIGHT_EPISODES)
-    p.add_argument("--bpr-model-episodes", type=int, default=None)
-    p.add_argument("--oracle-episodes", type=int, default=None)
-    p.add_argument("--frames", type=int, default=None, help="training frames of a new policy")
-    p.add_argument("--max-frames", type=int, default=None,
+    p.add_argument("--hindsight-episodes", type=cli.non_negative_int,
+                   default=HINDSIGHT_EPISODES)
+    p.add_argument("--bpr-model-episodes", type=cli.positive_int, default=None)
+    p.add_argument("--oracle-episodes", type=cli.positive_int, default=None)
+    p.add_argument("--frames", type=cli.positive_int, default=None,
+                   help="training frames of a new policy")
+    p.add_argument("--max-frames", type=cli.positive_int, default=None,
                    help="train on (in steps of frames/2) until solved (the source policies' "
                         "criterion, or for ant and humanoid the novelty threshold), up to this")
-    p.add_argument("--num-cells", type=int, nargs="+", default=None)
-    p.add_argument("--samples", type=int, default=None, help="N, transitions of a new task")
-    p.add_argument("--model-samples", type=int, default=None,
+    p.add_argument("--num-cells", type=cli.positive_int, nargs="+", default=None)
+    p.add_argument("--samples", type=cli.positive_int, default=None,
+                   help="N, transitions of a new task")
+    p.add_argument("--model-samples", type=cli.positive_int, default=None,
                    help="how many of them its model is fitted on")
-    p.add_argument("--eval-episodes", type=int, default=None)
-    p.add_argument("--work", type=Path, default=None, help="trainer checkpoints (default OUT/work)")
+    p.add_argument("--eval-episodes", type=cli.positive_int, default=None)
+    p.add_argument("--work", type=cli.output_dir, default=None,
+                   help="trainer checkpoints (default OUT/work)")
     p.add_argument("--no-scratch", action="store_true",
                    help="skip the scratch policies (not in Table 5; half a trial's training)")
     p.add_argument("--smoke", action="store_true", help="tiny budgets (tests, a first look)")
-    p.add_argument("--threads", type=int, default=THREADS)
+    p.add_argument("--threads", type=cli.positive_int, default=THREADS)
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.window > args.episodes and args.max_learning_phases > 0:
+        p.error(f"--window {args.window}: no decision before k episodes, and a target gets only "
+                f"--episodes {args.episodes}, so no learning phase could start")
+    cli.check_library(p, args.domain, args.library)
+    cli.check_targets(p, args.domain, args.targets,
+                      default=envs.get_domain(args.domain).far_targets)
+    return args
 
 
 def training_settings(args) -> dict:
@@ -274,8 +286,6 @@ def main(argv=None) -> dict:
     oracle_episodes = args.oracle_episodes or smoke.get("oracle_episodes", ORACLE_EPISODES)
     threshold_episodes = args.threshold_episodes or smoke.get("threshold_episodes",
                                                               THRESHOLD_EPISODES)
-    if K < 1 or T < 1:
-        raise SystemExit("--episodes and --trials must be positive")
 
     # 1. the source library, the targets, the learner
     lib_path = args.library or Path("zoo") / domain

@@ -21,12 +21,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 from gymnasium.envs.box2d.lunar_lander import heuristic
 
 from torchrl_bpr.envs import LunarLanderPowerEnv, get_domain
+from torchrl_bpr.harness import cli
 
 MAX_STEPS = 1000  # the registered id's TimeLimit
 
@@ -51,8 +51,8 @@ def controller_returns(power, episodes: int) -> list[float]:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--episodes", type=cli.positive_int, default=20)
+    p.add_argument("--out", type=cli.output_file, default=None)
     args = p.parse_args(argv)
 
     domain = get_domain("lunarlander")

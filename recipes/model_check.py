@@ -22,17 +22,26 @@ from pathlib import Path
 import torch
 
 from torchrl_bpr import PolicyLibrary
+from torchrl_bpr.harness import cli
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--library", required=True, type=Path)
-    p.add_argument("--start", type=int, default=None,
+    p.add_argument("--start", type=cli.non_negative_int, default=None,
                    help="first held-out transition (default: the library's model_samples)")
-    p.add_argument("--count", type=int, default=2000)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", type=Path, default=None)
-    return p.parse_args(argv)
+    p.add_argument("--count", type=cli.positive_int, default=2000)
+    p.add_argument("--threads", type=cli.positive_int, default=1)
+    p.add_argument("--out", type=cli.output_file, default=None)
+    args = p.parse_args(argv)
+    manifest = cli.check_library(p, None, args.library)
+    if args.start is None:  # the first transition no model was fitted on
+        config = (manifest.get("metadata") or {}).get("config", {})
+        args.start = int(config.get("model_samples", 0))
+    end = args.start + args.count
+    cli.check_stored_transitions(p, manifest, "--start/--count", end,
+                                 f"[{args.start}, {end})", "pass a smaller --start or --count")
+    return args
 
 
 def main(argv=None) -> dict:
@@ -40,17 +49,9 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     library = PolicyLibrary.load(args.library)
     start = args.start
-    if start is None:
-        start = int(library.metadata.get("config", {}).get("model_samples", 0))
     likelihood = library.likelihood()
     rows = []
     for i, task in enumerate(library.tasks):
-        if task.transitions is None:
-            raise ValueError(f"{task.name} stores no transitions to check against")
-        stored = task.transitions.shape[0]
-        if start + args.count > stored:
-            raise ValueError(f"{task.name} stores {stored} transitions; "
-                             f"[{start}, {start + args.count}) is out of range")
         with torch.no_grad():
             ll = likelihood.log_likelihood(task.transitions[start:start + args.count])  # [M, n]
         rows.append({

@@ -25,7 +25,9 @@ from pathlib import Path
 
 import torch
 
+from torchrl_bpr import envs
 from torchrl_bpr.harness import METHODS, reuse_experiment, run_info, summarise
+from torchrl_bpr.harness import cli
 from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_belief, plot_returns
 from torchrl_bpr.harness.results import (
     format_method_table,
@@ -54,34 +56,37 @@ BELIEF_PLOT_EPISODES = 2  # episodes shown in the belief plot (identification ha
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--domain", required=True, help="nav2d, cartpole, lunarlander, ant, humanoid")
-    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument("--domain", required=True, choices=list(envs.DOMAINS),
+                   help="nav2d, cartpole, lunarlander, ant, humanoid")
+    p.add_argument("--out", required=True, type=cli.output_dir, help="output directory")
     p.add_argument("--library", type=Path, default=None, help="library directory (default zoo/DOMAIN)")
     p.add_argument("--targets", type=Path, default=None,
                    help="JSON list of target tasks (dicts or flat vectors); default: the paper's")
-    p.add_argument("--episodes", type=int, default=EPISODES)
-    p.add_argument("--trials", type=int, default=TRIALS)
+    p.add_argument("--episodes", type=cli.positive_int, default=EPISODES)
+    p.add_argument("--trials", type=cli.positive_int, default=TRIALS)
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
-    p.add_argument("--seed", type=int, default=SEED)
-    p.add_argument("--gamma", type=float, default=GAMMA)
-    p.add_argument("--bpr-model-episodes", type=int, default=BPR_MODEL_EPISODES)
+    p.add_argument("--seed", type=cli.non_negative_int, default=SEED)
+    p.add_argument("--gamma", type=cli.discount, default=GAMMA)
+    p.add_argument("--bpr-model-episodes", type=cli.positive_int, default=BPR_MODEL_EPISODES)
     p.add_argument("--bpr-selection", default=BPR_SELECTION,
                    choices=["expected_return", "probability_of_improvement", "argmax"])
-    p.add_argument("--eps-u", default=EPS_U, help="BPR's eps_U: a number or 'auto'")
-    p.add_argument("--oracle-episodes", type=int, default=ORACLE_EPISODES)
+    p.add_argument("--eps-u", type=cli.positive_float_or_auto, default=EPS_U,
+                   help="BPR's eps_U: a number or 'auto'")
+    p.add_argument("--oracle-episodes", type=cli.positive_int, default=ORACLE_EPISODES)
     p.add_argument("--correct-source", default=CORRECT_SOURCE, choices=["oracle", "nearest"])
-    p.add_argument("--belief-target", type=int, default=BELIEF_PLOT_TARGET,
-                   help="index of the target whose belief is plotted")
-    p.add_argument("--threads", type=int, default=THREADS)
+    p.add_argument("--belief-target", type=cli.non_negative_int, default=None,
+                   help=f"index of the target whose belief is plotted (default "
+                        f"{BELIEF_PLOT_TARGET}, or the last target of a shorter list)")
+    p.add_argument("--threads", type=cli.positive_int, default=THREADS)
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
-    return p.parse_args(argv)
-
-
-def eps_u_arg(value):
-    if value is None or value == "auto":
-        return value
-    return float(value)
+    args = p.parse_args(argv)
+    cli.check_library(p, args.domain, args.library)
+    targets = cli.check_targets(p, args.domain, args.targets)
+    if args.belief_target is None:
+        args.belief_target = min(BELIEF_PLOT_TARGET, len(targets) - 1)
+    cli.check_indices(p, "--belief-target", args.belief_target, len(targets), "targets")
+    return args
 
 
 def detail_table(methods: dict) -> str:
@@ -115,7 +120,7 @@ def main(argv=None) -> dict:
     run = reuse_experiment(
         args.domain, library, targets, episodes=args.episodes, trials=args.trials,
         methods=args.methods, seed=args.seed, gamma=args.gamma,
-        bpr_model_episodes=args.bpr_model_episodes, eps_u=eps_u_arg(args.eps_u),
+        bpr_model_episodes=args.bpr_model_episodes, eps_u=args.eps_u,
         bpr_selection=args.bpr_selection, oracle_episodes=args.oracle_episodes,
         correct_source=args.correct_source, progress=say,
     )
@@ -139,7 +144,7 @@ def main(argv=None) -> dict:
     figures = {}
     if "ours" in run.logs:
         log = run.logs["ours"]
-        r = min(args.belief_target, len(targets) - 1) * run.trials
+        r = args.belief_target * run.trials
         keep = log.episode[r] >= 0
         results["belief_example"] = {
             "target": results["targets"][r // run.trials], "trial": 0,

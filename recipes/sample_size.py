@@ -24,7 +24,8 @@ from pathlib import Path
 
 import torch
 
-from torchrl_bpr.harness import refit_likelihood, reuse_experiment, run_info, summarise
+from torchrl_bpr import envs
+from torchrl_bpr.harness import cli, refit_likelihood, reuse_experiment, run_info, summarise
 from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_returns
 from torchrl_bpr.harness.results import (
     DOMAIN_NAMES,
@@ -49,22 +50,29 @@ THREADS = 1
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--domain", required=True, help="nav2d, cartpole, lunarlander, ant, humanoid")
-    p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES))
-    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument("--domain", required=True, choices=list(envs.DOMAINS),
+                   help="nav2d, cartpole, lunarlander, ant, humanoid")
+    p.add_argument("--sizes", type=cli.positive_int, nargs="+", default=list(SIZES))
+    p.add_argument("--out", required=True, type=cli.output_dir, help="output directory")
     p.add_argument("--library", type=Path, default=None, help="library directory (default zoo/DOMAIN)")
     p.add_argument("--targets", type=Path, default=None,
                    help="JSON list of target tasks (dicts or flat vectors); default: the paper's")
-    p.add_argument("--episodes", type=int, default=EPISODES)
-    p.add_argument("--trials", type=int, default=TRIALS)
-    p.add_argument("--seed", type=int, default=SEED)
-    p.add_argument("--gamma", type=float, default=GAMMA)
-    p.add_argument("--oracle-episodes", type=int, default=ORACLE_EPISODES)
+    p.add_argument("--episodes", type=cli.positive_int, default=EPISODES)
+    p.add_argument("--trials", type=cli.positive_int, default=TRIALS)
+    p.add_argument("--seed", type=cli.non_negative_int, default=SEED)
+    p.add_argument("--gamma", type=cli.discount, default=GAMMA)
+    p.add_argument("--oracle-episodes", type=cli.positive_int, default=ORACLE_EPISODES)
     p.add_argument("--correct-source", default=CORRECT_SOURCE, choices=["oracle", "nearest"])
-    p.add_argument("--threads", type=int, default=THREADS)
+    p.add_argument("--threads", type=cli.positive_int, default=THREADS)
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    manifest = cli.check_library(p, args.domain, args.library)
+    # Fail now, not after the smaller sizes have run.
+    cli.check_stored_transitions(p, manifest, "--sizes", max(args.sizes), f"N = {max(args.sizes)}",
+                                 "retrain the library with more --samples or pass smaller --sizes")
+    cli.check_targets(p, args.domain, args.targets)
+    return args
 
 
 def main(argv=None) -> dict:
@@ -73,16 +81,10 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     say = (lambda *_: None) if args.quiet else print
     sizes = sorted(set(args.sizes))
-    if not sizes or sizes[0] < 1:
-        raise SystemExit("--sizes must be positive integers")
 
     # 1. the library (with its stored transitions) and the target tasks
     library = load_library(args.domain, args.library)
     targets = load_targets(args.domain, args.targets)
-    stored = {t.name: 0 if t.transitions is None else t.transitions.shape[0] for t in library.tasks}
-    if min(stored.values()) < sizes[-1]:  # fail now, not after the smaller sizes have run
-        raise SystemExit(f"N = {sizes[-1]} requested but the library stores {stored} transitions "
-                         "per task; retrain it with more --samples or pass smaller --sizes")
     say(f"library {args.library or Path('zoo') / args.domain}: {library.names}; "
         f"{len(targets)} target tasks; sizes {sizes}")
 

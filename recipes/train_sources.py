@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torchrl_bpr.envs as envs
 from torchrl_bpr import PolicyLibrary, TransitionSignal
+from torchrl_bpr.harness import cli
 from torchrl_bpr.trainers import (
     DQNConfig,
     TD3Config,
@@ -185,39 +186,46 @@ DEFAULTS = {
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--domain", required=True, choices=sorted(DEFAULTS))
-    p.add_argument("--out", required=True, type=Path, help="library directory to write")
-    p.add_argument("--work", type=Path, default=None, help="checkpoints and logs")
-    p.add_argument("--frames", type=int, default=None, help="training frames per source policy")
+    p.add_argument("--out", required=True, type=cli.output_dir, help="library directory to write")
+    p.add_argument("--work", type=cli.output_dir, default=None, help="checkpoints and logs")
+    p.add_argument("--frames", type=cli.positive_int, default=None,
+                   help="training frames per source policy")
     p.add_argument(
         "--max-frames",
-        type=int,
+        type=cli.positive_int,
         default=None,
         help="train on (in steps of frames/2) until the policy solves its task, up to this",
     )
-    p.add_argument("--samples", type=int, default=None, help="transitions stored per task")
+    p.add_argument("--samples", type=cli.positive_int, default=None,
+                   help="transitions stored per task")
     p.add_argument(
         "--model-samples",
-        type=int,
+        type=cli.positive_int,
         default=None,
         help="transitions the observation model is fitted on (the first ones)",
     )
     p.add_argument("--likelihood", choices=["gp", "mlp"], default=None)
-    p.add_argument("--num-cells", type=int, nargs="+", default=None)
-    p.add_argument("--lr", type=float, default=None, help="learning rate of the trainer")
-    p.add_argument("--eval-every", type=int, default=None,
+    p.add_argument("--num-cells", type=cli.positive_int, nargs="+", default=None)
+    p.add_argument("--lr", type=cli.positive_float, default=None,
+                   help="learning rate of the trainer")
+    p.add_argument("--eval-every", type=cli.positive_int, default=None,
                    help="frames between evaluations logged during training (default frames/4)")
-    p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--eval-episodes", type=cli.positive_int, default=None)
     p.add_argument(
         "--tasks",
-        type=int,
+        type=cli.non_negative_int,
         nargs="+",
         default=None,
         help="indices of the source tasks to train (default: all)",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    p.add_argument("--seed", type=cli.non_negative_int, default=0)
+    p.add_argument("--threads", type=cli.positive_int, default=None, help="torch.set_num_threads")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    cli.check_indices(p, "--tasks", args.tasks, len(envs.get_domain(args.domain).sources),
+                      f"{args.domain} source tasks")
+    cli.check_new_library_dir(p, args.domain, args.out)
+    return args
 
 
 def trainer_config(algo: str, cfg: dict, args, task_index: int):

@@ -103,16 +103,19 @@ def test_reuse_same_seed_reproduces_exactly(reuse_results, tmp_path):
     assert again["bpr_performance_model"] == results["bpr_performance_model"]
 
 
-def test_reuse_method_subset_and_missing_library(library_dir, targets_file, tmp_path):
+def test_reuse_method_subset_and_missing_library(library_dir, targets_file, tmp_path, capsys):
     recipe = load_recipe("reuse")
     results = recipe.main(["--domain", "nav2d", "--library", str(library_dir), "--targets",
                            str(targets_file), "--out", str(tmp_path / "a"), "--methods", "ours",
                            "pr_drl", "--no-plots", *FAST])
     assert sorted(results["methods"]) == ["ours", "pr_drl"]
     assert results["bpr_performance_model"] is None
-    with pytest.raises(FileNotFoundError, match="train_sources.py --domain nav2d"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:  # a usage error, before any work
         recipe.main(["--domain", "nav2d", "--library", str(tmp_path / "nope"),
                      "--out", str(tmp_path / "b"), *FAST])
+    assert exit_info.value.code == 2
+    assert "train_sources.py --domain nav2d" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -129,7 +132,7 @@ def test_reuse_runs_as_a_script(library_dir, targets_file, tmp_path):
 
 
 # -- the sample-size recipe ---------------------------------------------------------------------
-def test_sample_size_refits_and_writes_results(library_dir, targets_file, tmp_path):
+def test_sample_size_refits_and_writes_results(library_dir, targets_file, tmp_path, capsys):
     recipe = load_recipe("sample_size")
     argv = ["--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets_file),
             "--sizes", "20", "60", "--out", str(tmp_path), "--episodes", "2", "--trials", "2",
@@ -140,8 +143,9 @@ def test_sample_size_refits_and_writes_results(library_dir, targets_file, tmp_pa
     assert on_disk["recipe"] == "sample_size" and on_disk["sample_sizes"] == [20, 60]
     assert results["methods"]["ours_n60"]["num_samples"] == 60
     # N = all stored samples is the library's own model: the reuse recipe's "ours".
-    with pytest.raises(SystemExit, match="stores"):
+    with pytest.raises(SystemExit):
         recipe.main(argv[:argv.index("--sizes")] + ["--sizes", "61"] + argv[argv.index("--out"):])
+    assert "stores" in capsys.readouterr().err
 
 
 # -- harness pieces -----------------------------------------------------------------------------
@@ -258,7 +262,8 @@ def test_validate_results_names_the_problems(reuse_results):
         assert part in message
 
 
-@pytest.mark.parametrize("name", ["batched", "runner", "protocol", "stats", "results", "plots", "toy"])
+@pytest.mark.parametrize("name", ["batched", "runner", "protocol", "stats", "results", "plots", "toy",
+                                  "cli"])
 def test_docstring_examples(name):
     import doctest
 

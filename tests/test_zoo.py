@@ -68,7 +68,7 @@ def test_committed_library_policies_solve_their_tasks(domain):
         assert ll.argmax().item() == j, (task.name, ll)
 
 
-def test_model_check_recipe_on_committed_library(tmp_path):
+def test_model_check_recipe_on_committed_library(tmp_path, capsys):
     """recipes/model_check.py: the held-out transitions of each nav2d task are most likely
     under that task's own model (its samples past the 200 the GP was fitted on)."""
     import importlib.util
@@ -83,5 +83,7 @@ def test_model_check_recipe_on_committed_library(tmp_path):
     for i, row in enumerate(result["tasks"]):
         assert row["own_model_most_likely"] > 0.9, row
         assert max(range(4), key=row["mean_log_likelihood"].__getitem__) == i
-    with pytest.raises(ValueError, match="out of range"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:  # a usage error, before any work
         recipe.main(["--library", str(ZOO / "nav2d"), "--start", "1990", "--count", "50"])
+    assert exit_info.value.code == 2 and "[1990, 2040)" in capsys.readouterr().err

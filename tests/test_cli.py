@@ -1,0 +1,202 @@
+"""Every recipe refuses a bad flag as a usage error (exit code 2, naming the flag) before any
+work."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from torchrl_bpr.harness import cli, toy_library
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPES = ("train_sources", "reuse", "sample_size", "continual", "model_check",
+           "lunarlander_heuristic")
+#: The functions each recipe does its work with: none may be reached with a bad flag.
+WORK = {
+    "train_sources": ("train_source", "PolicyLibrary", "collect_mixed_transitions"),
+    "reuse": ("load_library", "reuse_experiment"),
+    "sample_size": ("load_library", "refit_likelihood", "reuse_experiment"),
+    "continual": ("load_library", "own_task_returns", "reuse_experiment"),
+    "model_check": ("PolicyLibrary",),
+    "lunarlander_heuristic": ("controller_returns",),
+}
+
+
+def load_recipe(name: str):
+    spec = importlib.util.spec_from_file_location(f"cli_recipe_{name}",
+                                                  ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def recipes():
+    return {name: load_recipe(name) for name in RECIPES}
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A nav2d library storing 60 transitions per task, a plain file, a two-target file, a
+    target file with a misspelt parameter and a non-empty directory that is no library."""
+    root = tmp_path_factory.mktemp("cli")
+    toy_library(samples=60).save(root / "lib")
+    (root / "file.txt").write_text("not a directory")
+    (root / "two.json").write_text(json.dumps([[10.5, 10.0], [-7.0, -7.5]]))
+    (root / "typo.json").write_text(json.dumps([{"goal": [1, 2], "gaol": 3}]))
+    (root / "nan.json").write_text("[[NaN, 1.0]]")
+    (root / "full").mkdir()
+    (root / "full" / "notes.txt").write_text("mine")
+    return root
+
+
+def base_argv(name: str, root: Path) -> list[str]:
+    lib, out = str(root / "lib"), str(root / "out" / name)
+    return {
+        "train_sources": ["--domain", "nav2d", "--out", str(root / "new" / "nav2d")],
+        "reuse": ["--domain", "nav2d", "--library", lib, "--out", out, "--quiet"],
+        "sample_size": ["--domain", "nav2d", "--library", lib, "--out", out, "--sizes", "20"],
+        "continual": ["--domain", "nav2d", "--library", lib, "--out", out, "--smoke"],
+        "model_check": ["--library", lib, "--start", "0", "--count", "10"],
+        "lunarlander_heuristic": [],
+    }[name]
+
+
+def _common(*recipes_):
+    """Cases every recipe of ``recipes_`` shares."""
+    cases = []
+    for name in recipes_:
+        cases += [
+            (name, ["--trials", "0"], "--trials"),
+            (name, ["--trials", "-1"], "--trials"),
+            (name, ["--episodes", "0"], "--episodes"),
+            (name, ["--gamma", "5"], "--gamma"),
+            (name, ["--gamma", "0"], "--gamma"),
+            (name, ["--gamma", "nan"], "--gamma"),
+            (name, ["--seed", "-1"], "--seed"),
+            (name, ["--threads", "0"], "--threads"),
+            (name, ["--oracle-episodes", "0"], "--oracle-episodes"),
+            (name, ["--out", "{root}/file.txt"], "--out"),
+            (name, ["--out", "{root}/file.txt/sub"], "--out"),
+            (name, ["--targets", "{root}/typo.json"], "--targets"),
+            (name, ["--targets", "{root}/nan.json"], "--targets"),
+            (name, ["--targets", "{root}/missing.json"], "--targets"),
+            (name, ["--library", "{root}/missing"], "--library"),
+            (name, ["--domain", "walker"], "--domain"),
+        ]
+    return cases
+
+
+CASES = [
+    *_common("reuse", "sample_size", "continual"),
+    ("reuse", ["--bpr-model-episodes", "0"], "--bpr-model-episodes"),
+    ("reuse", ["--eps-u", "-1"], "--eps-u"),
+    ("reuse", ["--eps-u", "big"], "--eps-u"),
+    ("reuse", ["--belief-target", "-5"], "--belief-target"),
+    ("reuse", ["--belief-target", "12"], "--belief-target"),  # the paper's 12 targets: 0..11
+    ("reuse", ["--targets", "{root}/two.json", "--belief-target", "2"], "--belief-target"),
+    ("reuse", ["--library", "{root}/file.txt"], "--library"),
+    ("sample_size", ["--sizes", "0"], "--sizes"),
+    ("sample_size", ["--sizes", "20", "-3"], "--sizes"),
+    ("sample_size", ["--sizes", "20", "61"], "--sizes"),  # the library stores 60
+    ("continual", ["--window", "0"], "--window"),
+    ("continual", ["--episodes", "3", "--window", "4"], "--window"),
+    ("continual", ["--threshold", "nan"], "--threshold"),
+    ("continual", ["--margin", "inf"], "--margin"),
+    ("continual", ["--threshold-episodes", "0"], "--threshold-episodes"),
+    ("continual", ["--max-learning-phases", "-1"], "--max-learning-phases"),
+    ("continual", ["--hindsight-episodes", "-1"], "--hindsight-episodes"),
+    ("continual", ["--bpr-model-episodes", "0"], "--bpr-model-episodes"),
+    ("continual", ["--frames", "0"], "--frames"),
+    ("continual", ["--max-frames", "-1"], "--max-frames"),
+    ("continual", ["--num-cells", "16", "0"], "--num-cells"),
+    ("continual", ["--samples", "0"], "--samples"),
+    ("continual", ["--model-samples", "0"], "--model-samples"),
+    ("continual", ["--eval-episodes", "0"], "--eval-episodes"),
+    ("continual", ["--work", "{root}/file.txt"], "--work"),
+    ("train_sources", ["--tasks", "9"], "--tasks"),
+    ("train_sources", ["--tasks", "0", "4"], "--tasks"),  # nav2d has sources 0..3
+    ("train_sources", ["--tasks", "-1"], "--tasks"),
+    ("train_sources", ["--frames", "0"], "--frames"),
+    ("train_sources", ["--max-frames", "-5"], "--max-frames"),
+    ("train_sources", ["--samples", "0"], "--samples"),
+    ("train_sources", ["--model-samples", "0"], "--model-samples"),
+    ("train_sources", ["--num-cells", "0"], "--num-cells"),
+    ("train_sources", ["--lr", "0"], "--lr"),
+    ("train_sources", ["--lr", "nan"], "--lr"),
+    ("train_sources", ["--eval-every", "0"], "--eval-every"),
+    ("train_sources", ["--eval-episodes", "0"], "--eval-episodes"),
+    ("train_sources", ["--seed", "-1"], "--seed"),
+    ("train_sources", ["--threads", "0"], "--threads"),
+    ("train_sources", ["--out", "{root}/file.txt"], "--out"),
+    ("train_sources", ["--out", "{root}/file.txt/nav2d"], "--out"),
+    ("train_sources", ["--out", "{root}/full"], "--out"),  # library.save would refuse it
+    ("train_sources", ["--domain", "cartpole", "--out", "{root}/lib"], "--out"),  # a nav2d one
+    ("train_sources", ["--work", "{root}/file.txt"], "--work"),
+    ("model_check", ["--count", "0"], "--count"),
+    ("model_check", ["--start", "-1"], "--start"),
+    ("model_check", ["--start", "55"], "--start"),  # [55, 65) past the 60 stored
+    ("model_check", ["--threads", "0"], "--threads"),
+    ("model_check", ["--out", "{root}"], "--out"),
+    ("model_check", ["--out", "{root}/file.txt/x.json"], "--out"),
+    ("model_check", ["--library", "{root}/missing"], "--library"),
+    ("lunarlander_heuristic", ["--episodes", "0"], "--episodes"),
+    ("lunarlander_heuristic", ["--episodes", "-2"], "--episodes"),
+    ("lunarlander_heuristic", ["--out", "{root}"], "--out"),
+    ("lunarlander_heuristic", ["--out", "{root}/file.txt/x.json"], "--out"),
+]
+
+
+@pytest.mark.parametrize("name", [n for n in RECIPES if n != "lunarlander_heuristic"])
+def test_the_base_command_lines_are_valid(recipes, files, name):
+    recipes[name].parse_args(base_argv(name, files))
+
+
+@pytest.mark.parametrize("name, bad, flag", CASES,
+                         ids=[f"{n}:{' '.join(b)}" for n, b, _ in CASES])
+def test_a_bad_flag_is_a_usage_error_before_any_work(recipes, files, monkeypatch, capsys, name,
+                                                     bad, flag):
+    recipe = recipes[name]
+
+    def work(*_args, **_kwargs):
+        raise AssertionError(f"{name} started work despite {bad}")
+
+    for attr in WORK[name]:
+        monkeypatch.setattr(recipe, attr, work)
+    argv = base_argv(name, files) + [a.format(root=files) for a in bad]
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and flag in err.split("error:", 1)[1], err
+    assert "Traceback" not in err
+
+
+def test_lunarlander_heuristic_base_command_line_is_valid(recipes, files, monkeypatch):
+    recipe = recipes["lunarlander_heuristic"]
+    monkeypatch.setattr(recipe, "controller_returns", lambda power, episodes: [0.0] * episodes)
+    result = recipe.main(["--episodes", "1"])
+    assert result["episodes"] == 1
+
+
+def test_targets_are_built_once_so_their_envs_check_the_values(tmp_path):
+    parser = argparse.ArgumentParser(prog="recipe")
+    targets = tmp_path / "ant.json"
+    targets.write_text(json.dumps([[1.0, 1.0, 50.0], [1.0, -1.0, -100.0]]))
+    with pytest.raises(SystemExit) as exit_info:
+        cli.check_targets(parser, "ant", targets)
+    assert exit_info.value.code == 2
+    targets.write_text(json.dumps([[1.0, 1.0, 50.0]]))
+    assert cli.check_targets(parser, "ant", targets) == [{"goal": (1.0, 1.0), "gear": 50.0}]
+
+
+def test_the_default_belief_target_fits_a_short_targets_file(recipes, files):
+    args = recipes["reuse"].parse_args(base_argv("reuse", files)
+                                       + ["--targets", str(files / "two.json")])
+    assert args.belief_target == 1
+    args = recipes["reuse"].parse_args(base_argv("reuse", files))
+    assert args.belief_target == recipes["reuse"].BELIEF_PLOT_TARGET
