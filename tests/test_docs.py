@@ -22,6 +22,8 @@ DOCTEST_MODULES = [
     "torchrl_bpr.likelihoods.mlp",
     "torchrl_bpr.likelihoods.signal",
     "torchrl_bpr.trainers.td3",
+    "torchrl_bpr.envs._checks",
+    "torchrl_bpr.envs._domains",
 ]
 
 
