@@ -103,16 +103,19 @@ def test_reuse_same_seed_reproduces_exactly(reuse_results, tmp_path):
     assert again["bpr_performance_model"] == results["bpr_performance_model"]
 
 
-def test_reuse_method_subset_and_missing_library(library_dir, targets_file, tmp_path):
+def test_reuse_method_subset_and_missing_library(library_dir, targets_file, tmp_path, capsys):
     recipe = load_recipe("reuse")
     results = recipe.main(["--domain", "nav2d", "--library", str(library_dir), "--targets",
                            str(targets_file), "--out", str(tmp_path / "a"), "--methods", "ours",
                            "pr_drl", "--no-plots", *FAST])
     assert sorted(results["methods"]) == ["ours", "pr_drl"]
     assert results["bpr_performance_model"] is None
-    with pytest.raises(FileNotFoundError, match="train_sources.py --domain nav2d"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:  # a usage error, before any work
         recipe.main(["--domain", "nav2d", "--library", str(tmp_path / "nope"),
                      "--out", str(tmp_path / "b"), *FAST])
+    assert exit_info.value.code == 2
+    assert "train_sources.py --domain nav2d" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -129,7 +132,7 @@ def test_reuse_runs_as_a_script(library_dir, targets_file, tmp_path):
 
 
 # -- the sample-size recipe ---------------------------------------------------------------------
-def test_sample_size_refits_and_writes_results(library_dir, targets_file, tmp_path):
+def test_sample_size_refits_and_writes_results(library_dir, targets_file, tmp_path, capsys):
     recipe = load_recipe("sample_size")
     argv = ["--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets_file),
             "--sizes", "20", "60", "--out", str(tmp_path), "--episodes", "2", "--trials", "2",
@@ -140,8 +143,9 @@ def test_sample_size_refits_and_writes_results(library_dir, targets_file, tmp_pa
     assert on_disk["recipe"] == "sample_size" and on_disk["sample_sizes"] == [20, 60]
     assert results["methods"]["ours_n60"]["num_samples"] == 60
     # N = all stored samples is the library's own model: the reuse recipe's "ours".
-    with pytest.raises(SystemExit, match="stores"):
+    with pytest.raises(SystemExit):
         recipe.main(argv[:argv.index("--sizes")] + ["--sizes", "61"] + argv[argv.index("--out"):])
+    assert "stores" in capsys.readouterr().err
 
 
 # -- harness pieces -----------------------------------------------------------------------------
@@ -207,6 +211,44 @@ def test_targets_file_formats_and_nearest_source(tmp_path):
                                                                               3, 0, 1, 2, 3]
 
 
+def test_targets_file_refuses_unknown_and_non_finite_parameters(tmp_path):
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps([{"goal": [1, 2], "gaol": 3}]))
+    with pytest.raises(ValueError, match=r"target 0 .*unknown \['gaol'\]"):
+        load_targets("nav2d", f)
+    f.write_text(json.dumps([{"goal": [1, 2]}, {"goal": [1, 2], "goal_tolerance": 5}]))
+    with pytest.raises(ValueError, match=r"target 1 .*unknown \['goal_tolerance'\]"):
+        load_targets("nav2d", f)
+    f.write_text('[[NaN, 1.0]]')
+    with pytest.raises(ValueError, match="'goal' must be 2 finite numbers"):
+        load_targets("nav2d", f)
+    f.write_text(json.dumps([[1.0, "x", 60]]))
+    with pytest.raises(ValueError, match="'goal' must be 2 finite numbers"):
+        load_targets("ant", f)
+
+
+def test_reuse_experiment_refuses_a_target_with_an_unknown_parameter(library_dir):
+    from torchrl_bpr import PolicyLibrary
+
+    with pytest.raises(ValueError, match=r"unknown \['gaol'\]"):
+        reuse_experiment("nav2d", PolicyLibrary.load(library_dir),
+                         [{"goal": (1.0, 2.0), "gaol": 3}], episodes=1, trials=1)
+
+
+def test_results_record_every_target_parameter_by_name(reuse_results, tmp_path):
+    on_disk = json.loads((reuse_results[1] / "results.json").read_text())
+    assert on_disk["target_params"] == [{"goal": t} for t in TARGETS]
+    assert on_disk["targets"] == TARGETS  # the flat vectors stay as they were
+    from torchrl_bpr.harness.results import target_params
+
+    assert target_params("ant", [{"goal": (1.1, 1.1), "gear": 60}]) == [
+        {"goal": [1.1, 1.1], "gear": 60.0}]
+    bad = copy.deepcopy(on_disk)
+    bad["target_params"] = bad["target_params"][:1]
+    with pytest.raises(ValueError, match="target_params"):
+        validate_results(bad)
+
+
 def test_validate_results_names_the_problems(reuse_results):
     results = copy.deepcopy(reuse_results[0])
     validate_results(results, required_methods=["ours"])
@@ -220,7 +262,8 @@ def test_validate_results_names_the_problems(reuse_results):
         assert part in message
 
 
-@pytest.mark.parametrize("name", ["batched", "runner", "protocol", "stats", "results", "plots", "toy"])
+@pytest.mark.parametrize("name", ["batched", "runner", "protocol", "stats", "results", "plots", "toy",
+                                  "cli"])
 def test_docstring_examples(name):
     import doctest
 
