@@ -1,6 +1,10 @@
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import re
+import shutil
 
 import pytest
 import torch
@@ -174,3 +178,144 @@ def test_selector_errors_are_named():
         selector(TensorDict(observation=torch.zeros(2), belief=torch.ones(3) / 3))
     with pytest.raises(ValueError, match="argmax"):
         BPRActorSelector(build(n=1), selection="greedy")
+
+
+class _CreatesMarker:
+    """Unpickling it creates ``marker``: it stands for any code a crafted file would run."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def _reseal(path):
+    """Recompute the manifest checksums, so that only the loader stands between a planted
+    file and the code in it."""
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest["checksums"] = {rel: hashlib.sha256((path / rel).read_bytes()).hexdigest()
+                             for rel in manifest["checksums"]}
+    (path / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_no_library_file_runs_code_on_load(tmp_path):
+    pristine = build(n=2).save(tmp_path / "pristine")
+    marker = tmp_path / "marker"
+    files = sorted(p.relative_to(pristine).as_posix() for p in pristine.rglob("*") if p.is_file())
+    assert len(files) == 7  # the manifest and policy/model/transitions of two tasks
+    for rel in files:
+        path = tmp_path / "lib"
+        shutil.rmtree(path, ignore_errors=True)
+        shutil.copytree(pristine, path)
+        torch.save(_CreatesMarker(marker), path / rel)
+        if rel != "manifest.json":
+            _reseal(path)
+        with pytest.raises(ValueError) as err:
+            PolicyLibrary.load(path)
+        assert str(path / rel) in str(err.value), (rel, str(err.value))
+        assert not marker.exists(), rel
+
+
+def test_save_refuses_a_folder_with_someone_elses_manifest(tmp_path):
+    folder = tmp_path / "project"
+    folder.mkdir()
+    (folder / "manifest.json").write_text(json.dumps({"name": "my web app", "version": 3}))
+    (folder / "index.html").write_text("<html/>")
+    with pytest.raises(FileExistsError, match="not a readable"):
+        build(n=1).save(folder)
+    assert sorted(p.name for p in folder.iterdir()) == ["index.html", "manifest.json"]
+    assert [p.name for p in tmp_path.iterdir()] == ["project"]
+
+
+def test_save_keeps_results_json_and_refuses_other_files(tmp_path):
+    path = build(n=1).save(tmp_path / "lib")
+    (path / "results.json").write_text('{"sources": []}')
+    build(n=2).save(path)  # a library plus a recipe's results.json: replaced, results kept
+    assert (path / "results.json").read_text() == '{"sources": []}'
+    assert len(PolicyLibrary.load(path)) == 2
+    (path / "tasks" / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="tasks/notes.txt"):
+        build(n=1).save(path)
+    assert (path / "tasks" / "notes.txt").read_text() == "mine"
+    assert len(PolicyLibrary.load(path)) == 2
+
+
+def _interrupted_save(tmp_path, *, new_complete=True):
+    """The state a save killed between its two renames leaves: no ``lib``, the old library as
+    ``.lib.old-*`` and the new one as ``.lib.tmp-*``."""
+    path = build(n=1).save(tmp_path / "lib")
+    new = build(n=3).save(tmp_path / "new")
+    if not new_complete:
+        (new / "manifest.json").unlink()  # killed before the manifest was written
+    os.replace(path, tmp_path / ".lib.old-1234abcd")
+    os.replace(new, tmp_path / ".lib.tmp-5678abcd")
+    return path
+
+
+def test_load_finishes_a_save_killed_between_its_renames(tmp_path):
+    path = _interrupted_save(tmp_path)
+    assert PolicyLibrary.load(path).names == ["task0", "task1", "task2"]
+    assert [p.name for p in tmp_path.iterdir()] == ["lib"]
+
+
+def test_load_puts_back_the_old_library_when_the_new_one_is_partial(tmp_path):
+    path = _interrupted_save(tmp_path, new_complete=False)
+    assert PolicyLibrary.load(path).names == ["task0"]
+    assert [p.name for p in tmp_path.iterdir()] == ["lib"]
+
+
+def test_save_removes_stale_temporary_folders(tmp_path, monkeypatch):
+    path = build(n=1).save(tmp_path / "lib")
+    real_replace = os.replace
+
+    def killed_after_first_rename(src, dst):
+        real_replace(src, dst)
+        if ".old-" in str(dst):
+            raise SystemExit("killed")
+
+    # a kill also skips the cleanup: rmtree does nothing while the save dies
+    monkeypatch.setattr(library_module.os, "replace", killed_after_first_rename)
+    monkeypatch.setattr(library_module.shutil, "rmtree", lambda *a, **k: None)
+    with pytest.raises(SystemExit):
+        build(n=2).save(path)
+    monkeypatch.undo()
+    assert not path.exists() and len(list(tmp_path.iterdir())) == 2
+    (tmp_path / ".lib.tmp-deadbeef").mkdir()  # a partial write of an earlier kill
+    build(n=3).save(path)
+    assert [p.name for p in tmp_path.iterdir()] == ["lib"]
+    assert len(PolicyLibrary.load(path)) == 3
+
+
+def _edit_manifest(path, edit):
+    manifest = json.loads((path / "manifest.json").read_text())
+    edit(manifest)
+    (path / "manifest.json").write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda m: m["tasks"][0].pop("files"), r"task entry 0 lacks \['files'\]"),
+    (lambda m: m["tasks"][1].pop("name"), r"task entry 1 lacks \['name'\]"),
+    (lambda m: m["tasks"].append("task9"), "task entry 2 is a str, not a dict"),
+    (lambda m: m["tasks"][1].update(name="task0"), "two task entries are named 'task0'"),
+    (lambda m: m["tasks"][0]["files"].update(policy="../x.pt"), "outside"),
+    (lambda m: m["tasks"][0]["files"].update(policy="/etc/passwd"), "outside"),
+    (lambda m: m["tasks"][0]["files"].pop("model"), "'files' must name policy, model"),
+    (lambda m: m["tasks"][0].update(params=[1]), "'params' must be a dict"),
+    (lambda m: m.update(tasks={"a": 1}), "'tasks' must be a list"),
+])
+def test_malformed_manifests_are_named(tmp_path, edit, match):
+    path = build(n=2).save(tmp_path / "lib")
+    _edit_manifest(path, edit)
+    with pytest.raises(ValueError, match="malformed manifest") as err:
+        PolicyLibrary.load(path)
+    assert re.search(match, str(err.value)), str(err.value)
+
+
+def test_a_symlink_out_of_the_library_is_refused(tmp_path):
+    path = build(n=1).save(tmp_path / "lib")
+    outside = tmp_path / "outside.pt"
+    os.replace(path / "tasks/000/policy.pt", outside)
+    (path / "tasks/000/policy.pt").symlink_to(outside)
+    with pytest.raises(ValueError, match="malformed manifest.*symlink"):
+        PolicyLibrary.load(path)

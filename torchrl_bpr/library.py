@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
+import logging
 import os
 import shutil
 import uuid
@@ -11,10 +11,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from . import _io
+from ._io import atomic_torch_save, atomic_write_bytes, atomic_write_text, fsync_dir, load_torch
+from ._io import sha256_file
 from .likelihoods import GPTransitionLikelihood, MLPTransitionLikelihood, TransitionSignal
 from .likelihoods.base import TransitionLikelihood
 from .policies import policy_from_state
@@ -26,6 +28,12 @@ LIKELIHOODS: dict[str, type[TransitionLikelihood]] = {
 FORMAT = "torchrl_bpr.PolicyLibrary"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+#: Files other than the library's own that a library directory may hold; a save keeps them.
+#: ``recipes/train_sources.py`` writes its ``results.json`` there.
+LIBRARY_EXTRAS = ("results.json",)
+_TASK_FILES = ("policy", "model", "transitions")
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -169,13 +177,20 @@ class PolicyLibrary:
         """Write the library to the directory ``path`` atomically.
 
         The files go into a temporary sibling directory that then replaces ``path``: a crash
-        leaves either the old library or the new one, never a mix. The directory is replaced
-        as a whole: files of others in it do not survive a save. Returns ``path``.
+        leaves either the old library or the new one, never a mix (a crash between the two
+        renames leaves both as hidden siblings, which :meth:`load` and the next save recover
+        from). ``path`` must be missing, empty or a library: a directory with any other
+        content is refused with ``FileExistsError``, except for the files of
+        :data:`LIBRARY_EXTRAS` (a recipe's ``results.json``), which are carried over into the
+        new library. Leftover temporary siblings of interrupted saves are removed. Returns
+        ``path``.
         """
         path = Path(path)
-        if path.exists() and not (path / MANIFEST).exists() and any(path.iterdir()):
-            raise FileExistsError(f"{path} exists and is not a policy library: not overwriting it")
+        _recover_interrupted_save(path)
+        extras = _replaceable(path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        for stale in _save_siblings(path):
+            shutil.rmtree(stale, ignore_errors=True)
         tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
         tmp.mkdir()
         try:
@@ -193,19 +208,23 @@ class PolicyLibrary:
                     "num_transitions": None if task.transitions is None else task.transitions.shape[0],
                     "files": rel, "info": task.info,
                 })
+            for name in extras:
+                atomic_write_bytes(tmp / name, (path / name).read_bytes())
             manifest = {
                 "format": FORMAT, "format_version": FORMAT_VERSION, "domain": self.domain,
                 "signal": self.signal.to_dict(),
                 "likelihood": {"kind": self.likelihood_kind, "config": self.likelihood_config},
                 "tasks": entries, "checksums": checksums, "metadata": self.metadata,
             }
-            _write_text(tmp / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
-            _fsync_dir(tmp)
+            # The manifest is written last: a temporary directory with a readable manifest is
+            # complete, which is what recovering from an interrupted save relies on.
+            atomic_write_text(tmp / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
+            fsync_dir(tmp)
             old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
             if path.exists():
                 os.replace(path, old)
             os.replace(tmp, path)
-            _fsync_dir(path.parent)
+            fsync_dir(path.parent)
             shutil.rmtree(old, ignore_errors=True)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -214,25 +233,19 @@ class PolicyLibrary:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> PolicyLibrary:
-        """Read a library written by :meth:`save`, checking every file against the manifest."""
+        """Read a library written by :meth:`save`, checking every file against the manifest.
+
+        Files load with ``torch.load(weights_only=True)``: no code in them runs. A manifest
+        that departs from the format (a task entry without ``name`` or ``files``, duplicate
+        task names, a file name leaving the library directory, ...) raises a ``ValueError``
+        saying it is malformed. When ``path`` is missing because a save to it was
+        interrupted between its two renames, the save is finished first (its complete new
+        library is put in place, else the old one is put back).
+        """
         path = Path(path)
+        _recover_interrupted_save(path)
+        manifest = _read_manifest(path)
         manifest_path = path / MANIFEST
-        if not manifest_path.is_file():
-            raise FileNotFoundError(
-                f"{path} is not a policy library: {MANIFEST} is missing"
-                + ("" if path.exists() else " (the directory does not exist)")
-            )
-        try:
-            manifest = json.loads(manifest_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{manifest_path} is corrupt: {err}") from err
-        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-            raise ValueError(f"{manifest_path} is not a {FORMAT} manifest")
-        if manifest.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{path} has library format version {manifest.get('format_version')}; this "
-                f"torchrl_bpr reads version {FORMAT_VERSION}"
-            )
         try:
             signal = TransitionSignal.from_dict(manifest["signal"])
             lib = cls(
@@ -240,13 +253,14 @@ class PolicyLibrary:
                 likelihood_config=manifest["likelihood"]["config"], domain=manifest.get("domain"),
                 metadata=manifest.get("metadata"),
             )
-            entries, checksums = manifest["tasks"], manifest["checksums"]
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{manifest_path} is malformed: {err!r}") from err
-        for entry in entries:
+        checksums = manifest["checksums"]
+        for entry in manifest["tasks"]:
             name = entry["name"]
             objs = {
-                kind: _read(path / rel, checksums.get(rel), f"task {name!r} {kind}")
+                kind: _read(_io.inside(path, rel, what=f"task {name!r} {kind}"),
+                            checksums.get(rel), f"task {name!r} {kind}")
                 for kind, rel in entry["files"].items()
             }
             policy = policy_from_state(entry["policy_config"], objs["policy"], name=f"task {name!r} policy")
@@ -270,19 +284,7 @@ class PolicyLibrary:
 
 
 def _write(file: Path, obj: Any) -> str:
-    file.parent.mkdir(parents=True, exist_ok=True)
-    with open(file, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    return _sha256(file)
-
-
-def _write_text(file: Path, text: str) -> None:
-    with open(file, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
+    return atomic_torch_save(obj, file)
 
 
 def _read(file: Path, checksum: str | None, what: str) -> Any:
@@ -290,28 +292,144 @@ def _read(file: Path, checksum: str | None, what: str) -> Any:
         raise FileNotFoundError(f"the library file for {what} is missing: {file}")
     if checksum is None:
         raise ValueError(f"the manifest has no checksum for {file}")
-    if _sha256(file) != checksum:
+    if sha256_file(file) != checksum:
         raise ValueError(f"the library file for {what} is corrupt (checksum mismatch): {file}")
+    return load_torch(file, f"the library file for {what}")
+
+
+def _read_manifest(path: Path) -> dict:
+    """The manifest of the library at ``path``, its structure checked (not the files)."""
+    manifest_path = path / MANIFEST
+    if not manifest_path.is_file():
+        raise FileNotFoundError(
+            f"{path} is not a policy library: {MANIFEST} is missing"
+            + ("" if path.exists() else " (the directory does not exist)")
+        )
     try:
-        return torch.load(file, weights_only=True)
-    except Exception as err:  # torch raises several types for unreadable files
-        raise ValueError(f"cannot read the library file for {what} ({file}): {err}") from err
+        manifest = json.loads(manifest_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{manifest_path} is corrupt: {err}") from err
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ValueError(f"{manifest_path} is not a {FORMAT} manifest")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has library format version {manifest.get('format_version')}; this "
+            f"torchrl_bpr reads version {FORMAT_VERSION}"
+        )
+
+    def malformed(problem: str) -> ValueError:
+        return ValueError(f"malformed manifest {manifest_path}: {problem}")
+
+    entries, checksums = manifest.get("tasks"), manifest.get("checksums")
+    if not isinstance(entries, list):
+        raise malformed(f"'tasks' must be a list, got {type(entries).__name__}")
+    if not isinstance(checksums, dict):
+        raise malformed(f"'checksums' must be a dict, got {type(checksums).__name__}")
+    seen = set()
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict):
+            raise malformed(f"task entry {i} is a {type(entry).__name__}, not a dict")
+        missing = [k for k in ("name", "params", "policy_config", "files") if k not in entry]
+        if missing:
+            raise malformed(f"task entry {i} lacks {missing}")
+        name, files = entry["name"], entry["files"]
+        if not isinstance(name, str) or not name:
+            raise malformed(f"task entry {i} has the name {name!r}, not a non-empty string")
+        if name in seen:
+            raise malformed(f"two task entries are named {name!r}")
+        seen.add(name)
+        for key in ("params", "policy_config", "files"):
+            if not isinstance(entry[key], dict):
+                raise malformed(f"task {name!r}: {key!r} must be a dict")
+        if "info" in entry and not isinstance(entry["info"], dict):
+            raise malformed(f"task {name!r}: 'info' must be a dict")
+        if not {"policy", "model"} <= set(files) or not set(files) <= set(_TASK_FILES):
+            raise malformed(f"task {name!r}: 'files' must name policy, model and optionally "
+                            f"transitions, got {sorted(files)}")
+        for kind, rel in files.items():
+            try:
+                _io.inside(path, rel, what=f"task {name!r} {kind}")
+            except ValueError as err:
+                raise malformed(str(err)) from None
+        n = entry.get("num_transitions")
+        if "transitions" in files and (not isinstance(n, int) or isinstance(n, bool) or n < 0):
+            raise malformed(f"task {name!r}: 'num_transitions' must be a count, got {n!r}")
+    return manifest
 
 
-def _sha256(file: Path) -> str:
-    h = hashlib.sha256()
-    with open(file, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
+def _replaceable(path: Path) -> list[str]:
+    """The extra files to carry over when ``path`` is replaced by a save; raises
+    ``FileExistsError`` when ``path`` holds anything that is not a library's."""
+    if not path.exists() and not path.is_symlink():
+        return []
+    if not path.is_dir() or path.is_symlink():
+        raise FileExistsError(f"{path} exists and is not a directory: not overwriting it")
+    if not any(path.iterdir()):
+        return []
+    if not (path / MANIFEST).is_file():
+        raise FileExistsError(f"{path} exists and is not a policy library: not overwriting it")
     try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
+        manifest = _read_manifest(path)
+    except ValueError as err:
+        raise FileExistsError(f"{path} holds a {MANIFEST} that is not a readable "
+                              f"{FORMAT} manifest ({err}): not overwriting it") from err
+    known = {MANIFEST, *LIBRARY_EXTRAS, *manifest["checksums"]}
+    for entry in manifest["tasks"]:
+        known.update(entry["files"].values())
+    foreign = sorted(p.relative_to(path).as_posix() for p in path.rglob("*")
+                     if (p.is_file() or p.is_symlink()) and p.relative_to(path).as_posix() not in known)
+    if foreign:
+        raise FileExistsError(
+            f"{path} holds files that are not the library's: {foreign[:5]}"
+            + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+            + ": not overwriting it (move them out first)"
+        )
+    return [name for name in LIBRARY_EXTRAS if (path / name).is_file()]
+
+
+def _save_siblings(path: Path) -> list[Path]:
+    """The temporary directories that saves to ``path`` leave when they are interrupted."""
+    if not path.parent.is_dir():
+        return []
+    return sorted(p for pattern in (f".{path.name}.tmp-*", f".{path.name}.old-*")
+                  for p in path.parent.glob(pattern) if p.is_dir())
+
+
+def _complete(folder: Path) -> bool:
+    """Whether ``folder`` holds a whole library: its manifest reads and every file matches."""
+    try:
+        manifest = _read_manifest(folder)
+        files = {rel for e in manifest["tasks"] for rel in e["files"].values()}
+        return files <= set(manifest["checksums"]) and all(
+            sha256_file(_io.inside(folder, rel, what="a library file")) == digest
+            for rel, digest in manifest["checksums"].items())
+    except (OSError, ValueError):
+        return False
+
+
+def _recover_interrupted_save(path: Path) -> None:
+    """Finish a save to ``path`` killed between its two renames (``path`` missing, its new
+    library and its old one left as ``.NAME.tmp-*`` / ``.NAME.old-*`` siblings)."""
+    if path.exists() or path.is_symlink():
         return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    siblings = _save_siblings(path)
+    if not siblings:
+        return
+    new = [p for p in siblings if ".tmp-" in p.name and _complete(p)]
+    old = [p for p in siblings if ".old-" in p.name and _complete(p)]
+    if not new and not old:
+        return  # only partial writes: there was no library yet, the next save removes them
+    chosen = new[0] if len(new) == 1 else old[0] if not new and len(old) == 1 else None
+    if chosen is None:
+        raise FileNotFoundError(
+            f"{path} is missing and interrupted saves to it left {[p.name for p in siblings]} "
+            f"({len(new)} complete new, {len(old)} complete old): move the library to keep "
+            f"to {path} and delete the others"
+        )
+    os.replace(chosen, path)
+    fsync_dir(path.parent)
+    log.warning("%s: finished an interrupted save (restored %s)", path,
+                "its new library" if chosen in new else "the library it was replacing")
+    for stale in siblings:
+        if stale != chosen:
+            shutil.rmtree(stale, ignore_errors=True)
