@@ -9,6 +9,7 @@ import dataclasses
 import functools
 import json
 import logging
+import shutil
 
 import pytest
 import torch
@@ -16,14 +17,18 @@ from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint
 from torchrl.envs import GymEnv
 
+from torchrl_bpr._io import write_checksums
 from torchrl_bpr.policies import make_policy, policy_from_state
 from torchrl_bpr.trainers import (
     SAMPLE_KEYS,
     DQNConfig,
     TD3Config,
     collect_transitions,
+    make_td3_agent,
+    seal_checkpoint,
     train_dqn,
     train_td3,
+    verify_checkpoint,
 )
 
 PENDULUM = functools.partial(GymEnv, "Pendulum-v1")
@@ -345,3 +350,145 @@ def test_train_until_solved_keeps_the_best_policy(tmp_path, monkeypatch):
 
 if __name__ == "__main__":
     pytest.main([__file__, "-q"])
+
+
+class _CreatesMarker:
+    """Unpickling it creates ``marker``: it stands for any code a crafted file would run."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+TINIEST_TD3 = dataclasses.replace(TINY_TD3, total_frames=200, init_random_frames=100,
+                                  eval_episodes=1, eval_max_steps=20)
+
+
+@pytest.fixture(scope="module")
+def sealed_checkpoint(tmp_path_factory):
+    """A finished 200-frame TD3 run: its out_dir and its checkpoint."""
+    out = tmp_path_factory.mktemp("run")
+    result = train_td3(PENDULUM, TINIEST_TD3, out_dir=out, progress=False)
+    return out, result
+
+
+def _copy_run(src, dst):
+    shutil.copytree(src, dst)
+    return dst, next((dst / "checkpoints").glob("checkpoint-*"))
+
+
+def test_every_checkpoint_file_is_checked_and_none_runs_code(sealed_checkpoint, tmp_path):
+    out, result = sealed_checkpoint
+    files = sorted(p.relative_to(result.checkpoint).as_posix()
+                   for p in result.checkpoint.rglob("*") if p.is_file())
+    assert "checksums.json" in files and len(files) > 50
+    marker = tmp_path / "marker"
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(result.checkpoint, ckpt)
+    record = (ckpt / "checksums.json").read_bytes()
+    for reseal in (False, True):
+        for rel in files:
+            original = (ckpt / rel).read_bytes()
+            torch.save(_CreatesMarker(marker), ckpt / rel)
+            if reseal and rel != "checksums.json":  # only the loaders stand in the way
+                write_checksums(ckpt, "checksums.json")
+            with pytest.raises((ValueError, FileNotFoundError)) as err:
+                verify_checkpoint(ckpt)
+            assert str(ckpt / rel) in str(err.value), (rel, reseal, str(err.value))
+            assert not marker.exists(), rel
+            (ckpt / rel).write_bytes(original)
+            (ckpt / "checksums.json").write_bytes(record)
+    verify_checkpoint(ckpt)  # the loop put every file back
+
+
+def test_a_corrupt_checkpoint_is_not_resumed(sealed_checkpoint, tmp_path):
+    out, _ = sealed_checkpoint
+    for damage in ("zeroed", "truncated"):
+        run, ckpt = _copy_run(out, tmp_path / damage)
+        weights = ckpt / "components/0002-loss_module/state/tensor_00000000.memmap"
+        size = weights.stat().st_size
+        data = b"\0" * size if damage == "zeroed" else weights.read_bytes()[: size // 2]
+        weights.write_bytes(data)
+        with pytest.raises(ValueError, match=f"{weights}.*corrupt"):
+            train_td3(PENDULUM, TINIEST_TD3, out_dir=run, progress=False)
+
+
+def test_a_checkpoint_without_checksums_needs_an_explicit_seal(sealed_checkpoint, tmp_path):
+    out, result = sealed_checkpoint
+    run, ckpt = _copy_run(out, tmp_path / "legacy")
+    (ckpt / "checksums.json").unlink()  # as written before checkpoints were sealed
+    with pytest.raises(FileNotFoundError, match="seal_checkpoint"):
+        train_td3(PENDULUM, TINIEST_TD3, out_dir=run, progress=False)
+    seal_checkpoint(ckpt)
+    resumed = train_td3(PENDULUM, TINIEST_TD3, out_dir=run, progress=False)
+    assert _same_weights(resumed.policy, result.policy)
+
+
+def test_the_adapters_refuse_pickled_payloads(sealed_checkpoint, tmp_path):
+    # Defence behind verify_checkpoint: the loaders themselves never unpickle.
+    from tensordict import NonTensorData
+
+    from torchrl_bpr.trainers._common import (
+        FilledReplayBufferAdapter,
+        NoPickleStateDictAdapter,
+        build_replay_buffer,
+    )
+
+    _, result = sealed_checkpoint
+    marker = tmp_path / "marker"
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(result.checkpoint, ckpt)
+    for payload in ("0001-exploration/state", "0005-replay_buffer/data"):
+        TensorDict(evil=NonTensorData(_CreatesMarker(marker))).memmap(tmp_path / "evil")
+        folder = ckpt / "components" / payload
+        meta = json.loads((folder / "meta.json").read_text())
+        meta["evil"] = {"type": "NonTensorData"}
+        (folder / "meta.json").write_text(json.dumps(meta))
+        shutil.move(tmp_path / "evil" / "evil", folder / "evil")
+        shutil.rmtree(tmp_path / "evil")
+    exploration = make_td3_agent(PENDULUM, TINIEST_TD3).components["exploration"]
+    with pytest.raises(Exception, match="pickle"):
+        Checkpoint(exploration=exploration).register_adapter(
+            torch.nn.Module, NoPickleStateDictAdapter()).load(ckpt, components={"exploration"})
+    buffer = Checkpoint()
+    buffer.register("replay_buffer", build_replay_buffer(TINIEST_TD3),
+                    adapter=FilledReplayBufferAdapter())
+    with pytest.raises(Exception, match="pickle"):
+        buffer.load(ckpt)
+    assert not marker.exists()
+
+
+def test_a_run_stopped_before_sealing_resumes_from_the_previous_checkpoint(tmp_path, monkeypatch):
+    import torchrl_bpr.trainers._common as common
+
+    full = train_td3(PENDULUM, TINY_TD3, progress=False)
+    real_seal, calls = common.seal_checkpoint, []
+
+    def killed_at_second_seal(path):
+        calls.append(path)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed")
+        return real_seal(path)
+
+    monkeypatch.setattr(common, "seal_checkpoint", killed_at_second_seal)
+    with pytest.raises(KeyboardInterrupt):
+        train_td3(PENDULUM, TINY_TD3, out_dir=tmp_path, progress=False)
+    monkeypatch.undo()
+    assert len(list((tmp_path / "checkpoints").glob("checkpoint-*"))) == 2
+    resumed = train_td3(PENDULUM, TINY_TD3, out_dir=tmp_path, progress=False)
+    assert _same_weights(resumed.policy, full.policy)
+    assert [p.name for p in (tmp_path / "checkpoints").glob("checkpoint-*")] == [
+        "checkpoint-000000000400"]
+
+
+def test_best_policy_file_runs_no_code(tmp_path):
+    from torchrl_bpr.trainers.solve import _load_best
+
+    marker = tmp_path / "marker"
+    torch.save({"state_dict": {}, "policy_config": _CreatesMarker(marker), "evaluation": {}},
+               tmp_path / "best_policy.pt")
+    with pytest.raises(ValueError, match="best_policy.pt"):
+        _load_best(tmp_path / "best_policy.pt")
+    assert not marker.exists()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 import uuid
 from collections.abc import Iterable
 from pathlib import Path
@@ -90,7 +91,13 @@ def load_torch(file: str | os.PathLike, what: str | None = None) -> Any:
         raise FileNotFoundError(f"the file of {label} is missing")
     try:
         return torch.load(file, weights_only=True)
-    except Exception as err:  # torch raises several types for unreadable or unsafe files
+    except pickle.UnpicklingError as err:
+        # torch's message suggests weights_only=False, which is what must not happen here.
+        detail = next((line for line in str(err).splitlines() if "WeightsUnpickler" in line), "")
+        raise ValueError(f"cannot read {label}: it holds objects other than tensors and plain "
+                         f"types, which are refused because loading them could run code "
+                         f"({detail or type(err).__name__})") from err
+    except Exception as err:  # torch raises several types for unreadable files
         raise ValueError(f"cannot read {label}: {err}") from err
 
 

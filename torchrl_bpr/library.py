@@ -376,8 +376,8 @@ def _replaceable(path: Path) -> list[str]:
     known = {MANIFEST, *LIBRARY_EXTRAS, *manifest["checksums"]}
     for entry in manifest["tasks"]:
         known.update(entry["files"].values())
-    foreign = sorted(p.relative_to(path).as_posix() for p in path.rglob("*")
-                     if (p.is_file() or p.is_symlink()) and p.relative_to(path).as_posix() not in known)
+    held = (p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_file() or p.is_symlink())
+    foreign = sorted(rel for rel in held if rel not in known)
     if foreign:
         raise FileExistsError(
             f"{path} holds files that are not the library's: {foreign[:5]}"

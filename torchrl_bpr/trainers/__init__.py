@@ -19,7 +19,12 @@ Examples:
 
 from __future__ import annotations
 
-from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult
+from torchrl_bpr.trainers._common import (
+    OffPolicyConfig,
+    TrainResult,
+    seal_checkpoint,
+    verify_checkpoint,
+)
 from torchrl_bpr.trainers.data import (
     SAMPLE_KEYS,
     collect_mixed_transitions,
@@ -42,8 +47,10 @@ __all__ = [
     "evaluate_policy",
     "exploration_module",
     "make_td3_agent",
+    "seal_checkpoint",
     "td3_policy_config",
     "train_dqn",
     "train_td3",
     "train_until_solved",
+    "verify_checkpoint",
 ]

@@ -14,6 +14,7 @@ from torchrl.envs import EnvBase, ExplorationType, GymLikeEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.utils import set_exploration_type
 
+from torchrl_bpr._io import atomic_torch_save, load_torch
 from torchrl_bpr.policies import make_policy
 from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult
 from torchrl_bpr.trainers.dqn import DQNConfig, train_dqn
@@ -93,8 +94,8 @@ def train_until_solved(
     ``keep_best``: when no evaluation solves, return the policy of the best one (highest mean
     return) instead of the last. A TD3 run whose return swings between evaluations (LunarLander)
     would otherwise hand back whatever its last step left; the trainer keeps only its newest
-    checkpoint, so the best policy is saved as ``out_dir/best_policy.pt``, and a resumed run
-    compares against it.
+    checkpoint, so the best policy is saved as ``out_dir/best_policy.pt`` (written atomically,
+    read back with ``weights_only=True``), and a resumed run compares against it.
     """
     train = train_dqn if isinstance(config, DQNConfig) else train_td3
     max_frames = max(max_frames or config.total_frames, config.total_frames)
@@ -143,18 +144,15 @@ def _log_evaluation(out_dir, evaluation: dict) -> None:
 
 
 def _save_best(path: Path, best: dict) -> None:
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save(best, tmp)
-    tmp.replace(path)  # atomic: a crash leaves the old best or the new one
+    # Only plain types and tensors, so that it loads back with weights_only=True.
+    atomic_torch_save(best, path)
 
 
 def _load_best(path: Path | None) -> dict | None:
     if path is None or not path.exists():
         return None
-    try:
-        best = torch.load(path, weights_only=False)
-        if not {"state_dict", "policy_config", "evaluation"} <= set(best):
-            raise KeyError("missing entries")
-    except Exception as err:
-        raise ValueError(f"{path} is not a best-policy file of train_until_solved: {err}") from err
+    best = load_torch(path, "the best-policy file of train_until_solved")
+    if not isinstance(best, dict) or not {"state_dict", "policy_config", "evaluation"} <= set(best):
+        raise ValueError(f"{path} is not a best-policy file of train_until_solved: it lacks "
+                         "state_dict, policy_config or evaluation")
     return best
