@@ -12,7 +12,9 @@ policy on every source task (its episodic-return observation model).
 
 Writes ``OUT/results.json`` (the shape of ``shared/DESIGN.md``), ``OUT/returns.png`` (mean return
 per episode, 95% bootstrap band), ``OUT/belief.png`` (the method's belief over time on one
-target), ``OUT/beliefs.pt`` (every run's belief trajectory) and prints a table like Table 1.
+target), ``OUT/beliefs.pt`` (every run's belief trajectory; written before ``results.json``,
+which records its sha256: read it with ``torchrl_bpr.harness.results.read_results_file``)
+and prints a table like Table 1.
 The library defaults to ``zoo/<domain>``, written by ``recipes/train_sources.py``.
 """
 
@@ -134,7 +136,7 @@ def main(argv=None) -> dict:
                    "command": " ".join(["python", "recipes/reuse.py", *(argv or sys.argv[1:])])},
         **run_info(run),
     }
-    figures = {}
+    figures, files = {}, {}
     if "ours" in run.logs:
         log = run.logs["ours"]
         r = min(args.belief_target, len(targets) - 1) * run.trials
@@ -144,10 +146,11 @@ def main(argv=None) -> dict:
             "source_names": library.names, "correct_source": int(run.run_correct[r]),
             "belief": log.belief[r][keep].tolist(), "episode": log.episode[r][keep].tolist(),
         }
-        torch.save({"belief": log.belief.float(), "episode": log.episode,
-                    "policy_index": log.policy_index, "correct_source": run.run_correct,
-                    "targets": results["targets"], "trials": run.trials},
-                   args.out / "beliefs.pt")
+        files["beliefs.pt"] = {
+            "belief": log.belief.float(), "episode": log.episode,
+            "policy_index": log.policy_index, "correct_source": run.run_correct,
+            "targets": results["targets"], "trials": run.trials,
+        }
         if not args.no_plots:
             shown = torch.where(log.episode[r] < BELIEF_PLOT_EPISODES, log.episode[r], -1)
             figures["belief"] = plot_belief(
@@ -160,7 +163,7 @@ def main(argv=None) -> dict:
             title=f"{args.domain}: {len(targets)} targets x {args.trials} trials")
     results["figures"] = {k: str(v.name) for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start
-    path = write_results(results, args.out, required_methods=args.methods)
+    path = write_results(results, args.out, files=files, required_methods=args.methods)
 
     # 4. the paper's table
     say("")

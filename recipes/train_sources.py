@@ -323,8 +323,8 @@ def main(argv=None) -> dict:
     )
     results_path = args.out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {"sources": []}
-    # A run stopped between a library save (which replaces the directory) and the results
-    # write leaves the library without results.json: its tasks' entries are in their info.
+    # A run stopped between a library save (which carries results.json over) and the results
+    # write leaves results.json without the newest task: its entry is in the task's info.
     recorded = {s["name"] for s in results["sources"]}
     results["sources"] += [{"name": t.name, "params": t.params, **t.info}
                            for t in library.tasks if t.name not in recorded]

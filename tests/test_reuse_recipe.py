@@ -227,3 +227,26 @@ def test_docstring_examples(name):
     module = importlib.import_module(f"torchrl_bpr.harness.{name}")
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_beliefs_file_is_tied_to_its_results_json(reuse_results, tmp_path, monkeypatch):
+    from torchrl_bpr.harness import results as results_module
+    from torchrl_bpr.harness.results import read_results_file, write_results
+
+    _, out, _ = reuse_results
+    recorded = json.loads((out / "results.json").read_text())["files"]
+    assert set(recorded) == {"beliefs.pt"}
+    beliefs = read_results_file(out, "beliefs.pt")
+    assert beliefs["belief"].ndim == 3 and beliefs["trials"] == 2
+    # a second run killed after its beliefs.pt but before its results.json
+    run = tmp_path / "run"
+    first = json.loads((out / "results.json").read_text())
+    write_results(first, run, files={"beliefs.pt": {"belief": torch.zeros(2)}})
+    monkeypatch.setattr(results_module, "atomic_write_text",
+                        lambda *a: (_ for _ in ()).throw(KeyboardInterrupt("killed")))
+    with pytest.raises(KeyboardInterrupt):
+        write_results(first, run, files={"beliefs.pt": {"belief": torch.ones(2)}})
+    monkeypatch.undo()
+    assert sorted(p.name for p in run.iterdir()) == ["beliefs.pt", "results.json"]
+    with pytest.raises(ValueError, match="written by another run"):
+        read_results_file(run, "beliefs.pt")

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .. import envs
+from .._io import atomic_torch_save, atomic_write_text, inside, load_torch, sha256_file
 from ..library import PolicyLibrary
 
 __all__ = [
@@ -27,6 +28,7 @@ __all__ = [
     "format_row_table",
     "load_library",
     "load_targets",
+    "read_results_file",
     "target_vectors",
     "validate_results",
     "write_results",
@@ -149,16 +151,51 @@ def validate_results(results: dict, *, required_methods: Sequence[str] = ()) -> 
     json.dumps(results, allow_nan=False)  # must be strict JSON (no NaN)
 
 
-def write_results(results: dict, out_dir: str | os.PathLike, **validate_kwargs) -> Path:
-    """Validate and write ``results`` to ``out_dir/results.json``; returns the path."""
+def write_results(results: dict, out_dir: str | os.PathLike, *, files: dict | None = None,
+                  **validate_kwargs) -> Path:
+    """Validate and write ``results`` to ``out_dir/results.json``; returns the path.
+
+    ``files`` (``{name: object}``): data files written with :func:`torch.save` into
+    ``out_dir`` *before* ``results.json``, each atomically; ``results.json`` records their
+    sha256 under ``"files"``. A run killed in between leaves the new data files next to the old
+    ``results.json``, whose checksums then no longer match: :func:`read_results_file` refuses
+    them instead of mixing two runs. The objects must hold only tensors and plain types.
+    """
     validate_results(results, **validate_kwargs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    results = dict(results)
+    if files:
+        results["files"] = {
+            name: {"sha256": atomic_torch_save(obj, inside(out, name, what="a results file"))}
+            for name, obj in files.items()
+        }
     path = out / "results.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(results, indent=1, allow_nan=False))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(results, indent=1, allow_nan=False))
     return path
+
+
+def read_results_file(out_dir: str | os.PathLike, name: str):
+    """The data file ``name`` that :func:`write_results` wrote next to ``results.json``.
+
+    Checked against the sha256 that ``results.json`` records (``ValueError`` when the file is
+    not recorded or belongs to another run) and loaded with ``weights_only=True``.
+    """
+    out = Path(out_dir)
+    try:
+        recorded = json.loads((out / "results.json").read_text()).get("files", {})
+    except (OSError, ValueError, AttributeError) as err:
+        raise ValueError(f"cannot read {out / 'results.json'}: {err}") from err
+    entry = recorded.get(name) if isinstance(recorded, dict) else None
+    if not isinstance(entry, dict) or "sha256" not in entry:
+        raise ValueError(f"{out / 'results.json'} does not record a data file {name!r}")
+    file = inside(out, name, what="a results file")
+    if not file.is_file():
+        raise FileNotFoundError(f"{file} is missing (recorded in {out / 'results.json'})")
+    if sha256_file(file) != entry["sha256"]:
+        raise ValueError(f"{file} does not match the sha256 that {out / 'results.json'} records: "
+                         "it is corrupt or was written by another run (rerun the recipe)")
+    return load_torch(file, f"the results file {name!r}")
 
 
 def _pm(summary: dict) -> str:
