@@ -376,7 +376,8 @@ def _replaceable(path: Path) -> list[str]:
     known = {MANIFEST, *LIBRARY_EXTRAS, *manifest["checksums"]}
     for entry in manifest["tasks"]:
         known.update(entry["files"].values())
-    held = (p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_file() or p.is_symlink())
+    held = (p.relative_to(path).as_posix() for p in path.rglob("*")
+            if p.is_file() or p.is_symlink())
     foreign = sorted(rel for rel in held if rel not in known)
     if foreign:
         raise FileExistsError(
