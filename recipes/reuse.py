@@ -29,8 +29,7 @@ import torch
 
 from torchrl_bpr import envs
 from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP
-from torchrl_bpr.harness import METHODS, reuse_experiment, run_info, summarise
-from torchrl_bpr.harness import cli
+from torchrl_bpr.harness import METHODS, cli, reuse_experiment, run_info, summarise
 from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_belief, plot_returns
 from torchrl_bpr.harness.results import (
     format_method_table,

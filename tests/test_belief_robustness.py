@@ -13,13 +13,12 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
+from test_belief import MATRICES, ConstantLikelihood, synthetic_likelihood
 from torchrl.envs import GymEnv, SerialEnv, Transform, TransformedEnv
 
 from torchrl_bpr import BeliefTransform, PolicyLibrary, TransitionSignal, bayes_update, envs
 from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP, EXCLUSION_PATIENCE
 from torchrl_bpr.synthetic import LinearGaussianEnv
-
-from test_belief import MATRICES, ConstantLikelihood, synthetic_likelihood
 
 ZOO = Path(__file__).resolve().parents[1] / "zoo"
 

@@ -15,8 +15,14 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from . import _io
-from ._io import atomic_torch_save, atomic_write_bytes, atomic_write_text, fsync_dir, load_torch
-from ._io import sha256_file
+from ._io import (
+    atomic_torch_save,
+    atomic_write_bytes,
+    atomic_write_text,
+    fsync_dir,
+    load_torch,
+    sha256_file,
+)
 from .likelihoods import GPTransitionLikelihood, MLPTransitionLikelihood, TransitionSignal
 from .likelihoods.base import TransitionLikelihood
 from .policies import policy_from_state

@@ -69,8 +69,8 @@ import math
 import os
 import re
 import shutil
-import uuid
 import time
+import uuid
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
