@@ -228,3 +228,29 @@ def test_with_the_default_cap_the_belief_recovers_from_any_single_step(case):
     for belief in beliefs:
         assert_distribution(belief)
     assert beliefs[-1].argmax() == true_task, beliefs[-1]
+
+
+# -- offline: the belief along a stored rollout ----------------------------------------------------
+@pytest.mark.parametrize("update_every", [1, 3])
+@pytest.mark.parametrize("carry_over", [False, True])
+def test_the_offline_forward_reproduces_the_online_belief(update_every, carry_over):
+    lik = synthetic_likelihood("gp")
+    kwargs = dict(update_every=update_every, carry_over=carry_over)
+    online = TransformedEnv(LinearGaussianEnv(MATRICES[2], noise_std=0.3, max_steps=7),
+                            BeliefTransform(lik, **kwargs))
+    online.set_seed(5)
+    torch.manual_seed(0)
+    traj = online.rollout(20, break_when_any_done=False)  # three episodes, auto-reset
+    assert traj["next", "done"].sum() >= 2
+    stored = traj.exclude("belief", ("next", "belief"), ("next", "transition_log_likelihood"),
+                          *[k for k in traj.keys(True, True) if "pending" in str(k)
+                            or "steps_since" in str(k)])
+    offline = BeliefTransform(lik, **kwargs)(stored.clone())
+    for key in ("belief", ("next", "belief"), ("next", "transition_log_likelihood")):
+        # One batched call against one per step: the same numbers up to rounding.
+        torch.testing.assert_close(offline[key], traj[key], rtol=1e-9, atol=1e-9)
+
+
+def test_the_offline_forward_needs_a_time_dimension():
+    with pytest.raises(ValueError, match="'time'"):
+        BeliefTransform(synthetic_likelihood("gp"))(TensorDict(batch_size=[3]))

@@ -202,6 +202,7 @@ class BeliefTransform(Transform):
         self.register_buffer("_action_low", torch.empty(0), persistent=False)
         self.register_buffer("_action_high", torch.empty(0), persistent=False)
         self._action_box_unset = True
+        self._keys: tuple[NestedKey, NestedKey] | None = None  # the parent's reset and done keys
         # Consecutive steps in which ruled-out tasks fit better, per env (see the warning).
         self._track_exclusion = self.floor == 0 or bool((self.prior == 0).any())
         self.register_buffer("_exclusion_streak", torch.empty(0, dtype=torch.int64),
@@ -274,6 +275,7 @@ class BeliefTransform(Transform):
         """Keep a continuous action box's bounds: the transition is scored with the action
         projected into them, as gymnasium and MuJoCo apply it."""
         self._action_box_unset = False
+        self._keys = None  # the specs were (re)built: the parent may have changed
         if not self.likelihood.signal.discrete and isinstance(action_spec, Bounded):
             dim = self.likelihood.signal.action_dim
             self._action_low = _unbatched(action_spec.space.low, dim)
@@ -282,14 +284,15 @@ class BeliefTransform(Transform):
     # -- reset / step --------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch, device = tensordict_reset.batch_size, tensordict_reset.device
-        reset = _get_reset("_reset", tensordict) if tensordict is not None else torch.ones(
+        reset_key = self._env_keys()[0]
+        reset = _get_reset(reset_key, tensordict) if tensordict is not None else torch.ones(
             batch, dtype=torch.bool, device=device)
         mask = reset.reshape(*batch, 1)
         prior = self.prior.expand(*batch, self.num_tasks)
         prev = tensordict.get(self.belief_key, None) if tensordict is not None else None
         belief = prior.clone() if prev is None else torch.where(mask, prior, prev)
         if self.carry_over:
-            episodic = tensordict is not None and tensordict.get("_reset", None) is not None
+            episodic = tensordict is not None and tensordict.get(reset_key, None) is not None
             if episodic and self._carried.shape == belief.shape:
                 # The carried record is every env's belief: the reset ones resume where they
                 # ended, the others keep theirs even when the input lacks them.
@@ -323,24 +326,15 @@ class BeliefTransform(Transform):
                 f"BeliefTransform: {self.belief_key!r} is missing from the input tensordict; "
                 "reset the env first (env.reset()) or pass the tensordict returned by it"
             )
-        observation = tensordict.get(lik.observation_key)
-        action = tensordict.get(lik.action_key)
         if self._action_box_unset:  # specs are built lazily: the env may step before
             parent = self.parent
             if parent is not None:
                 self._set_action_box(parent.full_action_spec.get(lik.action_key, None))
-        if self._action_low.numel():
-            action = torch.clamp(action, self._action_low.to(action), self._action_high.to(action))
         reward = next_tensordict.get(_strip_next(lik.reward_key), None) if lik.signal.uses_reward else None
         next_obs = (next_tensordict.get(_strip_next(lik.next_observation_key), None)
                     if lik.signal.uses_next_observation else None)
-        x, y = lik.transition_xy(observation, action, reward, next_obs)
-        ok = None
-        if not torch.isfinite(x.sum() + y.sum()):  # one reduction on the common path
-            ok = self._finite_rows(observation, action, reward, next_obs)  # names the keys
-        log_lik = lik.log_likelihood_xy(x, y).to(belief.dtype)
-        if ok is not None:
-            log_lik = torch.where(ok.unsqueeze(-1), log_lik, torch.zeros_like(log_lik))
+        log_lik, ok = self._score(tensordict.get(lik.observation_key),
+                                  tensordict.get(lik.action_key), reward, next_obs, belief.dtype)
         top = log_lik.max()  # NaN propagates through max
         checks = [torch.isnan(top) | (top == float("inf")), ~(belief.sum(-1) > 0).all()]
         if self._track_exclusion:
@@ -355,30 +349,62 @@ class BeliefTransform(Transform):
         if len(flags) > 2 and flags[2]:
             self._warn_exclusion()
         next_tensordict.set(self.log_likelihood_key, log_lik)
+        pending = count = done = None
+        if self.update_every > 1:
+            pending, count = tensordict.get(self._pending_key), tensordict.get(self._count_key)
+            done = next_tensordict.get(_strip_next(self._env_keys()[1]), None)
+        belief, pending, count = self._advance(belief, log_lik, ok, pending, count, done)
+        next_tensordict.set(self.belief_key, belief)
+        if self.carry_over:
+            self._carried = belief
+        if self.update_every > 1:
+            next_tensordict.set(self._pending_key, pending)
+            next_tensordict.set(self._count_key, count)
+        return next_tensordict
+
+    def _score(self, observation, action, reward, next_observation, dtype):
+        """``log P_j`` of the transitions (``[*B, n]``) and the mask of the finite ones (``None``
+        when all are), the action projected into the env's box."""
+        lik = self.likelihood
+        if self._action_low.numel():
+            action = torch.clamp(action, self._action_low.to(action), self._action_high.to(action))
+        x, y = lik.transition_xy(observation, action, reward, next_observation)
+        ok = None
+        if not torch.isfinite(x.sum() + y.sum()):  # one reduction on the common path
+            ok = self._finite_rows(observation, action, reward, next_observation)  # names keys
+        log_lik = lik.log_likelihood_xy(x, y).to(dtype)
+        if ok is not None:
+            log_lik = torch.where(ok.unsqueeze(-1), log_lik, torch.zeros_like(log_lik))
+        return log_lik, ok
+
+    def _advance(self, belief, log_lik, ok, pending, count, done):
+        """One step of the filter, online and offline: ``(belief, pending, count)`` after it."""
         if self.update_every == 1:
             updated = self._bayes(belief, log_lik)
             # A skipped (non-finite) transition leaves the belief exactly as it was.
-            belief = updated if ok is None else torch.where(ok.unsqueeze(-1), updated, belief)
-            next_tensordict.set(self.belief_key, belief)
-            if self.carry_over:
-                self._carried = belief
-            return next_tensordict
+            return (updated if ok is None else torch.where(ok.unsqueeze(-1), updated, belief),
+                    None, None)
         # N0 > 1: multiply the block's likelihoods, update on the N0-th step or at episode end.
-        pending = tensordict.get(self._pending_key) + log_lik
-        count = tensordict.get(self._count_key) + 1
-        done = next_tensordict.get("done", None)
+        pending = pending + log_lik
+        count = count + 1
         apply = count >= self.update_every
         if done is not None:
             apply = apply | done.reshape(count.shape).bool()
         if ok is not None:  # a skipped transition neither counts nor updates
             apply = apply & ok.reshape(count.shape)
         belief = torch.where(apply, self._bayes(belief, pending), belief)
-        next_tensordict.set(self.belief_key, belief)
-        if self.carry_over:
-            self._carried = belief
-        next_tensordict.set(self._pending_key, torch.where(apply, torch.zeros_like(pending), pending))
-        next_tensordict.set(self._count_key, torch.where(apply, torch.zeros_like(count), count))
-        return next_tensordict
+        return (belief, torch.where(apply, torch.zeros_like(pending), pending),
+                torch.where(apply, torch.zeros_like(count), count))
+
+    def _env_keys(self) -> tuple[NestedKey, NestedKey]:
+        """The parent env's reset key and done key (``"_reset"``, ``"done"`` for a plain env)."""
+        if self._keys is None:
+            parent = self.parent
+            reset_keys = list(getattr(parent, "reset_keys", None) or ["_reset"])
+            done_keys = list(getattr(parent, "done_keys", None) or ["done"])
+            done = next((k for k in done_keys if _last(k) == "done"), done_keys[0])
+            self._keys = (reset_keys[0], ("next", *_as_tuple(done)))
+        return self._keys
 
     def _bayes(self, belief: torch.Tensor, log_lik: torch.Tensor) -> torch.Tensor:
         return bayes_update(belief, log_lik, prior=self.prior, evidence_cap=self.evidence_cap,
@@ -406,8 +432,9 @@ class BeliefTransform(Transform):
         warnings.warn(
             f"BeliefTransform: for {EXCLUSION_PATIENCE} steps in a row, source tasks with "
             f"probability 0 explained the transitions better than every task left in the belief "
-            f"(by more than {EXCLUSION_MARGIN} nats a step): the prior, or floor=0, may have "
-            "ruled out the true task; give every task prior mass or use floor > 0",
+            f"(by more than {EXCLUSION_MARGIN} nats a step): the prior, or evidence that drove "
+            "them to 0, may have ruled out the true task; give every task prior mass, or use "
+            "floor > 0 so that no task's probability reaches 0",
             stacklevel=3,
         )
 
@@ -436,16 +463,91 @@ class BeliefTransform(Transform):
         return rows
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        raise NotImplementedError(
-            "BeliefTransform is an online transform: append it to an env (TransformedEnv); "
-            "use the likelihood module itself to score stored transitions"
-        )
+        """The belief along a stored rollout, offline (as :class:`~torchrl.envs.RewardSum` does).
+
+        ``tensordict`` has a dimension named ``"time"`` (what ``env.rollout`` returns) and the
+        likelihood's keys. Writes ``belief`` (before each step), ``("next", belief)`` and
+        ``("next", log_likelihood_key)``, exactly as the transform would have online: the
+        belief starts at the prior, and at every ``("next", "done")`` it returns to the prior
+        (or, with ``carry_over``, goes on). All steps are scored in one batched call of the
+        likelihood. The actions are scored as stored, projected into the action box when the
+        transform sits on an env. The rule-out warning is online only.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl.envs import GymEnv, TransformedEnv
+            >>> from torchrl_bpr import BeliefTransform, GPTransitionLikelihood, TransitionSignal
+            >>> env = GymEnv("Pendulum-v1")
+            >>> _ = env.set_seed(0)
+            >>> data = env.rollout(40)
+            >>> sig = TransitionSignal(3, 1, targets=("reward",))
+            >>> gp = GPTransitionLikelihood.from_datasets(sig, [data[:20], data[20:]])
+            >>> offline = BeliefTransform(gp)(data.clone())
+            >>> offline["next", "belief"].shape
+            torch.Size([40, 2])
+        """
+        names = list(tensordict.names)
+        if "time" not in names:
+            raise ValueError(
+                "BeliefTransform offline: one dimension of the tensordict must be named 'time' "
+                "(env.rollout names it; or call tensordict.refine_names(..., 'time'))")
+        time_dim = names.index("time")
+        lik = self.likelihood
+        missing = [k for k in lik.in_keys if tensordict.get(k, None) is None]
+        if missing:
+            raise KeyError(f"BeliefTransform offline: the rollout lacks the keys {missing}")
+        steps = tensordict.transpose(time_dim, -1) if time_dim != tensordict.batch_dims - 1 \
+            else tensordict
+        log_lik, ok = self._score(
+            steps.get(lik.observation_key), steps.get(lik.action_key),
+            steps.get(lik.reward_key, None) if lik.signal.uses_reward else None,
+            steps.get(lik.next_observation_key, None) if lik.signal.uses_next_observation
+            else None, self.prior.dtype)  # [*B, T, n]
+        top = log_lik.max() if log_lik.numel() else torch.zeros(())
+        if torch.isnan(top) | (top == float("inf")):
+            raise ValueError(f"the likelihood returned NaN or +inf for finite inputs: {log_lik}")
+        done = steps.get(self._env_keys()[1], None)
+        batch, T, n = log_lik.shape[:-2], log_lik.shape[-2], self.num_tasks
+        prior = self.prior.expand(*batch, n)
+        belief = prior.clone()
+        pending = torch.zeros_like(belief) if self.update_every > 1 else None
+        count = (torch.zeros((*batch, 1), dtype=torch.int64, device=belief.device)
+                 if self.update_every > 1 else None)
+        before, after = [], []
+        for t in range(T):
+            before.append(belief)
+            step_done = None if done is None else done[..., t, :].reshape(*batch, 1).bool()
+            belief, pending, count = self._advance(
+                belief, log_lik[..., t, :], None if ok is None else ok[..., t], pending, count,
+                step_done)
+            after.append(belief)
+            if step_done is not None and not self.carry_over:
+                belief = torch.where(step_done, prior, belief)
+                if self.update_every > 1:
+                    pending = torch.where(step_done, torch.zeros_like(pending), pending)
+                    count = torch.where(step_done, torch.zeros_like(count), count)
+        stack = (lambda xs: torch.stack(xs, -2)) if T else (lambda xs: log_lik)
+        out = {self.belief_key: stack(before), ("next", *_as_tuple(self.belief_key)): stack(after),
+               ("next", *_as_tuple(self.log_likelihood_key)): log_lik}
+        for key, value in out.items():
+            if time_dim != tensordict.batch_dims - 1:
+                value = value.transpose(time_dim, -2)
+            tensordict.set(key, value)
+        return tensordict
 
 
 def _unbatched(bound: torch.Tensor, dim: int) -> torch.Tensor:
     """``[dim]`` when every batch row of an action bound agrees (a batched env's box), else as is."""
     rows = bound.reshape(-1, dim)
     return rows[0].clone() if bool((rows == rows[0]).all()) else bound.clone()
+
+
+def _as_tuple(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
+
+
+def _last(key: NestedKey) -> str:
+    return _as_tuple(key)[-1]
 
 
 def _suffix(key: NestedKey, suffix: str) -> NestedKey:
