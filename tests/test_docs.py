@@ -16,6 +16,7 @@ DOCTEST_MODULES = [
     "torchrl_bpr.belief",
     "torchrl_bpr.library",
     "torchrl_bpr.policies",
+    "torchrl_bpr.rollout",
     "torchrl_bpr.selector",
     "torchrl_bpr.synthetic",
     "torchrl_bpr.likelihoods.gp",

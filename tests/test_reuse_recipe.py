@@ -262,8 +262,7 @@ def test_validate_results_names_the_problems(reuse_results):
         assert part in message
 
 
-@pytest.mark.parametrize("name", ["batched", "runner", "protocol", "stats", "results", "plots", "toy",
-                                  "cli"])
+@pytest.mark.parametrize("name", ["protocol", "stats", "results", "plots", "toy", "cli"])
 def test_docstring_examples(name):
     import doctest
 

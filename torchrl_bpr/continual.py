@@ -91,17 +91,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.collectors import Collector
-from torchrl.envs import EnvBase, ExplorationType, TransformedEnv
+from torchrl.envs import EnvBase
 from torchrl.record.loggers import CSVLogger, Logger
 
 from . import envs
 from .baselines import BeliefSelector
 from .baselines.base import ReuseSelector
-from .harness.batched import make_batched_env
-from .harness.protocol import evaluate_policies
-from .harness.stats import identification_steps
 from .library import PolicyLibrary, SourceTask
+from .rollout import evaluate_policies, identification_steps, make_batched_env, play_episodes
 from .trainers import (
     DQNConfig,
     OffPolicyConfig,
@@ -678,55 +675,19 @@ class ContinualAgent:
     # -- internals -----------------------------------------------------------------------
     def _play(self, task: dict, selector: ReuseSelector, *, seed: int, max_episodes: int
               ) -> Iterator[tuple[float, float, int, torch.Tensor, torch.Tensor | None]]:
-        """Episodes of ``selector`` on ``task`` in a torchrl Collector, one at a time.
+        """Episodes of ``selector`` on ``task`` (:func:`~torchrl_bpr.rollout.play_episodes`,
+        one env), one at a time.
 
         Yields ``(return, discounted return, length, policy_index [L], belief [L, n] or None)``
         after each episode. The belief transform keeps the belief across episode ends.
         """
         env = make_batched_env(self.domain, [dict(task)], seed=seed)
-        transform = selector.make_transform()
-        if transform is not None:
-            env = TransformedEnv(env, transform)
-        belief_key = getattr(transform, "belief_key", None)
-        one = torch.ones(1, dtype=torch.bool)
-        selector.reset(torch.Size([1]), seed=seed)
-        selector.begin_episode(one)
-        collector = Collector(
-            env, selector, frames_per_batch=1, total_frames=-1,
-            exploration_type=ExplorationType.DETERMINISTIC, auto_register_policy_transforms=False,
-        )
-        iterator = iter(collector)
-        limit = 1_000_000
-        try:
-            done_episodes = 0
-            acc, acc_disc, discount = 0.0, 0.0, 1.0
-            index_log: list[torch.Tensor] = []
-            belief_log: list[torch.Tensor] = []
-            for _ in range(limit):
-                with torch.no_grad():
-                    batch = next(iterator)
-                step = batch.reshape(1)
-                reward = float(step.get(("next", "reward")).reshape(()))
-                acc += reward
-                acc_disc += discount * reward
-                discount *= self.gamma
-                index_log.append(step.get(selector.policy_index_key).reshape(()))
-                if belief_key is not None:
-                    belief_log.append(step.get(("next", belief_key)).reshape(-1).to(torch.float64))
-                if bool(step.get(("next", "done")).reshape(())):
-                    done_episodes += 1
-                    selector.end_episode(one, torch.tensor([acc_disc], dtype=torch.float64))
-                    if done_episodes < max_episodes:
-                        selector.begin_episode(one)
-                    belief = torch.stack(belief_log) if belief_log else None
-                    yield acc, acc_disc, len(index_log), torch.stack(index_log), belief
-                    if done_episodes >= max_episodes:
-                        return
-                    acc, acc_disc, discount = 0.0, 0.0, 1.0
-                    index_log, belief_log = [], []
-            raise RuntimeError(f"{limit} steps without finishing {max_episodes} episodes")
-        finally:
-            collector.shutdown()
+        loop = play_episodes(env, selector, max_episodes, gamma=self.gamma, seed=seed,
+                             max_iterations=1_000_000)
+        with contextlib.closing(loop):
+            for finished in loop:
+                for e in finished:
+                    yield e.ret, e.discounted, e.length, e.policy_index, e.belief
 
     def _finish(self, run: TargetRun, task: dict) -> None:
         """The correct source of the last reuse phase and its identification steps."""

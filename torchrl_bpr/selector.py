@@ -13,6 +13,34 @@ if TYPE_CHECKING:
     from .library import PolicyLibrary
 
 
+def act_with(
+    policies: Sequence[TensorDictModuleBase],
+    tensordict: TensorDictBase,
+    index: torch.Tensor,
+    action_key: NestedKey = "action",
+    in_keys: Sequence[NestedKey] | None = None,
+) -> torch.Tensor:
+    """The action of policy ``index[b]`` for every batch element b (each chosen policy runs once)."""
+    # A shallow selection: the policies' intermediate keys ("param") stay out of the caller's td.
+    inputs = tensordict.select(*(in_keys if in_keys is not None else tensordict.keys(True, True)),
+                               strict=False)
+    if tensordict.batch_dims == 0:
+        return policies[int(index)](inputs).get(action_key)
+    flat_index, flat_inputs = index.reshape(-1), inputs.reshape(-1)
+    chosen = torch.unique(flat_index).tolist()
+    if len(chosen) == 1:
+        action = policies[chosen[0]](flat_inputs).get(action_key)
+    else:
+        action = None
+        for j in chosen:
+            rows = flat_index == j
+            out = policies[j](flat_inputs[rows]).get(action_key)
+            if action is None:
+                action = out.new_empty((flat_index.shape[0], *out.shape[1:]))
+            action[rows] = out
+    return action.reshape(*tensordict.batch_size, *action.shape[1:])
+
+
 class BPRActorSelector(TensorDictModuleBase):
     """Reads ``belief``, writes ``policy_index`` and the chosen source policy's ``action``.
 
@@ -98,23 +126,7 @@ class BPRActorSelector(TensorDictModuleBase):
                 "BeliefTransform to the env"
             )
         index = self.select_index(belief)
-        inputs = tensordict.select(*self._policy_in_keys, strict=False)
-        if tensordict.batch_dims == 0:
-            action = self.policies[int(index)](inputs).get(self.action_key)
-        else:
-            flat_index, flat_inputs = index.reshape(-1), inputs.reshape(-1)
-            chosen = torch.unique(flat_index).tolist()
-            if len(chosen) == 1:
-                action = self.policies[chosen[0]](flat_inputs).get(self.action_key)
-            else:
-                action = None
-                for j in chosen:
-                    rows = flat_index == j
-                    out = self.policies[j](flat_inputs[rows]).get(self.action_key)
-                    if action is None:
-                        action = out.new_empty((flat_index.shape[0], *out.shape[1:]))
-                    action[rows] = out
-            action = action.reshape(*tensordict.batch_size, *action.shape[1:])
+        action = act_with(self.policies, tensordict, index, self.action_key, self._policy_in_keys)
         tensordict.set(self.policy_index_key, index)
         tensordict.set(self.action_key, action)
         return tensordict

@@ -35,6 +35,8 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.envs.transforms import Transform
 
+from ..selector import act_with
+
 __all__ = [
     "EpisodicSelector",
     "FixedSelector",
@@ -74,34 +76,6 @@ def argmax_with_ties(
     best = scores == scores.amax(-1, keepdim=True)
     flat = best.reshape(-1, scores.shape[-1]).to(torch.float64)
     return torch.multinomial(flat, 1, generator=generator).reshape(scores.shape[:-1])
-
-
-def act_with(
-    policies: Sequence[TensorDictModuleBase],
-    tensordict: TensorDictBase,
-    index: torch.Tensor,
-    action_key: NestedKey = "action",
-    in_keys: Sequence[NestedKey] | None = None,
-) -> torch.Tensor:
-    """The action of policy ``index[b]`` for every batch element b (each chosen policy runs once)."""
-    # A shallow selection: the policies' intermediate keys ("param") stay out of the caller's td.
-    inputs = tensordict.select(*(in_keys if in_keys is not None else tensordict.keys(True, True)),
-                               strict=False)
-    if tensordict.batch_dims == 0:
-        return policies[int(index)](inputs).get(action_key)
-    flat_index, flat_inputs = index.reshape(-1), inputs.reshape(-1)
-    chosen = torch.unique(flat_index).tolist()
-    if len(chosen) == 1:
-        action = policies[chosen[0]](flat_inputs).get(action_key)
-    else:
-        action = None
-        for j in chosen:
-            rows = flat_index == j
-            out = policies[j](flat_inputs[rows]).get(action_key)
-            if action is None:
-                action = out.new_empty((flat_index.shape[0], *out.shape[1:]))
-            action[rows] = out
-    return action.reshape(*tensordict.batch_size, *action.shape[1:])
 
 
 class ReuseSelector(TensorDictModuleBase):

@@ -1,7 +1,8 @@
 """The evaluation harness: run every reuse method on the target tasks of a domain.
 
-- :func:`make_batched_env`: many tasks in one torchrl env (the trials of all targets together).
-- :func:`run_episodes`: K episodes of one method on every env, in a torchrl ``Collector``.
+- :func:`make_batched_env`, :func:`run_episodes`, :func:`evaluate_policies` (from
+  :mod:`torchrl_bpr.rollout`): many tasks in one torchrl env, and K episodes of one method on
+  every env in a torchrl ``Collector``.
 - :func:`reuse_experiment` / :func:`summarise`: the paper's protocol over all methods, and the
   ``methods`` block of ``results.json``.
 - :func:`toy_library`: a hand-made nav2d library for tests and smoke runs.
@@ -9,11 +10,16 @@
 
 from __future__ import annotations
 
-from .batched import make_batched_env
+from ..rollout import (
+    EpisodeLog,
+    evaluate_policies,
+    identification_steps,
+    make_batched_env,
+    run_episodes,
+)
 from .protocol import (
     METHODS,
     ReuseRun,
-    evaluate_policies,
     make_selector,
     nearest_source,
     performance_model,
@@ -22,8 +28,7 @@ from .protocol import (
     run_info,
     summarise,
 )
-from .runner import EpisodeLog, run_episodes
-from .stats import compare_runs, identification_steps, selection_rates, summarise_returns
+from .stats import compare_runs, selection_rates, summarise_returns
 from .toy import goal_policy, goal_policy_config, toy_library
 
 __all__ = [

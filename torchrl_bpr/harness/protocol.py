@@ -39,7 +39,6 @@ from .. import envs
 from ..baselines import (
     BeliefSelector,
     BPRSelector,
-    FixedSelector,
     OPSDRLSelector,
     OracleSelector,
     PRDRLSelector,
@@ -51,9 +50,14 @@ from ..baselines import (
 from ..belief import DEFAULT_EVIDENCE_CAP
 from ..library import LIKELIHOODS
 from ..likelihoods.base import TransitionLikelihood
-from .batched import make_batched_env
-from .runner import EpisodeLog, run_episodes
-from .stats import compare_runs, identification_steps, selection_rates, summarise_returns
+from ..rollout import (
+    EpisodeLog,
+    evaluate_policies,
+    identification_steps,
+    make_batched_env,
+    run_episodes,
+)
+from .stats import compare_runs, selection_rates, summarise_returns
 
 __all__ = [
     "METHODS",
@@ -69,61 +73,6 @@ __all__ = [
 
 #: The methods of the paper's comparison, in the order of its tables (plus the oracle).
 METHODS = ("ours", "bpr", "pr_drl", "ops_drl", "oracle")
-
-
-def _policies(library) -> list:
-    return list(getattr(library, "policies", library))
-
-
-def evaluate_policies(
-    domain: str,
-    tasks: Sequence[dict],
-    policies,
-    *,
-    episodes: int,
-    gamma: float = 0.99,
-    seed: int = 0,
-    max_batch: int = 256,
-) -> dict[str, torch.Tensor]:
-    """Every policy on every task, ``episodes`` episodes each, in one batched env.
-
-    Each (task, policy) pair gets ``copies`` sub-envs (as many as ``max_batch`` allows, at most
-    ``episodes``) that play ``ceil(episodes / copies)`` episodes each; the first ``episodes``
-    returns are kept.
-
-    Args:
-        domain: the task family.
-        tasks: task parameters (dicts).
-        policies: a :class:`~torchrl_bpr.PolicyLibrary` or a sequence of policy modules.
-
-    Keyword Args:
-        episodes: episodes per (task, policy) pair.
-        gamma: discount of ``discounted``.
-        seed: seeds the envs.
-        max_batch: the largest batch of sub-envs.
-
-    Returns:
-        ``{"returns": [n_tasks, n_policies, episodes], "discounted": [...], "lengths": [...]}``.
-    """
-    policies = _policies(policies)
-    n_tasks, n_pol = len(tasks), len(policies)
-    pairs = n_tasks * n_pol
-    copies = max(1, min(int(episodes), max_batch // max(pairs, 1)))
-    per_env = math.ceil(episodes / copies)
-    sub_tasks, index = [], []
-    for t in tasks:
-        for j in range(n_pol):
-            sub_tasks += [t] * copies
-            index += [j] * copies
-    env = make_batched_env(domain, sub_tasks, seed=seed)
-    log = run_episodes(env, FixedSelector(policies, index=torch.tensor(index)), per_env,
-                       gamma=gamma, seed=seed)
-
-    def arrange(x):  # [pairs * copies, per_env] -> [n_tasks, n_pol, episodes]
-        return x.reshape(n_tasks, n_pol, copies * per_env)[..., :episodes]
-
-    return {"returns": arrange(log.returns), "discounted": arrange(log.discounted),
-            "lengths": arrange(log.lengths)}
 
 
 def performance_model(

@@ -23,7 +23,6 @@ from torchrl.collectors import bootstrap_estimate, paired_comparison
 
 __all__ = [
     "compare_runs",
-    "identification_steps",
     "selection_rates",
     "summarise_returns",
 ]
@@ -95,36 +94,6 @@ def compare_runs(first: torch.Tensor, second: torch.Tensor, *, seed: int = 0) ->
         "ci95": [_f(out["ci_low"]), _f(out["ci_high"])],
         "probability_of_improvement": _f(out["probability_of_improvement"]),
     }
-
-
-def identification_steps(
-    belief: torch.Tensor, recorded: torch.Tensor, correct: torch.Tensor
-) -> torch.Tensor:
-    """Steps until the belief's argmax is the correct source and stays so: ``[R]`` floats.
-
-    Args:
-        belief: ``[R, S, n]`` the belief after each step of each run.
-        recorded: ``[R, S]`` which steps belong to the run (its K episodes, counted together:
-            the belief carries over episode boundaries).
-        correct: ``[R]`` the correct source of each run.
-
-    Step t (1-based) means the belief after the t-th transition and every later one has the
-    correct argmax; 1 is the best possible (the prior is never counted). NaN when the last
-    belief of the run is wrong (not identified).
-
-    Examples:
-        >>> import torch
-        >>> b = torch.tensor([[[0.6, 0.4], [0.3, 0.7], [0.6, 0.4], [0.2, 0.8], [0.1, 0.9]]])
-        >>> identification_steps(b, torch.ones(1, 5, dtype=torch.bool), torch.tensor([1]))
-        tensor([4.], dtype=torch.float64)
-    """
-    R, S = recorded.shape
-    wrong = (belief.argmax(-1) != correct.reshape(R, 1)) & recorded
-    steps = torch.arange(1, S + 1).expand(R, S)
-    last_wrong = torch.where(wrong, steps, 0).amax(-1)  # 1-based, 0 when never wrong
-    length = recorded.sum(-1)
-    out = (last_wrong + 1).to(torch.float64)
-    return torch.where((last_wrong < length) & (length > 0), out, float("nan"))
 
 
 def selection_rates(
