@@ -213,7 +213,7 @@ def bench_gp(cfg, domains, out):
                             row, method=f"ours_rank_{rank}", median_ms=t_fast,
                             max_abs_ll_error=(ll - ref).abs().max().item(),
                             max_error_bound=bound.max().item(),
-                            recomputed_fraction=(loose_bound > fast.config()["variance_tolerance"])
+                            recomputed_fraction=(loose_bound > fast.config().variance_tolerance)
                             .double().mean().item(),
                             ranks=[gr["key"][2] for gr in fast._groups],
                         ))

@@ -18,6 +18,7 @@ DOCTEST_MODULES = [
     "torchrl_bpr.policies",
     "torchrl_bpr.selector",
     "torchrl_bpr.synthetic",
+    "torchrl_bpr._config",
     "torchrl_bpr.likelihoods.gp",
     "torchrl_bpr.likelihoods.mlp",
     "torchrl_bpr.likelihoods.signal",

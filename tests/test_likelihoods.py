@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 
 import gpytorch
@@ -8,7 +10,9 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_bpr.likelihoods import (
+    GPConfig,
     GPTransitionLikelihood,
+    MLPConfig,
     MLPTransitionLikelihood,
     TransitionSignal,
     fit_mlp,
@@ -338,7 +342,7 @@ def test_mlp_student_t_likelihood_matches_torch(df, variance):
     ours = model.log_likelihood_xy(torch.zeros(5, 2), y)[:, 0]
     expected = torch.distributions.StudentT(df, 0.5, variance**0.5).log_prob(y[:, 0].double())
     torch.testing.assert_close(ours, expected, rtol=1e-5, atol=1e-5)
-    assert model.config()["df"] == df
+    assert model.config().df == df
 
 
 def test_mlp_student_t_bounds_one_outliers_evidence():
@@ -405,6 +409,83 @@ def test_mlp_huber_fit_resists_rare_huge_targets():
         with torch.no_grad():
             median_error[delta] = (model.predict(clean_x)[0] - clean_y).abs().median().item()
     assert median_error[1.0] < 0.25 and median_error[None] > 2.5  # measured: 0.099, 12.4
-    assert model.config()["huber_delta"] == 1.0
+    assert model.config().huber_delta == 1.0
     with pytest.raises(ValueError, match="huber_delta"):
         fit_mlp(x, y, steps=1, huber_delta=0.0)
+
+
+# -- the settings: frozen configs ----------------------------------------------------------------
+@pytest.mark.parametrize("config", [
+    GPConfig(), GPConfig(noise=0.05, noise_at="prediction", variance_rank="auto",
+                         variance_tolerance=None, fit_hyperparameters=True),
+    MLPConfig(), MLPConfig(num_cells=[32], variance="learned", huber_delta=1.0,
+                           fit_episode_ends=False),
+    MLPConfig(variance=0.01, df=1.0, num_cells=(128, 128)),
+])
+def test_configs_round_trip_through_json(config):
+    data = json.loads(json.dumps(config.to_dict()))
+    assert type(config).from_dict(data) == config
+    assert set(data) == set(type(config).field_names())
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.seed = 3
+
+
+def test_configs_fill_missing_keys_and_refuse_unknown_ones():
+    # What manifests written before the configs were typed hold: only the settings given.
+    assert GPConfig.from_dict({"fit_hyperparameters": True, "fit_iterations": 200}) == GPConfig(
+        fit_hyperparameters=True, fit_iterations=200)
+    assert GPConfig.from_dict({}) == GPConfig()
+    with pytest.raises(ValueError, match=r"unknown GPConfig keys \['lenghtscale'\]; the allowed "
+                                         r"keys are \[.*'lengthscale'.*\]"):
+        GPConfig.from_dict({"lenghtscale": 1.0})
+    with pytest.raises(ValueError, match=r"unknown MLPConfig keys \['noise'\]"):
+        MLPConfig.from_dict({"noise": 0.1, "variance": 0.1})
+
+
+def test_configs_check_and_normalise_their_values():
+    assert GPConfig(variance_rank=64.0).variance_rank == 64
+    assert type(GPConfig(noise=1).noise) is float
+    assert MLPConfig(num_cells=[8, 8]).num_cells == (8, 8)
+    for bad, match in [(dict(noise_at="both"), "noise_at"),
+                       (dict(variance_rank=0), "variance_rank"),
+                       (dict(noise=0.0), "noise must be positive"),
+                       (dict(variance_tolerance=0.0), "variance_tolerance")]:
+        with pytest.raises(ValueError, match=match):
+            GPConfig(**bad)
+    for bad, match in [(dict(activation="gelu"), "activation"), (dict(variance=-1.0), "variance"),
+                       (dict(variance="learned", df=2.0), "learned"), (dict(df=0.0), "df")]:
+        with pytest.raises(ValueError, match=match):
+            MLPConfig(**bad)
+
+
+@pytest.mark.parametrize("cls, settings", [
+    (GPTransitionLikelihood, dict(noise=0.05, lengthscale=1.5)),
+    (MLPTransitionLikelihood, dict(num_cells=(16,), steps=30, variance=0.5)),
+])
+def test_keywords_and_config_build_the_same_module(cls, settings):
+    config = cls.config_class(**settings)
+    by_keywords = cls.from_datasets(SIG, datasets(40), **settings)
+    by_config = cls.from_datasets(SIG, datasets(40), config=config)
+    assert by_keywords.config() == by_config.config() == config
+    td = linear_gaussian_transitions(MATRICES[1], 7, seed=5)
+    assert torch.equal(by_keywords.log_likelihood(td), by_config.log_likelihood(td))
+    states = [by_config.task_state(j) for j in range(3)]
+    rebuilt = cls.from_task_states(SIG, states, config=by_config.config())
+    assert torch.equal(rebuilt.log_likelihood(td), by_config.log_likelihood(td))
+    by_state_keywords = cls(SIG, states, **settings)
+    assert torch.equal(by_state_keywords.log_likelihood(td), by_config.log_likelihood(td))
+    # the tensordict keys still go beside the config
+    keyed = cls(SIG, states, config=config, out_key="ll")
+    assert keyed.out_keys == ["ll"]
+
+
+def test_likelihood_settings_are_given_one_way():
+    states = [GPTransitionLikelihood.from_datasets(SIG, datasets(20)[:1]).task_state(0)]
+    with pytest.raises(TypeError, match=r"pass \['noise'\] inside config=, or"):
+        GPTransitionLikelihood(SIG, states, config=GPConfig(), noise=0.2)
+    with pytest.raises(TypeError, match=r"unknown keyword arguments \['nosie'\]"):
+        GPTransitionLikelihood(SIG, states, nosie=0.2)
+    with pytest.raises(TypeError, match="config must be a GPConfig, got MLPConfig"):
+        GPTransitionLikelihood(SIG, states, config=MLPConfig())
+    with pytest.raises(TypeError, match="GPConfig.from_dict"):
+        GPTransitionLikelihood(SIG, states, config={"noise": 0.2})

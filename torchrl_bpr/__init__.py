@@ -16,7 +16,9 @@ import importlib
 from .belief import BeliefTransform, bayes_update
 from .library import PolicyLibrary, SourceTask
 from .likelihoods import (
+    GPConfig,
     GPTransitionLikelihood,
+    MLPConfig,
     MLPTransitionLikelihood,
     TransitionLikelihood,
     TransitionSignal,
@@ -29,7 +31,9 @@ __version__ = "0.1.0"
 __all__ = [
     "BPRActorSelector",
     "BeliefTransform",
+    "GPConfig",
     "GPTransitionLikelihood",
+    "MLPConfig",
     "MLPTransitionLikelihood",
     "PolicyLibrary",
     "SourceTask",

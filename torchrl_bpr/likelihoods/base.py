@@ -9,7 +9,11 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from .._config import Config
 from .signal import TransitionSignal
+
+#: The keyword arguments of every likelihood that are tensordict keys, not settings.
+KEY_ARGS = ("observation_key", "action_key", "reward_key", "next_observation_key", "out_key")
 
 
 class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
@@ -22,9 +26,15 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
     As a TensorDictModule it reads ``observation``, ``action``, ``("next", "reward")`` and
     ``("next", "observation")`` (those the signal uses) and writes
     ``("next", "transition_log_likelihood")`` with shape ``[*B, n]``.
+
+    Its settings are a frozen :attr:`config_class` dataclass (:meth:`config`), given as
+    ``config=`` or, field by field, as keywords.
     """
 
     kind: str = ""
+    #: The frozen dataclass of the settings shared by all tasks.
+    config_class: type[Config] = Config
+    _config: Config
 
     def __init__(
         self,
@@ -61,9 +71,9 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
     def task_state(self, index: int) -> dict[str, Any]:
         """Everything that defines task ``index``'s model (tensors and plain values)."""
 
-    @abc.abstractmethod
-    def config(self) -> dict[str, Any]:
-        """JSON-serialisable settings shared by all tasks (rebuilds the module with the states)."""
+    def config(self) -> Config:
+        """The settings shared by all tasks (with the task states, they rebuild the module)."""
+        return self._config
 
     @abc.abstractmethod
     def expand(self, model: TensorDictBase | dict) -> TransitionLikelihood:
@@ -73,10 +83,26 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
         """
 
     @classmethod
-    @abc.abstractmethod
     def from_task_states(
-        cls, signal: TransitionSignal, states: Sequence[dict], **config
-    ) -> TransitionLikelihood: ...
+        cls, signal: TransitionSignal, states: Sequence[dict], *, config: Config | None = None,
+        **kwargs,
+    ) -> TransitionLikelihood:
+        """The module of the given task states (:meth:`task_state`) and settings."""
+        return cls(signal, states, config=config, **kwargs)
+
+    @classmethod
+    def _split_settings(
+        cls, config: Config | None, kwargs: dict[str, Any]
+    ) -> tuple[Config, dict[str, Any]]:
+        """``(config, tensordict keys)`` from ``config=`` or the settings given as keywords."""
+        fields = cls.config_class.field_names()
+        unknown = sorted(k for k in kwargs if k not in fields and k not in KEY_ARGS)
+        if unknown:
+            raise TypeError(f"{cls.__name__} got unknown keyword arguments {unknown}; the "
+                            f"settings are {list(fields)} and the keys {list(KEY_ARGS)}")
+        settings = {k: v for k, v in kwargs.items() if k in fields}
+        keys = {k: v for k, v in kwargs.items() if k in KEY_ARGS}
+        return cls.config_class.resolve(config, settings), keys
 
     # -- evaluation ----------------------------------------------------------------------
     @abc.abstractmethod

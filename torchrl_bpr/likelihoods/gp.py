@@ -29,12 +29,14 @@ All GP math is float64: transition densities underflow float32.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Literal, Sequence
 
 import gpytorch
 import torch
 from tensordict import TensorDictBase
 
+from .._config import Config
 from .base import TransitionLikelihood
 from .signal import TransitionSignal
 
@@ -50,6 +52,82 @@ AUTO_SPREAD = 0.2
 AUTO_MAX_RANK_FRACTION = 0.25
 AUTO_RANK_STEP = 64
 _EPS = torch.finfo(torch.float64).eps
+
+
+@dataclass(frozen=True)
+class GPConfig(Config):
+    """Settings of :class:`GPTransitionLikelihood`, shared by all its tasks.
+
+    The hyperparameters are those given to the tasks added from data (a task's state carries
+    its own); the rest shapes how every task is evaluated.
+
+    Examples:
+        >>> GPConfig(noise=0.05).to_dict()["noise"]
+        0.05
+        >>> GPConfig.from_dict({"fit_hyperparameters": True, "fit_iterations": 200}).lengthscale
+        2.0
+    """
+
+    outputscale: float = 1.0
+    """delta^2, the RBF kernel's signal variance (paper: delta = 1)."""
+    lengthscale: float = 2.0
+    """l, the RBF kernel's lengthscale (paper: l = 2)."""
+    noise: float = 0.1
+    """epsilon_GP^2, the constant variance of y (paper: 0.1); where it enters is ``noise_at``."""
+    noise_at: NoiseAt = "conditioning"
+    """``"conditioning"``: the GP's observation noise (conditions the posterior and is added to
+    the predictive variance); ``"prediction"``: added to the predictive variance only (module
+    docstring)."""
+    jitter: float = 1e-6
+    """Diagonal added to K in the ``"prediction"`` reading, so that K can be factorised."""
+    fit_hyperparameters: bool = False
+    """Fit outputscale, lengthscale and noise of the tasks added from data by marginal likelihood
+    (GPyTorch), per output dimension, starting from the values above (the paper fixes them)."""
+    fit_iterations: int = 100
+    """Adam steps of that fit."""
+    fit_lr: float = 0.05
+    """Adam learning rate of that fit."""
+    variance_rank: int | Literal["auto"] | None = None
+    """The fast mode for large N. ``None``: exact. An integer r, or ``"auto"``: the predictive
+    variance uses the r leading eigenpairs of each task's kernel matrix exactly and bounds the
+    rest of ``k^T K^-1 k`` between the smallest and largest inverse eigenvalue it can have,
+    O(N r) per test point instead of O(N^2); the mean stays exact. ``"auto"`` takes the smallest
+    r whose remaining eigenvalues lie within ``AUTO_SPREAD`` of the smallest, rounded up to a
+    multiple of 64 (tasks where that needs more than ``N / 4`` stay exact). Exact when r >= N."""
+    variance_tolerance: float | None = 0.01
+    """In the fast mode, the largest log-likelihood error (nats per task and transition) a result
+    may carry: transitions whose error bound exceeds it are recomputed exactly. ``None``: never
+    recompute (uncertified, faster)."""
+
+    def __post_init__(self) -> None:
+        if self.noise_at not in ("conditioning", "prediction"):
+            raise ValueError(
+                f"noise_at must be 'conditioning' or 'prediction', got {self.noise_at!r}")
+        rank = self.variance_rank
+        if rank is not None and rank != "auto" and (
+            isinstance(rank, (str, bool)) or int(rank) != rank or rank < 1
+        ):
+            raise ValueError(
+                f"variance_rank must be a positive integer, 'auto' or None, got {rank!r}")
+        tolerance = self.variance_tolerance
+        if tolerance is not None and not tolerance > 0:
+            raise ValueError(f"variance_tolerance must be positive or None, got {tolerance}")
+        for name in ("outputscale", "lengthscale", "noise", "jitter"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        # Plain Python numbers, whatever was passed (numpy scalars, ints): the manifest is JSON
+        # and the cached kernel arithmetic must not depend on the type of a setting.
+        normal = dict(
+            outputscale=float(self.outputscale), lengthscale=float(self.lengthscale),
+            noise=float(self.noise), jitter=float(self.jitter),
+            fit_hyperparameters=bool(self.fit_hyperparameters),
+            fit_iterations=int(self.fit_iterations), fit_lr=float(self.fit_lr),
+            variance_rank=rank if rank in (None, "auto") else int(rank),
+            variance_tolerance=None if tolerance is None else float(tolerance),
+        )
+        for name, value in normal.items():
+            object.__setattr__(self, name, value)
+
 
 
 class _IndependentGP(gpytorch.models.ExactGP):
@@ -96,11 +174,11 @@ def fit_hyperparameters(
     train_x: torch.Tensor,
     train_y: torch.Tensor,
     *,
-    outputscale: float = 1.0,
-    lengthscale: float = 2.0,
-    noise: float = 0.1,
-    iterations: int = 100,
-    lr: float = 0.05,
+    outputscale: float = GPConfig.outputscale,
+    lengthscale: float = GPConfig.lengthscale,
+    noise: float = GPConfig.noise,
+    iterations: int = GPConfig.fit_iterations,
+    lr: float = GPConfig.fit_lr,
 ) -> dict[str, torch.Tensor]:
     """Type-II maximum likelihood of (outputscale, lengthscale, noise) per output dimension.
 
@@ -130,16 +208,16 @@ def fit_hyperparameters(
         }
 
 
-def _fit_state(signal: TransitionSignal, dataset: TensorDictBase, config: dict) -> dict:
+def _fit_state(signal: TransitionSignal, dataset: TensorDictBase, config: GPConfig) -> dict:
     """A GP task state from transition data: the samples and the (fitted or given) hyperparameters."""
     x, y = signal.split(dataset, dtype=torch.float64)
-    if config["fit_hyperparameters"]:
+    if config.fit_hyperparameters:
         hyper = fit_hyperparameters(
-            x, y, outputscale=config["outputscale"], lengthscale=config["lengthscale"],
-            noise=config["noise"], iterations=config["fit_iterations"], lr=config["fit_lr"],
+            x, y, outputscale=config.outputscale, lengthscale=config.lengthscale,
+            noise=config.noise, iterations=config.fit_iterations, lr=config.fit_lr,
         )
     else:
-        hyper = {k: torch.tensor([config[k]], dtype=torch.float64) for k in _HYPER}
+        hyper = {k: torch.tensor([getattr(config, k)], dtype=torch.float64) for k in _HYPER}
     return {"train_x": x, "train_y": y, **hyper}
 
 
@@ -154,24 +232,8 @@ class GPTransitionLikelihood(TransitionLikelihood):
             :meth:`from_datasets` makes them from transition data.
 
     Keyword Args:
-        outputscale, lengthscale, noise: the hyperparameters given to tasks added from data
-            (paper: 1, 2, 0.1).
-        noise_at: where ``noise`` enters, ``"conditioning"`` or ``"prediction"`` (module docstring).
-        jitter: diagonal added in the ``"prediction"`` reading so that K can be factorised.
-        fit_hyperparameters: fit the hyperparameters of tasks added from data by marginal
-            likelihood (GPyTorch), per output dimension, starting from the values above.
-        fit_iterations, fit_lr: the Adam schedule of that fit.
-        variance_rank: the fast mode for large N. ``None`` (default): exact. An integer r, or
-            ``"auto"``: the predictive variance uses the r leading eigenpairs of each task's
-            kernel matrix exactly and bounds the rest of ``k^T K^-1 k`` between the smallest and
-            largest inverse eigenvalue it can have, O(N r) per test point instead of O(N^2); the
-            mean stays exact. ``"auto"`` takes the smallest r whose remaining eigenvalues lie
-            within ``AUTO_SPREAD`` of the smallest, rounded up to a multiple of 64 (tasks where
-            that needs more than ``N / 4`` stay exact). Exact when r >= N.
-        variance_tolerance: in the fast mode, the largest log-likelihood error (nats per task and
-            transition) a result may carry. Every fast result comes with a bound on its error
-            (:meth:`log_likelihood_and_error_bound_xy`); transitions whose bound exceeds the
-            tolerance are recomputed exactly. ``None``: never recompute (uncertified, faster).
+        config: the settings (:class:`GPConfig`; default: the paper's). Its fields are also
+            accepted as keywords instead (``noise=0.05``), which build the config.
         observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
 
     Examples:
@@ -192,31 +254,19 @@ class GPTransitionLikelihood(TransitionLikelihood):
     """
 
     kind = "gp"
+    config_class = GPConfig
 
     def __init__(
         self,
         signal: TransitionSignal,
         states: Sequence[dict],
         *,
-        outputscale: float = 1.0,
-        lengthscale: float = 2.0,
-        noise: float = 0.1,
-        noise_at: NoiseAt = "conditioning",
-        jitter: float = 1e-6,
-        fit_hyperparameters: bool = False,
-        fit_iterations: int = 100,
-        fit_lr: float = 0.05,
-        variance_rank: int | Literal["auto"] | None = None,
-        variance_tolerance: float | None = 0.01,
-        **keys,
+        config: GPConfig | None = None,
+        **kwargs,
     ):
+        config, keys = self._split_settings(config, kwargs)
         super().__init__(signal, **keys)
-        self._config = self._make_config(
-            outputscale=outputscale, lengthscale=lengthscale, noise=noise, noise_at=noise_at,
-            jitter=jitter, fit_hyperparameters=fit_hyperparameters,
-            fit_iterations=fit_iterations, fit_lr=fit_lr, variance_rank=variance_rank,
-            variance_tolerance=variance_tolerance,
-        )
+        self._config = config
         self._check_not_empty(states)
         self._states: list[dict] = []
         # Tasks are grouped by (N, number of hyperparameter sets) so that each group is one
@@ -227,49 +277,16 @@ class GPTransitionLikelihood(TransitionLikelihood):
             self._add(state)
 
     # -- construction --------------------------------------------------------------------
-    @staticmethod
-    def _make_config(
-        outputscale: float = 1.0, lengthscale: float = 2.0, noise: float = 0.1,
-        noise_at: NoiseAt = "conditioning", jitter: float = 1e-6,
-        fit_hyperparameters: bool = False, fit_iterations: int = 100, fit_lr: float = 0.05,
-        variance_rank: int | Literal["auto"] | None = None, variance_tolerance: float | None = 0.01,
-    ) -> dict:
-        if noise_at not in ("conditioning", "prediction"):
-            raise ValueError(f"noise_at must be 'conditioning' or 'prediction', got {noise_at!r}")
-        if variance_rank is not None and variance_rank != "auto" and (
-            isinstance(variance_rank, (str, bool)) or int(variance_rank) != variance_rank
-            or variance_rank < 1
-        ):
-            raise ValueError(
-                f"variance_rank must be a positive integer, 'auto' or None, got {variance_rank!r}"
-            )
-        if variance_tolerance is not None and not variance_tolerance > 0:
-            raise ValueError(f"variance_tolerance must be positive or None, got {variance_tolerance}")
-        for name, value in (("outputscale", outputscale), ("lengthscale", lengthscale),
-                            ("noise", noise), ("jitter", jitter)):
-            if not value > 0:
-                raise ValueError(f"{name} must be positive, got {value}")
-        return dict(
-            outputscale=float(outputscale), lengthscale=float(lengthscale), noise=float(noise),
-            noise_at=noise_at, jitter=float(jitter), fit_hyperparameters=bool(fit_hyperparameters),
-            fit_iterations=int(fit_iterations), fit_lr=float(fit_lr),
-            variance_rank=variance_rank if variance_rank in (None, "auto") else int(variance_rank),
-            variance_tolerance=None if variance_tolerance is None else float(variance_tolerance),
-        )
-
     @classmethod
     def from_datasets(
-        cls, signal: TransitionSignal, datasets: Sequence[TensorDictBase], **kwargs
+        cls, signal: TransitionSignal, datasets: Sequence[TensorDictBase], *,
+        config: GPConfig | None = None, **kwargs,
     ) -> GPTransitionLikelihood:
         """Build from one transition tensordict (batch ``[N_j]``) per source task."""
         cls._check_not_empty(datasets)
-        names = cls._make_config.__code__.co_varnames[: cls._make_config.__code__.co_argcount]
-        config = cls._make_config(**{k: v for k, v in kwargs.items() if k in names})
-        return cls(signal, [_fit_state(signal, d, config) for d in datasets], **kwargs)
-
-    @classmethod
-    def from_task_states(cls, signal, states, **config) -> GPTransitionLikelihood:
-        return cls(signal, states, **config)
+        config, keys = cls._split_settings(config, kwargs)
+        states = [_fit_state(signal, d, config) for d in datasets]
+        return cls(signal, states, config=config, **keys)
 
     def fit_task(self, dataset: TensorDictBase) -> dict:
         """The task state of a new source task from its transitions (fitted if configured)."""
@@ -340,8 +357,8 @@ class GPTransitionLikelihood(TransitionLikelihood):
         sq = (xs * xs).sum(-1)  # [h, N]
         d2 = (sq.unsqueeze(-1) + sq.unsqueeze(-2) - 2 * xs @ xs.mT).clamp_min_(0)
         K = os_.reshape(h, 1, 1) * torch.exp(-0.5 * d2)
-        cond = noise if self._config["noise_at"] == "conditioning" else torch.full_like(
-            noise, self._config["jitter"])
+        cond = noise if self._config.noise_at == "conditioning" else torch.full_like(
+            noise, self._config.jitter)
         K.diagonal(dim1=-2, dim2=-1).add_(cond.reshape(h, 1))
         L, info = torch.linalg.cholesky_ex(K)
         if info.any():
@@ -358,7 +375,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
             "alpha": alpha[None], "lengthscale": ls.reshape(1, h, 1, 1),
             "outputscale": os_.reshape(1, h, 1), "noise": noise.reshape(1, h, 1),
         }
-        rank = self._config["variance_rank"]
+        rank = self._config.variance_rank
         N = x.shape[0]
         if rank is None or (rank != "auto" and rank >= N):
             cache["L_T"] = L.mT.contiguous()[None]
@@ -383,7 +400,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
         cache["w_top"] = (1.0 / lam[..., N - rank:]).unsqueeze(-2)[None]  # [1, h, 1, r]
         cache["w_mid"] = (0.5 * (w_lo + w_hi)).reshape(1, h, 1)
         cache["w_half"] = (0.5 * (w_hi - w_lo)).reshape(1, h, 1)
-        if self._config["variance_tolerance"] is not None:
+        if self._config.variance_tolerance is not None:
             cache["L_T"] = L.mT.contiguous()[None]  # for the exact recomputation
         return cache
 
@@ -395,9 +412,6 @@ class GPTransitionLikelihood(TransitionLikelihood):
     def task_state(self, index: int) -> dict:
         return {k: v.clone() for k, v in self._states[index].items()}
 
-    def config(self) -> dict:
-        return dict(self._config)
-
     def gpytorch_model(self, index: int):
         """Task ``index`` as GPyTorch models ``(model, likelihood)`` in eval mode (float64).
 
@@ -407,8 +421,8 @@ class GPTransitionLikelihood(TransitionLikelihood):
         above, else GPyTorch silently switches to iterative solves past 800 samples.
         """
         s = self._states[index]
-        cond = s["noise"] if self._config["noise_at"] == "conditioning" else torch.full_like(
-            s["noise"], self._config["jitter"])
+        cond = s["noise"] if self._config.noise_at == "conditioning" else torch.full_like(
+            s["noise"], self._config.jitter)
         model, likelihood = make_gpytorch_model(
             s["train_x"], s["train_y"], s["outputscale"], s["lengthscale"], cond
         )
@@ -497,7 +511,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
         return ll.reshape(*x.shape[:-1], -1), bound.reshape(*x.shape[:-1], -1)
 
     def _log_likelihood_and_bound(self, x, y, *, bound: bool):
-        tolerance = self._config["variance_tolerance"]
+        tolerance = self._config.variance_tolerance
         single = len(self._groups) == 1  # the common case: no scatter into an output tensor
         ll_out = None if single else x.new_empty(x.shape[0], self.num_tasks)
         bound_out = x.new_zeros(x.shape[0], self.num_tasks) if bound else None

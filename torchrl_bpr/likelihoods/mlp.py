@@ -27,6 +27,7 @@ into ``[n, in, out]`` tensors and each layer is one ``baddbmm``, not a Python lo
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
@@ -34,6 +35,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules import MLP
 
+from .._config import Config
 from .base import TransitionLikelihood
 from .signal import TransitionSignal
 
@@ -57,6 +59,8 @@ def _standardise(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def _check_noise(huber_delta, variance, df) -> None:
     if huber_delta is not None and not float(huber_delta) > 0:
         raise ValueError(f"huber_delta must be positive, got {huber_delta!r}")
+    if variance != "learned" and (isinstance(variance, str) or not float(variance) > 0):
+        raise ValueError(f"variance must be positive or 'learned', got {variance!r}")
     if df is None:
         return
     if not float(df) > 0:
@@ -66,6 +70,68 @@ def _check_noise(huber_delta, variance, df) -> None:
             "variance='learned' is the Gaussian's maximum-likelihood variance (the mean squared "
             "residual); with df give a fixed squared scale for Student's t"
         )
+
+
+@dataclass(frozen=True)
+class MLPConfig(Config):
+    """Settings of :class:`MLPTransitionLikelihood`: how tasks added from data are fitted
+    (:func:`fit_mlp`; all tasks share the architecture) and the noise of the likelihood.
+
+    Examples:
+        >>> MLPConfig(variance=1.0, num_cells=[64, 64]).to_dict()["num_cells"]
+        [64, 64]
+        >>> MLPConfig.from_dict({"variance": "learned"}).variance
+        'learned'
+    """
+
+    num_cells: tuple[int, ...] = (256, 256)
+    """Hidden-layer widths of every task's MLP."""
+    activation: str = "relu"
+    """Hidden activation: ``"relu"``, ``"tanh"`` or ``"elu"``."""
+    variance: float | str = 0.1
+    """xi^2, the fixed Gaussian variance of every output (paper: 0.1 on Ant, 1 on Humanoid), the
+    squared scale of Student's t with ``df``, or ``"learned"``: the mean squared residual of each
+    output on the training data (the Gaussian's maximum-likelihood variance; not with ``df``)."""
+    steps: int = 2000
+    """Adam updates of a task's fit (counted in updates, not epochs)."""
+    batch_size: int = 256
+    """Transitions per update."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    weight_decay: float = 0.0
+    """Adam weight decay."""
+    seed: int = 0
+    """Seeds a task's initial weights and minibatch order."""
+    huber_delta: float | None = None
+    """``None``: fit by MSE (the paper). A number (targets' units): fit by the Huber loss with
+    this threshold, so that rare huge targets (Humanoid's goal bonus) stop dominating the fit."""
+    df: float | None = None
+    """``None``: Gaussian noise of ``variance`` (the paper). A number: Student's t noise with
+    ``df`` degrees of freedom (module docstring), for rewards with rare huge values."""
+    fit_episode_ends: bool = True
+    """Fit on every transition, or, ``False``, leave out those that end an episode
+    (``("next", "done")``). Humanoid's goal bonus comes only on such a step: fitted without them,
+    a model predicts the everyday reward also inside its own goal region, which a target task
+    with a farther goal crosses without a bonus, instead of a bonus of 1000 that does not come."""
+
+    def __post_init__(self) -> None:
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"unknown activation {self.activation!r}; choose from {sorted(_ACTIVATIONS)}")
+        _check_noise(self.huber_delta, self.variance, self.df)
+        # Plain Python values (a tuple of widths, floats): the manifest is JSON and the config
+        # is hashable.
+        normal = dict(
+            num_cells=tuple(int(c) for c in self.num_cells),
+            variance=self.variance if self.variance == "learned" else float(self.variance),
+            steps=int(self.steps), batch_size=int(self.batch_size), lr=float(self.lr),
+            weight_decay=float(self.weight_decay), seed=int(self.seed),
+            huber_delta=None if self.huber_delta is None else float(self.huber_delta),
+            df=None if self.df is None else float(self.df),
+            fit_episode_ends=bool(self.fit_episode_ends),
+        )
+        for name, value in normal.items():
+            object.__setattr__(self, name, value)
 
 
 def _loss(error: torch.Tensor, delta: torch.Tensor | None) -> torch.Tensor:
@@ -79,15 +145,15 @@ def fit_mlp(
     x: torch.Tensor,
     y: torch.Tensor,
     *,
-    num_cells: Sequence[int] = (256, 256),
-    activation: str = "relu",
-    variance: float | str = 0.1,
-    steps: int = 2000,
-    batch_size: int = 256,
-    lr: float = 1e-3,
-    weight_decay: float = 0.0,
-    seed: int = 0,
-    huber_delta: float | None = None,
+    num_cells: Sequence[int] = MLPConfig.num_cells,
+    activation: str = MLPConfig.activation,
+    variance: float | str = MLPConfig.variance,
+    steps: int = MLPConfig.steps,
+    batch_size: int = MLPConfig.batch_size,
+    lr: float = MLPConfig.lr,
+    weight_decay: float = MLPConfig.weight_decay,
+    seed: int = MLPConfig.seed,
+    huber_delta: float | None = MLPConfig.huber_delta,
 ) -> dict:
     """Fit one task's MLP by MSE (``steps`` Adam updates on shuffled minibatches) and return
     its task state. The budget is counted in updates, not epochs, so that it means the same
@@ -144,8 +210,6 @@ def fit_mlp(
             residual = net(xn) * y_std + y_mean - y
         state["variance"] = residual.square().mean(0).clamp_min(1e-6)
     else:
-        if not float(variance) > 0:
-            raise ValueError(f"variance must be positive or 'learned', got {variance!r}")
         state["variance"] = torch.full((y.shape[1],), float(variance))
     return state
 
@@ -159,17 +223,8 @@ class MLPTransitionLikelihood(TransitionLikelihood):
             ``Linear`` layout), ``x_mean``, ``x_std``, ``y_mean``, ``y_std``, ``variance``.
 
     Keyword Args:
-        num_cells, activation, variance, steps, batch_size, lr, weight_decay, seed, huber_delta:
-            how tasks added from data are fitted (:func:`fit_mlp`); all tasks share the
-            architecture.
-        df: ``None`` (default, the paper): Gaussian noise of ``variance``; a number: Student's t
-            noise with ``df`` degrees of freedom and squared scale ``variance`` (module
-            docstring), for rewards with rare huge values.
-        fit_episode_ends: fit on every transition (default), or, ``False``, leave out those that
-            end an episode (``("next", "done")``) when fitting a task. Humanoid's goal bonus
-            comes only on such a step: fitted without them, a model predicts the everyday
-            reward also inside its own goal region, which a target task with a farther goal
-            crosses without a bonus, instead of a bonus of 1000 that does not come.
+        config: the settings (:class:`MLPConfig`; default variance 0.1, the paper's on Ant). Its
+            fields are also accepted as keywords instead (``variance=1.0``), which build it.
         observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
 
     Examples:
@@ -191,37 +246,20 @@ class MLPTransitionLikelihood(TransitionLikelihood):
     """
 
     kind = "mlp"
+    config_class = MLPConfig
 
     def __init__(
         self,
         signal: TransitionSignal,
         states: Sequence[dict],
         *,
-        num_cells: Sequence[int] = (256, 256),
-        activation: str = "relu",
-        variance: float | str = 0.1,
-        steps: int = 2000,
-        batch_size: int = 256,
-        lr: float = 1e-3,
-        weight_decay: float = 0.0,
-        seed: int = 0,
-        huber_delta: float | None = None,
-        df: float | None = None,
-        fit_episode_ends: bool = True,
-        **keys,
+        config: MLPConfig | None = None,
+        **kwargs,
     ):
+        config, keys = self._split_settings(config, kwargs)
         super().__init__(signal, **keys)
-        if activation not in _ACTIVATIONS:
-            raise ValueError(f"unknown activation {activation!r}; choose from {sorted(_ACTIVATIONS)}")
-        _check_noise(huber_delta, variance, df)
-        self._config = dict(
-            num_cells=[int(c) for c in num_cells], activation=activation,
-            variance=variance if variance == "learned" else float(variance), steps=int(steps),
-            batch_size=int(batch_size), lr=float(lr), weight_decay=float(weight_decay),
-            seed=int(seed), huber_delta=None if huber_delta is None else float(huber_delta),
-            df=None if df is None else float(df), fit_episode_ends=bool(fit_episode_ends),
-        )
-        self._act = _ACTIVATIONS[activation][1]
+        self._config = config
+        self._act = _ACTIVATIONS[config.activation][1]
         self._check_not_empty(states)
         self._states: list[dict] = []
         self._stacked: dict[str, list[torch.Tensor] | torch.Tensor] | None = None
@@ -229,23 +267,19 @@ class MLPTransitionLikelihood(TransitionLikelihood):
             self._add(state)
 
     @classmethod
-    def from_datasets(cls, signal, datasets: Sequence[TensorDictBase], **kwargs):
+    def from_datasets(
+        cls, signal: TransitionSignal, datasets: Sequence[TensorDictBase], *,
+        config: MLPConfig | None = None, **kwargs,
+    ) -> MLPTransitionLikelihood:
         """Fit one MLP per transition dataset (batch ``[N_j]``)."""
         cls._check_not_empty(datasets)
-        fit_kwargs = {k: kwargs[k] for k in _FIT_ARGS if k in kwargs}
-        ends = kwargs.get("fit_episode_ends", True)
-        states = [fit_mlp(*signal.split(_fit_rows(d, ends)), **fit_kwargs) for d in datasets]
-        return cls(signal, states, **kwargs)
-
-    @classmethod
-    def from_task_states(cls, signal, states, **config):
-        return cls(signal, states, **config)
+        config, keys = cls._split_settings(config, kwargs)
+        states = [_fit_task(signal, d, config) for d in datasets]
+        return cls(signal, states, config=config, **keys)
 
     def fit_task(self, dataset: TensorDictBase) -> dict:
         """The task state of a new source task fitted on its transitions."""
-        fit_kwargs = {k: self._config[k] for k in _FIT_ARGS}
-        dataset = _fit_rows(dataset, self._config["fit_episode_ends"])
-        return fit_mlp(*self.signal.split(dataset), **fit_kwargs)
+        return _fit_task(self.signal, dataset, self._config)
 
     def expand(self, model) -> MLPTransitionLikelihood:
         state = model if isinstance(model, dict) else self.fit_task(model)
@@ -257,7 +291,7 @@ class MLPTransitionLikelihood(TransitionLikelihood):
                                "variance") if k not in state]
         if missing:
             raise KeyError(f"MLP task state lacks {missing}")
-        sig, cells = self.signal, self._config["num_cells"]
+        sig, cells = self.signal, self._config.num_cells
         sizes = [sig.input_dim, *cells, sig.target_dim]
         weights = [torch.as_tensor(w, dtype=torch.float32) for w in state["weights"]]
         biases = [torch.as_tensor(b, dtype=torch.float32) for b in state["biases"]]
@@ -285,7 +319,7 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         state = self._check_state(state)
         self._states.append(state)
         new = {k: [t.unsqueeze(0) for t in v] if isinstance(v, list) else v.unsqueeze(0)
-               for k, v in _evaluation_tensors(state, self._config["df"]).items()}
+               for k, v in _evaluation_tensors(state, self._config.df).items()}
         if self._stacked is None:
             self._stacked = new
             return
@@ -302,9 +336,6 @@ class MLPTransitionLikelihood(TransitionLikelihood):
     def task_state(self, index: int) -> dict:
         s = self._states[index]
         return {k: ([t.clone() for t in v] if isinstance(v, list) else v.clone()) for k, v in s.items()}
-
-    def config(self) -> dict:
-        return dict(self._config)
 
     def _hidden(self, x: torch.Tensor) -> torch.Tensor:
         """The last hidden layer of every task's network: ``[n, M, h]`` (``x`` if none)."""
@@ -334,7 +365,7 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         # the noise's constants are precomputed (_evaluation_tensors).
         s = self._stacked
         residual = self._last_layer(y.float().unsqueeze(0) - s["b"][-1], self._hidden(x), -1)
-        if self._config["df"] is None:
+        if self._config.df is None:
             log_lik = (residual.square() * s["neg_half_precision"]).sum(-1) + s["log_norm"]
         else:
             log_lik = (torch.log1p(residual.square() * s["inv_df_var"])
@@ -386,5 +417,13 @@ def _fit_rows(dataset: TensorDictBase, fit_episode_ends: bool) -> TensorDictBase
     return dataset[keep]
 
 
+
+def _fit_task(signal: TransitionSignal, dataset: TensorDictBase, config: MLPConfig) -> dict:
+    """A task state fitted on ``dataset`` with the fit settings of ``config``."""
+    fit_args = {k: getattr(config, k) for k in _FIT_ARGS}
+    return fit_mlp(*signal.split(_fit_rows(dataset, config.fit_episode_ends)), **fit_args)
+
+
+#: The settings of :class:`MLPConfig` that :func:`fit_mlp` takes.
 _FIT_ARGS = ("num_cells", "activation", "variance", "steps", "batch_size", "lr", "weight_decay",
              "seed", "huber_delta")
