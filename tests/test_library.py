@@ -11,7 +11,14 @@ import torch
 from tensordict import TensorDict
 
 import torchrl_bpr.library as library_module
-from torchrl_bpr import BPRActorSelector, PolicyLibrary, TransitionSignal, make_policy
+from torchrl_bpr import (
+    BPRActorSelector,
+    GPConfig,
+    MLPConfig,
+    PolicyLibrary,
+    TransitionSignal,
+    make_policy,
+)
 from torchrl_bpr.synthetic import linear_gaussian_transitions
 
 MATRICES = [torch.eye(2), -torch.eye(2), torch.tensor([[0.0, 1.0], [-1.0, 0.0]])]
@@ -318,4 +325,41 @@ def test_a_symlink_out_of_the_library_is_refused(tmp_path):
     os.replace(path / "tasks/000/policy.pt", outside)
     (path / "tasks/000/policy.pt").symlink_to(outside)
     with pytest.raises(ValueError, match="malformed manifest.*symlink"):
+        PolicyLibrary.load(path)
+
+
+def test_likelihood_config_is_a_dict_or_the_config_and_is_kept_typed(tmp_path):
+    settings = {"num_cells": [16], "steps": 20, "variance": 0.5}
+    by_dict, by_config = build("mlp", **settings), PolicyLibrary(
+        SIG, likelihood="mlp", likelihood_config=MLPConfig(**settings))
+    assert by_dict.likelihood_config == by_config.likelihood_config == MLPConfig(**settings)
+    assert PolicyLibrary(SIG).likelihood_config == GPConfig()
+    path = by_dict.save(tmp_path / "lib")
+    manifest = json.loads((path / "manifest.json").read_text())
+    assert manifest["format_version"] == 1
+    assert manifest["likelihood"] == {"kind": "mlp", "config": MLPConfig(**settings).to_dict()}
+    assert PolicyLibrary.load(path).likelihood_config == MLPConfig(**settings)
+    with pytest.raises(TypeError, match="must be a GPConfig or a dict, got MLPConfig"):
+        PolicyLibrary(SIG, likelihood="gp", likelihood_config=MLPConfig())
+    with pytest.raises(ValueError, match=r"unknown GPConfig keys \['steps'\]"):
+        PolicyLibrary(SIG, likelihood="gp", likelihood_config={"steps": 20})
+
+
+def test_a_manifest_holding_only_the_given_settings_loads_the_same(tmp_path):
+    """Libraries saved before the settings were typed list only those given."""
+    lib = build(noise=0.2, lengthscale=1.5)
+    td = probe()
+    ll = lib.likelihood().log_likelihood(td)
+    path = lib.save(tmp_path / "lib")
+    _edit_manifest(path, lambda m: m["likelihood"].update(
+        config={"noise": 0.2, "lengthscale": 1.5}))
+    loaded = PolicyLibrary.load(path)
+    assert loaded.likelihood_config == GPConfig(noise=0.2, lengthscale=1.5)
+    assert torch.equal(loaded.likelihood().log_likelihood(td), ll)
+
+
+def test_an_unknown_likelihood_setting_in_a_manifest_is_named(tmp_path):
+    path = build(n=1).save(tmp_path / "lib")
+    _edit_manifest(path, lambda m: m["likelihood"]["config"].update(nosie=0.2))
+    with pytest.raises(ValueError, match=r"malformed.*unknown GPConfig keys \['nosie'\]"):
         PolicyLibrary.load(path)

@@ -87,3 +87,51 @@ def test_model_check_recipe_on_committed_library(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:  # a usage error, before any work
         recipe.main(["--library", str(ZOO / "nav2d"), "--start", "1990", "--count", "50"])
     assert exit_info.value.code == 2 and "[1990, 2040)" in capsys.readouterr().err
+
+
+# log_likelihood of the first two stored transitions of every task (rows: task 0's two, task 1's
+# two, ...; columns: the library's tasks), computed with the code before the likelihood settings
+# became typed configs, with one intra-op thread as the tests run (conftest): the kernel sums
+# round differently with more threads. Loading a committed library must run the same arithmetic.
+RECORDED_LOG_LIKELIHOODS = {
+    "nav2d": [
+        [1.988774261305191, -642.9423676529336, -88.01794549971036, -9.96069332771914],
+        [1.9879597106760263, -62.9090733079668, -26.987703006518082, 0.5872606068305666],
+        [-6402.72301022703, 1.5480187666625473, -8003.5497802944265, -12219.79906686809],
+        [-71.30376666873364, 1.8137399930781304, -128.6065059967162, -18.54014032183042],
+        [-1581.637734782035, -10818.465019750074, 1.760180754786499, -7027.606676402479],
+        [-107805.82895647643, -32102.856241514604, 1.5879168239837047, -13016.05839232161],
+        [-4361.165898356224, -49700.46051486277, -8399.034580323741, 1.5309783741456826],
+        [-4783.786339536118, -0.7367840581000973, -11925.241107792546, 1.4799454690002434],
+    ],
+    "cartpole": [
+        [0.6925268049448559, 0.03986624224302629],
+        [0.8812259546652402, 0.22236492016228476],
+        [0.25936216729612155, 0.8723299964460896],
+        [-0.563329243793925, 0.5155302143365572],
+    ],
+    "lunarlander": [
+        [1.7679609064439998, 1.5959445086168333, 1.6923215962048248],
+        [1.372553911355472, 0.9287874080772216, 1.4106144268056497],
+        [1.6296776681042546, 1.4173847714778822, 0.8109408560094991],
+        [1.3098614633970258, 1.635734535102701, 1.1933315627729615],
+        [1.6639046095193422, 1.3490833035809593, 1.6415241252005808],
+        [0.690002024106258, 1.2441392097534938, 1.7719899718011773],
+    ],
+}
+
+
+@pytest.mark.parametrize("domain", sorted(RECORDED_LOG_LIKELIHOODS))
+def test_committed_library_likelihoods_are_unchanged(domain):
+    library = PolicyLibrary.load(ZOO / domain)
+    lik = library.likelihood()
+    ll = torch.cat([lik.log_likelihood(t.transitions[:2]) for t in library.tasks])
+    expected = torch.tensor(RECORDED_LOG_LIKELIHOODS[domain], dtype=torch.float64)
+    assert torch.equal(ll, expected), (ll - expected).abs().max()
+    # and the same module as one built from the manifest's settings given as keywords
+    manifest = json.loads((ZOO / domain / "manifest.json").read_text())
+    by_keywords = type(lik)(library.signal, [t.model for t in library.tasks],
+                            **manifest["likelihood"]["config"])
+    assert by_keywords.config() == lik.config()
+    assert torch.equal(torch.cat([by_keywords.log_likelihood(t.transitions[:2])
+                                  for t in library.tasks]), ll)

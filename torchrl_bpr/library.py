@@ -7,6 +7,7 @@ import logging
 import os
 import shutil
 import uuid
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from . import _io
+from ._config import Config
 from ._io import (
     atomic_torch_save,
     atomic_write_bytes,
@@ -68,8 +70,11 @@ class PolicyLibrary:
 
     Keyword Args:
         likelihood: ``"gp"`` or ``"mlp"``.
-        likelihood_config: settings of the likelihood module (e.g. ``{"noise": 0.1}``), shared by
-            all tasks and used to fit the tasks added from data.
+        likelihood_config: settings of the likelihood module, shared by all tasks and used to fit
+            the tasks added from data: the likelihood's config
+            (:class:`~torchrl_bpr.likelihoods.GPConfig`, :class:`~torchrl_bpr.likelihoods.MLPConfig`)
+            or a dict of some of its fields (e.g. ``{"noise": 0.1}``; the others take their
+            defaults). Kept as the config object.
         domain: the task family, for the record.
         metadata: free JSON-serialisable information (commands, training budgets, ...).
 
@@ -98,15 +103,23 @@ class PolicyLibrary:
         signal: TransitionSignal,
         *,
         likelihood: str = "gp",
-        likelihood_config: dict | None = None,
+        likelihood_config: Config | Mapping | None = None,
         domain: str | None = None,
         metadata: dict | None = None,
     ):
         if likelihood not in LIKELIHOODS:
             raise ValueError(f"likelihood must be one of {sorted(LIKELIHOODS)}, got {likelihood!r}")
+        config_class = LIKELIHOODS[likelihood].config_class
+        if likelihood_config is None or isinstance(likelihood_config, Mapping):
+            likelihood_config = config_class.from_dict(likelihood_config or {})
+        elif not isinstance(likelihood_config, config_class):
+            raise TypeError(
+                f"likelihood_config of a {likelihood!r} library must be a {config_class.__name__} "
+                f"or a dict, got {type(likelihood_config).__name__}"
+            )
         self.signal = signal
         self.likelihood_kind = likelihood
-        self.likelihood_config = dict(likelihood_config or {})
+        self.likelihood_config = likelihood_config
         self.domain = domain
         self.metadata = dict(metadata or {})
         self.tasks: list[SourceTask] = []
@@ -135,7 +148,7 @@ class PolicyLibrary:
             cls = LIKELIHOODS[self.likelihood_kind]
             try:
                 self._likelihood = cls.from_task_states(
-                    self.signal, [t.model for t in self.tasks], **self.likelihood_config
+                    self.signal, [t.model for t in self.tasks], config=self.likelihood_config
                 )
             except (ValueError, KeyError, TypeError) as err:
                 raise ValueError(f"the library's transition models do not load: {err}") from err
@@ -146,7 +159,8 @@ class PolicyLibrary:
         if self._likelihood is not None or self.tasks:
             return self.likelihood().fit_task(transitions)
         cls = LIKELIHOODS[self.likelihood_kind]
-        return cls.from_datasets(self.signal, [transitions], **self.likelihood_config).task_state(0)
+        return cls.from_datasets(
+            self.signal, [transitions], config=self.likelihood_config).task_state(0)
 
     def expand(
         self,
@@ -219,7 +233,10 @@ class PolicyLibrary:
             manifest = {
                 "format": FORMAT, "format_version": FORMAT_VERSION, "domain": self.domain,
                 "signal": self.signal.to_dict(),
-                "likelihood": {"kind": self.likelihood_kind, "config": self.likelihood_config},
+                # Every setting, defaults included: the library keeps its settings if a default
+                # changes. Version-1 manifests that hold only the given ones read the same.
+                "likelihood": {"kind": self.likelihood_kind,
+                               "config": self.likelihood_config.to_dict()},
                 "tasks": entries, "checksums": checksums, "metadata": self.metadata,
             }
             # The manifest is written last: a temporary directory with a readable manifest is

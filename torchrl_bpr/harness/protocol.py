@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Sequence
 
 import torch
@@ -427,4 +427,5 @@ def refit_likelihood(library, num_samples: int, **config) -> TransitionLikelihoo
         )
     cls = LIKELIHOODS[library.likelihood_kind]
     data = [t.transitions[:num_samples] for t in library.tasks]
-    return cls.from_datasets(library.signal, data, **{**library.likelihood_config, **config})
+    settings = replace(library.likelihood_config, **config)
+    return cls.from_datasets(library.signal, data, config=settings)
