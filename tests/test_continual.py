@@ -4,6 +4,7 @@ nav2d with a tiny TD3 budget and a hand-made 2-task library."""
 
 from __future__ import annotations
 
+import dataclasses
 import doctest
 import functools
 import importlib.util
@@ -18,6 +19,7 @@ import torchrl_bpr.continual as continual
 from torchrl_bpr import PolicyLibrary, TransitionSignal, envs
 from torchrl_bpr.continual import (
     ContinualAgent,
+    ContinualConfig,
     LearnedPolicy,
     NoveltyDetector,
     TrainerLearner,
@@ -385,3 +387,56 @@ def test_docstring_examples():
 
 if __name__ == "__main__":
     pytest.main([__file__, "-q"])
+
+
+# -- the settings -------------------------------------------------------------------------------
+def test_continual_config_round_trips_and_refuses_unknown_keys():
+    config = ContinualConfig(threshold=-316.0, window=3, samples=60, model_samples=40,
+                             admit_worse=True, belief_kwargs={"evidence_cap": 100.0})
+    data = json.loads(json.dumps(config.to_dict()))
+    assert ContinualConfig.from_dict(data) == config
+    assert ContinualConfig.from_dict({}) == ContinualConfig()
+    with pytest.raises(ValueError, match=r"unknown ContinualConfig keys \['windwo'\]; the "
+                                         r"allowed keys are \[.*'window'.*\]"):
+        ContinualConfig.from_dict({"windwo": 3})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.window = 4
+    kwargs = {"floor": 0.0}
+    kept = ContinualConfig(belief_kwargs=kwargs)
+    kwargs["floor"] = 1.0  # the caller's dict is not the config's
+    assert kept.belief_kwargs == {"floor": 0.0}
+    for bad, match in [(dict(samples=0), "samples"), (dict(window=2.5), "window"),
+                       (dict(episodes=0), "episodes")]:
+        with pytest.raises(ValueError, match=match):
+            ContinualConfig(**bad)
+
+
+def test_agent_takes_its_settings_as_config_or_keywords(library_dir):
+    library = PolicyLibrary.load(library_dir)
+    settings = dict(threshold=-316.0, window=3, samples=60, exploration_sigma=0.3, seed=4,
+                    max_learning_phases=0, episodes=2, hindsight_episodes=0)
+    by_keywords = ContinualAgent("nav2d", library, ScriptedLearner(), **settings)
+    by_config = ContinualAgent("nav2d", library, ScriptedLearner(),
+                               config=ContinualConfig(**settings))
+    assert by_keywords.config() == by_config.config() == ContinualConfig(**settings)
+    assert (by_config.window, by_config.samples, by_config.gamma) == (3, 60, 0.99)
+    assert by_config.seed == 4
+    hparams = by_config.hparams()
+    assert hparams["domain"] == "nav2d" and hparams["learner"] == "ScriptedLearner"
+    assert {k: hparams[k] for k in ContinualConfig.field_names()} == by_config.config().to_dict()
+    runs = by_config.run([NEAR])  # episodes from the config
+    assert len(runs[0].episodes) == 2 and not runs[0].learned
+    with pytest.raises(TypeError, match=r"pass \['window'\] inside config=, or"):
+        ContinualAgent("nav2d", library, ScriptedLearner(), config=ContinualConfig(), window=3)
+    with pytest.raises(TypeError, match="windwo"):
+        ContinualAgent("nav2d", library, ScriptedLearner(), windwo=3)
+
+
+def test_agent_config_holds_the_threshold_it_derived(library_dir):
+    library = PolicyLibrary.load(library_dir)
+    agent = ContinualAgent("nav2d", library, ScriptedLearner(), threshold_episodes=1)
+    config = agent.config()
+    assert config.margin == 250.0 and config.threshold == agent.threshold
+    assert config.threshold == pytest.approx(agent.own_returns.min().item() - 250.0)
+    again = ContinualAgent("nav2d", library, ScriptedLearner(), config=config)
+    assert again.own_returns is None and again.config() == config

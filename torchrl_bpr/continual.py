@@ -96,6 +96,7 @@ from torchrl.envs import EnvBase, ExplorationType, TransformedEnv
 from torchrl.record.loggers import CSVLogger, Logger
 
 from . import envs
+from ._config import Config
 from .baselines import BeliefSelector
 from .baselines.base import ReuseSelector
 from .harness.batched import make_batched_env
@@ -115,6 +116,7 @@ __all__ = [
     "DEFAULT_WINDOW",
     "NOVELTY_MARGIN",
     "ContinualAgent",
+    "ContinualConfig",
     "EpisodeRecord",
     "LearnedPolicy",
     "NoveltyDetector",
@@ -420,6 +422,83 @@ Learner = Callable[..., LearnedPolicy]
 
 
 # -- the agent -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ContinualConfig(Config):
+    """Settings of :class:`ContinualAgent` (the paper's Algorithm 1 and its departures).
+
+    Examples:
+        >>> config = ContinualConfig(threshold=-316.0, window=3)
+        >>> ContinualConfig.from_dict(config.to_dict()) == config
+        True
+        >>> config.to_dict()["max_learning_phases"]
+        1
+    """
+
+    threshold: float | None = None
+    """The novelty threshold; ``None``: :func:`novelty_threshold` of the library's own-task
+    returns (:func:`own_task_returns`) with ``margin``."""
+    margin: float | None = None
+    """How far below the worst own-task return the threshold lies, in return units; ``None``:
+    :func:`default_margin` (:data:`NOVELTY_MARGIN`). Unused when ``threshold`` is given."""
+    window: int = DEFAULT_WINDOW
+    """k, the episodes whose mean return the :class:`NoveltyDetector` compares."""
+    episodes: int = 10
+    """K, the reuse episodes per target (:meth:`ContinualAgent.run`; the paper's 10)."""
+    samples: int = 2000
+    """N, transitions of the new task collected for its model (and kept in the library)."""
+    model_samples: int | None = None
+    """How many of them (the first) the model is fitted on; ``None``: all."""
+    exploration_sigma: float = 0.1
+    """Exploration while collecting them (Gaussian std in action units, or epsilon for discrete
+    actions; see :func:`~torchrl_bpr.trainers.collect_transitions`)."""
+    max_learning_phases: int = 1
+    """Learning phases allowed per target (0: reuse only)."""
+    admit_worse: bool = False
+    """Expand the library with a new policy even when its evaluation return is below the window
+    mean that started its learning phase (the paper's Algorithm 1); ``False``: such a policy is
+    discarded (module docstring). A learner that reports a NaN ``eval_return`` (no evaluation)
+    is always admitted."""
+    gamma: float = 0.99
+    """Discount of the recorded discounted returns."""
+    seed: int = 0
+    """Seeds every env, training run and sample collection (derived per target)."""
+    belief_kwargs: dict = field(default_factory=dict)
+    """More :class:`~torchrl_bpr.BeliefTransform` arguments (JSON values)."""
+    threshold_episodes: int = 5
+    """Episodes per policy of :func:`own_task_returns`, when the threshold is derived."""
+    hindsight_episodes: int = 1
+    """Episodes per policy to find the best library policy of a target that was reused without
+    learning (``correct_source``; 0 skips it)."""
+
+    def __post_init__(self) -> None:
+        if self.samples < 1 or (self.model_samples is not None and self.model_samples < 1):
+            raise ValueError("samples and model_samples must be positive")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be positive, got {self.episodes}")
+        if int(self.window) != self.window or self.window < 1:
+            raise ValueError(f"window must be a positive integer, got {self.window}")
+        # Plain Python values (as the agent held them before), and a copy of belief_kwargs:
+        # the frozen config must not change through a dict its caller keeps.
+        normal = dict(
+            threshold=None if self.threshold is None else float(self.threshold),
+            margin=None if self.margin is None else float(self.margin),
+            window=int(self.window), episodes=int(self.episodes), samples=int(self.samples),
+            model_samples=None if self.model_samples is None else int(self.model_samples),
+            exploration_sigma=float(self.exploration_sigma),
+            max_learning_phases=int(self.max_learning_phases), admit_worse=bool(self.admit_worse),
+            gamma=float(self.gamma), seed=int(self.seed), belief_kwargs=dict(self.belief_kwargs),
+            threshold_episodes=int(self.threshold_episodes),
+            hindsight_episodes=int(self.hindsight_episodes),
+        )
+        for name, value in normal.items():
+            object.__setattr__(self, name, value)
+
+
+def _setting(name: str) -> property:
+    """A read-only attribute of the agent that reads its config (``agent.gamma``)."""
+    return property(lambda self: getattr(self._config, name), doc=f"``config().{name}``")
+
+
 class ContinualAgent:
     """Reuse the library on each target, learn and add a new entry when the target is unknown.
 
@@ -433,30 +512,13 @@ class ContinualAgent:
             :class:`TrainerLearner`, or any callable with that signature).
 
     Keyword Args:
-        threshold: the novelty threshold; ``None``: :func:`novelty_threshold` of the library's
-            own-task returns (:func:`own_task_returns`) with ``margin``.
-        margin: in return units; default :func:`default_margin` (:data:`NOVELTY_MARGIN`).
-        window: k, episodes averaged by the :class:`NoveltyDetector`.
-        samples: N, transitions of the new task collected for its model (and kept in the library).
-        model_samples: how many of them (the first) the model is fitted on (default all).
-        exploration_sigma: exploration while collecting them (Gaussian std in action units, or
-            epsilon for discrete actions; see :func:`~torchrl_bpr.trainers.collect_transitions`).
-        max_learning_phases: learning phases allowed per target.
-        admit_worse: expand the library with a new policy even when its evaluation return is
-            below the window mean that started its learning phase (the paper's Algorithm 1);
-            default ``False``: such a policy is discarded (see the module docstring). A learner
-            that reports a NaN ``eval_return`` (no evaluation) is always admitted.
-        gamma: discount of the recorded discounted returns.
-        seed: seeds every env, training run and sample collection (derived per target).
+        config: the settings (:class:`ContinualConfig`). Its fields are also accepted as
+            keywords instead (``window=3``), which build it.
         library_dir: where the library is saved after every expansion (``None``: not saved).
         work_dir: trainer checkpoints (``work_dir/learn-<target>-<m>``; ``None``: none kept).
         logger: a torchrl :class:`~torchrl.record.loggers.Logger`; ``None``: a
             :class:`~torchrl.record.loggers.CSVLogger` in ``log_dir`` if given.
         log_dir: folder of the default CSV logger and of ``events.jsonl``.
-        belief_kwargs: more :class:`~torchrl_bpr.BeliefTransform` arguments.
-        threshold_episodes: episodes per policy of :func:`own_task_returns`.
-        hindsight_episodes: episodes per policy to find the best library policy of a target
-            that was reused without learning (``correct_source``; 0 skips it).
         progress: called with a line of text at each event (the recipe prints it).
     """
 
@@ -466,58 +528,41 @@ class ContinualAgent:
         library: PolicyLibrary,
         learner: Learner,
         *,
-        threshold: float | None = None,
-        margin: float | None = None,
-        window: int = DEFAULT_WINDOW,
-        samples: int = 2000,
-        model_samples: int | None = None,
-        exploration_sigma: float = 0.1,
-        max_learning_phases: int = 1,
-        admit_worse: bool = False,
-        gamma: float = 0.99,
-        seed: int = 0,
+        config: ContinualConfig | None = None,
         library_dir: str | Path | None = None,
         work_dir: str | Path | None = None,
         logger: Logger | None = None,
         log_dir: str | Path | None = None,
-        belief_kwargs: dict | None = None,
-        threshold_episodes: int = 5,
-        hindsight_episodes: int = 1,
         progress: Callable[[str], Any] | None = None,
+        **settings,
     ):
+        config = ContinualConfig.resolve(config, settings)
         envs.get_domain(domain)  # a clear error for an unknown domain
         if len(library) == 0:
             raise ValueError("the continual agent needs a library with at least one task")
         if library.domain not in (None, domain):
             raise ValueError(f"the library is a {library.domain!r} library, not {domain!r}")
-        if samples < 1 or (model_samples is not None and model_samples < 1):
-            raise ValueError("samples and model_samples must be positive")
         self.domain = domain
         self.library = library
         self.learner = learner
-        self.seed = int(seed)
         self.own_returns: torch.Tensor | None = None
-        self.margin = None if margin is None else float(margin)
+        threshold, margin = config.threshold, config.margin
         if threshold is None:
-            self.own_returns = own_task_returns(domain, library, episodes=threshold_episodes,
-                                                seed=derive_seed(self.seed, "threshold"))
-            self.margin = default_margin(domain, self.own_returns, margin)
-            threshold = novelty_threshold(self.own_returns, self.margin)
-        self.detector = NoveltyDetector(threshold, window)
-        self.samples = int(samples)
-        self.model_samples = None if model_samples is None else int(model_samples)
-        self.exploration_sigma = float(exploration_sigma)
-        self.max_learning_phases = int(max_learning_phases)
-        self.admit_worse = bool(admit_worse)
-        self.gamma = float(gamma)
+            self.own_returns = own_task_returns(
+                domain, library, episodes=config.threshold_episodes,
+                seed=derive_seed(config.seed, "threshold"))
+            margin = default_margin(domain, self.own_returns, margin)
+            threshold = novelty_threshold(self.own_returns, margin)
+        self.detector = NoveltyDetector(threshold, config.window)
+        # The config as the agent runs it: the derived threshold and margin filled in.
+        self._config = dataclasses.replace(config, threshold=self.detector.threshold,
+                                           margin=margin)
         self.library_dir = None if library_dir is None else Path(library_dir)
         self.work_dir = None if work_dir is None else Path(work_dir)
         self.log_dir = None if log_dir is None else Path(log_dir)
         if logger is None and self.log_dir is not None:
             logger = CSVLogger(exp_name="continual", log_dir=str(self.log_dir), video_format="pt")
         self.logger = logger
-        self.belief_kwargs = dict(belief_kwargs or {})
-        self.hindsight_episodes = int(hindsight_episodes)
         self.say = progress or (lambda _msg: None)
         self.events: list[dict] = []
         self.runs: list[TargetRun] = []
@@ -526,7 +571,7 @@ class ContinualAgent:
         if self.logger is not None:  # flat scalars and strings: what every logger accepts
             self.logger.log_hparams({
                 k: v if isinstance(v, (int, float, str, bool)) else json.dumps(_jsonable(v))
-                for k, v in self.config().items()})
+                for k, v in self.hparams().items()})
 
     @property
     def threshold(self) -> float:
@@ -536,16 +581,28 @@ class ContinualAgent:
     def window(self) -> int:
         return self.detector.window
 
-    def config(self) -> dict:
-        """The agent's settings (JSON-friendly)."""
+    margin = _setting("margin")
+    samples = _setting("samples")
+    model_samples = _setting("model_samples")
+    exploration_sigma = _setting("exploration_sigma")
+    max_learning_phases = _setting("max_learning_phases")
+    admit_worse = _setting("admit_worse")
+    gamma = _setting("gamma")
+    seed = _setting("seed")
+    belief_kwargs = _setting("belief_kwargs")
+    hindsight_episodes = _setting("hindsight_episodes")
+
+    def config(self) -> ContinualConfig:
+        """The settings as the agent runs them (the threshold and margin it derived filled in):
+        ``ContinualAgent(domain, library, learner, config=agent.config())`` runs the same."""
+        return self._config
+
+    def hparams(self) -> dict:
+        """:meth:`config` as a dict, with the domain, the library and the learner (JSON-friendly;
+        what the logger records)."""
         learner_cfg = getattr(self.learner, "config", None)
         return {
-            "domain": self.domain, "threshold": self.threshold, "margin": self.margin,
-            "window": self.window, "samples": self.samples, "model_samples": self.model_samples,
-            "exploration_sigma": self.exploration_sigma,
-            "max_learning_phases": self.max_learning_phases, "admit_worse": self.admit_worse,
-            "gamma": self.gamma,
-            "seed": self.seed, "belief_kwargs": dict(self.belief_kwargs),
+            "domain": self.domain, **self._config.to_dict(),
             "library_tasks": len(self.library),
             "own_task_returns": None if self.own_returns is None else self.own_returns.tolist(),
             "learner": type(self.learner).__name__,
@@ -553,16 +610,19 @@ class ContinualAgent:
         }
 
     # -- the loop ------------------------------------------------------------------------
-    def run(self, targets: Sequence[dict], episodes: int = 10) -> list[TargetRun]:
-        """:meth:`run_target` on each target in turn, the library growing along the way."""
+    def run(self, targets: Sequence[dict], episodes: int | None = None) -> list[TargetRun]:
+        """:meth:`run_target` on each target in turn, the library growing along the way
+        (``episodes``: default ``config().episodes``)."""
         start = len(self.runs)
         info = envs.get_domain(self.domain)
         targets = [info.check_task(dict(t)) for t in targets]  # all of them, before the first runs
         return [self.run_target(t, episodes, target_index=start + i) for i, t in enumerate(targets)]
 
-    def run_target(self, task: dict, episodes: int = 10, *, target_index: int | None = None
-                   ) -> TargetRun:
-        """Play ``episodes`` reuse episodes on ``task``, with a learning phase if it is unknown."""
+    def run_target(self, task: dict, episodes: int | None = None, *,
+                   target_index: int | None = None) -> TargetRun:
+        """Play ``episodes`` (default ``config().episodes``) reuse episodes on ``task``, with a
+        learning phase if it is unknown."""
+        episodes = self._config.episodes if episodes is None else episodes
         if episodes < 1:
             raise ValueError(f"episodes must be positive, got {episodes}")
         i = len(self.runs) if target_index is None else int(target_index)
