@@ -56,6 +56,7 @@ from torchrl_bpr import PolicyLibrary, envs
 from torchrl_bpr.continual import (
     DEFAULT_WINDOW,
     ContinualAgent,
+    ContinualConfig,
     TrainerLearner,
     default_margin,
     novelty_threshold,
@@ -324,29 +325,33 @@ def main(argv=None) -> dict:
     scratch_info, events = [[None] * T for _ in targets], []
     agent_seconds = scratch_seconds = 0.0
     scratch_targets = [] if args.no_scratch else targets
+    # The agent's settings; each trial's agent runs them with its own seed.
+    settings = ContinualConfig(
+        threshold=threshold, margin=margin, window=args.window, episodes=K,
+        samples=cfg["samples"], model_samples=cfg["model_samples"],
+        exploration_sigma=cfg["exploration"], max_learning_phases=args.max_learning_phases,
+        admit_worse=args.admit_worse, gamma=args.gamma, seed=args.seed,
+        threshold_episodes=threshold_episodes, hindsight_episodes=args.hindsight_episodes)
     for r in range(T):
         seed_r = derive_seed(args.seed, "trial", r)
         t0 = time.perf_counter()
         agent = ContinualAgent(
-            domain, PolicyLibrary.load(lib_path), learner, threshold=threshold,
-            window=args.window, samples=cfg["samples"], model_samples=cfg["model_samples"],
-            exploration_sigma=cfg["exploration"], max_learning_phases=args.max_learning_phases,
-            admit_worse=args.admit_worse, gamma=args.gamma, seed=seed_r,
+            domain, PolicyLibrary.load(lib_path), learner,
+            config=dataclasses.replace(settings, seed=seed_r),
             library_dir=args.out / "libraries" / f"trial-{r}",
             work_dir=work / f"seed-{args.seed}" / f"trial-{r}",
-            log_dir=args.out / "logs" / f"trial-{r}", hindsight_episodes=args.hindsight_episodes,
+            log_dir=args.out / "logs" / f"trial-{r}",
             progress=lambda msg, r=r: say(f"trial {r} {msg}"))
-        for i, run in enumerate(agent.run(targets, K)):
+        for i, run in enumerate(agent.run(targets)):
             ours[i, r] = run.returns
             runs[i][r] = run
         events += [{"trial": r, **e} for e in agent.events]
         # Replay: the grown library on every target again, fresh belief, no learning: each
         # entry is still found once the later ones are in (plug-and-play).
-        replayer = ContinualAgent(
-            domain, agent.library, learner, threshold=threshold, window=args.window,
-            max_learning_phases=0, gamma=args.gamma, seed=derive_seed(seed_r, "replay"),
-            hindsight_episodes=max(1, args.hindsight_episodes))
-        for i, run in enumerate(replayer.run(targets, K)):
+        replayer = ContinualAgent(domain, agent.library, learner, config=dataclasses.replace(
+            settings, max_learning_phases=0, seed=derive_seed(seed_r, "replay"),
+            hindsight_episodes=max(1, args.hindsight_episodes)))
+        for i, run in enumerate(replayer.run(targets)):
             replay[i][r] = run
         agent_seconds += time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -428,11 +433,7 @@ def main(argv=None) -> dict:
         "target_params": target_params(domain, targets),
         "methods": methods,
         "config": {
-            "seed": args.seed, "gamma": args.gamma, "window": args.window, "margin": margin,
-            "threshold": threshold, "threshold_given": args.threshold is not None,
-            "threshold_episodes": threshold_episodes,
-            "max_learning_phases": args.max_learning_phases, "admit_worse": args.admit_worse,
-            "hindsight_episodes": args.hindsight_episodes,
+            **settings.to_dict(), "threshold_given": args.threshold is not None,
             "bpr_model_episodes": bpr_model_episodes, "oracle_episodes": oracle_episodes,
             "training": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
             "trainer": learner.config.to_dict(), "max_frames": learner.max_frames,
