@@ -213,6 +213,19 @@ def test_config_validation():
     assert TD3Config().to_dict()["num_cells"] == [256, 256]
 
 
+@pytest.mark.parametrize("config", [TINY_TD3, TINY_DQN, TD3Config(), DQNConfig()])
+def test_configs_are_frozen_and_round_trip(config):
+    data = json.loads(json.dumps(config.to_dict()))
+    assert data["num_cells"] == list(config.num_cells)
+    again = type(config).from_dict(data)
+    assert again == config and again.to_dict() == config.to_dict()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.total_frames = 10
+    assert dataclasses.replace(config, num_cells=[8]).num_cells == (8,)
+    with pytest.raises(ValueError, match=rf"unknown {type(config).__name__} keys \['algo'\]"):
+        type(config).from_dict({**data, "algo": "td3"})
+
+
 def test_td3_rejects_discrete_env():
     with pytest.raises(TypeError, match="Bounded"):
         train_td3(CARTPOLE, TINY_TD3, progress=False)

@@ -60,7 +60,6 @@ and ``weights_only=True``. JSON components (run state, config) are read by torch
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import importlib.util
 import json
@@ -94,6 +93,7 @@ from torchrl.envs.transforms import RewardSum
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.record.loggers import CSVLogger, Logger, generate_exp_name, get_logger
 
+from torchrl_bpr._config import Config
 from torchrl_bpr._io import load_torch, verify_checksums, write_checksums
 
 _has_tqdm = importlib.util.find_spec("tqdm") is not None
@@ -125,9 +125,12 @@ _CHECKPOINT_SUFFIXES = (".json", ".pt", ".memmap")
 _RESUMABLE_FIELDS = {"total_frames", "eval_every", "eval_episodes", "eval_max_steps", "num_threads"}
 
 
-@dataclass
-class OffPolicyConfig:
+@dataclass(frozen=True)
+class OffPolicyConfig(Config):
     """Hyperparameters shared by the off-policy trainers (:class:`TD3Config`, :class:`DQNConfig`).
+
+    Frozen: a variant is ``dataclasses.replace(config, total_frames=...)``. ``to_dict()`` is what
+    a checkpoint records and a resumed run is compared with; ``from_dict`` reads it back.
 
     Attributes:
         total_frames: environment frames to train for.
@@ -169,7 +172,7 @@ class OffPolicyConfig:
     num_threads: int | None = None
 
     def __post_init__(self) -> None:
-        self.num_cells = tuple(int(c) for c in self.num_cells)
+        object.__setattr__(self, "num_cells", tuple(int(c) for c in self.num_cells))
         for name in ("total_frames", "checkpoint_every"):
             value = getattr(self, name)
             if value <= 0 or value % self.frames_per_batch:
@@ -181,12 +184,6 @@ class OffPolicyConfig:
             raise ValueError(f"utd_ratio must be >= 0, got {self.utd_ratio}")
         if self.eval_every <= 0 or self.eval_episodes <= 0:
             raise ValueError("eval_every and eval_episodes must be positive")
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable copy (tuples become lists)."""
-        return {
-            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
-        }
 
 
 @dataclass

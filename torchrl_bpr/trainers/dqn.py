@@ -41,7 +41,7 @@ from torchrl_bpr.trainers._common import (
 )
 
 
-@dataclass
+@dataclass(frozen=True)
 class DQNConfig(OffPolicyConfig):
     """DQN hyperparameters; the shared ones are documented on :class:`OffPolicyConfig`.
 

@@ -45,7 +45,7 @@ from torchrl_bpr.trainers._common import (
 )
 
 
-@dataclass
+@dataclass(frozen=True)
 class TD3Config(OffPolicyConfig):
     """TD3 hyperparameters; the shared ones are documented on :class:`OffPolicyConfig`.
 
