@@ -19,6 +19,7 @@ DOCTEST_MODULES = [
     "torchrl_bpr.rollout",
     "torchrl_bpr.selector",
     "torchrl_bpr.synthetic",
+    "torchrl_bpr._config",
     "torchrl_bpr.likelihoods.gp",
     "torchrl_bpr.likelihoods.mlp",
     "torchrl_bpr.likelihoods.signal",
