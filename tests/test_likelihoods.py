@@ -489,3 +489,23 @@ def test_likelihood_settings_are_given_one_way():
         GPTransitionLikelihood(SIG, states, config=MLPConfig())
     with pytest.raises(TypeError, match="GPConfig.from_dict"):
         GPTransitionLikelihood(SIG, states, config={"noise": 0.2})
+
+
+@pytest.mark.parametrize("cls", [GPTransitionLikelihood, MLPTransitionLikelihood])
+def test_a_likelihood_with_its_own_keys_fits_and_scores_from_them(cls):
+    """The signal reads the transition keys the likelihood is configured with."""
+
+    sig = TransitionSignal(1, 1, targets=("next_observation",))
+    keys = dict(observation_key="obs", action_key="act", next_observation_key=("next", "obs"))
+    g = torch.Generator().manual_seed(0)
+
+    def data(slope):
+        s, a = torch.randn(40, 1, generator=g), torch.randn(40, 1, generator=g)
+        return TensorDict(obs=s, act=a, next=TensorDict(obs=s + slope * a, batch_size=[40]),
+                          batch_size=[40])
+
+    extra = {"steps": 50} if cls is MLPTransitionLikelihood else {}
+    lik = cls.from_datasets(sig, [data(1.0)], **keys, **extra)
+    lik.expand(lik.fit_task(data(-1.0)))
+    step = TensorDict(obs=torch.zeros(1), act=torch.ones(1), next=TensorDict(obs=torch.ones(1)))
+    assert lik.log_likelihood(step).argmax().item() == 0

@@ -104,6 +104,12 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
         keys = {k: v for k, v in kwargs.items() if k in KEY_ARGS}
         return cls.config_class.resolve(config, settings), keys
 
+    @property
+    def transition_keys(self) -> dict[str, NestedKey]:
+        """The keys the transitions are read from, as :meth:`TransitionSignal.split` takes them."""
+        return {"observation_key": self.observation_key, "action_key": self.action_key,
+                "reward_key": self.reward_key, "next_observation_key": self.next_observation_key}
+
     # -- evaluation ----------------------------------------------------------------------
     @abc.abstractmethod
     def _log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -164,3 +170,8 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
             raise ValueError(
                 "a transition likelihood needs at least one source task; the library is empty"
             )
+
+
+def _split_keys(keys: dict) -> dict:
+    """The transition keys among a likelihood's key arguments (``out_key`` is not read)."""
+    return {k: v for k, v in keys.items() if k != "out_key"}

@@ -37,7 +37,7 @@ import torch
 from tensordict import TensorDictBase
 
 from .._config import Config
-from .base import TransitionLikelihood
+from .base import TransitionLikelihood, _split_keys
 from .signal import TransitionSignal
 
 NoiseAt = Literal["conditioning", "prediction"]
@@ -208,9 +208,10 @@ def fit_hyperparameters(
         }
 
 
-def _fit_state(signal: TransitionSignal, dataset: TensorDictBase, config: GPConfig) -> dict:
+def _fit_state(signal: TransitionSignal, dataset: TensorDictBase, config: GPConfig,
+               keys: dict) -> dict:
     """A GP task state from transition data: the samples and the (fitted or given) hyperparameters."""
-    x, y = signal.split(dataset, dtype=torch.float64)
+    x, y = signal.split(dataset, dtype=torch.float64, **_split_keys(keys))
     if config.fit_hyperparameters:
         hyper = fit_hyperparameters(
             x, y, outputscale=config.outputscale, lengthscale=config.lengthscale,
@@ -285,12 +286,12 @@ class GPTransitionLikelihood(TransitionLikelihood):
         """Build from one transition tensordict (batch ``[N_j]``) per source task."""
         cls._check_not_empty(datasets)
         config, keys = cls._split_settings(config, kwargs)
-        states = [_fit_state(signal, d, config) for d in datasets]
+        states = [_fit_state(signal, d, config, keys) for d in datasets]
         return cls(signal, states, config=config, **keys)
 
     def fit_task(self, dataset: TensorDictBase) -> dict:
         """The task state of a new source task from its transitions (fitted if configured)."""
-        return _fit_state(self.signal, dataset, self._config)
+        return _fit_state(self.signal, dataset, self._config, self.transition_keys)
 
     def expand(self, model) -> GPTransitionLikelihood:
         state = model if isinstance(model, dict) else self.fit_task(model)

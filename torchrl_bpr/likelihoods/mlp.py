@@ -36,7 +36,7 @@ from torch import nn
 from torchrl.modules import MLP
 
 from .._config import Config
-from .base import TransitionLikelihood
+from .base import TransitionLikelihood, _split_keys
 from .signal import TransitionSignal
 
 _ACTIVATIONS = {"relu": (nn.ReLU, torch.relu), "tanh": (nn.Tanh, torch.tanh),
@@ -274,12 +274,12 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         """Fit one MLP per transition dataset (batch ``[N_j]``)."""
         cls._check_not_empty(datasets)
         config, keys = cls._split_settings(config, kwargs)
-        states = [_fit_task(signal, d, config) for d in datasets]
+        states = [_fit_task(signal, d, config, keys) for d in datasets]
         return cls(signal, states, config=config, **keys)
 
     def fit_task(self, dataset: TensorDictBase) -> dict:
         """The task state of a new source task fitted on its transitions."""
-        return _fit_task(self.signal, dataset, self._config)
+        return _fit_task(self.signal, dataset, self._config, self.transition_keys)
 
     def expand(self, model) -> MLPTransitionLikelihood:
         state = model if isinstance(model, dict) else self.fit_task(model)
@@ -418,10 +418,12 @@ def _fit_rows(dataset: TensorDictBase, fit_episode_ends: bool) -> TensorDictBase
 
 
 
-def _fit_task(signal: TransitionSignal, dataset: TensorDictBase, config: MLPConfig) -> dict:
-    """A task state fitted on ``dataset`` with the fit settings of ``config``."""
+def _fit_task(signal: TransitionSignal, dataset: TensorDictBase, config: MLPConfig,
+              keys: dict) -> dict:
+    """A task state fitted on ``dataset`` (read from ``keys``) with the settings of ``config``."""
     fit_args = {k: getattr(config, k) for k in _FIT_ARGS}
-    return fit_mlp(*signal.split(_fit_rows(dataset, config.fit_episode_ends)), **fit_args)
+    rows = _fit_rows(dataset, config.fit_episode_ends)
+    return fit_mlp(*signal.split(rows, **_split_keys(keys)), **fit_args)
 
 
 #: The settings of :class:`MLPConfig` that :func:`fit_mlp` takes.

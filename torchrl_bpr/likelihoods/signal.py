@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 
 _TARGETS = ("reward", "next_observation")
 
@@ -161,13 +161,23 @@ class TransitionSignal:
                 parts.append(nxt - observation.to(dtype) if self.delta else nxt)
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
 
-    def split(self, transitions: TensorDictBase, dtype=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(x, y) of a dataset of transitions (a tensordict with batch ``[N]``)."""
-        keys = ["observation", "action"]
+    def split(
+        self,
+        transitions: TensorDictBase,
+        dtype=None,
+        *,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        reward_key: NestedKey = ("next", "reward"),
+        next_observation_key: NestedKey = ("next", "observation"),
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x, y) of a dataset of transitions (a tensordict with batch ``[N]``), read from the
+        given keys (a likelihood passes the keys it was built with)."""
+        keys = [observation_key, action_key]
         if self.uses_reward:
-            keys.append(("next", "reward"))
+            keys.append(reward_key)
         if self.uses_next_observation:
-            keys.append(("next", "observation"))
+            keys.append(next_observation_key)
         missing = [k for k in keys if k not in transitions.keys(include_nested=True)]
         if missing:
             raise KeyError(f"transition data lacks the keys {missing} needed by the signal {self}")
@@ -175,12 +185,12 @@ class TransitionSignal:
             raise ValueError(
                 f"transition data must have one batch dimension [N], got {tuple(transitions.batch_size)}"
             )
-        obs = transitions.get("observation")
-        x = self.inputs(obs, transitions.get("action"), dtype=dtype)
+        obs = transitions.get(observation_key)
+        x = self.inputs(obs, transitions.get(action_key), dtype=dtype)
         y = self.targets_of(
             obs,
-            transitions.get(("next", "reward"), None),
-            transitions.get(("next", "observation"), None),
+            transitions.get(reward_key, None) if self.uses_reward else None,
+            transitions.get(next_observation_key, None) if self.uses_next_observation else None,
             dtype=dtype,
         )
         return x, y
