@@ -447,6 +447,62 @@ def _share(rate) -> str:
     return "-" if rate is None else f"{100 * rate:.0f}%"
 
 
+def _by_domain(kind: str) -> dict[str, dict]:
+    return {r["domain"]: r for r in load(kind)}
+
+
+def _belief_rule(r: dict) -> str:
+    cfg = r["config"]
+    if "belief_evidence_cap" not in cfg:
+        return "paper's rule (made before the cap existed)"
+    cap, floor = cfg["belief_evidence_cap"], cfg.get("belief_floor", 0.0)
+    parts = ["no cap (paper's rule)" if cap is None else f"cap {cap:g} nats"]
+    if floor:
+        parts.append(f"floor {floor:g}")
+    return ", ".join(parts)
+
+
+def _ours_cells(r: dict) -> list[str]:
+    m = r["methods"]["ours"]
+    ident = m.get("identification_steps_median")
+    rate = m.get("correct_source_rate")
+    return [f"{m['mean_return']:.2f} +- {m['stderr']:.2f}",
+            "-" if ident is None else f"{ident:g}", "-" if rate is None else f"{rate:.2f}"]
+
+
+def belief_rule_section() -> list[str]:
+    """The default evidence cap against the paper's exact rule (and a floor), per domain."""
+    default, paper, floor = _by_domain("reuse"), _by_domain("paper-rule"), _by_domain("floor")
+    lines = [
+        "## The belief's protection against one bad reading", "",
+        "By default the belief caps the evidence of one step at 100 nats (`BeliefTransform`'s",
+        "`evidence_cap`; docs/robustness.md), so that one outlier reading cannot rule the true",
+        "task out; the paper's rule has no cap. Ours, on the near targets, under each rule:", "",
+        "| Domain | belief rule | ours | identification steps (median) | correct source | "
+        "same numbers as the default | command |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    keys = ("mean_return", "stderr", "per_episode_mean", "identification_steps_median",
+            "correct_source_rate")
+    for domain, r in default.items():
+        name = DOMAIN_NAMES.get(domain, domain)
+        lines.append(f"| {name} | {_belief_rule(r)} | " + " | ".join(_ours_cells(r))
+                     + f" | - | `{r['config']['command']}` |")
+        for other in (paper.get(domain), floor.get(domain)):
+            if other is None:
+                continue
+            same = all(other["methods"]["ours"].get(k) == r["methods"]["ours"].get(k)
+                       for k in keys)
+            lines.append(f"| {name} | {_belief_rule(other)} | " + " | ".join(_ours_cells(other))
+                         + f" | {'yes' if same else 'no'} | `{other['config']['command']}` |")
+    not_rerun = [DOMAIN_NAMES.get(d, d) for d, r in default.items()
+                 if "belief_evidence_cap" not in r["config"]]
+    if not_rerun:
+        lines += ["", f"Not rerun with the cap: {', '.join(not_rerun)} (their libraries are not "
+                  "committed; the reuse rows above were made under the paper's rule)."]
+    return lines + [""]
+
+
 def page() -> str:
     lines = [
         "# Results", "",
@@ -454,6 +510,7 @@ def page() -> str:
         "`docs/results/`; do not edit by hand. Each table names the command that made it.", "",
     ]
     lines += reuse_section(load("reuse"))
+    lines += belief_rule_section()
     lines += sample_size_section(load("size"))
     lines += continual_section(load("continual"))
     lines += sources_section()
