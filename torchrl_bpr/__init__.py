@@ -6,7 +6,9 @@ The pieces (see ``docs/concepts.md``):
 - :class:`BeliefTransform`: the belief over source tasks, a torchrl ``Transform``.
 - :class:`BPRActorSelector`: acts with the policy of the most probable source task.
 - :class:`PolicyLibrary`: the source tasks, their policies and models; save, load, expand.
-- :mod:`torchrl_bpr.envs`: the paper's task families (imported on first use).
+- :mod:`torchrl_bpr.presets`: task families as data (:class:`TaskFamily`); the five built-ins
+  and :func:`register_domain` for your own.
+- :mod:`torchrl_bpr.envs`: the paper's task families as envs (imported on first use).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from .likelihoods import (
     TransitionSignal,
 )
 from .policies import make_policy
+from .presets import SourceTraining, TaskFamily, register_domain
 from .selector import BPRActorSelector
 
 __version__ = "0.1.0"
@@ -33,13 +36,16 @@ __all__ = [
     "MLPTransitionLikelihood",
     "PolicyLibrary",
     "SourceTask",
+    "SourceTraining",
+    "TaskFamily",
     "TransitionLikelihood",
     "TransitionSignal",
     "bayes_update",
     "make_policy",
+    "register_domain",
 ]
 
-_LAZY = ("envs", "trainers", "baselines", "harness", "continual")
+_LAZY = ("envs", "trainers", "baselines", "harness", "continual", "sources")
 
 
 def __getattr__(name):

@@ -36,27 +36,16 @@ avoid. The comparison favours the new policy (its evaluation has no belief to se
 window includes the episode in which the belief settled), so only a clear failure is
 discarded. ``admit_worse=True`` is the paper's unconditional expansion.
 
-Choice of the threshold (:func:`novelty_threshold`, :data:`NOVELTY_MARGIN`). The reference is
-``U_min``, the worst own-task return of the source policies (each policy evaluated on the task
-it was trained for, :func:`own_task_returns`): a reused policy on a target close to one of the
-sources should do about as well as that source's policy does at home, and the least good of
-them bounds what "about as well" can mean. The threshold is ``U_min - margin``, the margin in
-the domain's return units (as BPR's ``eps_U``): what a near target may cost beyond ``U_min`` is
-an absolute amount (steps off the goal, steps not balanced), not a fraction of ``U_min``. The
-margins sit in the gap between what near and far targets cost the library's policies:
-
-- nav2d 250. Measured with ``zoo/nav2d`` (own returns -31 to -66, so a threshold of about
-  -316), k = 2, the method's reuse with the fixed library: the paper's 12 near targets had
-  2-episode mean returns of -41 to -227 (the worst: (-7, -7.5), whose source policy stops
-  just outside the 0.5 goal radius and pays about 2 per step); its 4 far targets -592 to -928.
-  A margin proportional to ``U_min`` (e.g. ``2 U_min``, -132) flagged that near target.
-- cartpole 25 (returns in [0, 100]; about 70 for sources solved at 95+). Measured with
-  ``zoo/cartpole``: near targets 92 to 100; far F' = 8: 29 to 78 per episode (F' = -8 is less
-  far for that library: its -5 policy balances it in most episodes).
-- lunarlander 100 (sources solved at 200+; far targets bring them to about -33, Table 5);
-  ant 100 (returns are costs, about -50 right and -300 wrong; Table 5 BPR -288); humanoid 400
-  (about 1300 right, 340 with BPR on the far targets, Table 5). These three are not measured
-  here yet: check them against the library's near and far returns before relying on them.
+Choice of the threshold (:func:`novelty_threshold`, ``TaskFamily.novelty_margin``). The
+reference is ``U_min``, the worst own-task return of the source policies (each policy evaluated
+on the task it was trained for, :func:`own_task_returns`): a reused policy on a target close to
+one of the sources should do about as well as that source's policy does at home, and the least
+good of them bounds what "about as well" can mean. The threshold is ``U_min - margin``, the
+margin in the domain's return units (as BPR's ``eps_U``): what a near target may cost beyond
+``U_min`` is an absolute amount (steps off the goal, steps not balanced), not a fraction of
+``U_min``. The built-in families' margins (:mod:`torchrl_bpr.presets`) sit in the gap between
+what near and far targets cost their libraries' policies (``docs/history.md``: how they were
+measured).
 
 Choice of ``window`` (k = :data:`DEFAULT_WINDOW` = 2): one episode can be poor on a near target
 (the belief settles during it), and a learning phase is expensive, so one episode alone should
@@ -113,7 +102,6 @@ from .trainers._common import derive_seed
 
 __all__ = [
     "DEFAULT_WINDOW",
-    "NOVELTY_MARGIN",
     "ContinualAgent",
     "EpisodeRecord",
     "LearnedPolicy",
@@ -128,14 +116,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: ``margin`` of :func:`novelty_threshold` per domain, in return units (see the module docstring).
-NOVELTY_MARGIN: dict[str, float] = {
-    "nav2d": 250.0,
-    "cartpole": 25.0,
-    "lunarlander": 100.0,
-    "ant": 100.0,
-    "humanoid": 400.0,
-}
 #: k, the number of episodes whose mean return is compared with the threshold.
 DEFAULT_WINDOW = 2
 
@@ -147,7 +127,7 @@ def novelty_threshold(own_returns: Sequence[float] | torch.Tensor, margin: float
     Args:
         own_returns: the mean return of each source policy on its own source task.
         margin: how far below ``U_min`` the threshold lies, in return units
-            (:data:`NOVELTY_MARGIN`).
+            (``TaskFamily.novelty_margin``).
 
     Examples:
         >>> novelty_threshold([95.5, 100.0], margin=25.0)
@@ -162,18 +142,20 @@ def novelty_threshold(own_returns: Sequence[float] | torch.Tensor, margin: float
     return worst - float(margin)
 
 
-def default_margin(domain: str | None, own_returns=None, margin: float | None = None) -> float:
-    """``margin`` if given, else :data:`NOVELTY_MARGIN` of ``domain``, else a quarter of the
-    largest own-task return's size (at least 1), for a domain without a measured margin.
+def default_margin(domain, own_returns=None, margin: float | None = None) -> float:
+    """``margin`` if given, else the family's ``novelty_margin`` (``domain``: a name,
+    ``"module:ATTR"`` or a :class:`~torchrl_bpr.presets.TaskFamily`), else a quarter of the
+    largest own-task return's size (at least 1), for a family without a measured margin.
 
     Examples:
-        >>> default_margin("nav2d"), default_margin("other", [40.0, 80.0])
+        >>> default_margin("nav2d"), default_margin(None, [40.0, 80.0])
         (250.0, 20.0)
     """
     if margin is not None:
         return float(margin)
-    if domain in NOVELTY_MARGIN:
-        return NOVELTY_MARGIN[domain]
+    family_margin = None if domain is None else envs.get_domain(domain).novelty_margin
+    if family_margin is not None:
+        return float(family_margin)
     if own_returns is None:
         raise ValueError(f"no novelty margin for domain {domain!r}: pass margin or own returns")
     own = torch.as_tensor(own_returns, dtype=torch.float64)
@@ -435,7 +417,7 @@ class ContinualAgent:
     Keyword Args:
         threshold: the novelty threshold; ``None``: :func:`novelty_threshold` of the library's
             own-task returns (:func:`own_task_returns`) with ``margin``.
-        margin: in return units; default :func:`default_margin` (:data:`NOVELTY_MARGIN`).
+        margin: in return units; default :func:`default_margin` (``TaskFamily.novelty_margin``).
         window: k, episodes averaged by the :class:`NoveltyDetector`.
         samples: N, transitions of the new task collected for its model (and kept in the library).
         model_samples: how many of them (the first) the model is fitted on (default all).
@@ -751,9 +733,10 @@ class ContinualAgent:
         run.identification_steps = float(steps[0])
 
     def _new_name(self, k: int) -> str:
-        while f"{self.domain}-learned-{k}" in self.library.names:
+        prefix = envs.get_domain(self.domain).name  # the family's name, not a module:ATTR spec
+        while f"{prefix}-learned-{k}" in self.library.names:
             k += 1
-        return f"{self.domain}-learned-{k}"
+        return f"{prefix}-learned-{k}"
 
     def _log_episode(self, target_index: int, record: EpisodeRecord) -> None:
         self.episode_count += 1

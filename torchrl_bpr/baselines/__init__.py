@@ -14,7 +14,7 @@ between episodes, and an optional env transform (:meth:`ReuseSelector.make_trans
 from __future__ import annotations
 
 from .base import EpisodicSelector, FixedSelector, ReuseSelector, act_with, argmax_with_ties
-from .bpr import EPS_U, BPRSelector, auto_eps_u, default_eps_u
+from .bpr import BPRSelector, auto_eps_u, default_eps_u
 from .ops_drl import OPSDRLSelector
 from .oracle import OracleSelector, oracle_choice
 from .ours import BeliefSelector
@@ -23,7 +23,6 @@ from .pr_drl import PRDRLSelector, running_mean_update, stable_softmax
 __all__ = [
     "BPRSelector",
     "BeliefSelector",
-    "EPS_U",
     "EpisodicSelector",
     "FixedSelector",
     "OPSDRLSelector",

@@ -14,23 +14,13 @@ the first episode it plays the policy that is best on average over the sources, 
 ``argmax`` of a uniform belief would play an arbitrary index. ``"probability_of_improvement"``
 is BPR-PI (Rosman et al. 2016) and ``"argmax"`` plays the policy of the most probable source.
 
-Choice of eps_U (:data:`EPS_U`). Only its size relative to the gaps between the mu_U entries
-of one policy matters. Too small, and one return that a near (not identical) target shifts away
-from its source's mu_U hands the belief to whichever source's mu_U happens to be closest, with
-near-certainty; too large, and one episode tells nothing. The defaults are about the return a
-near target moves a good source policy by, which is also about 5-10% of the range of a domain's
-returns (the paper's Table 1 scales). They are in the units of the return BPR sees, the
-discounted return (the harness's gamma 0.99 shrinks a 100-step return by about a third, which
-these round numbers absorb):
-
-- nav2d 50: returns run from about -40 (the right policy) to -1500 (a wrong one, 100 steps far
-  from the goal); a target 0.5 from its source changes the right policy's return by up to a few
-  tens (a missed 0.5 goal radius costs 0.5 a step for the rest of the episode).
-- cartpole 10: returns lie in [0, 100] (+1 per balanced step, 100 steps); a 0.5 N change of the
-  extra force moves a good policy's return by a few steps.
-- lunarlander 50: returns span roughly -200 to +280 and a landing's return varies by tens.
-- ant 20: returns about -50 (right) to -300 (wrong), as the paper's Table 3.
-- humanoid 100: returns of about 300 to 1300, spread by falls and the goal bonus.
+Choice of eps_U (``TaskFamily.eps_u``). Only its size relative to the gaps between the mu_U
+entries of one policy matters. Too small, and one return that a near (not identical) target
+shifts away from its source's mu_U hands the belief to whichever source's mu_U happens to be
+closest, with near-certainty; too large, and one episode tells nothing. The built-in families'
+values (:mod:`torchrl_bpr.presets`) are about the return a near target moves a good source
+policy by, about 5-10% of the range of a domain's returns, in the units of the discounted
+return BPR sees.
 
 ``eps_u="auto"`` in the harness takes 10% of the spread of the estimated mu_U table instead.
 
@@ -55,18 +45,10 @@ from typing import Literal
 
 import torch
 
+from ..presets import get_family
 from .base import EpisodicSelector
 
-__all__ = ["BPRSelector", "EPS_U", "auto_eps_u", "default_eps_u"]
-
-#: eps_U per domain, in return units (see the module docstring for the reasons).
-EPS_U: dict[str, float] = {
-    "nav2d": 50.0,
-    "cartpole": 10.0,
-    "lunarlander": 50.0,
-    "ant": 20.0,
-    "humanoid": 100.0,
-}
+__all__ = ["BPRSelector", "auto_eps_u", "default_eps_u"]
 
 Selection = Literal["expected_return", "probability_of_improvement", "argmax"]
 
@@ -83,12 +65,19 @@ def auto_eps_u(performance: torch.Tensor, fraction: float = 0.1) -> float:
     return max(fraction * spread, 1e-3)
 
 
-def default_eps_u(domain: str | None, performance: torch.Tensor | None = None) -> float:
-    """:data:`EPS_U` of ``domain``, else :func:`auto_eps_u` of ``performance``."""
-    if domain in EPS_U:
-        return EPS_U[domain]
+def default_eps_u(domain, performance: torch.Tensor | None = None) -> float:
+    """The family's ``eps_u`` (``domain``: a name, ``"module:ATTR"`` or a
+    :class:`~torchrl_bpr.presets.TaskFamily`), else :func:`auto_eps_u` of ``performance``.
+
+    Examples:
+        >>> default_eps_u("cartpole")
+        10.0
+    """
+    eps_u = None if domain is None else get_family(domain).eps_u
+    if eps_u is not None:
+        return float(eps_u)
     if performance is None:
-        raise ValueError(f"no default eps_U for domain {domain!r}; pass eps_u or a performance table")
+        raise ValueError(f"no eps_U for domain {domain!r}; pass eps_u or a performance table")
     return auto_eps_u(performance)
 
 
@@ -101,7 +90,7 @@ class BPRSelector(EpisodicSelector):
             source task tau (the performance model, which is also the observation model's mean).
 
     Keyword Args:
-        eps_u: the observation model's standard deviation eps_U (see :data:`EPS_U`).
+        eps_u: the observation model's standard deviation eps_U (``TaskFamily.eps_u``).
         selection: ``"expected_return"`` (default, paper Eq. 2), ``"probability_of_improvement"``
             (BPR-PI) or ``"argmax"`` (policy j of the most probable task j; needs
             ``n_tasks == n_policies``).

@@ -1,9 +1,9 @@
-"""The paper's five task families as gymnasium envs, and their TorchRL builders.
+"""The paper's five task families as gymnasium envs, and the TorchRL builders of any family.
 
-Importing this package registers the gymnasium ids (``torchrl_bpr/Nav2d-v0``,
-``torchrl_bpr/CartPoleForce-v0``, ``torchrl_bpr/LunarLanderPower-v0``, ``torchrl_bpr/AntNav-v0``,
-``torchrl_bpr/HumanoidNav-v0``). It depends only on gymnasium, mujoco, box2d, torch and torchrl,
-not on the rest of ``torchrl_bpr``.
+Importing this package registers the gymnasium ids of the registered families
+(``torchrl_bpr/Nav2d-v0``, ``torchrl_bpr/CartPoleForce-v0``, ``torchrl_bpr/LunarLanderPower-v0``,
+``torchrl_bpr/AntNav-v0``, ``torchrl_bpr/HumanoidNav-v0``). What a family is (ids, task lists,
+signal, dims, training settings) lives in :mod:`torchrl_bpr.presets`; the env classes live here.
 
 Examples:
     >>> from torchrl_bpr import envs
@@ -15,8 +15,7 @@ Examples:
 
 from __future__ import annotations
 
-from ._domains import DOMAINS, ENV_IDS, DomainInfo, get_domain
-from ._factory import ENTRY_POINTS, make, make_gym, register_envs
+from ._factory import get_domain, make, make_gym, register_envs
 from .ant import AntNavEnv, ant_xml_with_gear
 from .cartpole import CartPoleForceEnv
 from .humanoid import HumanoidNavEnv
@@ -26,12 +25,8 @@ from .nav2d import Nav2dEnv
 register_envs()
 
 __all__ = [
-    "DOMAINS",
-    "ENTRY_POINTS",
-    "ENV_IDS",
     "AntNavEnv",
     "CartPoleForceEnv",
-    "DomainInfo",
     "HumanoidNavEnv",
     "LunarLanderPowerEnv",
     "Nav2dEnv",

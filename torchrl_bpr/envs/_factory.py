@@ -1,5 +1,8 @@
 """Registration of the gymnasium ids and the ``make`` / ``make_gym`` factories.
 
+A domain is any spec :func:`torchrl_bpr.presets.get_family` resolves: a registered family name
+or ``"module:ATTR"``.
+
 Examples:
     >>> from torchrl_bpr.envs import make
     >>> env = make("ant", goal=(1.0, 1.0), gear=50.0, seed=0)
@@ -15,55 +18,56 @@ import gymnasium as gym
 import torch
 from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
 
-from ._domains import DOMAINS, get_domain
+from ..presets import TaskFamily, get_family, registered_names
 
-__all__ = ["ENTRY_POINTS", "make", "make_gym", "register_envs"]
+__all__ = ["get_domain", "make", "make_gym", "register_envs"]
 
-#: gymnasium entry points, keyed by domain name. Strings (not classes) so that a registry spec
-#: stays picklable and a spawned worker only imports what it builds.
-ENTRY_POINTS: dict[str, str] = {
-    "nav2d": "torchrl_bpr.envs.nav2d:Nav2dEnv",
-    "cartpole": "torchrl_bpr.envs.cartpole:CartPoleForceEnv",
-    "lunarlander": "torchrl_bpr.envs.lunarlander:LunarLanderPowerEnv",
-    "ant": "torchrl_bpr.envs.ant:AntNavEnv",
-    "humanoid": "torchrl_bpr.envs.humanoid:HumanoidNavEnv",
-}
+
+def get_domain(domain: str | TaskFamily) -> TaskFamily:
+    """The :class:`~torchrl_bpr.presets.TaskFamily` of a domain
+    (:func:`torchrl_bpr.presets.get_family`).
+
+    Raises:
+        ValueError: for an unknown name; the message lists the valid ones.
+
+    Examples:
+        >>> from torchrl_bpr.envs import get_domain
+        >>> get_domain("cartpole").sources
+        [{'force': 5.0}, {'force': -5.0}]
+    """
+    return get_family(domain)
 
 
 def register_envs() -> None:
-    """Registers the five ids with gymnasium; calling it again is a no-op.
+    """Registers the gymnasium ids of the registered families that have an entry point (each
+    with a ``TimeLimit`` of its ``max_steps``); calling it again is a no-op.
 
-    Runs on ``import torchrl_bpr.envs``. Each id gets a ``TimeLimit`` of the domain's
-    ``max_steps`` (the paper's ``M``).
+    Runs on ``import torchrl_bpr.envs``; :func:`make` and :func:`make_gym` register a family's
+    id themselves, so a family registered later needs no call.
     """
-    for name, info in DOMAINS.items():
-        if info.env_id in gym.registry:
-            continue
-        gym.register(
-            id=info.env_id,
-            entry_point=ENTRY_POINTS[name],
-            max_episode_steps=info.max_steps,
-        )
+    for name in registered_names():
+        get_family(name).register_env()
 
 
-def _task_kwargs(domain: str, task_params: dict[str, Any]) -> dict[str, Any]:
-    info = get_domain(domain)
-    missing = [p for p in info.param_names if p not in task_params]
+def _task_kwargs(family: TaskFamily, task_params: dict[str, Any]) -> dict[str, Any]:
+    missing = [p for p in family.param_names if p not in task_params]
     if missing:
         raise TypeError(
-            f"Domain {domain!r} needs the task parameters {info.param_names}; missing {missing}. "
-            f"Example: {info.sources[0]}."
+            f"Domain {family.name!r} needs the task parameters {family.param_names}; missing "
+            f"{missing}. Example: {family.sources[0]}."
         )
     # Lists (e.g. from JSON) become tuples: the constructors accept both, tuples print better.
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in task_params.items()}
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in task_params.items()}
+    return {**family.gym_kwargs(), **kwargs}
 
 
-def make_gym(domain: str, **task_params: Any) -> gym.Env:
+def make_gym(domain: str | TaskFamily, **task_params: Any) -> gym.Env:
     """Builds the raw gymnasium env of a task (with gymnasium's usual wrappers).
 
     Args:
-        domain: one of ``"nav2d"``, ``"cartpole"``, ``"lunarlander"``, ``"ant"``, ``"humanoid"``.
-        **task_params: the domain's task parameters (all of ``DomainInfo.param_names``), plus
+        domain: a family name (``"nav2d"``, ``"cartpole"``, ...), ``"module:ATTR"`` or a
+            :class:`~torchrl_bpr.presets.TaskFamily`.
+        **task_params: the family's task parameters (all of ``TaskFamily.param_names``), plus
             any other constructor or ``gymnasium.make`` keyword (``render_mode``,
             ``max_episode_steps``, ...).
 
@@ -73,12 +77,13 @@ def make_gym(domain: str, **task_params: Any) -> gym.Env:
         >>> env.unwrapped.extra_force, env.spec.max_episode_steps
         (5.0, 100)
     """
-    info = get_domain(domain)
-    return gym.make(info.env_id, **_task_kwargs(domain, task_params))
+    family = get_family(domain)
+    family.register_env()
+    return gym.make(family.env_id, **_task_kwargs(family, task_params))
 
 
 def make(
-    domain: str,
+    domain: str | TaskFamily,
     *,
     device: torch.device | str | None = None,
     seed: int | None = None,
@@ -92,12 +97,12 @@ def make(
     ``Discrete`` space. Append further transforms with ``env.append_transform(...)``.
 
     Args:
-        domain: one of ``"nav2d"``, ``"cartpole"``, ``"lunarlander"``, ``"ant"``, ``"humanoid"``.
+        domain: a family name, ``"module:ATTR"`` or a :class:`~torchrl_bpr.presets.TaskFamily`.
 
     Keyword Args:
         device: device of the TorchRL env.
         seed: if given, ``env.set_seed(seed)``.
-        **task_params: the domain's task parameters (all of ``DomainInfo.param_names``) and any
+        **task_params: the family's task parameters (all of ``TaskFamily.param_names``) and any
             other keyword for the env constructor or ``GymEnv``.
 
     Examples:
@@ -107,8 +112,9 @@ def make(
         >>> td["next", "observation"].dtype, td["next", "reward"].shape
         (torch.float32, torch.Size([3, 1]))
     """
-    info = get_domain(domain)
-    base = GymEnv(info.env_id, device=device, **_task_kwargs(domain, task_params))
+    family = get_family(domain)
+    family.register_env()
+    base = GymEnv(family.env_id, device=device, **_task_kwargs(family, task_params))
     transforms = []
     if any(spec.dtype == torch.float64 for spec in base.observation_spec.values(True, True)):
         transforms.append(DoubleToFloat())

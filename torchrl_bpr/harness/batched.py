@@ -39,7 +39,7 @@ def make_batched_env(
 
     Args:
         domain: a domain of :mod:`torchrl_bpr.envs`.
-        tasks: the task parameters of each sub-env (dicts of ``DomainInfo.param_names``).
+        tasks: the task parameters of each sub-env (dicts of ``TaskFamily.param_names``).
 
     Keyword Args:
         seed: seeds the sub-envs, each differently (``seed + i`` for sub-env i of the vector

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .. import envs
+from ..presets import domain_help, get_family
 from .results import load_targets, read_manifest
 
 __all__ = [
@@ -38,6 +39,8 @@ __all__ = [
     "check_stored_transitions",
     "check_targets",
     "discount",
+    "domain",
+    "domain_help",
     "finite_float",
     "fraction",
     "non_negative_int",
@@ -48,6 +51,17 @@ __all__ = [
     "positive_float_or_none",
     "positive_int",
 ]
+
+
+def domain(text: str) -> str:
+    """A task family spec (a registered name or ``module:ATTR``, see
+    :func:`torchrl_bpr.presets.get_family`), checked to resolve; returned as given, since that
+    string is what a library records and a later recipe call resolves again."""
+    try:
+        get_family(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
 
 
 def _int(text: str, low: int) -> int:

@@ -146,7 +146,7 @@ def performance_model(
 def nearest_source(domain: str, targets: Sequence[dict], sources: Sequence[dict]) -> torch.Tensor:
     """``[n_targets]`` index of the source nearest each target in scaled parameter space.
 
-    Each coordinate of ``DomainInfo.as_vector`` is divided by its standard deviation over the
+    Each coordinate of ``TaskFamily.as_vector`` is divided by its standard deviation over the
     sources (1 where they all agree), so goals in metres and gears in hundreds weigh alike.
 
     Examples:
@@ -260,7 +260,7 @@ def reuse_experiment(
         seed: seeds envs and the methods' draws.
         gamma: discount of the returns the episodic baselines learn from.
         bpr_model_episodes: episodes per (source task, policy) for BPR's model (paper: 100).
-        eps_u: BPR's eps_U; ``None``: :data:`~torchrl_bpr.baselines.EPS_U` of the domain;
+        eps_u: BPR's eps_U; ``None``: the family's ``eps_u`` (``TaskFamily.eps_u``);
             ``"auto"``: 10% of the spread of the model's means.
         bpr_selection: BPR's policy choice (see :class:`~torchrl_bpr.baselines.BPRSelector`).
         oracle_episodes: episodes per (target, policy) in the oracle's evaluation.

@@ -1,5 +1,5 @@
 """What the experiment recipes share: loading a library and targets, the ``results.json`` shape
-(``shared/DESIGN.md``), and the paper-style tables.
+(``docs/results_format.md``), and the paper-style tables.
 
 Examples:
     >>> from torchrl_bpr.harness.results import format_method_table
@@ -20,10 +20,11 @@ from typing import Any, Sequence
 from .. import envs
 from .._io import atomic_torch_save, atomic_write_text, inside, load_torch, sha256_file
 from ..library import PolicyLibrary
+from ..presets import get_family, same_family
 
 __all__ = [
-    "DOMAIN_NAMES",
     "METHOD_NAMES",
+    "display_name",
     "format_method_table",
     "format_row_table",
     "load_library",
@@ -36,9 +37,7 @@ __all__ = [
     "write_results",
 ]
 
-#: How the paper's tables name the domains and methods.
-DOMAIN_NAMES = {"nav2d": "2-D Navigation", "cartpole": "CartPole", "lunarlander": "LunarLander",
-                "ant": "Ant-Navigation", "humanoid": "Humanoid-Navigation"}
+#: How the paper's tables name the methods.
 METHOD_NAMES = {"pr_drl": "PR-DRL", "ops_drl": "OPS-DRL", "bpr": "BPR", "ours": "Our method",
                 "oracle": "Oracle"}
 #: The paper's column order (Table 1), the oracle last.
@@ -48,6 +47,20 @@ REQUIRED_TOP = {"domain": str, "recipe": str, "episodes": int, "trials": int, "t
                 "methods": dict, "config": dict, "wall_seconds": (int, float)}
 REQUIRED_METHOD = ("mean_return", "stderr", "per_episode_mean")
 REQUIRED_OURS = ("identification_steps_median", "correct_source_rate")
+
+
+def display_name(domain: str) -> str:
+    """How tables name a domain: its family's ``display_name``, or ``domain`` itself when it
+    names no family.
+
+    Examples:
+        >>> display_name("nav2d"), display_name("not-a-family")
+        ('2-D Navigation', 'not-a-family')
+    """
+    try:
+        return get_family(domain).display_name
+    except ValueError:
+        return domain
 
 
 def read_manifest(domain: str | None, path: str | os.PathLike | None = None) -> dict:
@@ -73,8 +86,9 @@ def read_manifest(domain: str | None, path: str | os.PathLike | None = None) -> 
         raise ValueError(f"{manifest_path} is corrupt: {err}") from err
     if not isinstance(manifest, dict) or not isinstance(manifest.get("tasks"), list):
         raise ValueError(f"{manifest_path} is not a policy library manifest")
-    if domain is not None and manifest.get("domain") not in (None, domain):
-        raise ValueError(f"{path} holds a {manifest['domain']!r} library, not {domain!r}")
+    recorded = manifest.get("domain")
+    if domain is not None and recorded is not None and not same_family(recorded, domain):
+        raise ValueError(f"{path} holds a {recorded!r} library, not {domain!r}")
     return manifest
 
 
@@ -84,7 +98,7 @@ def load_library(domain: str, path: str | os.PathLike | None = None) -> PolicyLi
     path = Path(path) if path is not None else Path("zoo") / domain
     read_manifest(domain, path)
     library = PolicyLibrary.load(path)
-    if library.domain not in (None, domain):
+    if library.domain is not None and not same_family(library.domain, domain):
         raise ValueError(f"{path} holds a {library.domain!r} library, not {domain!r}")
     return library
 
@@ -93,7 +107,7 @@ def load_targets(domain: str, path: str | os.PathLike | None = None) -> list[dic
     """The target tasks: the paper's near targets of ``domain``, or a JSON list from ``path``.
 
     The file holds a list whose entries are task dicts (``{"goal": [10.5, 10]}``) or flat
-    vectors in ``DomainInfo.param_names`` order (``[10.5, 10]``; Ant: ``[1.1, 1.1, 60]``).
+    vectors in ``TaskFamily.param_names`` order (``[10.5, 10]``; Ant: ``[1.1, 1.1, 60]``).
     """
     info = envs.get_domain(domain)
     if path is None:
@@ -267,7 +281,7 @@ def format_method_table(by_domain: dict[str, dict[str, dict]], order: Sequence[s
     """The paper's Table 1: a row per domain, a column per method, ``mean ± stderr``."""
     present = [m for m in order if any(m in methods for methods in by_domain.values())]
     header = ["Method", *(METHOD_NAMES.get(m, m) for m in present)]
-    rows = [[DOMAIN_NAMES.get(d, d), *(_pm(methods[m]) if m in methods else "-" for m in present)]
+    rows = [[display_name(d), *(_pm(methods[m]) if m in methods else "-" for m in present)]
             for d, methods in by_domain.items()]
     return _table(header, rows)
 

@@ -23,8 +23,12 @@ from .registry import domain_help, get_family, register_domain, registered_names
 
 for _module in (nav2d, cartpole, lunarlander, ant, humanoid):
     register_domain(_module.FAMILY)
+#: The names of the built-in families (the paper's five), in the paper's order.
+BUILTIN_NAMES: tuple[str, ...] = tuple(m.FAMILY.name
+                                       for m in (nav2d, cartpole, lunarlander, ant, humanoid))
 
 __all__ = [
+    "BUILTIN_NAMES",
     "SIGNAL_TARGETS",
     "SourceTraining",
     "TaskFamily",

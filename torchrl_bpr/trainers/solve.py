@@ -32,7 +32,7 @@ def evaluate_policy(
     """Deterministic episodes of ``policy`` in ``make_env()``'s task (episode e seeded
     ``seed + e``): ``mean_return``, ``returns``, ``terminated_rate`` (episodes the task ended:
     goal reached, or a fall), ``mean_length``; with ``success_key``, the gymnasium ``info``
-    entry that says the goal was reached (``DomainInfo.success_key``), also ``success_rate``
+    entry that says the goal was reached (``TaskFamily.success_key``), also ``success_rate``
     (episodes whose last step has it set), read by torchrl's ``default_info_dict_reader``."""
     returns, ended, succeeded, lengths = [], [], [], []
     env = make_env()
