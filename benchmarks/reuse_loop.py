@@ -52,17 +52,15 @@ from torchrl_bpr import (
     BPRActorSelector,
     GPTransitionLikelihood,
     MLPTransitionLikelihood,
-    TransitionSignal,
     envs,
     make_policy,
 )
-from torchrl_bpr.harness import make_batched_env
+from torchrl_bpr.harness import cli, make_batched_env
+from torchrl_bpr.presets import domain_help
+from torchrl_bpr.sources import transition_signal
 from torchrl_bpr.trainers import collect_transitions
 
-DOMAINS = ("nav2d", "cartpole", "lunarlander", "ant")
-# Source-policy architectures of recipes/train_sources.py (what the shipped libraries hold).
-POLICY_CELLS = {"nav2d": (128, 128), "cartpole": (64, 64), "lunarlander": (256, 256),
-                "ant": (256, 256)}
+DOMAINS = ("nav2d", "cartpole", "lunarlander", "ant")  # the default selection (any family runs)
 FULL = dict(num_tasks=4, gp_samples=200, mlp_cells=(256, 256), mlp_steps=200, mlp_samples=200,
             frames=3000, frames_per_batch=100, warmup_frames=300, repeats=5, policy_cells=None,
             batches=(1, 16))
@@ -87,10 +85,10 @@ def policy_config(domain: str, env, cells) -> dict:
 def build_library(domain: str, cfg: dict, seed: int = 0):
     """(signal, policies, GP likelihood, MLP likelihood, target task) of a synthetic library."""
     info = envs.get_domain(domain)
-    signal = TransitionSignal(info.observation_dim, info.action_dim, targets=info.signal,
-                              discrete=info.discrete_actions)
+    signal = transition_signal(domain)
     probe = envs.make(domain, **info.sources[0])
-    pcfg = policy_config(domain, probe, cfg["policy_cells"] or POLICY_CELLS[domain])
+    # The family's source-policy architecture (what its libraries hold).
+    pcfg = policy_config(domain, probe, cfg["policy_cells"] or info.training.num_cells)
     probe.close()
     policies, datasets = [], []
     for j in range(cfg["num_tasks"]):
@@ -290,7 +288,8 @@ def main(argv=None):
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--quick", action="store_true", help="tiny configuration (the tests use it)")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
+    p.add_argument("--domains", nargs="+", type=cli.domain, default=list(DOMAINS),
+                   help=domain_help())
     p.add_argument("--frames", type=int, default=None, help="timed frames per run")
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--batches", type=int, nargs="+", default=None, help="env batch sizes B")

@@ -15,8 +15,9 @@ import json
 import sys
 from pathlib import Path
 
-from torchrl_bpr.harness.results import DOMAIN_NAMES, METHOD_NAMES
+from torchrl_bpr.harness.results import METHOD_NAMES, display_name
 from torchrl_bpr.harness.results import TABLE_ORDER as REUSE_ORDER
+from torchrl_bpr.presets import BUILTIN_NAMES
 
 DOCS = Path(__file__).resolve().parent
 RESULTS = DOCS / "results"
@@ -47,7 +48,7 @@ def reuse_section(runs: list[dict]) -> list[str]:
         for m in REUSE_ORDER:
             s = r["methods"].get(m)
             cells.append(f"{s['mean_return']:.2f} +- {s['stderr']:.2f}" if s else "-")
-        lines.append(f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} | " + " | ".join(cells) + " |")
+        lines.append(f"| {display_name(r['domain'])} | " + " | ".join(cells) + " |")
     lines += ["", "What the issue asks of the method, per domain:", "",
               "| Domain | ours vs oracle (of the oracle's magnitude) | correct source | "
               "identification steps (median) | ours > BPR > max(PR-DRL, OPS-DRL) |",
@@ -58,14 +59,14 @@ def reuse_section(runs: list[dict]) -> list[str]:
         rank = m["ours"]["mean_return"] > m["bpr"]["mean_return"] > max(
             m["pr_drl"]["mean_return"], m["ops_drl"]["mean_return"])
         lines.append(
-            f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} | {100 * gap:.1f}% | "
+            f"| {display_name(r['domain'])} | {100 * gap:.1f}% | "
             f"{100 * m['ours']['correct_source_rate']:.0f}% | "
             f"{m['ours']['identification_steps_median']:g} | {'yes' if rank else 'no'} |")
     lines.append("")
     for r in runs:
         c = r["config"]
         lines += [
-            f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
+            f"### {display_name(r['domain'])}", "",
             f"`{c['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets, library `{c['library']}`, {r['wall_seconds']:.0f} s on "
             "the 2-core CPU machine)", "",
@@ -120,7 +121,7 @@ def sample_size_section(runs: list[dict]) -> list[str]:
         sizes = r["sample_sizes"]
         m = r["methods"]
         lines += [
-            f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
+            f"### {display_name(r['domain'])}", "",
             f"`{r['config']['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets; the {_model_kind(r)} refitted on the first N samples of "
             f"each task{_left_out(r)})", "",
@@ -167,20 +168,20 @@ def continual_section(runs: list[dict]) -> list[str]:
     for r in runs:
         m = r["methods"]
         lines.append(
-            f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} ({_targets(r)}) | "
+            f"| {display_name(r['domain'])} ({_targets(r)}) | "
             f"{m['bpr']['final_return']:.2f} +- {m['bpr']['final_stderr']:.2f} | "
             f"{m['ours']['final_return']:.2f} +- {m['ours']['final_stderr']:.2f} | "
             f"{_final(m.get('scratch'))} | "
             f"{r['replay']['final_return']:.2f} | {_learning_rate(r)} | "
             f"{_steps(m['ours']['identification_steps_median'])} |")
     lines.append("")
-    missing = [name for domain, name in DOMAIN_NAMES.items()
+    missing = [display_name(domain) for domain in BUILTIN_NAMES
                if domain not in {r["domain"] for r in runs}]
     if missing:
         lines += [f"Not run yet: {', '.join(missing)} (`python recipes/continual.py --domain D "
                   "--out DIR`).", ""]
     for r in runs:
-        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}: {_targets(r)}", "",
+        lines += [f"### {display_name(r['domain'])}: {_targets(r)}", "",
                   f"`{r['config']['command']}` (threshold {r['threshold']:.1f}, window "
                   f"{r['config']['window']} episodes; {_learning_cost(r)})", ""]
         if r["domain"] in CONTINUAL_NOTES:
@@ -376,7 +377,7 @@ def sources_section() -> list[str]:
     lines = ["## Source libraries (`zoo/`)", "",
              "Each source policy evaluated deterministically in its own task (10 episodes).", ""]
     for r in source_records():
-        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "", f"`{r['command']}`", ""]
+        lines += [f"### {display_name(r['domain'])}", "", f"`{r['command']}`", ""]
         if r["domain"] in SOURCE_NOTES:
             lines += [SOURCE_NOTES[r["domain"]], ""]
         goal = any("success_rate" in src for src in r["sources"])

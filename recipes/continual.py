@@ -9,7 +9,7 @@ target tasks in order (default: the paper's far targets of the domain), starting
 library (default ``zoo/<domain>``) and growing it: on each target it plays ``--episodes`` (K)
 reuse episodes; after each one the mean return of the last ``--window`` (k) is compared with
 the novelty threshold, and below it a learning phase trains a new policy on the target (the
-source policies' trainer and budget, ``recipes/train_sources.py`` DEFAULTS), collects its
+source policies' trainer and budget, the family's ``SourceTraining``), collects its
 transitions under every library policy, fits its model, expands the library and saves it
 (``OUT/libraries/trial-<r>``), then goes back to reuse with a fresh belief. A new policy that
 evaluates below the window mean that started its learning phase is discarded instead (a failed
@@ -25,8 +25,8 @@ The comparison, as Table 5 (the *final* received return, episode K):
   (the best fixed-library policy per target in hindsight): the negative transfer a fixed
   library cannot avoid.
 
-Writes ``OUT/results.json`` (``shared/DESIGN.md`` shape plus ``per_target``, ``runs``,
-``events``), ``OUT/returns.png`` (return per episode per target, the learning phases marked),
+Writes ``OUT/results.json`` (the shape of ``docs/results_format.md`` plus ``per_target``,
+``runs``, ``events``), ``OUT/returns.png`` (return per episode per target, the learning phases marked),
 ``OUT/logs/trial-<r>/`` (torchrl CSV logs and ``events.jsonl``), ``OUT/libraries/trial-<r>/``
 (each grown library) and trainer checkpoints under ``--work`` (default ``OUT/work``), from
 which an interrupted run resumes its training.
@@ -43,12 +43,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import importlib.util
 import math
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import torch
 
@@ -56,7 +54,6 @@ from torchrl_bpr import PolicyLibrary, envs
 from torchrl_bpr.continual import (
     DEFAULT_WINDOW,
     ContinualAgent,
-    TrainerLearner,
     default_margin,
     novelty_threshold,
     own_task_returns,
@@ -74,7 +71,8 @@ from torchrl_bpr.harness.results import (
     write_results,
 )
 from torchrl_bpr.harness.stats import summarise_returns
-from torchrl_bpr.trainers import DQNConfig, TD3Config
+from torchrl_bpr.presets import SourceTraining, domain_help
+from torchrl_bpr.sources import source_learner
 from torchrl_bpr.trainers._common import derive_seed
 
 # -- hyperparameters -----------------------------------------------------------------------------
@@ -83,7 +81,7 @@ TRIALS = 10  # independent runs of the agent over the target sequence (paper: 10
 SEED = 0
 GAMMA = 0.99  # discount of the returns BPR learns from (as recipes/reuse.py)
 WINDOW = DEFAULT_WINDOW  # k: episodes whose mean return is compared with the threshold
-MARGIN = None  # threshold = U_min - margin (return units); None -> continual.NOVELTY_MARGIN
+MARGIN = None  # threshold = U_min - margin (return units); None -> the family's novelty_margin
 THRESHOLD = None  # an absolute threshold instead (overrides MARGIN)
 THRESHOLD_EPISODES = 5  # episodes per source policy on its own task, for U_min
 MAX_LEARNING_PHASES = 1  # per target
@@ -92,10 +90,9 @@ HINDSIGHT_EPISODES = 1  # per library policy, for the correct source of a target
 BPR_MODEL_EPISODES = 100  # BPR's performance model (paper: 100)
 ORACLE_EPISODES = 5  # the fixed library's hindsight evaluation
 THREADS = 1  # the machine is shared; the envs are tiny
-# Training of a new policy (and of scratch): the source policies' settings, DEFAULTS[domain] of
-# recipes/train_sources.py (algo, frames, max_frames, lr, num_cells, samples, model_samples,
-# exploration, eval_episodes); "train until solved" as there. --smoke replaces them with these
-# (and trains for --frames only, unless --max-frames is given).
+# Training of a new policy (and of scratch): the source policies' settings, the family's
+# SourceTraining; "train until solved" as there. --smoke replaces them with these (and trains
+# for --frames only, unless --max-frames is given).
 SMOKE = dict(frames=600, num_cells=[16], samples=60, model_samples=60,
              eval_episodes=1, init_random_frames=200, batch_size=32, trainer_eval_episodes=1,
              bpr_model_episodes=2, oracle_episodes=1, threshold_episodes=1)
@@ -104,21 +101,9 @@ SMOKE = dict(frames=600, num_cells=[16], samples=60, model_samples=60,
 _PROTOCOL_KEYS = ("bpr_model_episodes", "oracle_episodes", "threshold_episodes")
 
 
-def _sibling(name: str):
-    """A module of this folder (the training defaults live in recipes/train_sources.py)."""
-    spec = importlib.util.spec_from_file_location(f"_recipes_{name}",
-                                                  Path(__file__).resolve().parent / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-train_sources = _sibling("train_sources")
-
-
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--domain", required=True, choices=sorted(train_sources.DEFAULTS))
+    p.add_argument("--domain", required=True, type=cli.domain, help=domain_help())
     p.add_argument("--out", required=True, type=cli.output_dir, help="output directory")
     p.add_argument("--library", type=Path, default=None, help="source library (default zoo/DOMAIN)")
     p.add_argument("--targets", type=Path, default=None,
@@ -169,39 +154,15 @@ def parse_args(argv=None):
     return args
 
 
-def training_settings(args) -> dict:
-    """DEFAULTS[domain] of train_sources, with the smoke values and the command-line overrides."""
-    cfg = dict(train_sources.DEFAULTS[args.domain])
-    if args.smoke:
-        cfg.update({k: v for k, v in SMOKE.items() if k not in _PROTOCOL_KEYS})
+def training_settings(args) -> SourceTraining:
+    """The family's SourceTraining, with the smoke values and the command-line overrides."""
+    changes = {k: v for k, v in SMOKE.items() if k not in _PROTOCOL_KEYS} if args.smoke else {}
     for key in ("frames", "max_frames", "num_cells", "samples", "model_samples", "eval_episodes"):
         if getattr(args, key) is not None:
-            cfg[key] = getattr(args, key)
+            changes[key] = getattr(args, key)
     if args.smoke and args.max_frames is None:
-        cfg["max_frames"] = cfg["frames"]  # no training on until solved
-    cfg["max_frames"] = max(cfg["max_frames"], cfg["frames"])
-    cfg["model_samples"] = min(cfg["model_samples"], cfg["samples"])
-    return cfg
-
-
-def make_learner(domain: str, cfg: dict, threads: int | None) -> TrainerLearner:
-    """The source policies' trainer (train_sources.trainer_config) as a continual learner."""
-    algo = cfg["algo"]
-    fpb = (DQNConfig if algo == "dqn" else TD3Config).frames_per_batch
-    cfg = dict(cfg)
-    cfg["frames"] = max(fpb, round(cfg["frames"] / fpb) * fpb)
-    cfg["max_frames"] = max(cfg["frames"], round(cfg["max_frames"] / fpb) * fpb)
-    config = train_sources.trainer_config(algo, cfg, SimpleNamespace(seed=0, threads=threads), 0)
-    extra = {k: cfg[k] for k in ("init_random_frames", "batch_size") if k in cfg}
-    if "init_random_frames" in extra:  # a whole number of collector batches
-        extra["init_random_frames"] = max(fpb, round(extra["init_random_frames"] / fpb) * fpb)
-    if "trainer_eval_episodes" in cfg:
-        extra["eval_episodes"] = cfg["trainer_eval_episodes"]
-    if extra:
-        config = dataclasses.replace(config, **extra)
-    return TrainerLearner(config, solved=train_sources.SOLVED.get(domain),
-                          max_frames=cfg["max_frames"], extend_frames=cfg["frames"] // 2,
-                          eval_episodes=cfg["eval_episodes"])
+        changes["max_frames"] = changes["frames"]  # no training on until solved
+    return dataclasses.replace(envs.get_domain(args.domain).training, **changes)
 
 
 def clears_threshold(threshold: float, evaluation: dict) -> bool:
@@ -293,11 +254,11 @@ def main(argv=None) -> dict:
     info = envs.get_domain(domain)
     targets = ([dict(t) for t in info.far_targets] if args.targets is None
                else load_targets(domain, args.targets))
-    cfg = training_settings(args)
-    learner = make_learner(domain, cfg, args.threads)
+    training = training_settings(args)
+    learner = source_learner(domain, training, args.threads)
     work = args.work or args.out / "work"
     say(f"library {lib_path}: {library.names}; {len(targets)} targets; new policies: "
-        f"{cfg['algo']} {learner.config.total_frames}-{learner.max_frames} frames")
+        f"{training.algo} {learner.config.total_frames}-{learner.max_frames} frames")
 
     # 2. the novelty threshold, from the source policies' own returns
     own = own_task_returns(domain, library, episodes=threshold_episodes, seed=args.seed)
@@ -329,8 +290,8 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         agent = ContinualAgent(
             domain, PolicyLibrary.load(lib_path), learner, threshold=threshold,
-            window=args.window, samples=cfg["samples"], model_samples=cfg["model_samples"],
-            exploration_sigma=cfg["exploration"], max_learning_phases=args.max_learning_phases,
+            window=args.window, samples=training.samples, model_samples=training.model_samples,
+            exploration_sigma=training.exploration, max_learning_phases=args.max_learning_phases,
             admit_worse=args.admit_worse, gamma=args.gamma, seed=seed_r,
             library_dir=args.out / "libraries" / f"trial-{r}",
             work_dir=work / f"seed-{args.seed}" / f"trial-{r}",
@@ -434,7 +395,8 @@ def main(argv=None) -> dict:
             "max_learning_phases": args.max_learning_phases, "admit_worse": args.admit_worse,
             "hindsight_episodes": args.hindsight_episodes,
             "bpr_model_episodes": bpr_model_episodes, "oracle_episodes": oracle_episodes,
-            "training": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
+            "training": {**training.to_dict(), "likelihood": library.likelihood_kind,
+                         "likelihood_config": library.likelihood_config},
             "trainer": learner.config.to_dict(), "max_frames": learner.max_frames,
             "smoke": args.smoke, "library": str(lib_path), "library_tasks": library.names,
             "threads": args.threads, "scratch": not args.no_scratch,

@@ -28,8 +28,6 @@ from gymnasium.envs.box2d.lunar_lander import heuristic
 from torchrl_bpr.envs import LunarLanderPowerEnv, get_domain
 from torchrl_bpr.harness import cli
 
-MAX_STEPS = 1000  # the registered id's TimeLimit
-
 
 def controller_returns(power, episodes: int) -> list[float]:
     env = LunarLanderPowerEnv(power=power)
@@ -38,7 +36,7 @@ def controller_returns(power, episodes: int) -> list[float]:
     for episode in range(episodes):
         obs, _ = env.reset(seed=episode)
         total = 0.0
-        for _ in range(MAX_STEPS):
+        for _ in range(get_domain("lunarlander").max_steps):  # the registered TimeLimit
             command = np.clip(heuristic(env, obs) - shift, -1.0, 1.0).astype(np.float32)
             obs, reward, terminated, truncated, _ = env.step(command)
             total += float(reward)

@@ -10,7 +10,7 @@ one batched env. Before that, the harness evaluates every source policy on every
 oracle's hindsight choice, also the *correct source* of the target) and, for BPR, every source
 policy on every source task (its episodic-return observation model).
 
-Writes ``OUT/results.json`` (the shape of ``shared/DESIGN.md``), ``OUT/returns.png`` (mean return
+Writes ``OUT/results.json`` (``docs/results_format.md``), ``OUT/returns.png`` (mean return
 per episode, 95% bootstrap band), ``OUT/belief.png`` (the method's belief over time on one
 target), ``OUT/beliefs.pt`` (every run's belief trajectory; written before ``results.json``,
 which records its sha256: read it with ``torchrl_bpr.harness.results.read_results_file``)
@@ -27,7 +27,6 @@ from pathlib import Path
 
 import torch
 
-from torchrl_bpr import envs
 from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP
 from torchrl_bpr.harness import METHODS, cli, reuse_experiment, run_info, summarise
 from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_belief, plot_returns
@@ -40,6 +39,7 @@ from torchrl_bpr.harness.results import (
     target_vectors,
     write_results,
 )
+from torchrl_bpr.presets import domain_help
 
 # -- hyperparameters: the paper's protocol (Sections V-A, V-B and the appendix) ------------------
 EPISODES = 10  # K, episodes per target task
@@ -48,7 +48,7 @@ SEED = 0
 GAMMA = 0.99  # discount of the returns the episodic baselines learn from (the sources' TD3/DQN)
 BPR_MODEL_EPISODES = 100  # episodes per (source task, source policy) for BPR's mu_U (paper: 100)
 BPR_SELECTION = "expected_return"  # BPR's policy choice: argmax_pi sum_tau beta(tau) mu_U[tau, pi]
-EPS_U = None  # BPR's eps_U: None -> torchrl_bpr.baselines.EPS_U[domain]; "auto"; or a number
+EPS_U = None  # BPR's eps_U: None -> the family's eps_u (auto where it has none); or a number
 ORACLE_EPISODES = 5  # episodes per (target, source policy) for the oracle's hindsight choice
 CORRECT_SOURCE = "oracle"  # the correct source of a target: the oracle's choice (or "nearest")
 THREADS = 1  # torch threads: the batched env is the bottleneck, and the machine is shared
@@ -60,8 +60,7 @@ BELIEF_PLOT_EPISODES = 2  # episodes shown in the belief plot (identification ha
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--domain", required=True, choices=list(envs.DOMAINS),
-                   help="nav2d, cartpole, lunarlander, ant, humanoid")
+    p.add_argument("--domain", required=True, type=cli.domain, help=domain_help())
     p.add_argument("--out", required=True, type=cli.output_dir, help="output directory")
     p.add_argument("--library", type=Path, default=None, help="library directory (default zoo/DOMAIN)")
     p.add_argument("--targets", type=Path, default=None,

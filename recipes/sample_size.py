@@ -9,7 +9,7 @@ method runs the reuse protocol of ``recipes/reuse.py`` on the target tasks: ``--
 episodes per target, ``--trials`` trials. The oracle runs once, as the reference and to define
 each target's correct source.
 
-Writes ``OUT/results.json`` (the shape of ``shared/DESIGN.md``; methods ``ours_n<N>`` and
+Writes ``OUT/results.json`` (``docs/results_format.md``; methods ``ours_n<N>`` and
 ``oracle``, plus ``sample_sizes``), ``OUT/returns.png`` (mean return per episode per N, 95%
 band) and prints a table like Table 2. The library (default ``zoo/<domain>``) must store at
 least max(N) transitions per task (``recipes/train_sources.py --samples``).
@@ -24,11 +24,10 @@ from pathlib import Path
 
 import torch
 
-from torchrl_bpr import envs
 from torchrl_bpr.harness import cli, refit_likelihood, reuse_experiment, run_info, summarise
 from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_returns
 from torchrl_bpr.harness.results import (
-    DOMAIN_NAMES,
+    display_name,
     format_row_table,
     load_library,
     load_targets,
@@ -36,6 +35,7 @@ from torchrl_bpr.harness.results import (
     target_vectors,
     write_results,
 )
+from torchrl_bpr.presets import domain_help
 
 # -- hyperparameters: the paper's protocol -------------------------------------------------------
 SIZES = (100, 200, 500, 1000, 2000)  # GP sample sizes of Table 2 (NN, Table 4: 1k to 100k)
@@ -50,8 +50,7 @@ THREADS = 1
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--domain", required=True, choices=list(envs.DOMAINS),
-                   help="nav2d, cartpole, lunarlander, ant, humanoid")
+    p.add_argument("--domain", required=True, type=cli.domain, help=domain_help())
     p.add_argument("--sizes", type=cli.positive_int, nargs="+", default=list(SIZES))
     p.add_argument("--out", required=True, type=cli.output_dir, help="output directory")
     p.add_argument("--library", type=Path, default=None, help="library directory (default zoo/DOMAIN)")
@@ -143,7 +142,7 @@ def main(argv=None) -> dict:
              for n in sizes]
     say("")
     say(format_row_table(["Sample size", *map(str, sizes)],
-                         [[DOMAIN_NAMES.get(args.domain, args.domain), *cells]]))
+                         [[display_name(args.domain), *cells]]))
     say("")
     say(format_row_table(
         ["N", "mean", "stderr", "ident. steps (median)", "correct source", "fit s", "run s"],
