@@ -3,6 +3,7 @@ with (the reuse interface, the persistent belief, the runner's returns)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -27,6 +28,7 @@ from torchrl_bpr.baselines import (
     stable_softmax,
 )
 from torchrl_bpr.harness import goal_policy, make_batched_env, run_episodes, toy_library
+from torchrl_bpr.presets import get_family
 
 ONE = torch.tensor([True])
 
@@ -113,7 +115,8 @@ def test_bpr_updates_only_the_envs_in_the_mask():
 def test_eps_u_defaults():
     assert default_eps_u("nav2d") == 50.0 and default_eps_u("cartpole") == 10.0
     assert auto_eps_u(torch.tensor([[0.0, -200.0]])) == 20.0
-    assert default_eps_u("mystery", torch.tensor([[0.0, -200.0]])) == 20.0
+    unmeasured = dataclasses.replace(get_family("nav2d"), name="mystery", eps_u=None)
+    assert default_eps_u(unmeasured, torch.tensor([[0.0, -200.0]])) == 20.0
 
 
 # -- PR-DRL -------------------------------------------------------------------------------------

@@ -50,7 +50,7 @@ def glitched_rollout(paper_rule: bool, steps: int = 40, glitch_step: int = 1):
     library = nav2d_library()
     source = 0
     kwargs = {"carry_over": True, **({"evidence_cap": None} if paper_rule else {})}
-    env = TransformedEnv(envs.make("nav2d", **envs.DOMAINS["nav2d"].sources[source]))
+    env = TransformedEnv(envs.make("nav2d", **envs.get_domain("nav2d").sources[source]))
     env.append_transform(GlitchAt(glitch_step))
     env.append_transform(BeliefTransform(library.likelihood(), **kwargs))
     env.set_seed(0)
@@ -82,7 +82,7 @@ def test_default_evidence_cap_is_the_documented_one():
 # -- the action the env applied ------------------------------------------------------------------
 def test_an_out_of_range_action_is_scored_as_the_env_applies_it():
     library = nav2d_library()
-    goal = envs.DOMAINS["nav2d"].sources[0]
+    goal = envs.get_domain("nav2d").sources[0]
     scores = []
     for action in ((50.0, 50.0), (1.0, 1.0)):
         env = TransformedEnv(envs.make("nav2d", **goal), BeliefTransform(library.likelihood()))

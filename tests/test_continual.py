@@ -4,6 +4,7 @@ nav2d with a tiny TD3 budget and a hand-made 2-task library."""
 
 from __future__ import annotations
 
+import dataclasses
 import doctest
 import functools
 import importlib.util
@@ -28,6 +29,7 @@ from torchrl_bpr.continual import (
 )
 from torchrl_bpr.harness import goal_policy, goal_policy_config
 from torchrl_bpr.harness.results import validate_results
+from torchrl_bpr.presets import get_family, registry
 from torchrl_bpr.trainers import TD3Config, collect_mixed_transitions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,7 +127,8 @@ def test_threshold_from_the_source_policies_own_returns(library_dir):
     assert novelty_threshold(torch.tensor([95.4, 100.0]), 25.0) == pytest.approx(70.4)
     assert default_margin("nav2d") == 250.0 and default_margin("cartpole") == 25.0
     assert default_margin("nav2d", margin=3.0) == 3.0
-    assert default_margin("unknown", [-40.0, 80.0]) == 20.0
+    unmeasured = dataclasses.replace(get_family("nav2d"), name="unmeasured", novelty_margin=None)
+    assert default_margin(unmeasured, [-40.0, 80.0]) == 20.0
     with pytest.raises(ValueError):
         novelty_threshold([], 1.0)
     library = PolicyLibrary.load(library_dir)
@@ -360,10 +363,11 @@ def test_recipe_without_scratch(library_dir, tmp_path):
 
 def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rule(
         library_dir, tmp_path, monkeypatch):
-    """Ant and Humanoid have no SOLVED entry: with --max-frames above --frames, a learning phase
+    """Ant and Humanoid have no solved rule: with --max-frames above --frames, a learning phase
     trains on until its policy clears the novelty threshold (a 400-frame policy does not)."""
     recipe = load_recipe("continual")
-    monkeypatch.delitem(recipe.train_sources.SOLVED, "nav2d")
+    unsolved = dataclasses.replace(get_family("nav2d"), solved=None)
+    monkeypatch.setitem(registry._FAMILIES, "nav2d", unsolved)
     targets = tmp_path / "targets.json"
     targets.write_text(json.dumps([[0, 10]]))
     out = tmp_path / "out"

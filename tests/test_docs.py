@@ -23,7 +23,12 @@ DOCTEST_MODULES = [
     "torchrl_bpr.likelihoods.signal",
     "torchrl_bpr.trainers.td3",
     "torchrl_bpr.envs._checks",
-    "torchrl_bpr.envs._domains",
+    "torchrl_bpr.envs._factory",
+    "torchrl_bpr.presets",
+    "torchrl_bpr.presets.family",
+    "torchrl_bpr.presets.registry",
+    "torchrl_bpr.sources",
+    "torchrl_bpr.harness.results",
 ]
 
 

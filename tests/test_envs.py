@@ -15,7 +15,6 @@ from torchrl.envs.utils import check_env_specs
 
 import torchrl_bpr.envs as bpr_envs
 from torchrl_bpr.envs import (
-    DOMAINS,
     AntNavEnv,
     CartPoleForceEnv,
     HumanoidNavEnv,
@@ -25,8 +24,10 @@ from torchrl_bpr.envs import (
     make,
     make_gym,
 )
+from torchrl_bpr.presets import BUILTIN_NAMES
 
-DOMAIN_NAMES = list(DOMAINS)
+DOMAIN_NAMES = list(BUILTIN_NAMES)
+DOMAINS = {name: get_domain(name) for name in DOMAIN_NAMES}
 
 
 # --------------------------------------------------------------------------- domains as data
@@ -50,6 +51,7 @@ def test_get_domain_unknown_name_lists_valid_names():
 def test_domain_lists_match_paper(name, n_sources, n_near, n_far, max_steps, params, signal):
     info = get_domain(name)
     assert info.name == name and info.env_id in gym.registry
+    assert get_domain(f"torchrl_bpr.presets.{name}:FAMILY") is info
     assert (len(info.sources), len(info.near_targets), len(info.far_targets)) == (
         n_sources,
         n_near,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib.util
 import json
@@ -11,6 +12,8 @@ import torch
 
 import torchrl_bpr.envs as envs
 from torchrl_bpr import PolicyLibrary
+from torchrl_bpr.presets import get_family, registry
+from torchrl_bpr.trainers import evaluate_policy
 
 RECIPE = Path(__file__).resolve().parent.parent / "recipes" / "train_sources.py"
 
@@ -53,7 +56,7 @@ def test_train_sources_smoke_and_resume(tmp_path):
         # the held-out evaluation is the same policy on episode seeds that selected nothing
         heldout = src["heldout"]
         assert len(heldout["returns"]) == 1 and heldout["solved"] is (heldout["terminated_rate"] == 1.0)
-        ev = recipe.evaluate_policy(functools.partial(envs.make, "nav2d", **src["params"]),
+        ev = evaluate_policy(functools.partial(envs.make, "nav2d", **src["params"]),
                                     library[i].policy, 1, seed=20_000 + i)
         assert ev["mean_return"] == heldout["mean_return"]
     # stopped between a library save and the results write: the entries come back from the
@@ -85,7 +88,9 @@ def test_cartpole_smoke_uses_dqn(tmp_path):
 
 def test_reseeded_source_trains_in_its_own_work_dir(tmp_path, monkeypatch):
     recipe = load_recipe()
-    monkeypatch.setitem(recipe.DEFAULTS, "nav2d", {**recipe.DEFAULTS["nav2d"], "seed_offsets": {1: 7}})
+    nav2d = get_family("nav2d")
+    reseeded = dataclasses.replace(nav2d.training, seed_offsets={1: 7})
+    monkeypatch.setitem(registry._FAMILIES, "nav2d", dataclasses.replace(nav2d, training=reseeded))
     out, work = tmp_path / "nav2d", tmp_path / "work"
     recipe.main(["--domain", "nav2d", "--out", str(out), "--work", str(work), "--frames", "200",
                  "--max-frames", "200", "--samples", "40", "--model-samples", "20", "--num-cells", "8",

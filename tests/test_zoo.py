@@ -13,9 +13,9 @@ import torchrl_bpr.envs as envs
 from torchrl_bpr import PolicyLibrary
 
 ZOO = Path(__file__).resolve().parent.parent / "zoo"
-# Domains whose every committed source policy solves its task (issue 3's criterion); a domain
+# Domains whose every committed source policy solves its task (the solved rule); a domain
 # missing here has sources that were trained to the frame cap and fell short (docs/results.md).
-SOLVED_REQUIRED = {"nav2d", "cartpole"}  # lunarlander: 2 of 3 (lunarlander-2 unsolved, issue 3)
+SOLVED_REQUIRED = {"nav2d", "cartpole"}  # lunarlander: 2 of 3 (lunarlander-2 unsolved)
 # domain: (what "solves its own task" means, episodes, least mean return or None)
 COMMITTED = {
     "nav2d": ("reaches the goal in every episode", 10, None),

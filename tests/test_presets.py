@@ -1,0 +1,206 @@
+"""Task families as data: the TaskFamily contract, the registry and resolver, and every recipe end
+to end on a family defined in a user's own module (Pendulum-v1 with two gravities)."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+import torchrl_bpr
+from torchrl_bpr import PolicyLibrary, envs
+from torchrl_bpr.harness.results import validate_results
+from torchrl_bpr.presets import (
+    SourceTraining,
+    TaskFamily,
+    domain_help,
+    get_family,
+    register_domain,
+    registered_names,
+    registry,
+    same_family,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULE = "bpr_test_user_families"  # unique: an imported module stays in sys.modules
+SPEC = f"{MODULE}:PENDULUM"
+USER_MODULE = '''
+from torchrl_bpr.presets import SourceTraining, TaskFamily
+
+PENDULUM = TaskFamily(
+    name="pendulum-gravity",
+    env_id="Pendulum-v1",
+    param_names=("g",),
+    sources=[{"g": 2.0}, {"g": 20.0}],
+    near_targets=[{"g": 2.5}, {"g": 18.0}],
+    far_targets=[{"g": 10.0}],
+    signal=("next_observation",),
+    max_steps=50,
+    training=SourceTraining(frames=400, init_random_frames=200, batch_size=32, num_cells=(16,),
+                            samples=120, model_samples=60, eval_episodes=1,
+                            trainer_eval_episodes=1),
+)
+NOT_A_FAMILY = 3
+'''
+FAST = ["--trials", "1", "--episodes", "2", "--oracle-episodes", "1", "--quiet", "--no-plots"]
+
+
+def load_recipe(name: str):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def user_dir(tmp_path_factory):
+    """A folder holding the user's module and, trained there by the recipe, its library."""
+    path = tmp_path_factory.mktemp("user")
+    (path / f"{MODULE}.py").write_text(USER_MODULE)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(path)
+        load_recipe("train_sources").main(["--domain", SPEC, "--out", "lib", "--no-progress"])
+    yield path
+    sys.modules.pop(MODULE, None)
+
+
+# -- the contract -------------------------------------------------------------------------------
+def test_dims_and_episode_limit_are_read_from_gymnasium():
+    family = TaskFamily(name="p", env_id="Pendulum-v1", param_names=("g",),
+                        sources=[{"g": 2.0}], signal=("next_observation",))
+    assert (family.observation_dim, family.action_dim, family.discrete_actions) == (3, 1, False)
+    assert family.max_steps == 200 and family.display_name == "p"
+    assert family.near_targets == [] and family.eps_u is None and family.solved is None
+    # max_steps of an id registered elsewhere becomes the TimeLimit of the envs built
+    short = dataclasses.replace(family, max_steps=7)
+    assert envs.make(short, g=2.0).rollout(100).shape == (7,)
+    assert envs.make_gym(short, g=2.0).spec.max_episode_steps == 7
+
+
+def test_family_checks_its_fields():
+    base = dict(name="p", env_id="Pendulum-v1", param_names=("g",), sources=[{"g": 2.0}],
+                signal=("next_observation",), observation_dim=3, action_dim=1,
+                discrete_actions=False)
+    TaskFamily(**base)
+    with pytest.raises(ValueError, match="signal"):
+        TaskFamily(**{**base, "signal": ("rewards",)})
+    with pytest.raises(ValueError, match=r"missing \['g'\]"):
+        TaskFamily(**{**base, "near_targets": [{"G": 2.0}]})
+    with pytest.raises(ValueError, match="without ':'"):
+        TaskFamily(**{**base, "name": "a:b"})
+    with pytest.raises(ValueError, match="needs max_steps"):
+        TaskFamily(**{**base, "env_id": "x/Y-v0", "entry_point": "m:C"})
+    with pytest.raises(ValueError, match="'td3' or 'dqn'"):
+        SourceTraining(algo="ppo")
+    t = SourceTraining(frames=100, max_frames=50, samples=10, model_samples=20)
+    assert (t.max_frames, t.model_samples) == (100, 10)
+    assert "lr" not in t.to_dict() and t.to_dict()["num_cells"] == [256, 256]
+
+
+def test_builtin_families_keep_their_settings():
+    assert registered_names()[:5] == ["nav2d", "cartpole", "lunarlander", "ant", "humanoid"]
+    nav, cart, lunar = get_family("nav2d"), get_family("cartpole"), get_family("lunarlander")
+    assert (nav.eps_u, nav.novelty_margin, nav.training.exploration) == (50.0, 250.0, 0.3)
+    assert nav.solved({"terminated_rate": 1.0}) and not nav.solved({"terminated_rate": 0.9})
+    assert cart.training.algo == "dqn" and cart.discrete_actions
+    assert cart.solved({"mean_return": 95})
+    assert lunar.training.seed_offsets == {2: 2} and lunar.training.keep_best
+    assert get_family("ant").solved is None and get_family("humanoid").likelihood == "mlp"
+
+
+# -- the registry -------------------------------------------------------------------------------
+def test_register_domain(monkeypatch):
+    monkeypatch.setattr(registry, "_FAMILIES", dict(registry._FAMILIES))
+    mine = dataclasses.replace(get_family("nav2d"), name="nav2d-mine", eps_u=1.0)
+    assert torchrl_bpr.register_domain(mine) is mine
+    assert register_domain(mine) is mine  # the same family again: a no-op
+    assert get_family("nav2d-mine") is mine and "nav2d-mine" in domain_help()
+    with pytest.raises(ValueError, match="a different task family is registered as 'nav2d'"):
+        register_domain(dataclasses.replace(mine, name="nav2d"))
+    with pytest.raises(TypeError, match="takes a TaskFamily, got dict"):
+        register_domain({"name": "x"})
+    assert same_family("nav2d", "torchrl_bpr.presets.nav2d:FAMILY")
+    assert not same_family("nav2d", "nav2d-mine") and not same_family("nav2d", None)
+
+
+def test_resolver_errors_name_the_module_and_attribute(tmp_path, monkeypatch):
+    (tmp_path / "bpr_test_bad_families.py").write_text("X = 1\n")
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match="Unknown domain 'walker'; valid domains are 'nav2d'"):
+        get_family("walker")
+    with pytest.raises(ValueError, match="cannot import the module 'bpr_no_such_module'"):
+        get_family("bpr_no_such_module:F")
+    with pytest.raises(ValueError, match="'bpr_test_bad_families' .* has no attribute 'F'"):
+        get_family("bpr_test_bad_families:F")
+    with pytest.raises(ValueError, match="bpr_test_bad_families.X is a int, not a TaskFamily"):
+        get_family("bpr_test_bad_families:X")
+    with pytest.raises(ValueError, match="write 'module:ATTR'"):
+        get_family(":F")
+    assert str(tmp_path) not in sys.path  # on sys.path for the import only
+    sys.modules.pop("bpr_test_bad_families", None)
+
+
+# -- every recipe on the user's family ----------------------------------------------------------
+def test_train_sources_on_a_user_family(user_dir):
+    library = PolicyLibrary.load(user_dir / "lib")
+    assert library.domain == SPEC  # a later recipe call resolves it again
+    assert library.names == ["pendulum-gravity-0", "pendulum-gravity-1"]
+    assert [t.params for t in library.tasks] == [{"g": 2.0}, {"g": 20.0}]
+    assert library.signal.observation_dim == 3 and library[0].transitions.shape == (120,)
+    results = json.loads((user_dir / "lib" / "results.json").read_text())
+    assert results["domain"] == SPEC and results["config"]["frames"] == 400
+    assert results["sources"][0]["solved"] is None  # the family has no solved rule
+    assert len(results["cross_task_returns"]["mean_return"]) == 2
+
+
+def test_reuse_on_a_user_family(user_dir, monkeypatch):
+    monkeypatch.chdir(user_dir)
+    results = load_recipe("reuse").main(["--domain", SPEC, "--library", "lib", "--out", "out",
+                                         "--bpr-model-episodes", "2", "--correct-source",
+                                         "nearest", *FAST])
+    on_disk = json.loads((user_dir / "out" / "results.json").read_text())
+    validate_results(on_disk, required_methods=["ours", "bpr", "pr_drl", "ops_drl", "oracle"])
+    assert on_disk["domain"] == SPEC and on_disk["target_params"] == [{"g": 2.5}, {"g": 18.0}]
+    ours = results["methods"]["ours"]
+    # g = 2.5 is identified as the g = 2 source and g = 18 as the g = 20 one
+    assert ours["correct_source_rate"] == 1.0 and ours["identification_steps_median"] is not None
+    assert results["belief_example"]["source_names"] == ["pendulum-gravity-0",
+                                                         "pendulum-gravity-1"]
+
+
+def test_sample_size_on_a_user_family(user_dir, monkeypatch):
+    monkeypatch.chdir(user_dir)
+    results = load_recipe("sample_size").main(["--domain", SPEC, "--library", "lib", "--out",
+                                               "size", "--sizes", "20", "60", *FAST])
+    assert set(results["methods"]) == {"ours_n20", "ours_n60", "oracle"}
+    assert "correct_source_rate" in results["methods"]["ours_n60"]
+
+
+def test_continual_on_a_user_family(user_dir, monkeypatch):
+    monkeypatch.chdir(user_dir)
+    results = load_recipe("continual").main([
+        "--domain", SPEC, "--library", "lib", "--out", "continual", "--trials", "1",
+        "--episodes", "3", "--smoke", "--frames", "400", "--admit-worse", "--no-scratch",
+        "--no-plots", "--quiet"])
+    validate_results(results, required_methods=["ours", "bpr"])
+    assert results["target_params"] == [{"g": 10.0}]
+    assert results["config"]["training"]["frames"] == 400
+    assert "correct_source_rate" in results["methods"]["ours"]
+    # the family has no novelty margin: a quarter of the largest own-task return's size
+    assert results["config"]["margin"] == pytest.approx(
+        max(0.25 * max(abs(r) for r in results["own_task_returns"]), 1.0))
+    learned = [run["learning"][0]["name"] for run in results["runs"] if run["learned"]]
+    assert all(name.startswith("pendulum-gravity-learned-") for name in learned)
+
+
+def test_model_check_on_a_user_family(user_dir, monkeypatch):
+    monkeypatch.chdir(user_dir)
+    result = load_recipe("model_check").main(["--library", "lib", "--count", "50"])
+    assert result["start"] == 60 and result["models"] == ["pendulum-gravity-0",
+                                                          "pendulum-gravity-1"]
+    for i, row in enumerate(result["tasks"]):
+        assert max(range(2), key=row["mean_log_likelihood"].__getitem__) == i
