@@ -86,7 +86,7 @@ def belief_update(name: str, d: dict | None) -> list[str]:
 
 
 def _mlp_share_of_env_step(d: dict) -> list[str]:
-    """Issue 7's measure: ours' MLP update at the paper's Humanoid signal, n = 4, per env step."""
+    """The measure asked for: ours' MLP update at the paper's Humanoid signal, n = 4, per env step."""
     step = d["env_step"].get("humanoid_torchrl_env_step_ms")
     rows = [r for r in d["rows"] if r["model"] == "mlp" and r["domain"] == "humanoid_sar"
             and r["n"] == 4 and r["method"] == "ours" and "median_ms" in r]

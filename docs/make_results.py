@@ -294,7 +294,7 @@ REUSE_NOTES = {
     "humanoid": (
         "MLP reward models (signal (s, a, r), 2x128 hidden, 50k transitions per task) on the "
         "library of 150k-frame TD3 sources (not committed), off the paper in three ways that "
-        "all come from the goal bonus of 1000 (`recipes/train_sources.py` DEFAULTS): fitted by "
+        "all come from the goal bonus of 1000 (`torchrl_bpr/presets/humanoid.py`): fitted by "
         "the Huber loss (delta 0.3) for 30k updates, without the ~2% of steps that end an "
         "episode (`fit_episode_ends=False`), and scored under Student's t noise (df 1, squared "
         "scale 0.01) instead of the paper's Gaussian with eps^2 = 1. With the paper's Gaussian "
@@ -363,7 +363,8 @@ SOURCE_NOTES = {
         "at every 50k checkpoint past 200k): the recipe's 10-episode evaluation was -26.7 at "
         "300k and 128.2 at 800k; seed 2001: 20.1 at 800k (the trainer's 5-episode evaluations "
         "of the two swung between -213 and 221). The library holds seed 2002's policy "
-        "(DEFAULTS `seed_offsets={2: 2}`, `keep_best`, evaluated every 25k frames past 200k; "
+        "(`torchrl_bpr/presets/lunarlander.py`: `seed_offsets={2: 2}`, `keep_best`, "
+        "evaluated every 25k frames past 200k; "
         "10751 s of training): its best evaluation was its last, 164.4 at 800k, and on "
         "held-out episode seeds it scores 83.4. The earlier library with seed 2000's 300k "
         "policy (-26.7, held-out -49.7) is in the git history (commit 617d4b9). Sources 0 "

@@ -25,11 +25,11 @@ The comparison, as Table 5 (the *final* received return, episode K):
   (the best fixed-library policy per target in hindsight): the negative transfer a fixed
   library cannot avoid.
 
-Writes ``OUT/results.json`` (the shape of ``docs/results_format.md`` plus ``per_target``,
-``runs``, ``events``), ``OUT/returns.png`` (return per episode per target, the learning phases marked),
-``OUT/logs/trial-<r>/`` (torchrl CSV logs and ``events.jsonl``), ``OUT/libraries/trial-<r>/``
-(each grown library) and trainer checkpoints under ``--work`` (default ``OUT/work``), from
-which an interrupted run resumes its training.
+Writes ``OUT/results.json`` (``docs/results_format.md``: the common keys plus
+``per_target``, ``runs``, ``events``), ``OUT/returns.png`` (return per episode per target, the
+learning phases marked), ``OUT/logs/trial-<r>/`` (torchrl CSV logs and ``events.jsonl``),
+``OUT/libraries/trial-<r>/`` (each grown library) and trainer checkpoints under ``--work``
+(default ``OUT/work``), from which an interrupted run resumes its training.
 
 Cost: each trial trains one policy per unknown target plus one ``scratch`` policy per target,
 each with the source policies' budget and "train until solved" rule (nav2d: 8k to 32k TD3
