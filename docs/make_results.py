@@ -15,8 +15,9 @@ import json
 import sys
 from pathlib import Path
 
-from torchrl_bpr.harness.results import DOMAIN_NAMES, METHOD_NAMES
+from torchrl_bpr.harness.results import METHOD_NAMES, display_name
 from torchrl_bpr.harness.results import TABLE_ORDER as REUSE_ORDER
+from torchrl_bpr.presets import BUILTIN_NAMES
 
 DOCS = Path(__file__).resolve().parent
 RESULTS = DOCS / "results"
@@ -47,7 +48,7 @@ def reuse_section(runs: list[dict]) -> list[str]:
         for m in REUSE_ORDER:
             s = r["methods"].get(m)
             cells.append(f"{s['mean_return']:.2f} +- {s['stderr']:.2f}" if s else "-")
-        lines.append(f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} | " + " | ".join(cells) + " |")
+        lines.append(f"| {display_name(r['domain'])} | " + " | ".join(cells) + " |")
     lines += ["", "What the issue asks of the method, per domain:", "",
               "| Domain | ours vs oracle (of the oracle's magnitude) | correct source | "
               "identification steps (median) | ours > BPR > max(PR-DRL, OPS-DRL) |",
@@ -58,14 +59,14 @@ def reuse_section(runs: list[dict]) -> list[str]:
         rank = m["ours"]["mean_return"] > m["bpr"]["mean_return"] > max(
             m["pr_drl"]["mean_return"], m["ops_drl"]["mean_return"])
         lines.append(
-            f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} | {100 * gap:.1f}% | "
+            f"| {display_name(r['domain'])} | {100 * gap:.1f}% | "
             f"{100 * m['ours']['correct_source_rate']:.0f}% | "
             f"{m['ours']['identification_steps_median']:g} | {'yes' if rank else 'no'} |")
     lines.append("")
     for r in runs:
         c = r["config"]
         lines += [
-            f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
+            f"### {display_name(r['domain'])}", "",
             f"`{c['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets, library `{c['library']}`, {r['wall_seconds']:.0f} s on "
             "the 2-core CPU machine)", "",
@@ -120,7 +121,7 @@ def sample_size_section(runs: list[dict]) -> list[str]:
         sizes = r["sample_sizes"]
         m = r["methods"]
         lines += [
-            f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "",
+            f"### {display_name(r['domain'])}", "",
             f"`{r['config']['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets; the {_model_kind(r)} refitted on the first N samples of "
             f"each task{_left_out(r)})", "",
@@ -167,20 +168,20 @@ def continual_section(runs: list[dict]) -> list[str]:
     for r in runs:
         m = r["methods"]
         lines.append(
-            f"| {DOMAIN_NAMES.get(r['domain'], r['domain'])} ({_targets(r)}) | "
+            f"| {display_name(r['domain'])} ({_targets(r)}) | "
             f"{m['bpr']['final_return']:.2f} +- {m['bpr']['final_stderr']:.2f} | "
             f"{m['ours']['final_return']:.2f} +- {m['ours']['final_stderr']:.2f} | "
             f"{_final(m.get('scratch'))} | "
             f"{r['replay']['final_return']:.2f} | {_learning_rate(r)} | "
             f"{_steps(m['ours']['identification_steps_median'])} |")
     lines.append("")
-    missing = [name for domain, name in DOMAIN_NAMES.items()
+    missing = [display_name(domain) for domain in BUILTIN_NAMES
                if domain not in {r["domain"] for r in runs}]
     if missing:
         lines += [f"Not run yet: {', '.join(missing)} (`python recipes/continual.py --domain D "
                   "--out DIR`).", ""]
     for r in runs:
-        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}: {_targets(r)}", "",
+        lines += [f"### {display_name(r['domain'])}: {_targets(r)}", "",
                   f"`{r['config']['command']}` (threshold {r['threshold']:.1f}, window "
                   f"{r['config']['window']} episodes; {_learning_cost(r)})", ""]
         if r["domain"] in CONTINUAL_NOTES:
@@ -293,7 +294,7 @@ REUSE_NOTES = {
     "humanoid": (
         "MLP reward models (signal (s, a, r), 2x128 hidden, 50k transitions per task) on the "
         "library of 150k-frame TD3 sources (not committed), off the paper in three ways that "
-        "all come from the goal bonus of 1000 (`recipes/train_sources.py` DEFAULTS): fitted by "
+        "all come from the goal bonus of 1000 (`torchrl_bpr/presets/humanoid.py`): fitted by "
         "the Huber loss (delta 0.3) for 30k updates, without the ~2% of steps that end an "
         "episode (`fit_episode_ends=False`), and scored under Student's t noise (df 1, squared "
         "scale 0.01) instead of the paper's Gaussian with eps^2 = 1. With the paper's Gaussian "
@@ -362,7 +363,8 @@ SOURCE_NOTES = {
         "at every 50k checkpoint past 200k): the recipe's 10-episode evaluation was -26.7 at "
         "300k and 128.2 at 800k; seed 2001: 20.1 at 800k (the trainer's 5-episode evaluations "
         "of the two swung between -213 and 221). The library holds seed 2002's policy "
-        "(DEFAULTS `seed_offsets={2: 2}`, `keep_best`, evaluated every 25k frames past 200k; "
+        "(`torchrl_bpr/presets/lunarlander.py`: `seed_offsets={2: 2}`, `keep_best`, "
+        "evaluated every 25k frames past 200k; "
         "10751 s of training): its best evaluation was its last, 164.4 at 800k, and on "
         "held-out episode seeds it scores 83.4. The earlier library with seed 2000's 300k "
         "policy (-26.7, held-out -49.7) is in the git history (commit 617d4b9). Sources 0 "
@@ -376,7 +378,7 @@ def sources_section() -> list[str]:
     lines = ["## Source libraries (`zoo/`)", "",
              "Each source policy evaluated deterministically in its own task (10 episodes).", ""]
     for r in source_records():
-        lines += [f"### {DOMAIN_NAMES.get(r['domain'], r['domain'])}", "", f"`{r['command']}`", ""]
+        lines += [f"### {display_name(r['domain'])}", "", f"`{r['command']}`", ""]
         if r["domain"] in SOURCE_NOTES:
             lines += [SOURCE_NOTES[r["domain"]], ""]
         goal = any("success_rate" in src for src in r["sources"])
@@ -485,7 +487,7 @@ def belief_rule_section() -> list[str]:
     keys = ("mean_return", "stderr", "per_episode_mean", "identification_steps_median",
             "correct_source_rate")
     for domain, r in default.items():
-        name = DOMAIN_NAMES.get(domain, domain)
+        name = display_name(domain)
         lines.append(f"| {name} | {_belief_rule(r)} | " + " | ".join(_ours_cells(r))
                      + f" | - | `{r['config']['command']}` |")
         for other in (paper.get(domain), floor.get(domain)):
@@ -495,7 +497,7 @@ def belief_rule_section() -> list[str]:
                        for k in keys)
             lines.append(f"| {name} | {_belief_rule(other)} | " + " | ".join(_ours_cells(other))
                          + f" | {'yes' if same else 'no'} | `{other['config']['command']}` |")
-    not_rerun = [DOMAIN_NAMES.get(d, d) for d, r in default.items()
+    not_rerun = [display_name(d) for d, r in default.items()
                  if "belief_evidence_cap" not in r["config"]]
     if not_rerun:
         lines += ["", f"Not rerun with the cap: {', '.join(not_rerun)} (their libraries are not "
