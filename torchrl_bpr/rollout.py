@@ -273,25 +273,16 @@ class EpisodeLog:
         return self.lengths.sum(-1)
 
 
-def run_episodes(
-    env: EnvBase,
-    selector: ReuseSelector,
-    episodes: int,
-    *,
-    gamma: float = 0.99,
-    seed: int | None = 0,
-    record_belief: bool | None = None,
-    max_iterations: int | None = None,
-) -> EpisodeLog:
+def run_episodes(env: EnvBase, selector: ReuseSelector, episodes: int, **loop) -> EpisodeLog:
     """:func:`play_episodes` to the end, gathered per env: an :class:`EpisodeLog`.
 
-    The arguments are those of :func:`play_episodes`; the env is closed at the end.
+    The arguments, and the keyword arguments ``loop`` (``gamma``, ``seed``, ``record_belief``,
+    ``max_iterations``), are those of :func:`play_episodes`.
     """
     _check_loop(env, episodes)
     B, K = env.batch_size[0], int(episodes)
     ended: list[EpisodeEnd] = []
-    for finished in play_episodes(env, selector, episodes, gamma=gamma, seed=seed,
-                                  record_belief=record_belief, max_iterations=max_iterations):
+    for finished in play_episodes(env, selector, episodes, **loop):
         ended += finished
     returns = torch.zeros(B, K, dtype=torch.float64)
     discounted = torch.zeros(B, K, dtype=torch.float64)
