@@ -459,3 +459,17 @@ def test_check_task_refuses_unknown_missing_and_non_finite_parameters():
 
 if __name__ == "__main__":
     pytest.main([__file__, "-q"])
+
+
+def test_a_transform_on_a_float32_domain_nests_no_transformed_env():
+    """torchrl warns about a TransformedEnv inside a TransformedEnv: make gives a plain env."""
+    import warnings
+
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.transforms import StepCounter
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env = TransformedEnv(make("nav2d", goal=(10.5, 10.0)), StepCounter())
+    assert not [w for w in caught if "Nested TransformedEnv" in str(w.message)]
+    assert env.rollout(2)["next", "step_count"].reshape(-1).tolist() == [1, 2]

@@ -91,10 +91,12 @@ def make(
 ) -> EnvBase:
     """Builds the TorchRL env of a task: ``GymEnv(id, **task_params)`` plus clean-up transforms.
 
-    The result is a :class:`~torchrl.envs.TransformedEnv` whose ``"observation"`` is float32
-    in every domain (:class:`~torchrl.envs.DoubleToFloat` for the MuJoCo domains, whose
-    gymnasium observations are float64). CartPole's action is one-hot, torchrl's default for a
-    ``Discrete`` space. Append further transforms with ``env.append_transform(...)``.
+    The ``"observation"`` is float32 in every domain: a family whose gymnasium observations are
+    float64 (the MuJoCo ones) comes as a :class:`~torchrl.envs.TransformedEnv` with
+    :class:`~torchrl.envs.DoubleToFloat`, the others as the plain
+    :class:`~torchrl.envs.GymEnv`, so that ``TransformedEnv(make(...), transform)`` nests
+    nothing (torchrl warns about nested ``TransformedEnv``); ``env.append_transform(...)`` works
+    on both. CartPole's action is one-hot, torchrl's default for a ``Discrete`` space.
 
     Args:
         domain: a family name, ``"module:ATTR"`` or a :class:`~torchrl_bpr.presets.TaskFamily`.
@@ -115,10 +117,9 @@ def make(
     family = get_family(domain)
     family.register_env()
     base = GymEnv(family.env_id, device=device, **_task_kwargs(family, task_params))
-    transforms = []
+    env = base
     if any(spec.dtype == torch.float64 for spec in base.observation_spec.values(True, True)):
-        transforms.append(DoubleToFloat())
-    env = TransformedEnv(base, *transforms)
+        env = TransformedEnv(base, DoubleToFloat())
     if seed is not None:
         env.set_seed(seed)
     return env
