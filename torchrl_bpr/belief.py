@@ -54,12 +54,13 @@ def bayes_update(
         -100.0
     """
     if evidence_cap is not None:
-        # Relative to the best task, so that huge magnitudes (+-1e300) keep their order.
+        # Relative to the best task, so that huge magnitudes (a glitch's -1e60) keep the
+        # order the cap allows; an all -inf row (no evidence) is left as it is.
         top = log_likelihood.amax(-1, keepdim=True)
-        capped = (log_likelihood - top).clamp(min=-evidence_cap)
+        capped = (log_likelihood - top).clamp_(min=-evidence_cap)
         log_likelihood = torch.where(torch.isfinite(top), capped, log_likelihood)
     log_belief = belief.log()
-    logits = log_belief + temperature * log_likelihood
+    logits = log_belief + (log_likelihood if temperature == 1 else temperature * log_likelihood)
     impossible = logits.amax(-1, keepdim=True) == float("-inf")
     posterior = torch.softmax(torch.where(impossible, log_belief, logits), dim=-1)
     if floor > 0:
@@ -109,9 +110,9 @@ class BeliefTransform(Transform):
 
     The action is scored as the env applies it: a continuous action outside the action spec's
     box is projected into it (gymnasium's and MuJoCo's envs clip out-of-range actions), and a
-    discrete action must be a valid one-hot or index. A warning is raised (once) when, for
-    :data:`EXCLUSION_PATIENCE` steps in a row, tasks with probability 0 (ruled out by the prior,
-    or underflowed) explain the transitions better than every task left.
+    discrete action must be a valid one-hot or index. With a prior that gives some tasks
+    probability 0, a warning is raised (once) when, for :data:`EXCLUSION_PATIENCE` steps in a
+    row, tasks with probability 0 explain the transitions better than every task left.
         carry_over: keep each env's belief across episode ends (the paper's Algorithm 1 sets
             the prior once per target task, before its K episodes). A full reset
             (``env.reset()`` without a ``"_reset"`` mask) or :meth:`forget` starts from the prior
@@ -204,7 +205,8 @@ class BeliefTransform(Transform):
         self._action_box_unset = True
         self._keys: tuple[NestedKey, NestedKey] | None = None  # the parent's reset and done keys
         # Consecutive steps in which ruled-out tasks fit better, per env (see the warning).
-        self._track_exclusion = self.floor == 0 or bool((self.prior == 0).any())
+        # Only a prior with zeros rules tasks out by itself; tracking costs a few ops a step.
+        self._track_exclusion = bool((self.prior == 0).any())
         self.register_buffer("_exclusion_streak", torch.empty(0, dtype=torch.int64),
                              persistent=False)
         self._warned_exclusion = False
