@@ -6,6 +6,13 @@ that is a file only when it writes its results, would have spent that work for n
 The ``type=`` converters check one value; the ``check_*`` functions check a value against the
 domain, the library or the other flags, through ``parser.error``.
 
+Each recipe declares its flags once, as a frozen dataclass whose fields are :func:`arg` (the
+default, the help text, the converter); :func:`parse` builds the ``argparse`` parser from it
+(:func:`build_parser`: a ``--flag-name`` per field, the defaults shown in ``--help``), parses
+the command line into an instance and runs the dataclass's ``validate(parser)`` hook, which
+checks the flags against the domain and the library and fills the defaults that depend on
+other flags.
+
 Examples:
     >>> import argparse
     >>> from torchrl_bpr.harness.cli import discount, positive_int
@@ -18,21 +25,37 @@ Examples:
     Traceback (most recent call last):
         ...
     argparse.ArgumentError: argument --trials: must be an integer >= 1, got '0'
+
+    >>> import dataclasses
+    >>> from torchrl_bpr.harness.cli import arg, parse
+    >>> @dataclasses.dataclass(frozen=True)
+    ... class Args:
+    ...     out: str = arg(help="output directory")
+    ...     trials: int = arg(10, "T, independent trials", type=positive_int)
+    ...     quiet: bool = arg(False, "print nothing")
+    >>> parse(Args, ["--out", "runs", "--trials", "3"])
+    Args(out='runs', trials=3, quiet=False)
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
+import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence, TypeVar
 
 from .. import envs
 from ..presets import domain_help, get_family
 from .results import load_targets, read_manifest
 
 __all__ = [
+    "HelpFormatter",
+    "REQUIRED",
+    "arg",
+    "build_parser",
     "check_indices",
     "check_library",
     "check_new_library_dir",
@@ -50,7 +73,96 @@ __all__ = [
     "positive_float_or_auto",
     "positive_float_or_none",
     "positive_int",
+    "parse",
+    "warn_frame_extension",
 ]
+
+T = TypeVar("T")
+
+#: The default of a flag that must be given.
+REQUIRED = dataclasses.MISSING
+
+
+def arg(default: Any = REQUIRED, help: str = "", *, type: Callable[[str], Any] | None = None,
+        choices: Sequence[Any] | None = None, nargs: str | int | None = None,
+        default_text: str | None = None) -> Any:
+    """A recipe flag, as a dataclass field: its ``default`` (:data:`REQUIRED`: the flag must be
+    given; a ``bool`` default ``False``: an on/off switch), its ``help`` text and the
+    ``argparse`` settings. ``default_text`` says in words what a ``None`` default stands for
+    (``"the family's frames"``): ``--help`` shows it instead of ``None``."""
+    if not help:
+        raise ValueError("every recipe flag needs a help text")
+    metadata = {"help": help, "type": type, "choices": choices, "nargs": nargs,
+                "default_text": default_text}
+    if default is REQUIRED:
+        return dataclasses.field(metadata=metadata)
+    if isinstance(default, (list, tuple)):
+        # argparse hands back lists; a list default keeps the parsed and default values alike.
+        return dataclasses.field(default_factory=lambda: list(default), metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every optional flag's default in its help text; a ``None`` default as the words its
+    :func:`arg` gave (``default_text``), required flags without one."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.required or action.default is argparse.SUPPRESS or "%(default)" in text:
+            return text
+        shown = getattr(action, "default_text", None)
+        if shown is not None:
+            return f"{text} (default: {shown.replace('%', '%%')})"
+        if isinstance(action.default, list):
+            return f"{text} (default: {' '.join(map(str, action.default)).replace('%', '%%')})"
+        return f"{text} (default: %(default)s)"
+
+
+def build_parser(cls: type, description: str | None = None) -> argparse.ArgumentParser:
+    """The ``argparse`` parser of the flags dataclass ``cls``: ``--name-with-dashes`` per field,
+    in field order; ``description``: the first paragraph is shown (the recipe's docstring)."""
+    parser = argparse.ArgumentParser(
+        description=None if description is None else description.split("\n\n")[0],
+        formatter_class=HelpFormatter)
+    for f in dataclasses.fields(cls):
+        meta = f.metadata
+        flag = "--" + f.name.replace("_", "-")
+        if f.default is False:
+            action = parser.add_argument(flag, action="store_true", help=meta["help"])
+        else:
+            kwargs = {k: meta[k] for k in ("type", "choices", "nargs") if meta.get(k) is not None}
+            if f.default is REQUIRED and f.default_factory is REQUIRED:
+                kwargs["required"] = True
+            else:
+                kwargs["default"] = (f.default_factory() if f.default is REQUIRED
+                                     else f.default)
+            action = parser.add_argument(flag, help=meta["help"], **kwargs)
+        action.default_text = meta.get("default_text")
+    return parser
+
+
+def parse(cls: type[T], argv: Sequence[str] | None = None,
+          description: str | None = None) -> T:
+    """The flags of ``argv`` (default ``sys.argv[1:]``) as an instance of the dataclass ``cls``,
+    after its ``validate(parser)`` hook (when it has one: it checks the flags through
+    ``parser.error`` and returns the instance, its derived defaults filled in)."""
+    parser = build_parser(cls, description)
+    args = cls(**vars(parser.parse_args(argv)))
+    validate = getattr(args, "validate", None)
+    return args if validate is None else validate(parser)
+
+
+def warn_frame_extension(frames: int, max_frames: int, extend_frames: int,
+                         what: str = "a policy") -> bool:
+    """Print once, on stderr, that ``what`` trains past ``--frames`` (in steps of
+    ``extend_frames``, while it does not solve its task) up to ``--max-frames``; returns
+    whether it did. A budget read as ``--frames`` alone can otherwise be four times longer."""
+    if max_frames <= frames:
+        return False
+    print(f"warning: {what} trains --frames {frames}, then on in steps of {extend_frames} "
+          f"frames while it does not solve its task, up to --max-frames {max_frames} (pass "
+          f"--max-frames {frames} to stop at {frames})", file=sys.stderr, flush=True)
+    return True
 
 
 def domain(text: str) -> str:
@@ -223,7 +335,7 @@ def check_targets(parser: argparse.ArgumentParser, domain: str,
     """The target tasks of ``path`` (``default``, or the paper's near targets, without it), each
     built once, so that a value its env refuses (a gear of 0) fails here."""
     if path is None:
-        return [dict(t) for t in default] if default is not None else load_targets(domain)
+        return load_targets(domain, None, default)
     try:
         targets = load_targets(domain, path)
         for task in targets:
