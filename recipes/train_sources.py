@@ -25,202 +25,108 @@ Writes ``OUT/`` (the library, which records ``--domain`` as given), ``OUT/result
 CSV logs under ``--work`` (default ``OUT/../.work-<family name>``).
 """
 
-from __future__ import annotations
-
-import argparse
 import dataclasses
-import functools
-import json
 import sys
-import time
 from pathlib import Path
+from typing import ClassVar
 
 import torchrl_bpr.envs as envs
-from torchrl_bpr import PolicyLibrary
+from torchrl_bpr import sources
 from torchrl_bpr.harness import cli
-from torchrl_bpr.presets import domain_help, same_family
-from torchrl_bpr.sources import (
-    cross_task_returns,
-    heldout_evaluation,
-    run_dir,
-    source_name,
-    task_seed,
-    train_source,
-    transition_signal,
-)
-from torchrl_bpr.trainers import collect_mixed_transitions
+from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.presets import domain_help
 
-#: The flags that override the family's SourceTraining.
-TRAINING_FLAGS = ("frames", "max_frames", "samples", "model_samples", "num_cells",
-                  "eval_episodes", "lr", "eval_every")
+FAMILY = "the family's SourceTraining value"  # the --help text of a flag that overrides it
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--domain", required=True, type=cli.domain, help=domain_help())
-    p.add_argument("--out", required=True, type=cli.output_dir, help="library directory to write")
-    p.add_argument("--work", type=cli.output_dir, default=None, help="checkpoints and logs")
-    p.add_argument("--frames", type=cli.positive_int, default=None,
-                   help="training frames per source policy")
-    p.add_argument(
-        "--max-frames",
-        type=cli.positive_int,
-        default=None,
-        help="train on (in steps of frames/2) until the policy solves its task, up to this",
-    )
-    p.add_argument("--samples", type=cli.positive_int, default=None,
-                   help="transitions stored per task")
-    p.add_argument(
-        "--model-samples",
-        type=cli.positive_int,
-        default=None,
-        help="transitions the observation model is fitted on (the first ones)",
-    )
-    p.add_argument("--likelihood", choices=["gp", "mlp"], default=None)
-    p.add_argument("--num-cells", type=cli.positive_int, nargs="+", default=None)
-    p.add_argument("--lr", type=cli.positive_float, default=None,
-                   help="learning rate of the trainer")
-    p.add_argument("--eval-every", type=cli.positive_int, default=None,
-                   help="frames between evaluations logged during training (default frames/4)")
-    p.add_argument("--eval-episodes", type=cli.positive_int, default=None)
-    p.add_argument(
-        "--tasks",
-        type=cli.non_negative_int,
-        nargs="+",
-        default=None,
-        help="indices of the source tasks to train (default: all)",
-    )
-    p.add_argument("--seed", type=cli.non_negative_int, default=0)
-    p.add_argument("--threads", type=cli.positive_int, default=None, help="torch.set_num_threads")
-    p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args(argv)
-    cli.check_indices(p, "--tasks", args.tasks, len(envs.get_domain(args.domain).sources),
-                      f"{args.domain} source tasks")
-    cli.check_new_library_dir(p, args.domain, args.out)
-    return args
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """The flags; every training setting defaults to the family's ``SourceTraining``."""
+
+    domain: str = arg(help=domain_help(), type=cli.domain)
+    out: Path = arg(help="library directory to write", type=cli.output_dir)
+    work: Path | None = arg(None, "checkpoints and logs", type=cli.output_dir,
+                            default_text="OUT/../.work-<family name>")
+    frames: int | None = arg(None, "training frames per source policy", type=cli.positive_int,
+                             default_text=FAMILY)
+    max_frames: int | None = arg(
+        None, "train on (in steps of frames/2) until the policy solves its task, up to this",
+        type=cli.positive_int, default_text=FAMILY)
+    samples: int | None = arg(None, "transitions stored per task", type=cli.positive_int,
+                              default_text=FAMILY)
+    model_samples: int | None = arg(
+        None, "transitions the observation model is fitted on (the first ones)",
+        type=cli.positive_int, default_text=FAMILY)
+    likelihood: str | None = arg(None, "the observation model's kind", choices=["gp", "mlp"],
+                                 default_text="the family's likelihood")
+    num_cells: list[int] | None = arg(None, "hidden layer sizes of the networks",
+                                      type=cli.positive_int, nargs="+", default_text=FAMILY)
+    lr: float | None = arg(None, "learning rate of the trainer", type=cli.positive_float,
+                           default_text=FAMILY + " or the trainer's")
+    eval_every: int | None = arg(None, "frames between evaluations logged during training",
+                                 type=cli.positive_int, default_text=FAMILY + " or frames/4")
+    eval_episodes: int | None = arg(None, "episodes of the evaluation that decides 'solved'",
+                                    type=cli.positive_int, default_text=FAMILY)
+    tasks: list[int] | None = arg(None, "indices of the source tasks to train",
+                                  type=cli.non_negative_int, nargs="+", default_text="all")
+    seed: int = arg(0, "base seed (source i trains from seed + 1000 i)",
+                    type=cli.non_negative_int)
+    threads: int | None = arg(None, "torch.set_num_threads", type=cli.positive_int,
+                              default_text="torch's default")
+    no_progress: bool = arg(False, "no progress bars")
+
+    #: The flags that override the family's SourceTraining.
+    TRAINING: ClassVar[tuple[str, ...]] = ("frames", "max_frames", "samples", "model_samples",
+                                           "num_cells", "eval_episodes", "lr", "eval_every")
+
+    def validate(self, parser) -> "Args":
+        cli.check_indices(parser, "--tasks", self.tasks,
+                          len(envs.get_domain(self.domain).sources),
+                          f"{self.domain} source tasks")
+        cli.check_new_library_dir(parser, self.domain, self.out)
+        return self
+
+
+def parse_args(argv=None) -> Args:
+    return cli.parse(Args, argv, __doc__)
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
     family = envs.get_domain(args.domain)
-    training = dataclasses.replace(family.training, **{
-        k: getattr(args, k) for k in TRAINING_FLAGS if getattr(args, k) is not None})
-    # The family's likelihood settings hold only for its own likelihood kind.
-    likelihood = args.likelihood or family.likelihood
-    likelihood_config = dict(family.likelihood_config) if likelihood == family.likelihood else {}
     work = args.work or args.out.parent / f".work-{family.name}"
-    signal = transition_signal(args.domain)
     command = "python recipes/train_sources.py " + " ".join(sys.argv[1:] if argv is None else argv)
 
-    if (args.out / "manifest.json").exists():  # resume: keep the tasks already trained
-        library = PolicyLibrary.load(args.out)
-        if not same_family(library.domain, args.domain) or library.signal != signal:
-            raise ValueError(f"{args.out} holds a library of another domain or signal: {library}")
-    else:
-        library = PolicyLibrary(signal, likelihood=likelihood,
-                                likelihood_config=likelihood_config, domain=args.domain)
-    config = {**training.to_dict(), "likelihood": likelihood,
-              "likelihood_config": likelihood_config}
-    library.metadata.update(command=command, config=config)
-    results_path = args.out / "results.json"
-    results = json.loads(results_path.read_text()) if results_path.exists() else {"sources": []}
-    # A run stopped between a library save (which carries results.json over) and the results
-    # write leaves results.json without the newest task: its entry is in the task's info.
-    recorded = {s["name"] for s in results["sources"]}
-    results["sources"] += [{"name": t.name, "params": t.params, **t.info}
-                           for t in library.tasks if t.name not in recorded]
+    # 1. the family's training settings, with the flags' overrides
+    training = sources.training_settings(
+        args.domain, **{k: getattr(args, k) for k in Args.TRAINING})
 
-    indices = args.tasks if args.tasks is not None else range(len(family.sources))
-    todo = [i for i in indices if source_name(family, i) not in library.names]
-    for i in sorted(set(indices) - set(todo)):
-        print(f"[{source_name(family, i)}] already in the library, skipped")
+    # 2. the library in OUT (a run resumes it) and the results it recorded so far
+    library = sources.open_library(args.domain, args.out, training,
+                                   likelihood=args.likelihood, command=command)
+    results = sources.read_source_results(args.out, library)
+    todo = sources.pending_sources(args.domain, library, args.tasks)
+    if todo:
+        cli.warn_frame_extension(training.frames, training.max_frames,
+                                 training.extend_frames or training.frames // 2,
+                                 "each source policy")
 
-    # 1. a policy per new source task (trainer checkpoints make an interrupted run resume)
-    trained = {}
-    for i in todo:
-        name, params = source_name(family, i), family.sources[i]
-        t0 = time.time()
-        result, evaluation = train_source(
-            args.domain, training, i, seed=args.seed,
-            out_dir=run_dir(work, training, args.seed, name, i), threads=args.threads,
-            progress=not args.no_progress)
-        trained[i] = (result, evaluation, time.time() - t0)
-        print(
-            f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, terminated "
-            f"{evaluation['terminated_rate']:.1f}, solved {evaluation['solved']}, "
-            f"{result.frames} frames, {result.wall_seconds:.0f} s"
-        )
+    # 3. a policy per new source task (trainer checkpoints make an interrupted run resume)
+    trained = sources.train_sources(args.domain, training, todo, seed=args.seed, work=work,
+                                    threads=args.threads, progress=not args.no_progress)
 
-    # 2. each new task's samples under every policy of the library, its model, and the library
-    policies = library.policies + [trained[i][0].policy for i in todo]
-    for i in todo:
-        name, params = source_name(family, i), family.sources[i]
-        result, evaluation, seconds = trained[i]
-        make_env = functools.partial(envs.make, args.domain, **params)
-        data = collect_mixed_transitions(
-            make_env,
-            policies,
-            training.samples,
-            exploration_sigma=training.exploration,
-            seed=args.seed + i,
-        )
-        model = library.fit_model(data[: training.model_samples])
-        entry = {
-            "name": name,
-            "params": params,
-            "seed": task_seed(training, args.seed, i),
-            "frames": result.frames,
-            "train_wall_seconds": round(result.wall_seconds, 1),
-            "total_wall_seconds": round(seconds, 1),
-            **evaluation,
-            "heldout": heldout_evaluation(args.domain, params, result.policy, training, i),
-        }
-        library.expand(
-            name,
-            params,
-            result.policy,
-            result.policy_config,
-            data,
-            model=model,
-            info={k: v for k, v in entry.items() if k != "returns"},
-        )
-        library.save(args.out)  # after every task: a crash loses no finished task
-        results["sources"] = [s for s in results["sources"] if s["name"] != name] + [entry]
-        results.update(
-            domain=args.domain,
-            recipe="train_sources",
-            command=command,
-            config=library.metadata["config"],
-        )
-        _write_json(results_path, results)
+    # 4. each new task's samples under every policy of the library, its model, its held-out
+    # evaluation; the library and results.json are saved after every task
+    sources.add_sources(args.domain, library, trained, training, results, seed=args.seed,
+                        out=args.out, command=command)
 
-    # A library made before the held-out evaluation existed gets it now (a few episodes).
-    missing = [j for j, t in enumerate(library.tasks)
-               if not any(s["name"] == t.name and "heldout" in s for s in results["sources"])]
-    for j in missing:
-        task = library.tasks[j]
-        index = int(task.name.rsplit("-", 1)[1])  # "<family>-<source index>"
-        heldout = heldout_evaluation(args.domain, task.params, task.policy, training, index)
-        for s in results["sources"]:
-            if s["name"] == task.name:
-                s["heldout"] = heldout
-        print(f"[{task.name}] held-out evaluation: mean return {heldout['mean_return']:.1f}")
-    if missing:
-        _write_json(results_path, results)
+    # 5. the held-out evaluation of tasks recorded before it existed
+    sources.complete_heldout(args.domain, library, training, results, args.out)
 
-    # 3. the cross-task return matrix: every source policy in every source task, so that "each
-    # policy solves its own task better than the others' policies do" is measured, not assumed
-    if todo or "cross_task_returns" not in results:
-        results["cross_task_returns"] = cross_task_returns(args.domain, library,
-                                                           training.eval_episodes)
-        _write_json(results_path, results)
+    # 6. the cross-task return matrix: every source policy in every source task
+    sources.complete_cross_task_returns(args.domain, library, training, results, args.out,
+                                        remeasure=bool(todo))
     return results
-
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,13 @@ learning phases (and its scratch baseline) come from the same pieces.
 - :func:`source_learner`: the same trainer as a continual learner
   (:class:`~torchrl_bpr.continual.TrainerLearner`).
 
+The source library's steps, as ``recipes/train_sources.py`` runs them:
+:func:`training_settings` (the family's settings and the overrides), :func:`open_library`
+(a new library, or the one in ``out`` to resume), :func:`read_source_results` (what
+``results.json`` recorded so far), :func:`pending_sources`, :func:`train_sources` (a policy per
+task), :func:`add_sources` (samples, model, ``expand``, ``save``), :func:`complete_heldout`
+and :func:`complete_cross_task_returns`.
+
 Seeds: source ``i`` trains from ``seed + 1000 i`` (plus the family's ``seed_offsets``), is
 selected on episode seeds ``10_000 + i`` and evaluated held-out on ``20_000 + i``.
 
@@ -29,32 +36,46 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
+import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from . import envs
+from ._io import atomic_write_text
 from .continual import TrainerLearner
 from .library import PolicyLibrary
 from .likelihoods import TransitionSignal
-from .presets import SourceTraining, TaskFamily, get_family
+from .presets import SourceTraining, TaskFamily, get_family, same_family
 from .trainers import (
     DQNConfig,
     OffPolicyConfig,
     TD3Config,
     TrainResult,
+    collect_mixed_transitions,
     evaluate_policy,
     train_until_solved,
 )
 
 __all__ = [
+    "add_sources",
+    "complete_cross_task_returns",
+    "complete_heldout",
     "cross_task_returns",
     "heldout_evaluation",
+    "open_library",
+    "pending_sources",
+    "read_source_results",
     "run_dir",
     "source_learner",
     "source_name",
     "task_seed",
     "train_source",
+    "train_sources",
     "trainer_config",
+    "training_settings",
     "transition_signal",
+    "write_source_results",
 ]
 
 #: What the trainers take from :class:`~torchrl_bpr.presets.SourceTraining` where it sets them.
@@ -185,6 +206,154 @@ def source_learner(domain: str | TaskFamily, training: SourceTraining,
                           solved=family.solved, max_frames=training.max_frames,
                           extend_frames=training.frames // 2,
                           eval_episodes=training.eval_episodes)
+
+
+def training_settings(domain: str | TaskFamily, **overrides) -> SourceTraining:
+    """The family's :class:`~torchrl_bpr.presets.SourceTraining` with ``overrides`` (field
+    values; ``None`` keeps the family's), as the recipes' flags give them."""
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    return dataclasses.replace(get_family(domain).training, **changes)
+
+
+def open_library(domain: str, out: Path, training: SourceTraining, *,
+                 likelihood: str | None = None, command: str = "") -> PolicyLibrary:
+    """The library of ``domain`` to grow: the one saved in ``out`` (an interrupted or partial
+    run resumes it, keeping the tasks it has), else a new one with the family's observation
+    model (``likelihood`` replaces its kind; the family's settings hold only for its own kind).
+    Its metadata records ``command`` and ``config``: ``training`` with the likelihood."""
+    family = get_family(domain)
+    signal = transition_signal(domain)
+    likelihood = likelihood or family.likelihood
+    likelihood_config = dict(family.likelihood_config) if likelihood == family.likelihood else {}
+    if (out / "manifest.json").exists():
+        library = PolicyLibrary.load(out)
+        if not same_family(library.domain, domain) or library.signal != signal:
+            raise ValueError(f"{out} holds a library of another domain or signal: {library}")
+    else:
+        library = PolicyLibrary(signal, likelihood=likelihood,
+                                likelihood_config=likelihood_config, domain=domain)
+    config = {**training.to_dict(), "likelihood": likelihood,
+              "likelihood_config": likelihood_config}
+    library.metadata.update(command=command, config=config)
+    return library
+
+
+def read_source_results(out: Path, library: PolicyLibrary) -> dict:
+    """The library's ``results.json`` so far (``{"sources": []}`` when there is none), with an
+    entry for every task of ``library`` it lacks: a run stopped between a library save (which
+    carries ``results.json`` over) and the results write leaves the newest task's entry in the
+    task's ``info`` only."""
+    path = out / "results.json"
+    results = json.loads(path.read_text()) if path.exists() else {"sources": []}
+    recorded = {s["name"] for s in results["sources"]}
+    results["sources"] += [{"name": t.name, "params": t.params, **t.info}
+                           for t in library.tasks if t.name not in recorded]
+    return results
+
+
+def write_source_results(out: Path, results: dict) -> Path:
+    """Write the library's ``results.json`` atomically; returns its path."""
+    path = out / "results.json"
+    atomic_write_text(path, json.dumps(results, indent=1))
+    return path
+
+
+def pending_sources(domain: str | TaskFamily, library: PolicyLibrary,
+                    indices: Sequence[int] | None = None) -> list[int]:
+    """The source indices of ``indices`` (default: all) that ``library`` does not hold yet; the
+    others are reported as skipped."""
+    family = get_family(domain)
+    indices = indices if indices is not None else range(len(family.sources))
+    todo = [i for i in indices if source_name(family, i) not in library.names]
+    for i in sorted(set(indices) - set(todo)):
+        print(f"[{source_name(family, i)}] already in the library, skipped")
+    return todo
+
+
+def train_sources(domain: str, training: SourceTraining, indices: Sequence[int], *,
+                  seed: int, work: Path, threads: int | None = None,
+                  progress: bool = True) -> dict[int, tuple[TrainResult, dict, float]]:
+    """A policy per source index, in order (:func:`train_source`, checkpoints under ``work``):
+    ``{index: (trainer result, selection evaluation, wall seconds)}``."""
+    family = get_family(domain)
+    trained = {}
+    for i in indices:
+        name, params = source_name(family, i), family.sources[i]
+        t0 = time.time()
+        result, evaluation = train_source(
+            domain, training, i, seed=seed, out_dir=run_dir(work, training, seed, name, i),
+            threads=threads, progress=progress)
+        trained[i] = (result, evaluation, time.time() - t0)
+        print(
+            f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, terminated "
+            f"{evaluation['terminated_rate']:.1f}, solved {evaluation['solved']}, "
+            f"{result.frames} frames, {result.wall_seconds:.0f} s"
+        )
+    return trained
+
+
+def add_sources(domain: str, library: PolicyLibrary,
+                trained: dict[int, tuple[TrainResult, dict, float]], training: SourceTraining,
+                results: dict, *, seed: int, out: Path, command: str) -> None:
+    """Each trained source into the library, in order: ``samples`` transitions of its task
+    under every policy (the library's and all the new ones, with exploration noise), its model
+    fitted on the first ``model_samples``, its held-out evaluation; the library is saved and
+    ``results`` (its ``sources`` entry, ``domain``, ``recipe``, ``command``, ``config``)
+    written after every task, so a crash loses no finished task."""
+    family = get_family(domain)
+    policies = library.policies + [result.policy for result, _, _ in trained.values()]
+    for i, (result, evaluation, seconds) in trained.items():
+        name, params = source_name(family, i), family.sources[i]
+        make_env = functools.partial(envs.make, domain, **params)
+        data = collect_mixed_transitions(make_env, policies, training.samples,
+                                         exploration_sigma=training.exploration, seed=seed + i)
+        model = library.fit_model(data[: training.model_samples])
+        entry = {
+            "name": name,
+            "params": params,
+            "seed": task_seed(training, seed, i),
+            "frames": result.frames,
+            "train_wall_seconds": round(result.wall_seconds, 1),
+            "total_wall_seconds": round(seconds, 1),
+            **evaluation,
+            "heldout": heldout_evaluation(domain, params, result.policy, training, i),
+        }
+        library.expand(name, params, result.policy, result.policy_config, data, model=model,
+                       info={k: v for k, v in entry.items() if k != "returns"})
+        library.save(out)
+        results["sources"] = [s for s in results["sources"] if s["name"] != name] + [entry]
+        results.update(domain=domain, recipe="train_sources", command=command,
+                       config=library.metadata["config"])
+        write_source_results(out, results)
+
+
+def complete_heldout(domain: str, library: PolicyLibrary, training: SourceTraining,
+                     results: dict, out: Path) -> None:
+    """The held-out evaluation (:func:`heldout_evaluation`) of every task whose ``results``
+    entry lacks one (a library made before it existed: a few episodes each)."""
+    missing = [j for j, t in enumerate(library.tasks)
+               if not any(s["name"] == t.name and "heldout" in s for s in results["sources"])]
+    for j in missing:
+        task = library.tasks[j]
+        index = int(task.name.rsplit("-", 1)[1])  # "<family>-<source index>"
+        heldout = heldout_evaluation(domain, task.params, task.policy, training, index)
+        for s in results["sources"]:
+            if s["name"] == task.name:
+                s["heldout"] = heldout
+        print(f"[{task.name}] held-out evaluation: mean return {heldout['mean_return']:.1f}")
+    if missing:
+        write_source_results(out, results)
+
+
+def complete_cross_task_returns(domain: str, library: PolicyLibrary, training: SourceTraining,
+                                results: dict, out: Path, *, remeasure: bool) -> None:
+    """``results["cross_task_returns"]`` (:func:`cross_task_returns`), measured when
+    ``remeasure`` (the library changed) or missing, so that "each policy solves its own task
+    better than the others' policies do" is measured, not assumed."""
+    if remeasure or "cross_task_returns" not in results:
+        results["cross_task_returns"] = cross_task_returns(domain, library,
+                                                           training.eval_episodes)
+        write_source_results(out, results)
 
 
 def _multiple(value: int, base: int) -> int:
