@@ -18,97 +18,90 @@ and prints a table like Table 1.
 The library defaults to ``zoo/<domain>``, written by ``recipes/train_sources.py``.
 """
 
-from __future__ import annotations
-
-import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import torch
 
 from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP
-from torchrl_bpr.harness import METHODS, cli, reuse_experiment, run_info, summarise
-from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_belief, plot_returns
+from torchrl_bpr.harness import METHODS, cli, reuse_experiment, summarise
+from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.harness.plots import plot_reuse
 from torchrl_bpr.harness.results import (
-    format_method_table,
-    format_row_table,
+    belief_record,
+    format_reuse_tables,
     load_library,
     load_targets,
-    target_params,
-    target_vectors,
+    reuse_results,
     write_results,
+    wrote_line,
 )
 from torchrl_bpr.presets import domain_help
 
-# -- hyperparameters: the paper's protocol (Sections V-A, V-B and the appendix) ------------------
-EPISODES = 10  # K, episodes per target task
-TRIALS = 10  # trials per target task, each with its own env seed
-SEED = 0
-GAMMA = 0.99  # discount of the returns the episodic baselines learn from (the sources' TD3/DQN)
-BPR_MODEL_EPISODES = 100  # episodes per (source task, source policy) for BPR's mu_U (paper: 100)
-BPR_SELECTION = "expected_return"  # BPR's policy choice: argmax_pi sum_tau beta(tau) mu_U[tau, pi]
-EPS_U = None  # BPR's eps_U: None -> the family's eps_u (auto where it has none); or a number
-ORACLE_EPISODES = 5  # episodes per (target, source policy) for the oracle's hindsight choice
-CORRECT_SOURCE = "oracle"  # the correct source of a target: the oracle's choice (or "nearest")
-THREADS = 1  # torch threads: the batched env is the bottleneck, and the machine is shared
-BELIEF_PLOT_TARGET = 2  # which target's belief (trial 0) to plot (nav2d: (-8.5, 9), off its source)
-EVIDENCE_CAP = DEFAULT_EVIDENCE_CAP  # ours: the most nats one step moves the belief ("none": paper)
-BELIEF_FLOOR = 0.0  # ours: prior mass mixed into the belief after each step (0: the paper)
-BELIEF_PLOT_EPISODES = 2  # episodes shown in the belief plot (identification happens early)
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """The flags, with the paper's protocol as defaults (Sections V-A, V-B and the appendix)."""
+
+    domain: str = arg(help=domain_help(), type=cli.domain)
+    out: Path = arg(help="output directory", type=cli.output_dir)
+    library: Path | None = arg(None, "library directory", type=Path, default_text="zoo/DOMAIN")
+    targets: str | None = arg(None, "target tasks: a JSON file or inline JSON, a list of task "
+                              "dicts or flat vectors", default_text="the family's near targets")
+    episodes: int = arg(10, "K, episodes per target task", type=cli.positive_int)
+    trials: int = arg(10, "trials per target task, each with its own env seed",
+                      type=cli.positive_int)
+    methods: list[str] = arg(list(METHODS), "the methods to run", nargs="+",
+                             choices=list(METHODS))
+    seed: int = arg(0, "seed of the envs and the methods' draws", type=cli.non_negative_int)
+    gamma: float = arg(0.99, "discount of the returns the episodic baselines learn from (the "
+                       "sources' TD3/DQN)", type=cli.discount)
+    bpr_model_episodes: int = arg(100, "episodes per (source task, source policy) for BPR's "
+                                  "mu_U (paper: 100)", type=cli.positive_int)
+    bpr_selection: str = arg("expected_return", "BPR's policy choice (expected_return: argmax_pi "
+                             "sum_tau beta(tau) mu_U[tau, pi])",
+                             choices=["expected_return", "probability_of_improvement", "argmax"])
+    eps_u: float | str | None = arg(None, "BPR's eps_U: a number or 'auto'",
+                                    type=cli.positive_float_or_auto,
+                                    default_text="the family's eps_u, or auto")
+    oracle_episodes: int = arg(5, "episodes per (target, source policy) for the oracle's "
+                               "hindsight choice", type=cli.positive_int)
+    correct_source: str = arg("oracle", "the correct source of a target: the oracle's choice or "
+                              "the nearest source task", choices=["oracle", "nearest"])
+    belief_target: int | None = arg(None, "index of the target whose belief is plotted",
+                                    type=cli.non_negative_int,
+                                    default_text="2, or the last target of a shorter list")
+    evidence_cap: float | None = arg(DEFAULT_EVIDENCE_CAP, "ours: BeliefTransform's "
+                                     "evidence_cap in nats, or 'none' (the paper's rule)",
+                                     type=cli.positive_float_or_none)
+    belief_floor: float = arg(0.0, "ours: BeliefTransform's floor, in [0, 1) (0 is the paper's "
+                              "rule)", type=cli.fraction)
+    threads: int = arg(1, "torch threads (the batched env is the bottleneck, and the machine is "
+                       "shared)", type=cli.positive_int)
+    no_plots: bool = arg(False, "write no figures")
+    quiet: bool = arg(False, "print nothing")
+
+    #: The belief plot: which target's (trial 0; nav2d's (-8.5, 9) is off its source) and how
+    #: many episodes (identification happens early).
+    BELIEF_PLOT_TARGET: ClassVar[int] = 2
+    BELIEF_PLOT_EPISODES: ClassVar[int] = 2
+
+    def validate(self, parser) -> "Args":
+        cli.check_library(parser, self.domain, self.library)
+        targets = cli.check_targets(parser, self.domain, self.targets)
+        belief_target = self.belief_target
+        if belief_target is None:
+            belief_target = min(self.BELIEF_PLOT_TARGET, len(targets) - 1)
+        cli.check_indices(parser, "--belief-target", belief_target, len(targets), "targets")
+        return dataclasses.replace(self, library=self.library or Path("zoo") / self.domain,
+                                   belief_target=belief_target)
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--domain", required=True, type=cli.domain, help=domain_help())
-    p.add_argument("--out", required=True, type=cli.output_dir, help="output directory")
-    p.add_argument("--library", type=Path, default=None, help="library directory (default zoo/DOMAIN)")
-    p.add_argument("--targets", type=Path, default=None,
-                   help="JSON list of target tasks (dicts or flat vectors); default: the paper's")
-    p.add_argument("--episodes", type=cli.positive_int, default=EPISODES)
-    p.add_argument("--trials", type=cli.positive_int, default=TRIALS)
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
-    p.add_argument("--seed", type=cli.non_negative_int, default=SEED)
-    p.add_argument("--gamma", type=cli.discount, default=GAMMA)
-    p.add_argument("--bpr-model-episodes", type=cli.positive_int, default=BPR_MODEL_EPISODES)
-    p.add_argument("--bpr-selection", default=BPR_SELECTION,
-                   choices=["expected_return", "probability_of_improvement", "argmax"])
-    p.add_argument("--eps-u", type=cli.positive_float_or_auto, default=EPS_U,
-                   help="BPR's eps_U: a number or 'auto'")
-    p.add_argument("--oracle-episodes", type=cli.positive_int, default=ORACLE_EPISODES)
-    p.add_argument("--correct-source", default=CORRECT_SOURCE, choices=["oracle", "nearest"])
-    p.add_argument("--belief-target", type=cli.non_negative_int, default=None,
-                   help=f"index of the target whose belief is plotted (default "
-                        f"{BELIEF_PLOT_TARGET}, or the last target of a shorter list)")
-    p.add_argument("--evidence-cap", type=cli.positive_float_or_none, default=EVIDENCE_CAP,
-                   help="ours: BeliefTransform's evidence_cap in nats, or 'none' (the paper's rule)")
-    p.add_argument("--belief-floor", type=cli.fraction, default=BELIEF_FLOOR,
-                   help="ours: BeliefTransform's floor, in [0, 1) (0 is the paper's rule)")
-    p.add_argument("--threads", type=cli.positive_int, default=THREADS)
-    p.add_argument("--no-plots", action="store_true")
-    p.add_argument("--quiet", action="store_true")
-    args = p.parse_args(argv)
-    cli.check_library(p, args.domain, args.library)
-    targets = cli.check_targets(p, args.domain, args.targets)
-    if args.belief_target is None:
-        args.belief_target = min(BELIEF_PLOT_TARGET, len(targets) - 1)
-    cli.check_indices(p, "--belief-target", args.belief_target, len(targets), "targets")
-    return args
-
-
-def detail_table(methods: dict) -> str:
-    rows = []
-    for name, s in methods.items():
-        ident = s.get("identification_steps_median")
-        rate = s.get("correct_source_rate")
-        rows.append([
-            name, f"{s['mean_return']:.2f}", f"{s['stderr']:.2f}",
-            f"[{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]", f"{s['std']:.2f}",
-            f"{s['correct_policy_step_rate']:.2f}", "-" if ident is None else f"{ident:g}",
-            "-" if rate is None else f"{rate:.2f}", f"{s['seconds']:.1f}",
-        ])
-    return format_row_table(["method", "mean", "stderr", "95% CI", "std", "correct-policy steps",
-                             "ident. steps (median)", "correct source", "seconds"], rows)
+def parse_args(argv=None) -> Args:
+    return cli.parse(Args, argv, __doc__)
 
 
 def main(argv=None) -> dict:
@@ -120,8 +113,7 @@ def main(argv=None) -> dict:
     # 1. the source library and the target tasks
     library = load_library(args.domain, args.library)
     targets = load_targets(args.domain, args.targets)
-    say(f"library {args.library or Path('zoo') / args.domain}: {library.names}; "
-        f"{len(targets)} target tasks")
+    say(f"library {args.library}: {library.names}; {len(targets)} target tasks")
 
     # 2. every method on every target, K episodes x T trials (the harness)
     run = reuse_experiment(
@@ -129,62 +121,29 @@ def main(argv=None) -> dict:
         methods=args.methods, seed=args.seed, gamma=args.gamma,
         bpr_model_episodes=args.bpr_model_episodes, eps_u=args.eps_u,
         bpr_selection=args.bpr_selection, oracle_episodes=args.oracle_episodes,
-        correct_source=args.correct_source, belief_kwargs={"evidence_cap": args.evidence_cap, "floor": args.belief_floor},
-        progress=say,
-    )
+        correct_source=args.correct_source,
+        belief_kwargs={"evidence_cap": args.evidence_cap, "floor": args.belief_floor},
+        progress=say)
     methods = summarise(run)
 
     # 3. results.json, the belief trajectories, the plots
-    args.out.mkdir(parents=True, exist_ok=True)
-    results = {
-        "domain": args.domain,
-        "recipe": "reuse",
-        "episodes": args.episodes,
-        "trials": args.trials,
-        "targets": target_vectors(args.domain, targets),
-        "target_params": target_params(args.domain, targets),
-        "methods": methods,
-        "config": {**run.config, "library": str(args.library or Path("zoo") / args.domain),
-                   "library_tasks": library.names, "threads": args.threads,
-                   "command": " ".join(["python", "recipes/reuse.py", *(argv or sys.argv[1:])])},
-        **run_info(run),
-    }
-    figures, files = {}, {}
+    results = reuse_results(
+        run, methods, library, library_path=args.library, threads=args.threads,
+        command=" ".join(["python", "recipes/reuse.py", *(argv or sys.argv[1:])]))
+    files = {}
     if "ours" in run.logs:
-        log = run.logs["ours"]
-        r = args.belief_target * run.trials
-        keep = log.episode[r] >= 0
-        results["belief_example"] = {
-            "target": results["targets"][r // run.trials], "trial": 0,
-            "source_names": library.names, "correct_source": int(run.run_correct[r]),
-            "belief": log.belief[r][keep].tolist(), "episode": log.episode[r][keep].tolist(),
-        }
-        files["beliefs.pt"] = {
-            "belief": log.belief.float(), "episode": log.episode,
-            "policy_index": log.policy_index, "correct_source": run.run_correct,
-            "targets": results["targets"], "trials": run.trials,
-        }
-        if not args.no_plots:
-            shown = torch.where(log.episode[r] < BELIEF_PLOT_EPISODES, log.episode[r], -1)
-            figures["belief"] = plot_belief(
-                log.belief[r], shown, args.out / "belief.png",
-                source_names=library.names, correct=int(run.run_correct[r]),
-                title=f"{args.domain}: belief on target {results['targets'][r // run.trials]}")
-    if not args.no_plots:
-        figures["returns"] = plot_returns(
-            methods, args.out / "returns.png",
-            title=f"{args.domain}: {len(targets)} targets x {args.trials} trials")
+        results["belief_example"], files["beliefs.pt"] = belief_record(run, library,
+                                                                       args.belief_target)
+    figures = {} if args.no_plots else plot_reuse(
+        run, methods, args.out, belief_target=args.belief_target,
+        belief_episodes=Args.BELIEF_PLOT_EPISODES, source_names=library.names)
     results["figures"] = {k: str(v.name) for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start
     path = write_results(results, args.out, files=files, required_methods=args.methods)
 
     # 4. the paper's table
-    say("")
-    say(format_method_table({args.domain: methods}))
-    say("")
-    say(detail_table(methods))
-    say(f"\nwrote {path}" + ("" if HAS_MATPLOTLIB or args.no_plots else " (no plots: matplotlib "
-                             "is not installed)") + f" in {results['wall_seconds']:.1f}s")
+    say(format_reuse_tables(args.domain, methods))
+    say(wrote_line(path, results["wall_seconds"], plots=not args.no_plots))
     return results
 
 

@@ -15,63 +15,63 @@ band) and prints a table like Table 2. The library (default ``zoo/<domain>``) mu
 least max(N) transitions per task (``recipes/train_sources.py --samples``).
 """
 
-from __future__ import annotations
-
-import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
 
 import torch
 
-from torchrl_bpr.harness import cli, refit_likelihood, reuse_experiment, run_info, summarise
-from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_returns
+from torchrl_bpr.harness import cli, sample_size_experiment
+from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.harness.plots import plot_returns
 from torchrl_bpr.harness.results import (
-    display_name,
-    format_row_table,
+    format_sample_size_tables,
     load_library,
     load_targets,
-    target_params,
-    target_vectors,
+    sample_size_results,
     write_results,
+    wrote_line,
 )
 from torchrl_bpr.presets import domain_help
 
-# -- hyperparameters: the paper's protocol -------------------------------------------------------
-SIZES = (100, 200, 500, 1000, 2000)  # GP sample sizes of Table 2 (NN, Table 4: 1k to 100k)
-EPISODES = 10  # K, episodes per target task
-TRIALS = 10  # trials per target task
-SEED = 0
-GAMMA = 0.99
-ORACLE_EPISODES = 5  # episodes per (target, source policy) for the oracle's choice
-CORRECT_SOURCE = "oracle"  # the correct source of a target: the oracle's choice (or "nearest")
-THREADS = 1
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """The flags, with the paper's protocol as defaults."""
+
+    domain: str = arg(help=domain_help(), type=cli.domain)
+    out: Path = arg(help="output directory", type=cli.output_dir)
+    sizes: list[int] = arg([100, 200, 500, 1000, 2000], "sample sizes N (Table 2's GP sizes; "
+                           "the NN's, Table 4: 1k to 100k)", type=cli.positive_int, nargs="+")
+    library: Path | None = arg(None, "library directory", type=Path, default_text="zoo/DOMAIN")
+    targets: str | None = arg(None, "target tasks: a JSON file or inline JSON, a list of task "
+                              "dicts or flat vectors", default_text="the family's near targets")
+    episodes: int = arg(10, "K, episodes per target task", type=cli.positive_int)
+    trials: int = arg(10, "trials per target task", type=cli.positive_int)
+    seed: int = arg(0, "seed of the envs and the method's draws", type=cli.non_negative_int)
+    gamma: float = arg(0.99, "discount of the returns", type=cli.discount)
+    oracle_episodes: int = arg(5, "episodes per (target, source policy) for the oracle's choice",
+                               type=cli.positive_int)
+    correct_source: str = arg("oracle", "the correct source of a target: the oracle's choice or "
+                              "the nearest source task", choices=["oracle", "nearest"])
+    threads: int = arg(1, "torch threads", type=cli.positive_int)
+    no_plots: bool = arg(False, "write no figures")
+    quiet: bool = arg(False, "print nothing")
+
+    def validate(self, parser) -> "Args":
+        manifest = cli.check_library(parser, self.domain, self.library)
+        # Fail now, not after the smaller sizes have run.
+        cli.check_stored_transitions(
+            parser, manifest, "--sizes", max(self.sizes), f"N = {max(self.sizes)}",
+            "retrain the library with more --samples or pass smaller --sizes")
+        cli.check_targets(parser, self.domain, self.targets)
+        return dataclasses.replace(self, library=self.library or Path("zoo") / self.domain,
+                                   sizes=sorted(set(self.sizes)))
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--domain", required=True, type=cli.domain, help=domain_help())
-    p.add_argument("--sizes", type=cli.positive_int, nargs="+", default=list(SIZES))
-    p.add_argument("--out", required=True, type=cli.output_dir, help="output directory")
-    p.add_argument("--library", type=Path, default=None, help="library directory (default zoo/DOMAIN)")
-    p.add_argument("--targets", type=Path, default=None,
-                   help="JSON list of target tasks (dicts or flat vectors); default: the paper's")
-    p.add_argument("--episodes", type=cli.positive_int, default=EPISODES)
-    p.add_argument("--trials", type=cli.positive_int, default=TRIALS)
-    p.add_argument("--seed", type=cli.non_negative_int, default=SEED)
-    p.add_argument("--gamma", type=cli.discount, default=GAMMA)
-    p.add_argument("--oracle-episodes", type=cli.positive_int, default=ORACLE_EPISODES)
-    p.add_argument("--correct-source", default=CORRECT_SOURCE, choices=["oracle", "nearest"])
-    p.add_argument("--threads", type=cli.positive_int, default=THREADS)
-    p.add_argument("--no-plots", action="store_true")
-    p.add_argument("--quiet", action="store_true")
-    args = p.parse_args(argv)
-    manifest = cli.check_library(p, args.domain, args.library)
-    # Fail now, not after the smaller sizes have run.
-    cli.check_stored_transitions(p, manifest, "--sizes", max(args.sizes), f"N = {max(args.sizes)}",
-                                 "retrain the library with more --samples or pass smaller --sizes")
-    cli.check_targets(p, args.domain, args.targets)
-    return args
+def parse_args(argv=None) -> Args:
+    return cli.parse(Args, argv, __doc__)
 
 
 def main(argv=None) -> dict:
@@ -79,80 +79,35 @@ def main(argv=None) -> dict:
     start = time.perf_counter()
     torch.set_num_threads(args.threads)
     say = (lambda *_: None) if args.quiet else print
-    sizes = sorted(set(args.sizes))
 
     # 1. the library (with its stored transitions) and the target tasks
     library = load_library(args.domain, args.library)
     targets = load_targets(args.domain, args.targets)
-    say(f"library {args.library or Path('zoo') / args.domain}: {library.names}; "
-        f"{len(targets)} target tasks; sizes {sizes}")
+    say(f"library {args.library}: {library.names}; {len(targets)} target tasks; "
+        f"sizes {args.sizes}")
 
     # 2. per sample size: refit the observation model, run the method (the oracle once)
-    methods, info, oracle_returns = {}, None, None
-    for i, n in enumerate(sizes):
-        t0 = time.perf_counter()
-        likelihood = refit_likelihood(library, n)
-        fit_seconds = time.perf_counter() - t0
-        run = reuse_experiment(
-            args.domain, library, targets, episodes=args.episodes, trials=args.trials,
-            methods=("ours", "oracle") if i == 0 else ("ours",), seed=args.seed,
-            gamma=args.gamma, oracle_episodes=args.oracle_episodes,
-            correct_source=args.correct_source, likelihood=likelihood,
-            oracle_returns=oracle_returns, progress=say,
-        )
-        oracle_returns = run.oracle_returns
-        summary = summarise(run)
-        summary["ours"]["fit_seconds"] = fit_seconds
-        summary["ours"]["num_samples"] = n
-        methods[f"ours_n{n}"] = summary["ours"]
-        if "oracle" in summary:
-            methods["oracle"] = summary["oracle"]
-            info = run_info(run)
-        say(f"N = {n}: fit {fit_seconds:.1f}s, mean return {summary['ours']['mean_return']:.2f}")
+    methods, info, run_config = sample_size_experiment(
+        args.domain, library, targets, args.sizes, episodes=args.episodes, trials=args.trials,
+        seed=args.seed, gamma=args.gamma, oracle_episodes=args.oracle_episodes,
+        correct_source=args.correct_source, progress=say)
 
     # 3. results.json and the plot
-    results = {
-        "domain": args.domain,
-        "recipe": "sample_size",
-        "episodes": args.episodes,
-        "trials": args.trials,
-        "targets": target_vectors(args.domain, targets),
-        "target_params": target_params(args.domain, targets),
-        "sample_sizes": sizes,
-        "methods": methods,
-        "config": {**run.config, "methods": list(methods), "sizes": sizes,
-                   "library": str(args.library or Path("zoo") / args.domain),
-                   "library_tasks": library.names, "likelihood": library.likelihood_kind,
-                   "likelihood_config": library.likelihood_config.to_dict(),
-                   "threads": args.threads,
-                   "command": " ".join(["python", "recipes/sample_size.py",
-                                        *(argv or sys.argv[1:])])},
-        **(info or {}),
-    }
-    figures = {}
-    if not args.no_plots:
-        figures["returns"] = plot_returns(
-            methods, args.out / "returns.png", title=f"{args.domain}: sample size",
-            names={f"ours_n{n}": f"N = {n}" for n in sizes})
-    results["figures"] = {k: str(v.name) for k, v in figures.items() if v is not None}
+    results = sample_size_results(
+        run_config, methods, info, library, domain=args.domain, targets=targets,
+        sizes=args.sizes, library_path=args.library, threads=args.threads,
+        command=" ".join(["python", "recipes/sample_size.py", *(argv or sys.argv[1:])]))
+    figure = None if args.no_plots else plot_returns(
+        methods, args.out / "returns.png", title=f"{args.domain}: sample size",
+        names={f"ours_n{n}": f"N = {n}" for n in args.sizes})
+    results["figures"] = {} if figure is None else {"returns": figure.name}
     results["wall_seconds"] = time.perf_counter() - start
-    path = write_results(results, args.out, required_methods=[f"ours_n{n}" for n in sizes])
+    path = write_results(results, args.out,
+                         required_methods=[f"ours_n{n}" for n in args.sizes])
 
     # 4. the paper's table
-    cells = [f"{methods[f'ours_n{n}']['mean_return']:.2f} ± {methods[f'ours_n{n}']['stderr']:.2f}"
-             for n in sizes]
-    say("")
-    say(format_row_table(["Sample size", *map(str, sizes)],
-                         [[display_name(args.domain), *cells]]))
-    say("")
-    say(format_row_table(
-        ["N", "mean", "stderr", "ident. steps (median)", "correct source", "fit s", "run s"],
-        [[n, f"{m['mean_return']:.2f}", f"{m['stderr']:.2f}",
-          "-" if m["identification_steps_median"] is None else f"{m['identification_steps_median']:g}",
-          f"{m['correct_source_rate']:.2f}", f"{m['fit_seconds']:.1f}", f"{m['seconds']:.1f}"]
-         for n, m in ((n, methods[f"ours_n{n}"]) for n in sizes)]))
-    say(f"\nwrote {path}" + ("" if HAS_MATPLOTLIB or args.no_plots else " (no plots: matplotlib "
-                             "is not installed)") + f" in {results['wall_seconds']:.1f}s")
+    say(format_sample_size_tables(args.domain, methods, args.sizes))
+    say(wrote_line(path, results["wall_seconds"], plots=not args.no_plots))
     return results
 
 

@@ -5,6 +5,9 @@
   every env in a torchrl ``Collector``.
 - :func:`reuse_experiment` / :func:`summarise`: the paper's protocol over all methods, and the
   ``methods`` block of ``results.json``.
+- :func:`sample_size_experiment`: the protocol once per sample size of the observation model.
+- :mod:`.continual`: the continual-learning experiment; :mod:`.results`: the results files;
+  :mod:`.cli`: the recipes' flags.
 - :func:`toy_library`: a hand-made nav2d library for tests and smoke runs.
 """
 
@@ -26,6 +29,7 @@ from .protocol import (
     refit_likelihood,
     reuse_experiment,
     run_info,
+    sample_size_experiment,
     summarise,
 )
 from .stats import compare_runs, selection_rates, summarise_returns
@@ -44,6 +48,7 @@ __all__ = [
     "refit_likelihood",
     "reuse_experiment",
     "run_info",
+    "sample_size_experiment",
     "selection_rates",
     "summarise",
     "summarise_returns",

@@ -16,15 +16,17 @@ Examples:
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 from pathlib import Path
 from typing import Sequence
 
 import torch
 
-from .results import METHOD_NAMES
+from .results import METHOD_NAMES, target_vectors
 
-__all__ = ["HAS_MATPLOTLIB", "plot_belief", "plot_returns"]
+__all__ = ["HAS_MATPLOTLIB", "plot_belief", "plot_continual", "plot_returns",
+           "plot_reuse"]
 
 HAS_MATPLOTLIB = importlib.util.find_spec("matplotlib") is not None
 
@@ -120,3 +122,72 @@ def plot_belief(
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_continual(path: str | os.PathLike, domain: str, targets: Sequence, ours: torch.Tensor,
+                   bpr: torch.Tensor, scratch: torch.Tensor | None,
+                   detected: Sequence[Sequence[int | None]], *, episodes: int) -> Path | None:
+    """Return per episode on each target (``[n_targets, trials, K]`` returns): the continual
+    agent, BPR and, when given, scratch; the learning phases (``detected[i][r]``: reuse
+    episodes before trial r's first one on target i) marked."""
+    if not HAS_MATPLOTLIB:
+        return None
+    plt = _pyplot()
+    from matplotlib.ticker import MaxNLocator
+
+    n = len(targets)
+    cols = min(n, 2)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 3.6 * rows), squeeze=False)
+    x = list(range(1, episodes + 1))
+    for i, target in enumerate(targets):
+        ax = axes[i // cols][i % cols]
+        ax.plot(x, ours[i].mean(0).tolist(), marker="o", ms=3, label="Our method (continual)")
+        ax.plot(x, bpr[i].mean(0).tolist(), marker="s", ms=3, label="BPR (fixed library)")
+        if scratch is not None:
+            ax.axhline(float(scratch[i].mean()), color="grey", ls="--", lw=1,
+                       label="scratch (trained on the target)")
+        marked = False
+        for d in detected[i]:
+            if d is not None:
+                ax.axvline(d + 0.5, color="tab:red", alpha=0.35, lw=1.5,
+                           label=None if marked else "learning phase")
+                marked = True
+        ax.set_title(f"target {target}")
+        ax.set_xlabel("reuse episode")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_ylabel("return")
+        ax.grid(alpha=0.3)
+        if i == 0:
+            ax.legend(fontsize=7)
+    for j in range(n, rows * cols):
+        axes[j // cols][j % cols].axis("off")
+    fig.suptitle(f"{domain}: continual learning, {ours.shape[1]} trials")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_reuse(run, methods: dict[str, dict], out_dir: str | os.PathLike, *, belief_target: int,
+               belief_episodes: int, source_names: Sequence[str]) -> dict[str, Path | None]:
+    """The reuse recipe's figures in ``out_dir``: ``belief.png`` (where the method ran: its
+    belief over the first ``belief_episodes`` episodes of trial 0 on target ``belief_target``
+    of the :class:`~torchrl_bpr.harness.ReuseRun` ``run``) and ``returns.png`` (every method
+    of ``methods``), by name; ``None`` where matplotlib is missing."""
+    out_dir = Path(out_dir)
+    figures = {}
+    if "ours" in run.logs:
+        log = run.logs["ours"]
+        r = belief_target * run.trials
+        target = target_vectors(run.domain, run.targets)[r // run.trials]
+        shown = torch.where(log.episode[r] < belief_episodes, log.episode[r], -1)
+        figures["belief"] = plot_belief(
+            log.belief[r], shown, out_dir / "belief.png", source_names=source_names,
+            correct=int(run.run_correct[r]), title=f"{run.domain}: belief on target {target}")
+    figures["returns"] = plot_returns(
+        methods, out_dir / "returns.png",
+        title=f"{run.domain}: {len(run.targets)} targets x {run.trials} trials")
+    return figures

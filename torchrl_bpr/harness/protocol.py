@@ -10,6 +10,7 @@
    ``n_targets * trials`` sub-envs (:func:`run_episodes`), with fresh state per run;
 
 and :func:`summarise` turns it into the ``methods`` block of ``results.json``.
+:func:`sample_size_experiment` runs it once per sample size of the observation model.
 
 The correct source is the oracle's choice: what a reuse method should end up acting with,
 defined for every domain without a distance over task parameters of mixed units (Ant's goal
@@ -68,6 +69,7 @@ __all__ = [
     "refit_likelihood",
     "reuse_experiment",
     "run_info",
+    "sample_size_experiment",
     "summarise",
 ]
 
@@ -378,3 +380,37 @@ def refit_likelihood(library, num_samples: int, **config) -> TransitionLikelihoo
     data = [t.transitions[:num_samples] for t in library.tasks]
     settings = replace(library.likelihood_config, **config)
     return cls.from_datasets(library.signal, data, config=settings)
+
+
+def sample_size_experiment(domain: str, library, targets: Sequence[dict], sizes: Sequence[int], *,
+                           progress: Callable[[str], None] | None = None,
+                           **protocol) -> tuple[dict[str, dict], dict, dict]:
+    """The paper's sample-size study (Tables 2 and 4): for each N of ``sizes`` (ascending), the
+    library's observation model refitted on the first N stored transitions of every task
+    (:func:`refit_likelihood`) and the method run on ``targets`` (:func:`reuse_experiment`
+    with ``protocol``, its keyword arguments); the oracle runs once, with the first N, and its
+    evaluation is reused by the others.
+
+    Returns ``(methods, info, config)``: ``ours_n<N>`` per size (with ``fit_seconds`` and
+    ``num_samples``) and ``oracle``, the oracle run's :func:`run_info`, and the last run's
+    config.
+    """
+    say = progress or (lambda _msg: None)
+    methods, info, oracle_returns, run = {}, None, None, None
+    for i, n in enumerate(sizes):
+        t0 = time.perf_counter()
+        likelihood = refit_likelihood(library, n)
+        fit_seconds = time.perf_counter() - t0
+        run = reuse_experiment(
+            domain, library, targets, methods=("ours", "oracle") if i == 0 else ("ours",),
+            likelihood=likelihood, oracle_returns=oracle_returns, progress=progress, **protocol)
+        oracle_returns = run.oracle_returns
+        summary = summarise(run)
+        summary["ours"]["fit_seconds"] = fit_seconds
+        summary["ours"]["num_samples"] = n
+        methods[f"ours_n{n}"] = summary["ours"]
+        if "oracle" in summary:
+            methods["oracle"] = summary["oracle"]
+            info = run_info(run)
+        say(f"N = {n}: fit {fit_seconds:.1f}s, mean return {summary['ours']['mean_return']:.2f}")
+    return methods, info or {}, run.config

@@ -1,6 +1,11 @@
 """What the experiment recipes share: loading a library and targets, the ``results.json`` shape
 (``docs/results_format.md``), and the paper-style tables.
 
+Each experiment's ``results.json`` is assembled here from its runs: :func:`reuse_results`
+(with :func:`belief_record`) and :func:`sample_size_results`; the continual experiment's is
+:func:`torchrl_bpr.harness.continual.continual_results`. :func:`format_reuse_tables` and
+:func:`format_sample_size_tables` print them as the paper's tables.
+
 Examples:
     >>> from torchrl_bpr.harness.results import format_method_table
     >>> print(format_method_table({"nav2d": {"ours": {"mean_return": -55.3, "stderr": 1.6}}}))
@@ -24,17 +29,23 @@ from ..presets import get_family, same_family
 
 __all__ = [
     "METHOD_NAMES",
+    "belief_record",
     "display_name",
     "format_method_table",
+    "format_reuse_tables",
     "format_row_table",
+    "format_sample_size_tables",
     "load_library",
     "load_targets",
     "read_manifest",
     "read_results_file",
+    "reuse_results",
+    "sample_size_results",
     "target_params",
     "target_vectors",
     "validate_results",
     "write_results",
+    "wrote_line",
 ]
 
 #: How the paper's tables name the methods.
@@ -103,17 +114,28 @@ def load_library(domain: str, path: str | os.PathLike | None = None) -> PolicyLi
     return library
 
 
-def load_targets(domain: str, path: str | os.PathLike | None = None) -> list[dict]:
-    """The target tasks: the paper's near targets of ``domain``, or a JSON list from ``path``.
+def load_targets(domain: str, path: str | os.PathLike | None = None,
+                 default: Sequence[dict[str, Any]] | None = None) -> list[dict]:
+    """The target tasks: a JSON list from ``path``, or without it ``default`` (default: the
+    paper's near targets of ``domain``).
 
-    The file holds a list whose entries are task dicts (``{"goal": [10.5, 10]}``) or flat
-    vectors in ``TaskFamily.param_names`` order (``[10.5, 10]``; Ant: ``[1.1, 1.1, 60]``).
+    ``path`` is a JSON file, or the JSON text itself (a string starting with ``[``, as
+    ``--targets '[{"goal": [10.5, 10]}]'``). The list's entries are task dicts
+    (``{"goal": [10.5, 10]}``) or flat vectors in ``TaskFamily.param_names`` order
+    (``[10.5, 10]``; Ant: ``[1.1, 1.1, 60]``).
+
+    Examples:
+        >>> load_targets("nav2d", '[{"goal": [10.5, 10]}, [-7, -7.5]]')
+        [{'goal': (10.5, 10)}, {'goal': (-7.0, -7.5)}]
     """
     info = envs.get_domain(domain)
     if path is None:
-        return [dict(t) for t in info.near_targets]
+        return [dict(t) for t in (info.near_targets if default is None else default)]
+    text = path if isinstance(path, str) and path.lstrip().startswith("[") else None
+    if text is not None:
+        path = "the inline JSON"  # what the messages below call it
     try:
-        data = json.loads(Path(path).read_text())
+        data = json.loads(text if text is not None else Path(path).read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise ValueError(f"cannot read the target tasks from {path}: {err}") from err
     if not isinstance(data, list) or not data:
@@ -286,6 +308,122 @@ def format_method_table(by_domain: dict[str, dict[str, dict]], order: Sequence[s
     return _table(header, rows)
 
 
+def wrote_line(path: Path, seconds: float, *, plots: bool = True) -> str:
+    """The recipes' last line: the results file, whether plots were left out for want of
+    matplotlib (when ``plots`` were asked for) and the wall time."""
+    from .plots import HAS_MATPLOTLIB  # plots imports this module
+
+    missing = plots and not HAS_MATPLOTLIB
+    return (f"\nwrote {path}" + (" (no plots: matplotlib is not installed)" if missing else "")
+            + f" in {seconds:.1f}s")
+
+
 def format_row_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     """A plain text table (the recipes' detail tables)."""
     return _table([str(h) for h in header], [[str(c) for c in r] for r in rows])
+
+
+def _experiment(recipe: str, run, methods: dict, config: dict) -> dict:
+    """The keys every experiment's ``results.json`` starts with."""
+    return {
+        "domain": run.domain,
+        "recipe": recipe,
+        "episodes": run.episodes,
+        "trials": run.trials,
+        "targets": target_vectors(run.domain, run.targets),
+        "target_params": target_params(run.domain, run.targets),
+        "methods": methods,
+        "config": config,
+    }
+
+
+def reuse_results(run, methods: dict, library: PolicyLibrary, *, library_path: str | os.PathLike,
+                  threads: int, command: str) -> dict:
+    """``results.json`` of the reuse recipe from its :class:`~torchrl_bpr.harness.ReuseRun`
+    and ``methods`` (its :func:`~torchrl_bpr.harness.summarise`), without ``belief_example``,
+    ``figures`` and ``wall_seconds``: the common keys, the run's config with the library and
+    ``command``, and the per-target facts (:func:`~torchrl_bpr.harness.run_info`)."""
+    from .protocol import run_info  # protocol's baselines import what imports this module
+
+    config = {**run.config, "library": str(library_path), "library_tasks": library.names,
+              "threads": threads, "command": command}
+    return {**_experiment("reuse", run, methods, config), **run_info(run)}
+
+
+def belief_record(run, library: PolicyLibrary, target: int) -> tuple[dict, dict]:
+    """The method's belief trajectories: ``(belief_example, beliefs.pt payload)``, the first
+    being trial 0 on target ``target`` (its steps, episode by episode), the second every run's
+    (float32 beliefs, episode and policy indices, correct sources)."""
+    log = run.logs["ours"]
+    r = target * run.trials
+    keep = log.episode[r] >= 0
+    vectors = target_vectors(run.domain, run.targets)
+    example = {
+        "target": vectors[r // run.trials], "trial": 0, "source_names": library.names,
+        "correct_source": int(run.run_correct[r]), "belief": log.belief[r][keep].tolist(),
+        "episode": log.episode[r][keep].tolist(),
+    }
+    payload = {
+        "belief": log.belief.float(), "episode": log.episode, "policy_index": log.policy_index,
+        "correct_source": run.run_correct, "targets": vectors, "trials": run.trials,
+    }
+    return example, payload
+
+
+def sample_size_results(run_config: dict, methods: dict, info: dict, library: PolicyLibrary, *,
+                        domain: str, targets: Sequence[dict], sizes: Sequence[int],
+                        library_path: str | os.PathLike, threads: int, command: str) -> dict:
+    """``results.json`` of the sample-size recipe, from
+    :func:`~torchrl_bpr.harness.sample_size_experiment`'s ``(methods, info, config)``,
+    without ``figures`` and ``wall_seconds``: the common keys, ``sample_sizes``, the config
+    with the library's likelihood settings, and the oracle run's per-target facts."""
+    return {
+        "domain": domain,
+        "recipe": "sample_size",
+        "episodes": run_config["episodes"],
+        "trials": run_config["trials"],
+        "targets": target_vectors(domain, targets),
+        "target_params": target_params(domain, targets),
+        "sample_sizes": list(sizes),
+        "methods": methods,
+        "config": {**run_config, "methods": list(methods), "sizes": list(sizes),
+                   "library": str(library_path), "library_tasks": library.names,
+                   "likelihood": library.likelihood_kind,
+                   "likelihood_config": library.likelihood_config.to_dict(),
+                   "threads": threads, "command": command},
+        **info,
+    }
+
+
+def format_reuse_tables(domain: str, methods: dict[str, dict]) -> str:
+    """The paper's Table 1 row of ``domain`` and a detail table per method (mean, stderr, CI,
+    std, correct-policy steps, identification, seconds)."""
+    rows = []
+    for name, s in methods.items():
+        ident = s.get("identification_steps_median")
+        rate = s.get("correct_source_rate")
+        rows.append([
+            name, f"{s['mean_return']:.2f}", f"{s['stderr']:.2f}",
+            f"[{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]", f"{s['std']:.2f}",
+            f"{s['correct_policy_step_rate']:.2f}", "-" if ident is None else f"{ident:g}",
+            "-" if rate is None else f"{rate:.2f}", f"{s['seconds']:.1f}",
+        ])
+    detail = format_row_table(["method", "mean", "stderr", "95% CI", "std",
+                               "correct-policy steps", "ident. steps (median)", "correct source",
+                               "seconds"], rows)
+    return "\n".join(["", format_method_table({domain: methods}), "", detail])
+
+
+def format_sample_size_tables(domain: str, methods: dict[str, dict], sizes: Sequence[int]) -> str:
+    """The paper's Table 2 row of ``domain`` (``mean ± stderr`` per N) and a detail table."""
+    cells = [f"{methods[f'ours_n{n}']['mean_return']:.2f} ± {methods[f'ours_n{n}']['stderr']:.2f}"
+             for n in sizes]
+    detail = format_row_table(
+        ["N", "mean", "stderr", "ident. steps (median)", "correct source", "fit s", "run s"],
+        [[n, f"{m['mean_return']:.2f}", f"{m['stderr']:.2f}",
+          "-" if m["identification_steps_median"] is None
+          else f"{m['identification_steps_median']:g}",
+          f"{m['correct_source_rate']:.2f}", f"{m['fit_seconds']:.1f}", f"{m['seconds']:.1f}"]
+         for n, m in ((n, methods[f"ours_n{n}"]) for n in sizes)])
+    return "\n".join(["", format_row_table(["Sample size", *map(str, sizes)],
+                                           [[display_name(domain), *cells]]), "", detail])
