@@ -29,6 +29,7 @@ from torchrl_bpr.continual import (
     own_task_returns,
 )
 from torchrl_bpr.harness import goal_policy, goal_policy_config
+from torchrl_bpr.harness.continual import clears_threshold
 from torchrl_bpr.harness.results import validate_results
 from torchrl_bpr.presets import get_family, registry
 from torchrl_bpr.trainers import TD3Config, collect_mixed_transitions
@@ -379,8 +380,8 @@ def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rul
     phase = on_disk["runs"][0]["learning"][0]
     assert phase["frames"] == 800 and phase["solved"] is False
     assert phase["eval_return"] < on_disk["threshold"]
-    assert recipe.clears_threshold(-10.0, {"mean_return": -10.0})
-    assert not recipe.clears_threshold(-10.0, {"mean_return": -10.5})
+    assert clears_threshold(-10.0, {"mean_return": -10.0})
+    assert not clears_threshold(-10.0, {"mean_return": -10.5})
 
 
 def test_docstring_examples():

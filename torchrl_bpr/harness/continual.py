@@ -1,0 +1,370 @@
+"""The continual-learning experiment of ``recipes/continual.py`` (the paper's Section V-C,
+Table 5), as steps: the learner's settings, the novelty threshold, the agent's independent
+trials (each followed by a replay of its grown library, and the scratch baseline), and the
+``results.json`` that gathers them with the fixed-library baselines.
+
+- :func:`training_settings`: the family's ``SourceTraining`` with the smoke budget and the
+  overrides (a new policy trains as the source policies did).
+- :func:`novelty`: the source policies' own-task returns, the margin and the threshold.
+- :func:`stop_at_threshold`: a learning phase's stopping rule where the family has none.
+- :func:`run_trials`: the agent's T runs over the targets, their replays and scratch
+  (:class:`ContinualTrials`).
+- :func:`continual_results`: ``results.json`` (``docs/results_format.md``, "Continual
+  learning"); :func:`plot_returns`: its figure; :func:`format_tables`: Table 5 and the
+  per-target detail.
+
+Examples:
+    >>> import torch
+    >>> from torchrl_bpr.harness.continual import clears_threshold, final_stats
+    >>> clears_threshold(-10.0, {"mean_return": -10.0})
+    True
+    >>> final_stats(torch.tensor([[[0.0, 1.0], [0.0, 3.0]]]))["final_return"]
+    2.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .. import envs
+from ..continual import (
+    ContinualAgent,
+    ContinualConfig,
+    TargetRun,
+    TrainerLearner,
+    default_margin,
+    novelty_threshold,
+    own_task_returns,
+)
+from ..library import PolicyLibrary
+from ..presets import SourceTraining
+from ..rollout import evaluate_policies
+from ..trainers._common import derive_seed
+from .plots import plot_continual
+from .protocol import ReuseRun, run_info, summarise
+from .results import format_method_table, format_row_table, target_params, target_vectors
+from .stats import compare_runs, summarise_returns
+
+__all__ = [
+    "ContinualTrials",
+    "clears_threshold",
+    "continual_results",
+    "final_stats",
+    "format_tables",
+    "novelty",
+    "plot_returns",
+    "run_trials",
+    "stop_at_threshold",
+    "training_settings",
+]
+
+#: How the continual runs' ``identification_steps`` are counted (recorded beside them).
+IDENTIFICATION_DEFINITION = ("steps of the last reuse phase until the belief's argmax is the new "
+                             "entry (or, without learning, the hindsight-best library policy) "
+                             "and stays there")
+#: What ``results.json``'s ``replay`` holds (recorded in it).
+REPLAY_DESCRIPTION = ("after each trial, the grown library reused on every target again (fresh "
+                      "belief, no learning); correct source: the hindsight-best entry of the "
+                      "grown library")
+
+
+def training_settings(domain: str, *, smoke: dict | None = None, **overrides) -> SourceTraining:
+    """The family's ``SourceTraining`` for new policies (and scratch): the ``smoke`` budget
+    (``SourceTraining`` fields) when given, then ``overrides`` (``None`` keeps the value). A
+    smoke run trains for ``frames`` only, unless ``max_frames`` is given."""
+    changes = dict(smoke or {})
+    changes.update({k: v for k, v in overrides.items() if v is not None})
+    if smoke and overrides.get("max_frames") is None:
+        changes["max_frames"] = changes["frames"]  # no training on until solved
+    return dataclasses.replace(envs.get_domain(domain).training, **changes)
+
+
+def clears_threshold(threshold: float, evaluation: dict) -> bool:
+    """A learning phase's stopping rule where the domain has no ``solved`` rule."""
+    return evaluation["mean_return"] >= threshold
+
+
+def stop_at_threshold(learner: TrainerLearner, threshold: float) -> None:
+    """Give ``learner`` the rule "clears the novelty threshold" where it has no ``solved`` rule.
+
+    Ant and Humanoid have no "solved" of their own: with ``max_frames`` above ``frames``, a new
+    policy then trains on until it clears the threshold, the least a new entry should do."""
+    if learner.solved is None:
+        learner.solved = functools.partial(clears_threshold, threshold)
+
+
+def novelty(domain: str, library: PolicyLibrary, *, episodes: int, seed: int,
+            margin: float | None = None,
+            threshold: float | None = None) -> tuple[torch.Tensor, float, float]:
+    """``(own-task returns, margin, threshold)``: each source policy on its own task
+    (:func:`~torchrl_bpr.continual.own_task_returns`), the margin (``None``: the family's) and
+    the threshold ``U_min - margin``, unless ``threshold`` is given."""
+    own = own_task_returns(domain, library, episodes=episodes, seed=seed)
+    margin = default_margin(domain, own, margin)
+    threshold = threshold if threshold is not None else novelty_threshold(own, margin)
+    return own, margin, threshold
+
+
+@dataclass
+class ContinualTrials:
+    """The agent's trials over the targets (target-major lists: ``runs[i][r]`` is target i of
+    trial r).
+
+    Attributes:
+        ours: ``[n_targets, trials, K]`` reuse returns of the agent.
+        scratch: ``[n_targets, trials, K]`` returns of the scratch policies (zeros when not run).
+        runs: the agent's :class:`~torchrl_bpr.continual.TargetRun` per target and trial.
+        replay: the grown library's runs on every target again, no learning.
+        scratch_training: per target and trial, the scratch policy's training (``None``: not run).
+        events: the agents' events, each with its ``trial``.
+        agent_seconds: wall time of the agents and their replays.
+        scratch_seconds: wall time of the scratch policies.
+    """
+
+    ours: torch.Tensor
+    scratch: torch.Tensor
+    runs: list[list[TargetRun]]
+    replay: list[list[TargetRun]]
+    scratch_training: list[list[dict | None]]
+    events: list[dict]
+    agent_seconds: float = 0.0
+    scratch_seconds: float = 0.0
+
+    def flat(self) -> list[TargetRun]:
+        """The agent's runs, target-major."""
+        return [run for per_target in self.runs for run in per_target]
+
+
+def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
+               learner: TrainerLearner, settings: ContinualConfig, *, trials: int, out: Path,
+               work: Path, scratch: bool = True,
+               progress: Callable[[str], None] | None = None) -> ContinualTrials:
+    """T independent runs of the continual agent over ``targets``, each from the library in
+    ``library_dir`` and with its own seed (``derive_seed(settings.seed, "trial", r)``).
+
+    After each run, its grown library is reused on every target again (fresh belief, no
+    learning: each entry is still found once the later ones are in, plug-and-play); then, with
+    ``scratch``, a policy is trained on each target alone with the same learner and evaluated
+    for K episodes. Grown libraries go to ``out/libraries/trial-<r>``, logs to
+    ``out/logs/trial-<r>``, checkpoints under ``work/seed-<seed>/trial-<r>``."""
+    say = progress or (lambda _msg: None)
+    K, n = settings.episodes, len(targets)
+    result = ContinualTrials(
+        ours=torch.zeros(n, trials, K, dtype=torch.float64),
+        scratch=torch.zeros(n, trials, K, dtype=torch.float64),
+        runs=[[None] * trials for _ in targets], replay=[[None] * trials for _ in targets],
+        scratch_training=[[None] * trials for _ in targets], events=[])
+    for r in range(trials):
+        seed_r = derive_seed(settings.seed, "trial", r)
+        trial_work = work / f"seed-{settings.seed}" / f"trial-{r}"
+        t0 = time.perf_counter()
+        agent = ContinualAgent(
+            domain, PolicyLibrary.load(library_dir), learner,
+            config=dataclasses.replace(settings, seed=seed_r),
+            library_dir=out / "libraries" / f"trial-{r}", work_dir=trial_work,
+            log_dir=out / "logs" / f"trial-{r}",
+            progress=lambda msg, r=r: say(f"trial {r} {msg}"))
+        for i, run in enumerate(agent.run(targets)):
+            result.ours[i, r] = run.returns
+            result.runs[i][r] = run
+        result.events += [{"trial": r, **e} for e in agent.events]
+        replayer = ContinualAgent(domain, agent.library, learner, config=dataclasses.replace(
+            settings, max_learning_phases=0, seed=derive_seed(seed_r, "replay"),
+            hindsight_episodes=max(1, settings.hindsight_episodes)))
+        for i, run in enumerate(replayer.run(targets)):
+            result.replay[i][r] = run
+        result.agent_seconds += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for i, task in enumerate(targets if scratch else []):
+            make_env = functools.partial(envs.make, domain, **task)
+            learned = learner(make_env, seed=derive_seed(seed_r, "scratch", i),
+                              out_dir=trial_work / f"scratch-{i}")
+            result.scratch[i, r] = evaluate_policies(
+                domain, [task], [learned.policy], episodes=K, gamma=settings.gamma,
+                seed=derive_seed(seed_r, "scratch-eval", i))["returns"][0, 0]
+            result.scratch_training[i][r] = {
+                "frames": learned.frames, "eval_return": learned.eval_return,
+                "solved": learned.solved, "train_seconds": round(learned.wall_seconds, 2)}
+            say(f"trial {r} [target {i}] scratch: {learned.frames} frames, mean return "
+                f"{float(result.scratch[i, r].mean()):.2f}")
+        result.scratch_seconds += time.perf_counter() - t0
+    return result
+
+
+def final_stats(returns: torch.Tensor) -> dict:
+    """Table 5's number: the return of the last (K-th) episode, over targets and trials."""
+    last = returns[..., -1].to(torch.float64)  # [n_targets, trials]
+    n = last.numel()
+    return {
+        "final_return": float(last.mean()),
+        "final_stderr": float(last.std(unbiased=True) / math.sqrt(n)) if n > 1 else 0.0,
+        "final_std": float(last.std(unbiased=True)) if n > 1 else 0.0,
+        "per_target_final": last.mean(-1).tolist(),
+    }
+
+
+def _median(values):
+    found = torch.tensor([v for v in values if v is not None and not math.isnan(v)],
+                         dtype=torch.float64)
+    return float(found.quantile(0.5)) if found.numel() else None
+
+
+def continual_methods(trials: ContinualTrials, fixed_run: ReuseRun, *, seed: int,
+                      scratch: bool = True) -> dict[str, dict]:
+    """The ``methods`` block: ``ours`` (the agent), ``bpr``, ``scratch`` (when run),
+    ``ours_fixed`` and ``oracle_fixed`` (the fixed library), each with Table 5's final-episode
+    numbers and the paired comparisons with ``ours`` (all episodes and the final one)."""
+    fixed = summarise(fixed_run)
+    flat = trials.flat()
+    ident = [x.identification_steps for x in flat]
+    ours = summarise_returns(trials.ours, seed=seed)
+    ours.update(final_stats(trials.ours))
+    ours.update({
+        "identification_steps_median": _median(ident),
+        "identification_steps": [None if math.isnan(v) else v for v in ident],
+        "correct_source_rate": float(sum(not math.isnan(v) for v in ident) / len(ident)),
+        "identification_definition": IDENTIFICATION_DEFINITION,
+        "learned_rate": float(sum(x.learned for x in flat) / len(flat)),
+        "rejected_rate": float(sum(x.rejected > 0 for x in flat) / len(flat)),
+        "detected_after": [x.detected_after for x in flat],
+        "learning_frames": [x.learning[0]["frames"] if x.learning else None for x in flat],
+        "seconds": trials.agent_seconds,
+    })
+    methods = {"ours": ours, "bpr": dict(fixed["bpr"])}
+    if scratch:
+        methods["scratch"] = summarise_returns(trials.scratch, seed=seed)
+        methods["scratch"].update(final_stats(trials.scratch))
+        methods["scratch"].update({
+            "training": [info for per_target in trials.scratch_training for info in per_target],
+            "seconds": trials.scratch_seconds})
+    methods.update({"ours_fixed": dict(fixed["ours"]), "oracle_fixed": dict(fixed["oracle"])})
+    for name, source in (("bpr", "bpr"), ("ours_fixed", "ours"), ("oracle_fixed", "oracle")):
+        methods[name].update(final_stats(fixed_run.returns(source)))
+        if "vs_ours" in methods[name]:
+            methods[name]["vs_ours_fixed"] = methods[name].pop("vs_ours")
+    method_returns = {"bpr": fixed_run.returns("bpr"), "ours_fixed": fixed_run.returns("ours"),
+                      "oracle_fixed": fixed_run.returns("oracle")}
+    if scratch:
+        method_returns["scratch"] = trials.scratch
+    for name, returns in method_returns.items():
+        methods[name]["vs_ours"] = compare_runs(trials.ours, returns, seed=seed)
+        methods[name]["final_vs_ours"] = compare_runs(trials.ours[..., -1:], returns[..., -1:],
+                                                      seed=seed)
+    return methods
+
+
+def _per_target(runs: list[list[TargetRun]], vectors: list, methods: dict) -> list[dict]:
+    out = []
+    for i, vec in enumerate(vectors):
+        row = runs[i]
+        out.append({
+            "target": vec,
+            **{f"{m}_final": methods[m]["per_target_final"][i] for m in methods},
+            "learned_rate": sum(run.learned for run in row) / len(row),
+            "rejected": [run.rejected for run in row],
+            "detected_after": [run.detected_after for run in row],
+            "identification_steps": [run.summary()["identification_steps"] for run in row],
+            "new_policy_eval_return": [run.learning[0]["eval_return"] if run.learning else None
+                                       for run in row],
+            "library_size_after": [run.library_size_after for run in row],
+        })
+    return out
+
+
+def _replay(trials: ContinualTrials, vectors: list) -> dict:
+    finals = [[run.returns[-1].item() for run in per_target] for per_target in trials.replay]
+    return {
+        "description": REPLAY_DESCRIPTION,
+        "final_return": float(torch.tensor(finals).mean()),
+        "per_target": [{
+            "target": vec,
+            "final_return": finals[i],
+            "correct_source": [run.correct_source for run in trials.replay[i]],
+            "learned_entry": [run.new_entry for run in trials.runs[i]],
+            "identification_steps": [run.summary()["identification_steps"]
+                                     for run in trials.replay[i]],
+        } for i, vec in enumerate(vectors)],
+    }
+
+
+def continual_results(domain: str, targets: Sequence[dict], trials: ContinualTrials,
+                      fixed_run: ReuseRun, settings: ContinualConfig, *, threshold: float,
+                      own_returns: torch.Tensor, training: SourceTraining,
+                      learner: TrainerLearner, library: PolicyLibrary, library_path: Path,
+                      threshold_given: bool, bpr_model_episodes: int, oracle_episodes: int,
+                      scratch: bool, smoke: bool, threads: int, command: str) -> dict:
+    """``results.json`` of the continual recipe (without ``figures`` and ``wall_seconds``):
+    the common keys, ``threshold``, ``own_task_returns``, ``per_target``, ``runs``,
+    ``replay``, ``fixed_library`` and ``events``; ``config`` holds the agent's ``settings``,
+    the fixed library's protocol, the new policies' training and trainer, and the run's own
+    settings (``smoke``, ``library``, ``threads``, ``scratch``, ``command``)."""
+    vectors = target_vectors(domain, targets)
+    methods = continual_methods(trials, fixed_run, seed=settings.seed, scratch=scratch)
+    return {
+        "domain": domain,
+        "recipe": "continual",
+        "episodes": settings.episodes,
+        "trials": trials.ours.shape[1],
+        "targets": vectors,
+        "target_params": target_params(domain, targets),
+        "methods": methods,
+        "config": {
+            **settings.to_dict(), "threshold_given": threshold_given,
+            "bpr_model_episodes": bpr_model_episodes, "oracle_episodes": oracle_episodes,
+            "training": {**training.to_dict(), "likelihood": library.likelihood_kind,
+                         "likelihood_config": library.likelihood_config.to_dict()},
+            "trainer": learner.config.to_dict(), "max_frames": learner.max_frames,
+            "smoke": smoke, "library": str(library_path), "library_tasks": library.names,
+            "threads": threads, "scratch": scratch, "command": command,
+        },
+        "threshold": threshold,
+        "own_task_returns": own_returns.tolist(),
+        "per_target": _per_target(trials.runs, vectors, methods),
+        "runs": [{"trial": r, **run.summary()} for per_target in trials.runs
+                 for r, run in enumerate(per_target)],
+        "replay": _replay(trials, vectors),
+        "fixed_library": run_info(fixed_run),
+        "events": trials.events,
+    }
+
+
+def plot_returns(path: Path, results: dict, trials: ContinualTrials,
+                 fixed_run: ReuseRun) -> Path | None:
+    """``returns.png``: return per episode per target, ours, BPR and scratch (when run), the
+    learning phases marked (:func:`~torchrl_bpr.harness.plots.plot_continual`)."""
+    return plot_continual(
+        path, results["domain"], results["targets"], trials.ours, fixed_run.returns("bpr"),
+        trials.scratch if results["config"]["scratch"] else None,
+        [t["detected_after"] for t in results["per_target"]], episodes=results["episodes"])
+
+
+def format_tables(results: dict, methods: Sequence[str]) -> str:
+    """Table 5 (the final received return of ``methods``) and the per-target detail."""
+    table = {m: {"mean_return": results["methods"][m]["final_return"],
+                 "stderr": results["methods"][m]["final_stderr"]} for m in methods}
+    rows = []
+    for t, rp in zip(results["per_target"], results["replay"]["per_target"]):
+        idents = [v for v in t["identification_steps"] if v is not None]
+        rows.append([
+            t["target"], f"{t['ours_final']:.2f}", f"{t['bpr_final']:.2f}",
+            f"{t.get('scratch_final', math.nan):.2f}", f"{t['learned_rate']:.2f}",
+            ",".join("-" if d is None else str(d) for d in t["detected_after"]),
+            "-" if not idents else f"{_median(idents):g}",
+            f"{sum(rp['final_return']) / len(rp['final_return']):.2f}",
+        ])
+    return "\n".join([
+        "\nfinal received return (episode K), mean ± stderr over targets and trials:",
+        format_method_table({results["domain"]: table}, order=methods),
+        "",
+        format_row_table(["target", "ours final", "BPR final", "scratch", "learned",
+                          "learning after episode", "ident. steps (median)",
+                          "replay final"], rows),
+    ])
