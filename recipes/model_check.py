@@ -5,16 +5,15 @@ task's transitions best?
 
 For every source task i, the stored transitions ``[start, start + count)`` (past the first
 ``model_samples``, so no model was fitted on them; ``recipes/train_sources.py`` stores more
-samples than it fits on) are scored under every task's model. Prints and returns, per task i,
+samples than it fits on; by default every stored transition past ``start``) are scored under
+every task's model. Prints and returns, per task i,
 the mean log-likelihood under each model j and the share of transitions whose most likely model
 is i itself: the per-step identification the belief update starts from.
 
 Writes ``--out`` (JSON) when given.
 """
 
-from __future__ import annotations
-
-import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -23,48 +22,73 @@ import torch
 
 from torchrl_bpr import PolicyLibrary
 from torchrl_bpr.harness import cli
+from torchrl_bpr.harness.cli import arg
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--library", required=True, type=Path)
-    p.add_argument("--start", type=cli.non_negative_int, default=None,
-                   help="first held-out transition (default: the library's model_samples)")
-    p.add_argument("--count", type=cli.positive_int, default=2000)
-    p.add_argument("--threads", type=cli.positive_int, default=1)
-    p.add_argument("--out", type=cli.output_file, default=None)
-    args = p.parse_args(argv)
-    manifest = cli.check_library(p, None, args.library)
-    if args.start is None:  # the first transition no model was fitted on
-        config = (manifest.get("metadata") or {}).get("config", {})
-        args.start = int(config.get("model_samples", 0))
-    end = args.start + args.count
-    cli.check_stored_transitions(p, manifest, "--start/--count", end,
-                                 f"[{args.start}, {end})", "pass a smaller --start or --count")
-    return args
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """The flags."""
+
+    library: Path = arg(help="the library directory", type=Path)
+    start: int | None = arg(None, "first held-out transition", type=cli.non_negative_int,
+                            default_text="the library's model_samples")
+    count: int | None = arg(None, "held-out transitions scored per task",
+                            type=cli.positive_int,
+                            default_text="every stored transition past --start")
+    threads: int = arg(1, "torch threads", type=cli.positive_int)
+    out: Path | None = arg(None, "JSON file to write the result to", type=cli.output_file,
+                           default_text="none")
+
+    def validate(self, parser) -> "Args":
+        manifest = cli.check_library(parser, None, self.library)
+        start = self.start
+        if start is None:  # the first transition no model was fitted on
+            config = (manifest.get("metadata") or {}).get("config", {})
+            start = int(config.get("model_samples", 0))
+        if self.count is None:
+            cli.check_stored_transitions(parser, manifest, "--start", start + 1,
+                                         f"--start {start}", "pass a smaller --start")
+        else:
+            end = start + self.count
+            cli.check_stored_transitions(parser, manifest, "--start/--count", end,
+                                         f"[{start}, {end})", "pass a smaller --start or --count")
+        return dataclasses.replace(self, start=start)
+
+
+def parse_args(argv=None) -> Args:
+    return cli.parse(Args, argv, __doc__)
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
+
+    # 1. the library and its observation models
     library = PolicyLibrary.load(args.library)
-    start = args.start
     likelihood = library.likelihood()
-    rows = []
+
+    # 2. each task's held-out transitions under every task's model
+    start, rows = args.start, []
     for i, task in enumerate(library.tasks):
+        held_out = task.transitions[start:] if args.count is None else (
+            task.transitions[start:start + args.count])
         with torch.no_grad():
-            ll = likelihood.log_likelihood(task.transitions[start:start + args.count])  # [M, n]
+            ll = likelihood.log_likelihood(held_out)  # [M, n]
         rows.append({
             "task": task.name,
             "mean_log_likelihood": ll.mean(0).tolist(),
             "own_model_most_likely": (ll.argmax(-1) == i).double().mean().item(),
+            "count": ll.shape[0],
         })
         print(f"{task.name}: mean log-likelihood per model "
               f"{[f'{v:.4g}' for v in rows[-1]['mean_log_likelihood']]}, own model most likely "
-              f"for {100 * rows[-1]['own_model_most_likely']:.1f}%", flush=True)
+              f"for {100 * rows[-1]['own_model_most_likely']:.1f}% of {ll.shape[0]}", flush=True)
+
+    # 3. the result (one count when every task scored as many transitions)
+    counts = {row["count"] for row in rows}
     result = {
         "library": str(args.library), "models": library.names, "start": start,
-        "count": args.count, "tasks": rows,
+        "count": counts.pop() if len(counts) == 1 else None, "tasks": rows,
         "command": "python recipes/model_check.py " + " ".join(sys.argv[1:] if argv is None else argv),
     }
     if args.out:
