@@ -16,17 +16,30 @@ power takes a part of an engine's range away (main ``-0.5``: at most 75% thrust;
 parameter are, not what a learned policy can reach (TD3 solves main ``-0.5``).
 """
 
-from __future__ import annotations
-
-import argparse
+import dataclasses
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 from gymnasium.envs.box2d.lunar_lander import heuristic
 
 from torchrl_bpr.envs import LunarLanderPowerEnv, get_domain
 from torchrl_bpr.harness import cli
+from torchrl_bpr.harness.cli import arg
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """The flags."""
+
+    episodes: int = arg(20, "episodes per power, seeded 0 .. episodes-1", type=cli.positive_int)
+    out: Path | None = arg(None, "JSON file to write the result to", type=cli.output_file,
+                           default_text="none")
+
+
+def parse_args(argv=None) -> Args:
+    return cli.parse(Args, argv, __doc__)
 
 
 def controller_returns(power, episodes: int) -> list[float]:
@@ -48,15 +61,15 @@ def controller_returns(power, episodes: int) -> list[float]:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--episodes", type=cli.positive_int, default=20)
-    p.add_argument("--out", type=cli.output_file, default=None)
-    args = p.parse_args(argv)
+    args = parse_args(argv)
 
+    # 1. every power of the family's tasks, sources first, each once
     domain = get_domain("lunarlander")
     powers = [tuple(t["power"]) for t in domain.sources + domain.near_targets + domain.far_targets]
+
+    # 2. the controller's returns in each
     rows = []
-    for power in dict.fromkeys(powers):  # sources first, each power once
+    for power in dict.fromkeys(powers):
         returns = controller_returns(power, args.episodes)
         rows.append({
             "power": list(power),
@@ -67,6 +80,8 @@ def main(argv=None) -> dict:
         })
         print(f"power {power}: mean {rows[-1]['mean_return']:.1f}, "
               f"{rows[-1]['episodes_at_least_200']}/{args.episodes} episodes >= 200")
+
+    # 3. the result
     result = {"episodes": args.episodes, "powers": rows,
               "command": "python " + " ".join([sys.argv[0], *(argv or sys.argv[1:])])}
     if args.out is not None:

@@ -17,10 +17,10 @@ RECIPES = ("train_sources", "reuse", "sample_size", "continual", "model_check",
            "lunarlander_heuristic")
 #: The functions each recipe does its work with: none may be reached with a bad flag.
 WORK = {
-    "train_sources": ("train_source", "PolicyLibrary", "collect_mixed_transitions"),
+    "train_sources": ("sources",),
     "reuse": ("load_library", "reuse_experiment"),
-    "sample_size": ("load_library", "refit_likelihood", "reuse_experiment"),
-    "continual": ("load_library", "own_task_returns", "reuse_experiment"),
+    "sample_size": ("load_library", "sample_size_experiment"),
+    "continual": ("load_library", "continual", "reuse_experiment"),
     "model_check": ("PolicyLibrary",),
     "lunarlander_heuristic": ("controller_returns",),
 }
@@ -199,4 +199,4 @@ def test_the_default_belief_target_fits_a_short_targets_file(recipes, files):
                                        + ["--targets", str(files / "two.json")])
     assert args.belief_target == 1
     args = recipes["reuse"].parse_args(base_argv("reuse", files))
-    assert args.belief_target == recipes["reuse"].BELIEF_PLOT_TARGET
+    assert args.belief_target == recipes["reuse"].Args.BELIEF_PLOT_TARGET
