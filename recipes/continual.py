@@ -39,7 +39,6 @@ over the four far targets takes about 10-20 minutes; ``--trials 3`` is a third o
 """
 
 import dataclasses
-import sys
 import time
 from pathlib import Path
 from typing import ClassVar
@@ -54,7 +53,8 @@ from torchrl_bpr.harness.results import load_library, load_targets, write_result
 from torchrl_bpr.presets import domain_help
 from torchrl_bpr.sources import source_learner
 
-FAMILY = "the family's SourceTraining value"  # the --help text of a flag that overrides it
+# The --help text of a flag that overrides the family's SourceTraining.
+FAMILY = "the family's SourceTraining value, or --smoke's tiny one"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,17 +200,16 @@ def main(argv=None) -> dict:
         training=training, learner=learner, library=library, library_path=args.library,
         threshold_given=args.threshold is not None, bpr_model_episodes=args.bpr_model_episodes,
         oracle_episodes=args.oracle_episodes, scratch=not args.no_scratch, smoke=args.smoke,
-        threads=args.threads, command=" ".join(["python", "recipes/continual.py",
-                                                *(argv or sys.argv[1:])]))
+        threads=args.threads, command=cli.command_line("recipes/continual.py", argv))
     figure = None if args.no_plots else continual.plot_returns(args.out / "returns.png",
                                                                results, trials, fixed_run)
     results["figures"] = {} if figure is None else {"returns": figure.name}
     results["wall_seconds"] = time.perf_counter() - start
-    table = ("bpr", "ours") if args.no_scratch else ("bpr", "ours", "scratch")
-    path = write_results(results, args.out, required_methods=list(table))
+    path = write_results(results, args.out,
+                         required_methods=list(continual.table_methods(not args.no_scratch)))
 
     # 6. Table 5 and the per-target detail
-    say(continual.format_tables(results, table))
+    say(continual.format_tables(results))
     say(wrote_line(path, results["wall_seconds"], plots=not args.no_plots))
     return results
 

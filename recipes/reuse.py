@@ -19,7 +19,6 @@ The library defaults to ``zoo/<domain>``, written by ``recipes/train_sources.py`
 """
 
 import dataclasses
-import sys
 import time
 from pathlib import Path
 from typing import ClassVar
@@ -129,7 +128,7 @@ def main(argv=None) -> dict:
     # 3. results.json, the belief trajectories, the plots
     results = reuse_results(
         run, methods, library, library_path=args.library, threads=args.threads,
-        command=" ".join(["python", "recipes/reuse.py", *(argv or sys.argv[1:])]))
+        command=cli.command_line("recipes/reuse.py", argv))
     files = {}
     if "ours" in run.logs:
         results["belief_example"], files["beliefs.pt"] = belief_record(run, library,

@@ -16,7 +16,6 @@ least max(N) transitions per task (``recipes/train_sources.py --samples``).
 """
 
 import dataclasses
-import sys
 import time
 from pathlib import Path
 
@@ -96,7 +95,7 @@ def main(argv=None) -> dict:
     results = sample_size_results(
         run_config, methods, info, library, domain=args.domain, targets=targets,
         sizes=args.sizes, library_path=args.library, threads=args.threads,
-        command=" ".join(["python", "recipes/sample_size.py", *(argv or sys.argv[1:])]))
+        command=cli.command_line("recipes/sample_size.py", argv))
     figure = None if args.no_plots else plot_returns(
         methods, args.out / "returns.png", title=f"{args.domain}: sample size",
         names={f"ours_n{n}": f"N = {n}" for n in args.sizes})

@@ -36,7 +36,8 @@ from torchrl_bpr.harness import cli
 from torchrl_bpr.harness.cli import arg
 from torchrl_bpr.presets import domain_help
 
-FAMILY = "the family's SourceTraining value"  # the --help text of a flag that overrides it
+# The --help text of a flag that overrides the family's SourceTraining.
+FAMILY = "the family's SourceTraining value"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -61,6 +61,7 @@ __all__ = [
     "check_new_library_dir",
     "check_stored_transitions",
     "check_targets",
+    "command_line",
     "discount",
     "domain",
     "domain_help",
@@ -150,6 +151,12 @@ def parse(cls: type[T], argv: Sequence[str] | None = None,
     args = cls(**vars(parser.parse_args(argv)))
     validate = getattr(args, "validate", None)
     return args if validate is None else validate(parser)
+
+
+def command_line(recipe: str, argv: Sequence[str] | None = None) -> str:
+    """The command a recipe's ``results.json`` records: ``python RECIPE ARGS``, the arguments
+    being ``argv`` or, when it is empty or ``None``, the process's own."""
+    return " ".join(["python", recipe, *(argv or sys.argv[1:])])
 
 
 def warn_frame_extension(frames: int, max_frames: int, extend_frames: int,

@@ -63,6 +63,7 @@ __all__ = [
     "plot_returns",
     "run_trials",
     "stop_at_threshold",
+    "table_methods",
     "training_settings",
 ]
 
@@ -346,8 +347,15 @@ def plot_returns(path: Path, results: dict, trials: ContinualTrials,
         [t["detected_after"] for t in results["per_target"]], episodes=results["episodes"])
 
 
-def format_tables(results: dict, methods: Sequence[str]) -> str:
-    """Table 5 (the final received return of ``methods``) and the per-target detail."""
+def table_methods(scratch: bool = True) -> tuple[str, ...]:
+    """Table 5's methods (BPR and ours), with scratch when it ran."""
+    return ("bpr", "ours", "scratch") if scratch else ("bpr", "ours")
+
+
+def format_tables(results: dict) -> str:
+    """Table 5 (the final received return of :func:`table_methods`) and the per-target
+    detail."""
+    methods = table_methods(results["config"]["scratch"])
     table = {m: {"mean_return": results["methods"][m]["final_return"],
                  "stderr": results["methods"][m]["final_stderr"]} for m in methods}
     rows = []
