@@ -4,6 +4,7 @@ work."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 from pathlib import Path
@@ -11,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from torchrl_bpr.harness import cli, toy_library
+from torchrl_bpr.harness.results import load_targets
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ("train_sources", "reuse", "sample_size", "continual", "model_check",
@@ -140,6 +142,11 @@ CASES = [
     ("model_check", ["--count", "0"], "--count"),
     ("model_check", ["--start", "-1"], "--start"),
     ("model_check", ["--start", "55"], "--start"),  # [55, 65) past the 60 stored
+    ("model_check", ["--start", "60", "--count", "1"], "--start"),
+    ("continual", ["--targets", "[[0, 10"], "--targets"),  # inline JSON, cut short
+    ("reuse", ["--targets", "[[1, 2, 3]]"], "--targets"),  # inline: 3 numbers for a goal
+    ("reuse", ["--methods", "ours", "bpx"], "--methods"),
+    ("train_sources", ["--likelihood", "gpx"], "--likelihood"),
     ("model_check", ["--threads", "0"], "--threads"),
     ("model_check", ["--out", "{root}"], "--out"),
     ("model_check", ["--out", "{root}/file.txt/x.json"], "--out"),
@@ -200,3 +207,62 @@ def test_the_default_belief_target_fits_a_short_targets_file(recipes, files):
     assert args.belief_target == 1
     args = recipes["reuse"].parse_args(base_argv("reuse", files))
     assert args.belief_target == recipes["reuse"].Args.BELIEF_PLOT_TARGET
+
+
+@pytest.mark.parametrize("name", RECIPES)
+def test_help_gives_every_option_a_text_and_its_default(recipes, capsys, name):
+    recipe = recipes[name]
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.main(["--help"])
+    assert exit_info.value.code == 0
+    shown = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
+    parser = cli.build_parser(recipe.Args, recipe.__doc__)
+    formatter = parser._get_formatter()
+    options = [a for a in parser._actions if not isinstance(a, argparse._HelpAction)]
+    assert options and len(options) == len(dataclasses.fields(recipe.Args))
+    for action in options:
+        text = formatter._get_help_string(action)
+        assert action.help and action.help.strip(), action.option_strings
+        assert action.required or "(default: " in text, action.option_strings
+        assert action.option_strings[0] in shown
+        if action.required:
+            assert "(default: " not in text
+        else:
+            expanded = " ".join((text % {"default": action.default}).split())
+            assert expanded in shown, (action.option_strings, expanded)
+    # every None default is said in words, not "None"
+    assert "(default: None)" not in shown
+
+
+def test_targets_take_inline_json(recipes, files, capsys):
+    base = base_argv("reuse", files)
+    args = recipes["reuse"].parse_args(base + ["--targets", '[{"goal": [10.5, 10]}, [-7, -7.5]]'])
+    assert args.belief_target == 1  # two targets: the default plot target is the last
+    assert load_targets("nav2d", args.targets) == [{"goal": (10.5, 10)}, {"goal": (-7.0, -7.5)}]
+    args = recipes["continual"].parse_args(base_argv("continual", files)
+                                           + ["--targets", " [[0, 10]]"])
+    assert load_targets("nav2d", args.targets) == [{"goal": (0.0, 10.0)}]
+    for bad, message in [('[{"goal": [10.5, 10]', "inline JSON"),
+                         ('[{"gaol": [1, 2]}]', "target 0 in the inline JSON"),
+                         ("[]", "non-empty")]:
+        with pytest.raises(SystemExit) as exit_info:
+            recipes["reuse"].parse_args(base + ["--targets", bad])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert "--targets" in err and message in err, err
+
+
+def test_the_frame_extension_warning(capsys):
+    assert not cli.warn_frame_extension(400, 400, 200)
+    assert capsys.readouterr().err == ""
+    assert cli.warn_frame_extension(400, 1600, 200, "each new policy")
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and "--frames 400" in err and "--max-frames 1600" in err
+
+
+def test_model_check_default_count_needs_a_transition_past_start(recipes, files, capsys):
+    args = recipes["model_check"].parse_args(["--library", str(files / "lib")])
+    assert args.count is None and args.start == 0  # the toy library records no model_samples
+    with pytest.raises(SystemExit) as exit_info:
+        recipes["model_check"].parse_args(["--library", str(files / "lib"), "--start", "60"])
+    assert exit_info.value.code == 2 and "--start 60" in capsys.readouterr().err

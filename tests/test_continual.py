@@ -364,7 +364,7 @@ def test_recipe_without_scratch(library_dir, tmp_path):
 
 
 def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rule(
-        library_dir, tmp_path, monkeypatch):
+        library_dir, tmp_path, monkeypatch, capsys):
     """Ant and Humanoid have no solved rule: with --max-frames above --frames, a learning phase
     trains on until its policy clears the novelty threshold (a 400-frame policy does not)."""
     recipe = load_recipe("continual")
@@ -379,6 +379,10 @@ def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rul
         "--max-frames", "800", "--no-scratch", "--no-plots", "--quiet"])
     phase = on_disk["runs"][0]["learning"][0]
     assert phase["frames"] == 800 and phase["solved"] is False
+    # said once, before any training: --frames 400 is extended up to --max-frames 800
+    err = capsys.readouterr().err
+    assert err.count("warning: each new policy trains --frames 400") == 1, err
+    assert "--max-frames 800" in err
     assert phase["eval_return"] < on_disk["threshold"]
     assert clears_threshold(-10.0, {"mean_return": -10.0})
     assert not clears_threshold(-10.0, {"mean_return": -10.5})

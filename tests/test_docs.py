@@ -31,6 +31,8 @@ DOCTEST_MODULES = [
     "torchrl_bpr.presets.registry",
     "torchrl_bpr.sources",
     "torchrl_bpr.harness.results",
+    "torchrl_bpr.harness.cli",
+    "torchrl_bpr.harness.continual",
 ]
 
 

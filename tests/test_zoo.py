@@ -89,6 +89,32 @@ def test_model_check_recipe_on_committed_library(tmp_path, capsys):
     assert exit_info.value.code == 2 and "[1990, 2040)" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("domain", ["nav2d", "cartpole", "lunarlander"])
+def test_model_check_readme_command_on_every_committed_library(domain, capsys):
+    """``python recipes/model_check.py --library zoo/D`` with its defaults: every stored
+    transition past the model's samples, each task's own model most likely on most of them."""
+    import importlib.util
+    import time
+
+    spec = importlib.util.spec_from_file_location(
+        "model_check", ZOO.parent / "recipes" / "model_check.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    manifest = json.loads((ZOO / domain / "manifest.json").read_text())
+    fitted = manifest["metadata"]["config"]["model_samples"]
+    stored = {t["name"]: t["num_transitions"] for t in manifest["tasks"]}
+    t0 = time.perf_counter()
+    result = recipe.main(["--library", str(ZOO / domain)])
+    assert time.perf_counter() - t0 < 30  # seconds, not minutes (about 1-3 s on 2 cores)
+    assert result["start"] == fitted
+    assert [row["count"] for row in result["tasks"]] == [stored[n] - fitted for n in result["models"]]
+    assert result["count"] == stored[result["models"][0]] - fitted
+    for i, row in enumerate(result["tasks"]):
+        assert max(range(len(result["models"])), key=row["mean_log_likelihood"].__getitem__) == i
+        assert row["own_model_most_likely"] > 0.5, row
+    capsys.readouterr()
+
+
 # log_likelihood of the first two stored transitions of every task (rows: task 0's two, task 1's
 # two, ...; columns: the library's tasks), computed with the code before the likelihood settings
 # became typed configs, with one intra-op thread as the tests run (conftest): the kernel sums
