@@ -29,6 +29,7 @@ from torchrl_bpr.continual import (
     own_task_returns,
 )
 from torchrl_bpr.harness import goal_policy, goal_policy_config
+from torchrl_bpr.harness.continual import clears_threshold
 from torchrl_bpr.harness.results import validate_results
 from torchrl_bpr.presets import get_family, registry
 from torchrl_bpr.trainers import TD3Config, collect_mixed_transitions
@@ -363,7 +364,7 @@ def test_recipe_without_scratch(library_dir, tmp_path):
 
 
 def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rule(
-        library_dir, tmp_path, monkeypatch):
+        library_dir, tmp_path, monkeypatch, capsys):
     """Ant and Humanoid have no solved rule: with --max-frames above --frames, a learning phase
     trains on until its policy clears the novelty threshold (a 400-frame policy does not)."""
     recipe = load_recipe("continual")
@@ -378,9 +379,13 @@ def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rul
         "--max-frames", "800", "--no-scratch", "--no-plots", "--quiet"])
     phase = on_disk["runs"][0]["learning"][0]
     assert phase["frames"] == 800 and phase["solved"] is False
+    # said once, before any training: --frames 400 is extended up to --max-frames 800
+    err = capsys.readouterr().err
+    assert err.count("warning: each new policy trains --frames 400") == 1, err
+    assert "--max-frames 800" in err
     assert phase["eval_return"] < on_disk["threshold"]
-    assert recipe.clears_threshold(-10.0, {"mean_return": -10.0})
-    assert not recipe.clears_threshold(-10.0, {"mean_return": -10.5})
+    assert clears_threshold(-10.0, {"mean_return": -10.0})
+    assert not clears_threshold(-10.0, {"mean_return": -10.5})
 
 
 def test_docstring_examples():
