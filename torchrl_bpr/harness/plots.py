@@ -72,12 +72,7 @@ def plot_returns(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_belief(
@@ -116,12 +111,7 @@ def plot_belief(
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title)
     ax.legend(fontsize=8, loc="center right")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_continual(path: str | os.PathLike, domain: str, targets: Sequence, ours: torch.Tensor,
@@ -163,12 +153,7 @@ def plot_continual(path: str | os.PathLike, domain: str, targets: Sequence, ours
     for j in range(n, rows * cols):
         axes[j // cols][j % cols].axis("off")
     fig.suptitle(f"{domain}: continual learning, {ours.shape[1]} trials")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_reuse(run, methods: dict[str, dict], out_dir: str | os.PathLike, *, belief_target: int,
@@ -191,3 +176,13 @@ def plot_reuse(run, methods: dict[str, dict], out_dir: str | os.PathLike, *, bel
         methods, out_dir / "returns.png",
         title=f"{run.domain}: {len(run.targets)} targets x {run.trials} trials")
     return figures
+
+
+def _save(fig, path: str | os.PathLike) -> Path:
+    """Write ``fig`` to ``path`` (its folder made if needed) and close it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)
+    return path
