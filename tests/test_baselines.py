@@ -293,3 +293,12 @@ def test_docstring_examples(name):
     module = importlib.import_module(f"torchrl_bpr.baselines.{name}")
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_the_log_counts_executed_and_recorded_steps():
+    """The batch steps an env that has finished until the slowest is done: both are counted."""
+    toward = goal_policy((3.0, 0.0))
+    env = make_batched_env("nav2d", [{"goal": (3.0, 0.0)}, {"goal": (6.0, 0.0)}], seed=0)
+    log = run_episodes(env, FixedSelector([toward], index=0), episodes=1)
+    assert log.recorded_steps == int(log.lengths.sum()) < log.executed_steps
+    assert log.executed_steps == 2 * int(log.lengths.max())

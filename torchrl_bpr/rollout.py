@@ -272,6 +272,16 @@ class EpisodeLog:
         """``[B]`` recorded steps per env (the K episodes together)."""
         return self.lengths.sum(-1)
 
+    @property
+    def executed_steps(self) -> int:
+        """Env steps the batch executed: every env steps until the slowest has finished."""
+        return int(self.policy_index.numel())
+
+    @property
+    def recorded_steps(self) -> int:
+        """Env steps inside the K episodes of some env: what the results are made of."""
+        return int(self.lengths.sum())
+
 
 def run_episodes(env: EnvBase, selector: ReuseSelector, episodes: int, **loop) -> EpisodeLog:
     """:func:`play_episodes` to the end, gathered per env: an :class:`EpisodeLog`.

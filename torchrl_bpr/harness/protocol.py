@@ -305,7 +305,9 @@ def summarise(run: ReuseRun, *, seed: int | None = None) -> dict[str, dict]:
     none),
     ``identification_steps`` per run and ``correct_source_rate`` (the fraction of runs whose
     belief argmax ends on the correct source and stays there); every other method run beside
-    "ours" gets ``vs_ours``, the paired bootstrap of ours minus it.
+    "ours" gets ``vs_ours``, the paired bootstrap of ours minus it. Every method also gets
+    ``executed_steps`` (env steps its batch ran) and ``recorded_steps`` (those inside some
+    env's K episodes).
     """
     seed = run.config.get("seed", 0) if seed is None else seed
     correct = run.run_correct
@@ -323,6 +325,9 @@ def summarise(run: ReuseRun, *, seed: int | None = None) -> dict[str, dict]:
             summary["identification_steps"] = [None if math.isnan(v) else v for v in ident.tolist()]
             summary["correct_source_rate"] = float((~ident.isnan()).double().mean())
         summary["seconds"] = run.seconds.get(method)
+        # The batch steps finished envs until its slowest env is done: the waste, made visible.
+        summary["executed_steps"] = log.executed_steps
+        summary["recorded_steps"] = log.recorded_steps
         out[method] = summary
     if "ours" in run.logs:
         for method in run.logs:
