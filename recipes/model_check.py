@@ -8,7 +8,10 @@ For every source task i, the stored transitions ``[start, start + count)`` (past
 samples than it fits on; by default every stored transition past ``start``) are scored under
 every task's model. Prints and returns, per task i,
 the mean log-likelihood under each model j and the share of transitions whose most likely model
-is i itself: the per-step identification the belief update starts from.
+is i itself: the per-step identification the belief update starts from. Then each source task
+plays the part of a target (``--identification-trials`` runs of ``--identification-episodes``
+episodes of the method, on episode seeds no training or evaluation used): the steps until the
+belief settles on the source itself (:func:`~torchrl_bpr.harness.source_identification`).
 
 Writes ``--out`` (JSON) when given.
 """
@@ -21,7 +24,7 @@ from pathlib import Path
 import torch
 
 from torchrl_bpr import PolicyLibrary
-from torchrl_bpr.harness import cli
+from torchrl_bpr.harness import cli, source_identification
 from torchrl_bpr.harness.cli import arg
 
 
@@ -35,6 +38,10 @@ class Args:
     count: int | None = arg(None, "held-out transitions scored per task",
                             type=cli.positive_int,
                             default_text="every stored transition past --start")
+    identification_trials: int = arg(
+        2, "runs per source task of the method on the task itself (0: none)",
+        type=cli.non_negative_int)
+    identification_episodes: int = arg(1, "episodes per such run", type=cli.positive_int)
     threads: int = arg(1, "torch threads", type=cli.positive_int)
     out: Path | None = arg(None, "JSON file to write the result to", type=cli.output_file,
                            default_text="none")
@@ -84,7 +91,17 @@ def main(argv=None) -> dict:
               f"{[f'{v:.4g}' for v in rows[-1]['mean_log_likelihood']]}, own model most likely "
               f"for {100 * rows[-1]['own_model_most_likely']:.1f}% of {ll.shape[0]}", flush=True)
 
-    # 3. the result (one count when every task scored as many transitions)
+    # 3. each source task as a target: the steps until the belief settles on it
+    if args.identification_trials:
+        found = source_identification(library, episodes=args.identification_episodes,
+                                      trials=args.identification_trials)
+        for row, ident in zip(rows, found):
+            row["identification"] = {k: v for k, v in ident.items() if k != "task"}
+            print(f"{row['task']} as a target: identification steps "
+                  f"{ident['identification_steps']}, settled on itself in "
+                  f"{100 * ident['correct_source_rate']:.0f}% of runs", flush=True)
+
+    # 4. the result (one count when every task scored as many transitions)
     counts = {row["count"] for row in rows}
     result = {
         "library": str(args.library), "models": library.names, "start": start,

@@ -30,6 +30,7 @@ from .protocol import (
     reuse_experiment,
     run_info,
     sample_size_experiment,
+    source_identification,
     summarise,
 )
 from .stats import compare_runs, selection_rates, summarise_returns
@@ -49,6 +50,7 @@ __all__ = [
     "reuse_experiment",
     "run_info",
     "sample_size_experiment",
+    "source_identification",
     "selection_rates",
     "summarise",
     "summarise_returns",

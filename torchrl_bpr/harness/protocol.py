@@ -70,6 +70,7 @@ __all__ = [
     "reuse_experiment",
     "run_info",
     "sample_size_experiment",
+    "source_identification",
     "summarise",
 ]
 
@@ -334,6 +335,39 @@ def summarise(run: ReuseRun, *, seed: int | None = None) -> dict[str, dict]:
             if method != "ours":
                 out[method]["vs_ours"] = compare_runs(run.returns("ours"), run.returns(method),
                                                       seed=seed)
+    return out
+
+
+def source_identification(
+    library, *, domain=None, episodes: int = 1, trials: int = 2, seed: int = 30_000,
+    belief_kwargs: dict | None = None,
+) -> list[dict]:
+    """Each source task as a target, on episode seeds that trained and chose nothing: how fast
+    does the method's belief settle on the source itself?
+
+    ``trials`` runs of ``episodes`` episodes of "ours" per source task (env seeds from
+    ``seed``; the source recipe's evaluations use 10_000 + i and 20_000 + i). Returns one dict
+    per source task: ``identification_steps`` per run (``None`` where the belief does not end
+    on the source), their median ``identification_steps_median`` and ``correct_source_rate``.
+    This uses source-task data only, so it can judge an observation model without a target.
+    """
+    domain = library.domain if domain is None else domain
+    n = len(library)
+    tasks = [dict(t.params) for t in library.tasks for _ in range(trials)]
+    env = make_batched_env(domain, tasks, seed=seed)
+    log = run_episodes(env, BeliefSelector(library, **(belief_kwargs or {})), episodes,
+                       seed=seed)
+    correct = torch.arange(n).repeat_interleave(trials)
+    ident = identification_steps(log.belief, log.episode >= 0, correct).reshape(n, trials)
+    out = []
+    for i, task in enumerate(library.tasks):
+        found = ident[i][~ident[i].isnan()]
+        out.append({
+            "task": task.name,
+            "identification_steps": [None if math.isnan(v) else v for v in ident[i].tolist()],
+            "identification_steps_median": float(found.quantile(0.5)) if found.numel() else None,
+            "correct_source_rate": float((~ident[i].isnan()).double().mean()),
+        })
     return out
 
 
