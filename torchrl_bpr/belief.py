@@ -339,9 +339,16 @@ class BeliefTransform(Transform):
                                   tensordict.get(lik.action_key), reward, next_obs, belief.dtype)
         top = log_lik.max()  # NaN propagates through max
         checks = [torch.isnan(top) | (top == float("inf")), ~(belief.sum(-1) > 0).all()]
+        action = tensordict.get(lik.action_key)
+        one_hot = lik.signal.discrete and lik.signal.is_one_hot(action, belief.shape[:-1])
+        if one_hot:
+            valid = lik.signal.valid_one_hot(action)
+            checks.append(~valid.all())
         if self._track_exclusion:
             checks.append(self._exclusion_check(belief, log_lik))
         flags = torch.stack(checks).tolist()  # one host sync for every check
+        if one_hot and flags.pop(2):
+            raise lik.signal.one_hot_error(action, valid)
         if flags[0]:
             raise ValueError(f"the likelihood returned NaN or +inf for finite inputs: {log_lik}")
         if flags[1]:
@@ -370,7 +377,8 @@ class BeliefTransform(Transform):
         lik = self.likelihood
         if self._action_low.numel():
             action = torch.clamp(action, self._action_low.to(action), self._action_high.to(action))
-        x, y = lik.transition_xy(observation, action, reward, next_observation)
+        x, y = lik.transition_xy(observation, action, reward, next_observation,
+                                 check_one_hot=False)
         ok = None
         if not torch.isfinite(x.sum() + y.sum()):  # one reduction on the common path
             ok = self._finite_rows(observation, action, reward, next_observation)  # names keys
@@ -505,6 +513,11 @@ class BeliefTransform(Transform):
             steps.get(lik.reward_key, None) if lik.signal.uses_reward else None,
             steps.get(lik.next_observation_key, None) if lik.signal.uses_next_observation
             else None, self.prior.dtype)  # [*B, T, n]
+        action = steps.get(lik.action_key)
+        if lik.signal.discrete and lik.signal.is_one_hot(action, log_lik.shape[:-1]):
+            valid = lik.signal.valid_one_hot(action)
+            if not bool(valid.all()):
+                raise lik.signal.one_hot_error(action, valid)
         top = log_lik.max() if log_lik.numel() else torch.zeros(())
         if torch.isnan(top) | (top == float("inf")):
             raise ValueError(f"the likelihood returned NaN or +inf for finite inputs: {log_lik}")

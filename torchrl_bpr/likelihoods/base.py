@@ -121,9 +121,12 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
         action: torch.Tensor,
         reward: torch.Tensor | None = None,
         next_observation: torch.Tensor | None = None,
+        *,
+        check_one_hot: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The regression pair of a transition: x ``[*B, input_dim]``, y ``[*B, target_dim]``."""
-        x = self.signal.inputs(observation, action, dtype=self._dtype)
+        """The regression pair of a transition: x ``[*B, input_dim]``, y ``[*B, target_dim]``
+        (``check_one_hot``: see :meth:`TransitionSignal.inputs`)."""
+        x = self.signal.inputs(observation, action, dtype=self._dtype, check_one_hot=check_one_hot)
         y = self.signal.targets_of(observation, reward, next_observation, dtype=self._dtype)
         return x, y
 

@@ -88,23 +88,38 @@ class TransitionSignal:
                 f"{self.observation_dim} (observation_dim)"
             )
 
-    def inputs(self, observation: torch.Tensor, action: torch.Tensor, dtype=None) -> torch.Tensor:
-        """x = (s, a) with shape ``[*B, input_dim]``; a discrete action is one-hot encoded."""
+    def is_one_hot(self, action: torch.Tensor, batch: torch.Size) -> bool:
+        """Whether ``action`` of a discrete signal comes one-hot (``[*B, n]``), not as an index."""
+        return action.shape == (*batch, self.action_dim) and not (
+            self.action_dim == 1 and not action.is_floating_point())
+
+    @staticmethod
+    def valid_one_hot(action: torch.Tensor) -> torch.Tensor:
+        """``[*B]`` rows of a one-hot ``action`` that hold a single 1 and 0 elsewhere."""
+        return ((action == 0) | (action == 1)).all(-1) & (action.sum(-1) == 1)
+
+    @staticmethod
+    def one_hot_error(action: torch.Tensor, valid: torch.Tensor) -> ValueError:
+        return ValueError(
+            f"discrete action is not a valid one-hot (a single 1, the rest 0) in "
+            f"{int((~valid).sum())} of {valid.numel()} rows, e.g. {action[~valid][0].tolist()}")
+
+    def inputs(self, observation: torch.Tensor, action: torch.Tensor, dtype=None, *,
+               check_one_hot: bool = True) -> torch.Tensor:
+        """x = (s, a) with shape ``[*B, input_dim]``; a discrete action is one-hot encoded.
+
+        ``check_one_hot=False`` leaves the validity of a one-hot action to the caller (the belief
+        transform folds it into the one host sync of its step)."""
         self._check_observation("observation", observation)
         batch = observation.shape[:-1]
         dtype = dtype or (observation.dtype if observation.is_floating_point() else torch.float32)
         if self.discrete:
-            if action.shape == (*batch, self.action_dim) and not (
-                self.action_dim == 1 and not action.is_floating_point()
-            ):
+            if self.is_one_hot(action, batch):
                 action = action.to(dtype)  # already one-hot
-                valid = ((action == 0) | (action == 1)).all(-1) & (action.sum(-1) == 1)
-                if not bool(valid.all()):
-                    raise ValueError(
-                        f"discrete action is not a valid one-hot (a single 1, the rest 0) in "
-                        f"{int((~valid).sum())} of {valid.numel()} rows, e.g. "
-                        f"{action[~valid][0].tolist()}"
-                    )
+                if check_one_hot:
+                    valid = self.valid_one_hot(action)
+                    if not bool(valid.all()):
+                        raise self.one_hot_error(action, valid)
             elif action.shape in (batch, (*batch, 1)) and not action.is_floating_point():
                 index = action.reshape(batch).long()
                 if index.numel() and (index.min() < 0 or index.max() >= self.action_dim):
