@@ -49,7 +49,7 @@ def reuse_section(runs: list[dict]) -> list[str]:
             s = r["methods"].get(m)
             cells.append(f"{s['mean_return']:.2f} +- {s['stderr']:.2f}" if s else "-")
         lines.append(f"| {display_name(r['domain'])} | " + " | ".join(cells) + " |")
-    lines += ["", "What the issue asks of the method, per domain:", "",
+    lines += ["", "What the method should achieve, per domain:", "",
               "| Domain | ours vs oracle (of the oracle's magnitude) | correct source | "
               "identification steps (median) | ours > BPR > max(PR-DRL, OPS-DRL) |",
               "|---|---|---|---|---|"]
@@ -292,7 +292,7 @@ REUSE_NOTES = {
     "lunarlander": (
         "GP with the paper's fixed hyperparameters on N = 500 samples per task (the paper's "
         "Table 1: 2000). "
-        "The library of session 8 (sources 0 and 1 solve their tasks; source 2, seed 2002's "
+        "The committed library (sources 0 and 1 solve their tasks; source 2, seed 2002's "
         "policy, does not: 164.4, held-out 83.4): 10 trials, 100 BPR model episodes. "
         "On target (0, 0.45), whose nearest source is 2, policy 0 scores 266.5 against "
         "policy 2's 159.6 in the oracle's evaluation, so 'correct source' (the oracle's "
@@ -318,7 +318,7 @@ REUSE_NOTES = {
         "without one, and under the Gaussian those steps (and the bonus step itself) outweighed "
         "everything else, pushing the belief off the right source at the end of successful "
         "episodes. The settings were chosen on these 12 targets with this seed (exploratory "
-        "runs, issue 7's session-6 note: df 1-2 with squared scale 0.003-0.1 all gave "
+        "runs, docs/history.md: df 1-2 with squared scale 0.003-0.1 all gave "
         "1010-1031)."
     ),
 }
@@ -357,7 +357,7 @@ SOURCE_NOTES = {
         "model_check.json` (stored transitions 50,000-51,999, which no model was fitted on): "
         "the own task's model has the highest mean log-likelihood on every task (0.54 to 0.65 "
         "nat against -0.37 to -1.03) and is the most likely model for 71-78% of single "
-        "transitions (chance: 25%; 20-53% with the session-5 models)."
+        "transitions (chance: 25%; 20-53% with an earlier build's models)."
     ),
     "lunarlander": (
         "Made on this 2-core machine with rl-baselines3-zoo's TD3 settings for "
