@@ -17,8 +17,9 @@ from .likelihoods.base import TransitionLikelihood
 #: step's log-likelihoods are clipped from below at ``max_j log P_j - evidence_cap``, so no
 #: single reading (a sensor glitch of 1e30, a ``-inf`` likelihood) can rule a task out: at most
 #: ``evidence_cap`` nats of ordinary evidence bring it back. 100 nats keeps one step far from
-#: float64's underflow (745 nats), and is above the per-step spread of the models on held-out
-#: source transitions in most steps (docs/robustness.md); ``None`` is the paper's exact rule.
+#: float64's underflow (745 nats); with it every reuse number of the domains rerun equals the
+#: paper's rule (docs/results.md, "protection against one bad reading"). ``None`` is the
+#: paper's exact rule.
 DEFAULT_EVIDENCE_CAP = 100.0
 #: The rule-out warning: for this many steps in a row, a task with probability 0 ...
 EXCLUSION_PATIENCE = 20
@@ -335,11 +336,11 @@ class BeliefTransform(Transform):
         reward = next_tensordict.get(_strip_next(lik.reward_key), None) if lik.signal.uses_reward else None
         next_obs = (next_tensordict.get(_strip_next(lik.next_observation_key), None)
                     if lik.signal.uses_next_observation else None)
-        log_lik, ok = self._score(tensordict.get(lik.observation_key),
-                                  tensordict.get(lik.action_key), reward, next_obs, belief.dtype)
+        action = tensordict.get(lik.action_key)
+        log_lik, ok = self._score(tensordict.get(lik.observation_key), action, reward, next_obs,
+                                  belief.dtype)
         top = log_lik.max()  # NaN propagates through max
         checks = [torch.isnan(top) | (top == float("inf")), ~(belief.sum(-1) > 0).all()]
-        action = tensordict.get(lik.action_key)
         one_hot = lik.signal.discrete and lik.signal.is_one_hot(action, belief.shape[:-1])
         if one_hot:
             valid = lik.signal.valid_one_hot(action)
@@ -508,12 +509,12 @@ class BeliefTransform(Transform):
             raise KeyError(f"BeliefTransform offline: the rollout lacks the keys {missing}")
         steps = tensordict.transpose(time_dim, -1) if time_dim != tensordict.batch_dims - 1 \
             else tensordict
+        action = steps.get(lik.action_key)
         log_lik, ok = self._score(
-            steps.get(lik.observation_key), steps.get(lik.action_key),
+            steps.get(lik.observation_key), action,
             steps.get(lik.reward_key, None) if lik.signal.uses_reward else None,
             steps.get(lik.next_observation_key, None) if lik.signal.uses_next_observation
             else None, self.prior.dtype)  # [*B, T, n]
-        action = steps.get(lik.action_key)
         if lik.signal.discrete and lik.signal.is_one_hot(action, log_lik.shape[:-1]):
             valid = lik.signal.valid_one_hot(action)
             if not bool(valid.all()):

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-from .. import envs
+from .. import envs, sources
 from ..continual import (
     ContinualAgent,
     ContinualConfig,
@@ -81,11 +81,10 @@ def training_settings(domain: str, *, smoke: dict | None = None, **overrides) ->
     """The family's ``SourceTraining`` for new policies (and scratch): the ``smoke`` budget
     (``SourceTraining`` fields) when given, then ``overrides`` (``None`` keeps the value). A
     smoke run trains for ``frames`` only, unless ``max_frames`` is given."""
-    changes = dict(smoke or {})
-    changes.update({k: v for k, v in overrides.items() if v is not None})
+    changes = {**(smoke or {}), **{k: v for k, v in overrides.items() if v is not None}}
     if smoke and overrides.get("max_frames") is None:
         changes["max_frames"] = changes["frames"]  # no training on until solved
-    return dataclasses.replace(envs.get_domain(domain).training, **changes)
+    return sources.training_settings(domain, **changes)
 
 
 def clears_threshold(threshold: float, evaluation: dict) -> bool:
