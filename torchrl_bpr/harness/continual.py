@@ -51,7 +51,7 @@ from ..trainers._common import derive_seed
 from .plots import plot_continual
 from .protocol import ReuseRun, run_info, summarise
 from .results import format_method_table, format_row_table, target_params, target_vectors
-from .stats import compare_runs, summarise_returns
+from .stats import compare_runs, distinct_runs, standard_error, summarise_returns
 
 __all__ = [
     "ContinualTrials",
@@ -200,14 +200,23 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
 
 
 def final_stats(returns: torch.Tensor) -> dict:
-    """Table 5's number: the return of the last (K-th) episode, over targets and trials."""
-    last = returns[..., -1].to(torch.float64)  # [n_targets, trials]
+    """Table 5's number: the return of the last (K-th) episode, over targets and trials.
+
+    ``final_stderr`` is over the distinct runs (:func:`~torchrl_bpr.harness.stats.distinct_runs`:
+    a trial that repeats a target's earlier trial exactly over all K episodes counts once), the
+    rule of ``summarise_returns``, whose ``stderr_over`` / ``distinct_runs`` it also returns;
+    the mean, ``final_std`` and ``per_target_final`` are over all runs."""
+    returns = torch.as_tensor(returns, dtype=torch.float64)
+    last = returns[..., -1]  # [n_targets, trials]
+    keep, over = distinct_runs(returns)
     n = last.numel()
     return {
         "final_return": float(last.mean()),
-        "final_stderr": float(last.std(unbiased=True) / math.sqrt(n)) if n > 1 else 0.0,
+        "final_stderr": float(standard_error(last.reshape(-1)[keep])),
         "final_std": float(last.std(unbiased=True)) if n > 1 else 0.0,
         "per_target_final": last.mean(-1).tolist(),
+        "stderr_over": over,
+        "distinct_runs": int(keep.sum()),
     }
 
 

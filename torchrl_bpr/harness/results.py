@@ -58,6 +58,9 @@ REQUIRED_TOP = {"domain": str, "recipe": str, "episodes": int, "trials": int, "t
                 "methods": dict, "config": dict, "wall_seconds": (int, float)}
 REQUIRED_METHOD = ("mean_return", "stderr", "per_episode_mean")
 REQUIRED_OURS = ("identification_steps_median", "correct_source_rate")
+#: What a method's standard error is over (``summarise_returns``); optional: files written before
+#: the key existed counted every (target, trial) run, copies included.
+STDERR_OVER = ("targets", "runs")
 
 
 def display_name(domain: str) -> str:
@@ -198,7 +201,9 @@ def validate_results(results: dict, *, required_methods: Sequence[str] = ()) -> 
     Checks the top-level keys and types, that every method has ``mean_return``, ``stderr`` and
     ``per_episode_mean`` (``episodes`` entries), that "ours" has
     ``identification_steps_median`` and ``correct_source_rate``, and that the
-    ``required_methods`` are there.
+    ``required_methods`` are there. ``stderr_over`` (one of :data:`STDERR_OVER`) and
+    ``distinct_runs`` (an int from 1 to targets x trials) are optional, for the files written
+    before them, and checked where present.
     """
     problems = []
     for key, kind in REQUIRED_TOP.items():
@@ -220,6 +225,19 @@ def validate_results(results: dict, *, required_methods: Sequence[str] = ()) -> 
                     len(per_episode) != results["episodes"]):
                 problems.append(f"methods[{name!r}].per_episode_mean has {len(per_episode)} "
                                 f"entries for {results['episodes']} episodes")
+            over = summary.get("stderr_over")
+            if over is not None and over not in STDERR_OVER:
+                problems.append(f"methods[{name!r}].stderr_over is {over!r}, expected one of "
+                                f"{STDERR_OVER}")
+            count = summary.get("distinct_runs")
+            if count is not None:
+                most = (len(results["targets"]) * results["trials"]
+                        if isinstance(results.get("targets"), list)
+                        and isinstance(results.get("trials"), int) else None)
+                if not isinstance(count, int) or isinstance(count, bool) or count < 1 or (
+                        most is not None and count > most):
+                    problems.append(f"methods[{name!r}].distinct_runs is {count!r}, expected an "
+                                    "int from 1 to targets x trials")
             if name == "ours" or name.startswith("ours_"):
                 for key in REQUIRED_OURS:
                     if key not in summary:

@@ -6,12 +6,25 @@ episodes within one are not (they share the belief or gains), so the standard er
 95% intervals are over the runs' mean returns; ``std`` over all episodes is there too, for
 comparison with the paper's tables (whose +- reads like a standard deviation at those sizes).
 
+Copies of a run are not independent runs: on a deterministic domain (nav2d: the env and the
+policies are deterministic) every trial of a target is the same run, and counting the T copies
+would shrink the standard error by about sqrt(T). :func:`distinct_runs` keeps each distinct run
+once (within a target, a trial whose K returns equal, exactly, an earlier trial's is a copy);
+the standard error and the bootstrap intervals are over those. ``stderr_over`` says what that
+is: ``"targets"`` when every target's trials are identical (one run per target, T > 1),
+``"runs"`` otherwise (then ``distinct_runs`` < targets x trials says some copies were dropped).
+The means (``mean_return``, ``per_episode_mean``, ``per_target_mean``) stay over all runs.
+
 Examples:
     >>> import torch
     >>> returns = torch.tensor([[[-60.0, -50.0]], [[-40.0, -50.0]]])   # [targets, trials, K]
     >>> s = summarise_returns(returns, seed=0)
-    >>> s["mean_return"], s["per_episode_mean"], s["stderr"]
-    (-50.0, [-50.0, -50.0], 5.0)
+    >>> s["mean_return"], s["per_episode_mean"], s["stderr"], s["stderr_over"]
+    (-50.0, [-50.0, -50.0], 5.0, 'runs')
+    >>> copies = returns.expand(2, 3, 2)                     # 3 identical trials per target
+    >>> s = summarise_returns(copies, seed=0)
+    >>> s["stderr"], s["stderr_over"], s["distinct_runs"]    # the same error: 2 runs, not 6
+    (5.0, 'targets', 2)
 """
 
 from __future__ import annotations
@@ -23,7 +36,9 @@ from torchrl.collectors import bootstrap_estimate, paired_comparison
 
 __all__ = [
     "compare_runs",
+    "distinct_runs",
     "selection_rates",
+    "standard_error",
     "summarise_returns",
 ]
 
@@ -40,24 +55,64 @@ def _f(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def distinct_runs(returns: torch.Tensor) -> tuple[torch.Tensor, str]:
+    """Which (target, trial) runs of ``[n_targets, trials, K]`` returns are distinct.
+
+    Returns ``keep``, a ``[n_targets * trials]`` bool mask over the runs in (target, trial)
+    order that drops every trial whose K returns equal, exactly, an earlier trial's of the same
+    target (runs of different targets are never copies), and ``over``: ``"targets"`` when that
+    leaves one run per target with ``trials > 1``, else ``"runs"``. The standard errors of
+    :func:`summarise_returns` and of the continual harness's final episode are over the kept
+    runs.
+
+    Examples:
+        >>> import torch
+        >>> r = torch.tensor([[[1.0, 2.0], [1.0, 2.0]], [[3.0, 4.0], [3.0, 5.0]]])
+        >>> keep, over = distinct_runs(r)
+        >>> keep.tolist(), over
+        ([True, False, True, True], 'runs')
+    """
+    returns = torch.as_tensor(returns)
+    if returns.ndim != 3:
+        raise ValueError(f"expected [n_targets, trials, K] returns, got {tuple(returns.shape)}")
+    n_targets, trials, _ = returns.shape
+    keep = torch.ones(n_targets, trials, dtype=torch.bool)
+    for i in range(n_targets):
+        for t in range(1, trials):
+            if any(torch.equal(returns[i, t], returns[i, u]) for u in range(t) if keep[i, u]):
+                keep[i, t] = False
+    over = "targets" if trials > 1 and bool((keep.sum(1) == 1).all()) else "runs"
+    return keep.reshape(-1), over
+
+
+def standard_error(values: torch.Tensor) -> torch.Tensor:
+    """The standard error of the mean of ``values`` (one entry per independent run; 0 for one)."""
+    n = values.numel()
+    return values.std(unbiased=True) / math.sqrt(n) if n > 1 else torch.tensor(0.0)
+
+
 def summarise_returns(returns: torch.Tensor, *, seed: int = 0, confidence: float = 0.95) -> dict:
     """Summary of ``[n_targets, trials, K]`` undiscounted returns (see the module docstring).
 
-    Returns a dict with ``mean_return``, ``stderr``, ``std``, ``ci95`` (bootstrap over the runs'
-    means), ``per_episode_mean`` ``[K]`` with ``per_episode_ci_low`` / ``per_episode_ci_high``
-    (bootstrap over the runs at each episode index) and ``per_target_mean``.
+    Returns a dict with ``mean_return``, ``stderr``, ``std``, ``ci95`` (bootstrap over the
+    distinct runs' means), ``per_episode_mean`` ``[K]`` with ``per_episode_ci_low`` /
+    ``per_episode_ci_high`` (bootstrap over the distinct runs at each episode index),
+    ``per_target_mean``, ``stderr_over`` (``"targets"`` or ``"runs"``: what the standard error
+    and the intervals are over, :func:`distinct_runs`) and ``distinct_runs`` (how many runs
+    they are over). Without copies the numbers are those over all (target, trial) runs.
     """
     returns = torch.as_tensor(returns, dtype=torch.float64)
     if returns.ndim != 3:
         raise ValueError(f"expected [n_targets, trials, K] returns, got {tuple(returns.shape)}")
     n_targets, trials, K = returns.shape
+    keep, over = distinct_runs(returns)
     runs = returns.reshape(n_targets * trials, K)
-    run_means = runs.mean(-1)
-    n = run_means.numel()
-    stderr = run_means.std(unbiased=True) / math.sqrt(n) if n > 1 else torch.tensor(0.0)
+    distinct = runs[keep]
+    run_means = distinct.mean(-1)
+    stderr = standard_error(run_means)
     overall = bootstrap_estimate(run_means, statistic="mean", confidence=confidence,
                                  num_resamples=_RESAMPLES, generator=_generator(seed))
-    per_episode = bootstrap_estimate(runs.mT, statistic="mean", confidence=confidence,
+    per_episode = bootstrap_estimate(distinct.mT, statistic="mean", confidence=confidence,
                                      num_resamples=_RESAMPLES, generator=_generator(seed + 1))
     return {
         "mean_return": _f(returns.mean()),
@@ -68,6 +123,8 @@ def summarise_returns(returns: torch.Tensor, *, seed: int = 0, confidence: float
         "per_episode_ci_low": [_f(v) for v in per_episode["ci_low"]],
         "per_episode_ci_high": [_f(v) for v in per_episode["ci_high"]],
         "per_target_mean": [_f(v) for v in returns.mean((1, 2))],
+        "stderr_over": over,
+        "distinct_runs": int(keep.sum()),
     }
 
 
