@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
+
+import torch
 
 from torchrl_bpr.harness.results import METHOD_NAMES, display_name
 from torchrl_bpr.harness.results import TABLE_ORDER as REUSE_ORDER
@@ -22,6 +25,64 @@ from torchrl_bpr.presets import BUILTIN_NAMES
 DOCS = Path(__file__).resolve().parent
 RESULTS = DOCS / "results"
 PAGE = DOCS / "results.md"
+
+
+def error(run: dict, summary: dict, *, final: bool = False) -> dict:
+    """A method's standard error and what it is over (``stderr_over``), old files included.
+
+    A file written before ``stderr_over`` counted every (target, trial) run, copies included.
+    Its stored numbers tell whether each target's trials had equal mean returns: the sum of
+    squares over the runs (from ``stderr``) then equals that between the targets (from
+    ``per_target_mean``). Where they do, the error and the bootstrap interval are recomputed
+    over the targets' means, as ``summarise_returns`` now does (``"inferred": True``).
+    ``final``: the continual harness's episode-K numbers (``final_stderr``, ``per_target_final``).
+    Returns ``stderr``, ``over`` (``"targets"`` or ``"runs"``), ``inferred`` and ``ci95``.
+    """
+    stderr = summary["final_stderr" if final else "stderr"]
+    means = summary.get("per_target_final" if final else "per_target_mean")
+    out = {"stderr": stderr, "over": summary.get("stderr_over", "runs"), "inferred": False,
+           "ci95": None if final else summary.get("ci95")}
+    trials = run["trials"]
+    if "stderr_over" in summary or trials < 2 or not means or len(means) < 2:
+        return out
+    n, total_runs = len(means), len(means) * trials
+    total = (stderr * math.sqrt(total_runs)) ** 2 * (total_runs - 1)
+    grand = sum(means) / n
+    between = trials * sum((m - grand) ** 2 for m in means)
+    if abs(total - between) > 1e-9 * max(total, 1e-12):
+        return out
+    per_target = torch.tensor(means, dtype=torch.float64)
+    ci = None
+    if not final:
+        from torchrl_bpr.harness.stats import summarise_returns
+        seed = run["config"].get("seed", 0)
+        ci = summarise_returns(per_target.reshape(n, 1, 1), seed=seed)["ci95"]
+    return {"stderr": float(per_target.std(unbiased=True) / math.sqrt(n)), "over": "targets",
+            "inferred": True, "ci95": ci}
+
+
+def pm(run: dict, summary: dict, *, final: bool = False) -> str:
+    """``mean +- stderr`` with the error over the distinct runs (:func:`error`)."""
+    mean = summary["final_return" if final else "mean_return"]
+    return f"{mean:.2f} +- {error(run, summary, final=final)['stderr']:.2f}"
+
+
+def over_sentence(cells: list[tuple[str, dict, dict]], *, final: bool = False,
+                  what: str = "The +- (standard error) is") -> str:
+    """Says over what the +- of a table is computed; ``cells``: (row label, run, summary)."""
+    targets, inferred = [], False
+    for label, run, summary in cells:
+        e = error(run, summary, final=final)
+        if e["over"] == "targets" and label not in targets:
+            targets.append(label)
+            inferred |= e["inferred"]
+    text = f"{what} over the (target, trial) runs"
+    if targets:
+        text += (f"; for {', '.join(targets)}, whose trials are identical runs (deterministic env "
+                 "and policies), over the targets, one run each"
+                 + (" (recomputed from the stored per-target means: the results.json predates "
+                    "`stderr_over`)" if inferred else ""))
+    return text + "."
 
 
 def load(kind: str) -> list[dict]:
@@ -38,8 +99,10 @@ def reuse_section(runs: list[dict]) -> list[str]:
     if not runs:
         return lines + ["No reuse results yet.", ""]
     lines += [
-        "Mean return over all episodes of all target tasks and trials, +- standard error over the",
-        "(target, trial) runs. The oracle is the best source policy per target in hindsight.", "",
+        "Mean return over all episodes of all target tasks and trials, +- standard error. The",
+        "oracle is the best source policy per target in hindsight. " + over_sentence(
+            [(display_name(r["domain"]), r, r["methods"][m]) for r in runs
+             for m in REUSE_ORDER if m in r["methods"]]), "",
         "| Domain | " + " | ".join(METHOD_NAMES[m] for m in REUSE_ORDER) + " |",
         "|---|" + "---|" * len(REUSE_ORDER),
     ]
@@ -47,7 +110,7 @@ def reuse_section(runs: list[dict]) -> list[str]:
         cells = []
         for m in REUSE_ORDER:
             s = r["methods"].get(m)
-            cells.append(f"{s['mean_return']:.2f} +- {s['stderr']:.2f}" if s else "-")
+            cells.append(pm(r, s) if s else "-")
         lines.append(f"| {display_name(r['domain'])} | " + " | ".join(cells) + " |")
     lines += ["", "What the method should achieve, per domain:", "",
               "| Domain | ours vs oracle (of the oracle's magnitude) | correct source | "
@@ -97,8 +160,8 @@ def source_records() -> list[dict]:
     return [json.loads(p.read_text()) for p in paths]
 
 
-def _ci(stats: dict) -> str:
-    low, high = stats["ci95"]
+def _ci(run: dict, stats: dict) -> str:
+    low, high = error(run, stats)["ci95"]
     return f"[{low:.1f}, {high:.1f}]"
 
 
@@ -125,13 +188,14 @@ def sample_size_section(runs: list[dict]) -> list[str]:
             f"`{r['config']['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets; the {_model_kind(r)} refitted on the first N samples of "
             f"each task{_left_out(r)})", "",
+            over_sentence([(display_name(r["domain"]), r, x) for x in m.values()],
+                          what="The +- (standard error) and the 95% CI (bootstrap) are"), "",
             "| N | " + " | ".join(str(n) for n in sizes) + " | oracle |",
             "|---|" + "---|" * (len(sizes) + 1),
-            "| mean return | " + " | ".join(
-                f"{m[f'ours_n{n}']['mean_return']:.2f} +- {m[f'ours_n{n}']['stderr']:.2f}" for n in sizes)
+            "| mean return | " + " | ".join(pm(r, m[f"ours_n{n}"]) for n in sizes)
             + f" | {m['oracle']['mean_return']:.2f} |",
-            "| 95% CI | " + " | ".join(_ci(m[f"ours_n{n}"]) for n in sizes)
-            + f" | {_ci(m['oracle'])} |",
+            "| 95% CI | " + " | ".join(_ci(r, m[f"ours_n{n}"]) for n in sizes)
+            + f" | {_ci(r, m['oracle'])} |",
             "| identification steps (median) | " + " | ".join(
                 f"{m[f'ours_n{n}']['identification_steps_median']:g}" for n in sizes) + " | |",
             "| correct source | " + " | ".join(
@@ -147,11 +211,11 @@ def _targets(r: dict) -> str:
     return f"targets {cmd[cmd.index('--targets') + 1]}" if "--targets" in cmd else "far targets"
 
 
-def _final(method: dict | None) -> str:
+def _final(run: dict, method: dict | None) -> str:
     """A method's final return +- stderr; "not run" for a method the run skipped."""
     if method is None:
         return "not run (`--no-scratch`)"
-    return f"{method['final_return']:.2f} +- {method['final_stderr']:.2f}"
+    return pm(run, method, final=True)
 
 
 def continual_section(runs: list[dict]) -> list[str]:
@@ -159,7 +223,9 @@ def continual_section(runs: list[dict]) -> list[str]:
     if not runs:
         return lines + ["No continual-learning results yet.", ""]
     lines += [
-        "Final received return (episode K), mean +- standard error over targets and trials.",
+        "Final received return (episode K), mean +- standard error. " + over_sentence(
+            [(display_name(r["domain"]), r, r["methods"][m]) for r in runs
+             for m in ("bpr", "ours", "scratch") if m in r["methods"]], final=True),
         "`scratch`: a policy trained on the target alone with the same budget; `replay`: the",
         "grown library reused afresh on every target (no learning).", "",
         "| Domain | BPR (fixed library) | Our method | scratch | replay | learning phases | "
@@ -169,9 +235,8 @@ def continual_section(runs: list[dict]) -> list[str]:
         m = r["methods"]
         lines.append(
             f"| {display_name(r['domain'])} ({_targets(r)}) | "
-            f"{m['bpr']['final_return']:.2f} +- {m['bpr']['final_stderr']:.2f} | "
-            f"{m['ours']['final_return']:.2f} +- {m['ours']['final_stderr']:.2f} | "
-            f"{_final(m.get('scratch'))} | "
+            f"{pm(r, m['bpr'], final=True)} | {pm(r, m['ours'], final=True)} | "
+            f"{_final(r, m.get('scratch'))} | "
             f"{r['replay']['final_return']:.2f} | {_learning_rate(r)} | "
             f"{_steps(m['ours']['identification_steps_median'])} |")
     lines.append("")
@@ -271,7 +336,7 @@ REUSE_NOTES = {
         "fixed delta = 1, l = 2, eps^2 = 0.1 did worse on these 12 targets "
         "(docs/history.md). Each model is fitted on N = 200 samples per task, where the "
         "paper's Table 1 uses 2000. Every trial is the same run here (deterministic env and "
-        "policies), so the standard error is in effect over the 12 targets."
+        "policies), so the standard error is over the 12 targets, one run each."
     ),
     "cartpole": (
         "GP with the paper's fixed hyperparameters (delta = 1, l = 2, eps^2 = 0.1), fitted "
@@ -482,7 +547,7 @@ def _ours_cells(r: dict) -> list[str]:
     m = r["methods"]["ours"]
     ident = m.get("identification_steps_median")
     rate = m.get("correct_source_rate")
-    return [f"{m['mean_return']:.2f} +- {m['stderr']:.2f}",
+    return [pm(r, m),
             "-" if ident is None else f"{ident:g}", "-" if rate is None else f"{rate:.2f}"]
 
 
@@ -493,7 +558,9 @@ def belief_rule_section() -> list[str]:
         "## The belief's protection against one bad reading", "",
         "By default the belief caps the evidence of one step at 100 nats (`BeliefTransform`'s",
         "`evidence_cap`; docs/robustness.md), so that one outlier reading cannot rule the true",
-        "task out; the paper's rule has no cap. Ours, on the near targets, under each rule:", "",
+        "task out; the paper's rule has no cap. Ours, on the near targets, under each rule. "
+        + over_sentence([(display_name(r["domain"]), r, r["methods"]["ours"])
+                         for kind in (default, paper, floor) for r in kind.values()]), "",
         "| Domain | belief rule | ours | identification steps (median) | correct source | "
         "same numbers as the default | command |",
         "|---|---|---|---|---|---|---|",
