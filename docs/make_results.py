@@ -85,6 +85,15 @@ def over_sentence(cells: list[tuple[str, dict, dict]], *, final: bool = False,
     return text + "."
 
 
+def cite(*paths: str) -> str:
+    """The line naming the files a section's numbers come from (tests/test_results_page.py)."""
+    return "Source: " + ", ".join(f"`{p}`" for p in paths)
+
+
+def _file(run: dict) -> str:
+    return f"docs/{run['_dir']}/results.json"
+
+
 def load(kind: str) -> list[dict]:
     runs = []
     for path in sorted(RESULTS.glob(f"{kind}-*/results.json")):
@@ -99,6 +108,7 @@ def reuse_section(runs: list[dict]) -> list[str]:
     if not runs:
         return lines + ["No reuse results yet.", ""]
     lines += [
+        cite(*(_file(r) for r in runs)), "",
         "Mean return over all episodes of all target tasks and trials, +- standard error. The",
         "oracle is the best source policy per target in hindsight. " + over_sentence(
             [(display_name(r["domain"]), r, r["methods"][m]) for r in runs
@@ -129,7 +139,7 @@ def reuse_section(runs: list[dict]) -> list[str]:
     for r in runs:
         c = r["config"]
         lines += [
-            f"### {display_name(r['domain'])}", "",
+            f"### {display_name(r['domain'])}", "", cite(_file(r), *REUSE_CITES.get(r["domain"], ())), "",
             f"`{c['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets, library `{c['library']}`, {r['wall_seconds']:.0f} s on "
             "the 2-core CPU machine)", "",
@@ -157,7 +167,9 @@ def source_records() -> list[dict]:
     paths = [p for p in sorted(ZOO.glob("*/results.json"))
              if p.parent.name not in UNCOMMITTED_LIBRARIES]
     paths += sorted(RESULTS.glob("sources-*/results.json"))
-    return [json.loads(p.read_text()) for p in paths]
+    return [{**json.loads(p.read_text()), "_files": [
+        q.relative_to(DOCS.parent).as_posix() for q in (p, p.parent / "model_check.json")
+        if q.exists()]} for p in paths]
 
 
 def _ci(run: dict, stats: dict) -> str:
@@ -184,7 +196,7 @@ def sample_size_section(runs: list[dict]) -> list[str]:
         sizes = r["sample_sizes"]
         m = r["methods"]
         lines += [
-            f"### {display_name(r['domain'])}", "",
+            f"### {display_name(r['domain'])}", "", cite(_file(r)), "",
             f"`{r['config']['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets; the {_model_kind(r)} refitted on the first N samples of "
             f"each task{_left_out(r)})", "",
@@ -223,6 +235,7 @@ def continual_section(runs: list[dict]) -> list[str]:
     if not runs:
         return lines + ["No continual-learning results yet.", ""]
     lines += [
+        cite(*(_file(r) for r in runs)), "",
         "Final received return (episode K), mean +- standard error. " + over_sentence(
             [(display_name(r["domain"]), r, r["methods"][m]) for r in runs
              for m in ("bpr", "ours", "scratch") if m in r["methods"]], final=True),
@@ -247,6 +260,7 @@ def continual_section(runs: list[dict]) -> list[str]:
                   "--out DIR`).", ""]
     for r in runs:
         lines += [f"### {display_name(r['domain'])}: {_targets(r)}", "",
+                  cite(_file(r), *CONTINUAL_CITES.get(r["domain"], ())), "",
                   f"`{r['config']['command']}` (threshold {r['threshold']:.1f}, window "
                   f"{r['config']['window']} episodes; {_learning_cost(r)})", ""]
         if r["domain"] in CONTINUAL_NOTES:
@@ -259,6 +273,72 @@ def continual_section(runs: list[dict]) -> list[str]:
         lines += ["", f"![returns]({r['_dir']}/returns.png)", ""]
     return lines
 
+
+# Files a note quotes beside the section's own results.json.
+REUSE_CITES = {"lunarlander": ("zoo/lunarlander/results.json",)}
+CONTINUAL_CITES: dict[str, tuple[str, ...]] = {}
+
+#: The papers' numbers that the page quotes: the BPR paper's Table 5 LunarLander row, and the
+#: TD3 paper's discount that the sources' notes compare with.
+PAPER = {
+    "continual_lunarlander": {"ours": {"final_return": -24.96, "final_stderr": 5.29},
+                              "bpr": {"final_return": -33.25, "final_stderr": 87.71}},
+    "td3": {"gamma": 0.99},
+}
+
+_REUSE_HUMANOID = "docs/results/reuse-humanoid/results.json"
+_CONTINUAL_HUMANOID = "docs/results/continual-humanoid/results.json"
+_REUSE_LUNAR = "docs/results/reuse-lunarlander/results.json"
+#: Numbers of earlier runs that the notes quote. With ``commit``: read from ``file`` at that
+#: commit (``key``: the path inside it; tests/test_results_page.py checks them against
+#: ``git show COMMIT:FILE`` where the history is there). Without: ``source`` says where they
+#: were read, a run whose results.json was never committed.
+EARLIER: dict[str, dict] = {
+    "humanoid_huber1": {"value": 680.19, "commit": "5a56010", "file": _REUSE_HUMANOID,
+                        "key": ["methods", "ours", "mean_return"]},
+    "lunar_earlier_ours": {"value": 171.04, "commit": "617d4b9", "file": _REUSE_LUNAR,
+                           "key": ["methods", "ours", "mean_return"]},
+    "lunar_earlier_bpr": {"value": 132.72, "commit": "617d4b9", "file": _REUSE_LUNAR,
+                          "key": ["methods", "bpr", "mean_return"]},
+    "lunar_earlier_oracle": {"value": 179.54, "commit": "617d4b9", "file": _REUSE_LUNAR,
+                             "key": ["methods", "oracle", "mean_return"]},
+    "lunar_seed2000": {"value": -26.7, "commit": "617d4b9", "file": "zoo/lunarlander/results.json",
+                       "key": ["sources", 2, "mean_return"]},
+    "lunar_seed2000_heldout": {"value": -49.7, "commit": "617d4b9",
+                               "file": "zoo/lunarlander/results.json",
+                               "key": ["sources", 2, "heldout", "mean_return"]},
+    "humanoid_admit_ours": {"value": 882.39, "commit": "617d4b9", "file": _CONTINUAL_HUMANOID,
+                            "key": ["methods", "ours", "final_return"]},
+    "humanoid_admit_stderr": {"value": 276.49, "commit": "617d4b9", "file": _CONTINUAL_HUMANOID,
+                              "key": ["methods", "ours", "final_stderr"]},
+    "humanoid_admit_chosen": {"value": 53.7, "commit": "617d4b9", "file": _CONTINUAL_HUMANOID,
+                              "key": ["per_target", 2, "ours_final"]},
+    "humanoid_admit_replay": {"value": 363.2, "commit": "617d4b9", "file": _CONTINUAL_HUMANOID,
+                              "key": ["replay", "final_return"]},
+    "ant_unscaled": {"value": -82.89, "source": "the reuse run before commit 0d788c5 (not "
+                     "committed)"},
+    "humanoid_gaussian": {"value": 387.62, "source": "the reuse run of commit 5b5860d (not "
+                          "committed)"},
+    "lunar_continual_earlier": {"value": [-36.9, -23.84, 50.95, -187.29, 102.12, -84.5, -67.1],
+                                "source": "the continual run with the library of commit "
+                                "617d4b9 (threshold, ours and BPR final +- stderr, ours and "
+                                "BPR over all episodes; not committed)"},
+    "lunar_seeds_800k": {"value": [128.2, 20.1], "source": "the 800k-frame evaluations of "
+                         "seeds 2000 and 2001 (training logs, not committed)"},
+    "humanoid_earlier_models": {"value": [20, 53], "source": "recipes/model_check.py on an "
+                                "earlier build's models (not committed)"},
+}
+
+
+def earlier(name: str, i: int | None = None) -> str:
+    """An :data:`EARLIER` number as the notes print it."""
+    value = EARLIER[name]["value"]
+    return f"{value if i is None else value[i]:g}"
+
+
+def _paper(method: str) -> str:
+    row = PAPER["continual_lunarlander"][method]
+    return f"{row['final_return']:.2f} +- {row['final_stderr']:.2f}"
 
 CONTINUAL_NOTES = {
     "lunarlander": (
@@ -273,10 +353,13 @@ CONTINUAL_NOTES = {
         "(103.9): with lunarlander-2 now landing under the +0.5 lateral power, the far targets "
         "(which share it) are not far from this library, and the new 200k-frame policies are "
         "worse than it. The same learning phases with the earlier library (lunarlander-2 at "
-        "seed 2000's 300k policy, threshold -36.9; `git checkout 617d4b9 -- zoo/lunarlander` "
-        "and the command above) gave ours -23.84 +- 50.95 against BPR "
-        "-187.29 +- 102.12 (final episode), -84.5 against -67.1 over all episodes. The paper: "
-        "ours -24.96 +- 5.29, BPR -33.25 +- 87.71. More trials (about 1.5 CPU-hours of "
+        f"seed 2000's 300k policy, threshold {earlier('lunar_continual_earlier', 0)}; `git checkout 617d4b9 -- zoo/lunarlander` "
+        f"and the command above) gave ours {earlier('lunar_continual_earlier', 1)} +- "
+        f"{earlier('lunar_continual_earlier', 2)} against BPR "
+        f"{earlier('lunar_continual_earlier', 3)} +- {earlier('lunar_continual_earlier', 4)} "
+        f"(final episode), {earlier('lunar_continual_earlier', 5)} against "
+        f"{earlier('lunar_continual_earlier', 6)} over all episodes. The paper: ours "
+        f"{_paper('ours')}, BPR {_paper('bpr')}. More trials (about 1.5 CPU-hours of "
         "training each) would be needed for a comparison."
     ),
     "ant": (
@@ -298,9 +381,11 @@ CONTINUAL_NOTES = {
         "second (BPR 197.2). The run before commit 86be858, which added every new policy as "
         "`--admit-worse` (the paper's Algorithm 1) does and whose training checkpoints this "
         "run replayed (the command above with `--admit-worse` repeats it), gave ours "
-        "882.39 +- 276.49: the failed policy entered the "
-        "library and, its model fitting the target best, was chosen there (53.7), and the "
-        "replay of that grown library scored 363.2 against 908.1 here. A learning phase that "
+        f"{earlier('humanoid_admit_ours')} +- {earlier('humanoid_admit_stderr')} (commit "
+        "617d4b9's results.json): the failed policy entered the library and, its model fitting "
+        f"the target best, was chosen there ({earlier('humanoid_admit_chosen')}), and the "
+        f"replay of that grown library scored {earlier('humanoid_admit_replay')} against 908.1 "
+        "here. A learning phase that "
         "trained on until its policy clears the threshold might have kept the second one: "
         "`--max-frames` above 150k does that (not run yet)."
     ),
@@ -351,8 +436,10 @@ REUSE_NOTES = {
         "build of the same library (the code before commit 0d788c5) divided the constant goal "
         "inputs by a clamped std of 1e-6, "
         "so every other task's data scored about -1e12 and the goal alone told the tasks "
-        "apart: the method then scored -82.89 (identification median 1 step). With constant "
-        "features only centred, the models judge the dynamics, at a cost of 3.4 points here."
+        f"apart: the method then scored {earlier('ant_unscaled')} (identification median 1 "
+        "step; that run's results.json was not committed). With constant features only "
+        "centred, the models judge the dynamics, at a cost here (-86.23 against "
+        f"{earlier('ant_unscaled')})."
     ),
     "lunarlander": (
         "GP with the paper's fixed hyperparameters on N = 500 samples per task (the paper's "
@@ -367,8 +454,9 @@ REUSE_NOTES = {
         "zoo/lunarlander --count 1000`, samples 500-1499) the own model beats the others by "
         "only 0.4-1 nat per step on average and is the most likely for 78-88% of single "
         "steps; on Ant the margins are tens of nats. With the earlier library (seed 2000's "
-        "300k policy as source 2, `git checkout 617d4b9 -- zoo/lunarlander`) ours scored 171.04 against BPR's 132.72 and the oracle's "
-        "179.54."
+        "300k policy as source 2, `git checkout 617d4b9 -- zoo/lunarlander`) ours scored "
+        f"{earlier('lunar_earlier_ours')} against BPR's {earlier('lunar_earlier_bpr')} and the "
+        f"oracle's {earlier('lunar_earlier_oracle')} (commit 617d4b9's results.json)."
     ),
     "humanoid": (
         "MLP reward models (signal (s, a, r), 2x128 hidden, 50k transitions per task) on the "
@@ -377,8 +465,9 @@ REUSE_NOTES = {
         "the Huber loss (delta 0.3) for 30k updates, without the ~2% of steps that end an "
         "episode (`fit_episode_ends=False`), and scored under Student's t noise (df 1, squared "
         "scale 0.01) instead of the paper's Gaussian with eps^2 = 1. With the paper's Gaussian "
-        "and MSE the method scored 387.62 (commit 5b5860d); with Huber 1, 2000 updates and the "
-        "Gaussian, 680.19 (commit 5a56010): a model fitted on the bonus steps predicts 1000 "
+        f"and MSE the method scored {earlier('humanoid_gaussian')} (commit 5b5860d; its "
+        "results.json was not committed); with Huber 1, 2000 updates and the Gaussian, "
+        f"{earlier('humanoid_huber1')} (commit 5a56010's results.json): a model fitted on the bonus steps predicts 1000 "
         "inside its own goal region, which a target with a farther goal crosses for a few steps "
         "without one, and under the Gaussian those steps (and the bonus step itself) outweighed "
         "everything else, pushing the belief off the right source at the end of successful "
@@ -422,7 +511,9 @@ SOURCE_NOTES = {
         "model_check.json` (stored transitions 50,000-51,999, which no model was fitted on): "
         "the own task's model has the highest mean log-likelihood on every task (0.54 to 0.65 "
         "nat against -0.37 to -1.03) and is the most likely model for 71-78% of single "
-        "transitions (chance: 25%; 20-53% with an earlier build's models)."
+        f"transitions (chance: 25%; {earlier('humanoid_earlier_models', 0)}-"
+        f"{earlier('humanoid_earlier_models', 1)}% with an earlier build's models, whose check "
+        "was not committed)."
     ),
     "lunarlander": (
         "Made on this 2-core machine with rl-baselines3-zoo's TD3 settings for "
@@ -439,14 +530,17 @@ SOURCE_NOTES = {
         "one side booster usable (gymnasium fires the left one below -0.5, which `clip(a + 0.5)` "
         "never reaches), and gymnasium's hand-written controller, which lands at (0, 0.45) in "
         "20 of 20 episodes, lands at (0, 0.5) in 7 of 20 (the table below). Seed 2000 (evaluated "
-        "at every 50k checkpoint past 200k): the recipe's 10-episode evaluation was -26.7 at "
-        "300k and 128.2 at 800k; seed 2001: 20.1 at 800k (the trainer's 5-episode evaluations "
+        "at every 50k checkpoint past 200k): the recipe's 10-episode evaluation was "
+        f"{earlier('lunar_seed2000')} at 300k (commit 617d4b9's library) and "
+        f"{earlier('lunar_seeds_800k', 0)} at 800k; seed 2001: {earlier('lunar_seeds_800k', 1)} "
+        "at 800k (training logs, not committed; the trainer's 5-episode evaluations "
         "of the two swung between -213 and 221). The library holds seed 2002's policy "
         "(`torchrl_bpr/presets/lunarlander.py`: `seed_offsets={2: 2}`, `keep_best`, "
         "evaluated every 25k frames past 200k; "
         "10751 s of training): its best evaluation was its last, 164.4 at 800k, and on "
         "held-out episode seeds it scores 83.4. The earlier library with seed 2000's 300k "
-        "policy (-26.7, held-out -49.7) is in the git history (commit 617d4b9). Sources 0 "
+        f"policy ({earlier('lunar_seed2000')}, held-out {earlier('lunar_seed2000_heldout')}) is "
+        "in the git history (commit 617d4b9). Sources 0 "
         "and 1 are the same policies as before; their models changed, since every task's "
         "transitions are collected under all of the library's policies."
     ),
@@ -457,7 +551,11 @@ def sources_section() -> list[str]:
     lines = ["## Source libraries (`zoo/`)", "",
              "Each source policy evaluated deterministically in its own task (10 episodes).", ""]
     for r in source_records():
-        lines += [f"### {display_name(r['domain'])}", "", f"`{r['command']}`", ""]
+        files = r.get("_files", [])
+        if r["domain"] == "lunarlander" and (RESULTS / "heuristic-lunarlander").exists():
+            files = [*files, "docs/results/heuristic-lunarlander/results.json"]
+        lines += [f"### {display_name(r['domain'])}", "", *([cite(*files), ""] if files else []),
+                  f"`{r['command']}`", ""]
         if r["domain"] in SOURCE_NOTES:
             lines += [SOURCE_NOTES[r["domain"]], ""]
         goal = any("success_rate" in src for src in r["sources"])
@@ -556,6 +654,7 @@ def belief_rule_section() -> list[str]:
     default, paper, floor = _by_domain("reuse"), _by_domain("paper-rule"), _by_domain("floor")
     lines = [
         "## The belief's protection against one bad reading", "",
+        cite(*(_file(r) for kind in (default, paper, floor) for r in kind.values())), "",
         "By default the belief caps the evidence of one step at 100 nats (`BeliefTransform`'s",
         "`evidence_cap`; docs/robustness.md), so that one outlier reading cannot rule the true",
         "task out; the paper's rule has no cap. Ours, on the near targets, under each rule. "
