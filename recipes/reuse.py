@@ -26,7 +26,14 @@ from typing import ClassVar
 import torch
 
 from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP
-from torchrl_bpr.harness import METHODS, cli, reuse_experiment, summarise
+from torchrl_bpr.harness import (
+    METHODS,
+    RUN_MODELS,
+    cli,
+    reuse_experiment,
+    run_observation_model,
+    summarise,
+)
 from torchrl_bpr.harness.cli import arg
 from torchrl_bpr.harness.plots import plot_reuse
 from torchrl_bpr.harness.results import (
@@ -78,6 +85,12 @@ class Args:
                                      type=cli.positive_float_or_none)
     belief_floor: float = arg(0.0, "ours: BeliefTransform's floor, in [0, 1) (0 is the paper's "
                               "rule)", type=cli.fraction)
+    observation_model: str = arg("library", "ours: the library's observation model (as "
+                                 "train_sources chose it), or the paper's setting refitted "
+                                 "from the library's stored transitions",
+                                 choices=list(RUN_MODELS))
+    gp_mode: str = arg("exact", "a GP's evaluation: exact, or the fast mode certified to 0.01 "
+                       "nat per step (for N in the thousands)", choices=["exact", "fast"])
     threads: int = arg(1, "torch threads (the batched env is the bottleneck, and the machine is "
                        "shared)", type=cli.positive_int)
     no_plots: bool = arg(False, "write no figures")
@@ -113,6 +126,11 @@ def main(argv=None) -> dict:
     library = load_library(args.domain, args.library)
     targets = load_targets(args.domain, args.targets)
     say(f"library {args.library}: {library.names}; {len(targets)} target tasks")
+    likelihood, model_record = run_observation_model(args.domain, library,
+                                                     args.observation_model,
+                                                     gp_mode=args.gp_mode)
+    say(f"observation model: {model_record['setting']} ({model_record['likelihood']}, "
+        f"{model_record['samples']} samples per task, {model_record['config']})")
 
     # 2. every method on every target, K episodes x T trials (the harness)
     run = reuse_experiment(
@@ -120,7 +138,7 @@ def main(argv=None) -> dict:
         methods=args.methods, seed=args.seed, gamma=args.gamma,
         bpr_model_episodes=args.bpr_model_episodes, eps_u=args.eps_u,
         bpr_selection=args.bpr_selection, oracle_episodes=args.oracle_episodes,
-        correct_source=args.correct_source,
+        correct_source=args.correct_source, likelihood=likelihood,
         belief_kwargs={"evidence_cap": args.evidence_cap, "floor": args.belief_floor},
         progress=say)
     methods = summarise(run)
@@ -128,7 +146,7 @@ def main(argv=None) -> dict:
     # 3. results.json, the belief trajectories, the plots
     results = reuse_results(
         run, methods, library, library_path=args.library, threads=args.threads,
-        command=cli.command_line("recipes/reuse.py", argv))
+        command=cli.command_line("recipes/reuse.py", argv), observation_model=model_record)
     files = {}
     if "ours" in run.logs:
         results["belief_example"], files["beliefs.pt"] = belief_record(run, library,

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_bpr.harness import cli, sample_size_experiment
+from torchrl_bpr.harness import RUN_MODELS, cli, run_observation_model, sample_size_experiment
 from torchrl_bpr.harness.cli import arg
 from torchrl_bpr.harness.plots import plot_returns
 from torchrl_bpr.harness.results import (
@@ -54,6 +54,9 @@ class Args:
                                type=cli.positive_int)
     correct_source: str = arg("oracle", "the correct source of a target: the oracle's choice or "
                               "the nearest source task", choices=["oracle", "nearest"])
+    observation_model: str = arg("library", "the library's observation model kind and "
+                                 "settings (as train_sources chose them), or the paper's",
+                                 choices=list(RUN_MODELS))
     threads: int = arg(1, "torch threads", type=cli.positive_int)
     no_plots: bool = arg(False, "write no figures")
     quiet: bool = arg(False, "print nothing")
@@ -85,9 +88,15 @@ def main(argv=None) -> dict:
     say(f"library {args.library}: {library.names}; {len(targets)} target tasks; "
         f"sizes {args.sizes}")
 
-    # 2. per sample size: refit the observation model, run the method (the oracle once)
+    # 2. per sample size: refit the observation model (the library's settings, or the
+    # paper's), run the method (the oracle once)
+    _, model_record = run_observation_model(args.domain, library, args.observation_model)
+    model_record["samples"] = list(args.sizes)
+    say(f"observation model: {model_record['setting']} ({model_record['likelihood']}, "
+        f"{model_record['config']})")
     methods, info, run_config = sample_size_experiment(
-        args.domain, library, targets, args.sizes, episodes=args.episodes, trials=args.trials,
+        args.domain, library, targets, args.sizes, likelihood=model_record["likelihood"],
+        likelihood_config=model_record["config"], episodes=args.episodes, trials=args.trials,
         seed=args.seed, gamma=args.gamma, oracle_episodes=args.oracle_episodes,
         correct_source=args.correct_source, progress=say)
 
@@ -95,7 +104,8 @@ def main(argv=None) -> dict:
     results = sample_size_results(
         run_config, methods, info, library, domain=args.domain, targets=targets,
         sizes=args.sizes, library_path=args.library, threads=args.threads,
-        command=cli.command_line("recipes/sample_size.py", argv))
+        command=cli.command_line("recipes/sample_size.py", argv),
+        observation_model=model_record)
     figure = None if args.no_plots else plot_returns(
         methods, args.out / "returns.png", title=f"{args.domain}: sample size",
         names={f"ours_n{n}": f"N = {n}" for n in args.sizes})

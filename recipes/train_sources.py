@@ -18,7 +18,14 @@ override them):
    library keeps them all, the model uses the first ``--model-samples``);
 4. expand the library with the task and save it (atomically) after every task, so an
    interrupted run keeps what it finished and resumes from there;
-5. evaluate every source policy in every source task (the cross-task return matrix).
+5. choose the observation model on the sources' stored transitions alone
+   (``--observation-model selected``, the default: every candidate model is fitted on the first
+   ``--model-samples`` of each task and scored by the log-likelihood of the next 1000, which it
+   never saw; ``torchrl_bpr.likelihoods.selection``), or take the paper's (``paper``) or the
+   family's fixed one (``family``), and refit every task's model with it. A complete library
+   run again refits only: ``python recipes/train_sources.py --domain D --out zoo/D`` remakes the
+   models of a library from its stored transitions without training anything;
+6. evaluate every source policy in every source task (the cross-task return matrix).
 
 Writes ``OUT/`` (the library, which records ``--domain`` as given), ``OUT/results.json``
 (each source policy's evaluation; ``docs/results_format.md``) and the trainer checkpoints and
@@ -60,6 +67,9 @@ class Args:
         type=cli.positive_int, default_text=FAMILY)
     likelihood: str | None = arg(None, "the observation model's kind", choices=["gp", "mlp"],
                                  default_text="the family's likelihood")
+    observation_model: str = arg("selected", "the observation model: chosen on the sources' "
+                                 "held-out transitions, the paper's, or the family's "
+                                 "likelihood_config", choices=list(sources.OBSERVATION_MODELS))
     num_cells: list[int] | None = arg(None, "hidden layer sizes of the networks",
                                       type=cli.positive_int, nargs="+", default_text=FAMILY)
     lr: float | None = arg(None, "learning rate of the trainer", type=cli.positive_float,
@@ -121,10 +131,19 @@ def main(argv=None) -> dict:
     sources.add_sources(args.domain, library, trained, training, results, seed=args.seed,
                         out=args.out, command=command)
 
-    # 5. the held-out evaluation of tasks recorded before it existed
+    # 5. the observation model, chosen on the sources' stored transitions (or fixed), and
+    # every task's model refitted with it
+    record = sources.fit_observation_model(args.domain, library, training,
+                                           args.observation_model)
+    if record is not None:
+        library.save(args.out)
+        results.update(observation_model=record, config=library.metadata["config"])
+        sources.write_source_results(args.out, results)
+
+    # 6. the held-out evaluation of tasks recorded before it existed
     sources.complete_heldout(args.domain, library, training, results, args.out)
 
-    # 6. the cross-task return matrix: every source policy in every source task
+    # 7. the cross-task return matrix: every source policy in every source task
     sources.complete_cross_task_returns(args.domain, library, training, results, args.out,
                                         remeasure=bool(todo))
     return results

@@ -25,14 +25,10 @@ from ._io import (
     load_torch,
     sha256_file,
 )
-from .likelihoods import GPTransitionLikelihood, MLPTransitionLikelihood, TransitionSignal
+from .likelihoods import LIKELIHOODS, TransitionSignal
 from .likelihoods.base import TransitionLikelihood
 from .policies import policy_from_state
 
-LIKELIHOODS: dict[str, type[TransitionLikelihood]] = {
-    "gp": GPTransitionLikelihood,
-    "mlp": MLPTransitionLikelihood,
-}
 FORMAT = "torchrl_bpr.PolicyLibrary"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -161,6 +157,65 @@ class PolicyLibrary:
         cls = LIKELIHOODS[self.likelihood_kind]
         return cls.from_datasets(
             self.signal, [transitions], config=self.likelihood_config).task_state(0)
+
+    def fitted_likelihood(self, samples: int, *, likelihood: str | None = None,
+                          likelihood_config: Config | Mapping | None = None
+                          ) -> TransitionLikelihood:
+        """A new observation model of every task, fitted on its first ``samples`` stored
+        transitions (``likelihood`` and ``likelihood_config`` default to the library's); the
+        library is not changed (:meth:`refit_models` installs it).
+
+        Raises:
+            ValueError: a task stores fewer than ``samples`` transitions (or none), or the
+                library is empty.
+
+        Examples:
+            >>> from torchrl_bpr.harness import toy_library
+            >>> toy_library(samples=40).fitted_likelihood(20).num_tasks
+            4
+        """
+        if not self.tasks:
+            raise ValueError("the policy library is empty: there is no model to fit")
+        short = [(t.name, None if t.transitions is None else t.transitions.shape[0])
+                 for t in self.tasks
+                 if t.transitions is None or t.transitions.shape[0] < samples]
+        if short:
+            raise ValueError(
+                f"{samples} samples requested but these source tasks store fewer transitions: "
+                + ", ".join(f"{name} ({'none' if n is None else n})" for name, n in short)
+                + "; retrain the library with more --samples")
+        likelihood = likelihood or self.likelihood_kind
+        if likelihood not in LIKELIHOODS:
+            raise ValueError(f"likelihood must be one of {sorted(LIKELIHOODS)}, got {likelihood!r}")
+        cls = LIKELIHOODS[likelihood]
+        if likelihood_config is None:
+            if likelihood != self.likelihood_kind:
+                raise ValueError(f"give the settings of the {likelihood!r} likelihood")
+            likelihood_config = self.likelihood_config
+        elif isinstance(likelihood_config, Mapping):
+            likelihood_config = cls.config_class.from_dict(likelihood_config)
+        return cls.from_datasets(self.signal, [t.transitions[:samples] for t in self.tasks],
+                                 config=likelihood_config)
+
+    def refit_models(self, likelihood: str, likelihood_config: Config | Mapping, *,
+                     samples: int) -> PolicyLibrary:
+        """Refit every task's model on its first ``samples`` stored transitions with the
+        likelihood ``likelihood`` and its settings, in place (:meth:`fitted_likelihood`); the
+        policies and the stored transitions stay. Returns ``self``.
+
+        Examples:
+            >>> from torchrl_bpr.harness import toy_library
+            >>> lib = toy_library(samples=40)
+            >>> lib.refit_models("gp", {"standardise": True}, samples=20).likelihood_config.standardise
+            True
+        """
+        model = self.fitted_likelihood(samples, likelihood=likelihood,
+                                       likelihood_config=likelihood_config)
+        for j, task in enumerate(self.tasks):
+            task.model = model.task_state(j)
+        self.likelihood_kind, self.likelihood_config = likelihood, model.config()
+        self._likelihood = model
+        return self
 
     def expand(
         self,

@@ -22,6 +22,7 @@ from ..rollout import (
 )
 from .protocol import (
     METHODS,
+    RUN_MODELS,
     ReuseRun,
     make_selector,
     nearest_source,
@@ -29,6 +30,7 @@ from .protocol import (
     refit_likelihood,
     reuse_experiment,
     run_info,
+    run_observation_model,
     sample_size_experiment,
     source_identification,
     summarise,
@@ -46,9 +48,11 @@ __all__ = [
     "make_selector",
     "nearest_source",
     "performance_model",
+    "RUN_MODELS",
     "refit_likelihood",
     "reuse_experiment",
     "run_info",
+    "run_observation_model",
     "sample_size_experiment",
     "source_identification",
     "selection_rates",

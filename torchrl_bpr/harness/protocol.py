@@ -49,7 +49,6 @@ from ..baselines import (
     oracle_choice,
 )
 from ..belief import DEFAULT_EVIDENCE_CAP
-from ..library import LIKELIHOODS
 from ..likelihoods.base import TransitionLikelihood
 from ..rollout import (
     EpisodeLog,
@@ -66,9 +65,11 @@ __all__ = [
     "evaluate_policies",
     "nearest_source",
     "performance_model",
+    "RUN_MODELS",
     "refit_likelihood",
     "reuse_experiment",
     "run_info",
+    "run_observation_model",
     "sample_size_experiment",
     "source_identification",
     "summarise",
@@ -406,27 +407,79 @@ def refit_likelihood(library, num_samples: int, **config) -> TransitionLikelihoo
         >>> refit_likelihood(lib, 20).num_tasks
         4
     """
-    short = [(t.name, None if t.transitions is None else t.transitions.shape[0])
-             for t in library.tasks
-             if t.transitions is None or t.transitions.shape[0] < num_samples]
-    if short:
-        raise ValueError(
-            f"{num_samples} samples requested but these source tasks store fewer transitions: "
-            + ", ".join(f"{name} ({'none' if n is None else n})" for name, n in short)
-            + "; retrain the library with more --samples"
-        )
-    cls = LIKELIHOODS[library.likelihood_kind]
-    data = [t.transitions[:num_samples] for t in library.tasks]
-    settings = replace(library.likelihood_config, **config)
-    return cls.from_datasets(library.signal, data, config=settings)
+    return library.fitted_likelihood(
+        num_samples, likelihood_config=replace(library.likelihood_config, **config))
+
+
+#: The observation models a reuse or sample-size run can use: the library's own (as
+#: ``recipes/train_sources.py`` chose it on the sources' data), or the family's
+#: ``paper_model`` refitted from the library's stored transitions.
+RUN_MODELS = ("library", "paper")
+
+
+def run_observation_model(domain: str, library, setting: str = "library", *,
+                          gp_mode: str = "exact") -> tuple[TransitionLikelihood | None, dict]:
+    """The observation model of a run and its record for ``results.json``.
+
+    ``setting="library"`` keeps the library's model (returns ``None``: the selectors use
+    ``library.likelihood()``); ``"paper"`` fits the family's ``paper_model`` on its
+    ``samples`` stored transitions per task. ``gp_mode="fast"`` evaluates a GP with the
+    certified fast mode (``variance_rank="auto"``, each log-likelihood within 0.01 nat of the
+    exact one), for N in the thousands. The record names the setting, kind, settings, samples
+    per task, the GP mode and, for the library's model, how it was chosen.
+
+    Examples:
+        >>> from torchrl_bpr.harness import toy_library
+        >>> model, record = run_observation_model("nav2d", toy_library(samples=40))
+        >>> model is None, record["setting"], record["samples"]
+        (True, 'library', 40)
+    """
+    from ..presets import get_family
+
+    if setting not in RUN_MODELS:
+        raise ValueError(f"the run's observation model is one of {RUN_MODELS}, got {setting!r}")
+    if gp_mode not in ("exact", "fast"):
+        raise ValueError(f"gp_mode is 'exact' or 'fast', got {gp_mode!r}")
+    if setting == "library":
+        kind, config = library.likelihood_kind, library.likelihood_config.to_dict()
+        samples = library.tasks[0].model["train_x"].shape[0] if kind == "gp" else \
+            library.metadata.get("observation_model", {}).get("samples")
+    else:
+        paper = get_family(domain).paper_model
+        if paper is None:
+            raise ValueError(f"{domain} has no paper_model: the paper sets no observation "
+                             "model for it")
+        kind, config = paper.likelihood, dict(paper.config)
+        samples = paper.samples or min(t.transitions.shape[0] for t in library.tasks
+                                       if t.transitions is not None)
+    if gp_mode == "fast" and kind == "gp":
+        config.update(variance_rank="auto", variance_tolerance=0.01)
+    elif gp_mode == "fast":
+        raise ValueError("gp_mode='fast' is the GP's; this run's model is an MLP")
+    model = None
+    if setting == "paper" or gp_mode == "fast":
+        model = library.fitted_likelihood(samples, likelihood=kind, likelihood_config=config)
+        config = model.config().to_dict()
+    record = {"setting": setting, "likelihood": kind, "config": config, "samples": samples,
+              "gp_mode": gp_mode if kind == "gp" else None}
+    chosen = library.metadata.get("observation_model")
+    if setting == "library" and chosen:
+        record["library_setting"] = chosen.get("setting")
+        if chosen.get("setting") == "selected":
+            record["selection"] = {k: chosen[k] for k in ("criterion", "chosen", "reason",
+                                                          "fit_samples", "heldout_samples")
+                                   if k in chosen}
+    return model, record
 
 
 def sample_size_experiment(domain: str, library, targets: Sequence[dict], sizes: Sequence[int], *,
+                           likelihood: str | None = None, likelihood_config=None,
                            progress: Callable[[str], None] | None = None,
                            **protocol) -> tuple[dict[str, dict], dict, dict]:
     """The paper's sample-size study (Tables 2 and 4): for each N of ``sizes`` (ascending), the
-    library's observation model refitted on the first N stored transitions of every task
-    (:func:`refit_likelihood`) and the method run on ``targets`` (:func:`reuse_experiment`
+    library's observation model (or ``likelihood`` with ``likelihood_config``) refitted on the
+    first N stored transitions of every task (:meth:`PolicyLibrary.fitted_likelihood`) and the
+    method run on ``targets`` (:func:`reuse_experiment`
     with ``protocol``, its keyword arguments); the oracle runs once, with the first N, and its
     evaluation is reused by the others.
 
@@ -438,11 +491,12 @@ def sample_size_experiment(domain: str, library, targets: Sequence[dict], sizes:
     methods, info, oracle_returns, run = {}, None, None, None
     for i, n in enumerate(sizes):
         t0 = time.perf_counter()
-        likelihood = refit_likelihood(library, n)
+        model = library.fitted_likelihood(n, likelihood=likelihood,
+                                          likelihood_config=likelihood_config)
         fit_seconds = time.perf_counter() - t0
         run = reuse_experiment(
             domain, library, targets, methods=("ours", "oracle") if i == 0 else ("ours",),
-            likelihood=likelihood, oracle_returns=oracle_returns, progress=progress, **protocol)
+            likelihood=model, oracle_returns=oracle_returns, progress=progress, **protocol)
         oracle_returns = run.oracle_returns
         summary = summarise(run)
         summary["ours"]["fit_seconds"] = fit_seconds

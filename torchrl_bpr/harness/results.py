@@ -356,7 +356,7 @@ def _experiment(recipe: str, run, methods: dict, config: dict) -> dict:
 
 
 def reuse_results(run, methods: dict, library: PolicyLibrary, *, library_path: str | os.PathLike,
-                  threads: int, command: str) -> dict:
+                  threads: int, command: str, observation_model: dict | None = None) -> dict:
     """``results.json`` of the reuse recipe from its :class:`~torchrl_bpr.harness.ReuseRun`
     and ``methods`` (its :func:`~torchrl_bpr.harness.summarise`), without ``belief_example``,
     ``figures`` and ``wall_seconds``: the common keys, the run's config with the library and
@@ -365,7 +365,8 @@ def reuse_results(run, methods: dict, library: PolicyLibrary, *, library_path: s
 
     config = {**run.config, "library": str(library_path), "library_tasks": library.names,
               "threads": threads, "command": command}
-    return {**_experiment("reuse", run, methods, config), **run_info(run)}
+    extra = {"observation_model": observation_model} if observation_model else {}
+    return {**_experiment("reuse", run, methods, config), **extra, **run_info(run)}
 
 
 def belief_record(run, library: PolicyLibrary, target: int) -> tuple[dict, dict]:
@@ -390,11 +391,17 @@ def belief_record(run, library: PolicyLibrary, target: int) -> tuple[dict, dict]
 
 def sample_size_results(run_config: dict, methods: dict, info: dict, library: PolicyLibrary, *,
                         domain: str, targets: Sequence[dict], sizes: Sequence[int],
-                        library_path: str | os.PathLike, threads: int, command: str) -> dict:
+                        library_path: str | os.PathLike, threads: int, command: str,
+                        observation_model: dict | None = None) -> dict:
     """``results.json`` of the sample-size recipe, from
     :func:`~torchrl_bpr.harness.sample_size_experiment`'s ``(methods, info, config)``,
     without ``figures`` and ``wall_seconds``: the common keys, ``sample_sizes``, the config
-    with the library's likelihood settings, and the oracle run's per-target facts."""
+    with the likelihood settings (``observation_model``'s, as
+    :func:`~torchrl_bpr.harness.run_observation_model` records them, else the library's), and
+    the oracle run's per-target facts."""
+    kind = (observation_model or {}).get("likelihood", library.likelihood_kind)
+    settings = (observation_model or {}).get("config", library.likelihood_config.to_dict())
+    extra = {"observation_model": observation_model} if observation_model else {}
     return {
         "domain": domain,
         "recipe": "sample_size",
@@ -406,9 +413,9 @@ def sample_size_results(run_config: dict, methods: dict, info: dict, library: Po
         "methods": methods,
         "config": {**run_config, "methods": list(methods), "sizes": list(sizes),
                    "library": str(library_path), "library_tasks": library.names,
-                   "likelihood": library.likelihood_kind,
-                   "likelihood_config": library.likelihood_config.to_dict(),
+                   "likelihood": kind, "likelihood_config": settings,
                    "threads": threads, "command": command},
+        **extra,
         **info,
     }
 

@@ -5,14 +5,27 @@ from .gp import GPConfig, GPTransitionLikelihood, fit_hyperparameters, make_gpyt
 from .mlp import MLPConfig, MLPTransitionLikelihood, fit_mlp
 from .signal import TransitionSignal
 
+#: The likelihood kinds by name (a library's ``likelihood``).
+LIKELIHOODS: dict[str, type[TransitionLikelihood]] = {
+    "gp": GPTransitionLikelihood,
+    "mlp": MLPTransitionLikelihood,
+}
+
+from .selection import ModelCandidate, ModelSelection, default_candidates, select_model  # noqa: E402
+
 __all__ = [
+    "LIKELIHOODS",
     "GPConfig",
     "GPTransitionLikelihood",
     "MLPConfig",
     "MLPTransitionLikelihood",
+    "ModelCandidate",
+    "ModelSelection",
     "TransitionLikelihood",
     "TransitionSignal",
+    "default_candidates",
     "fit_hyperparameters",
     "fit_mlp",
     "make_gpytorch_model",
+    "select_model",
 ]

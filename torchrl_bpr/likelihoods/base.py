@@ -32,6 +32,9 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
     """
 
     kind: str = ""
+    #: The settings that change how an observed y is scored but not the fitted task states
+    #: (models that differ only in them share one fit).
+    scoring_fields: tuple[str, ...] = ()
     #: The frozen dataclass of the settings shared by all tasks.
     config_class: type[Config] = Config
     _config: Config
@@ -173,6 +176,24 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
             raise ValueError(
                 "a transition likelihood needs at least one source task; the library is empty"
             )
+
+
+def standardisation(t: torch.Tensor, *, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-feature mean and scale of ``t`` ``[N, d]``; a feature (near) constant in the data
+    keeps scale 1.
+
+    A task's data can hold features that never vary: the goal, which is in the MuJoCo
+    observations, or contact forces of bodies that never touch anything. Dividing by their
+    ~0 std would blow up any other value by 1e6 (log-likelihoods of -1e12 on the other tasks'
+    data), so, as scikit-learn's StandardScaler, such features are only centred.
+
+    Examples:
+        >>> import torch
+        >>> standardisation(torch.tensor([[1.0, 5.0], [3.0, 5.0]]))
+        (tensor([2., 5.]), tensor([1., 1.]))
+    """
+    std = t.std(0, unbiased=False)
+    return t.mean(0), torch.where(std > eps, std, torch.ones_like(std))
 
 
 def _split_keys(keys: dict) -> dict:

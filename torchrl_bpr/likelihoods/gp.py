@@ -20,7 +20,25 @@ Where the paper's 0.1 enters (``noise_at``):
   [...] used to enhance generalization" could also mean.
 
 The paper states only epsilon_GP^2 = 0.1, delta = 1, l = 2; its numbers are reproduced here with
-the default. GPyTorch defines (and, with ``fit_hyperparameters=True``, fits) the models; the
+the default.
+
+With ``standardise=True`` each task's GP works on its own standardised data: the inputs divided
+by each dimension's std in the task's samples (``x_scale``), the targets centred and scaled per
+output (``y_mean``, ``y_std``), so that the hyperparameters are in units of the data instead of
+the paper's absolute ones (an eps_GP^2 of 0.1 is no floor on targets whose std is 0.003). The
+likelihood stays in raw units, with the change of variables' Jacobian:
+
+    log P_j(y | x) = sum_d [log N((y_d - m_jd) / s_jd; mu_jd(x / c_j), cov_jd + noise_jd) - log s_jd]
+
+which is the GP of the raw data with a constant mean m_jd, per-input lengthscales c_j l and
+variances scaled by s_jd^2; all outputs still share one Cholesky factor when they share the
+hyperparameters.
+
+With ``df`` the observed y is scored under Student's t with ``df`` degrees of freedom around the
+same predictive mean, its squared scale the predictive variance (``df -> inf`` is the
+Gaussian): a rare step far outside everyday errors (a leg touching the ground) then costs a model
+about (df + 1) log |error| nats instead of error^2 / (2 var), so that one such step does not
+outweigh hundreds of ordinary ones. The posterior itself stays the Gaussian GP's. GPyTorch defines (and, with ``fit_hyperparameters=True``, fits) the models; the
 per-step prediction uses one cached Cholesky factor per task (and per output dimension when the
 hyperparameters differ across outputs), checked against GPyTorch's exact predictive in the tests.
 All GP math is float64: transition densities underflow float32.
@@ -37,11 +55,12 @@ import torch
 from tensordict import TensorDictBase
 
 from .._config import Config
-from .base import TransitionLikelihood, _split_keys
+from .base import TransitionLikelihood, _split_keys, standardisation
 from .signal import TransitionSignal
 
 NoiseAt = Literal["conditioning", "prediction"]
 _HYPER = ("outputscale", "lengthscale", "noise")
+_SCALING = ("x_scale", "y_mean", "y_std")
 _LOG_2PI = math.log(2 * math.pi)
 # variance_rank="auto": keep the leading eigenpairs until the rest of the spectrum of K lies within
 # this relative spread of its smallest eigenvalue, so that the remaining part of k^T K^-1 k is
@@ -94,6 +113,14 @@ class GPConfig(Config):
     O(N r) per test point instead of O(N^2); the mean stays exact. ``"auto"`` takes the smallest
     r whose remaining eigenvalues lie within ``AUTO_SPREAD`` of the smallest, rounded up to a
     multiple of 64 (tasks where that needs more than ``N / 4`` stay exact). Exact when r >= N."""
+    df: float | None = None
+    """``None``: the Gaussian predictive (the paper). A number: score y under Student's t with
+    ``df`` degrees of freedom and the predictive variance as squared scale (module docstring);
+    exact mode only."""
+    standardise: bool = False
+    """Condition each task's GP on its standardised samples (module docstring): inputs divided by
+    their per-dimension std, targets centred and scaled per output; the hyperparameters above
+    (and their fit) are then in those units. The paper does not (``False``)."""
     variance_tolerance: float | None = 0.01
     """In the fast mode, the largest log-likelihood error (nats per task and transition) a result
     may carry: transitions whose error bound exceeds it are recomputed exactly. ``None``: never
@@ -110,6 +137,14 @@ class GPConfig(Config):
             raise ValueError(
                 f"variance_rank must be a positive integer, 'auto' or None, got {rank!r}")
         tolerance = self.variance_tolerance
+        if self.df is not None:
+            if isinstance(self.df, (str, bool)) or not float(self.df) > 0:
+                raise ValueError(f"df (Student's t degrees of freedom) must be positive or "
+                                 f"None, got {self.df!r}")
+            if rank is not None:
+                raise ValueError("df (Student's t) has no error bound in the fast mode: use "
+                                 "variance_rank=None with it")
+            object.__setattr__(self, "df", float(self.df))
         if tolerance is not None and not tolerance > 0:
             raise ValueError(f"variance_tolerance must be positive or None, got {tolerance}")
         for name in ("outputscale", "lengthscale", "noise", "jitter"):
@@ -121,6 +156,7 @@ class GPConfig(Config):
             outputscale=float(self.outputscale), lengthscale=float(self.lengthscale),
             noise=float(self.noise), jitter=float(self.jitter),
             fit_hyperparameters=bool(self.fit_hyperparameters),
+            standardise=bool(self.standardise),
             fit_iterations=int(self.fit_iterations), fit_lr=float(self.fit_lr),
             variance_rank=rank if rank in (None, "auto") else int(rank),
             variance_tolerance=None if tolerance is None else float(tolerance),
@@ -210,16 +246,23 @@ def fit_hyperparameters(
 
 def _fit_state(signal: TransitionSignal, dataset: TensorDictBase, config: GPConfig,
                keys: dict) -> dict:
-    """A GP task state from transition data: the samples and the (fitted or given) hyperparameters."""
+    """A GP task state from transition data: the samples, their standardisation (with
+    ``standardise``) and the (fitted or given) hyperparameters."""
     x, y = signal.split(dataset, dtype=torch.float64, **_split_keys(keys))
+    scaling = {}
+    if config.standardise:
+        _, x_scale = standardisation(x)
+        y_mean, y_std = standardisation(y)
+        scaling = {"x_scale": x_scale, "y_mean": y_mean, "y_std": y_std}
     if config.fit_hyperparameters:
+        xn, yn = (x, y) if not scaling else (x / x_scale, (y - y_mean) / y_std)
         hyper = fit_hyperparameters(
-            x, y, outputscale=config.outputscale, lengthscale=config.lengthscale,
+            xn, yn, outputscale=config.outputscale, lengthscale=config.lengthscale,
             noise=config.noise, iterations=config.fit_iterations, lr=config.fit_lr,
         )
     else:
         hyper = {k: torch.tensor([getattr(config, k)], dtype=torch.float64) for k in _HYPER}
-    return {"train_x": x, "train_y": y, **hyper}
+    return {"train_x": x, "train_y": y, **hyper, **scaling}
 
 
 class GPTransitionLikelihood(TransitionLikelihood):
@@ -256,6 +299,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
 
     kind = "gp"
     config_class = GPConfig
+    scoring_fields = ("df",)
 
     def __init__(
         self,
@@ -329,7 +373,26 @@ class GPTransitionLikelihood(TransitionLikelihood):
         sizes = {v.numel() for v in hyper.values()}
         if sizes == {1, sig.target_dim} and sig.target_dim > 1:
             hyper = {k: v.expand(sig.target_dim).clone() for k, v in hyper.items()}
-        return {"train_x": x, "train_y": y, **hyper}
+        scaling = {k: state[k] for k in _SCALING if k in state}
+        if scaling and len(scaling) != len(_SCALING):
+            raise KeyError(f"GP task state has {sorted(scaling)} of its standardisation "
+                           f"{list(_SCALING)}, not all")
+        if bool(scaling) != self._config.standardise:
+            raise ValueError(
+                "GP task state and config disagree on standardisation: the state "
+                f"{'has' if scaling else 'lacks'} x_scale/y_mean/y_std, the config has "
+                f"standardise={self._config.standardise}")
+        for k, dim in (("x_scale", sig.input_dim), ("y_mean", sig.target_dim),
+                       ("y_std", sig.target_dim)):
+            if k in scaling:
+                v = torch.as_tensor(scaling[k], dtype=torch.float64).reshape(-1)
+                if v.numel() != dim or not torch.isfinite(v).all() or (
+                        k != "y_mean" and not (v > 0).all()):
+                    raise ValueError(f"GP {k} must be {dim} finite"
+                                     f"{'' if k == 'y_mean' else ' positive'} numbers, got "
+                                     f"{v.tolist()}")
+                scaling[k] = v
+        return {"train_x": x, "train_y": y, **hyper, **scaling}
 
     def _add(self, state: dict) -> None:
         state = self._check_state(state)
@@ -354,7 +417,12 @@ class GPTransitionLikelihood(TransitionLikelihood):
         x, y = state["train_x"], state["train_y"]
         os_, ls, noise = state["outputscale"], state["lengthscale"], state["noise"]
         h = os_.numel()
-        xs = x.unsqueeze(0) / ls.reshape(h, 1, 1)  # [h, N, dx]
+        # The kernel's input scale: the lengthscale, per input dimension when standardised.
+        scale = ls.reshape(h, 1, 1)
+        if "x_scale" in state:
+            scale = scale * state["x_scale"].reshape(1, 1, -1)
+            y = (y - state["y_mean"]) / state["y_std"]
+        xs = x.unsqueeze(0) / scale  # [h, N, dx]
         sq = (xs * xs).sum(-1)  # [h, N]
         d2 = (sq.unsqueeze(-1) + sq.unsqueeze(-2) - 2 * xs @ xs.mT).clamp_min_(0)
         K = os_.reshape(h, 1, 1) * torch.exp(-0.5 * d2)
@@ -373,9 +441,13 @@ class GPTransitionLikelihood(TransitionLikelihood):
         alpha = torch.cholesky_solve(rhs, L)
         cache = {
             "xs": xs.unsqueeze(0), "sq": sq.unsqueeze(0).unsqueeze(-2),
-            "alpha": alpha[None], "lengthscale": ls.reshape(1, h, 1, 1),
+            "alpha": alpha[None], "lengthscale": scale[None],
             "outputscale": os_.reshape(1, h, 1), "noise": noise.reshape(1, h, 1),
         }
+        if "y_std" in state:
+            cache["y_mean"] = state["y_mean"].reshape(1, 1, -1)
+            cache["y_std"] = state["y_std"].reshape(1, 1, -1)
+            cache["log_y_std"] = state["y_std"].log().sum().reshape(1, 1)
         rank = self._config.variance_rank
         N = x.shape[0]
         if rank is None or (rank != "auto" and rank >= N):
@@ -420,12 +492,18 @@ class GPTransitionLikelihood(TransitionLikelihood):
         with ``"prediction"``, the likelihood's noise is the jitter and ``noise`` is added to
         ``model(x).variance``. Use it under ``gpytorch.settings.max_cholesky_size(N + 1)`` or
         above, else GPyTorch silently switches to iterative solves past 800 samples.
+
+        A standardised task's models are those of its standardised data: they take
+        ``x / x_scale`` and predict ``(y - y_mean) / y_std``.
         """
         s = self._states[index]
         cond = s["noise"] if self._config.noise_at == "conditioning" else torch.full_like(
             s["noise"], self._config.jitter)
+        x, y = s["train_x"], s["train_y"]
+        if "x_scale" in s:
+            x, y = x / s["x_scale"], (y - s["y_mean"]) / s["y_std"]
         model, likelihood = make_gpytorch_model(
-            s["train_x"], s["train_y"], s["outputscale"], s["lengthscale"], cond
+            x, y, s["outputscale"], s["lengthscale"], cond
         )
         return model.eval(), likelihood.eval()
 
@@ -446,6 +524,9 @@ class GPTransitionLikelihood(TransitionLikelihood):
             quad = self._quad_exact(group["L_T"], kx) if "U_top" not in group else \
                 self._quad_low_rank(group, kx)[0]
             var[group["index"]] = self._variance(group, quad).expand(-1, -1, dy)
+            if "y_std" in group:  # back to raw units
+                mean[group["index"]] = mean[group["index"]] * group["y_std"] + group["y_mean"]
+                var[group["index"]] = var[group["index"]] * group["y_std"].square()
         return mean, var
 
     @staticmethod
@@ -518,9 +599,12 @@ class GPTransitionLikelihood(TransitionLikelihood):
         bound_out = x.new_zeros(x.shape[0], self.num_tasks) if bound else None
         for g in self._groups:
             kx = self._kernel(g, x)
-            res2 = (y - self._mean(g, kx)).square()  # [g, M, d_y]
+            # Standardised tasks score the standardised y and pay the Jacobian (module docstring).
+            yt = y if "y_std" not in g else (y - g["y_mean"]) / g["y_std"]
+            res2 = (yt - self._mean(g, kx)).square()  # [g, M, d_y]
             if "U_top" not in g:
-                ll = _gaussian_ll(res2, self._variance(g, self._quad_exact(g["L_T"], kx)))
+                ll = _gaussian_ll(res2, self._variance(g, self._quad_exact(g["L_T"], kx)),
+                                  self._config.df)
                 err = None
             else:
                 quad, half = self._quad_low_rank(g, kx)
@@ -536,6 +620,8 @@ class GPTransitionLikelihood(TransitionLikelihood):
                             self._quad_exact(g["L_T"][j], kx[j][:, rows]).unsqueeze(0))
                         ll[j, rows] = _gaussian_ll(res2[j: j + 1, rows], var)[0]
                         err[j, rows] = 0.0
+            if "log_y_std" in g:
+                ll = ll - g["log_y_std"]
             if bound and err is not None:
                 bound_out[:, g["index"]] = err.mT
             if single:
@@ -544,9 +630,16 @@ class GPTransitionLikelihood(TransitionLikelihood):
         return ll_out, bound_out
 
 
-def _gaussian_ll(res2: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
-    """sum_d log N(r_d; 0, var_d) from squared residuals ``[g, M, d_y]`` and ``[g, M, h]``."""
-    return -0.5 * (_LOG_2PI + var.log() + res2 / var).sum(-1)
+def _gaussian_ll(res2: torch.Tensor, var: torch.Tensor, df: float | None = None
+                 ) -> torch.Tensor:
+    """sum_d log N(r_d; 0, var_d) from squared residuals ``[g, M, d_y]`` and ``[g, M, h]``; with
+    ``df``, Student's t of squared scale var_d instead."""
+    if df is None:
+        return -0.5 * (_LOG_2PI + var.log() + res2 / var).sum(-1)
+    const = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(math.pi * df)
+    # Broadcast to [g, M, d_y] before the sum, so a variance shared by the outputs counts once
+    # per output.
+    return (const - 0.5 * var.log() - 0.5 * (df + 1) * torch.log1p(res2 / (df * var))).sum(-1)
 
 
 def _ll_error_bound(res2, var, var_lo, var_hi) -> torch.Tensor:

@@ -18,7 +18,7 @@ Examples:
 from __future__ import annotations
 
 from . import ant, cartpole, humanoid, lunarlander, nav2d
-from .family import SIGNAL_TARGETS, SourceTraining, TaskFamily
+from .family import SIGNAL_TARGETS, ModelSetting, SourceTraining, TaskFamily
 from .registry import domain_help, get_family, register_domain, registered_names, same_family
 
 for _module in (nav2d, cartpole, lunarlander, ant, humanoid):
@@ -30,6 +30,7 @@ BUILTIN_NAMES: tuple[str, ...] = tuple(m.FAMILY.name
 __all__ = [
     "BUILTIN_NAMES",
     "SIGNAL_TARGETS",
+    "ModelSetting",
     "SourceTraining",
     "TaskFamily",
     "domain_help",

@@ -8,7 +8,7 @@ target list, so that every near target has a close source task (``docs/envs.md``
 
 from __future__ import annotations
 
-from .family import SourceTraining, TaskFamily
+from .family import ModelSetting, SourceTraining, TaskFamily
 
 
 def _goal_and_gear(*rows: tuple[float, float, float]) -> list[dict]:
@@ -38,6 +38,7 @@ FAMILY = TaskFamily(
     likelihood="mlp",
     likelihood_config={"variance": 0.1},  # the paper's xi^2 on Ant
     # The paper gives no budget; 100k frames per source make each policy best on its own task.
+    paper_model=ModelSetting("mlp", {"variance": 0.1}),  # xi^2 = 0.1, MSE fit
     training=SourceTraining(algo="td3", frames=100_000, max_frames=100_000,
                             num_cells=(256, 256),
                             samples=100_000,  # the largest size of the paper's Table 4

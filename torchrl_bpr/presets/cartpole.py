@@ -6,7 +6,7 @@ Task lists from the paper's Experiments section (near targets include the source
 
 from __future__ import annotations
 
-from .family import SourceTraining, TaskFamily
+from .family import ModelSetting, SourceTraining, TaskFamily
 
 FAMILY = TaskFamily(
     name="cartpole",
@@ -23,6 +23,7 @@ FAMILY = TaskFamily(
     action_dim=2,
     discrete_actions=True,
     likelihood="gp",
+    paper_model=ModelSetting("gp", {}, samples=2000),  # delta 1, l 2, eps^2 0.1, N 2000
     training=SourceTraining(algo="dqn", frames=40_000, max_frames=100_000, num_cells=(64, 64),
                             samples=2000, model_samples=200, exploration=0.1, eval_episodes=10),
     solved=lambda ev: ev["mean_return"] >= 95,  # of 100

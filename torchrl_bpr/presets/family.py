@@ -28,7 +28,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["SIGNAL_TARGETS", "SourceTraining", "TaskFamily"]
+__all__ = ["SIGNAL_TARGETS", "ModelSetting", "SourceTraining", "TaskFamily"]
 
 #: The parts of a transition an observation model can predict (``TransitionSignal.targets``).
 SIGNAL_TARGETS = ("reward", "next_observation")
@@ -118,6 +118,46 @@ class SourceTraining:
 
 
 @dataclass(frozen=True)
+class ModelSetting:
+    """An observation model fixed in advance: its kind, settings and samples per task.
+
+    A family's ``paper_model`` is the paper's setting for it (the GP's delta = 1, l = 2,
+    eps_GP^2 = 0.1 on N = 2000 samples; the NN's xi^2 with an MSE fit), run beside the model
+    chosen on source data (``recipes/reuse.py --observation-model paper``).
+
+    Attributes:
+        likelihood: ``"gp"`` or ``"mlp"``.
+        config: its keyword settings (``GPConfig`` / ``MLPConfig`` fields).
+        samples: transitions per source task the models are fitted on (``None``: the
+            family's ``SourceTraining.model_samples``).
+
+    Examples:
+        >>> ModelSetting("gp", {}, samples=2000).to_dict()
+        {'likelihood': 'gp', 'config': {}, 'samples': 2000}
+    """
+
+    likelihood: str = "gp"
+    config: Mapping[str, Any] = field(default_factory=dict)
+    samples: int | None = None
+
+    def __post_init__(self):
+        if self.likelihood not in ("gp", "mlp"):
+            raise ValueError(f"ModelSetting.likelihood must be 'gp' or 'mlp', got "
+                             f"{self.likelihood!r}")
+        if self.samples is not None and (not isinstance(self.samples, int)
+                                         or isinstance(self.samples, bool) or self.samples < 1):
+            raise ValueError(f"ModelSetting.samples must be an integer >= 1 or None, got "
+                             f"{self.samples!r}")
+        object.__setattr__(self, "config", dict(self.config))
+
+    def to_dict(self) -> dict:
+        return {"likelihood": self.likelihood,
+                "config": {k: list(v) if isinstance(v, tuple) else v
+                           for k, v in self.config.items()},
+                "samples": self.samples}
+
+
+@dataclass(frozen=True)
 class TaskFamily:
     """One task family (domain): its env, its tasks, and the settings the recipes use on it.
 
@@ -144,9 +184,17 @@ class TaskFamily:
         discrete_actions: the action space is ``Discrete`` (TorchRL makes it one-hot).
         success_key: the gymnasium ``info`` entry saying a step reached the goal, or ``None``.
         display_name: how tables name the family (default ``name``).
-        likelihood: the observation model, ``"gp"`` or ``"mlp"``.
+        likelihood: the observation model's kind, ``"gp"`` or ``"mlp"``.
         likelihood_config: its keyword settings (``GPTransitionLikelihood`` /
-            ``MLPTransitionLikelihood``); they hold for this ``likelihood`` kind only.
+            ``MLPTransitionLikelihood``) when the model is not selected
+            (``recipes/train_sources.py --observation-model family``), and the settings each
+            task is first fitted with while the library grows; they hold for this
+            ``likelihood`` kind only.
+        paper_model: the paper's observation model for this family (:class:`ModelSetting`),
+            or ``None`` where the paper has none (a family of your own).
+        model_candidates: the models the selection on source data chooses from
+            (``torchrl_bpr.likelihoods.ModelCandidate``; ``None``: the default candidates of
+            ``likelihood`` over the settings of ``paper_model``, if of that kind).
         training: how the source policies train (:class:`SourceTraining`).
         solved: ``evaluation dict -> bool`` (keys of
             :func:`~torchrl_bpr.trainers.evaluate_policy`): when a policy solves its task;
@@ -173,6 +221,8 @@ class TaskFamily:
     display_name: str | None = None
     likelihood: str = "gp"
     likelihood_config: Mapping[str, Any] = field(default_factory=dict)
+    paper_model: ModelSetting | None = None
+    model_candidates: tuple | None = None
     training: SourceTraining = field(default_factory=SourceTraining)
     solved: Callable[[dict], bool] | None = None
     eps_u: float | None = None
@@ -202,6 +252,19 @@ class TaskFamily:
         set_("near_targets", [self.check_task(t) for t in self.near_targets])
         set_("far_targets", [self.check_task(t) for t in self.far_targets])
         set_("likelihood_config", dict(self.likelihood_config))
+        if self.paper_model is not None and not isinstance(self.paper_model, ModelSetting):
+            raise TypeError(f"{self.name}: paper_model must be a ModelSetting, got "
+                            f"{type(self.paper_model).__name__}")
+        if self.model_candidates is not None:
+            set_("model_candidates", tuple(self.model_candidates))
+            if not self.model_candidates:
+                raise ValueError(f"{self.name}: model_candidates is empty (None: the "
+                                 "defaults)")
+            kinds = {getattr(c, "likelihood", None) for c in self.model_candidates}
+            if kinds != {self.likelihood}:
+                raise ValueError(f"{self.name}: every model candidate must be a "
+                                 f"ModelCandidate of the family's likelihood "
+                                 f"{self.likelihood!r}, got kinds {sorted(map(str, kinds))}")
         if self.display_name is None:
             set_("display_name", self.name)
         if self.max_steps is None:

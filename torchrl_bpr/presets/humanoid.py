@@ -6,7 +6,7 @@ Task lists from the paper's Experiments section (near targets include the source
 
 from __future__ import annotations
 
-from .family import SourceTraining, TaskFamily
+from .family import ModelSetting, SourceTraining, TaskFamily
 
 
 def _goal_and_radius(*rows: tuple[float, float, float]) -> list[dict]:
@@ -44,6 +44,7 @@ FAMILY = TaskFamily(
     # noise, under which one step every model misses moves the belief by almost nothing.
     likelihood_config={"variance": 0.01, "df": 1.0, "num_cells": (128, 128),
                        "huber_delta": 0.3, "steps": 30_000, "fit_episode_ends": False},
+    paper_model=ModelSetting("mlp", {"variance": 1.0}),  # xi^2 = 1, MSE fit
     training=SourceTraining(algo="td3", frames=150_000, max_frames=150_000,
                             num_cells=(256, 256),
                             samples=100_000,  # the largest size of the paper's Table 4

@@ -6,7 +6,7 @@ Task lists from the paper's Experiments section (near targets include the source
 
 from __future__ import annotations
 
-from .family import SourceTraining, TaskFamily
+from .family import ModelSetting, SourceTraining, TaskFamily
 
 # fmt: off
 FAMILY = TaskFamily(
@@ -33,6 +33,7 @@ FAMILY = TaskFamily(
     # gamma 0.98, lr 1e-3 and 10k random frames: rl-baselines3-zoo's tuned TD3 settings for
     # LunarLanderContinuous. Source 2 (no usable left booster) solves on no seed tried: it is
     # retrained from seed offset 2, evaluated every 25k frames and kept at its best.
+    paper_model=ModelSetting("gp", {}, samples=2000),  # delta 1, l 2, eps^2 0.1, N 2000
     training=SourceTraining(algo="td3", frames=200_000, max_frames=800_000,
                             extend_frames=25_000, gamma=0.98, lr=1e-3,
                             init_random_frames=10_000, num_cells=(256, 256), samples=2000,

@@ -8,7 +8,7 @@ were chosen.
 
 from __future__ import annotations
 
-from .family import SourceTraining, TaskFamily
+from .family import ModelSetting, SourceTraining, TaskFamily
 
 
 def _goals(*goals: tuple[float, float]) -> list[dict]:
@@ -39,6 +39,7 @@ FAMILY = TaskFamily(
     # zero prior mean; fitted by marginal likelihood they identify the goal in ~1.5 steps.
     likelihood_config={"fit_hyperparameters": True, "fit_iterations": 200},
     # lr 1e-3 with 128x128 networks keeps the goal once found (3e-4 with 256x256 lost it).
+    paper_model=ModelSetting("gp", {}, samples=2000),  # delta 1, l 2, eps^2 0.1, N 2000
     training=SourceTraining(algo="td3", frames=8_000, max_frames=32_000, lr=1e-3,
                             num_cells=(128, 128), samples=2000, model_samples=200,
                             exploration=0.3, eval_episodes=10),
