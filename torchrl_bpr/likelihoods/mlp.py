@@ -48,6 +48,7 @@ one ``baddbmm``, not a Python loop over models or members.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -64,8 +65,9 @@ _ACTIVATIONS = {"relu": (nn.ReLU, torch.relu), "tanh": (nn.Tanh, torch.tanh),
                 "elu": (nn.ELU, nn.functional.elu)}
 _LOG_2PI = math.log(2 * math.pi)
 _HETERO = "heteroscedastic"
-#: PETS' weight of the learned log-variance bounds' penalty 0.01 (sum max - sum min), which keeps
-#: them from drifting apart: without it, nothing in the loss pulls max down or min up.
+#: PETS' weight of the learned log-variance bounds' penalty 0.01 (sum max - sum min): it pulls
+#: max down and min up, so that the bounds close in on the log-variances the data needs instead
+#: of drifting apart wherever no output reaches them.
 _BOUNDS_PENALTY = 0.01
 
 
@@ -88,7 +90,7 @@ def _check_noise(huber_delta, variance, df, ensemble=1, logvar_bounds=(-10.0, 0.
             isinstance(variance, str) or not float(variance) > 0):
         raise ValueError(
             f"variance must be positive, 'learned' or 'heteroscedastic', got {variance!r}")
-    if isinstance(ensemble, bool) or not isinstance(ensemble, (int, float)) or not (
+    if isinstance(ensemble, bool) or not isinstance(ensemble, numbers.Real) or not (
             float(ensemble).is_integer() and ensemble >= 1):
         raise ValueError(f"ensemble (networks per task) must be an integer >= 1, got {ensemble!r}")
     bounds = tuple(logvar_bounds)
