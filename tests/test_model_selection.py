@@ -209,3 +209,21 @@ def test_fit_observation_model_records_the_choice_and_round_trips(tmp_path):
     family = sources.fit_observation_model("nav2d", loaded, training, "family", progress=None)
     assert family["setting"] == "family"
     assert family["config"]["fit_hyperparameters"] is True  # nav2d's likelihood_config
+
+
+def test_mlp_candidates_are_scored_and_recorded():
+    data = []
+    for seed, slope in enumerate((1.0, -1.0)):
+        d = small_scale_data(slope, 200, seed)
+        done = torch.zeros(200, 1, dtype=torch.bool)
+        done[::25] = True
+        d["next", "done"] = done
+        data.append(d)
+    cands = default_candidates("mlp", {"num_cells": (16,), "steps": 40, "variance": 0.1})
+    record = select_model(SIG, data, cands, fit_samples=120, heldout_samples=80).to_dict()
+    names = [c["name"] for c in record["candidates"]]
+    assert names == [c.name for c in cands]
+    assert "heteroscedastic-ensemble" in names
+    assert all(c.get("score") is not None for c in record["candidates"]), record["candidates"]
+    ens = record["candidates"][names.index("heteroscedastic-ensemble")]
+    assert ens["config"]["ensemble"] == 5 and ens["config"]["num_cells"] == [16]

@@ -58,7 +58,7 @@ from torch import nn
 from torchrl.modules import MLP
 
 from .._config import Config
-from .base import TransitionLikelihood, _split_keys
+from .base import TransitionLikelihood, _split_keys, standardisation
 from .signal import TransitionSignal
 
 _ACTIVATIONS = {"relu": (nn.ReLU, torch.relu), "tanh": (nn.Tanh, torch.tanh),
@@ -69,18 +69,6 @@ _HETERO = "heteroscedastic"
 #: max down and min up, so that the bounds close in on the log-variances the data needs instead
 #: of drifting apart wherever no output reaches them.
 _BOUNDS_PENALTY = 0.01
-
-
-def _standardise(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-feature mean and scale; a feature (near) constant in the data keeps scale 1.
-
-    A task's data can hold features that never vary: the goal, which is in the MuJoCo
-    observations, or contact forces of bodies that never touch anything. Dividing by their
-    ~0 std would blow up any other value by 1e6 (log-likelihoods of -1e12 on the other tasks'
-    data), so, as scikit-learn's StandardScaler, such features are only centred.
-    """
-    std = t.std(0, unbiased=False)
-    return t.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
 
 
 def _check_noise(huber_delta, variance, df, ensemble=1, logvar_bounds=(-10.0, 0.5)) -> None:
@@ -299,8 +287,8 @@ def fit_mlp(
         raise ValueError("MLP training data contains NaN or inf")
     _check_noise(huber_delta, variance, None, ensemble, logvar_bounds)
     x, y = x.float(), y.float()
-    x_mean, x_std = _standardise(x)
-    y_mean, y_std = _standardise(y)
+    x_mean, x_std = standardisation(x)
+    y_mean, y_std = standardisation(y)
     xn, yn = (x - x_mean) / x_std, (y - y_mean) / y_std
     delta = None if huber_delta is None else float(huber_delta) / y_std  # standardised units
     settings = dict(num_cells=num_cells, activation=activation, variance=variance, steps=steps,
@@ -422,6 +410,7 @@ class MLPTransitionLikelihood(TransitionLikelihood):
 
     kind = "mlp"
     config_class = MLPConfig
+    scoring_fields = ("df",)
 
     def __init__(
         self,
