@@ -281,6 +281,19 @@ CONTINUAL_CITES: dict[str, tuple[str, ...]] = {}
 #: The papers' numbers that the page quotes: the BPR paper's Table 5 LunarLander row, and the
 #: TD3 paper's discount that the sources' notes compare with.
 PAPER = {
+    # Tables 1 and 3, "Our method" (N = 2000 GP samples per task; NN on Ant and Humanoid).
+    "reuse_ours": {"nav2d": (-55.33, 16.53), "cartpole": (98.08, 3.53),
+                   "lunarlander": (259.75, 41.98), "ant": (-56.94, 25.78),
+                   "humanoid": (1196.59, 243.20)},
+    # Table 2, "Our method" per GP sample size N.
+    "sample_size": {
+        "nav2d": {100: (-59.87, 30.06), 200: (-54.46, 14.09), 500: (-55.75, 16.01),
+                  1000: (-56.53, 19.33), 2000: (-55.33, 16.53)},
+        "cartpole": {100: (72.31, 29.62), 200: (97.65, 3.54), 500: (98.53, 3.72),
+                     1000: (98.70, 3.50), 2000: (98.08, 3.53)},
+        "lunarlander": {100: (186.43, 105.72), 200: (192.43, 125.87), 500: (206.37, 70.66),
+                        1000: (237.42, 53.50), 2000: (251.97, 54.57)},
+    },
     "continual_lunarlander": {"ours": {"final_return": -24.96, "final_stderr": 5.29},
                               "bpr": {"final_return": -33.25, "final_stderr": 87.71}},
     "td3": {"gamma": 0.99},
@@ -416,16 +429,16 @@ def _learning_cost(r: dict) -> str:
 
 REUSE_NOTES = {
     "nav2d": (
-        "Off the paper, and chosen after looking at these targets: the GP hyperparameters are "
-        "fitted by marginal likelihood (`fit_hyperparameters=True`), adopted when the paper's "
-        "fixed delta = 1, l = 2, eps^2 = 0.1 did worse on these 12 targets "
-        "(docs/history.md). Each model is fitted on N = 200 samples per task, where the "
-        "paper's Table 1 uses 2000. Every trial is the same run here (deterministic env and "
-        "policies), so the standard error is over the 12 targets, one run each."
+        "The GP observation model is the one selected on the sources' own data (the section "
+        "'The observation model' below gives it, why, and the paper's settings beside it), "
+        "fitted on N = 200 samples per task, where the paper's Table 1 uses 2000. Every trial "
+        "is the same run here (deterministic env and policies), so the standard error is over "
+        "the 12 targets, one run each."
     ),
     "cartpole": (
-        "GP with the paper's fixed hyperparameters (delta = 1, l = 2, eps^2 = 0.1), fitted "
-        "on N = 200 samples per task, where the paper's Table 1 uses 2000."
+        "The GP observation model is the one selected on the sources' own data (section 'The "
+        "observation model' below), fitted on N = 200 samples per task, where the paper's "
+        "Table 1 uses 2000."
     ),
     "ant": (
         "MLP observation models (signal (s, a, r, s'), eps^2 = 0.1, 2x256 hidden, fitted on "
@@ -442,18 +455,14 @@ REUSE_NOTES = {
         f"{earlier('ant_unscaled')})."
     ),
     "lunarlander": (
-        "GP with the paper's fixed hyperparameters on N = 500 samples per task (the paper's "
-        "Table 1: 2000). "
+        "The GP observation model is the one selected on the sources' own data (section 'The "
+        "observation model' below), fitted on N = 500 samples per task (the paper's Table 1: "
+        "2000). "
         "The committed library (sources 0 and 1 solve their tasks; source 2, seed 2002's "
         "policy, does not: 164.4, held-out 83.4): 10 trials, 100 BPR model episodes. "
         "On target (0, 0.45), whose nearest source is 2, policy 0 scores 266.5 against "
         "policy 2's 159.6 in the oracle's evaluation, so 'correct source' (the oracle's "
-        "choice) is policy 0 there, not the nearest dynamics. Identification is slow here "
-        "(median 299.5 steps, against 1-2 on the other domains). A clue, not an explanation: "
-        "on held-out source-task transitions (`python recipes/model_check.py --library "
-        "zoo/lunarlander --count 1000`, samples 500-1499) the own model beats the others by "
-        "only 0.4-1 nat per step on average and is the most likely for 78-88% of single "
-        "steps; on Ant the margins are tens of nats. With the earlier library (seed 2000's "
+        "choice) is policy 0 there, not the nearest dynamics. With the earlier library (seed 2000's "
         "300k policy as source 2, `git checkout 617d4b9 -- zoo/lunarlander`) ours scored "
         f"{earlier('lunar_earlier_ours')} against BPR's {earlier('lunar_earlier_bpr')} and the "
         f"oracle's {earlier('lunar_earlier_oracle')} (commit 617d4b9's results.json)."
@@ -649,6 +658,90 @@ def _ours_cells(r: dict) -> list[str]:
             "-" if ident is None else f"{ident:g}", "-" if rate is None else f"{rate:.2f}"]
 
 
+def _model_setting(r: dict) -> str:
+    """How a reuse run's observation model was set: ``paper``, ``selected`` or ``family``."""
+    record = r.get("observation_model")
+    if record is None:
+        return "family"  # made before the selection existed: the family's settings
+    if record["setting"] == "paper":
+        return "paper"
+    return record.get("library_setting") or "family"
+
+
+_SETTING_NAMES = {"paper": "paper settings", "selected": "selected on source data",
+                  "family": "family settings"}
+
+
+def observation_model_section() -> list[str]:
+    """Per domain: the paper's value, the paper-settings row and the selected row."""
+    reuse, paper = _by_domain("reuse"), _by_domain("paper-model")
+    rows = [(d, r) for d in BUILTIN_NAMES if d in reuse
+            for r in (paper.get(d), reuse[d]) if r is not None]
+    lines = [
+        "## The observation model: the paper's settings and the one chosen on source data", "",
+        cite(*(_file(r) for _, r in rows)), "",
+        "Ours on the near targets with each observation model. *Paper settings*: the paper's",
+        "GP (delta = 1, l = 2, eps_GP^2 = 0.1, N = 2000 samples per source task) or NN (eps^2 of",
+        "0.1 on Ant, 1 on Humanoid, MSE fit), refitted from the library's stored transitions",
+        "(`recipes/reuse.py --observation-model paper`). *Selected on source data*: the model",
+        "`recipes/train_sources.py` chose on the sources' own held-out transitions",
+        "(`torchrl_bpr.likelihoods.selection`): every candidate is fitted on the first N stored",
+        "transitions of each source task; those that identify held-out 10-step windows of the",
+        "sources' own data as well as the best (within 1 point) are eligible, and the one with",
+        "the highest held-out log-likelihood of each task's own model wins. No target task is",
+        "used. *Family settings*: rows made before the selection existed (their libraries are",
+        "not on the machine that made the others), with the `likelihood_config` of",
+        "`torchrl_bpr/presets/<domain>.py`: Ant's is the paper's eps^2 = 0.1 (MSE, 50k samples",
+        "per task); Humanoid's (Huber loss, episode ends left out, Student's t of df 1 and",
+        "squared scale 0.01, 50k samples) was chosen after looking at these targets. "
+        + over_sentence([(display_name(d), r, r["methods"]["ours"]) for d, r in rows]), "",
+        "| Domain | model | N per task | ours | paper's ours | oracle | ours vs oracle | "
+        "correct source | identification steps (median) | ours > BPR |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for domain, r in rows:
+        m = r["methods"]
+        ours, oracle = m["ours"], m.get("oracle")
+        gap = "-" if oracle is None else (
+            f"{100 * abs(ours['mean_return'] - oracle['mean_return']) / abs(oracle['mean_return']):.1f}%")
+        ref = PAPER["reuse_ours"].get(domain)
+        record = r.get("observation_model") or {}
+        n = record.get("samples", "-")
+        mode = record.get("gp_mode")
+        bpr = m.get("bpr")
+        beats = "-" if bpr is None else ("yes" if ours["mean_return"] > bpr["mean_return"] else "no")
+        lines.append(
+            f"| {display_name(domain)} | {_SETTING_NAMES[_model_setting(r)]}"
+            + (f" ({mode} GP)" if mode == "fast" else "") + f" | {n} | {pm(r, ours)} | "
+            + ("-" if ref is None else f"{ref[0]:.2f} +- {ref[1]:.2f}")
+            + f" | {'-' if oracle is None else pm(r, oracle)} | {gap} | "
+            f"{100 * ours['correct_source_rate']:.0f}% | "
+            f"{ours['identification_steps_median']:g} | {beats} |")
+    lines += ["", "The models, and why they were chosen:", ""]
+    for domain, r in rows:
+        record = r.get("observation_model")
+        if record is None:
+            continue
+        chosen = record.get("selection", {}).get("chosen", {}).get("name")
+        text = (f"- {display_name(domain)}, {_SETTING_NAMES[_model_setting(r)]}: "
+                f"{record['likelihood'].upper()} `{_config_text(record['config'])}` on "
+                f"{record['samples']} samples per task, `{r['config']['command']}`")
+        if chosen:
+            text += f". Chosen: {chosen}; {record['selection']['reason']}"
+        lines.append(text + ".")
+    return lines + [""]
+
+
+def _config_text(config: dict) -> str:
+    """The settings that differ from the defaults of their config class."""
+    from torchrl_bpr.likelihoods import GPConfig, MLPConfig
+
+    cls = GPConfig if "lengthscale" in config else MLPConfig
+    default = cls().to_dict()
+    changed = {k: v for k, v in config.items() if default.get(k) != v}
+    return json.dumps(changed) if changed else "defaults (the paper's)"
+
+
 def belief_rule_section() -> list[str]:
     """The default evidence cap against the paper's exact rule (and a floor), per domain."""
     default, paper, floor = _by_domain("reuse"), _by_domain("paper-rule"), _by_domain("floor")
@@ -692,6 +785,7 @@ def page() -> str:
         "`docs/results/`; do not edit by hand. Each table names the command that made it.", "",
     ]
     lines += reuse_section(load("reuse"))
+    lines += observation_model_section()
     lines += belief_rule_section()
     lines += sample_size_section(load("size"))
     lines += continual_section(load("continual"))

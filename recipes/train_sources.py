@@ -37,11 +37,14 @@ import sys
 from pathlib import Path
 from typing import ClassVar
 
+import torch
+
 import torchrl_bpr.envs as envs
 from torchrl_bpr import sources
 from torchrl_bpr.harness import cli
 from torchrl_bpr.harness.cli import arg
 from torchrl_bpr.presets import domain_help
+from torchrl_bpr.sources import OBSERVATION_MODELS, training_settings
 
 # The --help text of a flag that overrides the family's SourceTraining.
 FAMILY = "the family's SourceTraining value"
@@ -69,7 +72,7 @@ class Args:
                                  default_text="the family's likelihood")
     observation_model: str = arg("selected", "the observation model: chosen on the sources' "
                                  "held-out transitions, the paper's, or the family's "
-                                 "likelihood_config", choices=list(sources.OBSERVATION_MODELS))
+                                 "likelihood_config", choices=list(OBSERVATION_MODELS))
     num_cells: list[int] | None = arg(None, "hidden layer sizes of the networks",
                                       type=cli.positive_int, nargs="+", default_text=FAMILY)
     lr: float | None = arg(None, "learning rate of the trainer", type=cli.positive_float,
@@ -95,6 +98,16 @@ class Args:
                           len(envs.get_domain(self.domain).sources),
                           f"{self.domain} source tasks")
         cli.check_new_library_dir(parser, self.domain, self.out)
+        if self.observation_model == "selected":
+            training = training_settings(
+                self.domain, **{k: getattr(self, k) for k in Args.TRAINING})
+            if training.samples <= training.model_samples:
+                parser.error(
+                    f"--observation-model selected scores the candidate models on stored "
+                    f"transitions they were not fitted on, but --samples {training.samples} "
+                    f"leaves none after --model-samples {training.model_samples}: store more "
+                    "--samples, fit on fewer --model-samples, or pass --observation-model "
+                    "family (or paper)")
         return self
 
 
@@ -104,6 +117,8 @@ def parse_args(argv=None) -> Args:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if args.threads is not None:  # the model fits and the selection too, not only the trainers
+        torch.set_num_threads(args.threads)
     family = envs.get_domain(args.domain)
     work = args.work or args.out.parent / f".work-{family.name}"
     command = "python recipes/train_sources.py " + " ".join(sys.argv[1:] if argv is None else argv)

@@ -127,6 +127,7 @@ CASES = [
     ("train_sources", ["--max-frames", "-5"], "--max-frames"),
     ("train_sources", ["--samples", "0"], "--samples"),
     ("train_sources", ["--model-samples", "0"], "--model-samples"),
+    ("train_sources", ["--samples", "50", "--model-samples", "50"], "--observation-model"),
     ("train_sources", ["--num-cells", "0"], "--num-cells"),
     ("train_sources", ["--lr", "0"], "--lr"),
     ("train_sources", ["--lr", "nan"], "--lr"),

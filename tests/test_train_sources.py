@@ -80,7 +80,8 @@ def test_cartpole_smoke_uses_dqn(tmp_path):
     recipe = load_recipe()
     out = tmp_path / "cartpole"
     recipe.main(["--domain", "cartpole", "--out", str(out), "--frames", "500", "--max-frames", "500", "--samples", "50",
-                 "--num-cells", "16", "--eval-episodes", "1", "--tasks", "1", "--no-progress"])
+                 "--model-samples", "30", "--num-cells", "16", "--eval-episodes", "1", "--tasks",
+                 "1", "--no-progress"])
     library = PolicyLibrary.load(out)
     assert library[0].policy_config["kind"] == "qvalue"
     assert library.signal.discrete and library[0].params == {"force": -5.0}
