@@ -131,6 +131,9 @@ def main(argv=None) -> dict:
     library = sources.open_library(args.domain, args.out, training,
                                    likelihood=args.likelihood, command=command)
     results = sources.read_source_results(args.out, library)
+    # a library saved without its transitions (small enough to commit): sample them again
+    # with its policies (its models are refitted in step 5)
+    sources.complete_transitions(args.domain, library, training, seed=args.seed)
     todo = sources.pending_sources(args.domain, library, args.tasks)
     if todo:
         cli.warn_frame_extension(training.frames, training.max_frames,

@@ -28,9 +28,11 @@ def load_recipe():
 def test_train_sources_smoke_and_resume(tmp_path):
     recipe = load_recipe()
     out = tmp_path / "zoo" / "nav2d"
+    # the family's fixed model: growing the library must keep the first task's bit for bit
+    # (the selected model may change with the tasks it is chosen on)
     args = ["--domain", "nav2d", "--out", str(out), "--frames", "400", "--max-frames", "400", "--samples", "120",
-            "--model-samples", "60", "--num-cells", "16", "--eval-episodes", "1", "--tasks", "0",
-            "--no-progress"]
+            "--model-samples", "60", "--num-cells", "16", "--eval-episodes", "1",
+            "--observation-model", "family", "--tasks", "0", "--no-progress"]
     recipe.main(args)
     library = PolicyLibrary.load(out)
     assert library.names == ["nav2d-0"] and library.domain == "nav2d"
@@ -100,3 +102,30 @@ def test_reseeded_source_trains_in_its_own_work_dir(tmp_path, monkeypatch):
     assert sorted(p.name for p in work.iterdir()) == ["nav2d-0", "nav2d-1-seed1007"]
     results = json.loads((out / "results.json").read_text())
     assert [s["seed"] for s in results["sources"]] == [0, 1007]
+
+
+def test_a_library_saved_without_transitions_is_remade_by_sampling_and_fitting(tmp_path):
+    recipe = load_recipe()
+    out = tmp_path / "nav2d"
+    recipe.main(["--domain", "nav2d", "--out", str(out), "--frames", "400", "--max-frames",
+                 "400", "--samples", "90", "--model-samples", "40", "--num-cells", "16",
+                 "--eval-episodes", "1", "--tasks", "0", "1", "--no-progress"])
+    full = PolicyLibrary.load(out)
+    record = full.metadata["observation_model"]
+    assert record["setting"] == "selected" and record["tasks"] == ["nav2d-0", "nav2d-1"]
+    assert json.loads((out / "results.json").read_text())["observation_model"] == record
+    light = tmp_path / "light"
+    full.save(light, transitions=False)
+    assert not list(light.glob("tasks/*/transitions.pt"))
+    assert all(t.transitions is None for t in PolicyLibrary.load(light).tasks)
+    # no --frames: the family's budget, which must not be spent: nothing is trained
+    recipe.main(["--domain", "nav2d", "--out", str(light), "--samples", "90",
+                 "--model-samples", "40", "--tasks", "0", "1", "--no-progress",
+                 "--work", str(tmp_path / "none")])
+    assert not (tmp_path / "none").exists()
+    remade = PolicyLibrary.load(light)
+    for a, b in zip(full.tasks, remade.tasks):
+        assert (a.transitions == b.transitions).all()  # the same samples, as made in one run
+        for k, v in a.model.items():
+            assert torch.equal(v, b.model[k]), k
+    assert remade.metadata["observation_model"]["chosen"] == record["chosen"]

@@ -248,8 +248,13 @@ class PolicyLibrary:
         return task
 
     # -- persistence ---------------------------------------------------------------------
-    def save(self, path: str | os.PathLike) -> Path:
+    def save(self, path: str | os.PathLike, *, transitions: bool = True) -> Path:
         """Write the library to the directory ``path`` atomically.
+
+        ``transitions=False`` leaves the stored transitions out (the policies, models and
+        manifest are small enough to commit where the transitions are not):
+        ``recipes/train_sources.py`` on such a library samples them again with its policies
+        and refits the models, without training.
 
         The files go into a temporary sibling directory that then replaces ``path``: a crash
         leaves either the old library or the new one, never a mix (a crash between the two
@@ -272,7 +277,7 @@ class PolicyLibrary:
             entries, checksums = [], {}
             for i, task in enumerate(self.tasks):
                 files = {"policy": task.policy.state_dict(), "model": task.model}
-                if task.transitions is not None:
+                if transitions and task.transitions is not None:
                     files["transitions"] = task.transitions.flatten_keys(".").to_dict()
                 rel = {}
                 for kind, obj in files.items():
@@ -280,7 +285,8 @@ class PolicyLibrary:
                     checksums[rel[kind]] = _write(tmp / rel[kind], obj)
                 entries.append({
                     "name": task.name, "params": task.params, "policy_config": task.policy_config,
-                    "num_transitions": None if task.transitions is None else task.transitions.shape[0],
+                    "num_transitions": (task.transitions.shape[0] if "transitions" in files
+                                        else None),
                     "files": rel, "info": task.info,
                 })
             for name in extras:

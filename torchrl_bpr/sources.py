@@ -68,6 +68,7 @@ from .trainers import (
 __all__ = [
     "OBSERVATION_MODELS",
     "add_sources",
+    "complete_transitions",
     "fit_observation_model",
     "model_candidates",
     "complete_cross_task_returns",
@@ -343,6 +344,28 @@ def add_sources(domain: str, library: PolicyLibrary,
         results.update(domain=domain, recipe="train_sources", command=command,
                        config=library.metadata["config"])
         write_source_results(out, results)
+
+
+def complete_transitions(domain: str, library: PolicyLibrary, training: SourceTraining, *,
+                         seed: int) -> list[str]:
+    """Sample the transitions of every task that stores none (a library saved with
+    ``transitions=False``), as :func:`add_sources` samples them: ``training.samples`` steps of
+    the task under every library policy with ``exploration`` noise, seed ``seed + source
+    index``. A library made in one run gets its transitions back as they were. The observation
+    model record is dropped, so that :func:`fit_observation_model` refits on the new data.
+    Returns the names of the tasks sampled."""
+    missing = [t for t in library.tasks if t.transitions is None]
+    for task in missing:
+        index = int(task.name.rsplit("-", 1)[1])  # "<family>-<source index>"
+        make_env = functools.partial(envs.make, domain, **task.params)
+        task.transitions = collect_mixed_transitions(
+            make_env, library.policies, training.samples, exploration_sigma=training.exploration,
+            seed=seed + index)
+        print(f"[{task.name}] sampled {training.samples} transitions under the library's "
+              f"{len(library)} policies")
+    if missing:
+        library.metadata.pop("observation_model", None)
+    return [t.name for t in missing]
 
 
 def model_candidates(domain: str | TaskFamily, likelihood: str | None = None

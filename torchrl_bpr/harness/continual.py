@@ -334,6 +334,10 @@ def continual_results(domain: str, targets: Sequence[dict], trials: ContinualTri
             "smoke": smoke, "library": str(library_path), "library_tasks": library.names,
             "threads": threads, "scratch": scratch, "command": command,
         },
+        # The settings a new task's model is fitted with: the library's, as train_sources
+        # chose them (its record, when it has one).
+        **({"observation_model": library.metadata["observation_model"]}
+           if library.metadata.get("observation_model") else {}),
         "threshold": threshold,
         "own_task_returns": own_returns.tolist(),
         "per_target": _per_target(trials.runs, vectors, methods),
