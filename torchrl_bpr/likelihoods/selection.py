@@ -104,8 +104,8 @@ _FIT = {"fit_hyperparameters": True, "fit_iterations": 200}
 #: The candidates of each likelihood kind, simplest first (the first wins a tie). The GP's:
 #: the paper's fixed hyperparameters, the same fitted by marginal likelihood per output, both on
 #: standardised data too, and each scored under Student's t (``-t``; the same fit).
-#: The MLP's: the paper's fixed variance (the family's base settings give it), its
-#: maximum-likelihood value, the same fitted without the steps that end an episode (where a
+#: The MLP's: the paper's fixed variance (the family's base settings give it), the same as
+#: Student's t squared scale, its maximum-likelihood value, the same fitted without the steps that end an episode (where a
 #: goal bonus or a fall comes), a learned input-dependent variance (Gaussian NLL) and an
 #: ensemble of five such networks (the moment-matched mixture).
 DEFAULT_CANDIDATES: dict[str, tuple[ModelCandidate, ...]] = {
@@ -118,6 +118,7 @@ DEFAULT_CANDIDATES: dict[str, tuple[ModelCandidate, ...]] = {
     ),
     "mlp": (
         ModelCandidate("fixed-variance", "mlp", {}),
+        ModelCandidate("fixed-variance-t", "mlp", {"df": ROBUST_DF}),
         ModelCandidate("learned-variance", "mlp", {"variance": "learned"}),
         ModelCandidate("learned-variance-without-episode-ends", "mlp",
                        {"variance": "learned", "fit_episode_ends": False}),
