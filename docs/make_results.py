@@ -192,11 +192,16 @@ def sample_size_section(runs: list[dict]) -> list[str]:
     lines = ["## Observation-model sample size (paper Tables 2 and 4)", ""]
     if not runs:
         return lines + ["No sample-size results yet.", ""]
+    order = {d: i for i, d in enumerate(BUILTIN_NAMES)}
+    runs = sorted(runs, key=lambda r: (order.get(r["domain"], len(order)),
+                                       _model_setting(r) != "selected", r["_dir"]))
     for r in runs:
         sizes = r["sample_sizes"]
         m = r["methods"]
+        paper = PAPER["sample_size"].get(r["domain"], {})
         lines += [
-            f"### {display_name(r['domain'])}", "", cite(_file(r)), "",
+            f"### {display_name(r['domain'])}, {_SETTING_NAMES[_model_setting(r)]}", "",
+            cite(_file(r)), "",
             f"`{r['config']['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets; the {_model_kind(r)} refitted on the first N samples of "
             f"each task{_left_out(r)})", "",
@@ -206,6 +211,9 @@ def sample_size_section(runs: list[dict]) -> list[str]:
             "|---|" + "---|" * (len(sizes) + 1),
             "| mean return | " + " | ".join(pm(r, m[f"ours_n{n}"]) for n in sizes)
             + f" | {m['oracle']['mean_return']:.2f} |",
+            *(["| paper's ours (Table 2) | " + " | ".join(
+                f"{paper[n][0]:.2f} +- {paper[n][1]:.2f}" if n in paper else "-" for n in sizes)
+                + " | |"] if paper else []),
             "| 95% CI | " + " | ".join(_ci(r, m[f"ours_n{n}"]) for n in sizes)
             + f" | {_ci(r, m['oracle'])} |",
             "| identification steps (median) | " + " | ".join(
