@@ -45,7 +45,7 @@ from torchrl_bpr.harness.results import (
     write_results,
     wrote_line,
 )
-from torchrl_bpr.presets import domain_help
+from torchrl_bpr.presets import domain_help, get_family
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,7 +102,15 @@ class Args:
     BELIEF_PLOT_EPISODES: ClassVar[int] = 2
 
     def validate(self, parser) -> "Args":
-        cli.check_library(parser, self.domain, self.library)
+        manifest = cli.check_library(parser, self.domain, self.library)
+        if self.observation_model == "paper":
+            paper = get_family(self.domain).paper_model
+            if paper is None:
+                parser.error(f"--observation-model paper: {self.domain} has no paper_model")
+            if paper.samples is not None:
+                cli.check_stored_transitions(
+                    parser, manifest, "--observation-model paper",
+                    paper.samples, "the paper's model", "retrain the library with more --samples")
         targets = cli.check_targets(parser, self.domain, self.targets)
         belief_target = self.belief_target
         if belief_target is None:

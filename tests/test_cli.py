@@ -140,6 +140,7 @@ CASES = [
     ("train_sources", ["--out", "{root}/full"], "--out"),  # library.save would refuse it
     ("train_sources", ["--domain", "cartpole", "--out", "{root}/lib"], "--out"),  # a nav2d one
     ("train_sources", ["--work", "{root}/file.txt"], "--work"),
+    ("reuse", ["--observation-model", "paper"], "--observation-model paper"),  # 60 < 2000
     ("model_check", ["--count", "0"], "--count"),
     ("model_check", ["--start", "-1"], "--start"),
     ("model_check", ["--start", "55"], "--start"),  # [55, 65) past the 60 stored

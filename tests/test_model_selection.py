@@ -227,3 +227,28 @@ def test_mlp_candidates_are_scored_and_recorded():
     assert all(c.get("score") is not None for c in record["candidates"]), record["candidates"]
     ens = record["candidates"][names.index("heteroscedastic-ensemble")]
     assert ens["config"]["ensemble"] == 5 and ens["config"]["num_cells"] == [16]
+
+
+def test_run_observation_model_records_the_model_a_run_uses():
+    from torchrl_bpr.harness import run_observation_model
+
+    lib = toy_library(samples=60)
+    model, record = run_observation_model("nav2d", lib)
+    assert model is None and record["setting"] == "library" and record["samples"] == 60
+    assert record["gp_mode"] == "exact" and "selection" not in record
+    fast, record = run_observation_model("nav2d", lib, gp_mode="fast")
+    assert record["config"]["variance_rank"] == "auto" and record["gp_mode"] == "fast"
+    step = lib.tasks[0].transitions[:8]
+    ll, bound = fast.log_likelihood_and_error_bound_xy(*lib.signal.split(step))
+    torch.testing.assert_close(ll, lib.likelihood().log_likelihood(step), rtol=0, atol=0.01)
+    assert (bound <= 0.01).all()
+    with pytest.raises(ValueError, match="2000 samples requested"):
+        run_observation_model("nav2d", lib, "paper")
+    with pytest.raises(ValueError, match="one of"):
+        run_observation_model("nav2d", lib, "target-tuned")
+    # a selected library's record says how it was chosen
+    training = SourceTraining(frames=1000, samples=60, model_samples=30)
+    sources.fit_observation_model("nav2d", lib, training, progress=None)
+    _, record = run_observation_model("nav2d", lib)
+    assert record["library_setting"] == "selected"
+    assert record["selection"]["chosen"] == lib.metadata["observation_model"]["chosen"]
