@@ -685,9 +685,10 @@ def observation_model_section() -> list[str]:
     reuse, paper = _by_domain("reuse"), _by_domain("paper-model")
     rows = [(d, r) for d in BUILTIN_NAMES if d in reuse
             for r in (paper.get(d), reuse[d]) if r is not None]
+    zoo = [f"zoo/{d}/results.json" for d in dict(rows) if _zoo_selection(d)]
     lines = [
         "## The observation model: the paper's settings and the one chosen on source data", "",
-        cite(*(_file(r) for _, r in rows)), "",
+        cite(*(_file(r) for _, r in rows), *zoo), "",
         "Ours on the near targets with each observation model. *Paper settings*: the paper's",
         "GP (delta = 1, l = 2, eps_GP^2 = 0.1, N = 2000 samples per source task) or NN (eps^2 of",
         "0.1 on Ant, 1 on Humanoid, MSE fit), refitted from the library's stored transitions",
@@ -730,14 +731,55 @@ def observation_model_section() -> list[str]:
         record = r.get("observation_model")
         if record is None:
             continue
-        chosen = record.get("selection", {}).get("chosen", {}).get("name")
+        selection = _with_candidates(domain, record.get("selection") or {})
         text = (f"- {display_name(domain)}, {_SETTING_NAMES[_model_setting(r)]}: "
                 f"{record['likelihood'].upper()} `{_config_text(record['config'])}` on "
                 f"{record['samples']} samples per task, `{r['config']['command']}`")
-        if chosen:
-            text += f". Chosen: {chosen}; {record['selection']['reason']}"
+        if selection.get("candidates"):
+            text += ". " + _selection_text(selection)
         lines.append(text + ".")
     return lines + [""]
+
+
+def _zoo_selection(domain: str) -> dict | None:
+    """The observation-model record of the committed library ``zoo/<domain>``, if any."""
+    path = ZOO / domain / "results.json"
+    if not path.exists():
+        return None
+    return json.loads(path.read_text()).get("observation_model")
+
+
+def _with_candidates(domain: str, selection: dict) -> dict:
+    """``selection`` with its candidates' scores: a run's record made before they were copied
+    into it reads them from the committed library's record of the same choice."""
+    if not selection or selection.get("candidates"):
+        return selection
+    zoo = _zoo_selection(domain)
+    if not zoo or zoo.get("chosen") != selection.get("chosen"):
+        return selection
+    return {**selection, "candidates": [
+        {"name": c["name"], "score": c.get("score"), "eligible": c.get("eligible"),
+         "correct_rate": (c.get("identification") or {}).get("correct_rate")}
+        for c in zoo["candidates"]]}
+
+
+def _selection_text(selection: dict) -> str:
+    """The choice, from the candidates' scores: the chosen one, the runner-up among the
+    eligible, and those left out for identifying less."""
+    cands = [c for c in selection["candidates"] if c["score"] is not None]
+    best = next(c for c in cands if c["name"] == selection["chosen"]["name"])
+    text = (f"Chosen: {best['name']}, which identifies {100 * best['correct_rate']:.0f}% of "
+            f"the held-out 10-step windows with a held-out log-likelihood of "
+            f"{best['score']:.3f} nats per transition")
+    others = sorted((c for c in cands if c["eligible"] and c is not best),
+                    key=lambda c: -c["score"])
+    if others:
+        text += f" (next: {others[0]['name']}, {others[0]['score']:.3f})"
+    out = [c for c in cands if not c["eligible"]]
+    if out:
+        text += "; left out for identifying less: " + ", ".join(
+            f"{c['name']} ({100 * c['correct_rate']:.0f}%, {c['score']:.3f})" for c in out)
+    return text
 
 
 def _config_text(config: dict) -> str:

@@ -469,6 +469,10 @@ def run_observation_model(domain: str, library, setting: str = "library", *,
             record["selection"] = {k: chosen[k] for k in ("criterion", "chosen", "reason",
                                                           "fit_samples", "heldout_samples")
                                    if k in chosen}
+            record["selection"]["candidates"] = [
+                {"name": c["name"], "score": c.get("score"), "eligible": c.get("eligible"),
+                 "correct_rate": (c.get("identification") or {}).get("correct_rate")}
+                for c in chosen.get("candidates", [])]
     return model, record
 
 
