@@ -363,3 +363,15 @@ def test_an_unknown_likelihood_setting_in_a_manifest_is_named(tmp_path):
     _edit_manifest(path, lambda m: m["likelihood"]["config"].update(nosie=0.2))
     with pytest.raises(ValueError, match=r"malformed.*unknown GPConfig keys \['nosie'\]"):
         PolicyLibrary.load(path)
+
+
+def test_qvalue_policy_breaks_exact_ties_into_one_action():
+    # torchrl's one-hot marks every tied maximum; a tie must still give one action (the first)
+    from torchrl_bpr.policies import make_policy
+
+    policy = make_policy({"kind": "qvalue", "observation_dim": 4, "num_actions": 3,
+                          "num_cells": [8]})
+    for p in policy.parameters():
+        torch.nn.init.zeros_(p)  # every Q-value ties
+    action = policy(TensorDict(observation=torch.randn(5, 4), batch_size=[5]))["action"]
+    assert (action.sum(-1) == 1).all() and (action[:, 0] == 1).all()

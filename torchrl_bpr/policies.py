@@ -78,7 +78,16 @@ def make_policy(config: dict) -> TensorDictModule:
         in_features=obs_dim, out_features=num_actions, num_cells=num_cells,
         activation_class=activation,
     )
-    return QValueActor(net, in_keys=["observation"], spec=OneHot(num_actions))
+    actor = QValueActor(net, in_keys=["observation"], spec=OneHot(num_actions))
+    # torchrl's one-hot marks every tied maximum (value == max): on an exact tie of Q-values
+    # the action is [1, 1], no action at all. The first maximum, as argmax, is an action.
+    actor.module[-1].action_func_mapping["one_hot"] = _first_max_one_hot
+    return actor
+
+
+def _first_max_one_hot(value: torch.Tensor) -> torch.Tensor:
+    """The one-hot of the first largest action value (ties go to the lowest index)."""
+    return torch.nn.functional.one_hot(value.argmax(-1), value.shape[-1]).to(torch.long)
 
 
 def policy_from_state(config: dict, state_dict: dict, *, name: str = "policy") -> TensorDictModule:
