@@ -55,6 +55,17 @@ from torchrl_bpr.sources import source_learner
 
 # The --help text of a flag that overrides the family's SourceTraining.
 FAMILY = "the family's SourceTraining value, or --smoke's tiny one"
+#: --targets near / far: the family's lists (and what a novelty test should say on them).
+TARGET_SETS = {"near": "none", "far": "all"}
+
+
+def family_targets(domain: str, targets: str | None) -> tuple[list[dict], str]:
+    """The target tasks of ``--targets`` and their name: ``near`` / ``far`` (the family's
+    lists), a JSON file or inline JSON, or the far targets without it."""
+    family = envs.get_domain(domain)
+    if targets in TARGET_SETS:
+        return [dict(t) for t in getattr(family, f"{targets}_targets")], targets
+    return load_targets(domain, targets, family.far_targets), "far" if targets is None else "given"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,8 +77,8 @@ class Args:
     out: Path = arg(help="output directory", type=cli.output_dir)
     library: Path | None = arg(None, "source library", type=Path, default_text="zoo/DOMAIN")
     targets: str | None = arg(None, "target tasks, in order: a JSON file or inline JSON, a list "
-                              "of task dicts or flat vectors",
-                              default_text="the family's far targets")
+                              "of task dicts or flat vectors, or 'near' / 'far' (the family's "
+                              "lists)", default_text="far: the family's far targets")
     episodes: int = arg(10, "K, reuse episodes per target task (paper: 10)",
                         type=cli.positive_int)
     trials: int = arg(10, "independent runs of the agent over the target sequence (paper: 10)",
@@ -75,13 +86,28 @@ class Args:
     seed: int = arg(0, "base seed of the trials and the baselines", type=cli.non_negative_int)
     gamma: float = arg(0.99, "discount of the returns BPR learns from (as recipes/reuse.py)",
                        type=cli.discount)
+    novelty: str | None = arg(
+        None, "the novelty test: 'performance' (the reused source's own-task performance "
+        "model, bounds from source data) or 'threshold' (U_min - margin)",
+        choices=("performance", "threshold"),
+        default_text="threshold with --margin or --threshold, else performance")
     window: int = arg(DEFAULT_WINDOW, "k, episodes whose mean return is compared with the "
                       "threshold", type=cli.positive_int)
-    margin: float | None = arg(None, "threshold = U_min - margin (return units)",
-                               type=cli.finite_float,
+    burn_in: int = arg(1, "--novelty performance: first episodes of a reuse phase not tested",
+                       type=cli.non_negative_int)
+    novelty_quantile: float = arg(0.05, "--novelty performance: q, the share of the sources' "
+                                  "own-task episodes below the bound", type=cli.finite_float)
+    novelty_episodes: int = arg(20, "--novelty performance: episodes per (source task, policy) "
+                                "of its performance model", type=cli.positive_int)
+    margin: float | None = arg(None, "--novelty threshold: threshold = U_min - margin (return "
+                               "units)", type=cli.finite_float,
                                default_text="the family's novelty_margin")
-    threshold: float | None = arg(None, "an absolute novelty threshold (overrides --margin)",
-                                  type=cli.finite_float, default_text="U_min - margin")
+    threshold: float | None = arg(None, "--novelty threshold: an absolute novelty threshold "
+                                  "(overrides --margin)", type=cli.finite_float,
+                                  default_text="U_min - margin")
+    detect_only: bool = arg(False, "play only the reuse episodes (no learning, no baselines) "
+                            "and report at which episode each novelty test would start a "
+                            "learning phase")
     threshold_episodes: int | None = arg(
         None, "episodes per source policy on its own task, for U_min", type=cli.positive_int,
         default_text="5; 1 with --smoke")
@@ -138,11 +164,27 @@ class Args:
             parser.error(f"--window {self.window}: no decision before k episodes, and a target "
                          f"gets only --episodes {self.episodes}, so no learning phase could "
                          "start")
+        novelty = self.novelty
+        if novelty is None:
+            given = self.margin is not None or self.threshold is not None
+            novelty = "threshold" if given else "performance"
+        if novelty == "performance" and (self.margin is not None or self.threshold is not None):
+            parser.error("--margin and --threshold are settings of --novelty threshold")
+        burn = self.burn_in if novelty == "performance" else 0
+        if self.window + burn > self.episodes and self.max_learning_phases > 0:
+            parser.error(f"--window {self.window} after --burn-in {burn}: a target gets only "
+                         f"--episodes {self.episodes}, so no learning phase could start")
+        if not 0.0 < self.novelty_quantile < 0.5:
+            parser.error(f"--novelty-quantile must be in (0, 0.5), got {self.novelty_quantile}")
+        if self.novelty_episodes < 2:
+            parser.error("--novelty-episodes must be at least 2 (a spread)")
         cli.check_library(parser, self.domain, self.library)
-        cli.check_targets(parser, self.domain, self.targets,
-                          default=envs.get_domain(self.domain).far_targets)
+        if self.targets not in TARGET_SETS:
+            cli.check_targets(parser, self.domain, self.targets,
+                              default=envs.get_domain(self.domain).far_targets)
         protocol = self.SMOKE_PROTOCOL if self.smoke else self.PROTOCOL
         return dataclasses.replace(self, library=self.library or Path("zoo") / self.domain,
+                                   novelty=novelty,
                                    work=self.work or self.out / "work",
                                    **{k: getattr(self, k) or v for k, v in protocol.items()})
 
@@ -159,7 +201,7 @@ def main(argv=None) -> dict:
 
     # 1. the source library, the targets, the learner of new policies (the sources' trainer)
     library = load_library(args.domain, args.library)
-    targets = load_targets(args.domain, args.targets, envs.get_domain(args.domain).far_targets)
+    targets, target_set = family_targets(args.domain, args.targets)
     training = continual.training_settings(args.domain, smoke=Args.SMOKE if args.smoke else None,
                                            **{k: getattr(args, k) for k in Args.TRAINING})
     learner = source_learner(args.domain, training, args.threads)
@@ -168,12 +210,30 @@ def main(argv=None) -> dict:
     cli.warn_frame_extension(learner.config.total_frames, learner.max_frames,
                              learner.extend_frames, "each new policy")
 
-    # 2. the novelty threshold, from the source policies' own returns
+    # 2. the novelty tests, from the sources alone: U_min - margin, and the performance test
     own, margin, threshold = continual.novelty(
         args.domain, library, episodes=args.threshold_episodes, seed=args.seed,
         margin=args.margin, threshold=args.threshold)
+    settings = ContinualConfig(
+        novelty=args.novelty, window=args.window, episodes=args.episodes,
+        samples=training.samples, model_samples=training.model_samples,
+        exploration_sigma=training.exploration, max_learning_phases=args.max_learning_phases,
+        admit_worse=args.admit_worse, gamma=args.gamma, seed=args.seed,
+        threshold_episodes=args.threshold_episodes, hindsight_episodes=args.hindsight_episodes,
+        burn_in=args.burn_in, novelty_quantile=args.novelty_quantile,
+        novelty_episodes=args.novelty_episodes,
+        **({"threshold": threshold, "margin": margin} if args.novelty == "threshold" else {}))
+    detectors = continual.novelty_detectors(args.domain, library, settings, threshold=threshold)
+    detector = detectors[args.novelty]
+    perf = detectors["performance"]
     say(f"own-task returns {[round(v, 2) for v in own.tolist()]}: threshold {threshold:.2f} "
-        f"(margin {margin:g}), window k = {args.window}")
+        f"(margin {margin:g}); performance bounds {[round(v, 2) for v in perf.bounds.tolist()]} "
+        f"(z {perf.z:.2f}, spread {perf.spread:.2f}, burn-in {perf.burn_in}); window k = "
+        f"{args.window}; novelty test: {args.novelty}")
+    if args.detect_only:
+        return detect_only(args, settings, library, targets, target_set, detectors, say, start,
+                           argv)
+    threshold = detector.threshold  # the performance test: its lowest source bound
     continual.stop_at_threshold(learner, threshold)
 
     # 3. the fixed library: BPR (Table 5), our method without learning, the hindsight oracle
@@ -184,15 +244,9 @@ def main(argv=None) -> dict:
         progress=say)
 
     # 4. the continual agent: T independent runs over the targets, their replays, scratch
-    settings = ContinualConfig(
-        threshold=threshold, margin=margin, window=args.window, episodes=args.episodes,
-        samples=training.samples, model_samples=training.model_samples,
-        exploration_sigma=training.exploration, max_learning_phases=args.max_learning_phases,
-        admit_worse=args.admit_worse, gamma=args.gamma, seed=args.seed,
-        threshold_episodes=args.threshold_episodes, hindsight_episodes=args.hindsight_episodes)
     trials = continual.run_trials(args.domain, args.library, targets, learner, settings,
                                   trials=args.trials, out=args.out, work=args.work,
-                                  scratch=not args.no_scratch, progress=say)
+                                  scratch=not args.no_scratch, progress=say, detector=detector)
 
     # 5. results.json (with every setting the run depended on) and the plot
     results = continual.continual_results(
@@ -200,7 +254,8 @@ def main(argv=None) -> dict:
         training=training, learner=learner, library=library, library_path=args.library,
         threshold_given=args.threshold is not None, bpr_model_episodes=args.bpr_model_episodes,
         oracle_episodes=args.oracle_episodes, scratch=not args.no_scratch, smoke=args.smoke,
-        threads=args.threads, command=cli.command_line("recipes/continual.py", argv))
+        threads=args.threads, command=cli.command_line("recipes/continual.py", argv),
+        detector=detector)
     figure = None if args.no_plots else continual.plot_returns(args.out / "returns.png",
                                                                results, trials, fixed_run)
     results["figures"] = {} if figure is None else {"returns": figure.name}
@@ -211,6 +266,23 @@ def main(argv=None) -> dict:
     # 6. Table 5 and the per-target detail
     say(continual.format_tables(results))
     say(wrote_line(path, results["wall_seconds"], plots=not args.no_plots))
+    return results
+
+
+def detect_only(args: Args, settings: ContinualConfig, library, targets: list[dict],
+                target_set: str, detectors: dict, say, start: float, argv) -> dict:
+    """``--detect-only``: the reuse episodes of every target and trial, no learning and no
+    baselines; at which episode each novelty test would start a learning phase."""
+    detection = continual.detect_only(args.domain, args.library, targets, settings, detectors,
+                                      trials=args.trials, progress=say)
+    results = continual.detection_results(
+        args.domain, targets, detection, detectors, settings, target_set=target_set,
+        expected=TARGET_SETS.get(target_set), library=library, library_path=args.library,
+        threads=args.threads, command=cli.command_line("recipes/continual.py", argv))
+    results["wall_seconds"] = time.perf_counter() - start
+    path = write_results(results, args.out, required_methods=["reuse"])
+    say(continual.format_detection(results))
+    say(wrote_line(path, results["wall_seconds"], plots=False))
     return results
 
 

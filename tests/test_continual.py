@@ -139,7 +139,8 @@ def test_threshold_from_the_source_policies_own_returns(library_dir):
         ev = evaluate_policy(functools.partial(envs.make, "nav2d", goal=goal), library[j].policy, 1)
         assert own[j].item() == pytest.approx(ev["mean_return"], abs=1e-4)
         assert ev["terminated_rate"] == 1.0
-    agent = ContinualAgent("nav2d", library, ScriptedLearner(), threshold_episodes=1)
+    agent = ContinualAgent("nav2d", library, ScriptedLearner(), threshold_episodes=1,
+                          novelty="threshold")
     assert agent.threshold == pytest.approx(own.min().item() - 250.0)
 
 
@@ -149,7 +150,7 @@ def test_unknown_target_is_learned_then_reused_and_a_near_duplicate_is_not_relea
     library = PolicyLibrary.load(library_dir)
     learner = ScriptedLearner()
     agent = ContinualAgent("nav2d", library, learner, samples=100, exploration_sigma=0.3,
-                           threshold_episodes=1, library_dir=tmp_path / "lib",
+                           threshold_episodes=1, novelty="threshold", library_dir=tmp_path / "lib",
                            work_dir=tmp_path / "work", log_dir=tmp_path / "logs", seed=3)
     far, dup, near = agent.run([FAR, DUPLICATE, NEAR], episodes=5)
 
@@ -305,7 +306,8 @@ def test_recipe_end_to_end_on_nav2d(library_dir, tmp_path):
     results = load_recipe("continual").main([
         "--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
         "--out", str(out), "--trials", "1", "--episodes", "3", "--smoke", "--frames", "400",
-        "--admit-worse", "--quiet"])  # a 400-frame policy is worse than reuse: keep it anyway
+        "--admit-worse", "--novelty", "threshold", "--quiet"])  # a 400-frame policy is worse
+    # than reuse: keep it anyway
     on_disk = json.loads((out / "results.json").read_text())
     validate_results(on_disk, required_methods=["ours", "bpr", "scratch"])
     assert on_disk["recipe"] == "continual" and on_disk["targets"] == [[0.0, 10.0]]
@@ -376,7 +378,8 @@ def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rul
     on_disk = recipe.main([
         "--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
         "--out", str(out), "--trials", "1", "--episodes", "3", "--smoke", "--frames", "400",
-        "--max-frames", "800", "--no-scratch", "--no-plots", "--quiet"])
+        "--max-frames", "800", "--no-scratch", "--no-plots", "--novelty", "threshold",
+        "--quiet"])
     phase = on_disk["runs"][0]["learning"][0]
     assert phase["frames"] == 800 and phase["solved"] is False
     # said once, before any training: --frames 400 is extended up to --max-frames 800
@@ -442,7 +445,8 @@ def test_agent_takes_its_settings_as_config_or_keywords(library_dir):
 
 def test_agent_config_holds_the_threshold_it_derived(library_dir):
     library = PolicyLibrary.load(library_dir)
-    agent = ContinualAgent("nav2d", library, ScriptedLearner(), threshold_episodes=1)
+    agent = ContinualAgent("nav2d", library, ScriptedLearner(), threshold_episodes=1,
+                          novelty="threshold")
     config = agent.config()
     assert config.margin == 250.0 and config.threshold == agent.threshold
     assert config.threshold == pytest.approx(agent.own_returns.min().item() - 250.0)

@@ -67,6 +67,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import functools
 import json
@@ -105,12 +106,15 @@ __all__ = [
     "EpisodeRecord",
     "LearnedPolicy",
     "NoveltyDetector",
+    "PerformanceNoveltyDetector",
     "TargetRun",
     "TrainerLearner",
     "default_margin",
     "evaluate_policy",
     "novelty_threshold",
     "own_task_returns",
+    "performance_detector",
+    "settled_source",
 ]
 
 log = logging.getLogger(__name__)
@@ -187,6 +191,8 @@ class NoveltyDetector:
         ([False, False, False, True], 33.333333333333336)
     """
 
+    kind = "threshold"
+
     def __init__(self, threshold: float, window: int = DEFAULT_WINDOW):
         if int(window) != window or window < 1:
             raise ValueError(f"window must be a positive integer, got {window}")
@@ -207,11 +213,225 @@ class NoveltyDetector:
             return None
         return sum(self.returns[-self.window:]) / self.window
 
-    def update(self, episode_return: float) -> bool:
-        """Record one episode's return; ``True`` when the window mean is below the threshold."""
+    def update(self, episode_return: float, source: int | None = None) -> bool:
+        """Record one episode's return; ``True`` when the window mean is below the threshold
+        (``source``, the settled source, is not used: the threshold is one for all)."""
         self.returns.append(float(episode_return))
         mean = self.window_mean
         return mean is not None and mean < self.threshold
+
+    def record(self) -> dict:
+        """The threshold and its window (JSON-friendly)."""
+        return {"kind": self.kind, "window": self.window, "burn_in": 0,
+                "threshold": self.threshold}
+
+
+def gaussian_quantile(quantile: float) -> float:
+    """``Phi^{-1}(1 - quantile)``, the standard normal's upper ``quantile`` point (1.645 for 5%).
+
+    Examples:
+        >>> round(gaussian_quantile(0.05), 3)
+        1.645
+    """
+    if not 0.0 < quantile < 0.5:
+        raise ValueError(f"quantile must be in (0, 0.5), got {quantile}")
+    return math.sqrt(2.0) * float(torch.special.erfinv(torch.tensor(1.0 - 2.0 * quantile,
+                                                                     dtype=torch.float64)))
+
+
+def settled_source(belief: torch.Tensor | None, policy_index: torch.Tensor) -> int:
+    """The library entry an episode ended on: the belief's argmax at its last step (``belief``
+    ``[L, n]``: the source whose policy the method reuses from then on), or, without a belief,
+    the policy it acted with most (``policy_index`` ``[L]``).
+
+    Examples:
+        >>> settled_source(torch.tensor([[0.5, 0.5], [0.1, 0.9]]), torch.tensor([0, 1]))
+        1
+        >>> settled_source(None, torch.tensor([2, 2, 0]))
+        2
+    """
+    if belief is not None and belief.numel():
+        return int(belief[-1].argmax())
+    return int(torch.as_tensor(policy_index).reshape(-1).mode().values)
+
+
+def performance_detector(domain: str, library: PolicyLibrary, *, episodes: int = 20,
+                         seed: int = 0, gamma: float = 0.99, quantile: float = 0.05,
+                         spread_fraction: float = 0.1, window: int = DEFAULT_WINDOW,
+                         burn_in: int = 1) -> PerformanceNoveltyDetector:
+    """:meth:`PerformanceNoveltyDetector.from_source_returns` of the library's sources: BPR's
+    performance model (:func:`torchrl_bpr.harness.performance_model`, ``episodes`` per source
+    task and policy), its undiscounted returns' diagonal and mean table. Source tasks only."""
+    from .harness.protocol import performance_model  # the harness imports this module
+
+    perf = performance_model(domain, library, episodes=episodes, gamma=gamma, seed=seed)
+    own = torch.stack([perf["returns"][j, j] for j in range(len(library))])
+    detector = PerformanceNoveltyDetector.from_source_returns(
+        own, perf["undiscounted_mean"], quantile=quantile, spread_fraction=spread_fraction,
+        window=window, burn_in=burn_in)
+    detector.derivation.update(performance_episodes=int(episodes),
+                               performance_table=perf["undiscounted_mean"].tolist())
+    return detector
+
+
+class PerformanceNoveltyDetector:
+    """Flags a task as new when the reused source policy does clearly worse than at home.
+
+    The test of the module docstring ("The performance test"): after ``burn_in`` episodes of a
+    reuse phase, the mean return of the last ``window`` episodes is compared with the mean of
+    their settled sources' bounds ``mean[j] - z * sqrt(std[j]^2 + spread^2)``.
+
+    Args:
+        mean: ``[n]`` mean undiscounted return of source policy j on its own task j.
+        std: ``[n]`` its standard deviation over those episodes.
+
+    Keyword Args:
+        z: how many (floored) standard deviations below the mean the bound lies.
+        spread: the floor of the spread, in return units (:meth:`from_source_returns`).
+        window: k, episodes averaged per decision.
+        burn_in: the first episodes of each reuse phase, not tested (the belief settles in them).
+        derivation: how ``z`` and ``spread`` were set (recorded in ``results.json``).
+
+    Examples:
+        >>> d = PerformanceNoveltyDetector([-60.0, -40.0], [0.0, 0.0], z=2.0, spread=10.0)
+        >>> d.bounds.tolist()
+        [-80.0, -60.0]
+        >>> [d.update(r, source=0) for r in (-500.0, -70.0, -90.0, -95.0)]
+        [False, False, False, True]
+    """
+
+    kind = "performance"
+
+    def __init__(self, mean, std, *, z: float, spread: float = 0.0,
+                 window: int = DEFAULT_WINDOW, burn_in: int = 1,
+                 derivation: dict | None = None):
+        mean = torch.as_tensor(mean, dtype=torch.float64).reshape(-1)
+        std = torch.as_tensor(std, dtype=torch.float64).reshape(-1)
+        if mean.numel() == 0 or mean.shape != std.shape:
+            raise ValueError(f"mean and std must be [n] with n >= 1 and the same n, got "
+                             f"{tuple(mean.shape)} and {tuple(std.shape)}")
+        if not (torch.isfinite(mean).all() and torch.isfinite(std).all()) or (std < 0).any():
+            raise ValueError(f"mean and std must be finite, std >= 0: got {mean.tolist()}, "
+                             f"{std.tolist()}")
+        if not (math.isfinite(z) and z >= 0):
+            raise ValueError(f"z must be a finite number >= 0, got {z}")
+        if not (math.isfinite(spread) and spread >= 0):
+            raise ValueError(f"spread must be a finite number >= 0, got {spread}")
+        if int(window) != window or window < 1:
+            raise ValueError(f"window must be a positive integer, got {window}")
+        if int(burn_in) != burn_in or burn_in < 0:
+            raise ValueError(f"burn_in must be a non-negative integer, got {burn_in}")
+        self.mean, self.std = mean, std
+        self.z, self.spread = float(z), float(spread)
+        self.window, self.burn_in = int(window), int(burn_in)
+        self.derivation = dict(derivation or {})
+        self.returns: list[float] = []
+        self.sources: list[int] = []
+
+    @classmethod
+    def from_source_returns(cls, own_returns, performance, *, quantile: float = 0.05,
+                            spread_fraction: float = 0.1, window: int = DEFAULT_WINDOW,
+                            burn_in: int = 1) -> PerformanceNoveltyDetector:
+        """The detector of the library's own data (module docstring, "The performance test").
+
+        Args:
+            own_returns: ``[n, E]`` undiscounted return of source policy j in its own task j,
+                E episodes each (the diagonal of BPR's performance model).
+            performance: ``[n, n]`` mean undiscounted return of every source policy in every
+                source task (BPR's performance model); sets ``spread``.
+
+        Keyword Args:
+            quantile: q, the share of own-task episodes allowed below the bound.
+            spread_fraction: ``spread = spread_fraction * (max - min of performance)``
+                (:func:`~torchrl_bpr.baselines.auto_eps_u`, BPR's eps_U of source data).
+        """
+        from .baselines import auto_eps_u
+
+        own = torch.as_tensor(own_returns, dtype=torch.float64)
+        table = torch.as_tensor(performance, dtype=torch.float64)
+        if own.ndim != 2 or own.shape[1] < 2:
+            raise ValueError(f"own_returns must be [n_sources, episodes >= 2], got "
+                             f"{tuple(own.shape)}")
+        n = own.shape[0]
+        if table.shape != (n, n):
+            raise ValueError(f"performance must be [{n}, {n}] (source task x source policy), "
+                             f"got {tuple(table.shape)}")
+        if not (torch.isfinite(own).all() and torch.isfinite(table).all()):
+            raise ValueError("own_returns and performance must be finite")
+        spread = auto_eps_u(table, spread_fraction) if n > 1 else 0.0
+        mean, std = own.mean(-1), own.std(-1, unbiased=False)
+        scale = (std.square() + spread ** 2).sqrt().clamp_min(1e-12)[:, None]
+        standardised = ((own - mean[:, None]) / scale).reshape(-1)
+        z_empirical = -float(standardised.quantile(quantile))
+        z_gaussian = gaussian_quantile(quantile)
+        z = max(z_empirical, z_gaussian)
+        derivation = {
+            "quantile": float(quantile), "spread_fraction": float(spread_fraction),
+            "source_episodes": int(own.shape[1]), "z_empirical": z_empirical,
+            "z_gaussian": z_gaussian,
+            "z_from": "empirical" if z_empirical >= z_gaussian else "gaussian",
+            "how": (f"z = max(-q{quantile:g} of the sources' own-task returns standardised by "
+                    "sqrt(std^2 + spread^2), Phi^-1(1 - q)); spread = "
+                    f"{spread_fraction:g} x (max - min) of the source performance table; "
+                    "source data only"),
+        }
+        return cls(mean, std, z=z, spread=spread, window=window, burn_in=burn_in,
+                   derivation=derivation)
+
+    @property
+    def bounds(self) -> torch.Tensor:
+        """``[n]`` per source: ``mean - z * sqrt(std^2 + spread^2)``."""
+        return self.mean - self.z * (self.std.square() + self.spread ** 2).sqrt()
+
+    def add_source(self, returns) -> None:
+        """A new library entry's own-task returns (``[E]``, its policy in its task)."""
+        r = torch.as_tensor(returns, dtype=torch.float64).reshape(-1)
+        if r.numel() == 0 or not torch.isfinite(r).all():
+            raise ValueError(f"returns must be finite numbers, got {returns}")
+        self.mean = torch.cat([self.mean, r.mean()[None]])
+        self.std = torch.cat([self.std, r.std(unbiased=False)[None]])
+
+    def reset(self) -> None:
+        """Forget the returns (a new reuse phase; its first ``burn_in`` are skipped again)."""
+        self.returns, self.sources = [], []
+
+    def _tested(self) -> tuple[list[float], list[int]]:
+        r, s = self.returns[self.burn_in:], self.sources[self.burn_in:]
+        return r[-self.window:], s[-self.window:]
+
+    @property
+    def window_mean(self) -> float | None:
+        """Mean of the last ``window`` returns after the burn-in (``None`` before)."""
+        r, _ = self._tested()
+        return None if len(r) < self.window else sum(r) / self.window
+
+    @property
+    def threshold(self) -> float:
+        """The bound of the current window (the mean of its sources' bounds); before the first
+        decision, the lowest source bound (the weakest source, as ``U_min - margin``)."""
+        _, s = self._tested()
+        bounds = self.bounds
+        if len(s) < self.window:
+            return float(bounds.min())
+        return float(bounds[torch.tensor(s)].mean())
+
+    def update(self, episode_return: float, source: int | None = None) -> bool:
+        """Record one episode (its return and the source the belief settled on); ``True`` when
+        the window mean after the burn-in is below its sources' mean bound."""
+        if source is None or not 0 <= int(source) < self.mean.numel():
+            raise ValueError(f"source must be a library index in [0, {self.mean.numel()}), "
+                             f"got {source!r}")
+        self.returns.append(float(episode_return))
+        self.sources.append(int(source))
+        mean = self.window_mean
+        return mean is not None and mean < self.threshold
+
+    def record(self) -> dict:
+        """The thresholds and how they were set (JSON-friendly)."""
+        return {"kind": self.kind, "window": self.window, "burn_in": self.burn_in,
+                "z": self.z, "spread": self.spread, "own_mean": self.mean.tolist(),
+                "own_std": self.std.tolist(), "bounds": self.bounds.tolist(),
+                **self.derivation}
 
 
 # -- the learning phase's trainer ----------------------------------------------------------------
@@ -413,9 +633,14 @@ class ContinualConfig(Config):
         1
     """
 
+    novelty: str | None = None
+    """The novelty test: ``"performance"`` (:class:`PerformanceNoveltyDetector`, the reused
+    source's own-task performance model) or ``"threshold"`` (:class:`NoveltyDetector`,
+    ``U_min - margin``); ``None``: ``"threshold"`` when ``threshold`` or ``margin`` is given,
+    else ``"performance"``."""
     threshold: float | None = None
-    """The novelty threshold; ``None``: :func:`novelty_threshold` of the library's own-task
-    returns (:func:`own_task_returns`) with ``margin``."""
+    """``novelty="threshold"``'s threshold; ``None``: :func:`novelty_threshold` of the library's
+    own-task returns (:func:`own_task_returns`) with ``margin``."""
     margin: float | None = None
     """How far below the worst own-task return the threshold lies, in return units; ``None``:
     :func:`default_margin` (``TaskFamily.novelty_margin``). Unused when ``threshold`` is given."""
@@ -448,6 +673,17 @@ class ContinualConfig(Config):
     hindsight_episodes: int = 1
     """Episodes per policy to find the best library policy of a target that was reused without
     learning (``correct_source``; 0 skips it)."""
+    burn_in: int = 1
+    """``novelty="performance"``: the first episodes of each reuse phase that are not tested."""
+    novelty_quantile: float = 0.05
+    """``novelty="performance"``: q, the share of the sources' own-task episodes below the
+    bound (sets z)."""
+    novelty_spread: float = 0.1
+    """``novelty="performance"``: the spread floor as a fraction of the source performance
+    table's range (BPR's ``auto_eps_u``)."""
+    novelty_episodes: int = 20
+    """``novelty="performance"``: episodes per (source task, policy) of its performance model,
+    and of a new entry's own-task statistics."""
 
     def __post_init__(self) -> None:
         if self.samples < 1 or (self.model_samples is not None and self.model_samples < 1):
@@ -456,6 +692,23 @@ class ContinualConfig(Config):
             raise ValueError(f"episodes must be positive, got {self.episodes}")
         if int(self.window) != self.window or self.window < 1:
             raise ValueError(f"window must be a positive integer, got {self.window}")
+        novelty = self.novelty
+        if novelty is None:
+            given = self.threshold is not None or self.margin is not None
+            novelty = "threshold" if given else "performance"
+        if novelty not in ("performance", "threshold"):
+            raise ValueError(f"novelty must be 'performance' or 'threshold', got {novelty!r}")
+        if novelty == "performance" and (self.threshold is not None or self.margin is not None):
+            raise ValueError("threshold and margin are settings of novelty='threshold'; the "
+                             "performance test derives its bounds from the sources")
+        if int(self.burn_in) != self.burn_in or self.burn_in < 0:
+            raise ValueError(f"burn_in must be a non-negative integer, got {self.burn_in}")
+        if not 0.0 < self.novelty_quantile < 0.5:
+            raise ValueError(f"novelty_quantile must be in (0, 0.5), got {self.novelty_quantile}")
+        if not (math.isfinite(self.novelty_spread) and self.novelty_spread >= 0):
+            raise ValueError(f"novelty_spread must be >= 0, got {self.novelty_spread}")
+        if self.novelty_episodes < 2:
+            raise ValueError(f"novelty_episodes must be >= 2, got {self.novelty_episodes}")
         # Plain Python values (as the agent held them before), and a copy of belief_kwargs:
         # the frozen config must not change through a dict its caller keeps.
         normal = dict(
@@ -467,7 +720,10 @@ class ContinualConfig(Config):
             max_learning_phases=int(self.max_learning_phases), admit_worse=bool(self.admit_worse),
             gamma=float(self.gamma), seed=int(self.seed), belief_kwargs=dict(self.belief_kwargs),
             threshold_episodes=int(self.threshold_episodes),
-            hindsight_episodes=int(self.hindsight_episodes),
+            hindsight_episodes=int(self.hindsight_episodes), novelty=novelty,
+            burn_in=int(self.burn_in), novelty_quantile=float(self.novelty_quantile),
+            novelty_spread=float(self.novelty_spread),
+            novelty_episodes=int(self.novelty_episodes),
         )
         for name, value in normal.items():
             object.__setattr__(self, name, value)
@@ -513,6 +769,7 @@ class ContinualAgent:
         logger: Logger | None = None,
         log_dir: str | Path | None = None,
         progress: Callable[[str], Any] | None = None,
+        detector: NoveltyDetector | PerformanceNoveltyDetector | None = None,
         **settings,
     ):
         config = ContinualConfig.resolve(config, settings)
@@ -525,17 +782,38 @@ class ContinualAgent:
         self.library = library
         self.learner = learner
         self.own_returns: torch.Tensor | None = None
-        threshold, margin = config.threshold, config.margin
-        if threshold is None:
-            self.own_returns = own_task_returns(
-                domain, library, episodes=config.threshold_episodes,
-                seed=derive_seed(config.seed, "threshold"))
-            margin = default_margin(domain, self.own_returns, margin)
-            threshold = novelty_threshold(self.own_returns, margin)
-        self.detector = NoveltyDetector(threshold, config.window)
-        # The config as the agent runs it: the derived threshold and margin filled in.
-        self._config = dataclasses.replace(config, threshold=self.detector.threshold,
-                                           margin=margin)
+        if detector is not None:  # built once for several agents (a copy: it grows)
+            if detector.kind != config.novelty or detector.window != config.window:
+                raise ValueError(f"the detector is a {detector.kind!r} one with window "
+                                 f"{detector.window}, the config asks for {config.novelty!r} "
+                                 f"with window {config.window}")
+            if isinstance(detector, PerformanceNoveltyDetector) and (
+                    detector.mean.numel() != len(library)):
+                raise ValueError(f"the detector knows {detector.mean.numel()} sources, the "
+                                 f"library has {len(library)}")
+            self.detector = copy.deepcopy(detector)
+            self.detector.reset()
+            self._config = (config if config.novelty == "performance" else dataclasses.replace(
+                config, threshold=self.detector.threshold))
+        elif config.novelty == "threshold":
+            threshold, margin = config.threshold, config.margin
+            if threshold is None:
+                self.own_returns = own_task_returns(
+                    domain, library, episodes=config.threshold_episodes,
+                    seed=derive_seed(config.seed, "threshold"))
+                margin = default_margin(domain, self.own_returns, margin)
+                threshold = novelty_threshold(self.own_returns, margin)
+            self.detector = NoveltyDetector(threshold, config.window)
+            # The config as the agent runs it: the derived threshold and margin filled in.
+            self._config = dataclasses.replace(config, threshold=self.detector.threshold,
+                                               margin=margin)
+        else:
+            self.detector = performance_detector(
+                domain, library, episodes=config.novelty_episodes,
+                seed=derive_seed(config.seed, "novelty"), gamma=config.gamma,
+                quantile=config.novelty_quantile, spread_fraction=config.novelty_spread,
+                window=config.window, burn_in=config.burn_in)
+            self._config = config
         self.library_dir = None if library_dir is None else Path(library_dir)
         self.work_dir = None if work_dir is None else Path(work_dir)
         self.log_dir = None if log_dir is None else Path(log_dir)
@@ -584,6 +862,7 @@ class ContinualAgent:
             "domain": self.domain, **self._config.to_dict(),
             "library_tasks": len(self.library),
             "own_task_returns": None if self.own_returns is None else self.own_returns.tolist(),
+            "novelty_detector": self.detector.record(),
             "learner": type(self.learner).__name__,
             "learner_config": learner_cfg.to_dict() if hasattr(learner_cfg, "to_dict") else None,
         }
@@ -620,7 +899,7 @@ class ContinualAgent:
             with contextlib.closing(self._play(task, selector, seed=seed,
                                                max_episodes=episodes - len(run.episodes))) as eps:
                 for ret, disc, length, index, belief in eps:
-                    flagged = self.detector.update(ret)
+                    flagged = self.detector.update(ret, source=settled_source(belief, index))
                     record = EpisodeRecord(
                         episode=len(run.episodes), segment=segment, library_size=len(self.library),
                         ret=ret, discounted=disc, length=length, policy_index=index,
@@ -696,6 +975,11 @@ class ContinualAgent:
             name, dict(task), learned.policy, learned.policy_config, data, model=model,
             info=_jsonable(info))
         index = len(self.library) - 1
+        if isinstance(self.detector, PerformanceNoveltyDetector):  # its own-task statistics
+            own = evaluate_policies(self.domain, [dict(task)], [learned.policy],
+                                    episodes=self._config.novelty_episodes,
+                                    seed=derive_seed(self.seed, "novelty", target_index, m))
+            self.detector.add_source(own["returns"][0, 0])
         saved = None
         if self.library_dir is not None:
             saved = str(self.library.save(self.library_dir))

@@ -7,6 +7,11 @@ trials (each followed by a replay of its grown library, and the scratch baseline
   overrides (a new policy trains as the source policies did).
 - :func:`novelty`: the source policies' own-task returns, the margin and the threshold.
 - :func:`stop_at_threshold`: a learning phase's stopping rule where the family has none.
+- :func:`novelty_detectors`: both novelty tests of the library (the threshold and the
+  performance test), built once for all trials.
+- :func:`detect_only` / :func:`detection_results`: the reuse episodes alone, and at which
+  episode each novelty test would start a learning phase (``recipes/continual.py
+  --detect-only``): the detectors measured without training.
 - :func:`run_trials`: the agent's T runs over the targets, their replays and scratch
   (:class:`ContinualTrials`).
 - :func:`continual_results`: ``results.json`` (``docs/results_format.md``, "Continual
@@ -24,6 +29,7 @@ Examples:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import math
@@ -38,11 +44,15 @@ from .. import envs, sources
 from ..continual import (
     ContinualAgent,
     ContinualConfig,
+    NoveltyDetector,
+    PerformanceNoveltyDetector,
     TargetRun,
     TrainerLearner,
     default_margin,
     novelty_threshold,
     own_task_returns,
+    performance_detector,
+    settled_source,
 )
 from ..library import PolicyLibrary
 from ..presets import SourceTraining
@@ -57,9 +67,14 @@ __all__ = [
     "ContinualTrials",
     "clears_threshold",
     "continual_results",
+    "detect_only",
+    "detection_results",
+    "first_detection",
+    "format_detection",
     "final_stats",
     "format_tables",
     "novelty",
+    "novelty_detectors",
     "plot_returns",
     "run_trials",
     "stop_at_threshold",
@@ -113,6 +128,130 @@ def novelty(domain: str, library: PolicyLibrary, *, episodes: int, seed: int,
     return own, margin, threshold
 
 
+Detector = NoveltyDetector | PerformanceNoveltyDetector
+
+
+def novelty_detectors(domain: str, library: PolicyLibrary, settings: ContinualConfig, *,
+                      threshold: float) -> dict[str, Detector]:
+    """``{"threshold": NoveltyDetector, "performance": PerformanceNoveltyDetector}`` with
+    ``settings``' window (and, for the performance test, its burn-in, quantile, spread and
+    episodes; its performance model seeded with ``derive_seed(settings.seed, "novelty")``):
+    the same for every trial, as the sources are."""
+    return {
+        "threshold": NoveltyDetector(threshold, settings.window),
+        "performance": performance_detector(
+            domain, library, episodes=settings.novelty_episodes,
+            seed=derive_seed(settings.seed, "novelty"), gamma=settings.gamma,
+            quantile=settings.novelty_quantile, spread_fraction=settings.novelty_spread,
+            window=settings.window, burn_in=settings.burn_in),
+    }
+
+
+def first_detection(detector: Detector, run: TargetRun) -> int | None:
+    """Reuse episodes played when ``detector`` would have started a learning phase on ``run``
+    (its ``detected_after``), replayed on a copy of it; ``None``: it would not have."""
+    detector = copy.deepcopy(detector)
+    detector.reset()
+    for e in run.episodes:
+        if detector.update(e.ret, source=settled_source(e.belief, e.policy_index)):
+            return e.episode + 1
+    return None
+
+
+def detect_only(domain: str, library_dir: Path, targets: Sequence[dict],
+                settings: ContinualConfig, detectors: dict[str, Detector], *, trials: int,
+                progress: Callable[[str], None] | None = None) -> dict:
+    """The reuse episodes of each target and trial as :func:`run_trials` plays them before any
+    learning (the same seeds: ``derive_seed(settings.seed, "trial", r)``), without learning,
+    and, per detector, the episode after which it would start a learning phase.
+
+    Until a first learning phase, the episodes do not depend on the detector, so one set of
+    runs measures every detector exactly. Returns ``{"returns": [n_targets, trials, K],
+    "runs": runs[i][r], "detected_after": {name: [n_targets][trials]}, "sources":
+    [n_targets][trials][K]}`` (``sources``: the settled source of each episode)."""
+    say = progress or (lambda _msg: None)
+    n, K = len(targets), settings.episodes
+    returns = torch.zeros(n, trials, K, dtype=torch.float64)
+    runs = [[None] * trials for _ in targets]
+    for r in range(trials):
+        agent = ContinualAgent(
+            domain, PolicyLibrary.load(library_dir), _no_learning,
+            config=dataclasses.replace(settings, seed=derive_seed(settings.seed, "trial", r),
+                                       max_learning_phases=0, hindsight_episodes=0),
+            detector=detectors[settings.novelty])
+        for i, run in enumerate(agent.run(targets)):
+            returns[i, r] = run.returns
+            runs[i][r] = run
+        say(f"trial {r}: {n} targets, returns {[round(float(x.mean()), 1) for x in returns[:, r]]}")
+    detected = {name: [[first_detection(d, runs[i][r]) for r in range(trials)]
+                       for i in range(n)] for name, d in detectors.items()}
+    sources = [[[settled_source(e.belief, e.policy_index) for e in runs[i][r].episodes]
+                for r in range(trials)] for i in range(n)]
+    return {"returns": returns, "runs": runs, "detected_after": detected, "sources": sources}
+
+
+def _no_learning(*_args, **_kwargs):
+    raise RuntimeError("detect_only runs no learning phase")
+
+
+def detection_results(domain: str, targets: Sequence[dict], detection: dict,
+                      detectors: dict[str, Detector], settings: ContinualConfig, *,
+                      target_set: str, expected: str | None, library: PolicyLibrary,
+                      library_path: Path, threads: int, command: str) -> dict:
+    """``results.json`` of ``--detect-only`` (without ``wall_seconds``): the common keys (the
+    reuse episodes as method ``reuse``), ``novelty`` (each detector's thresholds and how they
+    were set), ``detection`` (per detector: learning phases started / runs, and per target
+    and trial the episode count at which one would start) and ``per_target``."""
+    vectors = target_vectors(domain, targets)
+    returns = detection["returns"]
+    n, trials, _ = returns.shape
+    summary = {}
+    for name, per_target in detection["detected_after"].items():
+        flat = [d for row in per_target for d in row]
+        started = sum(d is not None for d in flat)
+        summary[name] = {"learning_phases": started, "runs": len(flat),
+                         "rate": started / len(flat),
+                         "detected_after": [d for d in flat if d is not None]}
+    return {
+        "domain": domain,
+        "recipe": "continual",
+        "mode": "detect_only",
+        "episodes": settings.episodes,
+        "trials": trials,
+        "targets": vectors,
+        "target_params": target_params(domain, targets),
+        "target_set": target_set,
+        "expected": expected,
+        "methods": {"reuse": summarise_returns(returns, seed=settings.seed)},
+        "config": {**settings.to_dict(), "library": str(library_path),
+                   "library_tasks": library.names, "threads": threads, "command": command,
+                   "detect_only": True},
+        "novelty": {name: d.record() for name, d in detectors.items()},
+        "detection": summary,
+        "per_target": [{
+            "target": vec,
+            "detected_after": {name: detection["detected_after"][name][i]
+                               for name in detectors},
+            "returns": returns[i].tolist(),
+            "settled_source": detection["sources"][i],
+        } for i, vec in enumerate(vectors)],
+    }
+
+
+def format_detection(results: dict) -> str:
+    """The detectors' table: learning phases started / runs, and per target."""
+    names = list(results["detection"])
+    rows = [[t["target"], *[",".join("-" if d is None else str(d)
+                                     for d in t["detected_after"][name]) for name in names]]
+            for t in results["per_target"]]
+    total = ", ".join(f"{name}: {s['learning_phases']}/{s['runs']}"
+                      for name, s in results["detection"].items())
+    return "\n".join([
+        f"\n{results['target_set']} targets: learning phases started / runs: {total}",
+        format_row_table(["target", *[f"{name}: learning after episode" for name in names]],
+                         rows)])
+
+
 @dataclass
 class ContinualTrials:
     """The agent's trials over the targets (target-major lists: ``runs[i][r]`` is target i of
@@ -146,7 +285,8 @@ class ContinualTrials:
 def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
                learner: TrainerLearner, settings: ContinualConfig, *, trials: int, out: Path,
                work: Path, scratch: bool = True,
-               progress: Callable[[str], None] | None = None) -> ContinualTrials:
+               progress: Callable[[str], None] | None = None,
+               detector: Detector | None = None) -> ContinualTrials:
     """T independent runs of the continual agent over ``targets``, each from the library in
     ``library_dir`` and with its own seed (``derive_seed(settings.seed, "trial", r)``).
 
@@ -154,7 +294,9 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
     learning: each entry is still found once the later ones are in, plug-and-play); then, with
     ``scratch``, a policy is trained on each target alone with the same learner and evaluated
     for K episodes. Grown libraries go to ``out/libraries/trial-<r>``, logs to
-    ``out/logs/trial-<r>``, checkpoints under ``work/seed-<seed>/trial-<r>``."""
+    ``out/logs/trial-<r>``, checkpoints under ``work/seed-<seed>/trial-<r>``. ``detector``
+    (:func:`novelty_detectors`): the novelty test of every trial (each agent a copy), instead
+    of one derived per trial."""
     say = progress or (lambda _msg: None)
     K, n = settings.episodes, len(targets)
     result = ContinualTrials(
@@ -170,7 +312,7 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
             domain, PolicyLibrary.load(library_dir), learner,
             config=dataclasses.replace(settings, seed=seed_r),
             library_dir=out / "libraries" / f"trial-{r}", work_dir=trial_work,
-            log_dir=out / "logs" / f"trial-{r}",
+            log_dir=out / "logs" / f"trial-{r}", detector=detector,
             progress=lambda msg, r=r: say(f"trial {r} {msg}"))
         for i, run in enumerate(agent.run(targets)):
             result.ours[i, r] = run.returns
@@ -178,7 +320,8 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
         result.events += [{"trial": r, **e} for e in agent.events]
         replayer = ContinualAgent(domain, agent.library, learner, config=dataclasses.replace(
             settings, max_learning_phases=0, seed=derive_seed(seed_r, "replay"),
-            hindsight_episodes=max(1, settings.hindsight_episodes)))
+            hindsight_episodes=max(1, settings.hindsight_episodes)),
+            detector=None if detector is None else _grown(detector, agent))
         for i, run in enumerate(replayer.run(targets)):
             result.replay[i][r] = run
         result.agent_seconds += time.perf_counter() - t0
@@ -197,6 +340,11 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
                 f"{float(result.scratch[i, r].mean()):.2f}")
         result.scratch_seconds += time.perf_counter() - t0
     return result
+
+
+def _grown(detector: Detector, agent: ContinualAgent) -> Detector:
+    """The detector of ``agent`` (its sources grown with the library) for the replay."""
+    return agent.detector if isinstance(detector, PerformanceNoveltyDetector) else detector
 
 
 def final_stats(returns: torch.Tensor) -> dict:
@@ -309,12 +457,15 @@ def continual_results(domain: str, targets: Sequence[dict], trials: ContinualTri
                       own_returns: torch.Tensor, training: SourceTraining,
                       learner: TrainerLearner, library: PolicyLibrary, library_path: Path,
                       threshold_given: bool, bpr_model_episodes: int, oracle_episodes: int,
-                      scratch: bool, smoke: bool, threads: int, command: str) -> dict:
+                      scratch: bool, smoke: bool, threads: int, command: str,
+                      detector: Detector | None = None) -> dict:
     """``results.json`` of the continual recipe (without ``figures`` and ``wall_seconds``):
     the common keys, ``threshold``, ``own_task_returns``, ``per_target``, ``runs``,
     ``replay``, ``fixed_library`` and ``events``; ``config`` holds the agent's ``settings``,
     the fixed library's protocol, the new policies' training and trainer, and the run's own
-    settings (``smoke``, ``library``, ``threads``, ``scratch``, ``command``)."""
+    settings (``smoke``, ``library``, ``threads``, ``scratch``, ``command``); ``novelty``, the
+    novelty test's thresholds and how they were set (``detector.record()``), when given
+    (``threshold`` is then its lowest source bound for the performance test)."""
     vectors = target_vectors(domain, targets)
     methods = continual_methods(trials, fixed_run, seed=settings.seed, scratch=scratch)
     return {
@@ -339,6 +490,7 @@ def continual_results(domain: str, targets: Sequence[dict], trials: ContinualTri
         **({"observation_model": library.metadata["observation_model"]}
            if library.metadata.get("observation_model") else {}),
         "threshold": threshold,
+        **({"novelty": detector.record()} if detector is not None else {}),
         "own_task_returns": own_returns.tolist(),
         "per_target": _per_target(trials.runs, vectors, methods),
         "runs": [{"trial": r, **run.summary()} for per_target in trials.runs

@@ -85,15 +85,19 @@ def performance_model(
 ) -> dict:
     """BPR's table: the discounted return of every source policy on every source task.
 
-    Returns ``{"mean": [n_tasks, n_policies], "std": [...], "undiscounted_mean": [...]}`` over
-    ``episodes`` episodes per pair (paper: 100). The source tasks are ``library.tasks[i].params``.
+    Returns ``{"mean": [n_tasks, n_policies], "std": [...], "undiscounted_mean": [...],
+    "undiscounted_std": [...], "returns": [n_tasks, n_policies, episodes]}`` (``returns``: the
+    undiscounted return of every episode) over ``episodes`` episodes per pair (paper: 100). The
+    source tasks are ``library.tasks[i].params``. The continual agent's performance novelty test
+    reads its diagonal (:meth:`~torchrl_bpr.continual.PerformanceNoveltyDetector.from_source_returns`).
     """
     tasks = [dict(t.params) for t in library.tasks]
     out = evaluate_policies(domain, tasks, library, episodes=episodes, gamma=gamma, seed=seed,
                             max_batch=max_batch)
-    d = out["discounted"]
+    d, u = out["discounted"], out["returns"]
     return {"mean": d.mean(-1), "std": d.std(-1, unbiased=False),
-            "undiscounted_mean": out["returns"].mean(-1), "episodes": episodes}
+            "undiscounted_mean": u.mean(-1), "undiscounted_std": u.std(-1, unbiased=False),
+            "returns": u, "episodes": episodes}
 
 
 def nearest_source(domain: str, targets: Sequence[dict], sources: Sequence[dict]) -> torch.Tensor:
