@@ -22,6 +22,7 @@ from torchrl_bpr.continual import (
     ContinualConfig,
     LearnedPolicy,
     NoveltyDetector,
+    PerformanceNoveltyDetector,
     TrainerLearner,
     default_margin,
     evaluate_policy,
@@ -452,3 +453,147 @@ def test_agent_config_holds_the_threshold_it_derived(library_dir):
     assert config.threshold == pytest.approx(agent.own_returns.min().item() - 250.0)
     again = ContinualAgent("nav2d", library, ScriptedLearner(), config=config)
     assert again.own_returns is None and again.config() == config
+
+
+# -- the performance novelty test ---------------------------------------------------------------
+def test_performance_detector_skips_the_burn_in_and_fires_below_the_source_bound():
+    d = PerformanceNoveltyDetector([-60.0, -40.0], [2.0, 0.0], z=2.0, spread=10.0, window=2,
+                                   burn_in=1)
+    bounds = d.bounds.tolist()
+    assert bounds == pytest.approx([-60.0 - 2.0 * (4.0 + 100.0) ** 0.5, -60.0])
+    # The first episode (the belief settling) is not tested, however bad.
+    assert [d.update(r, source=0) for r in (-5000.0, -61.0, -62.0, -58.0)] == [False] * 4
+    assert d.window_mean == pytest.approx(-60.0)
+    assert d.update(-150.0, source=0)  # window (-58, -150): below source 0's bound
+    # Each episode is held to the source it settled on: -65 is fine for 0, not for 1.
+    d.reset()
+    assert [d.update(r, source=1) for r in (-900.0, -65.0, -65.0)] == [False, False, True]
+    assert d.threshold == pytest.approx(-60.0)
+    d.reset()  # a window of mixed sources: the mean of their bounds
+    for r, j in ((-900.0, 0), (-50.0, 0), (-50.0, 1)):
+        d.update(r, source=j)
+    assert d.threshold == pytest.approx(sum(bounds) / 2)
+    # Quiet above the bounds, for a long phase.
+    d.reset()
+    assert not any(d.update(-41.0, source=1) for _ in range(20))
+    with pytest.raises(ValueError, match="source must be a library index"):
+        d.update(-41.0, source=2)
+    with pytest.raises(ValueError, match="source must be a library index"):
+        d.update(-41.0)
+    for bad, match in [(dict(z=-1.0), "z must"), (dict(z=1.0, burn_in=-1), "burn_in"),
+                       (dict(z=1.0, window=0), "window"), (dict(z=1.0, spread=float("nan")),
+                                                          "spread")]:
+        with pytest.raises(ValueError, match=match):
+            PerformanceNoveltyDetector([0.0], [1.0], **bad)
+    with pytest.raises(ValueError, match="same n"):
+        PerformanceNoveltyDetector([0.0, 1.0], [1.0], z=1.0)
+
+
+def test_performance_detector_thresholds_come_from_the_source_returns_only():
+    g = torch.Generator().manual_seed(0)
+    own = torch.stack([100.0 + 3.0 * torch.randn(40, generator=g),
+                       80.0 + 1.0 * torch.randn(40, generator=g)]).double()
+    table = torch.tensor([[100.0, 20.0], [30.0, 80.0]])
+    d = PerformanceNoveltyDetector.from_source_returns(own, table, quantile=0.05)
+    assert d.spread == pytest.approx(0.1 * 80.0)  # BPR's auto eps_U of the source table
+    assert d.mean.tolist() == pytest.approx(own.mean(-1).tolist())
+    assert d.std.tolist() == pytest.approx(own.std(-1, unbiased=False).tolist())
+    scale = (d.std.square() + d.spread ** 2).sqrt()[:, None]
+    empirical = -float(((own - d.mean[:, None]) / scale).reshape(-1).quantile(0.05))
+    assert d.derivation["z_empirical"] == pytest.approx(empirical)
+    assert d.z == pytest.approx(max(empirical, continual.gaussian_quantile(0.05)))
+    assert d.derivation["z_from"] in ("empirical", "gaussian")
+    # A heavy lower tail in the source episodes (crashes) moves z beyond the Gaussian's.
+    crashes = own.clone()
+    crashes[0, :8] = 0.0
+    heavy = PerformanceNoveltyDetector.from_source_returns(crashes, table)
+    assert heavy.derivation["z_from"] == "empirical" and heavy.z > d.z
+    # Deterministic sources (nav2d): no own spread, z falls back to the Gaussian quantile.
+    flat = PerformanceNoveltyDetector.from_source_returns(
+        torch.full((2, 5), -50.0), torch.tensor([[-50.0, -900.0], [-800.0, -50.0]]))
+    assert flat.z == pytest.approx(1.6448536) and flat.spread == pytest.approx(85.0)
+    # Target returns never enter: playing episodes changes no threshold.
+    before = (d.bounds.clone(), d.z, d.spread)
+    for r in (-1e6, 1e6, 0.0, 50.0):
+        d.update(r, source=0)
+    assert torch.equal(d.bounds, before[0]) and (d.z, d.spread) == before[1:]
+    d.add_source(torch.tensor([60.0, 62.0]))  # a learned entry: its own-task statistics
+    assert d.mean.numel() == 3 and d.bounds[2] == pytest.approx(61.0 - d.z * (1 + 64.0) ** 0.5)
+    json.dumps(d.record(), allow_nan=False)
+    with pytest.raises(ValueError, match="performance must be"):
+        PerformanceNoveltyDetector.from_source_returns(own, table[:1])
+    with pytest.raises(ValueError, match="episodes >= 2"):
+        PerformanceNoveltyDetector.from_source_returns(own[:, :1], table)
+
+
+def test_performance_detector_of_a_library_reads_only_its_sources(library_dir, monkeypatch):
+    library = PolicyLibrary.load(library_dir)
+    import torchrl_bpr.harness.protocol as protocol
+
+    seen = []
+    real = protocol.performance_model
+    monkeypatch.setattr(protocol, "performance_model",
+                        lambda domain, lib, **kw: seen.append([t.params for t in lib.tasks])
+                        or real(domain, lib, **kw))
+    d = continual.performance_detector("nav2d", library, episodes=3)
+    assert seen == [[t.params for t in library.tasks]]  # the source tasks, nothing else
+    own = own_task_returns("nav2d", library, episodes=1)
+    assert d.mean.tolist() == pytest.approx(own.tolist(), abs=1e-3)  # nav2d is deterministic
+    assert (d.bounds < d.mean).all() and d.derivation["performance_episodes"] == 3
+
+
+def test_agent_with_the_performance_test_learns_far_not_near(library_dir, tmp_path):
+    library = PolicyLibrary.load(library_dir)
+    learner = ScriptedLearner()
+    agent = ContinualAgent("nav2d", library, learner, samples=100, exploration_sigma=0.3,
+                           novelty_episodes=2, seed=3, hindsight_episodes=0)
+    assert agent.config().novelty == "performance" and agent.config().threshold is None
+    far, near = agent.run([FAR, NEAR], episodes=5)
+    assert far.learned and far.detected_after == 3  # burn-in, then a k = 2 window
+    assert len(agent.detector.mean) == 3  # the new entry's own-task statistics
+    assert not near.learned
+    assert agent.hparams()["novelty_detector"]["kind"] == "performance"
+    config = ContinualConfig(novelty="performance", burn_in=2, novelty_quantile=0.1)
+    assert ContinualConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    assert ContinualConfig(threshold=-316.0).novelty == "threshold"
+    assert ContinualConfig().novelty == "performance"
+    for bad, match in [(dict(novelty="performance", margin=3.0), "settings of novelty"),
+                       (dict(novelty="bogus"), "novelty must"), (dict(burn_in=-1), "burn_in"),
+                       (dict(novelty_quantile=0.7), "novelty_quantile")]:
+        with pytest.raises(ValueError, match=match):
+            ContinualConfig(**bad)
+
+
+def test_recipe_detect_only_reports_each_detector(library_dir, tmp_path):
+    targets = tmp_path / "targets.json"
+    targets.write_text(json.dumps([[0, 10], [10.5, 10]]))
+    out = tmp_path / "out"
+    on_disk = load_recipe("continual").main([
+        "--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
+        "--out", str(out), "--trials", "2", "--episodes", "4", "--smoke", "--detect-only",
+        "--novelty-episodes", "2", "--quiet"])
+    assert json.loads((out / "results.json").read_text()) == on_disk
+    validate_results(on_disk, required_methods=["reuse"])
+    assert on_disk["mode"] == "detect_only" and on_disk["config"]["novelty"] == "performance"
+    assert set(on_disk["novelty"]) == {"threshold", "performance"}
+    assert on_disk["novelty"]["performance"]["how"].endswith("source data only")
+    far, near = on_disk["per_target"]
+    assert far["detected_after"] == {"threshold": [2, 2], "performance": [3, 3]}
+    assert near["detected_after"] == {"threshold": [None, None], "performance": [None, None]}
+    assert on_disk["detection"]["performance"] == {"learning_phases": 2, "runs": 4, "rate": 0.5,
+                                                   "detected_after": [3, 3]}
+    assert not (out / "libraries").exists()
+
+
+def test_recipe_novelty_flags(library_dir, tmp_path):
+    recipe = load_recipe("continual")
+    base = ["--domain", "nav2d", "--library", str(library_dir), "--out", str(tmp_path / "o")]
+    assert recipe.parse_args(base).novelty == "performance"
+    assert recipe.parse_args([*base, "--margin", "100"]).novelty == "threshold"
+    assert recipe.parse_args([*base, "--targets", "near"]).targets == "near"
+    for bad in (["--novelty", "performance", "--threshold", "-3"], ["--novelty", "x"],
+                ["--episodes", "2"], ["--novelty-quantile", "0.5"]):
+        with pytest.raises(SystemExit):
+            recipe.parse_args([*base, *bad])
+    assert recipe.family_targets("nav2d", "far")[0] == [dict(t) for t in
+                                                        get_family("nav2d").far_targets]
