@@ -6,8 +6,9 @@ The :class:`ContinualAgent` faces target tasks one after the other with one libr
    (:class:`~torchrl_bpr.baselines.BeliefSelector`: a :class:`~torchrl_bpr.BeliefTransform`
    with ``carry_over=True`` on the target env and :class:`~torchrl_bpr.BPRActorSelector` as the
    policy) plays episodes inside a torchrl :class:`~torchrl.collectors.Collector`.
-2. **Novelty check** after every episode (:class:`NoveltyDetector`): the mean undiscounted
-   return of the last ``window`` (k) episodes of the phase is compared with a threshold.
+2. **Novelty check** after every episode (:class:`PerformanceNoveltyDetector`, the default, or
+   :class:`NoveltyDetector`, ``ContinualConfig.novelty="threshold"``): the mean undiscounted
+   return of the last ``window`` (k) episodes of the phase is compared with a bound.
 3. **Learning phase** when it is below: a new policy is trained on the target task with the
    project's trainer (:class:`TrainerLearner`: TD3, or DQN for CartPole); N transitions of the
    target task are collected under every library policy plus the new one
@@ -36,7 +37,35 @@ avoid. The comparison favours the new policy (its evaluation has no belief to se
 window includes the episode in which the belief settled), so only a clear failure is
 discarded. ``admit_worse=True`` is the paper's unconditional expansion.
 
-Choice of the threshold (:func:`novelty_threshold`, ``TaskFamily.novelty_margin``). The
+The performance test (:class:`PerformanceNoveltyDetector`, ``novelty="performance"``), in the
+spirit of BPR+ (Hernandez-Leal et al. 2016): a reused policy on a task it knows should do about
+as well as at home, where the library measured it. For source j let ``m_j`` and ``s_j`` be the
+mean and standard deviation of policy j's undiscounted return in its own task j (the diagonal
+of BPR's performance model, :func:`torchrl_bpr.harness.performance_model`, ``novelty_episodes``
+episodes per pair), ``j_e`` the source the belief settled on in episode e (its argmax at the
+episode's last step, :func:`settled_source`) and ``U_e`` the episode's return. The first
+``burn_in`` (b = 1) episodes of each reuse phase are not tested: the belief settles in them, and
+a near target's first episode can be poor. After them, a learning phase starts when::
+
+    (1/k) sum_{e in last k} U_e  <  (1/k) sum_{e in last k} [ m_{j_e} - z * sigma_{j_e} ],
+    sigma_j = sqrt(s_j^2 + c^2),
+
+with, from the source tasks only (no target return enters):
+
+- ``c = novelty_spread * (max - min of the [n, n] table of mean returns of every source policy
+  in every source task)`` (``novelty_spread`` = 0.1: BPR's ``auto_eps_u``): how far returns move
+  when the task changes, so that the bound stays below ``m_j`` where the env is deterministic
+  and ``s_j = 0`` (nav2d);
+- ``z = max(-Q_q({(U - m_j) / sigma_j : U an own-task episode of source j, all j}),
+  Phi^{-1}(1 - q))``, ``q = novelty_quantile`` = 0.05: at most a share q of the sources' own
+  episodes lies below its bound, and never fewer standard deviations than a Gaussian's q-point.
+
+A learned entry gets its ``m`` and ``s`` from ``novelty_episodes`` episodes of its policy in its
+task. ``PerformanceNoveltyDetector.record()`` (``results.json``'s ``novelty``) holds the bounds,
+z, c and how they were set.
+
+Choice of the threshold of the earlier test (``novelty="threshold"``, :class:`NoveltyDetector`,
+:func:`novelty_threshold`, ``TaskFamily.novelty_margin``), kept for comparison. The
 reference is ``U_min``, the worst own-task return of the source policies (each policy evaluated
 on the task it was trained for, :func:`own_task_returns`): a reused policy on a target close to
 one of the sources should do about as well as that source's policy does at home, and the least
