@@ -792,6 +792,60 @@ def _config_text(config: dict) -> str:
     return json.dumps(changed) if changed else "defaults (the paper's)"
 
 
+def novelty_section() -> list[str]:
+    """The novelty tests measured without training: learning phases they would start on the
+    near targets (the library suffices) and the far ones."""
+    runs = []
+    for path in sorted(RESULTS.glob("novelty-*/*/results.json")):
+        r = json.loads(path.read_text())
+        r["_dir"] = path.parent.relative_to(DOCS).as_posix()
+        runs.append(r)
+    if not runs:
+        return []
+    order = {d: i for i, d in enumerate(BUILTIN_NAMES)}
+    runs.sort(key=lambda r: (order.get(r["domain"], len(order)), r["target_set"] != "near"))
+    tests = [k for k in ("threshold", "performance") if any(k in r["detection"] for r in runs)]
+    lines = [
+        "## When a learning phase starts: the novelty tests on near and far targets", "",
+        cite(*(_file(r) for r in runs)), "",
+        "`recipes/continual.py --detect-only` plays the reuse episodes of every (target, trial) "
+        "once and replays each novelty test over them (nothing differs between the tests "
+        "before the first learning phase), without training. *threshold*: the mean return of "
+        "the last 2 episodes below U_min - margin (`TaskFamily.novelty_margin`). *performance*: "
+        "after a first episode of burn-in, the mean return of the last 2 episodes below the "
+        "settled source's own-task mean - z x its spread, z and the spread floor set from the "
+        "sources' own returns only (`torchrl_bpr.continual`, docs/concepts.md). On the near "
+        "targets the library suffices (no phase should start); on the far ones every run "
+        "should start one where the library's best policy falls below the sources' own level.",
+        "",
+        "| Domain | targets | " + " | ".join(f"{t} test: phases / runs (episode)" for t in tests)
+        + " | command |",
+        "|---|---|" + "---|" * len(tests) + "---|",
+    ]
+    for r in runs:
+        cells = []
+        for t in tests:
+            d = r["detection"].get(t)
+            if d is None:
+                cells.append("-")
+                continue
+            after = sorted(set(x for x in d["detected_after"] if x is not None))
+            cells.append(f"{d['learning_phases']} / {d['runs']}"
+                         + (f" (after {', '.join(map(str, after))})" if after else ""))
+        lines.append(f"| {display_name(r['domain'])} | {r['target_set']} | " + " | ".join(cells)
+                     + f" | `{r['config']['command']}` |")
+    return lines + [
+        "", "The commands wrote to `/tmp/nov/...`; their files are copied to the folders cited "
+        "above. CartPole's far target -8 is not new to this library: after the first episode the "
+        "policy of source -5 balances there as at home (the per-episode returns in the file), so "
+        "the performance test rightly stays quiet on it, while the threshold test fired there "
+        "only through the first episode in its window. On LunarLander the belief settles on "
+        "source 2, whose own-task return is itself unreliable (its spread in the file's "
+        "`novelty.performance.own_std`), so the performance test's bound lies low and misses "
+        "both far targets; both tests fire on some near targets where the library's reuse "
+        "scores far below the sources' own level.", ""]
+
+
 def belief_rule_section() -> list[str]:
     """The default evidence cap against the paper's exact rule (and a floor), per domain."""
     default, paper, floor = _by_domain("reuse"), _by_domain("paper-rule"), _by_domain("floor")
@@ -838,6 +892,7 @@ def page() -> str:
     lines += observation_model_section()
     lines += belief_rule_section()
     lines += sample_size_section(load("size"))
+    lines += novelty_section()
     lines += continual_section(load("continual"))
     lines += sources_section()
     return "\n".join(lines).rstrip() + "\n"
