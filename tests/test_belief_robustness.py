@@ -45,9 +45,10 @@ class GlitchAt(Transform):
         return tensordict_reset
 
 
-def glitched_rollout(paper_rule: bool, steps: int = 40, glitch_step: int = 1):
+def glitched_rollout(paper_rule: bool, steps: int = 40, glitch_step: int = 1,
+                     library: PolicyLibrary | None = None):
     """The first step's reward is a glitch; the belief is carried over the target's episodes."""
-    library = nav2d_library()
+    library = library or nav2d_library()
     source = 0
     kwargs = {"carry_over": True, **({"evidence_cap": None} if paper_rule else {})}
     env = TransformedEnv(envs.make("nav2d", **envs.get_domain("nav2d").sources[source]))
@@ -69,7 +70,11 @@ def test_one_outlier_reading_does_not_lock_the_belief_by_default():
 
 
 def test_the_papers_exact_rule_stays_available_and_is_locked_by_the_outlier():
-    belief, source = glitched_rollout(paper_rule=True)
+    # Under a Gaussian model (the paper's GP) the glitch costs every task ~1e60 nats, and the
+    # differences between tasks rule the true one out; the committed library's Student's t
+    # scoring costs it only logarithmically, which is part of why it was selected.
+    gaussian = nav2d_library().refit_models("gp", {}, samples=200)
+    belief, source = glitched_rollout(paper_rule=True, library=gaussian)
     assert belief[0, source] == 0  # the glitch ruled the true task out...
     assert (belief[:, source] == 0).all()  # ...for good: the reason the default has a cap
 
