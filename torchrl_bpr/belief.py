@@ -216,6 +216,18 @@ class BeliefTransform(Transform):
         """Drop the carried belief (``carry_over=True``): the next reset sets the prior."""
         self._carried = torch.empty(0, dtype=self.prior.dtype, device=self.prior.device)
 
+    def keep_rows(self, keep: torch.Tensor) -> None:
+        """Keep only the envs ``keep`` (a bool mask or indices over the batch of the last step)
+        in the per-env state the transform holds (the carried belief, the rule-out streaks).
+
+        The harness's episode loop calls it when it drops finished envs from the batch it
+        steps (:func:`torchrl_bpr.rollout.play_episodes`), so each env's state stays its own.
+        """
+        if self._carried.ndim > 1:
+            self._carried = self._carried[keep]
+        if self._exclusion_streak.ndim > 0 and self._exclusion_streak.numel():
+            self._exclusion_streak = self._exclusion_streak[keep]
+
     # -- specs ---------------------------------------------------------------------------
     def _state_specs(self, shape, device) -> dict:
         n, dtype = self.num_tasks, self.prior.dtype

@@ -43,9 +43,12 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import gymnasium as gym
+import numpy as np
 import torch
+from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs import (
+    Compose,
     DoubleToFloat,
     EnvBase,
     ExplorationType,
@@ -53,9 +56,11 @@ from torchrl.envs import (
     SerialEnv,
     TransformedEnv,
 )
+from torchrl.envs.utils import set_exploration_type
 
 from . import envs
 from .baselines.base import FixedSelector, ReuseSelector, policies_of
+from .belief import BeliefTransform
 
 __all__ = [
     "EpisodeEnd",
@@ -142,16 +147,20 @@ def play_episodes(
     seed: int | None = 0,
     record_belief: bool | None = None,
     max_iterations: int | None = None,
+    compact: bool | None = None,
+    model_rows: Literal["all", "live"] = "all",
+    stats: dict | None = None,
 ) -> Iterator[list[EpisodeEnd]]:
     """Play ``episodes`` episodes of ``selector`` on every env of the batched ``env``.
 
-    A generator: after every collector iteration in which episodes ended, it yields their
+    A generator: after every batched step in which episodes ended, it yields their
     :class:`EpisodeEnd` records (in env order), once the selector's ``end_episode`` and
     ``begin_episode`` hooks have run. Stop early by closing it (``break`` out of a ``for``
-    loop, or ``contextlib.closing``): the collector is shut down either way.
+    loop, or ``contextlib.closing``): the loop's resources are released either way.
 
     The selector gets fresh state (``reset``) and its transform, if any, is appended to
     ``env``; the env should be fresh too, so that nothing carries over from another target.
+    The env is used up: build a new one for the next call.
 
     Args:
         env: a batched torchrl env (batch ``[B]``), e.g. :func:`make_batched_env`.
@@ -164,9 +173,47 @@ def play_episodes(
         record_belief: record ``("next", belief)`` at every step (default: when the selector's
             transform has a ``belief_key``).
         max_iterations: a guard against envs that never end (default ``episodes * 100_000``).
+        compact: ``None`` (default): the compacted loop where it applies (the vector backend
+            of :func:`make_batched_env`, a selector with no transform or a
+            :class:`~torchrl_bpr.BeliefTransform`), else the full-batch loop; ``True``
+            requires the compacted loop, ``False`` runs the full-batch one.
+        model_rows: in the compacted loop, ``"all"`` (default): the selector (the policies) and
+            the transform (the observation model) act on every env of the batch, the finished
+            ones frozen, so that each live row's numbers are those of the full-batch loop;
+            ``"live"``: on the live envs only (cheaper models, the same results up to the last
+            bits: see below).
+        stats: a dict the loop fills with ``executed_steps`` (sub-env steps run, all envs
+            together), ``iterations`` (batched steps) and ``compact`` (which loop ran).
+
+    The compacted loop steps, at each batched step, only the sub-envs whose K episodes are not
+    over (an env that finishes its K-th episode leaves the batch; one that finishes an earlier
+    episode is reset and goes on), calling each gymnasium sub-env directly with the
+    conversions torchrl's ``GymWrapper`` applies, the selector on the live rows
+    (:meth:`~torchrl_bpr.baselines.ReuseSelector.select_rows`) and the transform's
+    ``_step`` / ``_reset`` on them. Each env's trajectory does not depend on the others (each
+    sub-env has its own random generator; the policies and the observation model act row by
+    row), and the selector's hooks see the same masks at the same steps, so the records are
+    those of the full-batch loop (the tests check it bit for bit on nav2d and cartpole). The
+    exception is ``selection="sample"`` of :class:`~torchrl_bpr.baselines.BeliefSelector`,
+    whose per-step draws are made for the live rows only: the same distribution, other draws.
+
+    The full-batch loop runs the batch in a torchrl ``Collector`` (one step of every env per
+    iteration) until the slowest env has finished; the envs that are done keep stepping, and
+    those steps are not recorded.
     """
     _check_loop(env, episodes)
+    if model_rows not in ("all", "live"):
+        raise ValueError(f"model_rows must be 'all' or 'live', got {model_rows!r}")
     transform = selector.make_transform()
+    envs_ = None
+    if compact is not False:
+        envs_ = _SubEnvs.of(env) if transform is None or isinstance(
+            transform, BeliefTransform) else None
+        if envs_ is None and compact:
+            raise ValueError("compact=True needs make_batched_env's vector backend and a selector "
+                             "whose transform is None or a BeliefTransform")
+    stats = {} if stats is None else stats
+    stats.update(compact=envs_ is not None, executed_steps=0, iterations=0)
     if transform is not None:
         env = TransformedEnv(env, transform)
     belief_key = getattr(transform, "belief_key", None)
@@ -176,9 +223,25 @@ def play_episodes(
         raise ValueError("record_belief=True but the selector's transform keeps no belief")
     B, K = env.batch_size[0], int(episodes)
     limit = max_iterations if max_iterations is not None else K * 100_000
-
     selector.reset(torch.Size([B]), seed=seed)
     selector.begin_episode(torch.ones(B, dtype=torch.bool))
+    grad = torch.is_grad_enabled()
+    torch.set_grad_enabled(False)  # acting only: no graph through the policies or the model
+    try:
+        if envs_ is not None:
+            yield from _compacted_loop(env, envs_, selector, transform, K, gamma,
+                                       belief_key if record_belief else None, limit, stats,
+                                       model_rows)
+        else:
+            yield from _full_batch_loop(env, selector, K, gamma,
+                                        belief_key if record_belief else None, limit, stats)
+    finally:
+        torch.set_grad_enabled(grad)
+
+
+def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
+    """Every env steps until the slowest has finished (a torchrl ``Collector``)."""
+    B = env.batch_size[0]
     collector = Collector(
         env, selector, frames_per_batch=B, total_frames=-1,
         exploration_type=ExplorationType.DETERMINISTIC, auto_register_policy_transforms=False,
@@ -190,13 +253,13 @@ def play_episodes(
     start = torch.zeros(B, dtype=torch.long)  # iteration of each env's current episode start
     index_log: list[torch.Tensor] = []
     belief_log: list[torch.Tensor] = []
-    grad = torch.is_grad_enabled()
-    torch.set_grad_enabled(False)  # acting only: no graph through the policies or the model
     try:
         for iteration, batch in enumerate(collector):
             if iteration >= limit:
                 raise RuntimeError(f"the episode loop ran {limit} steps without finishing {K} "
                                    "episodes")
+            stats["iterations"] = iteration + 1
+            stats["executed_steps"] += B
             step = batch.reshape(B)
             reward = step.get(("next", "reward")).reshape(B).to(torch.float64)
             done = step.get(("next", "done")).reshape(B)
@@ -205,7 +268,7 @@ def play_episodes(
             acc_disc += torch.where(active, discount * reward, 0.0)
             discount *= gamma
             index_log.append(step.get(selector.policy_index_key).reshape(B))
-            if record_belief:
+            if belief_key is not None:
                 belief_log.append(step.get(("next", belief_key)).reshape(B, -1).to(torch.float64))
             finished = done & active
             if not finished.any():
@@ -213,7 +276,7 @@ def play_episodes(
             rows = finished.nonzero().reshape(-1)
             first = int(start[rows].min())  # one stack of the steps since the oldest start
             indices = torch.stack(index_log[first:])
-            beliefs = torch.stack(belief_log[first:]) if record_belief else None
+            beliefs = torch.stack(belief_log[first:]) if belief_key is not None else None
             ended = []
             for b in rows.tolist():
                 s0 = int(start[b])
@@ -233,8 +296,234 @@ def play_episodes(
             if not (episode < K).any():
                 return
     finally:
-        torch.set_grad_enabled(grad)
         collector.shutdown()
+
+
+def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, limit, stats,
+                    model_rows):
+    """Only the envs whose K episodes are not over step (see :func:`play_episodes`).
+
+    The per-env records (episode, returns, discount, episode start) are kept in live order and
+    shrink with the batch; the policy indices and beliefs go to ``[steps, B]`` buffers, from
+    which each finished episode takes its column. With ``model_rows="all"`` the selector and
+    the transform act on all B rows: a finished env's row stays as it was (its observation,
+    its belief, its last policy choice), and its step is a stand-in (the same observation,
+    reward 0, not done) whose belief update is dropped.
+    """
+    B = env.batch_size[0]
+    all_rows = model_rows == "all"
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()  # one full reset, as the collector makes
+    td = td.exclude(*_DONE_KEYS)
+    rows = torch.arange(B)
+    rows_list = list(range(B))
+    live = torch.ones(B, dtype=torch.bool)
+    episode = torch.zeros(B, dtype=torch.long)
+    acc = torch.zeros(B, dtype=torch.float64)
+    acc_disc = torch.zeros(B, dtype=torch.float64)
+    discount = torch.ones(B, dtype=torch.float64)
+    start = torch.zeros(B, dtype=torch.long)
+    index_buf = torch.full((64, B), -1, dtype=torch.long)
+    belief_buf = None
+    index_key, action_key = selector.policy_index_key, selector.action_key
+    state_keys = [k for k in getattr(transform, "out_keys", ()) if k in td.keys(True, True)]
+    selector.select_rows(None)
+    try:
+        for iteration in range(limit + 1):
+            if iteration >= limit:
+                raise RuntimeError(f"the episode loop ran {limit} steps without finishing {K} "
+                                   "episodes")
+            L = len(rows_list)
+            partial = all_rows and L < B
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                td = selector(td)
+            action = td.get(action_key)
+            sub_next = sub_envs.step(rows_list, action[rows] if partial else action)
+            next_td = _stand_ins(td, sub_next, rows, B) if partial else sub_next
+            if transform is not None:
+                next_td = transform._step(td, next_td)
+                if partial:  # the finished envs' state stays as it was
+                    mask = live.reshape(B, 1)
+                    for key in state_keys:
+                        old, new = td.get(key), next_td.get(key)
+                        next_td.set(key, torch.where(mask.reshape(B, *[1] * (new.ndim - 1)),
+                                                     new, old))
+            stats["iterations"] = iteration + 1
+            stats["executed_steps"] += L
+            reward = sub_next.get("reward").reshape(L).to(torch.float64)
+            done = sub_next.get("done").reshape(L)
+            acc += reward
+            acc_disc += discount * reward
+            discount *= gamma
+            if iteration >= index_buf.shape[0]:  # double the buffers
+                index_buf = torch.cat([index_buf, torch.full_like(index_buf, -1)])
+                if belief_buf is not None:
+                    belief_buf = torch.cat([belief_buf, torch.full_like(belief_buf, math.nan)])
+            index = td.get(index_key).reshape(-1)
+            index_buf[iteration, rows] = index[rows] if partial else index
+            if belief_key is not None:
+                belief = next_td.get(belief_key).reshape(next_td.batch_size[0], -1)
+                belief = (belief[rows] if partial else belief).to(torch.float64)
+                if belief_buf is None:
+                    belief_buf = torch.full((index_buf.shape[0], B, belief.shape[-1]), math.nan,
+                                            dtype=torch.float64)
+                belief_buf[iteration, rows] = belief
+            td = next_td.exclude("reward", *_DONE_KEYS)  # the next step's input
+            if not bool(done.any()):
+                continue
+            pos = done.nonzero().reshape(-1)
+            envs_done = rows[pos]
+            ended = []
+            for p, b in zip(pos.tolist(), envs_done.tolist()):
+                s0 = int(start[p])
+                ended.append(EpisodeEnd(
+                    env=b, episode=int(episode[p]), ret=float(acc[p]),
+                    discounted=float(acc_disc[p]), length=iteration + 1 - s0, first_step=s0,
+                    policy_index=index_buf[s0:iteration + 1, b].clone(),
+                    belief=None if belief_key is None else
+                    belief_buf[s0:iteration + 1, b].clone()))
+            finished = torch.zeros(B, dtype=torch.bool)
+            finished[envs_done] = True
+            selector.end_episode(finished, acc_disc[pos])
+            episode[pos] += 1
+            acc[pos] = 0.0
+            acc_disc[pos] = 0.0
+            discount[pos] = 1.0
+            start[pos] = iteration + 1
+            again = done & (episode < K)  # live order
+            begin = torch.zeros(B, dtype=torch.bool)
+            begin[rows[again]] = True
+            selector.begin_episode(begin)
+            if bool(again.any()):
+                td = _reset_rows(sub_envs, transform, td, begin if all_rows else again,
+                                 rows[again].tolist())
+            keep = ~done | again
+            if not bool(keep.all()):  # envs that played their K episodes leave the batch
+                live[rows[~keep]] = False
+                rows, episode, acc, acc_disc, discount, start = (
+                    x[keep] for x in (rows, episode, acc, acc_disc, discount, start))
+                rows_list = rows.tolist()
+                if not all_rows:
+                    td = td[keep]
+                    if transform is not None and hasattr(transform, "keep_rows"):
+                        transform.keep_rows(keep)
+                    selector.select_rows(rows if rows_list else None)
+            yield ended
+            if not rows_list:
+                return
+    finally:
+        selector.select_rows(None)
+        if not env.is_closed:
+            env.close()
+
+
+#: The done entries of a step: the compacted loop's next input does not carry them.
+_DONE_KEYS = ("done", "terminated", "truncated")
+
+
+def _stand_ins(td, sub_next, rows, B):
+    """The ``[B]`` next step of ``model_rows="all"``: the live envs' step at ``rows``; for the
+    finished envs, their observation again, reward 0 and not done."""
+    out = {}
+    for key in ("observation", "reward", "done", "terminated", "truncated"):
+        value = sub_next.get(key)
+        full = td.get(key) if key == "observation" else value.new_zeros((B, *value.shape[1:]))
+        out[key] = full.index_put((rows,), value)
+    return TensorDict._new_unsafe(out, batch_size=torch.Size([B]))
+
+
+def _reset_rows(sub_envs, transform, td, mask, reset_envs):
+    """``td`` (the next input) with the rows in ``mask`` reset: their sub-env's (``reset_envs``,
+    in row order) reset observation, and what the transform's ``_reset`` sets (the belief)."""
+    L = mask.shape[0]
+    obs = td.get("observation").clone()
+    obs[mask] = sub_envs.reset(reset_envs)
+    if transform is None:
+        td.set("observation", obs)
+        return td
+    reset_td = TensorDict({"observation": obs}, batch_size=[L])
+    td_in = td.clone(False)
+    td_in.set("_reset", mask.reshape(L, 1))
+    reset_td = transform._reset(td_in, reset_td)
+    out = td.clone(False)
+    for key in reset_td.keys(True, True):
+        value = reset_td.get(key)
+        old = td.get(key, None)
+        if old is None or key == "observation":
+            out.set(key, value)
+        else:
+            out.set(key, torch.where(mask.reshape(L, *([1] * (value.ndim - 1))), value, old))
+    return out
+
+
+class _SubEnvs:
+    """The gymnasium sub-envs of :func:`make_batched_env`'s vector backend, stepped one by one
+    for the live rows only, with the conversions of torchrl's ``GymWrapper`` (and
+    ``DoubleToFloat``): the action through the action spec's ``to_numpy``, the observations
+    stacked in the observation space's dtype and read in the spec's, the rewards as the
+    vector env's float64 and then the reward spec's dtype, ``done = terminated | truncated``."""
+
+    def __init__(self, base: GymWrapper, to_float: bool):
+        vec = base._env
+        self.envs = list(vec.envs)
+        self.obs_np_dtype = vec.single_observation_space.dtype
+        self.obs_dtype = base.observation_spec["observation"].dtype
+        self.to_float = to_float and self.obs_dtype == torch.float64
+        self.reward_dtype = base.reward_spec.dtype
+        self.action_spec = base.full_action_spec["action"]
+
+    @classmethod
+    def of(cls, env: EnvBase) -> _SubEnvs | None:
+        """The sub-envs of ``env`` if it is what :func:`make_batched_env` builds, else ``None``."""
+        base, to_float = env, False
+        if isinstance(env, TransformedEnv):
+            transforms = list(env.transform) if isinstance(env.transform, Compose) \
+                else [env.transform]
+            if not all(isinstance(t, DoubleToFloat) for t in transforms):
+                return None
+            base, to_float = env.base_env, bool(transforms)
+        if type(base) is not GymWrapper:
+            return None
+        vec = getattr(base, "_env", None)
+        if not (isinstance(vec, gym.vector.SyncVectorEnv)
+                and vec.autoreset_mode == gym.vector.AutoresetMode.DISABLED):
+            return None
+        if (getattr(base, "wrapper_frame_skip", 1) != 1 or base.info_dict_reader
+                or set(base.observation_spec.keys(True, True)) != {"observation"}
+                or list(base.action_keys) != ["action"] or list(base.reward_keys) != ["reward"]
+                or not isinstance(vec.single_action_space, (gym.spaces.Box, gym.spaces.Discrete))
+                or len(vec.envs) != base.batch_size[0]):
+            return None
+        return cls(base, to_float)
+
+    def _observations(self, observations: list) -> torch.Tensor:
+        obs = torch.as_tensor(np.stack(observations).astype(self.obs_np_dtype, copy=False),
+                              dtype=self.obs_dtype)
+        return obs.to(torch.float32) if self.to_float else obs
+
+    def step(self, rows: list[int], action: torch.Tensor) -> TensorDict:
+        """One step of the sub-envs ``rows`` with ``action`` (``[len(rows), ...]``)."""
+        actions = self.action_spec.to_numpy(action, safe=False)
+        obs, rewards, terminated, truncated = [], [], [], []
+        for b, a in zip(rows, actions):
+            o, r, term, trunc, _ = self.envs[b].step(a)
+            obs.append(o)
+            rewards.append(r)
+            terminated.append(term)
+            truncated.append(trunc)
+        L = len(rows)
+        reward = torch.as_tensor(np.asarray(rewards, dtype=np.float64),
+                                 dtype=self.reward_dtype).reshape(L, 1)
+        term = torch.as_tensor(np.asarray(terminated, dtype=np.bool_)).reshape(L, 1)
+        trunc = torch.as_tensor(np.asarray(truncated, dtype=np.bool_)).reshape(L, 1)
+        return TensorDict._new_unsafe(
+            {"observation": self._observations(obs), "reward": reward, "done": term | trunc,
+             "terminated": term, "truncated": trunc}, batch_size=torch.Size([L]))
+
+    def reset(self, rows: list[int]) -> torch.Tensor:
+        """The reset observations of the sub-envs ``rows`` (``options={}``, as the vector env's
+        partial reset passes)."""
+        return self._observations([self.envs[b].reset(seed=None, options={})[0] for b in rows])
 
 
 def _check_loop(env: EnvBase, episodes: int) -> None:

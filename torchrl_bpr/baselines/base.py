@@ -11,7 +11,10 @@ A reuse method is a TensorDict module (a torchrl policy) that writes ``"policy_i
 
 The per-episode state (the current policy index, gains, belief) lives in the module, one row
 per env of the batch; ``forward`` only reads it, so calling the module (torchrl's collectors
-probe their policy) never changes a choice.
+probe their policy) never changes a choice. The harness's episode loop drops the envs that have
+played their K episodes from the batch it steps: :meth:`ReuseSelector.select_rows` tells the
+module which of its envs the next tensordicts hold, and its state stays full-size (the hooks'
+masks are over all envs).
 
 Examples:
     >>> import torch
@@ -123,6 +126,7 @@ class ReuseSelector(TensorDictModuleBase):
         self.policy_index_key = policy_index_key
         self.action_key = action_key
         self.batch_size: torch.Size | None = None
+        self.rows: torch.Tensor | None = None
 
     @property
     def num_policies(self) -> int:
@@ -136,8 +140,18 @@ class ReuseSelector(TensorDictModuleBase):
     def reset(self, batch_size: torch.Size | Sequence[int], *, seed: int | None = None) -> None:
         """Fresh state for ``batch_size`` envs on new target tasks; ``seed`` seeds its draws."""
         self.batch_size = torch.Size(batch_size)
+        self.rows = None
         self.generator = torch.Generator()
         self.generator.manual_seed(0 if seed is None else int(seed))
+
+    def select_rows(self, rows: torch.Tensor | None) -> None:
+        """The envs the next tensordicts hold: ``[m]`` indices into the (1-D) batch, ascending,
+        or ``None`` for all of them (the default after :meth:`reset`).
+
+        The harness's episode loop steps only the envs whose K episodes are not over; the
+        state keeps one row per env and :meth:`current_index` reads the selected rows.
+        """
+        self.rows = None if rows is None else torch.as_tensor(rows, dtype=torch.long)
 
     def begin_episode(self, mask: torch.Tensor) -> None:
         """Choose the policy of the next episode of the envs where ``mask`` (``[*B]``) is True."""
@@ -162,10 +176,12 @@ class ReuseSelector(TensorDictModuleBase):
                 f"{type(self).__name__}: call reset(batch_size) and begin_episode(mask) before "
                 "acting (the harness does)"
             )
-        if tensordict.batch_size != self.batch_size:
+        expected = self.batch_size if self.rows is None else self.rows.shape
+        if tensordict.batch_size != expected:
             raise ValueError(
-                f"{type(self).__name__} holds state for batch {tuple(self.batch_size)} but got a "
-                f"tensordict of batch {tuple(tensordict.batch_size)}"
+                f"{type(self).__name__} acts for batch {tuple(expected)} (state for "
+                f"{tuple(self.batch_size)}) but got a tensordict of batch "
+                f"{tuple(tensordict.batch_size)}"
             )
 
 
@@ -222,9 +238,10 @@ class EpisodicSelector(ReuseSelector):
 
     def current_index(self, tensordict: TensorDictBase) -> torch.Tensor:
         self._check_state(tensordict)
-        if (self.index < 0).any():
+        index = self.index.clone() if self.rows is None else self.index[self.rows]
+        if (index < 0).any():
             raise RuntimeError(f"{type(self).__name__}: begin_episode was not called for every env")
-        return self.index.clone()
+        return index
 
     def _mask(self, mask: torch.Tensor) -> torch.Tensor:
         if self.batch_size is None:
