@@ -8,13 +8,15 @@
   faster than a :class:`~torchrl.envs.SerialEnv` of ``envs.make`` envs (about 35 us against
   330 us per sub-env step); ``backend="serial"`` builds that instead (the same tasks; the same
   returns on the deterministic nav2d, as the tests check).
-- :func:`play_episodes`: the episode loop. A torchrl ``Collector`` yields one step of every env
-  per iteration (``frames_per_batch = B``); between iterations the loop adds up each env's
-  return, and where an episode ended it calls the method's ``end_episode`` with the discounted
-  return and ``begin_episode`` for the next one (the collector has already reset that env, and
-  its next policy call acts with the new choice), then yields the finished episodes. An env
-  that has finished its K episodes keeps stepping until the slowest env is done; those steps are
-  not recorded. The harness (:func:`run_episodes`) and the continual agent both run it.
+- :func:`play_episodes`: the episode loop. Each batched step acts in the envs whose K episodes
+  are not over (an env that finishes its K-th episode leaves the batch, so the batch shrinks
+  to the slowest env's run instead of stepping every env until the slowest is done); between
+  steps the loop adds up each env's return, and where an episode ended it calls the method's
+  ``end_episode`` with the discounted return and ``begin_episode`` for the next one (the env
+  is reset, and its next policy call acts with the new choice), then yields the finished
+  episodes. The results are bit for bit those of the earlier full-batch loop, a torchrl
+  ``Collector`` over every env (``compact=False`` runs it). The harness (:func:`run_episodes`)
+  and the continual agent both run it.
 - :func:`run_episodes`: K episodes on every env, gathered into an :class:`EpisodeLog`.
 - :func:`evaluate_policies`: every policy on every task, in one batched env.
 - :func:`identification_steps`: steps until a belief trajectory settles on the correct source.
@@ -188,14 +190,24 @@ def play_episodes(
     The compacted loop steps, at each batched step, only the sub-envs whose K episodes are not
     over (an env that finishes its K-th episode leaves the batch; one that finishes an earlier
     episode is reset and goes on), calling each gymnasium sub-env directly with the
-    conversions torchrl's ``GymWrapper`` applies, the selector on the live rows
-    (:meth:`~torchrl_bpr.baselines.ReuseSelector.select_rows`) and the transform's
-    ``_step`` / ``_reset`` on them. Each env's trajectory does not depend on the others (each
-    sub-env has its own random generator; the policies and the observation model act row by
-    row), and the selector's hooks see the same masks at the same steps, so the records are
-    those of the full-batch loop (the tests check it bit for bit on nav2d and cartpole). The
-    exception is ``selection="sample"`` of :class:`~torchrl_bpr.baselines.BeliefSelector`,
-    whose per-step draws are made for the live rows only: the same distribution, other draws.
+    conversions torchrl's ``GymWrapper`` applies, and the transform's ``_step`` / ``_reset``
+    itself. Each env's trajectory does not depend on the others' (each sub-env has its own
+    random generator) and the selector's hooks see the same masks at the same steps as in the
+    full-batch loop. What would differ are the last bits of the models' outputs: a float
+    matrix product gives a row results that depend on the batch size (on nav2d about one row
+    in ten of a GP log-likelihood batch, and a few policy actions in a hundred, change by an
+    ulp between batch sizes). So with ``model_rows="all"`` the policies and the observation
+    model still see all B rows, those of the finished envs frozen (their last observation and
+    belief, their last policy choice, a stand-in step whose update is dropped): every number is
+    then the full-batch loop's (the tests check it bit for bit on nav2d and cartpole), where
+    an env's later choices do not change after it finished: an episodic method's never do;
+    "ours"'s frozen belief keeps its last argmax, which the old loop's continuing belief may
+    leave in the rare run whose belief never settles. ``model_rows="live"`` drops those rows
+    from the model calls too (with :meth:`~torchrl_bpr.baselines.ReuseSelector.select_rows`
+    and :meth:`~torchrl_bpr.BeliefTransform.keep_rows`): cheaper where the observation model
+    dominates, the same results up to those last bits. ``selection="sample"`` of
+    :class:`~torchrl_bpr.baselines.BeliefSelector` draws for the acting rows only under
+    ``"live"``: the same distribution, other draws.
 
     The full-batch loop runs the batch in a torchrl ``Collector`` (one step of every env per
     iteration) until the slowest env has finished; the envs that are done keep stepping, and
@@ -547,6 +559,7 @@ class EpisodeLog:
         episode: ``[B, S]`` episode index of each step, ``-1`` after the last recorded step.
         belief: ``[B, S, n]`` the belief after each step's update (``("next", "belief")``), NaN
             after the last recorded step; ``None`` when the method has no belief transform.
+        executed: sub-env steps the loop ran (``None``: every env stepped S times).
     """
 
     returns: torch.Tensor
@@ -555,6 +568,7 @@ class EpisodeLog:
     policy_index: torch.Tensor
     episode: torch.Tensor
     belief: torch.Tensor | None = None
+    executed: int | None = None
 
     @property
     def steps(self) -> torch.Tensor:
@@ -563,8 +577,9 @@ class EpisodeLog:
 
     @property
     def executed_steps(self) -> int:
-        """Env steps the batch executed: every env steps until the slowest has finished."""
-        return int(self.policy_index.numel())
+        """Sub-env steps the loop executed: the recorded ones in the compacted loop; in the
+        full-batch loop every env steps until the slowest has finished (B * S)."""
+        return int(self.policy_index.numel()) if self.executed is None else int(self.executed)
 
     @property
     def recorded_steps(self) -> int:
@@ -576,12 +591,13 @@ def run_episodes(env: EnvBase, selector: ReuseSelector, episodes: int, **loop) -
     """:func:`play_episodes` to the end, gathered per env: an :class:`EpisodeLog`.
 
     The arguments, and the keyword arguments ``loop`` (``gamma``, ``seed``, ``record_belief``,
-    ``max_iterations``), are those of :func:`play_episodes`.
+    ``max_iterations``, ``compact``, ``model_rows``), are those of :func:`play_episodes`.
     """
     _check_loop(env, episodes)
     B, K = env.batch_size[0], int(episodes)
     ended: list[EpisodeEnd] = []
-    for finished in play_episodes(env, selector, episodes, **loop):
+    stats: dict = {}
+    for finished in play_episodes(env, selector, episodes, stats=stats, **loop):
         ended += finished
     returns = torch.zeros(B, K, dtype=torch.float64)
     discounted = torch.zeros(B, K, dtype=torch.float64)
@@ -603,7 +619,8 @@ def run_episodes(env: EnvBase, selector: ReuseSelector, episodes: int, **loop) -
         if has_belief:
             belief[e.env, steps] = e.belief
     return EpisodeLog(returns=returns, discounted=discounted, lengths=lengths,
-                      policy_index=policy_index, episode=episode_steps, belief=belief)
+                      policy_index=policy_index, episode=episode_steps, belief=belief,
+                      executed=stats["executed_steps"])
 
 
 def evaluate_policies(
@@ -615,6 +632,7 @@ def evaluate_policies(
     gamma: float = 0.99,
     seed: int = 0,
     max_batch: int = 256,
+    compact: bool | None = None,
 ) -> dict[str, torch.Tensor]:
     """Every policy on every task, ``episodes`` episodes each, in one batched env.
 
@@ -632,6 +650,7 @@ def evaluate_policies(
         gamma: discount of ``discounted``.
         seed: seeds the envs.
         max_batch: the largest batch of sub-envs.
+        compact: the episode loop (:func:`play_episodes`).
 
     Returns:
         ``{"returns": [n_tasks, n_policies, episodes], "discounted": [...], "lengths": [...]}``.
@@ -648,7 +667,7 @@ def evaluate_policies(
             index += [j] * copies
     env = make_batched_env(domain, sub_tasks, seed=seed)
     log = run_episodes(env, FixedSelector(policies, index=torch.tensor(index)), per_env,
-                       gamma=gamma, seed=seed)
+                       gamma=gamma, seed=seed, compact=compact)
 
     def arrange(x):  # [pairs * copies, per_env] -> [n_tasks, n_pol, episodes]
         return x.reshape(n_tasks, n_pol, copies * per_env)[..., :episodes]

@@ -81,7 +81,7 @@ METHODS = ("ours", "bpr", "pr_drl", "ops_drl", "oracle")
 
 def performance_model(
     domain: str, library, *, episodes: int = 100, gamma: float = 0.99, seed: int = 0,
-    max_batch: int = 256,
+    max_batch: int = 256, compact: bool | None = None,
 ) -> dict:
     """BPR's table: the discounted return of every source policy on every source task.
 
@@ -90,7 +90,7 @@ def performance_model(
     """
     tasks = [dict(t.params) for t in library.tasks]
     out = evaluate_policies(domain, tasks, library, episodes=episodes, gamma=gamma, seed=seed,
-                            max_batch=max_batch)
+                            max_batch=max_batch, compact=compact)
     d = out["discounted"]
     return {"mean": d.mean(-1), "std": d.std(-1, unbiased=False),
             "undiscounted_mean": out["returns"].mean(-1), "episodes": episodes}
@@ -195,6 +195,7 @@ def reuse_experiment(
     tie_break: str = "random",
     oracle_returns: torch.Tensor | None = None,
     progress: Callable[[str], Any] | None = None,
+    compact: bool | None = None,
 ) -> ReuseRun:
     """Run ``methods`` on every target for ``episodes`` episodes over ``trials`` trials.
 
@@ -224,6 +225,8 @@ def reuse_experiment(
         oracle_returns: ``[n_targets, n_policies, E]`` returns of an earlier oracle evaluation
             of the same targets and library (``ReuseRun.oracle_returns``), to skip it.
         progress: called with a line of text after each stage (the recipes print it).
+        compact: the episode loop of every stage (:func:`~torchrl_bpr.rollout.play_episodes`;
+            ``False``: the full-batch loop, for comparisons; the results are the same).
     """
     say = progress or (lambda _msg: None)
     unknown = [m for m in methods if m not in METHODS]
@@ -240,7 +243,7 @@ def reuse_experiment(
     t0 = time.perf_counter()
     if oracle_returns is None:
         oracle_returns = evaluate_policies(domain, targets, library, episodes=oracle_episodes,
-                                           gamma=gamma, seed=seed + 1)["returns"]
+                                           gamma=gamma, seed=seed + 1, compact=compact)["returns"]
         seconds["oracle_evaluation"] = time.perf_counter() - t0
         say(f"oracle evaluation: {n_targets} targets x {len(library)} policies x "
             f"{oracle_episodes} episodes in {seconds['oracle_evaluation']:.1f}s")
@@ -257,7 +260,7 @@ def reuse_experiment(
     if "bpr" in methods:
         t0 = time.perf_counter()
         performance = performance_model(domain, library, episodes=bpr_model_episodes,
-                                        gamma=gamma, seed=seed + 2)
+                                        gamma=gamma, seed=seed + 2, compact=compact)
         if eps_u == "auto":
             eps = auto_eps_u(performance["mean"])
         elif eps_u is None:
@@ -279,7 +282,8 @@ def reuse_experiment(
             tie_break=tie_break,
         )
         env = make_batched_env(domain, run_tasks, seed=seed)
-        logs[method] = run_episodes(env, selector, episodes, gamma=gamma, seed=seed)
+        logs[method] = run_episodes(env, selector, episodes, gamma=gamma, seed=seed,
+                                    compact=compact)
         seconds[method] = time.perf_counter() - t0
         say(f"{method}: {n_targets} targets x {trials} trials x {episodes} episodes in "
             f"{seconds[method]:.1f}s, mean return {logs[method].returns.mean():.2f}")
@@ -308,8 +312,8 @@ def summarise(run: ReuseRun, *, seed: int | None = None) -> dict[str, dict]:
     ``identification_steps`` per run and ``correct_source_rate`` (the fraction of runs whose
     belief argmax ends on the correct source and stays there); every other method run beside
     "ours" gets ``vs_ours``, the paired bootstrap of ours minus it. Every method also gets
-    ``executed_steps`` (env steps its batch ran) and ``recorded_steps`` (those inside some
-    env's K episodes).
+    ``executed_steps`` (sub-env steps its loop ran) and ``recorded_steps`` (those inside some
+    env's K episodes; the same number in the compacted loop).
     """
     seed = run.config.get("seed", 0) if seed is None else seed
     correct = run.run_correct
@@ -327,7 +331,8 @@ def summarise(run: ReuseRun, *, seed: int | None = None) -> dict[str, dict]:
             summary["identification_steps"] = [None if math.isnan(v) else v for v in ident.tolist()]
             summary["correct_source_rate"] = float((~ident.isnan()).double().mean())
         summary["seconds"] = run.seconds.get(method)
-        # The batch steps finished envs until its slowest env is done: the waste, made visible.
+        # Sub-env steps run against those recorded: equal in the compacted loop; the
+        # full-batch loop steps finished envs until its slowest env is done.
         summary["executed_steps"] = log.executed_steps
         summary["recorded_steps"] = log.recorded_steps
         out[method] = summary
