@@ -96,3 +96,14 @@ def test_td3_step_profile_quick(tmp_path):
     if "skipped" not in result["rows"]["sb3"]:
         assert set(result["ours_over_sb3_time"]) == {
             "collect_ms_per_frame", "sample_ms_per_update", "update_ms", "frame_ms_estimate"}
+
+
+def test_reuse_compaction_quick(tmp_path):
+    out = tmp_path / "rc.json"
+    result = load("reuse_compaction").main(["--quick", "--domains", "nav2d", "--out", str(out)])
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["same_results"] and result["rows"][0]["domain"] == "nav2d"
+    assert row["speedup"]["total"] > 0
+    for method, steps in row["steps_compact"].items():
+        assert steps["executed_steps"] == steps["recorded_steps"], method
+        assert row["steps_full"][method]["executed_steps"] >= steps["executed_steps"]
