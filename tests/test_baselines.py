@@ -296,9 +296,14 @@ def test_docstring_examples(name):
 
 
 def test_the_log_counts_executed_and_recorded_steps():
-    """The batch steps an env that has finished until the slowest is done: both are counted."""
+    """The full-batch loop steps an env that has finished until the slowest is done; the
+    compacted loop (the default) steps only the envs still playing: both are counted."""
     toward = goal_policy((3.0, 0.0))
-    env = make_batched_env("nav2d", [{"goal": (3.0, 0.0)}, {"goal": (6.0, 0.0)}], seed=0)
-    log = run_episodes(env, FixedSelector([toward], index=0), episodes=1)
-    assert log.recorded_steps == int(log.lengths.sum()) < log.executed_steps
-    assert log.executed_steps == 2 * int(log.lengths.max())
+    tasks = [{"goal": (3.0, 0.0)}, {"goal": (6.0, 0.0)}]
+    full = run_episodes(make_batched_env("nav2d", tasks, seed=0), FixedSelector([toward], index=0),
+                        episodes=1, compact=False)
+    assert full.recorded_steps == int(full.lengths.sum()) < full.executed_steps
+    assert full.executed_steps == 2 * int(full.lengths.max())
+    log = run_episodes(make_batched_env("nav2d", tasks, seed=0), FixedSelector([toward], index=0),
+                       episodes=1)
+    assert log.executed_steps == log.recorded_steps == full.recorded_steps
