@@ -8,13 +8,15 @@
   faster than a :class:`~torchrl.envs.SerialEnv` of ``envs.make`` envs (about 35 us against
   330 us per sub-env step); ``backend="serial"`` builds that instead (the same tasks; the same
   returns on the deterministic nav2d, as the tests check).
-- :func:`play_episodes`: the episode loop. A torchrl ``Collector`` yields one step of every env
-  per iteration (``frames_per_batch = B``); between iterations the loop adds up each env's
-  return, and where an episode ended it calls the method's ``end_episode`` with the discounted
-  return and ``begin_episode`` for the next one (the collector has already reset that env, and
-  its next policy call acts with the new choice), then yields the finished episodes. An env
-  that has finished its K episodes keeps stepping until the slowest env is done; those steps are
-  not recorded. The harness (:func:`run_episodes`) and the continual agent both run it.
+- :func:`play_episodes`: the episode loop. Each batched step acts in the envs whose K episodes
+  are not over (an env that finishes its K-th episode leaves the batch, so the batch shrinks
+  to the slowest env's run instead of stepping every env until the slowest is done); between
+  steps the loop adds up each env's return, and where an episode ended it calls the method's
+  ``end_episode`` with the discounted return and ``begin_episode`` for the next one (the env
+  is reset, and its next policy call acts with the new choice), then yields the finished
+  episodes. The results are bit for bit those of the earlier full-batch loop, a torchrl
+  ``Collector`` over every env (``compact=False`` runs it). The harness (:func:`run_episodes`)
+  and the continual agent both run it.
 - :func:`run_episodes`: K episodes on every env, gathered into an :class:`EpisodeLog`.
 - :func:`evaluate_policies`: every policy on every task, in one batched env.
 - :func:`identification_steps`: steps until a belief trajectory settles on the correct source.
@@ -43,9 +45,12 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import gymnasium as gym
+import numpy as np
 import torch
+from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs import (
+    Compose,
     DoubleToFloat,
     EnvBase,
     ExplorationType,
@@ -53,9 +58,11 @@ from torchrl.envs import (
     SerialEnv,
     TransformedEnv,
 )
+from torchrl.envs.utils import set_exploration_type
 
 from . import envs
 from .baselines.base import FixedSelector, ReuseSelector, policies_of
+from .belief import BeliefTransform
 
 __all__ = [
     "EpisodeEnd",
@@ -142,16 +149,20 @@ def play_episodes(
     seed: int | None = 0,
     record_belief: bool | None = None,
     max_iterations: int | None = None,
+    compact: bool | None = None,
+    model_rows: Literal["all", "live"] = "all",
+    stats: dict | None = None,
 ) -> Iterator[list[EpisodeEnd]]:
     """Play ``episodes`` episodes of ``selector`` on every env of the batched ``env``.
 
-    A generator: after every collector iteration in which episodes ended, it yields their
+    A generator: after every batched step in which episodes ended, it yields their
     :class:`EpisodeEnd` records (in env order), once the selector's ``end_episode`` and
     ``begin_episode`` hooks have run. Stop early by closing it (``break`` out of a ``for``
-    loop, or ``contextlib.closing``): the collector is shut down either way.
+    loop, or ``contextlib.closing``): the loop's resources are released either way.
 
     The selector gets fresh state (``reset``) and its transform, if any, is appended to
     ``env``; the env should be fresh too, so that nothing carries over from another target.
+    The env is used up: build a new one for the next call.
 
     Args:
         env: a batched torchrl env (batch ``[B]``), e.g. :func:`make_batched_env`.
@@ -164,9 +175,57 @@ def play_episodes(
         record_belief: record ``("next", belief)`` at every step (default: when the selector's
             transform has a ``belief_key``).
         max_iterations: a guard against envs that never end (default ``episodes * 100_000``).
+        compact: ``None`` (default): the compacted loop where it applies (the vector backend
+            of :func:`make_batched_env`, a selector with no transform or a
+            :class:`~torchrl_bpr.BeliefTransform`), else the full-batch loop; ``True``
+            requires the compacted loop, ``False`` runs the full-batch one.
+        model_rows: in the compacted loop, ``"all"`` (default): the selector (the policies) and
+            the transform (the observation model) act on every env of the batch, the finished
+            ones frozen, so that each live row's numbers are those of the full-batch loop;
+            ``"live"``: on the live envs only (cheaper models, the same results up to the last
+            bits: see below).
+        stats: a dict the loop fills with ``executed_steps`` (sub-env steps run, all envs
+            together), ``iterations`` (batched steps) and ``compact`` (which loop ran).
+
+    The compacted loop steps, at each batched step, only the sub-envs whose K episodes are not
+    over (an env that finishes its K-th episode leaves the batch; one that finishes an earlier
+    episode is reset and goes on), calling each gymnasium sub-env directly with the
+    conversions torchrl's ``GymWrapper`` applies, and the transform's ``_step`` / ``_reset``
+    itself. Each env's trajectory does not depend on the others' (each sub-env has its own
+    random generator) and the selector's hooks see the same masks at the same steps as in the
+    full-batch loop. What would differ are the last bits of the models' outputs: a float
+    matrix product gives a row results that depend on the batch size (on nav2d about one row
+    in ten of a GP log-likelihood batch, and a few policy actions in a hundred, change by an
+    ulp between batch sizes). So with ``model_rows="all"`` the policies and the observation
+    model still see all B rows, those of the finished envs frozen (their last observation and
+    belief, their last policy choice, a stand-in step whose update is dropped): every number is
+    then the full-batch loop's (the tests check it bit for bit on nav2d and cartpole), where
+    an env's later choices do not change after it finished: an episodic method's never do;
+    "ours"'s frozen belief keeps its last argmax, which the old loop's continuing belief may
+    leave in the rare run whose belief never settles. ``model_rows="live"`` drops those rows
+    from the model calls too (with :meth:`~torchrl_bpr.baselines.ReuseSelector.select_rows`
+    and :meth:`~torchrl_bpr.BeliefTransform.keep_rows`): cheaper where the observation model
+    dominates, the same results up to those last bits. ``selection="sample"`` of
+    :class:`~torchrl_bpr.baselines.BeliefSelector` draws for the acting rows only under
+    ``"live"``: the same distribution, other draws.
+
+    The full-batch loop runs the batch in a torchrl ``Collector`` (one step of every env per
+    iteration) until the slowest env has finished; the envs that are done keep stepping, and
+    those steps are not recorded.
     """
     _check_loop(env, episodes)
+    if model_rows not in ("all", "live"):
+        raise ValueError(f"model_rows must be 'all' or 'live', got {model_rows!r}")
     transform = selector.make_transform()
+    envs_ = None
+    if compact is not False:
+        envs_ = _SubEnvs.of(env) if transform is None or isinstance(
+            transform, BeliefTransform) else None
+        if envs_ is None and compact:
+            raise ValueError("compact=True needs make_batched_env's vector backend and a selector "
+                             "whose transform is None or a BeliefTransform")
+    stats = {} if stats is None else stats
+    stats.update(compact=envs_ is not None, executed_steps=0, iterations=0)
     if transform is not None:
         env = TransformedEnv(env, transform)
     belief_key = getattr(transform, "belief_key", None)
@@ -176,9 +235,25 @@ def play_episodes(
         raise ValueError("record_belief=True but the selector's transform keeps no belief")
     B, K = env.batch_size[0], int(episodes)
     limit = max_iterations if max_iterations is not None else K * 100_000
-
     selector.reset(torch.Size([B]), seed=seed)
     selector.begin_episode(torch.ones(B, dtype=torch.bool))
+    grad = torch.is_grad_enabled()
+    torch.set_grad_enabled(False)  # acting only: no graph through the policies or the model
+    try:
+        if envs_ is not None:
+            yield from _compacted_loop(env, envs_, selector, transform, K, gamma,
+                                       belief_key if record_belief else None, limit, stats,
+                                       model_rows)
+        else:
+            yield from _full_batch_loop(env, selector, K, gamma,
+                                        belief_key if record_belief else None, limit, stats)
+    finally:
+        torch.set_grad_enabled(grad)
+
+
+def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
+    """Every env steps until the slowest has finished (a torchrl ``Collector``)."""
+    B = env.batch_size[0]
     collector = Collector(
         env, selector, frames_per_batch=B, total_frames=-1,
         exploration_type=ExplorationType.DETERMINISTIC, auto_register_policy_transforms=False,
@@ -190,13 +265,13 @@ def play_episodes(
     start = torch.zeros(B, dtype=torch.long)  # iteration of each env's current episode start
     index_log: list[torch.Tensor] = []
     belief_log: list[torch.Tensor] = []
-    grad = torch.is_grad_enabled()
-    torch.set_grad_enabled(False)  # acting only: no graph through the policies or the model
     try:
         for iteration, batch in enumerate(collector):
             if iteration >= limit:
                 raise RuntimeError(f"the episode loop ran {limit} steps without finishing {K} "
                                    "episodes")
+            stats["iterations"] = iteration + 1
+            stats["executed_steps"] += B
             step = batch.reshape(B)
             reward = step.get(("next", "reward")).reshape(B).to(torch.float64)
             done = step.get(("next", "done")).reshape(B)
@@ -205,7 +280,7 @@ def play_episodes(
             acc_disc += torch.where(active, discount * reward, 0.0)
             discount *= gamma
             index_log.append(step.get(selector.policy_index_key).reshape(B))
-            if record_belief:
+            if belief_key is not None:
                 belief_log.append(step.get(("next", belief_key)).reshape(B, -1).to(torch.float64))
             finished = done & active
             if not finished.any():
@@ -213,7 +288,7 @@ def play_episodes(
             rows = finished.nonzero().reshape(-1)
             first = int(start[rows].min())  # one stack of the steps since the oldest start
             indices = torch.stack(index_log[first:])
-            beliefs = torch.stack(belief_log[first:]) if record_belief else None
+            beliefs = torch.stack(belief_log[first:]) if belief_key is not None else None
             ended = []
             for b in rows.tolist():
                 s0 = int(start[b])
@@ -233,8 +308,234 @@ def play_episodes(
             if not (episode < K).any():
                 return
     finally:
-        torch.set_grad_enabled(grad)
         collector.shutdown()
+
+
+def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, limit, stats,
+                    model_rows):
+    """Only the envs whose K episodes are not over step (see :func:`play_episodes`).
+
+    The per-env records (episode, returns, discount, episode start) are kept in live order and
+    shrink with the batch; the policy indices and beliefs go to ``[steps, B]`` buffers, from
+    which each finished episode takes its column. With ``model_rows="all"`` the selector and
+    the transform act on all B rows: a finished env's row stays as it was (its observation,
+    its belief, its last policy choice), and its step is a stand-in (the same observation,
+    reward 0, not done) whose belief update is dropped.
+    """
+    B = env.batch_size[0]
+    all_rows = model_rows == "all"
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()  # one full reset, as the collector makes
+    td = td.exclude(*_DONE_KEYS)
+    rows = torch.arange(B)
+    rows_list = list(range(B))
+    live = torch.ones(B, dtype=torch.bool)
+    episode = torch.zeros(B, dtype=torch.long)
+    acc = torch.zeros(B, dtype=torch.float64)
+    acc_disc = torch.zeros(B, dtype=torch.float64)
+    discount = torch.ones(B, dtype=torch.float64)
+    start = torch.zeros(B, dtype=torch.long)
+    index_buf = torch.full((64, B), -1, dtype=torch.long)
+    belief_buf = None
+    index_key, action_key = selector.policy_index_key, selector.action_key
+    state_keys = [k for k in getattr(transform, "out_keys", ()) if k in td.keys(True, True)]
+    selector.select_rows(None)
+    try:
+        for iteration in range(limit + 1):
+            if iteration >= limit:
+                raise RuntimeError(f"the episode loop ran {limit} steps without finishing {K} "
+                                   "episodes")
+            L = len(rows_list)
+            partial = all_rows and L < B
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                td = selector(td)
+            action = td.get(action_key)
+            sub_next = sub_envs.step(rows_list, action[rows] if partial else action)
+            next_td = _stand_ins(td, sub_next, rows, B) if partial else sub_next
+            if transform is not None:
+                next_td = transform._step(td, next_td)
+                if partial:  # the finished envs' state stays as it was
+                    mask = live.reshape(B, 1)
+                    for key in state_keys:
+                        old, new = td.get(key), next_td.get(key)
+                        next_td.set(key, torch.where(mask.reshape(B, *[1] * (new.ndim - 1)),
+                                                     new, old))
+            stats["iterations"] = iteration + 1
+            stats["executed_steps"] += L
+            reward = sub_next.get("reward").reshape(L).to(torch.float64)
+            done = sub_next.get("done").reshape(L)
+            acc += reward
+            acc_disc += discount * reward
+            discount *= gamma
+            if iteration >= index_buf.shape[0]:  # double the buffers
+                index_buf = torch.cat([index_buf, torch.full_like(index_buf, -1)])
+                if belief_buf is not None:
+                    belief_buf = torch.cat([belief_buf, torch.full_like(belief_buf, math.nan)])
+            index = td.get(index_key).reshape(-1)
+            index_buf[iteration, rows] = index[rows] if partial else index
+            if belief_key is not None:
+                belief = next_td.get(belief_key).reshape(next_td.batch_size[0], -1)
+                belief = (belief[rows] if partial else belief).to(torch.float64)
+                if belief_buf is None:
+                    belief_buf = torch.full((index_buf.shape[0], B, belief.shape[-1]), math.nan,
+                                            dtype=torch.float64)
+                belief_buf[iteration, rows] = belief
+            td = next_td.exclude("reward", *_DONE_KEYS)  # the next step's input
+            if not bool(done.any()):
+                continue
+            pos = done.nonzero().reshape(-1)
+            envs_done = rows[pos]
+            ended = []
+            for p, b in zip(pos.tolist(), envs_done.tolist()):
+                s0 = int(start[p])
+                ended.append(EpisodeEnd(
+                    env=b, episode=int(episode[p]), ret=float(acc[p]),
+                    discounted=float(acc_disc[p]), length=iteration + 1 - s0, first_step=s0,
+                    policy_index=index_buf[s0:iteration + 1, b].clone(),
+                    belief=None if belief_key is None else
+                    belief_buf[s0:iteration + 1, b].clone()))
+            finished = torch.zeros(B, dtype=torch.bool)
+            finished[envs_done] = True
+            selector.end_episode(finished, acc_disc[pos])
+            episode[pos] += 1
+            acc[pos] = 0.0
+            acc_disc[pos] = 0.0
+            discount[pos] = 1.0
+            start[pos] = iteration + 1
+            again = done & (episode < K)  # live order
+            begin = torch.zeros(B, dtype=torch.bool)
+            begin[rows[again]] = True
+            selector.begin_episode(begin)
+            if bool(again.any()):
+                td = _reset_rows(sub_envs, transform, td, begin if all_rows else again,
+                                 rows[again].tolist())
+            keep = ~done | again
+            if not bool(keep.all()):  # envs that played their K episodes leave the batch
+                live[rows[~keep]] = False
+                rows, episode, acc, acc_disc, discount, start = (
+                    x[keep] for x in (rows, episode, acc, acc_disc, discount, start))
+                rows_list = rows.tolist()
+                if not all_rows:
+                    td = td[keep]
+                    if transform is not None and hasattr(transform, "keep_rows"):
+                        transform.keep_rows(keep)
+                    selector.select_rows(rows if rows_list else None)
+            yield ended
+            if not rows_list:
+                return
+    finally:
+        selector.select_rows(None)
+        if not env.is_closed:
+            env.close()
+
+
+#: The done entries of a step: the compacted loop's next input does not carry them.
+_DONE_KEYS = ("done", "terminated", "truncated")
+
+
+def _stand_ins(td, sub_next, rows, B):
+    """The ``[B]`` next step of ``model_rows="all"``: the live envs' step at ``rows``; for the
+    finished envs, their observation again, reward 0 and not done."""
+    out = {}
+    for key in ("observation", "reward", "done", "terminated", "truncated"):
+        value = sub_next.get(key)
+        full = td.get(key) if key == "observation" else value.new_zeros((B, *value.shape[1:]))
+        out[key] = full.index_put((rows,), value)
+    return TensorDict._new_unsafe(out, batch_size=torch.Size([B]))
+
+
+def _reset_rows(sub_envs, transform, td, mask, reset_envs):
+    """``td`` (the next input) with the rows in ``mask`` reset: their sub-env's (``reset_envs``,
+    in row order) reset observation, and what the transform's ``_reset`` sets (the belief)."""
+    L = mask.shape[0]
+    obs = td.get("observation").clone()
+    obs[mask] = sub_envs.reset(reset_envs)
+    if transform is None:
+        td.set("observation", obs)
+        return td
+    reset_td = TensorDict({"observation": obs}, batch_size=[L])
+    td_in = td.clone(False)
+    td_in.set("_reset", mask.reshape(L, 1))
+    reset_td = transform._reset(td_in, reset_td)
+    out = td.clone(False)
+    for key in reset_td.keys(True, True):
+        value = reset_td.get(key)
+        old = td.get(key, None)
+        if old is None or key == "observation":
+            out.set(key, value)
+        else:
+            out.set(key, torch.where(mask.reshape(L, *([1] * (value.ndim - 1))), value, old))
+    return out
+
+
+class _SubEnvs:
+    """The gymnasium sub-envs of :func:`make_batched_env`'s vector backend, stepped one by one
+    for the live rows only, with the conversions of torchrl's ``GymWrapper`` (and
+    ``DoubleToFloat``): the action through the action spec's ``to_numpy``, the observations
+    stacked in the observation space's dtype and read in the spec's, the rewards as the
+    vector env's float64 and then the reward spec's dtype, ``done = terminated | truncated``."""
+
+    def __init__(self, base: GymWrapper, to_float: bool):
+        vec = base._env
+        self.envs = list(vec.envs)
+        self.obs_np_dtype = vec.single_observation_space.dtype
+        self.obs_dtype = base.observation_spec["observation"].dtype
+        self.to_float = to_float and self.obs_dtype == torch.float64
+        self.reward_dtype = base.reward_spec.dtype
+        self.action_spec = base.full_action_spec["action"]
+
+    @classmethod
+    def of(cls, env: EnvBase) -> _SubEnvs | None:
+        """The sub-envs of ``env`` if it is what :func:`make_batched_env` builds, else ``None``."""
+        base, to_float = env, False
+        if isinstance(env, TransformedEnv):
+            transforms = list(env.transform) if isinstance(env.transform, Compose) \
+                else [env.transform]
+            if not all(isinstance(t, DoubleToFloat) for t in transforms):
+                return None
+            base, to_float = env.base_env, bool(transforms)
+        if type(base) is not GymWrapper:
+            return None
+        vec = getattr(base, "_env", None)
+        if not (isinstance(vec, gym.vector.SyncVectorEnv)
+                and vec.autoreset_mode == gym.vector.AutoresetMode.DISABLED):
+            return None
+        if (getattr(base, "wrapper_frame_skip", 1) != 1 or base.info_dict_reader
+                or set(base.observation_spec.keys(True, True)) != {"observation"}
+                or list(base.action_keys) != ["action"] or list(base.reward_keys) != ["reward"]
+                or not isinstance(vec.single_action_space, (gym.spaces.Box, gym.spaces.Discrete))
+                or len(vec.envs) != base.batch_size[0]):
+            return None
+        return cls(base, to_float)
+
+    def _observations(self, observations: list) -> torch.Tensor:
+        obs = torch.as_tensor(np.stack(observations).astype(self.obs_np_dtype, copy=False),
+                              dtype=self.obs_dtype)
+        return obs.to(torch.float32) if self.to_float else obs
+
+    def step(self, rows: list[int], action: torch.Tensor) -> TensorDict:
+        """One step of the sub-envs ``rows`` with ``action`` (``[len(rows), ...]``)."""
+        actions = self.action_spec.to_numpy(action, safe=False)
+        obs, rewards, terminated, truncated = [], [], [], []
+        for b, a in zip(rows, actions):
+            o, r, term, trunc, _ = self.envs[b].step(a)
+            obs.append(o)
+            rewards.append(r)
+            terminated.append(term)
+            truncated.append(trunc)
+        L = len(rows)
+        reward = torch.as_tensor(np.asarray(rewards, dtype=np.float64),
+                                 dtype=self.reward_dtype).reshape(L, 1)
+        term = torch.as_tensor(np.asarray(terminated, dtype=np.bool_)).reshape(L, 1)
+        trunc = torch.as_tensor(np.asarray(truncated, dtype=np.bool_)).reshape(L, 1)
+        return TensorDict._new_unsafe(
+            {"observation": self._observations(obs), "reward": reward, "done": term | trunc,
+             "terminated": term, "truncated": trunc}, batch_size=torch.Size([L]))
+
+    def reset(self, rows: list[int]) -> torch.Tensor:
+        """The reset observations of the sub-envs ``rows`` (``options={}``, as the vector env's
+        partial reset passes)."""
+        return self._observations([self.envs[b].reset(seed=None, options={})[0] for b in rows])
 
 
 def _check_loop(env: EnvBase, episodes: int) -> None:
@@ -258,6 +559,7 @@ class EpisodeLog:
         episode: ``[B, S]`` episode index of each step, ``-1`` after the last recorded step.
         belief: ``[B, S, n]`` the belief after each step's update (``("next", "belief")``), NaN
             after the last recorded step; ``None`` when the method has no belief transform.
+        executed: sub-env steps the loop ran (``None``: every env stepped S times).
     """
 
     returns: torch.Tensor
@@ -266,6 +568,7 @@ class EpisodeLog:
     policy_index: torch.Tensor
     episode: torch.Tensor
     belief: torch.Tensor | None = None
+    executed: int | None = None
 
     @property
     def steps(self) -> torch.Tensor:
@@ -274,8 +577,9 @@ class EpisodeLog:
 
     @property
     def executed_steps(self) -> int:
-        """Env steps the batch executed: every env steps until the slowest has finished."""
-        return int(self.policy_index.numel())
+        """Sub-env steps the loop executed: the recorded ones in the compacted loop; in the
+        full-batch loop every env steps until the slowest has finished (B * S)."""
+        return int(self.policy_index.numel()) if self.executed is None else int(self.executed)
 
     @property
     def recorded_steps(self) -> int:
@@ -287,12 +591,13 @@ def run_episodes(env: EnvBase, selector: ReuseSelector, episodes: int, **loop) -
     """:func:`play_episodes` to the end, gathered per env: an :class:`EpisodeLog`.
 
     The arguments, and the keyword arguments ``loop`` (``gamma``, ``seed``, ``record_belief``,
-    ``max_iterations``), are those of :func:`play_episodes`.
+    ``max_iterations``, ``compact``, ``model_rows``), are those of :func:`play_episodes`.
     """
     _check_loop(env, episodes)
     B, K = env.batch_size[0], int(episodes)
     ended: list[EpisodeEnd] = []
-    for finished in play_episodes(env, selector, episodes, **loop):
+    stats: dict = {}
+    for finished in play_episodes(env, selector, episodes, stats=stats, **loop):
         ended += finished
     returns = torch.zeros(B, K, dtype=torch.float64)
     discounted = torch.zeros(B, K, dtype=torch.float64)
@@ -314,7 +619,8 @@ def run_episodes(env: EnvBase, selector: ReuseSelector, episodes: int, **loop) -
         if has_belief:
             belief[e.env, steps] = e.belief
     return EpisodeLog(returns=returns, discounted=discounted, lengths=lengths,
-                      policy_index=policy_index, episode=episode_steps, belief=belief)
+                      policy_index=policy_index, episode=episode_steps, belief=belief,
+                      executed=stats["executed_steps"])
 
 
 def evaluate_policies(
@@ -326,6 +632,7 @@ def evaluate_policies(
     gamma: float = 0.99,
     seed: int = 0,
     max_batch: int = 256,
+    compact: bool | None = None,
 ) -> dict[str, torch.Tensor]:
     """Every policy on every task, ``episodes`` episodes each, in one batched env.
 
@@ -343,6 +650,7 @@ def evaluate_policies(
         gamma: discount of ``discounted``.
         seed: seeds the envs.
         max_batch: the largest batch of sub-envs.
+        compact: the episode loop (:func:`play_episodes`).
 
     Returns:
         ``{"returns": [n_tasks, n_policies, episodes], "discounted": [...], "lengths": [...]}``.
@@ -359,7 +667,7 @@ def evaluate_policies(
             index += [j] * copies
     env = make_batched_env(domain, sub_tasks, seed=seed)
     log = run_episodes(env, FixedSelector(policies, index=torch.tensor(index)), per_env,
-                       gamma=gamma, seed=seed)
+                       gamma=gamma, seed=seed, compact=compact)
 
     def arrange(x):  # [pairs * copies, per_env] -> [n_tasks, n_pol, episodes]
         return x.reshape(n_tasks, n_pol, copies * per_env)[..., :episodes]
