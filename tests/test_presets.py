@@ -185,7 +185,7 @@ def test_continual_on_a_user_family(user_dir, monkeypatch):
     results = load_recipe("continual").main([
         "--domain", SPEC, "--library", "lib", "--out", "continual", "--trials", "1",
         "--episodes", "3", "--smoke", "--frames", "400", "--admit-worse", "--no-scratch",
-        "--no-plots", "--quiet"])
+        "--novelty", "threshold", "--no-plots", "--quiet"])
     validate_results(results, required_methods=["ours", "bpr"])
     assert results["target_params"] == [{"g": 10.0}]
     assert results["config"]["training"]["frames"] == 400

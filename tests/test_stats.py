@@ -82,10 +82,11 @@ def test_validation_reads_old_files_and_checks_the_new_keys():
 
     from torchrl_bpr.harness.results import validate_results
 
-    old = json.loads((Path(__file__).parents[1] / "docs/results/reuse-nav2d/results.json")
+    # reuse-ant was written before the keys existed: still valid
+    old = json.loads((Path(__file__).parents[1] / "docs/results/reuse-ant/results.json")
                      .read_text())
     assert "stderr_over" not in old["methods"]["ours"]
-    validate_results(old)                               # written before the keys: still valid
+    validate_results(old)
     new = json.loads(json.dumps(old))
     new["methods"]["ours"].update(stderr_over="targets", distinct_runs=12)
     validate_results(new)

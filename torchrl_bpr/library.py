@@ -209,11 +209,21 @@ class PolicyLibrary:
             >>> lib.refit_models("gp", {"standardise": True}, samples=20).likelihood_config.standardise
             True
         """
-        model = self.fitted_likelihood(samples, likelihood=likelihood,
-                                       likelihood_config=likelihood_config)
+        return self.use_likelihood(self.fitted_likelihood(
+            samples, likelihood=likelihood, likelihood_config=likelihood_config))
+
+    def use_likelihood(self, model: TransitionLikelihood) -> PolicyLibrary:
+        """Make ``model`` (one task state per library task, in order) the library's
+        observation model, in place: its kind and settings become the library's. Returns
+        ``self``."""
+        kind = next((k for k, cls in LIKELIHOODS.items() if type(model) is cls), None)
+        if kind is None or model.num_tasks != len(self.tasks) or model.signal != self.signal:
+            raise ValueError(f"{type(model).__name__} with {model.num_tasks} tasks is not an "
+                             f"observation model of this library ({len(self.tasks)} tasks, "
+                             f"{self.signal})")
         for j, task in enumerate(self.tasks):
             task.model = model.task_state(j)
-        self.likelihood_kind, self.likelihood_config = likelihood, model.config()
+        self.likelihood_kind, self.likelihood_config = kind, model.config()
         self._likelihood = model
         return self
 

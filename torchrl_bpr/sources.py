@@ -431,7 +431,10 @@ def fit_observation_model(domain: str | TaskFamily, library: PolicyLibrary,
     else:
         kind, config, samples = family.likelihood, family.likelihood_config, training.model_samples
         record = {"setting": "family", "tasks": library.names, "candidate_settings": None}
-    library.refit_models(kind, config, samples=samples)
+    if setting == "selected":
+        library.use_likelihood(selection.model)  # fitted on these samples already
+    else:
+        library.refit_models(kind, config, samples=samples)
     record.update(likelihood=kind, config=library.likelihood_config.to_dict(), samples=samples)
     library.metadata["observation_model"] = record
     if "config" in library.metadata:  # the library's recorded settings stay true

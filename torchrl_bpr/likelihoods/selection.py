@@ -152,6 +152,9 @@ class ModelSelection:
     rate_tolerance: float = 0.01
     tasks: list[str] = field(default_factory=list)
     criterion: str = CRITERION
+    #: The chosen candidate's module, fitted on the first ``fit_samples`` of every task (what
+    #: the library installs; not part of the record).
+    model: Any = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
         """A JSON-friendly record (the library manifest's and results.json's)."""
@@ -236,7 +239,7 @@ def select_model(
     fit = [d[:fit_samples] for d in datasets]
     heldout = [d[fit_samples:stop] for d in datasets]
     m = min(h.shape[0] for h in heldout)
-    scores = []
+    scores, models = [], {}
     fitted: dict = {}  # candidates that differ only in how y is scored share one fit
     for candidate in candidates:
         t0 = time.perf_counter()
@@ -251,6 +254,7 @@ def select_model(
             else:
                 model = cls.from_datasets(signal, fit, config=config)
                 fitted[key] = [model.task_state(j) for j in range(model.num_tasks)]
+            models[candidate.name] = model
             fit_seconds = time.perf_counter() - t0
             with torch.no_grad():
                 lls = [model.log_likelihood(h).double() for h in heldout]  # [m_j, n] each
@@ -287,6 +291,7 @@ def select_model(
     eligible = [i for i in scored if scores[i]["eligible"]]
     chosen = candidates[max(eligible, key=lambda i: (scores[i]["score"], -i))]
     return ModelSelection(chosen=chosen, scores=scores, fit_samples=fit_samples,
+                          model=models[chosen.name],
                           heldout_samples=m, window=window, rate_tolerance=rate_tolerance,
                           tasks=list(task_names or [f"task-{j}" for j in range(len(datasets))]))
 
