@@ -21,12 +21,18 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
-import gymnasium.envs.mujoco as _gym_mujoco
 import numpy as np
-from gymnasium.envs.mujoco.ant_v5 import AntEnv
+from gymnasium.error import DependencyNotInstalled
 from gymnasium.utils import EzPickle
 
 from ._checks import interval, number, vector
+from ._extras import missing_extra
+
+try:
+    import gymnasium.envs.mujoco as _gym_mujoco
+    from gymnasium.envs.mujoco.ant_v5 import AntEnv
+except (ImportError, DependencyNotInstalled) as _err:  # no mujoco (or imageio)
+    raise missing_extra("Ant-Navigation", "mujoco", _err) from _err
 from ._goal import GoalNavigationMixin
 
 __all__ = ["AntNavEnv", "ant_xml_with_gear"]

@@ -17,11 +17,17 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium.envs.mujoco.humanoid_v5 import HumanoidEnv
+from gymnasium.error import DependencyNotInstalled
 from gymnasium.utils import EzPickle
 
 from ._checks import interval, number, vector
+from ._extras import missing_extra
 from ._goal import GoalNavigationMixin
+
+try:
+    from gymnasium.envs.mujoco.humanoid_v5 import HumanoidEnv
+except (ImportError, DependencyNotInstalled) as _err:  # no mujoco (or imageio)
+    raise missing_extra("Humanoid-Navigation", "mujoco", _err) from _err
 
 __all__ = ["HumanoidNavEnv"]
 

@@ -22,11 +22,17 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium.envs.box2d import lunar_lander as _ll
-from gymnasium.envs.box2d.lunar_lander import LunarLander
+from gymnasium.error import DependencyNotInstalled
 from gymnasium.utils import EzPickle
 
 from ._checks import non_negative_int, vector
+from ._extras import missing_extra
+
+try:
+    from gymnasium.envs.box2d import lunar_lander as _ll
+    from gymnasium.envs.box2d.lunar_lander import LunarLander
+except (ImportError, DependencyNotInstalled) as _err:  # no Box2D
+    raise missing_extra("LunarLander", "box2d", _err) from _err
 
 __all__ = ["LunarLanderPowerEnv"]
 

@@ -1,6 +1,6 @@
 """The recipes' figures: mean return per episode with a 95% band, and a belief over time.
 
-matplotlib is optional (``pip install torchrl-bpr[plots]``): without it the functions return
+matplotlib comes with ``pip install -e .``; where it is missing anyway, the functions return
 ``None`` and write nothing. They use the Agg backend, so they run without a display.
 
 Examples:
