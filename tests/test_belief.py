@@ -213,6 +213,7 @@ def test_check_env_specs_single_env():
     assert "belief" in env.observation_spec.keys()
 
 
+@pytest.mark.slow
 def test_parallel_env_inside_outside_and_serial_agree():
     lik = pendulum_likelihood()
     outside = TransformedEnv(ParallelEnv(2, make_pendulum), BeliefTransform(lik))
@@ -247,7 +248,8 @@ def test_collector_auto_resets_restore_the_prior():
     env = TransformedEnv(SerialEnv(2, functools.partial(LinearGaussianEnv, MATRICES[1],
                                                         max_steps=6)), BeliefTransform(lik))
     actor = BPRActorSelector([random_actor(i) for i in range(4)])
-    collector = Collector(env, actor, frames_per_batch=40, total_frames=40)
+    collector = Collector(env, actor, frames_per_batch=40, total_frames=40,
+                          auto_register_policy_transforms=False)
     batch = next(iter(collector))
     collector.shutdown()
     starts = batch["step_count"].squeeze(-1) == 0

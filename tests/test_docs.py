@@ -6,6 +6,7 @@ import doctest
 import importlib
 import importlib.util
 import runpy
+import warnings
 from pathlib import Path
 
 import pytest
@@ -21,10 +22,11 @@ DOCTEST_MODULES = [
     "torchrl_bpr.synthetic",
     "torchrl_bpr._config",
     "torchrl_bpr.likelihoods.gp",
-    "torchrl_bpr.likelihoods.mlp",
+    pytest.param("torchrl_bpr.likelihoods.mlp", marks=pytest.mark.slow),
     "torchrl_bpr.likelihoods.signal",
     "torchrl_bpr.trainers.td3",
     "torchrl_bpr.envs._checks",
+    "torchrl_bpr.envs._extras",
     "torchrl_bpr.envs._factory",
     "torchrl_bpr.presets",
     "torchrl_bpr.presets.family",
@@ -36,9 +38,36 @@ DOCTEST_MODULES = [
 ]
 
 
-@pytest.mark.parametrize("path", TUTORIALS, ids=lambda p: p.name)
+README = DOCS.parent / "README.md"
+
+
+def _no_warnings(caught):
+    """Nothing but third-party deprecations (torch.jit.script, torchrl's WeightUpdaterBase)."""
+    shown = [f"{w.category.__name__} at {w.filename}:{w.lineno}: {w.message}" for w in caught
+             if not issubclass(w.category, DeprecationWarning)]
+    assert not shown, "\n".join(shown)
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow)
+                                  if p.name == "own_task_family.py" else p for p in TUTORIALS],
+                         ids=lambda p: p.name)
 def test_tutorial_runs(path):
-    runpy.run_path(str(path), run_name="__main__")
+    """Each tutorial runs, and without a warning (none of them filters warnings)."""
+    assert "filterwarnings" not in path.read_text()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        runpy.run_path(str(path), run_name="__main__")
+    _no_warnings(caught)
+
+
+def test_readme_snippet_runs_without_warnings(monkeypatch):
+    """The README's first code block (reuse on nav2d in a torchrl Collector) runs quietly."""
+    code = README.read_text().split("```python\n", 1)[1].split("```", 1)[0]
+    monkeypatch.chdir(README.parent)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        exec(compile(code, str(README), "exec"), {"__name__": "readme"})
+    _no_warnings(caught)
 
 
 def test_there_is_a_tutorial():

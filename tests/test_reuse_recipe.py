@@ -120,8 +120,10 @@ def test_reuse_method_subset_and_missing_library(library_dir, targets_file, tmp_
 
 @pytest.mark.slow
 def test_reuse_runs_as_a_script(library_dir, targets_file, tmp_path):
+    # Any warning but a third-party deprecation is an error in the script's run.
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "recipes" / "reuse.py"), "--domain", "nav2d", "--library",
+        [sys.executable, "-W", "error", "-W", "ignore::DeprecationWarning",
+         str(ROOT / "recipes" / "reuse.py"), "--domain", "nav2d", "--library",
          str(library_dir), "--targets", str(targets_file), "--out", str(tmp_path), "--episodes",
          "1", "--trials", "1", "--methods", "ours", "oracle", "--no-plots"],
         capture_output=True, text=True, timeout=300, cwd=ROOT,
@@ -149,6 +151,7 @@ def test_sample_size_refits_and_writes_results(library_dir, targets_file, tmp_pa
 
 
 # -- harness pieces -----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_harness_reproducible_and_paired(library_dir):
     from torchrl_bpr import PolicyLibrary
 

@@ -168,7 +168,7 @@ def play_episodes(
     _check_loop(env, episodes)
     transform = selector.make_transform()
     if transform is not None:
-        env = TransformedEnv(env, transform)
+        env = TransformedEnv(env, transform, auto_unwrap=True)  # one env: env's transforms + it
     belief_key = getattr(transform, "belief_key", None)
     if record_belief is None:
         record_belief = belief_key is not None

@@ -14,12 +14,6 @@ The family: gymnasium's ``Pendulum-v1``, whose constructor takes the gravity ``g
 tasks, a weak gravity (g = 2) and a strong one (g = 20); the targets are close to one of them.
 """
 
-# sphinx_gallery_start_ignore
-import warnings
-
-warnings.filterwarnings("ignore")
-# sphinx_gallery_end_ignore
-
 import importlib.util
 import json
 import os

@@ -15,12 +15,6 @@ The tasks have known linear-Gaussian dynamics ``s' = s + A_j a + noise``, so we 
 task the belief should find.
 """
 
-# sphinx_gallery_start_ignore
-import warnings
-
-warnings.filterwarnings("ignore")
-# sphinx_gallery_end_ignore
-
 import tempfile
 
 import torch

@@ -22,8 +22,8 @@ def missing_extra(family: str, extra: str, err: BaseException) -> MissingExtraEr
     """The error for ``family``'s failed import of its simulator (``err``), naming ``extra``.
 
     Examples:
-        >>> str(missing_extra("LunarLander", "box2d", ImportError("No module named 'Box2D'")))
-        'LunarLander needs box2d: pip install -e ".[box2d]" (in the torchrl-bpr checkout; ...'
+        >>> print(missing_extra("LunarLander", "box2d", ImportError("No module named 'Box2D'")))
+        LunarLander needs box2d: pip install -e ".[box2d]" (in the torchrl-bpr checkout; ...
     """
     return MissingExtraError(
         f'{family} needs {extra}: pip install -e ".[{extra}]" (in the torchrl-bpr checkout; '

@@ -88,7 +88,7 @@ from torchrl.checkpoint import (
 )
 from torchrl.collectors import Collector, Evaluator
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import EnvBase, ExplorationType, TransformedEnv
+from torchrl.envs import EnvBase, ExplorationType
 from torchrl.envs.transforms import RewardSum
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.record.loggers import CSVLogger, Logger, generate_exp_name, get_logger
@@ -491,7 +491,7 @@ def _make_train_env(make_env: Callable[[], EnvBase], seed: int) -> EnvBase:
     env = make_env()
     if _EPISODE_REWARD not in env.observation_spec.keys():
         # RewardSum only feeds the training-return log; it is not stored in the replay buffer.
-        env = TransformedEnv(env, RewardSum())
+        env = env.append_transform(RewardSum())  # a TransformedEnv gets it appended: no nesting
     env.set_seed(seed)
     return env
 
