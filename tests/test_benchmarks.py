@@ -6,6 +6,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
 
 
@@ -38,6 +40,7 @@ def test_belief_update_student_t_quick(tmp_path):
         assert r["max_abs_ll_error"] < 1e-3
 
 
+@pytest.mark.slow
 def test_reuse_loop_quick(tmp_path):
     out = tmp_path / "rl.json"
     load("reuse_loop").main(["--quick", "--out", str(out)])
@@ -61,6 +64,7 @@ def test_reuse_loop_quick(tmp_path):
             assert 0 <= r["fixed_policy_index"] < r["n"]
 
 
+@pytest.mark.slow
 def test_td3_throughput_quick(tmp_path):
     import math
 

@@ -269,6 +269,7 @@ def test_a_new_policy_worse_than_the_reuse_it_replaces_is_discarded(library_dir,
     assert agent.run_target(FAR, episodes=3).new_entry == 2
 
 
+@pytest.mark.slow
 def test_trainer_learner_trains_on_until_solved():
     cfg = TD3Config(total_frames=200, init_random_frames=100, frames_per_batch=100,
                     checkpoint_every=100, batch_size=16, num_cells=(8,), eval_every=200,
@@ -298,6 +299,7 @@ def test_trainer_learner_reports_training_time_summed_over_resumes(tmp_path):
 
 
 # -- the recipe ---------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_recipe_end_to_end_on_nav2d(library_dir, tmp_path):
     targets = tmp_path / "targets.json"
     targets.write_text(json.dumps([[0, 10]]))
@@ -335,6 +337,7 @@ def test_recipe_end_to_end_on_nav2d(library_dir, tmp_path):
         assert (out / "returns.png").is_file()
 
 
+@pytest.mark.slow
 def test_recipe_without_scratch(library_dir, tmp_path):
     targets = tmp_path / "targets.json"
     targets.write_text(json.dumps([[0, 10]]))
@@ -363,6 +366,7 @@ def test_recipe_without_scratch(library_dir, tmp_path):
     assert any("100% of runs (100% discarded the new policy)" in line for line in page)
 
 
+@pytest.mark.slow
 def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rule(
         library_dir, tmp_path, monkeypatch, capsys):
     """Ant and Humanoid have no solved rule: with --max-frames above --frames, a learning phase

@@ -392,6 +392,7 @@ def test_mlp_can_fit_without_the_steps_that_end_episodes():
         model.fit_task(data[done[:, 0]])
 
 
+@pytest.mark.slow
 def test_mlp_huber_fit_resists_rare_huge_targets():
     # 1% of the targets carry a +1000 bonus (as Humanoid's goal reward): MSE spends the fit on
     # them and leaves the everyday targets poorly fitted; Huber fits those far better.

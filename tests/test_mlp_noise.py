@@ -56,6 +56,7 @@ def _noisy_identity(n, seed):
     return x, x[:, :1] + std * torch.randn(n, 1, generator=g), std
 
 
+@pytest.mark.slow
 def test_heteroscedastic_variance_tracks_input_dependent_noise():
     sig = TransitionSignal(1, 1, targets=("reward",))
     x, y, _ = _noisy_identity(1000, seed=0)

@@ -107,6 +107,7 @@ def test_gp_config_refuses_bad_new_settings():
         gp.expand(partial)
 
 
+@pytest.mark.slow
 def test_selection_leaves_the_paper_gp_on_small_scale_targets():
     cands = default_candidates("gp")
     choice = select_model(SIG, datasets(), cands, fit_samples=80, heldout_samples=80,
@@ -142,6 +143,7 @@ def test_a_model_that_identifies_less_is_left_out_however_high_its_density():
     json.dumps(record)  # the record is JSON
 
 
+@pytest.mark.slow
 def test_selection_is_deterministic_and_reads_no_target():
     a = select_model(SIG, datasets(), default_candidates("gp"), fit_samples=80,
                      heldout_samples=40).to_dict()
@@ -185,6 +187,7 @@ def test_refit_models_keeps_policies_and_changes_only_the_models():
         lib.refit_models("gp", {}, samples=61)
 
 
+@pytest.mark.slow
 def test_fit_observation_model_records_the_choice_and_round_trips(tmp_path):
     lib = toy_library(samples=60)
     training = SourceTraining(frames=1000, samples=60, model_samples=30)

@@ -145,6 +145,7 @@ def test_resolver_errors_name_the_module_and_attribute(tmp_path, monkeypatch):
 
 
 # -- every recipe on the user's family ----------------------------------------------------------
+@pytest.mark.slow
 def test_train_sources_on_a_user_family(user_dir):
     library = PolicyLibrary.load(user_dir / "lib")
     assert library.domain == SPEC  # a later recipe call resolves it again
@@ -157,6 +158,7 @@ def test_train_sources_on_a_user_family(user_dir):
     assert len(results["cross_task_returns"]["mean_return"]) == 2
 
 
+@pytest.mark.slow
 def test_reuse_on_a_user_family(user_dir, monkeypatch):
     monkeypatch.chdir(user_dir)
     results = load_recipe("reuse").main(["--domain", SPEC, "--library", "lib", "--out", "out",
@@ -172,6 +174,7 @@ def test_reuse_on_a_user_family(user_dir, monkeypatch):
                                                          "pendulum-gravity-1"]
 
 
+@pytest.mark.slow
 def test_sample_size_on_a_user_family(user_dir, monkeypatch):
     monkeypatch.chdir(user_dir)
     results = load_recipe("sample_size").main(["--domain", SPEC, "--library", "lib", "--out",
@@ -180,6 +183,7 @@ def test_sample_size_on_a_user_family(user_dir, monkeypatch):
     assert "correct_source_rate" in results["methods"]["ours_n60"]
 
 
+@pytest.mark.slow
 def test_continual_on_a_user_family(user_dir, monkeypatch):
     monkeypatch.chdir(user_dir)
     results = load_recipe("continual").main([
@@ -197,6 +201,7 @@ def test_continual_on_a_user_family(user_dir, monkeypatch):
     assert all(name.startswith("pendulum-gravity-learned-") for name in learned)
 
 
+@pytest.mark.slow
 def test_model_check_on_a_user_family(user_dir, monkeypatch):
     monkeypatch.chdir(user_dir)
     result = load_recipe("model_check").main(["--library", "lib", "--count", "50"])

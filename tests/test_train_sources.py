@@ -8,6 +8,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
 import torch
 
 import torchrl_bpr.envs as envs
@@ -25,6 +26,7 @@ def load_recipe():
     return module
 
 
+@pytest.mark.slow
 def test_train_sources_smoke_and_resume(tmp_path):
     recipe = load_recipe()
     out = tmp_path / "zoo" / "nav2d"
@@ -78,6 +80,7 @@ def test_train_sources_smoke_and_resume(tmp_path):
     assert [s["heldout"] for s in restored["sources"]] == [s["heldout"] for s in results["sources"]]
 
 
+@pytest.mark.slow
 def test_cartpole_smoke_uses_dqn(tmp_path):
     recipe = load_recipe()
     out = tmp_path / "cartpole"
@@ -89,6 +92,7 @@ def test_cartpole_smoke_uses_dqn(tmp_path):
     assert library.signal.discrete and library[0].params == {"force": -5.0}
 
 
+@pytest.mark.slow
 def test_reseeded_source_trains_in_its_own_work_dir(tmp_path, monkeypatch):
     recipe = load_recipe()
     nav2d = get_family("nav2d")
@@ -104,6 +108,7 @@ def test_reseeded_source_trains_in_its_own_work_dir(tmp_path, monkeypatch):
     assert [s["seed"] for s in results["sources"]] == [0, 1007]
 
 
+@pytest.mark.slow
 def test_a_library_saved_without_transitions_is_remade_by_sampling_and_fitting(tmp_path):
     recipe = load_recipe()
     out = tmp_path / "nav2d"

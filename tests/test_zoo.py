@@ -35,7 +35,8 @@ def rollouts(domain, params, policy, episodes, seed):
     return out
 
 
-@pytest.mark.parametrize("domain", sorted(COMMITTED))
+@pytest.mark.parametrize("domain", [pytest.param(d, marks=pytest.mark.slow) if d == "lunarlander"
+                                    else d for d in sorted(COMMITTED)])
 def test_committed_library_policies_solve_their_tasks(domain):
     path = ZOO / domain
     assert (path / "manifest.json").exists(), (
@@ -89,7 +90,8 @@ def test_model_check_recipe_on_committed_library(tmp_path, capsys):
     assert exit_info.value.code == 2 and "[1990, 2040)" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("domain", ["nav2d", "cartpole", "lunarlander"])
+@pytest.mark.parametrize("domain", ["nav2d", "cartpole",
+                                    pytest.param("lunarlander", marks=pytest.mark.slow)])
 def test_model_check_readme_command_on_every_committed_library(domain, capsys):
     """``python recipes/model_check.py --library zoo/D`` with its defaults: every stored
     transition past the model's samples, each task's own model most likely on most of them."""
