@@ -227,7 +227,7 @@ def play_episodes(
     stats = {} if stats is None else stats
     stats.update(compact=envs_ is not None, executed_steps=0, iterations=0)
     if transform is not None:
-        env = TransformedEnv(env, transform)
+        env = TransformedEnv(env, transform, auto_unwrap=True)  # one env: env's transforms + it
     belief_key = getattr(transform, "belief_key", None)
     if record_belief is None:
         record_belief = belief_key is not None
