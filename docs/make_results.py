@@ -705,7 +705,8 @@ def observation_model_section() -> list[str]:
         "squared scale 0.01, 50k samples) was chosen after looking at these targets. "
         + over_sentence([(display_name(d), r, r["methods"]["ours"]) for d, r in rows]), "",
         "| Domain | model | N per task | ours | paper's ours | oracle | ours vs oracle | "
-        "correct source | identification steps (median) | ours > BPR |",
+        "correct source | identification steps (median) | ours > BPR > max(PR-DRL, OPS-DRL) "
+        "(the paper's ranking) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for domain, r in rows:
@@ -717,8 +718,10 @@ def observation_model_section() -> list[str]:
         record = r.get("observation_model") or {}
         n = record.get("samples", "-")
         mode = record.get("gp_mode")
-        bpr = m.get("bpr")
-        beats = "-" if bpr is None else ("yes" if ours["mean_return"] > bpr["mean_return"] else "no")
+        others = [m.get(k) for k in ("bpr", "pr_drl", "ops_drl")]
+        beats = "-" if None in others else (
+            "yes" if ours["mean_return"] > others[0]["mean_return"] > max(
+                others[1]["mean_return"], others[2]["mean_return"]) else "no")
         lines.append(
             f"| {display_name(domain)} | {_SETTING_NAMES[_model_setting(r)]}"
             + (f" ({mode} GP)" if mode == "fast" else "") + f" | {n} | {pm(r, ours)} | "
