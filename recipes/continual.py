@@ -49,6 +49,7 @@ from torchrl_bpr import envs
 from torchrl_bpr.continual import DEFAULT_WINDOW, ContinualConfig
 from torchrl_bpr.harness import cli, continual, reuse_experiment
 from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.harness.plots import continual_figures
 from torchrl_bpr.harness.results import load_library, load_targets, write_results, wrote_line
 from torchrl_bpr.presets import domain_help
 from torchrl_bpr.sources import source_learner
@@ -256,9 +257,8 @@ def main(argv=None) -> dict:
         oracle_episodes=args.oracle_episodes, scratch=not args.no_scratch, smoke=args.smoke,
         threads=args.threads, command=cli.command_line("recipes/continual.py", argv),
         detector=detector)
-    figure = None if args.no_plots else continual.plot_returns(args.out / "returns.png",
-                                                               results, trials, fixed_run)
-    results["figures"] = {} if figure is None else {"returns": figure.name}
+    figures = {} if args.no_plots else continual_figures(results, args.out)
+    results["figures"] = {k: v.name for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start
     path = write_results(results, args.out,
                          required_methods=list(continual.table_methods(not args.no_scratch)))

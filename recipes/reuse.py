@@ -35,7 +35,7 @@ from torchrl_bpr.harness import (
     summarise,
 )
 from torchrl_bpr.harness.cli import arg
-from torchrl_bpr.harness.plots import plot_reuse
+from torchrl_bpr.harness.plots import BELIEF_EPISODES, reuse_figures
 from torchrl_bpr.harness.results import (
     belief_record,
     format_reuse_tables,
@@ -99,7 +99,7 @@ class Args:
     #: The belief plot: which target's (trial 0; nav2d's (-8.5, 9) is off its source) and how
     #: many episodes (identification happens early).
     BELIEF_PLOT_TARGET: ClassVar[int] = 2
-    BELIEF_PLOT_EPISODES: ClassVar[int] = 2
+    BELIEF_PLOT_EPISODES: ClassVar[int] = BELIEF_EPISODES
 
     def validate(self, parser) -> "Args":
         manifest = cli.check_library(parser, self.domain, self.library)
@@ -159,10 +159,9 @@ def main(argv=None) -> dict:
     if "ours" in run.logs:
         results["belief_example"], files["beliefs.pt"] = belief_record(run, library,
                                                                        args.belief_target)
-    figures = {} if args.no_plots else plot_reuse(
-        run, methods, args.out, belief_target=args.belief_target,
-        belief_episodes=Args.BELIEF_PLOT_EPISODES, source_names=library.names)
-    results["figures"] = {k: str(v.name) for k, v in figures.items() if v is not None}
+    figures = {} if args.no_plots else reuse_figures(
+        results, args.out, belief_episodes=Args.BELIEF_PLOT_EPISODES)
+    results["figures"] = {k: v.name for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start
     path = write_results(results, args.out, files=files, required_methods=args.methods)
 

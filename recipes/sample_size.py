@@ -23,7 +23,7 @@ import torch
 
 from torchrl_bpr.harness import RUN_MODELS, cli, run_observation_model, sample_size_experiment
 from torchrl_bpr.harness.cli import arg
-from torchrl_bpr.harness.plots import plot_returns
+from torchrl_bpr.harness.plots import sample_size_figures
 from torchrl_bpr.harness.results import (
     format_sample_size_tables,
     load_library,
@@ -106,10 +106,8 @@ def main(argv=None) -> dict:
         sizes=args.sizes, library_path=args.library, threads=args.threads,
         command=cli.command_line("recipes/sample_size.py", argv),
         observation_model=model_record)
-    figure = None if args.no_plots else plot_returns(
-        methods, args.out / "returns.png", title=f"{args.domain}: sample size",
-        names={f"ours_n{n}": f"N = {n}" for n in args.sizes})
-    results["figures"] = {} if figure is None else {"returns": figure.name}
+    figures = {} if args.no_plots else sample_size_figures(results, args.out)
+    results["figures"] = {k: v.name for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start
     path = write_results(results, args.out,
                          required_methods=[f"ours_n{n}" for n in args.sizes])

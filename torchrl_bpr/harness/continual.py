@@ -15,8 +15,8 @@ trials (each followed by a replay of its grown library, and the scratch baseline
 - :func:`run_trials`: the agent's T runs over the targets, their replays and scratch
   (:class:`ContinualTrials`).
 - :func:`continual_results`: ``results.json`` (``docs/results_format.md``, "Continual
-  learning"); :func:`plot_returns`: its figure; :func:`format_tables`: Table 5 and the
-  per-target detail.
+  learning"; its figure is :func:`torchrl_bpr.harness.plots.continual_figures`, drawn from
+  it); :func:`format_tables`: Table 5 and the per-target detail.
 
 Examples:
     >>> import torch
@@ -58,7 +58,6 @@ from ..library import PolicyLibrary
 from ..presets import SourceTraining
 from ..rollout import evaluate_policies
 from ..trainers._common import derive_seed
-from .plots import plot_continual
 from .protocol import ReuseRun, run_info, summarise
 from .results import format_method_table, format_row_table, target_params, target_vectors
 from .stats import compare_runs, distinct_runs, standard_error, summarise_returns
@@ -75,7 +74,6 @@ __all__ = [
     "format_tables",
     "novelty",
     "novelty_detectors",
-    "plot_returns",
     "run_trials",
     "stop_at_threshold",
     "table_methods",
@@ -418,7 +416,8 @@ def continual_methods(trials: ContinualTrials, fixed_run: ReuseRun, *, seed: int
     return methods
 
 
-def _per_target(runs: list[list[TargetRun]], vectors: list, methods: dict) -> list[dict]:
+def _per_target(runs: list[list[TargetRun]], vectors: list, methods: dict,
+                bpr_returns: torch.Tensor) -> list[dict]:
     out = []
     for i, vec in enumerate(vectors):
         row = runs[i]
@@ -432,6 +431,7 @@ def _per_target(runs: list[list[TargetRun]], vectors: list, methods: dict) -> li
             "new_policy_eval_return": [run.learning[0]["eval_return"] if run.learning else None
                                        for run in row],
             "library_size_after": [run.library_size_after for run in row],
+            "bpr_returns": bpr_returns[i].tolist(),  # [trials][K], the figure's BPR curve
         })
     return out
 
@@ -492,23 +492,13 @@ def continual_results(domain: str, targets: Sequence[dict], trials: ContinualTri
         "threshold": threshold,
         **({"novelty": detector.record()} if detector is not None else {}),
         "own_task_returns": own_returns.tolist(),
-        "per_target": _per_target(trials.runs, vectors, methods),
+        "per_target": _per_target(trials.runs, vectors, methods, fixed_run.returns("bpr")),
         "runs": [{"trial": r, **run.summary()} for per_target in trials.runs
                  for r, run in enumerate(per_target)],
         "replay": _replay(trials, vectors),
         "fixed_library": run_info(fixed_run),
         "events": trials.events,
     }
-
-
-def plot_returns(path: Path, results: dict, trials: ContinualTrials,
-                 fixed_run: ReuseRun) -> Path | None:
-    """``returns.png``: return per episode per target, ours, BPR and scratch (when run), the
-    learning phases marked (:func:`~torchrl_bpr.harness.plots.plot_continual`)."""
-    return plot_continual(
-        path, results["domain"], results["targets"], trials.ours, fixed_run.returns("bpr"),
-        trials.scratch if results["config"]["scratch"] else None,
-        [t["detected_after"] for t in results["per_target"]], episodes=results["episodes"])
 
 
 def table_methods(scratch: bool = True) -> tuple[str, ...]:
