@@ -27,7 +27,7 @@ The comparison, as Table 5 (the *final* received return, episode K):
 
 Writes ``OUT/results.json`` (``docs/results_format.md``: the common keys plus
 ``per_target``, ``runs``, ``events``), ``OUT/returns.png`` (return per episode per target, the
-learning phases marked), ``OUT/logs/trial-<r>/`` (torchrl CSV logs and ``events.jsonl``),
+learning phases marked; ``python recipes/replot.py OUT`` redraws it from ``results.json``), ``OUT/logs/trial-<r>/`` (torchrl CSV logs and ``events.jsonl``),
 ``OUT/libraries/trial-<r>/`` (each grown library) and trainer checkpoints under ``--work``
 (default ``OUT/work``), from which an interrupted run resumes its training.
 

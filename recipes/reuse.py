@@ -11,8 +11,9 @@ oracle's hindsight choice, also the *correct source* of the target) and, for BPR
 policy on every source task (its episodic-return observation model).
 
 Writes ``OUT/results.json`` (``docs/results_format.md``), ``OUT/returns.png`` (mean return
-per episode, 95% bootstrap band), ``OUT/belief.png`` (the method's belief over time on one
-target), ``OUT/beliefs.pt`` (every run's belief trajectory; written before ``results.json``,
+per episode, 95% bootstrap band), ``OUT/belief.png`` (the method's belief on trial 0 of one
+target, from the prior, with the identification step), both drawn from ``results.json``
+(``python recipes/replot.py OUT`` redraws them), ``OUT/beliefs.pt`` (every run's belief trajectory; written before ``results.json``,
 which records its sha256: read it with ``torchrl_bpr.harness.results.read_results_file``)
 and prints a table like Table 1.
 The library defaults to ``zoo/<domain>``, written by ``recipes/train_sources.py``.

@@ -11,7 +11,7 @@ each target's correct source.
 
 Writes ``OUT/results.json`` (``docs/results_format.md``; methods ``ours_n<N>`` and
 ``oracle``, plus ``sample_sizes``), ``OUT/returns.png`` (mean return per episode per N, 95%
-band) and prints a table like Table 2. The library (default ``zoo/<domain>``) must store at
+bootstrap band over the runs; ``python recipes/replot.py OUT`` redraws it) and prints a table like Table 2. The library (default ``zoo/<domain>``) must store at
 least max(N) transitions per task (``recipes/train_sources.py --samples``).
 """
 

@@ -21,7 +21,7 @@ pytestmark = pytest.mark.skipif(not plots.HAS_MATPLOTLIB, reason="matplotlib is 
 
 
 def load_recipe(name: str):
-    spec = importlib.util.spec_from_file_location(f"plots_recipe_{name}",
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}",
                                                   ROOT / "recipes" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
