@@ -138,10 +138,13 @@ def test_sample_size_refits_and_writes_results(library_dir, targets_file, tmp_pa
     recipe = load_recipe("sample_size")
     argv = ["--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets_file),
             "--sizes", "20", "60", "--out", str(tmp_path), "--episodes", "2", "--trials", "2",
-            "--oracle-episodes", "1", "--quiet", "--no-plots"]
+            "--oracle-episodes", "1", "--quiet"]
     results = recipe.main(argv)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     validate_results(on_disk, required_methods=["ours_n20", "ours_n60", "oracle"])
+    if importlib.util.find_spec("matplotlib") is not None:  # drawn from results.json
+        assert on_disk["figures"] == {"returns": "returns.png"}
+        assert (tmp_path / "returns.png").read_bytes()[:4] == b"\x89PNG"
     assert on_disk["recipe"] == "sample_size" and on_disk["sample_sizes"] == [20, 60]
     assert results["methods"]["ours_n60"]["num_samples"] == 60
     # N = all stored samples is the library's own model: the reuse recipe's "ours".
