@@ -21,7 +21,7 @@ from .likelihoods.base import TransitionLikelihood
 #: paper's rule (docs/results.md, "protection against one bad reading"). ``None`` is the
 #: paper's exact rule.
 DEFAULT_EVIDENCE_CAP = 100.0
-#: The rule-out warning: for this many steps in a row, a task with probability 0 ...
+#: The rule-out warning is raised when, for this many steps in a row, a task with probability 0 ...
 EXCLUSION_PATIENCE = 20
 #: ... explains the transition better than every task with positive probability by this many nats.
 EXCLUSION_MARGIN = 2.3  # a likelihood ratio of 10 a step
@@ -109,11 +109,6 @@ class BeliefTransform(Transform):
         on_nonfinite: ``"raise"`` (default) raises on NaN or inf in the transition; ``"skip"``
             warns and leaves the belief of that env unchanged for the step.
 
-    The action is scored as the env applies it: a continuous action outside the action spec's
-    box is projected into it (gymnasium's and MuJoCo's envs clip out-of-range actions), and a
-    discrete action must be a valid one-hot or index. With a prior that gives some tasks
-    probability 0, a warning is raised (once) when, for :data:`EXCLUSION_PATIENCE` steps in a
-    row, tasks with probability 0 explain the transitions better than every task left.
         carry_over: keep each env's belief across episode ends (the paper's Algorithm 1 sets
             the prior once per target task, before its K episodes). A full reset
             (``env.reset()`` without a ``"_reset"`` mask) or :meth:`forget` starts from the prior
@@ -121,6 +116,12 @@ class BeliefTransform(Transform):
             (``maybe_reset``) hide the previous state from ``_reset``. Inside ``ParallelEnv``
             workers each worker carries its own; :meth:`forget` there does not reach them.
         dtype: dtype of the belief (float64 keeps long products exact).
+
+    The action is scored as the env applies it: a continuous action outside the action spec's
+    box is projected into it (gymnasium's and MuJoCo's envs clip out-of-range actions), and a
+    discrete action must be a valid one-hot or index. With a prior that gives some tasks
+    probability 0, a warning is raised (once) when, for :data:`EXCLUSION_PATIENCE` steps in a
+    row, tasks with probability 0 explain the transitions better than every task left.
 
     The transform reads the observation at t from the root tensordict, after all transforms,
     and the next observation from the base env's output, after the inner transforms only: keep

@@ -663,7 +663,7 @@ class ContinualConfig(Config):
     """
 
     novelty: str | None = None
-    """The novelty test: ``"performance"`` (:class:`PerformanceNoveltyDetector`, the reused
+    """The novelty test, ``"performance"`` (:class:`PerformanceNoveltyDetector`, the reused
     source's own-task performance model) or ``"threshold"`` (:class:`NoveltyDetector`,
     ``U_min - margin``); ``None``: ``"threshold"`` when ``threshold`` or ``margin`` is given,
     else ``"performance"``."""
@@ -685,7 +685,7 @@ class ContinualConfig(Config):
     """Exploration while collecting them (Gaussian std in action units, or epsilon for discrete
     actions; see :func:`~torchrl_bpr.trainers.collect_transitions`)."""
     max_learning_phases: int = 1
-    """Learning phases allowed per target (0: reuse only)."""
+    """Learning phases allowed per target (0 is reuse only)."""
     admit_worse: bool = False
     """Expand the library with a new policy even when its evaluation return is below the window
     mean that started its learning phase (the paper's Algorithm 1); ``False``: such a policy is

@@ -577,13 +577,13 @@ class EpisodeLog:
 
     @property
     def executed_steps(self) -> int:
-        """Sub-env steps the loop executed: the recorded ones in the compacted loop; in the
+        """Sub-env steps the loop executed, the recorded ones in the compacted loop; in the
         full-batch loop every env steps until the slowest has finished (B * S)."""
         return int(self.policy_index.numel()) if self.executed is None else int(self.executed)
 
     @property
     def recorded_steps(self) -> int:
-        """Env steps inside the K episodes of some env: what the results are made of."""
+        """Env steps inside the K episodes of some env (what the results are made of)."""
         return int(self.lengths.sum())
 
 

@@ -54,7 +54,9 @@ class BPRActorSelector(TensorDictModuleBase):
 
     Keyword Args:
         selection: ``"argmax"`` or ``"sample"``.
-        belief_key, policy_index_key, action_key: tensordict keys.
+        belief_key: tensordict key of the belief (read).
+        policy_index_key: tensordict key of the chosen policy's index (written).
+        action_key: tensordict key of the action (written).
         generator: a ``torch.Generator`` for ``selection="sample"``.
 
     Examples:

@@ -92,7 +92,8 @@ class ReuseSelector(TensorDictModuleBase):
             reading its ``in_keys`` and writing ``action_key``.
 
     Keyword Args:
-        policy_index_key, action_key: the keys written.
+        policy_index_key: the key written with the chosen policy's index.
+        action_key: the key written with the action.
     """
 
     #: the name the harness and results files use for the method.

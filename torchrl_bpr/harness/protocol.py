@@ -420,7 +420,7 @@ def refit_likelihood(library, num_samples: int, **config) -> TransitionLikelihoo
         num_samples, likelihood_config=replace(library.likelihood_config, **config))
 
 
-#: The observation models a reuse or sample-size run can use: the library's own (as
+#: The observation models a reuse or sample-size run can use, the library's own (as
 #: ``recipes/train_sources.py`` chose it on the sources' data), or the family's
 #: ``paper_model`` refitted from the library's stored transitions.
 RUN_MODELS = ("library", "paper")
@@ -490,11 +490,10 @@ def sample_size_experiment(domain: str, library, targets: Sequence[dict], sizes:
                            progress: Callable[[str], None] | None = None,
                            **protocol) -> tuple[dict[str, dict], dict, dict]:
     """The paper's sample-size study (Tables 2 and 4): for each N of ``sizes`` (ascending), the
-    library's observation model (or ``likelihood`` with ``likelihood_config``) refitted on the
-    first N stored transitions of every task (:meth:`PolicyLibrary.fitted_likelihood`) and the
-    method run on ``targets`` (:func:`reuse_experiment`
-    with ``protocol``, its keyword arguments); the oracle runs once, with the first N, and its
-    evaluation is reused by the others.
+    library's observation model (or ``likelihood`` with ``likelihood_config``) refitted on the first
+    N stored transitions of every task (:meth:`~torchrl_bpr.PolicyLibrary.fitted_likelihood`) and
+    the method run on ``targets`` (:func:`reuse_experiment` with ``protocol``, its keyword
+    arguments); the oracle runs once, with the first N, and its evaluation is reused by the others.
 
     Returns ``(methods, info, config)``: ``ours_n<N>`` per size (with ``fit_seconds`` and
     ``num_samples``) and ``oracle``, the oracle run's :func:`run_info`, and the last run's

@@ -21,7 +21,7 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
 
     Subclasses hold one model per source task and implement :meth:`_log_likelihood_xy`
     (x ``[M, input_dim]``, y ``[M, target_dim]`` -> ``[M, n]``), the per-task state
-    (:meth:`task_state`, :meth:`fit_task`) and :meth:`expand`.
+    (:meth:`task_state`, ``fit_task``) and :meth:`expand`.
 
     As a TensorDictModule it reads ``observation``, ``action``, ``("next", "reward")`` and
     ``("next", "observation")`` (those the signal uses) and writes

@@ -37,7 +37,7 @@ hyperparameters.
 With ``df`` the observed y is scored under Student's t with ``df`` degrees of freedom around the
 same predictive mean, its squared scale the predictive variance (``df -> inf`` is the
 Gaussian): a rare step far outside everyday errors (a leg touching the ground) then costs a model
-about (df + 1) log |error| nats instead of error^2 / (2 var), so that one such step does not
+about (df + 1) log ``|error|`` nats instead of error^2 / (2 var), so that one such step does not
 outweigh hundreds of ordinary ones. The posterior itself stays the Gaussian GP's. GPyTorch defines (and, with ``fit_hyperparameters=True``, fits) the models; the
 per-step prediction uses one cached Cholesky factor per task (and per output dimension when the
 hyperparameters differ across outputs), checked against GPyTorch's exact predictive in the tests.
@@ -88,11 +88,12 @@ class GPConfig(Config):
     """
 
     outputscale: float = 1.0
-    """delta^2, the RBF kernel's signal variance (paper: delta = 1)."""
+    """delta^2, the RBF kernel's signal variance (the paper's delta = 1)."""
     lengthscale: float = 2.0
-    """l, the RBF kernel's lengthscale (paper: l = 2)."""
+    """l, the RBF kernel's lengthscale (the paper's l = 2)."""
     noise: float = 0.1
-    """epsilon_GP^2, the constant variance of y (paper: 0.1); where it enters is ``noise_at``."""
+    """epsilon_GP^2, the constant variance of y (the paper's 0.1); where it enters is
+    ``noise_at``."""
     noise_at: NoiseAt = "conditioning"
     """``"conditioning"``: the GP's observation noise (conditions the posterior and is added to
     the predictive variance); ``"prediction"``: added to the predictive variance only (module
@@ -118,7 +119,7 @@ class GPConfig(Config):
     ``df`` degrees of freedom and the predictive variance as squared scale (module docstring);
     exact mode only."""
     standardise: bool = False
-    """Condition each task's GP on its standardised samples (module docstring): inputs divided by
+    """Condition each task's GP on its standardised samples (module docstring), inputs divided by
     their per-dimension std, targets centred and scaled per output; the hyperparameters above
     (and their fit) are then in those units. The paper does not (``False``)."""
     variance_tolerance: float | None = 0.01
@@ -278,7 +279,11 @@ class GPTransitionLikelihood(TransitionLikelihood):
     Keyword Args:
         config: the settings (:class:`GPConfig`; default: the paper's). Its fields are also
             accepted as keywords instead (``noise=0.05``), which build the config.
-        observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
+        observation_key: tensordict key of the observation (read).
+        action_key: tensordict key of the action (read).
+        reward_key: tensordict key of the reward (read).
+        next_observation_key: tensordict key of the next observation (read).
+        out_key: tensordict key of the ``[*B, n]`` log-likelihoods (written).
 
     Examples:
         >>> import torch

@@ -17,7 +17,7 @@ With ``df`` the noise is Student's t instead (``df`` degrees of freedom, squared
 
 Its tails are heavy: a step that some models miss by far more than the everyday errors
 (Humanoid's goal bonus of 1000 predicted one step before it comes, a fall) costs them about
-(df + 1) log |error| nats, where under the Gaussian it costs error^2 / (2 var). One such step
+(df + 1) log ``|error|`` nats, where under the Gaussian it costs error^2 / (2 var). One such step
 then no longer outweighs hundreds of everyday ones, nor drives the right task's belief to 0.
 
 With ``variance="heteroscedastic"`` the network has 2 d_y outputs, a mean mu_jd(x) and a raw
@@ -130,13 +130,13 @@ class MLPConfig(Config):
     num_cells: tuple[int, ...] = (256, 256)
     """Hidden-layer widths of every task's MLP."""
     activation: str = "relu"
-    """Hidden activation: ``"relu"``, ``"tanh"`` or ``"elu"``."""
+    """The hidden activation, ``"relu"``, ``"tanh"`` or ``"elu"``."""
     variance: float | str = 0.1
-    """xi^2, the fixed Gaussian variance of every output (paper: 0.1 on Ant, 1 on Humanoid), the
-    squared scale of Student's t with ``df``, ``"learned"``: the mean squared residual of each
+    """xi^2, the fixed Gaussian variance of every output (the paper's 0.1 on Ant, 1 on Humanoid),
+    the squared scale of Student's t with ``df``, ``"learned"``: the mean squared residual of each
     output on the training data (the Gaussian's maximum-likelihood variance; not with ``df``), or
-    ``"heteroscedastic"``: the network also predicts a log-variance per output and is fitted by
-    the Gaussian negative log-likelihood (module docstring; not with ``df`` or ``huber_delta``)."""
+    ``"heteroscedastic"``: the network also predicts a log-variance per output and is fitted by the
+    Gaussian negative log-likelihood (module docstring; not with ``df`` or ``huber_delta``)."""
     steps: int = 2000
     """Adam updates of a task's fit (counted in updates, not epochs)."""
     batch_size: int = 256
@@ -375,7 +375,11 @@ class MLPTransitionLikelihood(TransitionLikelihood):
     Keyword Args:
         config: the settings (:class:`MLPConfig`; default variance 0.1, the paper's on Ant). Its
             fields are also accepted as keywords instead (``variance=1.0``), which build it.
-        observation_key, action_key, reward_key, next_observation_key, out_key: tensordict keys.
+        observation_key: tensordict key of the observation (read).
+        action_key: tensordict key of the action (read).
+        reward_key: tensordict key of the reward (read).
+        next_observation_key: tensordict key of the next observation (read).
+        out_key: tensordict key of the ``[*B, n]`` log-likelihoods (written).
 
     Examples:
         >>> import torch

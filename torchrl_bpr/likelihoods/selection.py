@@ -96,7 +96,7 @@ class ModelCandidate:
                 "config": _plain(self.config)}
 
 
-#: Student's t degrees of freedom of the heavy-tailed candidates: a common robust choice
+#: Student's t degrees of freedom of the heavy-tailed candidates, a common robust choice
 #: (Lange, Little and Taylor 1989), not tuned.
 ROBUST_DF = 4.0
 _FIT = {"fit_hyperparameters": True, "fit_iterations": 200}

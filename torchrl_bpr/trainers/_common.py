@@ -127,7 +127,8 @@ _RESUMABLE_FIELDS = {"total_frames", "eval_every", "eval_episodes", "eval_max_st
 
 @dataclass(frozen=True)
 class OffPolicyConfig(Config):
-    """Hyperparameters shared by the off-policy trainers (:class:`TD3Config`, :class:`DQNConfig`).
+    """Hyperparameters shared by the off-policy trainers
+    (:class:`~torchrl_bpr.trainers.TD3Config`, :class:`~torchrl_bpr.trainers.DQNConfig`).
 
     Frozen: a variant is ``dataclasses.replace(config, total_frames=...)``. ``to_dict()`` is what
     a checkpoint records and a resumed run is compared with; ``from_dict`` reads it back.
