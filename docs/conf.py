@@ -180,9 +180,18 @@ def _alias_reference(app, env, node, contnode):
 def _factory_defaults(app, what, name, obj, options, signature, return_annotation):
     """A dataclass field's ``default_factory`` shows as ``<factory>``, which is not Python: Sphinx
     would then split the signature at every comma (``tuple[int`` | ``...]``). Show ``...``."""
+    if what == "class" and signature == "(*args, **kwargs)":
+        # tensordict's module metaclass wraps __init__; show the class's own.
+        from sphinx.util.inspect import signature as sphinx_signature
+        from sphinx.util.inspect import stringify_signature
+        try:
+            sig = sphinx_signature(obj.__init__, bound_method=True)
+        except (TypeError, ValueError):
+            return None
+        signature = stringify_signature(sig, show_return_annotation=False)
     if signature and "<factory>" in signature:
         return signature.replace("<factory>", "..."), return_annotation
-    return None
+    return signature, return_annotation
 
 
 def setup(app):
