@@ -2,7 +2,7 @@
 
 Build (the README's command; output in the ignored ``docs/_build``)::
 
-    python -m sphinx -W --keep-going -n -b html docs docs/_build/html
+    python -m sphinx -E -W --keep-going -n -b html docs docs/_build/html
 
 Why Sphinx (autodoc + napoleon, myst-parser for the Markdown pages, sphinx-gallery for the
 tutorials) rather than MkDocs + mkdocstrings: the docstrings are written in reST roles
@@ -42,7 +42,7 @@ root_doc = "index"
 exclude_patterns = ["_build", "results/**", "tutorials/**", "make_*.py",
                     "auto_tutorials/*.ipynb", "auto_tutorials/*.py", "auto_tutorials/*.zip",
                     "auto_tutorials/*.json"]
-# ``text`` is the default role: a single-backtick span in a docstring is a literal, not a
+# The default role is ``literal``: a single-backtick span in a docstring is code, not a
 # reference that might not resolve.
 default_role = "literal"
 
