@@ -59,7 +59,7 @@ HAS_MATPLOTLIB = importlib.util.find_spec("matplotlib") is not None
 BELIEF_EPISODES = 2
 #: How many first steps the belief's log-scale panel shows.
 BELIEF_ZOOM_STEPS = 20
-#: The log-scale panel's floor: smaller beliefs are drawn on it.
+#: The floor of the log-scale panel (smaller beliefs are drawn on it).
 BELIEF_LOG_FLOOR = 1e-12
 #: The y label of every return plot.
 RETURN_LABEL = "return (higher is better)"
