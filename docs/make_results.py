@@ -248,7 +248,12 @@ def continual_section(runs: list[dict]) -> list[str]:
             [(display_name(r["domain"]), r, r["methods"][m]) for r in runs
              for m in ("bpr", "ours", "scratch") if m in r["methods"]], final=True),
         "`scratch`: a policy trained on the target alone with the same budget; `replay`: the",
-        "grown library reused afresh on every target (no learning).", "",
+        "grown library reused afresh on every target (no learning).",
+        *([] if all(r.get("observation_model") for r in runs) else [
+            "Runs without an `observation_model` record predate the observation model selected",
+            "on source data and the performance novelty test: they used the libraries' earlier",
+            "models (the family settings) and the threshold test (`U_min - margin`), as their",
+            "`config` records."]), "",
         "| Domain | BPR (fixed library) | Our method | scratch | replay | learning phases | "
         "identification steps (median) |", "|---|---|---|---|---|---|---|",
     ]
