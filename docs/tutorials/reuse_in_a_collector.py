@@ -4,8 +4,7 @@ Reuse in a collector, with parallel envs and a logger
 
 **What you will learn**: how to run the committed 2-D Navigation library (``zoo/nav2d``) on
 target tasks with the plain torchrl machinery: a :class:`~torchrl.collectors.Collector`, a
-:class:`~torchrl.envs.SerialEnv` (or :class:`~torchrl.envs.ParallelEnv`) whose sub-envs are
-different target tasks, each with its own
+:class:`~torchrl.envs.ParallelEnv` whose workers are different target tasks, each with its own
 :class:`~torchrl_bpr.BeliefTransform`, and a torchrl logger
 (:class:`~torchrl.record.loggers.CSVLogger`) that records the belief's entropy and the chosen
 policy per step, read back afterwards to see when the belief settles.
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import torch
 from torchrl.collectors import Collector
-from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs import ParallelEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
 import torchrl_bpr as bpr
@@ -62,24 +61,24 @@ print("episodes end after steps:", batch["next", "done"].squeeze(-1).nonzero().s
 assert (batch["policy_index"] == 0).float().mean() > 0.9
 
 ######################################################################
-# Two targets, one sub-env each
-# ------------------------------
-# A batched env builds each of its sub-envs from the function it is given, so the belief
-# transform goes *inside* that function: every sub-env then keeps the belief of its own target
-# task, and the batched env returns them stacked, ``[2, n]``. (One transform outside the
-# batched env would work as well, ``TransformedEnv(SerialEnv(...), BeliefTransform(...))``,
-# scoring both sub-envs' transitions in one call; ``tests/test_belief.py`` checks that the
-# two agree.) The likelihood module holds no state between steps, only the fitted models, so
-# the sub-envs can share it.
+# Two targets, one worker each
+# ----------------------------
+# Each worker of a :class:`~torchrl.envs.ParallelEnv` builds its own env from the function it
+# is given, so the belief transform goes *inside* that function: every worker then keeps the
+# belief of its own target task, and the batched env returns them stacked, ``[2, n]``. (One
+# transform outside the batched env would work as well, ``TransformedEnv(ParallelEnv(...),
+# BeliefTransform(...))``, scoring both workers' transitions in one call in the main process;
+# ``tests/test_belief.py`` checks that the two agree.) Each worker gets its own copy of the
+# likelihood module, which holds no state between steps, only the fitted models.
 #
-# Why :class:`~torchrl.envs.SerialEnv` here: :class:`~torchrl.envs.ParallelEnv` takes the same
-# arguments and runs each sub-env in a worker process, but its workers start with
-# ``multiprocessing``'s spawn method, which imports the main script again in every worker: a
-# script run as this one is (no ``if __name__ == "__main__":`` guard, as sphinx-gallery
-# scripts are written) then starts its own collectors in the workers and hangs. In a program
-# of your own, put the collection under that guard and swap ``SerialEnv`` for
-# ``ParallelEnv``; with two cheap envs like these the worker start-up (seconds) costs more
-# than it saves.
+# ``mp_start_method="fork"``: torchrl starts its workers with ``spawn`` by default, which
+# imports the main script again in every worker; a script without an
+# ``if __name__ == "__main__":`` guard (sphinx-gallery scripts have none) then builds its
+# collectors again inside the workers, and this one hung that way. ``fork`` copies the running
+# process instead, with the library already loaded (fine on a CPU; with CUDA, or on platforms
+# without fork, keep spawn and put the collection under the guard). A
+# :class:`~torchrl.envs.SerialEnv` takes the same arguments and steps the envs in this process:
+# the same numbers, without workers.
 #
 # The second target's goal (-7, -7.5) is near source task 2's (-7, -7).
 
@@ -91,14 +90,14 @@ def target_env(goal, seed):
 
 
 goals = [(10.5, 10.0), (-7.0, -7.5)]
-envs = SerialEnv(2, [functools.partial(target_env, goal, seed) for seed, goal in
-                       enumerate(goals)])
+envs = ParallelEnv(2, [functools.partial(target_env, goal, seed) for seed, goal in
+                         enumerate(goals)], mp_start_method="fork")
 
 ######################################################################
 # Logging the belief per step
 # ---------------------------
-# The collector's batches are ``[2, T]``: one row per sub-env. After each batch we log, per
-# sub-env and step, the belief's entropy (in nats: log 4 = 1.39 is the uniform prior over the
+# The collector's batches are ``[2, T]``: one row per worker. After each batch we log, per
+# worker and step, the belief's entropy (in nats: log 4 = 1.39 is the uniform prior over the
 # four tasks, 0 a belief sure of one task) and the index of the policy that acted. The
 # ``"belief"`` of step t is the one the selector read before acting, so the two go together.
 # Any torchrl logger takes the same ``log_scalar`` calls (``WandbLogger``,
