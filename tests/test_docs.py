@@ -13,6 +13,8 @@ import pytest
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 TUTORIALS = sorted((DOCS / "tutorials").glob("*.py"))
+#: the tutorials that take more than a few seconds (marked slow)
+SLOW_TUTORIALS = ("own_task_family.py", "continual_nav2d.py")
 DOCTEST_MODULES = [
     "torchrl_bpr.belief",
     "torchrl_bpr.library",
@@ -49,7 +51,7 @@ def _no_warnings(caught):
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow)
-                                  if p.name == "own_task_family.py" else p for p in TUTORIALS],
+                                  if p.name in SLOW_TUTORIALS else p for p in TUTORIALS],
                          ids=lambda p: p.name)
 def test_tutorial_runs(path):
     """Each tutorial runs, and without a warning (none of them filters warnings)."""
