@@ -765,10 +765,9 @@ def _with_candidates(domain: str, selection: dict) -> dict:
     zoo = _zoo_selection(domain)
     if not zoo or zoo.get("chosen") != selection.get("chosen"):
         return selection
-    return {**selection, "candidates": [
-        {"name": c["name"], "score": c.get("score"), "eligible": c.get("eligible"),
-         "correct_rate": (c.get("identification") or {}).get("correct_rate")}
-        for c in zoo["candidates"]]}
+    from torchrl_bpr.likelihoods.selection import candidate_summaries
+
+    return {**selection, "candidates": candidate_summaries(zoo)}
 
 
 def _selection_text(selection: dict) -> str:

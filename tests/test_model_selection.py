@@ -164,13 +164,24 @@ def test_selection_refuses_what_it_cannot_score():
         ModelCandidate("x", "tree")
 
 
-def test_candidates_that_differ_in_scoring_share_one_fit():
+def test_candidates_that_differ_in_scoring_share_one_fit(monkeypatch):
+    # Counted, not timed: the t candidate reuses the Gaussian one's fitted task states.
+    fits = []
+    original = GPTransitionLikelihood.from_datasets.__func__
+    monkeypatch.setattr(GPTransitionLikelihood, "from_datasets", classmethod(
+        lambda cls, *a, **k: fits.append(k.get("config")) or original(cls, *a, **k)))
     fit = {"fit_hyperparameters": True, "fit_iterations": 5}
     cands = [ModelCandidate("g", "gp", fit), ModelCandidate("t", "gp", {**fit, "df": 4.0})]
-    record = select_model(SIG, datasets(60), cands, fit_samples=30,
-                          heldout_samples=30).to_dict()
-    g, t = record["candidates"]
-    assert t["fit_seconds"] < 0.5 * max(g["fit_seconds"], 0.02) + 0.05
+    choice = select_model(SIG, datasets(60), cands, fit_samples=30, heldout_samples=30)
+    assert len(fits) == 1 and fits[0].df is None
+    monkeypatch.undo()
+    g, t = choice.scores
+    assert g["score"] != t["score"]  # scored differently...
+    # ...from the same hyperparameters: the chosen model carries the shared fit
+    shared = GPTransitionLikelihood.from_datasets(
+        SIG, [d[:30] for d in datasets(60)], **fit).task_state(0)
+    for k, v in choice.model.task_state(0).items():
+        assert torch.equal(v, shared[k]), k
 
 
 def test_refit_models_keeps_policies_and_changes_only_the_models():

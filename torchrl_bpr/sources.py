@@ -79,6 +79,7 @@ __all__ = [
     "pending_sources",
     "read_source_results",
     "run_dir",
+    "sample_task",
     "source_learner",
     "source_name",
     "task_seed",
@@ -323,9 +324,7 @@ def add_sources(domain: str, library: PolicyLibrary,
     policies = library.policies + [result.policy for result, _, _ in trained.values()]
     for i, (result, evaluation, seconds) in trained.items():
         name, params = source_name(family, i), family.sources[i]
-        make_env = functools.partial(envs.make, domain, **params)
-        data = collect_mixed_transitions(make_env, policies, training.samples,
-                                         exploration_sigma=training.exploration, seed=seed + i)
+        data = sample_task(domain, params, policies, training, seed=seed + i)
         model = library.fit_model(data[: training.model_samples])
         entry = {
             "name": name,
@@ -346,6 +345,16 @@ def add_sources(domain: str, library: PolicyLibrary,
         write_source_results(out, results)
 
 
+def sample_task(domain: str, params: dict, policies, training: SourceTraining, *, seed: int):
+    """``training.samples`` transitions of the task ``params`` under every policy of
+    ``policies`` with ``training.exploration`` noise
+    (:func:`~torchrl_bpr.trainers.collect_mixed_transitions`): the data a task's model is
+    fitted on."""
+    make_env = functools.partial(envs.make, domain, **params)
+    return collect_mixed_transitions(make_env, policies, training.samples,
+                                     exploration_sigma=training.exploration, seed=seed)
+
+
 def complete_transitions(domain: str, library: PolicyLibrary, training: SourceTraining, *,
                          seed: int) -> list[str]:
     """Sample the transitions of every task that stores none (a library saved with
@@ -357,10 +366,8 @@ def complete_transitions(domain: str, library: PolicyLibrary, training: SourceTr
     missing = [t for t in library.tasks if t.transitions is None]
     for task in missing:
         index = int(task.name.rsplit("-", 1)[1])  # "<family>-<source index>"
-        make_env = functools.partial(envs.make, domain, **task.params)
-        task.transitions = collect_mixed_transitions(
-            make_env, library.policies, training.samples, exploration_sigma=training.exploration,
-            seed=seed + index)
+        task.transitions = sample_task(domain, task.params, library.policies, training,
+                                       seed=seed + index)
         print(f"[{task.name}] sampled {training.samples} transitions under the library's "
               f"{len(library)} policies")
     if missing:
@@ -405,14 +412,14 @@ def fit_observation_model(domain: str | TaskFamily, library: PolicyLibrary,
                          f"{setting!r}")
     recorded = library.metadata.get("observation_model") or {}
     kind = library.likelihood_kind
-    candidates = ([c.to_dict() for c in model_candidates(family, kind)]
-                  if setting == "selected" else None)
+    pool = model_candidates(family, kind) if setting == "selected" else ()
+    candidates = [c.to_dict() for c in pool] if setting == "selected" else None
     if (recorded.get("setting") == setting and recorded.get("tasks") == library.names
             and recorded.get("candidate_settings") == candidates):
         return None
     if setting == "selected":
         selection: ModelSelection = select_model(
-            library.signal, [t.transitions for t in library.tasks], model_candidates(family, kind),
+            library.signal, [t.transitions for t in library.tasks], pool,
             fit_samples=training.model_samples, heldout_samples=SELECTION_HELDOUT,
             task_names=library.names, progress=progress)
         chosen = selection.chosen

@@ -50,6 +50,7 @@ from ..baselines import (
 )
 from ..belief import DEFAULT_EVIDENCE_CAP
 from ..likelihoods.base import TransitionLikelihood
+from ..likelihoods.selection import candidate_summaries
 from ..rollout import (
     EpisodeLog,
     evaluate_policies,
@@ -478,10 +479,7 @@ def run_observation_model(domain: str, library, setting: str = "library", *,
             record["selection"] = {k: chosen[k] for k in ("criterion", "chosen", "reason",
                                                           "fit_samples", "heldout_samples")
                                    if k in chosen}
-            record["selection"]["candidates"] = [
-                {"name": c["name"], "score": c.get("score"), "eligible": c.get("eligible"),
-                 "correct_rate": (c.get("identification") or {}).get("correct_rate")}
-                for c in chosen.get("candidates", [])]
+            record["selection"]["candidates"] = candidate_summaries(chosen)
     return model, record
 
 

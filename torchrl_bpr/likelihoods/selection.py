@@ -62,6 +62,7 @@ __all__ = [
     "DEFAULT_CANDIDATES",
     "ModelCandidate",
     "ModelSelection",
+    "candidate_summaries",
     "default_candidates",
     "select_model",
 ]
@@ -239,7 +240,7 @@ def select_model(
     fit = [d[:fit_samples] for d in datasets]
     heldout = [d[fit_samples:stop] for d in datasets]
     m = min(h.shape[0] for h in heldout)
-    scores, models = [], {}
+    scores, built = [], {}
     fitted: dict = {}  # candidates that differ only in how y is scored share one fit
     for candidate in candidates:
         t0 = time.perf_counter()
@@ -254,7 +255,7 @@ def select_model(
             else:
                 model = cls.from_datasets(signal, fit, config=config)
                 fitted[key] = [model.task_state(j) for j in range(model.num_tasks)]
-            models[candidate.name] = model
+            built[candidate.name] = (cls, key, config)
             fit_seconds = time.perf_counter() - t0
             with torch.no_grad():
                 lls = [model.log_likelihood(h).double() for h in heldout]  # [m_j, n] each
@@ -290,10 +291,21 @@ def select_model(
             s["identification"]["correct_rate"] >= best_rate - rate_tolerance)
     eligible = [i for i in scored if scores[i]["eligible"]]
     chosen = candidates[max(eligible, key=lambda i: (scores[i]["score"], -i))]
+    # Rebuilt from the stored fit (a factorisation, no refit) rather than keeping every
+    # candidate's module alive.
+    cls, key, config = built[chosen.name]
     return ModelSelection(chosen=chosen, scores=scores, fit_samples=fit_samples,
-                          model=models[chosen.name],
+                          model=cls.from_task_states(signal, fitted[key], config=config),
                           heldout_samples=m, window=window, rate_tolerance=rate_tolerance,
                           tasks=list(task_names or [f"task-{j}" for j in range(len(datasets))]))
+
+
+def candidate_summaries(record: dict) -> list[dict]:
+    """Each candidate of a selection record (:meth:`ModelSelection.to_dict`) in brief: its
+    ``name``, ``score``, ``eligible`` and identification ``correct_rate``."""
+    return [{"name": c["name"], "score": c.get("score"), "eligible": c.get("eligible"),
+             "correct_rate": (c.get("identification") or {}).get("correct_rate")}
+            for c in record.get("candidates", [])]
 
 
 def _mean(values: torch.Tensor) -> float | None:
