@@ -11,9 +11,11 @@ reuse episodes; after each one the mean return of the last ``--window`` (k) is c
 the novelty threshold, and below it a learning phase trains a new policy on the target (the
 source policies' trainer and budget, the family's ``SourceTraining``), collects its
 transitions under every library policy, fits its model, expands the library and saves it
-(``OUT/libraries/trial-<r>``), then goes back to reuse with a fresh belief. A new policy that
-evaluates below the window mean that started its learning phase is discarded instead (a failed
-training run; ``--admit-worse`` adds it anyway, as the paper's Algorithm 1).
+(``OUT/libraries/trial-<r>``), then goes back to reuse with a fresh belief. A new policy
+trains until it beats the library on the target (the best library policy's mean return over
+``--beat-episodes`` episodes there, or the window mean if higher) or reaches its frame cap; one
+that does not beat it is discarded (a failed training run; ``--admit-worse`` adds it anyway, as
+the paper's Algorithm 1).
 
 The comparison, as Table 5 (the *final* received return, episode K):
 - ``ours``: the continual agent;
@@ -49,6 +51,7 @@ from torchrl_bpr import envs
 from torchrl_bpr.continual import DEFAULT_WINDOW, ContinualConfig
 from torchrl_bpr.harness import cli, continual, reuse_experiment
 from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.harness.executor import make_executor
 from torchrl_bpr.harness.plots import continual_figures
 from torchrl_bpr.harness.results import load_library, load_targets, write_results, wrote_line
 from torchrl_bpr.presets import domain_help
@@ -100,6 +103,9 @@ class Args:
                                   "own-task episodes below the bound", type=cli.finite_float)
     novelty_episodes: int = arg(20, "--novelty performance: episodes per (source task, policy) "
                                 "of its performance model", type=cli.positive_int)
+    beat_episodes: int = arg(3, "episodes per library policy on the target that measure the "
+                             "return a new policy must beat (0: the window mean alone)",
+                             type=cli.non_negative_int)
     margin: float | None = arg(None, "--novelty threshold: threshold = U_min - margin (return "
                                "units)", type=cli.finite_float,
                                default_text="the family's novelty_margin")
@@ -144,8 +150,10 @@ class Args:
     no_scratch: bool = arg(False, "skip the scratch policies (not in Table 5; half a trial's "
                            "training)")
     smoke: bool = arg(False, "tiny budgets (tests, a first look)")
-    threads: int = arg(1, "torch threads (the machine is shared; the envs are tiny)",
-                       type=cli.positive_int)
+    threads: int = arg(1, "torch threads per process (the machine is shared; the envs are "
+                       "tiny)", type=cli.positive_int)
+    workers: int = arg(1, "trials run at once, each in its own process with --threads torch "
+                       "threads (the results do not depend on it)", type=cli.positive_int)
     no_plots: bool = arg(False, "write no figures")
     quiet: bool = arg(False, "print nothing but warnings")
 
@@ -222,7 +230,7 @@ def main(argv=None) -> dict:
         admit_worse=args.admit_worse, gamma=args.gamma, seed=args.seed,
         threshold_episodes=args.threshold_episodes, hindsight_episodes=args.hindsight_episodes,
         burn_in=args.burn_in, novelty_quantile=args.novelty_quantile,
-        novelty_episodes=args.novelty_episodes,
+        novelty_episodes=args.novelty_episodes, beat_episodes=args.beat_episodes,
         **({"threshold": threshold, "margin": margin} if args.novelty == "threshold" else {}))
     detectors = continual.novelty_detectors(args.domain, library, settings, threshold=threshold)
     detector = detectors[args.novelty]
@@ -245,9 +253,12 @@ def main(argv=None) -> dict:
         progress=say)
 
     # 4. the continual agent: T independent runs over the targets, their replays, scratch
+    #    (--workers: trials in parallel processes; each depends on its index alone)
     trials = continual.run_trials(args.domain, args.library, targets, learner, settings,
                                   trials=args.trials, out=args.out, work=args.work,
-                                  scratch=not args.no_scratch, progress=say, detector=detector)
+                                  scratch=not args.no_scratch,
+                                  progress=None if args.quiet else print, detector=detector,
+                                  executor=make_executor(args.workers, args.threads))
 
     # 5. results.json (with every setting the run depended on) and the plot
     results = continual.continual_results(
@@ -257,6 +268,7 @@ def main(argv=None) -> dict:
         oracle_episodes=args.oracle_episodes, scratch=not args.no_scratch, smoke=args.smoke,
         threads=args.threads, command=cli.command_line("recipes/continual.py", argv),
         detector=detector)
+    results["config"]["workers"] = args.workers
     figures = {} if args.no_plots else continual_figures(results, args.out)
     results["figures"] = {k: v.name for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start

@@ -29,11 +29,12 @@ from torchrl_bpr.continual import (
     novelty_threshold,
     own_task_returns,
 )
-from torchrl_bpr.harness import goal_policy, goal_policy_config
+from torchrl_bpr.harness import evaluate_policies, goal_policy, goal_policy_config
 from torchrl_bpr.harness.continual import clears_threshold
 from torchrl_bpr.harness.results import validate_results
 from torchrl_bpr.presets import get_family, registry
 from torchrl_bpr.trainers import TD3Config, collect_mixed_transitions
+from torchrl_bpr.trainers._common import derive_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = [(10.0, 10.0), (-9.0, 9.0)]
@@ -257,7 +258,13 @@ def test_a_new_policy_worse_than_the_reuse_it_replaces_is_discarded(library_dir,
     assert agent.learn(FAR, target_index=0, window_mean=-100.0)["rejected"]
     assert failed.calls[1]["seed"] != failed.calls[0]["seed"]
     assert failed.calls[1]["out_dir"] == tmp_path / "work" / "learn-0-1"
-    assert agent.learn(FAR, target_index=0)["name"] == "nav2d-learned-2"  # no window: admitted
+    # Without a window the bar is the library's best policy on the target, measured there.
+    record = agent.learn(FAR, target_index=0)
+    assert record["rejected"] and record["bar"] == record["library_best_return"] > -5000.0
+    blind = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), failed, threshold=-316.0,
+                           samples=60, exploration_sigma=0.3, beat_episodes=0)
+    record = blind.learn(FAR, target_index=0)  # no window and no measured bar: admitted
+    assert record["name"] == "nav2d-learned-0" and record["bar"] is None
 
     keep = ScriptedLearner(goal=(-9.0, -9.0), eval_return=-5000.0)
     agent = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), keep, threshold=-316.0,
@@ -269,6 +276,62 @@ def test_a_new_policy_worse_than_the_reuse_it_replaces_is_discarded(library_dir,
     agent = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), unknown, threshold=-316.0,
                            samples=60, exploration_sigma=0.3)
     assert agent.run_target(FAR, episodes=3).new_entry == 2
+
+
+def test_the_learning_phase_must_beat_the_library_best_policy_on_the_target(library_dir):
+    """The bar is measured, not assumed: each library policy plays ``beat_episodes`` episodes
+    on the target, the best mean return (or the window mean, if higher) is the bar, a learner
+    that takes ``beat`` is asked to beat it, and a policy at or below it is discarded."""
+    class BeatLearner(ScriptedLearner):
+        def __call__(self, make_env, *, seed, out_dir=None, beat=None):
+            self.beat = beat
+            return super().__call__(make_env, seed=seed, out_dir=out_dir)
+
+    library = PolicyLibrary.load(library_dir)
+    agent = ContinualAgent("nav2d", library, BeatLearner(eval_return=-1.0), threshold=-316.0,
+                           samples=60, exploration_sigma=0.3, beat_episodes=2)
+    expected = evaluate_policies("nav2d", [FAR], library, episodes=2, gamma=agent.gamma,
+                                 seed=derive_seed(agent.seed, "beat", 0, 0))["returns"][0]
+    record = agent.learn(FAR, target_index=0, window_mean=-2000.0)
+    assert record["library_best_return"] == pytest.approx(expected.mean(-1).max().item())
+    assert record["library_best_policy"] == int(expected.mean(-1).argmax())
+    assert agent.learner.beat == record["bar"] == record["library_best_return"]
+    assert record["beats_bar"] and record["learned"] and record["index"] == 2
+    # A window mean above the library's best is the bar; a policy equal to it is not better.
+    high = record["library_best_return"] + 5.0
+    agent = ContinualAgent("nav2d", PolicyLibrary.load(library_dir),
+                           BeatLearner(eval_return=high), threshold=-316.0, samples=60,
+                           exploration_sigma=0.3, beat_episodes=2)
+    record = agent.learn(FAR, target_index=0, window_mean=high)
+    assert record["bar"] == high and record["beats_bar"] is False and record["rejected"]
+    # A learner without ``beat`` is called as before; the bar still decides.
+    plain = ScriptedLearner(eval_return=-1.0)
+    agent = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), plain, threshold=-316.0,
+                           samples=60, exploration_sigma=0.3)
+    assert agent.learn(FAR, target_index=0)["learned"] and set(plain.calls[0]) == {
+        "goal", "seed", "out_dir"}
+    with pytest.raises(ValueError, match="beat_episodes"):
+        ContinualConfig(beat_episodes=-1)
+
+
+def test_trainer_learner_beat_rule():
+    from torchrl_bpr.continual import _solves_and_beats
+    assert _solves_and_beats(None, -10.0, {"mean_return": -9.0})
+    assert not _solves_and_beats(None, -10.0, {"mean_return": -10.0})
+    assert not _solves_and_beats(lambda ev: False, -10.0, {"mean_return": 0.0})
+    assert _solves_and_beats(lambda ev: True, -10.0, {"mean_return": 0.0})
+
+
+@pytest.mark.slow
+def test_trainer_learner_trains_on_until_it_beats_the_bar(tmp_path):
+    cfg = TD3Config(total_frames=200, init_random_frames=100, frames_per_batch=100,
+                    checkpoint_every=100, batch_size=16, num_cells=(8,), eval_every=200,
+                    eval_episodes=1, eval_max_steps=20)
+    make_env = functools.partial(envs.make, "nav2d", goal=(1.0, 1.0))
+    learner = TrainerLearner(cfg, solved=lambda ev: True, max_frames=400, eval_episodes=1)
+    out = learner(make_env, seed=1, out_dir=tmp_path, beat=1e9)  # a bar nothing beats
+    assert out.frames == 400 and out.solved is False
+    assert (tmp_path / "best_policy.pt").is_file()  # the best-evaluated checkpoint is kept
 
 
 @pytest.mark.slow
@@ -370,6 +433,28 @@ def test_recipe_without_scratch(library_dir, tmp_path):
 
 
 @pytest.mark.slow
+def test_continual_trials_in_worker_processes_give_the_serial_results(library_dir, tmp_path):
+    """Each trial depends on its index alone: two trials in two processes give the numbers of
+    the same two trials in this process."""
+    targets = tmp_path / "targets.json"
+    targets.write_text(json.dumps([[0, 10]]))
+    common = ["--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
+              "--trials", "2", "--episodes", "3", "--smoke", "--frames", "400", "--no-scratch",
+              "--no-plots", "--quiet", "--novelty", "threshold"]
+    recipe = load_recipe("continual")
+    serial = recipe.main([*common, "--out", str(tmp_path / "serial")])
+    parallel = recipe.main([*common, "--out", str(tmp_path / "parallel"), "--workers", "2"])
+    assert parallel["config"]["workers"] == 2 and serial["config"]["workers"] == 1
+    def timeless(methods):  # wall times differ, nothing else may
+        return json.dumps({m: {k: v for k, v in d.items() if k != "seconds"}
+                           for m, d in methods.items()})
+    assert timeless(parallel["methods"]) == timeless(serial["methods"])
+    for a, b in zip(serial["runs"], parallel["runs"]):
+        assert a["returns"] == b["returns"] and a["learning"][0]["eval_return"] == \
+            b["learning"][0]["eval_return"]
+
+
+@pytest.mark.slow
 def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rule(
         library_dir, tmp_path, monkeypatch, capsys):
     """Ant and Humanoid have no solved rule: with --max-frames above --frames, a learning phase
@@ -386,7 +471,8 @@ def test_recipe_trains_on_until_the_threshold_where_the_domain_has_no_solved_rul
         "--max-frames", "800", "--no-scratch", "--no-plots", "--novelty", "threshold",
         "--quiet"])
     phase = on_disk["runs"][0]["learning"][0]
-    assert phase["frames"] == 800 and phase["solved"] is False
+    assert phase["trained_frames"] == 800 and phase["solved"] is False
+    assert phase["frames"] in (400, 600, 800)  # the best-evaluated checkpoint is kept
     # said once, before any training: --frames 400 is extended up to --max-frames 800
     err = capsys.readouterr().err
     assert err.count("warning: each new policy trains --frames 400") == 1, err

@@ -9,33 +9,41 @@ The :class:`ContinualAgent` faces target tasks one after the other with one libr
 2. **Novelty check** after every episode (:class:`PerformanceNoveltyDetector`, the default, or
    :class:`NoveltyDetector`, ``ContinualConfig.novelty="threshold"``): the mean undiscounted
    return of the last ``window`` (k) episodes of the phase is compared with a bound.
-3. **Learning phase** when it is below: a new policy is trained on the target task with the
-   project's trainer (:class:`TrainerLearner`: TD3, or DQN for CartPole); N transitions of the
-   target task are collected under every library policy plus the new one
-   (:func:`~torchrl_bpr.trainers.collect_mixed_transitions`); the library's likelihood fits the
-   new task's model on them (:meth:`~torchrl_bpr.PolicyLibrary.fit_model`) and the task is
-   appended with :meth:`~torchrl_bpr.PolicyLibrary.expand` (plug-and-play: nothing about the
-   existing entries changes, bit for bit). The library is saved (atomically) right after.
+3. **Learning phase** when it is below. First the return the new policy must beat is
+   measured on the target: each library policy plays ``beat_episodes`` episodes there, and the
+   bar is the best policy's mean return (or the window mean, if that is higher). A new policy
+   is trained on the target task with the project's trainer (:class:`TrainerLearner`: TD3, or
+   DQN for CartPole) until its deterministic evaluation is above the bar and satisfies the
+   trainer's own rule (the family's ``solved``, or the novelty threshold), or its frame cap
+   is reached (then its best-evaluated checkpoint is taken). N transitions of the target task
+   are collected under every library policy plus the new one
+   (:func:`~torchrl_bpr.trainers.collect_mixed_transitions`): the new model must tell the new
+   task from the others on the states *their* policies visit too, since the belief is updated
+   while those act. The library's likelihood fits the new task's model on them
+   (:meth:`~torchrl_bpr.PolicyLibrary.fit_model`) and the task is appended with
+   :meth:`~torchrl_bpr.PolicyLibrary.expand` (plug-and-play: nothing about the existing
+   entries changes, bit for bit). The library is saved (atomically) right after.
 4. **Back to reuse** for the rest of the target's episodes, with a fresh uniform belief over
    the expanded library (Algorithm 1 starts every reuse phase from the uniform prior), and on
    to the next target with the expanded library.
 
 Episode accounting: a target gets ``episodes`` (K) *reuse* episodes. The learning phase runs
-between two of them; its training frames are reported (``TargetRun.learning``), not counted as
-episodes. At most ``max_learning_phases`` (default 1) learning phases run per target: a new
-policy that still scores below the threshold is reused, not retrained forever.
+between two of them; its training frames and the bar's evaluation episodes are reported
+(``TargetRun.learning``), not counted as episodes. At most ``max_learning_phases`` (default 1)
+learning phases run per target: a new policy that still scores below the threshold is reused,
+not retrained forever.
 
-A failed training run does not enter the library (``admit_worse=False``, the default): when the
-new policy's evaluation return is below the window mean of the reuse episodes that started the
-learning phase, the library already did better on this target, so the policy is discarded (the
+A new policy that does not beat the bar does not enter the library (``admit_worse=False``, the
+default): the library already does as well on this target, so the policy is discarded (the
 phase is recorded with ``"learned": False, "rejected": True``) and reuse goes on with the
 library as it was. Algorithm 1 expands the library unconditionally, as it assumes the learning
 phase finds an optimal policy; a TD3 run that never learns to stand (seen on Humanoid) would
 otherwise be added, and, its transition model being the one that fits the target best, chosen
 on that target and its neighbours ever after: the negative transfer the method is meant to
-avoid. The comparison favours the new policy (its evaluation has no belief to settle; the
-window includes the episode in which the belief settled), so only a clear failure is
-discarded. ``admit_worse=True`` is the paper's unconditional expansion.
+avoid. ``admit_worse=True`` is the paper's unconditional expansion. Whether a learned entry is
+then identified in the reuse phase after it (``TargetRun.identification_steps``) and in the
+replay of the grown library is reported by the continual experiment
+(:mod:`torchrl_bpr.harness.continual`).
 
 The performance test (:class:`PerformanceNoveltyDetector`, ``novelty="performance"``), in the
 spirit of BPR+ (Hernandez-Leal et al. 2016): a reused policy on a task it knows should do about
@@ -99,6 +107,7 @@ import contextlib
 import copy
 import dataclasses
 import functools
+import inspect
 import json
 import logging
 import math
@@ -501,6 +510,8 @@ class TrainerLearner:
         extend_frames: frames added per extension.
         eval_episodes: deterministic episodes of the evaluation.
         progress: the trainer's progress bar.
+        keep_best: a policy that never satisfies the rule is its best-evaluated checkpoint,
+            not its last (:func:`~torchrl_bpr.trainers.train_until_solved`).
     """
 
     config: OffPolicyConfig
@@ -509,6 +520,7 @@ class TrainerLearner:
     extend_frames: int | None = None
     eval_episodes: int = 5
     progress: bool = False
+    keep_best: bool = False
 
     @property
     def algo(self) -> str:
@@ -520,16 +532,25 @@ class TrainerLearner:
         *,
         seed: int,
         out_dir: str | Path | None = None,
+        beat: float | None = None,
     ) -> LearnedPolicy:
-        """Train on ``make_env()``'s task with seed ``seed``; checkpoints go to ``out_dir``."""
+        """Train on ``make_env()``'s task with seed ``seed``; checkpoints go to ``out_dir``.
+
+        ``beat``: training goes on (up to ``max_frames``) until the evaluation's mean return
+        is above it as well as satisfying ``solved``, and a policy that never gets there is
+        its best-evaluated checkpoint: a new entry must do better on its task than the
+        library it joins (:meth:`ContinualAgent.learn` measures that return)."""
         config = dataclasses.replace(self.config, seed=int(seed))
+        solved = self.solved if beat is None else functools.partial(
+            _solves_and_beats, self.solved, float(beat))
         with contextlib.ExitStack() as stack:
             if out_dir is None:
                 out_dir = stack.enter_context(tempfile.TemporaryDirectory(prefix="bpr-learn-"))
             result, evaluation = train_until_solved(
-                make_env, config, solved=self.solved, max_frames=self.max_frames,
+                make_env, config, solved=solved, max_frames=self.max_frames,
                 extend_frames=self.extend_frames, eval_episodes=self.eval_episodes,
                 eval_seed=derive_seed(seed, "evaluate"), out_dir=out_dir, progress=self.progress,
+                keep_best=self.keep_best or beat is not None,
             )
         solved = evaluation["solved"]
         return LearnedPolicy(
@@ -537,6 +558,22 @@ class TrainerLearner:
             eval_return=float(evaluation["mean_return"]), evaluation=evaluation, solved=solved,
             wall_seconds=result.wall_seconds,
         )
+
+
+def _takes_beat(learner: Callable) -> bool:
+    """Whether ``learner`` accepts ``beat=`` (a plain ``(make_env, *, seed, out_dir)`` learner
+    does not: it trains as it will, and the bar only decides whether its policy is kept)."""
+    try:
+        parameters = inspect.signature(learner).parameters
+    except (TypeError, ValueError):
+        return False
+    return "beat" in parameters or any(p.kind is p.VAR_KEYWORD for p in parameters.values())
+
+
+def _solves_and_beats(solved: Callable[[dict], bool] | None, bar: float,
+                      evaluation: dict) -> bool:
+    """:meth:`TrainerLearner.__call__`'s rule with ``beat``: above ``bar``, and ``solved``."""
+    return evaluation["mean_return"] > bar and (solved is None or bool(solved(evaluation)))
 
 
 # -- records -------------------------------------------------------------------------------------
@@ -617,6 +654,13 @@ class TargetRun:
         added = [x["index"] for x in self.learning if x.get("learned", True)]
         return added[-1] if added else None
 
+    @property
+    def settled_on(self) -> int | None:
+        """The library entry the belief put most mass on at the last step (``None``: no
+        belief was recorded)."""
+        last = next((e for e in reversed(self.episodes) if e.belief is not None), None)
+        return None if last is None or last.belief.numel() == 0 else int(last.belief[-1].argmax())
+
     def segment(self, index: int = -1) -> list[EpisodeRecord]:
         """The episodes of one reuse phase (default: the last)."""
         segments = sorted({e.segment for e in self.episodes})
@@ -640,6 +684,7 @@ class TargetRun:
             "learning": [_jsonable(x) for x in self.learning],
             "correct_source": self.correct_source,
             "identification_steps": None if math.isnan(ident) else ident,
+            "settled_on": self.settled_on,
             "library_size_before": self.library_size_before,
             "library_size_after": self.library_size_after,
             "seconds": self.seconds,
@@ -713,6 +758,9 @@ class ContinualConfig(Config):
     novelty_episodes: int = 20
     """``novelty="performance"``: episodes per (source task, policy) of its performance model,
     and of a new entry's own-task statistics."""
+    beat_episodes: int = 3
+    """Episodes per library policy on the target that measure the return a new policy must
+    beat (the learning phase's bar, :meth:`ContinualAgent.learn`); 0: the window mean alone."""
 
     def __post_init__(self) -> None:
         if self.samples < 1 or (self.model_samples is not None and self.model_samples < 1):
@@ -738,6 +786,9 @@ class ContinualConfig(Config):
             raise ValueError(f"novelty_spread must be >= 0, got {self.novelty_spread}")
         if self.novelty_episodes < 2:
             raise ValueError(f"novelty_episodes must be >= 2, got {self.novelty_episodes}")
+        if int(self.beat_episodes) != self.beat_episodes or self.beat_episodes < 0:
+            raise ValueError(f"beat_episodes must be a non-negative integer, got "
+                             f"{self.beat_episodes}")
         # Plain Python values (as the agent held them before), and a copy of belief_kwargs:
         # the frozen config must not change through a dict its caller keeps.
         normal = dict(
@@ -752,7 +803,7 @@ class ContinualConfig(Config):
             hindsight_episodes=int(self.hindsight_episodes), novelty=novelty,
             burn_in=int(self.burn_in), novelty_quantile=float(self.novelty_quantile),
             novelty_spread=float(self.novelty_spread),
-            novelty_episodes=int(self.novelty_episodes),
+            novelty_episodes=int(self.novelty_episodes), beat_episodes=int(self.beat_episodes),
         )
         for name, value in normal.items():
             object.__setattr__(self, name, value)
@@ -959,29 +1010,56 @@ class ContinualAgent:
                     identification_steps=run.summary()["identification_steps"])
         return run
 
+    def library_best(self, task: dict, *, target_index: int, phase: int = 0
+                     ) -> tuple[float, int] | None:
+        """``(mean return, policy index)`` of the library policy that does best on ``task``
+        over ``beat_episodes`` episodes each (seeded by target and phase); ``None`` with
+        ``beat_episodes=0``."""
+        episodes = self._config.beat_episodes
+        if episodes == 0:
+            return None
+        returns = evaluate_policies(self.domain, [dict(task)], self.library, episodes=episodes,
+                                    gamma=self.gamma,
+                                    seed=derive_seed(self.seed, "beat", target_index, phase)
+                                    )["returns"][0].mean(-1)  # [n policies]
+        best = int(returns.argmax())
+        return float(returns[best]), best
+
     def learn(self, task: dict, *, target_index: int, window_mean: float | None = None,
               detected_after: int | None = None) -> dict:
-        """The learning phase on ``task``: train, collect, fit, expand, save. Returns its record.
+        """The learning phase on ``task``: measure the bar, train, collect, fit, expand, save.
+        Returns its record.
 
-        A new policy that evaluates below ``window_mean`` is discarded unless ``admit_worse``
-        (the record then has ``"learned": False, "rejected": True`` and no ``index``).
+        The bar is the higher of ``window_mean`` and :meth:`library_best`. The learner trains
+        until its policy beats it (when the learner takes ``beat``, as :class:`TrainerLearner`
+        does); a policy that does not is discarded unless ``admit_worse`` (the record then has
+        ``"learned": False, "rejected": True`` and no ``index``).
         """
         t0 = time.perf_counter()
         m = self._phases
         self._phases += 1
         make_env = functools.partial(envs.make, self.domain, **task)
         out_dir = None if self.work_dir is None else self.work_dir / f"learn-{target_index}-{m}"
+        best = self.library_best(task, target_index=target_index, phase=m)
+        candidates = [v for v in (window_mean, None if best is None else best[0]) if v is not None]
+        bar = max(candidates) if candidates else None
+        kwargs = {} if bar is None or not _takes_beat(self.learner) else {"beat": bar}
         learned = self.learner(make_env, seed=derive_seed(self.seed, "learn", target_index, m),
-                               out_dir=out_dir)
+                               out_dir=out_dir, **kwargs)
         t_train = time.perf_counter() - t0
         info = {
             "learned": True, "target_index": target_index, "detected_after": detected_after,
-            "window_mean": window_mean, "threshold": self.threshold, "frames": learned.frames,
-            "eval_return": learned.eval_return, "solved": learned.solved,
-            "train_wall_seconds": round(learned.wall_seconds, 2),
+            "window_mean": window_mean, "threshold": self.threshold,
+            "library_best_return": None if best is None else best[0],
+            "library_best_policy": None if best is None else best[1],
+            "bar": bar, "beats_bar": None if bar is None else bool(learned.eval_return > bar),
+            "frames": learned.frames,
+            "trained_frames": learned.evaluation.get("trained_frames", learned.frames),
+            "eval_return": learned.eval_return,
+            "solved": learned.solved, "train_wall_seconds": round(learned.wall_seconds, 2),
         }
-        if (not self.admit_worse and window_mean is not None
-                and learned.eval_return < window_mean):  # False for a NaN eval_return
+        if (not self.admit_worse and bar is not None
+                and learned.eval_return <= bar):  # False for a NaN eval_return
             record = {**info, "learned": False, "rejected": True, "name": None, "index": None,
                       "library_size": len(self.library), "seconds": time.perf_counter() - t0,
                       "train_seconds": t_train, "saved_to": None,
@@ -1118,11 +1196,12 @@ def _describe(event: dict) -> str:
     if kind == "new_entry":
         saved = f", saved to {event['saved_to']}" if event.get("saved_to") else ""
         return (f"[target {t}] new entry {event['name']} (index {event['index']}): "
-                f"{event['frames']} frames, eval return {_number(event['eval_return'])}, "
+                f"{event['frames']} frames, eval return {_number(event['eval_return'])} "
+                f"(the library's best on this target: {_number(event['bar'])}), "
                 f"{event['train_wall_seconds']:.1f}s of training{saved}")
     if kind == "rejected_entry":
         return (f"[target {t}] new policy discarded: eval return {event['eval_return']:.2f} "
-                f"below the window mean {event['window_mean']:.2f} that started learning "
+                f"does not beat the library's {_number(event['bar'])} on this target "
                 f"({event['frames']} frames, {event['train_wall_seconds']:.1f}s of training)")
     return (f"[target {t}] done: learned {event['learned']}, final return "
             f"{event['final_return']:.2f}, identification steps {event['identification_steps']}")

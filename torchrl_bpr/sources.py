@@ -225,7 +225,7 @@ def source_learner(domain: str | TaskFamily, training: SourceTraining,
     return TrainerLearner(trainer_config(domain, training, seed=0, threads=threads),
                           solved=family.solved, max_frames=training.max_frames,
                           extend_frames=training.frames // 2,
-                          eval_episodes=training.eval_episodes)
+                          eval_episodes=training.eval_episodes, keep_best=training.keep_best)
 
 
 def training_settings(domain: str | TaskFamily, **overrides) -> SourceTraining:

@@ -91,9 +91,11 @@ run = agent.run_target(target)
 ######################################################################
 # What happened. The novelty test fired after episode ``detected_after``: the window mean was
 # far below the bound (every source policy heads for its own goal, the wrong place). A learning
-# phase ran: a TD3 policy was trained on the target for 600 frames and evaluated. With this
-# tiny budget it does much worse than reuse did, so the agent **discarded** it
-# (``rejected``) and went on reusing the library as it was: the library did not grow.
+# phase ran: first each library policy played a few episodes on the target, and the best
+# one's mean return became the bar a new policy must beat. A TD3 policy was then trained on
+# the target for 600 frames and evaluated. With this tiny budget it does not beat the bar, so
+# the agent **discarded** it (``rejected``) and went on reusing the library as it was: the
+# library did not grow.
 
 summary = run.summary()
 print("returns:", [round(r, 1) for r in summary["returns"]])
@@ -101,7 +103,7 @@ print("reuse phase of each episode:", summary["segments"])
 print("novelty test fired after episode", run.detected_after)
 phase = run.learning[0]
 print(f"learning phase: {phase['frames']} frames, new policy's eval return "
-      f"{phase['eval_return']:.1f} vs window mean {phase['window_mean']:.1f}; "
+      f"{phase['eval_return']:.1f} vs the library's best {phase['bar']:.1f}; "
       f"rejected: {phase.get('rejected', False)}")
 print("library size before/after:", run.library_size_before, run.library_size_after)
 assert run.detected_after is not None and run.rejected == 1

@@ -58,6 +58,7 @@ from ..library import PolicyLibrary
 from ..presets import SourceTraining
 from ..rollout import evaluate_policies
 from ..trainers._common import derive_seed
+from .executor import Executor, SerialExecutor
 from .protocol import ReuseRun, run_info, summarise
 from .results import format_method_table, format_row_table, target_params, target_vectors
 from .stats import compare_runs, distinct_runs, standard_error, summarise_returns
@@ -284,7 +285,8 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
                learner: TrainerLearner, settings: ContinualConfig, *, trials: int, out: Path,
                work: Path, scratch: bool = True,
                progress: Callable[[str], None] | None = None,
-               detector: Detector | None = None) -> ContinualTrials:
+               detector: Detector | None = None,
+               executor: Executor | None = None) -> ContinualTrials:
     """T independent runs of the continual agent over ``targets``, each from the library in
     ``library_dir`` and with its own seed (``derive_seed(settings.seed, "trial", r)``).
 
@@ -294,50 +296,105 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
     for K episodes. Grown libraries go to ``out/libraries/trial-<r>``, logs to
     ``out/logs/trial-<r>``, checkpoints under ``work/seed-<seed>/trial-<r>``. ``detector``
     (:func:`novelty_detectors`): the novelty test of every trial (each agent a copy), instead
-    of one derived per trial."""
-    say = progress or (lambda _msg: None)
+    of one derived per trial.
+
+    ``executor`` (:mod:`.executor`; default in this process): where the trials run. A trial
+    depends on its index alone, so the results are the same wherever they run; with worker
+    processes, ``progress`` must be picklable (``print``, or ``None``)."""
+    jobs = [_Trial(domain, Path(library_dir), list(targets), learner, settings, r, Path(out),
+                   Path(work), scratch, progress, detector) for r in range(trials)]
+    done = (executor or SerialExecutor()).map(run_trial, jobs)
     K, n = settings.episodes, len(targets)
     result = ContinualTrials(
         ours=torch.zeros(n, trials, K, dtype=torch.float64),
         scratch=torch.zeros(n, trials, K, dtype=torch.float64),
         runs=[[None] * trials for _ in targets], replay=[[None] * trials for _ in targets],
         scratch_training=[[None] * trials for _ in targets], events=[])
-    for r in range(trials):
-        seed_r = derive_seed(settings.seed, "trial", r)
-        trial_work = work / f"seed-{settings.seed}" / f"trial-{r}"
-        t0 = time.perf_counter()
-        agent = ContinualAgent(
-            domain, PolicyLibrary.load(library_dir), learner,
-            config=dataclasses.replace(settings, seed=seed_r),
-            library_dir=out / "libraries" / f"trial-{r}", work_dir=trial_work,
-            log_dir=out / "logs" / f"trial-{r}", detector=detector,
-            progress=lambda msg, r=r: say(f"trial {r} {msg}"))
-        for i, run in enumerate(agent.run(targets)):
-            result.ours[i, r] = run.returns
-            result.runs[i][r] = run
-        result.events += [{"trial": r, **e} for e in agent.events]
-        replayer = ContinualAgent(domain, agent.library, learner, config=dataclasses.replace(
-            settings, max_learning_phases=0, seed=derive_seed(seed_r, "replay"),
-            hindsight_episodes=max(1, settings.hindsight_episodes)),
-            detector=None if detector is None else _grown(detector, agent))
-        for i, run in enumerate(replayer.run(targets)):
-            result.replay[i][r] = run
-        result.agent_seconds += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        for i, task in enumerate(targets if scratch else []):
-            make_env = functools.partial(envs.make, domain, **task)
-            learned = learner(make_env, seed=derive_seed(seed_r, "scratch", i),
-                              out_dir=trial_work / f"scratch-{i}")
-            result.scratch[i, r] = evaluate_policies(
-                domain, [task], [learned.policy], episodes=K, gamma=settings.gamma,
-                seed=derive_seed(seed_r, "scratch-eval", i))["returns"][0, 0]
-            result.scratch_training[i][r] = {
-                "frames": learned.frames, "eval_return": learned.eval_return,
-                "solved": learned.solved, "train_seconds": round(learned.wall_seconds, 2)}
-            say(f"trial {r} [target {i}] scratch: {learned.frames} frames, mean return "
-                f"{float(result.scratch[i, r].mean()):.2f}")
-        result.scratch_seconds += time.perf_counter() - t0
+    for r, trial in enumerate(done):
+        for i in range(n):
+            result.ours[i, r] = trial.runs[i].returns
+            result.runs[i][r] = trial.runs[i]
+            result.replay[i][r] = trial.replay[i]
+            if scratch:
+                result.scratch[i, r] = trial.scratch[i]
+                result.scratch_training[i][r] = trial.scratch_training[i]
+        result.events += trial.events
+        result.agent_seconds += trial.agent_seconds
+        result.scratch_seconds += trial.scratch_seconds
     return result
+
+
+@dataclass
+class _Trial:
+    """One trial of :func:`run_trials` (what a worker process needs to run it)."""
+
+    domain: str
+    library_dir: Path
+    targets: list[dict]
+    learner: TrainerLearner
+    settings: ContinualConfig
+    trial: int
+    out: Path
+    work: Path
+    scratch: bool
+    progress: Callable[[str], None] | None
+    detector: Detector | None
+
+
+@dataclass
+class _TrialResult:
+    runs: list[TargetRun]
+    replay: list[TargetRun]
+    scratch: list[torch.Tensor | None]
+    scratch_training: list[dict | None]
+    events: list[dict]
+    agent_seconds: float
+    scratch_seconds: float
+
+
+def _say_trial(progress: Callable[[str], None] | None, trial: int, message: str) -> None:
+    if progress is not None:
+        progress(f"trial {trial} {message}")
+
+
+def run_trial(job: _Trial) -> _TrialResult:
+    """Trial ``job.trial`` of :func:`run_trials`: the agent over the targets, its replay and the
+    scratch policies."""
+    domain, targets, learner, settings, r = (job.domain, job.targets, job.learner, job.settings,
+                                             job.trial)
+    say = functools.partial(_say_trial, job.progress, r)
+    seed_r = derive_seed(settings.seed, "trial", r)
+    trial_work = job.work / f"seed-{settings.seed}" / f"trial-{r}"
+    t0 = time.perf_counter()
+    agent = ContinualAgent(
+        domain, PolicyLibrary.load(job.library_dir), learner,
+        config=dataclasses.replace(settings, seed=seed_r),
+        library_dir=job.out / "libraries" / f"trial-{r}", work_dir=trial_work,
+        log_dir=job.out / "logs" / f"trial-{r}", detector=job.detector, progress=say)
+    runs = agent.run(targets)
+    replayer = ContinualAgent(domain, agent.library, learner, config=dataclasses.replace(
+        settings, max_learning_phases=0, seed=derive_seed(seed_r, "replay"),
+        hindsight_episodes=max(1, settings.hindsight_episodes)),
+        detector=None if job.detector is None else _grown(job.detector, agent))
+    replay = replayer.run(targets)
+    agent_seconds = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    scratch, training = [None] * len(targets), [None] * len(targets)
+    for i, task in enumerate(targets if job.scratch else []):
+        make_env = functools.partial(envs.make, domain, **task)
+        learned = learner(make_env, seed=derive_seed(seed_r, "scratch", i),
+                          out_dir=trial_work / f"scratch-{i}")
+        scratch[i] = evaluate_policies(
+            domain, [task], [learned.policy], episodes=settings.episodes, gamma=settings.gamma,
+            seed=derive_seed(seed_r, "scratch-eval", i))["returns"][0, 0]
+        training[i] = {"frames": learned.frames, "eval_return": learned.eval_return,
+                       "solved": learned.solved, "train_seconds": round(learned.wall_seconds, 2)}
+        say(f"[target {i}] scratch: {learned.frames} frames, mean return "
+            f"{float(scratch[i].mean()):.2f}")
+    return _TrialResult(runs=runs, replay=replay, scratch=scratch, scratch_training=training,
+                        events=[{"trial": r, **e} for e in agent.events],
+                        agent_seconds=agent_seconds,
+                        scratch_seconds=time.perf_counter() - t0)
 
 
 def _grown(detector: Detector, agent: ContinualAgent) -> Detector:
@@ -390,6 +447,7 @@ def continual_methods(trials: ContinualTrials, fixed_run: ReuseRun, *, seed: int
         "learned_rate": float(sum(x.learned for x in flat) / len(flat)),
         "rejected_rate": float(sum(x.rejected > 0 for x in flat) / len(flat)),
         "detected_after": [x.detected_after for x in flat],
+        **new_entry_identification(trials),
         "learning_frames": [x.learning[0]["frames"] if x.learning else None for x in flat],
         "seconds": trials.agent_seconds,
     })
@@ -416,6 +474,27 @@ def continual_methods(trials: ContinualTrials, fixed_run: ReuseRun, *, seed: int
     return methods
 
 
+def new_entry_identification(trials: ContinualTrials) -> dict:
+    """How often a learned entry is found afterwards: ``new_entries`` (runs that added one),
+    ``new_entry_identified_rate`` (of those, the share whose reuse phase after learning ends
+    with the belief settled on the new entry and staying there:
+    ``TargetRun.identification_steps``) and ``replay_new_entry_identified_rate`` (the share
+    where the replay of the grown library, fresh belief, settles on it); ``None`` without
+    learned entries."""
+    learned = [(run, replay) for runs, replays in zip(trials.runs, trials.replay)
+               for run, replay in zip(runs, replays) if run.new_entry is not None]
+    if not learned:
+        return {"new_entries": 0, "new_entry_identified_rate": None,
+                "replay_new_entry_identified_rate": None}
+    return {
+        "new_entries": len(learned),
+        "new_entry_identified_rate": sum(not math.isnan(run.identification_steps)
+                                         for run, _ in learned) / len(learned),
+        "replay_new_entry_identified_rate": sum(replay.settled_on == run.new_entry
+                                                for run, replay in learned) / len(learned),
+    }
+
+
 def _per_target(runs: list[list[TargetRun]], vectors: list, methods: dict,
                 bpr_returns: torch.Tensor) -> list[dict]:
     out = []
@@ -428,6 +507,8 @@ def _per_target(runs: list[list[TargetRun]], vectors: list, methods: dict,
             "rejected": [run.rejected for run in row],
             "detected_after": [run.detected_after for run in row],
             "identification_steps": [run.summary()["identification_steps"] for run in row],
+            "settled_on": [run.settled_on for run in row],
+            "bar": [run.learning[0].get("bar") if run.learning else None for run in row],
             "new_policy_eval_return": [run.learning[0]["eval_return"] if run.learning else None
                                        for run in row],
             "library_size_after": [run.library_size_after for run in row],
@@ -448,6 +529,7 @@ def _replay(trials: ContinualTrials, vectors: list) -> dict:
             "learned_entry": [run.new_entry for run in trials.runs[i]],
             "identification_steps": [run.summary()["identification_steps"]
                                      for run in trials.replay[i]],
+            "settled_on": [run.settled_on for run in trials.replay[i]],
         } for i, vec in enumerate(vectors)],
     }
 

@@ -7,6 +7,7 @@ Task lists from the paper's Experiments section (near targets include the source
 from __future__ import annotations
 
 from .family import ModelSetting, SourceTraining, TaskFamily
+from .rules import MeanReturnAtLeast
 
 FAMILY = TaskFamily(
     name="cartpole",
@@ -26,7 +27,7 @@ FAMILY = TaskFamily(
     paper_model=ModelSetting("gp", {}, samples=2000),  # delta 1, l 2, eps^2 0.1, N 2000
     training=SourceTraining(algo="dqn", frames=40_000, max_frames=100_000, num_cells=(64, 64),
                             samples=2000, model_samples=200, exploration=0.1, eval_episodes=10),
-    solved=lambda ev: ev["mean_return"] >= 95,  # of 100
+    solved=MeanReturnAtLeast(95),  # of 100
     eps_u=10.0,  # returns in [0, 100]; a 0.5 N change moves a good policy by a few steps
     novelty_margin=25.0,  # near targets return 92-100, far ones 29-78 per episode
 )

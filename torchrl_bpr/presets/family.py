@@ -199,7 +199,9 @@ class TaskFamily:
         solved: ``evaluation dict -> bool`` (keys of
             :func:`~torchrl_bpr.trainers.evaluate_policy`): when a policy solves its task;
             ``None``: no such rule (training runs to ``max_frames``; a continual learning
-            phase trains until the novelty threshold is cleared).
+            phase trains until the novelty threshold is cleared). A module-level function or
+            a rule of :mod:`torchrl_bpr.presets.rules` (not a lambda) lets the family go to
+            worker processes (``--workers``).
         eps_u: BPR's eps_U in return units (``None``: 10% of the spread of its mu_U table).
         novelty_margin: the continual agent's threshold margin below ``U_min`` in return
             units (``None``: a quarter of the largest own-task return's size, at least 1).

@@ -7,6 +7,7 @@ Task lists from the paper's Experiments section (near targets include the source
 from __future__ import annotations
 
 from .family import ModelSetting, SourceTraining, TaskFamily
+from .rules import MeanReturnAtLeast
 
 # fmt: off
 FAMILY = TaskFamily(
@@ -39,7 +40,7 @@ FAMILY = TaskFamily(
                             init_random_frames=10_000, num_cells=(256, 256), samples=2000,
                             model_samples=500, exploration=0.1, eval_episodes=10,
                             keep_best=True, seed_offsets={2: 2}),
-    solved=lambda ev: ev["mean_return"] >= 200,
+    solved=MeanReturnAtLeast(200),
     eps_u=50.0,  # returns span about -200 to +280; a landing's return varies by tens
     novelty_margin=100.0,  # sources solve at 200+, far targets bring them to about -33
 )

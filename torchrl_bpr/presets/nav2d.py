@@ -9,6 +9,7 @@ were chosen.
 from __future__ import annotations
 
 from .family import ModelSetting, SourceTraining, TaskFamily
+from .rules import TerminatedRateAtLeast
 
 
 def _goals(*goals: tuple[float, float]) -> list[dict]:
@@ -43,7 +44,7 @@ FAMILY = TaskFamily(
     training=SourceTraining(algo="td3", frames=8_000, max_frames=32_000, lr=1e-3,
                             num_cells=(128, 128), samples=2000, model_samples=200,
                             exploration=0.3, eval_episodes=10),
-    solved=lambda ev: ev["terminated_rate"] == 1.0,  # reaches the goal in every episode
+    solved=TerminatedRateAtLeast(1.0),  # reaches the goal in every episode
     # Returns run from about -40 (right policy) to -1500 (wrong); a target 0.5 off its source
     # moves the right policy's return by a few tens.
     eps_u=50.0,

@@ -87,8 +87,9 @@ def train_until_solved(
 
     TD3 and DQN runs of a fixed length solve the same task at different frame counts per
     seed; this gives each the budget it needs, within a cap. Returns ``(result, evaluation)``
-    with ``evaluation["solved"]`` (``None`` without a ``solved`` criterion) and
-    ``evaluation["frames"]``; ``success_key`` is passed to :func:`evaluate_policy`. Every
+    with ``evaluation["solved"]`` (``None`` without a ``solved`` criterion),
+    ``evaluation["frames"]`` (the returned policy's) and ``evaluation["trained_frames"]`` (the
+    whole run's); ``success_key`` is passed to :func:`evaluate_policy`. Every
     evaluation is appended to ``out_dir/evaluations.jsonl``.
 
     ``keep_best``: when no evaluation solves, return the policy of the best one (highest mean
@@ -123,6 +124,7 @@ def train_until_solved(
         if done or config.total_frames >= max_frames:
             break
         config = dataclasses.replace(config, total_frames=min(max_frames, config.total_frames + step))
+    trained = result.frames
     if keep_best and not (solved is None or solved(evaluation)) and best["evaluation"]["frames"] != result.frames:
         policy = make_policy(best["policy_config"])
         policy.load_state_dict(best["state_dict"])
@@ -130,6 +132,7 @@ def train_until_solved(
                                      eval_return=best["evaluation"]["mean_return"], checkpoint=None)
         evaluation = dict(best["evaluation"])
     evaluation["solved"] = None if solved is None else bool(solved(evaluation))
+    evaluation["trained_frames"] = trained  # the run's; "frames" is the returned policy's
     return result, evaluation
 
 
