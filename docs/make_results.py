@@ -494,7 +494,7 @@ REUSE_NOTES = {
         "without one, and under the Gaussian those steps (and the bonus step itself) outweighed "
         "everything else, pushing the belief off the right source at the end of successful "
         "episodes. The settings were chosen on these 12 targets with this seed (exploratory "
-        "runs, docs/history.md: df 1-2 with squared scale 0.003-0.1 all gave "
+        "runs, docs/settings.md: df 1-2 with squared scale 0.003-0.1 all gave "
         "1010-1031)."
     ),
 }

@@ -73,7 +73,7 @@ good of them bounds what "about as well" can mean. The threshold is ``U_min - ma
 margin in the domain's return units (as BPR's ``eps_U``): what a near target may cost beyond
 ``U_min`` is an absolute amount (steps off the goal, steps not balanced), not a fraction of
 ``U_min``. The built-in families' margins (:mod:`torchrl_bpr.presets`) sit in the gap between
-what near and far targets cost their libraries' policies (``docs/history.md``: how they were
+what near and far targets cost their libraries' policies (``docs/settings.md``: how they were
 measured).
 
 Choice of ``window`` (k = :data:`DEFAULT_WINDOW` = 2): one episode can be poor on a near target

@@ -2,7 +2,7 @@
 so only the reward tells them apart.
 
 Task lists from the paper's Experiments section; the near targets include the sources, as the
-paper lists them. ``docs/envs.md`` describes the env, ``docs/history.md`` how the settings
+paper lists them. ``docs/envs.md`` describes the env, ``docs/settings.md`` how the settings
 were chosen.
 """
 
