@@ -353,6 +353,12 @@ EARLIER: dict[str, dict] = {
                          "seeds 2000 and 2001 (training logs, not committed)"},
     "humanoid_earlier_models": {"value": [20, 53], "source": "recipes/model_check.py on an "
                                 "earlier build's models (not committed)"},
+    "nav2d_gaussian_floor": {"value": -84.21, "commit": "3e937ef",
+                             "file": "docs/results/floor-nav2d/results.json",
+                             "key": ["methods", "ours", "mean_return"]},
+    "nav2d_gaussian_default": {"value": -69.50, "commit": "3e937ef",
+                               "file": "docs/results/reuse-nav2d/results.json",
+                               "key": ["methods", "ours", "mean_return"]},
 }
 
 
@@ -886,6 +892,14 @@ def belief_rule_section() -> list[str]:
     if not_rerun:
         lines += ["", f"Not rerun with the cap: {', '.join(not_rerun)} (their libraries are not "
                   "committed; the reuse rows above were made under the paper's rule)."]
+    lines += ["", "With the library's earlier Gaussian GP models of 2-D Navigation, whose steps "
+              "carried 10^4 nats, the floor-nav2d and reuse-nav2d commands above gave ours "
+              f"{EARLIER['nav2d_gaussian_floor']['value']:.2f} with the floor against "
+              f"{EARLIER['nav2d_gaussian_default']['value']:.2f} with the default cap (commit "
+              "3e937ef's `docs/results/floor-nav2d/results.json` and "
+              "`docs/results/reuse-nav2d/results.json`): the floor caps how far the true task can "
+              "lead, so one strong misleading step took the lead from it; evidence caps of 30, "
+              "100 and 300 nats left every number of that run unchanged."]
     return lines + [""]
 
 

@@ -104,7 +104,7 @@ class BeliefTransform(Transform):
             of a hidden-Markov model in which the task is redrawn from the prior with
             probability ``floor`` a step, so no task falls below ``floor * prior`` (0 = off, as
             the paper). It also bounds how far the true task can lead, so one strong misleading
-            step can take the lead from it: with models whose steps carry 10^4 nats it cost
+            step can take the lead from it: with models whose steps carry 10^4 nats it costs
             ours 15 return points on 2-D Navigation (docs/robustness.md).
         on_nonfinite: ``"raise"`` (default) raises on NaN or inf in the transition; ``"skip"``
             warns and leaves the belief of that env unchanged for the step.
