@@ -34,7 +34,7 @@ def error(run: dict, summary: dict, *, final: bool = False) -> dict:
     Its stored numbers tell whether each target's trials had equal mean returns: the sum of
     squares over the runs (from ``stderr``) then equals that between the targets (from
     ``per_target_mean``). Where they do, the error and the bootstrap interval are recomputed
-    over the targets' means, as ``summarise_returns`` now does (``"inferred": True``).
+    over the targets' means, as ``summarise_returns`` does (``"inferred": True``).
     ``final``: the continual harness's episode-K numbers (``final_stderr``, ``per_target_final``).
     Returns ``stderr``, ``over`` (``"targets"`` or ``"runs"``), ``inferred`` and ``ci95``.
     """

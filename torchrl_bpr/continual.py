@@ -64,7 +64,7 @@ A learned entry gets its ``m`` and ``s`` from ``novelty_episodes`` episodes of i
 task. ``PerformanceNoveltyDetector.record()`` (``results.json``'s ``novelty``) holds the bounds,
 z, c and how they were set.
 
-Choice of the threshold of the earlier test (``novelty="threshold"``, :class:`NoveltyDetector`,
+Choice of the threshold test's threshold (``novelty="threshold"``, :class:`NoveltyDetector`,
 :func:`novelty_threshold`, ``TaskFamily.novelty_margin``), kept for comparison. The
 reference is ``U_min``, the worst own-task return of the source policies (each policy evaluated
 on the task it was trained for, :func:`own_task_returns`): a reused policy on a target close to

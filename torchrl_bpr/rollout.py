@@ -14,7 +14,7 @@
   steps the loop adds up each env's return, and where an episode ended it calls the method's
   ``end_episode`` with the discounted return and ``begin_episode`` for the next one (the env
   is reset, and its next policy call acts with the new choice), then yields the finished
-  episodes. The results are bit for bit those of the earlier full-batch loop, a torchrl
+  episodes. The results are bit for bit those of the full-batch loop, a torchrl
   ``Collector`` over every env (``compact=False`` runs it). The harness (:func:`run_episodes`)
   and the continual agent both run it.
 - :func:`run_episodes`: K episodes on every env, gathered into an :class:`EpisodeLog`.

@@ -74,7 +74,7 @@ assert (batch["policy_index"] == 0).float().mean() > 0.9
 # ``mp_start_method="fork"``: torchrl starts its workers with ``spawn`` by default, which
 # imports the main script again in every worker; a script without an
 # ``if __name__ == "__main__":`` guard (sphinx-gallery scripts have none) then builds its
-# collectors again inside the workers, and this one hung that way. ``fork`` copies the running
+# collectors again inside the workers, and this one hangs that way. ``fork`` copies the running
 # process instead, with the library already loaded (fine on a CPU; with CUDA, or on platforms
 # without fork, keep spawn and put the collection under the guard). A
 # :class:`~torchrl.envs.SerialEnv` takes the same arguments and steps the envs in this process:
