@@ -1,10 +1,11 @@
-"""The tutorials run, and the library's docstring examples hold."""
+"""The tutorials run, the library's docstring examples hold, and the pages speak of the project."""
 
 from __future__ import annotations
 
 import doctest
 import importlib
 import importlib.util
+import re
 import runpy
 import warnings
 from pathlib import Path
@@ -105,3 +106,40 @@ def test_results_page_shows_the_held_out_evaluation(monkeypatch):
     rows = [line for line in module.sources_section() if line.startswith("| ")]
     assert "held-out mean return" in rows[0]
     assert "| 150.2 (does not solve) |" in rows[1] and "| not measured |" in rows[2]
+
+
+#: The user-facing pages: the README, the site's pages (the generated results and performance
+#: pages included) and the tutorials; and the code whose docstrings and comments users read
+#: (the API pages are made from the package's docstrings). The changelog is left out: it is the
+#: place for history.
+USER_PAGES = sorted({README, *DOCS.glob("*.md"), *DOCS.glob("*.rst"), *DOCS.glob("api/**/*.rst"),
+                     *DOCS.glob("tutorials/*.rst"), *TUTORIALS} - {DOCS / "changelog.md"})
+CODE = sorted(p for folder in ("torchrl_bpr", "recipes", "benchmarks")
+              for p in (README.parent / folder).rglob("*.py")) + sorted(DOCS.glob("*.py"))
+#: How the development process shows in prose: issue numbers, sessions, red-teaming. Issue
+#: numbers only with their number ("issue #7", "issue 7"), so that "an issue with X" passes.
+PROCESS_TALK = re.compile(r"\bissues?\s*#?\s*\d+|\bsessions?\b|\bred[- ]?team", re.IGNORECASE)
+
+
+def test_user_pages_speak_of_the_project():
+    """No user-facing page or code comment talks of issues, sessions or red-teaming (the
+    project's history is CHANGELOG.md, the history of runs the results pages)."""
+    assert DOCS / "concepts.md" in USER_PAGES and DOCS / "results.md" in USER_PAGES
+    assert README.parent / "torchrl_bpr" / "belief.py" in CODE
+    found = [f"{path.relative_to(README.parent)}:{n}: {line.strip()}"
+             for path in USER_PAGES + CODE
+             for n, line in enumerate(path.read_text().splitlines(), 1)
+             if PROCESS_TALK.search(line)]
+    assert not found, "\n".join(found)
+
+
+@pytest.mark.parametrize("line", ["see issue #7", "as in issue 12", "this session's run",
+                                  "red-team review", "Sessions 1 and 2"])
+def test_process_talk_is_recognised(line):
+    assert PROCESS_TALK.search(line)
+
+
+@pytest.mark.parametrize("line", ["an issue with the build", "GitHub issues", "issued 3 times",
+                                  "the possession of", "a tissue", "the red curve"])
+def test_ordinary_words_pass(line):
+    assert not PROCESS_TALK.search(line)
