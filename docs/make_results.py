@@ -34,7 +34,7 @@ def error(run: dict, summary: dict, *, final: bool = False) -> dict:
     Its stored numbers tell whether each target's trials had equal mean returns: the sum of
     squares over the runs (from ``stderr``) then equals that between the targets (from
     ``per_target_mean``). Where they do, the error and the bootstrap interval are recomputed
-    over the targets' means, as ``summarise_returns`` now does (``"inferred": True``).
+    over the targets' means, as ``summarise_returns`` does (``"inferred": True``).
     ``final``: the continual harness's episode-K numbers (``final_stderr``, ``per_target_final``).
     Returns ``stderr``, ``over`` (``"targets"`` or ``"runs"``), ``inferred`` and ``ci95``.
     """
@@ -353,6 +353,12 @@ EARLIER: dict[str, dict] = {
                          "seeds 2000 and 2001 (training logs, not committed)"},
     "humanoid_earlier_models": {"value": [20, 53], "source": "recipes/model_check.py on an "
                                 "earlier build's models (not committed)"},
+    "nav2d_gaussian_floor": {"value": -84.21, "commit": "3e937ef",
+                             "file": "docs/results/floor-nav2d/results.json",
+                             "key": ["methods", "ours", "mean_return"]},
+    "nav2d_gaussian_default": {"value": -69.50, "commit": "3e937ef",
+                               "file": "docs/results/reuse-nav2d/results.json",
+                               "key": ["methods", "ours", "mean_return"]},
 }
 
 
@@ -494,7 +500,7 @@ REUSE_NOTES = {
         "without one, and under the Gaussian those steps (and the bonus step itself) outweighed "
         "everything else, pushing the belief off the right source at the end of successful "
         "episodes. The settings were chosen on these 12 targets with this seed (exploratory "
-        "runs, docs/history.md: df 1-2 with squared scale 0.003-0.1 all gave "
+        "runs, docs/settings.md: df 1-2 with squared scale 0.003-0.1 all gave "
         "1010-1031)."
     ),
 }
@@ -886,6 +892,14 @@ def belief_rule_section() -> list[str]:
     if not_rerun:
         lines += ["", f"Not rerun with the cap: {', '.join(not_rerun)} (their libraries are not "
                   "committed; the reuse rows above were made under the paper's rule)."]
+    lines += ["", "With the library's earlier Gaussian GP models of 2-D Navigation, whose steps "
+              "carried 10^4 nats, the floor-nav2d and reuse-nav2d commands above gave ours "
+              f"{EARLIER['nav2d_gaussian_floor']['value']:.2f} with the floor against "
+              f"{EARLIER['nav2d_gaussian_default']['value']:.2f} with the default cap (commit "
+              "3e937ef's `docs/results/floor-nav2d/results.json` and "
+              "`docs/results/reuse-nav2d/results.json`): the floor caps how far the true task can "
+              "lead, so one strong misleading step took the lead from it; evidence caps of 30, "
+              "100 and 300 nats left every number of that run unchanged."]
     return lines + [""]
 
 

@@ -72,7 +72,7 @@ A learned entry gets its ``m`` and ``s`` from ``novelty_episodes`` episodes of i
 task. ``PerformanceNoveltyDetector.record()`` (``results.json``'s ``novelty``) holds the bounds,
 z, c and how they were set.
 
-Choice of the threshold of the earlier test (``novelty="threshold"``, :class:`NoveltyDetector`,
+Choice of the threshold test's threshold (``novelty="threshold"``, :class:`NoveltyDetector`,
 :func:`novelty_threshold`, ``TaskFamily.novelty_margin``), kept for comparison. The
 reference is ``U_min``, the worst own-task return of the source policies (each policy evaluated
 on the task it was trained for, :func:`own_task_returns`): a reused policy on a target close to
@@ -81,7 +81,7 @@ good of them bounds what "about as well" can mean. The threshold is ``U_min - ma
 margin in the domain's return units (as BPR's ``eps_U``): what a near target may cost beyond
 ``U_min`` is an absolute amount (steps off the goal, steps not balanced), not a fraction of
 ``U_min``. The built-in families' margins (:mod:`torchrl_bpr.presets`) sit in the gap between
-what near and far targets cost their libraries' policies (``docs/history.md``: how they were
+what near and far targets cost their libraries' policies (``docs/settings.md``: how they were
 measured).
 
 Choice of ``window`` (k = :data:`DEFAULT_WINDOW` = 2): one episode can be poor on a near target
