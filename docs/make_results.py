@@ -254,18 +254,24 @@ def continual_section(runs: list[dict]) -> list[str]:
             "on source data and the performance novelty test: they used the libraries' earlier",
             "models (the family settings) and the threshold test (`U_min - margin`), as their",
             "`config` records."]), "",
-        "| Domain | BPR (fixed library) | Our method | scratch | replay | learning phases | "
-        "identification steps (median) |", "|---|---|---|---|---|---|---|",
+        "The paper's columns are its Table 5 (10 trials). `new entry found`: of the runs that",
+        "added an entry, the share whose reuse phase after learning settled on it, and the share",
+        "where the replay of the grown library (fresh belief) did.", "",
+        "| Domain | trials | BPR (fixed library) | Our method | paper: BPR | paper: ours | "
+        "scratch | replay | learning phases | new entry found (after / replay) | "
+        "identification steps (median) |", "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         m = r["methods"]
         lines.append(
-            f"| {display_name(r['domain'])} ({_targets(r)}) | "
+            f"| {display_name(r['domain'])} ({_targets(r)}) | {r['trials']} | "
             f"{pm(r, m['bpr'], final=True)} | {pm(r, m['ours'], final=True)} | "
+            f"{_paper_cell('bpr', r)} | {_paper_cell('ours', r)} | "
             f"{_final(r, m.get('scratch'))} | "
-            f"{r['replay']['final_return']:.2f} | {_learning_rate(r)} | "
+            f"{r['replay']['final_return']:.2f} | {_learning_rate(r)} | {_found(m['ours'])} | "
             f"{_steps(m['ours']['identification_steps_median'])} |")
-    lines.append("")
+    lines += ["", "The paper's +- is its table's spread (standard deviation); ours is the standard",
+              "error over distinct runs, as everywhere on this page.", ""]
     missing = [display_name(domain) for domain in BUILTIN_NAMES
                if domain not in {r["domain"] for r in runs}]
     if missing:
@@ -307,8 +313,13 @@ PAPER = {
         "lunarlander": {100: (186.43, 105.72), 200: (192.43, 125.87), 500: (206.37, 70.66),
                         1000: (237.42, 53.50), 2000: (251.97, 54.57)},
     },
-    "continual_lunarlander": {"ours": {"final_return": -24.96, "final_stderr": 5.29},
-                              "bpr": {"final_return": -33.25, "final_stderr": 87.71}},
+    # Table 5: the final received return (BPR, our method), mean +- standard deviation as the
+    # paper prints it.
+    "continual": {"nav2d": {"bpr": (-895.15, 292.44), "ours": (-39.82, 5.39)},
+                  "cartpole": {"bpr": (34.0, 10.34), "ours": (96.44, 2.90)},
+                  "lunarlander": {"bpr": (-33.25, 87.71), "ours": (-24.96, 5.29)},
+                  "ant": {"bpr": (-288.05, 62.82), "ours": (-70.08, 11.30)},
+                  "humanoid": {"bpr": (343.61, 110.79), "ours": (1347.82, 89.98)}},
     "td3": {"gamma": 0.99},
 }
 
@@ -368,9 +379,9 @@ def earlier(name: str, i: int | None = None) -> str:
     return f"{value if i is None else value[i]:g}"
 
 
-def _paper(method: str) -> str:
-    row = PAPER["continual_lunarlander"][method]
-    return f"{row['final_return']:.2f} +- {row['final_stderr']:.2f}"
+def _paper(method: str, domain: str = "lunarlander") -> str:
+    mean, spread = PAPER["continual"][domain][method]
+    return f"{mean:.2f} +- {spread:.2f}"
 
 CONTINUAL_NOTES = {
     "lunarlander": (
@@ -435,6 +446,22 @@ def _learning_rate(r: dict) -> str:
     discarded = sum(run.get("rejected", 0) > 0 for run in r["runs"]) / len(r["runs"])
     return f"{100 * started:.0f}% of runs" + (
         f" ({100 * discarded:.0f}% discarded the new policy)" if discarded else "")
+
+
+def _paper_cell(method: str, r: dict) -> str:
+    """The paper's Table 5 number of a run on the paper's far targets ("-" for other targets)."""
+    far = "--targets" not in r["config"]["command"].split() or _targets(r) == "targets far"
+    return _paper(method, r["domain"]) if far else "-"
+
+
+def _found(ours: dict) -> str:
+    """How often a learned entry was found afterwards (runs that predate the record: "-")."""
+    if "new_entries" not in ours:
+        return "not recorded"
+    if not ours["new_entries"]:
+        return "no entry added"
+    return (f"{100 * ours['new_entry_identified_rate']:.0f}% / "
+            f"{100 * ours['replay_new_entry_identified_rate']:.0f}% of {ours['new_entries']}")
 
 
 def _learning_cost(r: dict) -> str:
