@@ -134,3 +134,27 @@ def test_a_library_saved_without_transitions_is_remade_by_sampling_and_fitting(t
         for k, v in a.model.items():
             assert torch.equal(v, b.model[k]), k
     assert remade.metadata["observation_model"]["chosen"] == record["chosen"]
+
+
+def test_a_learned_task_is_not_read_as_a_source_index():
+    """Seeds derive from the family source index; a continual-learned task has none, and its
+    name (``nav2d-learned-0``) must not parse as source 0."""
+    from torchrl_bpr.library import PolicyLibrary as Library
+    from torchrl_bpr.sources import complete_transitions, source_index, training_settings
+
+    assert source_index("nav2d", "nav2d-3") == 3
+    for name in ("nav2d-learned-0", "nav2d-7", "cartpole-0"):
+        with pytest.raises(ValueError, match=rf"library task '{name}' is not one of the nav2d "
+                                             "family's source tasks"):
+            source_index("nav2d", name)
+
+    class Task:  # what complete_transitions reads of a library task
+        name, params, transitions = "nav2d-learned-0", {"goal": (0.0, 10.0)}, None
+
+    class Light(Library):
+        def __init__(self):
+            pass
+        tasks, policies, metadata = [Task()], [], {}
+
+    with pytest.raises(ValueError, match="no source seed to resample its transitions"):
+        complete_transitions("nav2d", Light(), training_settings("nav2d"), seed=0)

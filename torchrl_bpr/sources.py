@@ -278,6 +278,24 @@ def write_source_results(out: Path, results: dict) -> Path:
     return path
 
 
+def source_index(domain: str | TaskFamily, name: str, purpose: str = "seed it") -> int:
+    """The family source index of the library task ``name`` (``"<family>-<i>"``, as
+    :func:`source_name` names it): what its seeds derive from.
+
+    Raises:
+        ValueError: ``name`` is not one of the family's source names (a task the continual
+            agent learned, ``"<family>-learned-<k>"``, or a renamed one): there is no source
+            seed to ``purpose`` with.
+    """
+    family = get_family(domain)
+    names = {source_name(family, i): i for i in range(len(family.sources))}
+    if name not in names:
+        raise ValueError(f"library task {name!r} is not one of the {family.name} family's source "
+                         f"tasks ({', '.join(names)}), so there is no source seed to {purpose} "
+                         "with; train_sources completes source libraries only")
+    return names[name]
+
+
 def pending_sources(domain: str | TaskFamily, library: PolicyLibrary,
                     indices: Sequence[int] | None = None) -> list[int]:
     """The source indices of ``indices`` (default: all) that ``library`` does not hold yet; the
@@ -364,8 +382,8 @@ def complete_transitions(domain: str, library: PolicyLibrary, training: SourceTr
     model record is dropped, so that :func:`fit_observation_model` refits on the new data.
     Returns the names of the tasks sampled."""
     missing = [t for t in library.tasks if t.transitions is None]
-    for task in missing:
-        index = int(task.name.rsplit("-", 1)[1])  # "<family>-<source index>"
+    indices = [source_index(domain, t.name, "resample its transitions") for t in missing]
+    for task, index in zip(missing, indices):
         task.transitions = sample_task(domain, task.params, library.policies, training,
                                        seed=seed + index)
         print(f"[{task.name}] sampled {training.samples} transitions under the library's "
@@ -456,9 +474,10 @@ def complete_heldout(domain: str, library: PolicyLibrary, training: SourceTraini
     entry lacks one (a library made before it existed: a few episodes each)."""
     missing = [j for j, t in enumerate(library.tasks)
                if not any(s["name"] == t.name and "heldout" in s for s in results["sources"])]
+    indices = {j: source_index(domain, library.tasks[j].name, "evaluate it on held-out seeds")
+               for j in missing}
     for j in missing:
-        task = library.tasks[j]
-        index = int(task.name.rsplit("-", 1)[1])  # "<family>-<source index>"
+        task, index = library.tasks[j], indices[j]
         heldout = heldout_evaluation(domain, task.params, task.policy, training, index)
         for s in results["sources"]:
             if s["name"] == task.name:
