@@ -8,6 +8,8 @@ Methods, on Pendulum-v1 and Ant-v5 (gymnasium, through torchrl's ``GymEnv`` for 
 - ``ours``: :func:`torchrl_bpr.trainers.train_td3` (no ``out_dir``: nothing written; its own
   evaluation reduced to one episode at the end, so that it costs about what the other loops'
   do);
+- ``ours_plain``: the same trainer with ``TD3Config(update="plain")``: each gradient step in
+  plain torch on the loss module's parameters (same math and random draws);
 - ``torchrl_plain``: the loop of torchrl's ``sota-implementations/td3`` example, written here from
   torchrl primitives: ``StepCounter``/``InitTracker``/``DoubleToFloat``/``RewardSum`` transforms,
   ``Collector``, ``TensorDictReplayBuffer`` over ``LazyTensorStorage`` (``prefetch=3`` as the
@@ -33,6 +35,7 @@ bought with learning.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import platform
@@ -73,7 +76,7 @@ FULL = dict(frames=20_000, init_random_frames=1000, frames_per_batch=200, batch_
             num_cells=(256, 256), eval_episodes=10, eval_max_steps=1000)
 QUICK = dict(frames=300, init_random_frames=100, frames_per_batch=100, batch_size=32,
              num_cells=(16,), eval_episodes=1, eval_max_steps=50)
-METHODS = ("ours", "torchrl_plain", "sb3")
+METHODS = ("ours", "ours_plain", "torchrl_plain", "sb3")
 
 
 def _torchrl_env(env_id: str):
@@ -117,7 +120,7 @@ def torch_actor(actor):
 
 
 # -- ours ------------------------------------------------------------------------------------
-def train_ours(env_id: str, cfg: dict, seed: int):
+def train_ours(env_id: str, cfg: dict, seed: int, update: str = "torchrl"):
     frames = cfg["frames"]
     config = TD3Config(
         total_frames=frames, init_random_frames=cfg["init_random_frames"],
@@ -127,6 +130,7 @@ def train_ours(env_id: str, cfg: dict, seed: int):
         policy_noise=HYPER["policy_noise"], noise_clip=HYPER["noise_clip"],
         exploration_sigma=HYPER["exploration_sigma"], eval_every=frames, eval_episodes=1,
         eval_max_steps=cfg["eval_max_steps"], checkpoint_every=min(10_000, frames), seed=seed,
+        update=update,
     )
     result = train_td3(lambda: _torchrl_env(env_id), config, progress=False)
     info = {"trainer_wall_seconds": result.wall_seconds, "trainer_eval_return": result.eval_return}
@@ -250,7 +254,8 @@ def train_sb3(env_id: str, cfg: dict, seed: int):
                  "updates": int(getattr(model, "_n_updates", -1))}
 
 
-TRAIN = {"ours": train_ours, "torchrl_plain": train_torchrl_plain, "sb3": train_sb3}
+TRAIN = {"ours": train_ours, "ours_plain": functools.partial(train_ours, update="plain"),
+         "torchrl_plain": train_torchrl_plain, "sb3": train_sb3}
 
 
 def bench(env_id: str, cfg: dict, seed: int, methods, out: list) -> None:
@@ -270,10 +275,13 @@ def bench(env_id: str, cfg: dict, seed: int, methods, out: list) -> None:
                    eval_return=statistics.fmean(returns), eval_returns=returns, **info)
         rows[method] = row
     ours_fps = rows["ours"]["fps"] if "fps" in rows.get("ours", {}) else None
+    plain_fps = rows["ours_plain"]["fps"] if "fps" in rows.get("ours_plain", {}) else None
     for method in methods:
         row = rows[method]
         if ours_fps is not None and "fps" in row:
             row["ours_speedup"] = ours_fps / row["fps"]
+        if plain_fps is not None and "fps" in row:
+            row["ours_plain_speedup"] = plain_fps / row["fps"]
         out.append(row)
         print(_fmt(row), flush=True)
 
@@ -282,6 +290,7 @@ def _fmt(r):
     if "skipped" in r:
         return f"{r['env']:>12} {r['method']:>14}  {r['skipped']}"
     speed = f"  ours x{r['ours_speedup']:.2f}" if "ours_speedup" in r else ""
+    speed += f"  ours_plain x{r['ours_plain_speedup']:.2f}" if "ours_plain_speedup" in r else ""
     return (f"{r['env']:>12} {r['method']:>14} seed {r['seed']}  {r['fps']:7.1f} frames/s "
             f"({r['wall_seconds']:.1f}s){speed}  eval return {r['eval_return']:.1f}")
 

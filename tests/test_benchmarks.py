@@ -73,13 +73,14 @@ def test_td3_throughput_quick(tmp_path):
     result = json.loads(out.read_text())
     rows = result["rows"]
     assert {(r["env"], r["method"]) for r in rows} == {
-        (e, m) for e in ("Pendulum-v1", "Ant-v5") for m in ("ours", "torchrl_plain", "sb3")}
+        (e, m) for e in ("Pendulum-v1", "Ant-v5") for m in ("ours", "ours_plain", "torchrl_plain", "sb3")}
     for r in rows:
         if r["method"] == "sb3" and not result["sb3_installed"]:
             assert r["skipped"] == "skipped: not installed"
             continue
         assert r["frames"] == result["config"]["frames"]
         assert r["fps"] > 0 and r["wall_seconds"] > 0 and r["ours_speedup"] > 0
+        assert r["ours_plain_speedup"] > 0
         assert len(r["eval_returns"]) == result["config"]["eval_episodes"]
         assert math.isfinite(r["eval_return"])
 

@@ -505,3 +505,51 @@ def test_best_policy_file_runs_no_code(tmp_path):
     with pytest.raises(ValueError, match="best_policy.pt"):
         _load_best(tmp_path / "best_policy.pt")
     assert not marker.exists()
+
+
+def _td3_batch(n: int = 64, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({
+        "observation": torch.randn(n, 3, generator=g),
+        "action": torch.rand(n, 1, generator=g) * 4 - 2,
+        "next": TensorDict({
+            "observation": torch.randn(n, 3, generator=g),
+            "reward": -torch.rand(n, 1, generator=g) * 10,
+            "terminated": torch.rand(n, 1, generator=g) < 0.2,
+            "done": torch.zeros(n, 1, dtype=torch.bool),
+        }, batch_size=[n]),
+    }, batch_size=[n])
+
+
+@pytest.mark.parametrize("loss_function", ["l2", "smooth_l1"])
+def test_plain_td3_update_is_torchrls_update(loss_function):
+    """``TD3Config(update="plain")`` takes the same gradient steps as ``TD3Loss`` +
+    ``SoftUpdate`` on the same parameters, random draws included."""
+    from torchrl_bpr.trainers.td3 import make_td3_agent
+
+    agents = {}
+    for update in ("torchrl", "plain"):
+        torch.manual_seed(3)
+        agents[update] = make_td3_agent(
+            lambda: GymEnv("Pendulum-v1"),
+            TD3Config(num_cells=(16, 16), update=update, loss_function=loss_function,
+                      fused_adam=False))
+    outs = {}
+    for update, agent in agents.items():
+        torch.manual_seed(11)
+        outs[update] = [agent.update(_td3_batch(seed=i), i) for i in range(6)]
+    for a, b in zip(outs["torchrl"], outs["plain"]):
+        assert set(a) == set(b)
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6)
+    state = {u: agents[u].components["loss_module"].state_dict() for u in agents}
+    assert set(state["torchrl"]) == set(state["plain"])
+    for k, v in state["torchrl"].items():
+        torch.testing.assert_close(v, state["plain"][k], rtol=1e-5, atol=1e-6, msg=k)
+    # the actor module is the loss module's actor: it saw every step
+    obs = torch.randn(5, 3)
+    torch.testing.assert_close(agents["plain"].policy(TensorDict(observation=obs))["action"],
+                               agents["torchrl"].policy(TensorDict(observation=obs))["action"],
+                               rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="TD3Config.update is one of"):
+        TD3Config(update="fast")

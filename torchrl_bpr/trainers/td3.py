@@ -21,6 +21,7 @@ after 10k frames (solved from ~7-8k frames on); an untrained actor scores about 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +58,12 @@ class TD3Config(OffPolicyConfig):
         policy_update_delay: critic steps per actor (and target) step.
         loss_function: critic regression loss, ``"l2"`` (the TD3 paper) or ``"smooth_l1"``.
         fused_adam: use ``torch.optim.Adam(fused=True)`` (fewer kernel launches per step).
+        update: ``"torchrl"``: each gradient step through :class:`~torchrl.objectives.TD3Loss`'s
+            ``value_loss`` / ``actor_loss`` and :class:`~torchrl.objectives.SoftUpdate`;
+            ``"plain"``: the same step on the same parameter tensors in plain torch (both
+            critics as one batched matmul per layer, the actor loss through Q1 alone, Polyak
+            by ``torch._foreach_lerp_``), with the loss module, optimisers and checkpoints
+            unchanged. Same math and random draws; fewer TensorDict operations per step.
 
     Examples:
         >>> TD3Config(total_frames=5000, seed=1).utd_ratio
@@ -70,6 +77,16 @@ class TD3Config(OffPolicyConfig):
     policy_update_delay: int = 2
     loss_function: str = "l2"
     fused_adam: bool = True
+    update: str = "torchrl"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.update not in TD3_UPDATES:
+            raise ValueError(f"TD3Config.update is one of {TD3_UPDATES}, got {self.update!r}")
+
+
+#: :attr:`TD3Config.update`'s values.
+TD3_UPDATES = ("torchrl", "plain")
 
 
 def td3_policy_config(env: EnvBase, config: TD3Config) -> dict:
@@ -191,21 +208,12 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
     noise = gaussian_exploration(action_spec, config.exploration_sigma)
     exploration_policy = TensorDictSequential(actor, noise)
 
-    def update(batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
-        loss_q, _ = loss.value_loss(batch)
-        optim_critic.zero_grad(set_to_none=True)
-        loss_q.backward()
-        optim_critic.step()
-        out = {"loss_qvalue": loss_q.detach()}
-        if index % config.policy_update_delay == 0:
-            # actor_loss reads detached critic parameters, so no critic gradient leaks in here.
-            loss_pi, _ = loss.actor_loss(batch)
-            optim_actor.zero_grad(set_to_none=True)
-            loss_pi.backward()
-            optim_actor.step()
-            target_updater.step()
-            out["loss_actor"] = loss_pi.detach()
-        return out
+    if config.update == "plain":
+        update = plain_td3_update(loss, optim_actor, optim_critic, config,
+                                  activation=_ACTIVATIONS[config.activation]())
+    else:
+        update = functools.partial(_torchrl_update, loss, optim_actor, optim_critic,
+                                   target_updater, config.policy_update_delay)
 
     return OffPolicyAgent(
         algo="td3",
@@ -222,3 +230,112 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
             "exploration": noise,
         },
     )
+
+
+def _torchrl_update(loss, optim_actor, optim_critic, target_updater, delay: int,
+                    batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
+    """One gradient step through torchrl's ``TD3Loss`` and ``SoftUpdate``."""
+    loss_q, _ = loss.value_loss(batch)
+    optim_critic.zero_grad(set_to_none=True)
+    loss_q.backward()
+    optim_critic.step()
+    out = {"loss_qvalue": loss_q.detach()}
+    if index % delay == 0:
+        # actor_loss reads detached critic parameters, so no critic gradient leaks in here.
+        loss_pi, _ = loss.actor_loss(batch)
+        optim_actor.zero_grad(set_to_none=True)
+        loss_pi.backward()
+        optim_actor.step()
+        target_updater.step()
+        out["loss_actor"] = loss_pi.detach()
+    return out
+
+
+def _linear_layers(params, prefix: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``[(weight, bias)]`` of an MLP's linear layers, in order, from flat parameter keys
+    ``<prefix><i>.weight`` / ``<prefix><i>.bias``."""
+    flat = params.flatten_keys()
+    index = sorted(int(k[len(prefix):].split(".")[0]) for k in flat.keys()
+                   if k.startswith(prefix) and k.endswith(".weight"))
+    return [(flat[f"{prefix}{i}.weight"], flat[f"{prefix}{i}.bias"]) for i in index]
+
+
+def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
+                     optim_critic: torch.optim.Optimizer, config: TD3Config, *,
+                     activation: torch.nn.Module) -> Callable[[TensorDictBase, int], dict]:
+    """TD3's gradient step (:attr:`TD3Config.update` ``"plain"``) on the parameters of
+    ``loss``, in plain torch.
+
+    The math is ``TD3Loss``'s: smoothing noise drawn first (``randn_like(action)``, as
+    ``value_loss`` does, so the random streams agree), ``y = r + gamma (1 - terminated)
+    min_i Q'_i(s', clamp(pi'(s') + noise))``, critic loss ``mean_b sum_i (Q_i(s, a) - y)^2``,
+    actor loss ``-mean_b Q_1(s, pi(s))`` with the critic detached, then
+    ``target <- lerp(target, online, tau)`` every ``policy_update_delay`` steps. The two critics
+    are one stacked ``[2, in, out]`` matmul per layer; the tensors are the loss module's own, so
+    its optimisers, checkpoints and the actor module see every step.
+    """
+    critic = _linear_layers(loss.qvalue_network_params, "module.")
+    target_critic = _linear_layers(loss.target_qvalue_network_params, "module.")
+    actor = _linear_layers(loss.actor_network_params, "module.0.module.")
+    target_actor = _linear_layers(loss.target_actor_network_params, "module.0.module.")
+    flat_actor = loss.actor_network_params.flatten_keys()
+    low, high = flat_actor["module.1.action_low"], flat_actor["module.1.action_high"]
+    critic_1 = [(w[:1], b[:1]) for w, b in critic]  # views: Q1's slice of the stack
+    online = [t for layer in (*critic, *actor) for t in layer]
+    targets = [t for layer in (*target_critic, *target_actor) for t in layer]
+    min_action, max_action = loss.min_action, loss.max_action
+    policy_noise, noise_clip = loss.policy_noise, loss.noise_clip
+    gamma, tau, delay = float(config.gamma), float(config.tau), config.policy_update_delay
+    if loss.loss_function not in ("l2", "smooth_l1"):
+        raise ValueError(f"the plain TD3 update has no loss {loss.loss_function!r}")
+    regression = ((lambda d: d.pow(2)) if loss.loss_function == "l2" else
+                  (lambda d: torch.nn.functional.smooth_l1_loss(d, torch.zeros_like(d),
+                                                                reduction="none")))
+
+    def mlp(layers, x):
+        for i, (w, b) in enumerate(layers):
+            x = torch.addmm(b, x, w.t())
+            if i < len(layers) - 1:
+                x = activation(x)
+        return x
+
+    def policy(layers, obs):
+        return low + (high - low) * (mlp(layers, obs).tanh() + 1) / 2
+
+    def critics(layers, obs, act, detach: bool = False):  # [2, B, 1]
+        x = torch.cat([obs, act], -1)
+        for i, (w, b) in enumerate(layers):
+            if detach:
+                w, b = w.detach(), b.detach()
+            x = torch.baddbmm(b.unsqueeze(-2), x.expand(w.shape[0], *x.shape[-2:]),
+                              w.transpose(-1, -2))
+            if i < len(layers) - 1:
+                x = activation(x)
+        return x
+
+    def update(batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
+        obs, act = batch["observation"], batch["action"]
+        noise = (torch.randn_like(act) * policy_noise).clamp(-noise_clip, noise_clip)
+        with torch.no_grad():
+            next_obs = batch["next", "observation"]
+            next_act = (policy(target_actor, next_obs) + noise).clamp(min_action, max_action)
+            next_q = critics(target_critic, next_obs, next_act).min(0)[0]  # [B, 1]
+            target = batch["next", "reward"] + gamma * (
+                ~batch["next", "terminated"]).to(next_q.dtype) * next_q
+        loss_q = regression(critics(critic, obs, act) - target).sum(0).mean()
+        optim_critic.zero_grad(set_to_none=True)
+        loss_q.backward()
+        optim_critic.step()
+        out = {"loss_qvalue": loss_q.detach()}
+        if index % delay == 0:
+            q1 = critics(critic_1, obs, policy(actor, obs), detach=True)[0]  # Q1 alone
+            loss_pi = -q1.mean()
+            optim_actor.zero_grad(set_to_none=True)
+            loss_pi.backward()
+            optim_actor.step()
+            with torch.no_grad():
+                torch._foreach_lerp_(targets, online, tau)
+            out["loss_actor"] = loss_pi.detach()
+        return out
+
+    return update
