@@ -17,7 +17,9 @@ policy delay 2):
   (``value_loss``, ``actor_loss``, the two ``Adam.step``, ``SoftUpdate.step``; the rest is
   backward and ``zero_grad``); for stable-baselines3 it is ``TD3.train(gradient_steps=1)`` minus
   its sampling;
-- the top operators of a ``torch.profiler`` trace of ours' updates, by self CPU time.
+- the top operators of a ``torch.profiler`` trace of ours' updates, by self CPU time;
+- ``ours_plain``: the same for ``TD3Config(update="plain")`` (the gradient step in plain torch;
+  same collector and buffer, so its collection time is ours').
 
 The buffers hold the same ``frames`` random transitions of the env. Times are medians of
 ``repeats`` rounds; read the ratios, which come from one process.
@@ -105,12 +107,15 @@ class _StageTimer:
         setattr(obj, attr, timed)
 
 
-def profile_ours(env_id: str, cfg: dict, data: dict, seed: int) -> dict:
+def profile_ours(env_id: str, cfg: dict, data: dict, seed: int, update: str = "torchrl",
+                 collect: bool = True) -> dict:
+    import dataclasses
+
     from tensordict import TensorDict
 
     torch.manual_seed(seed)
     make_env = functools.partial(_torchrl_env, env_id)
-    config = _td3_config(cfg, seed)
+    config = dataclasses.replace(_td3_config(cfg, seed), update=update)
     agent = make_td3_agent(make_env, config)
     n = len(data["reward"])
     batch = TensorDict(
@@ -130,11 +135,12 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int) -> dict:
 
     loss = agent.components["loss_module"]
     timer = _StageTimer()
-    timer.wrap(loss, "value_loss", "critic_loss_forward")
-    timer.wrap(loss, "actor_loss", "actor_loss_forward")
     timer.wrap(agent.components["optimizer_critic"], "step", "critic_adam_step")
     timer.wrap(agent.components["optimizer_actor"], "step", "actor_adam_step")
-    timer.wrap(agent.components["target_updater"], "step", "target_update")
+    if update == "torchrl":  # the plain update calls neither the loss methods nor SoftUpdate
+        timer.wrap(loss, "value_loss", "critic_loss_forward")
+        timer.wrap(loss, "actor_loss", "actor_loss_forward")
+        timer.wrap(agent.components["target_updater"], "step", "target_update")
 
     updates = cfg["updates"]
     sample_s, update_s, stages = [], [], []
@@ -155,7 +161,8 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int) -> dict:
     sample_s, update_s, stages = sample_s[1:], update_s[1:], stages[1:]
     update_ms = 1e3 * statistics.median(update_s)
     stage_ms = {k: 1e3 * statistics.median(s[k] for s in stages) for k in stages[0]}
-    stage_ms["backward_and_zero_grad"] = update_ms - sum(stage_ms.values())
+    rest = "backward_and_zero_grad" if update == "torchrl" else "forward_backward_and_polyak"
+    stage_ms[rest] = update_ms - sum(stage_ms.values())
 
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         samples = replay_buffer.sample(updates * config.batch_size).reshape(
@@ -169,6 +176,10 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int) -> dict:
         for e in sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:20]
     ]
 
+    timings = {"sample_ms_per_update": 1e3 * statistics.median(sample_s),
+               "update_ms": update_ms, "update_stages_ms": stage_ms, "profile_top_ops": top}
+    if not collect:
+        return timings
     collector = _collector(make_env, agent.exploration_policy, seed=seed,
                            frames_per_batch=FRAMES_PER_BATCH,
                            total_frames=cfg["collect_frames"] * (cfg["repeats"] + 1))
@@ -184,13 +195,8 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int) -> dict:
                 t = now
     finally:
         collector.shutdown()
-    return {
-        "collect_ms_per_frame": 1e3 * statistics.median(per_frame[1:] or per_frame),
-        "sample_ms_per_update": 1e3 * statistics.median(sample_s),
-        "update_ms": update_ms,
-        "update_stages_ms": stage_ms,
-        "profile_top_ops": top,
-    }
+    return {"collect_ms_per_frame": 1e3 * statistics.median(per_frame[1:] or per_frame),
+            **timings}
 
 
 def profile_sb3(env_id: str, cfg: dict, data: dict, seed: int) -> dict:
@@ -251,15 +257,21 @@ def main(argv=None):
     t0 = time.time()
     data = _random_transitions(args.env, cfg["frames"], args.seed)
     rows = {"ours": profile_ours(args.env, cfg, data, args.seed)}
+    # TD3Config(update="plain"): the same collector and buffer, so only the update is timed
+    rows["ours_plain"] = {
+        "collect_ms_per_frame": rows["ours"]["collect_ms_per_frame"],
+        **profile_ours(args.env, cfg, data, args.seed, update="plain", collect=False)}
     rows["sb3"] = (profile_sb3(args.env, cfg, data, args.seed) if sb3_available()
                    else {"skipped": "stable_baselines3 is not installed"})
-    ratios = {}
+    ratios, plain_ratios = {}, {}
     if "skipped" not in rows["sb3"]:
         for key in ("collect_ms_per_frame", "sample_ms_per_update", "update_ms"):
             ratios[key] = rows["ours"][key] / rows["sb3"][key]
+            plain_ratios[key] = rows["ours_plain"][key] / rows["sb3"][key]
         frame = {m: rows[m]["collect_ms_per_frame"] + rows[m]["sample_ms_per_update"]
                  + rows[m]["update_ms"] for m in rows}
         ratios["frame_ms_estimate"] = frame["ours"] / frame["sb3"]
+        plain_ratios["frame_ms_estimate"] = frame["ours_plain"] / frame["sb3"]
         for m in rows:
             rows[m]["frame_ms_estimate"] = frame[m]
     result = {
@@ -272,7 +284,7 @@ def main(argv=None):
                    + " ".join(sys.argv[1:] if argv is None else argv),
         **({"note": args.note} if args.note else {}),
         "wall_seconds": round(time.time() - t0, 1), "rows": rows,
-        "ours_over_sb3_time": ratios,
+        "ours_over_sb3_time": ratios, "ours_plain_over_sb3_time": plain_ratios,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))

@@ -168,14 +168,27 @@ def td3_profile(d: dict | None) -> list[str]:
     stages = (("collect_ms_per_frame", "collection, per frame"),
               ("sample_ms_per_update", "replay sampling, per update"),
               ("update_ms", "gradient step"), ("frame_ms_estimate", "one training frame (sum)"))
-    lines += [f"{d['env']}, ms (medians). The last column is ours' time over "
-              "stable-baselines3's (above 1: ours is slower).", "",
-              "| stage | ours | stable-baselines3 | ours / sb3 |", "|---|---|---|---|"]
+    plain, plain_ratio = rows.get("ours_plain"), d.get("ours_plain_over_sb3_time", {})
+    lines += [f"{d['env']}, ms (medians). The ratio columns are a trainer's time over "
+              "stable-baselines3's (above 1: slower). `plain` is `TD3Config(update=\"plain\")`, "
+              "the same gradient step in plain torch (same collector and buffer).", "",
+              "| stage | ours | stable-baselines3 | ours / sb3 |"
+              + (" ours, plain | plain / sb3 |" if plain else ""),
+              "|---|---|---|---|" + ("---|---|" if plain else "")]
     for key, label in stages:
         sb3 = rows["sb3"].get(key)
-        lines.append(f"| {label} | {rows['ours'][key]:.3f} | "
-                     f"{'' if sb3 is None else f'{sb3:.3f}'} | "
-                     f"{'' if key not in ratio else f'{ratio[key]:.2f}'} |")
+        line = (f"| {label} | {rows['ours'][key]:.3f} | "
+                f"{'' if sb3 is None else f'{sb3:.3f}'} | "
+                f"{'' if key not in ratio else f'{ratio[key]:.2f}'} |")
+        if plain:
+            line += (f" {plain[key]:.3f} | "
+                     f"{'' if key not in plain_ratio else f'{plain_ratio[key]:.2f}'} |")
+        lines.append(line)
+    if plain and "update_ms" in plain_ratio:
+        met = plain_ratio["update_ms"] <= 1 / 1.2
+        lines += ["", f"Target: the plain gradient step at least 1.2x stable-baselines3's speed "
+                      f"(time ratio <= {1 / 1.2:.2f}): {plain_ratio['update_ms']:.2f}, "
+                      f"**{'met' if met else 'missed'}**."]
     lines += ["", "Ours' gradient step by stage (ms per update; the actor stages run every "
               "second update):", "", "| stage | ms |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in rows["ours"]["update_stages_ms"].items()]
