@@ -56,6 +56,7 @@ __all__ = [
     "REQUIRED",
     "arg",
     "build_parser",
+    "check_executor",
     "check_indices",
     "check_library",
     "check_new_library_dir",
@@ -67,6 +68,7 @@ __all__ = [
     "domain_help",
     "finite_float",
     "fraction",
+    "make_executor",
     "non_negative_int",
     "output_dir",
     "output_file",
@@ -75,7 +77,9 @@ __all__ = [
     "positive_float_or_none",
     "positive_int",
     "parse",
+    "ray_flag",
     "warn_frame_extension",
+    "workers_flag",
 ]
 
 T = TypeVar("T")
@@ -86,14 +90,15 @@ REQUIRED = dataclasses.MISSING
 
 def arg(default: Any = REQUIRED, help: str = "", *, type: Callable[[str], Any] | None = None,
         choices: Sequence[Any] | None = None, nargs: str | int | None = None,
-        default_text: str | None = None) -> Any:
+        const: Any = None, default_text: str | None = None) -> Any:
     """A recipe flag, as a dataclass field: its ``default`` (:data:`REQUIRED`: the flag must be
     given; a ``bool`` default ``False``: an on/off switch), its ``help`` text and the
-    ``argparse`` settings. ``default_text`` says in words what a ``None`` default stands for
-    (``"the family's frames"``): ``--help`` shows it instead of ``None``."""
+    ``argparse`` settings (``const``: the value of a ``nargs="?"`` flag given without one).
+    ``default_text`` says in words what a ``None`` default stands for (``"the family's
+    frames"``): ``--help`` shows it instead of ``None``."""
     if not help:
         raise ValueError("every recipe flag needs a help text")
-    metadata = {"help": help, "type": type, "choices": choices, "nargs": nargs,
+    metadata = {"help": help, "type": type, "choices": choices, "nargs": nargs, "const": const,
                 "default_text": default_text}
     if default is REQUIRED:
         return dataclasses.field(metadata=metadata)
@@ -131,7 +136,8 @@ def build_parser(cls: type, description: str | None = None) -> argparse.Argument
         if f.default is False:
             action = parser.add_argument(flag, action="store_true", help=meta["help"])
         else:
-            kwargs = {k: meta[k] for k in ("type", "choices", "nargs") if meta.get(k) is not None}
+            kwargs = {k: meta[k] for k in ("type", "choices", "nargs", "const")
+                      if meta.get(k) is not None}
             if f.default is REQUIRED and f.default_factory is REQUIRED:
                 kwargs["required"] = True
             else:
@@ -151,6 +157,42 @@ def parse(cls: type[T], argv: Sequence[str] | None = None,
     args = cls(**vars(parser.parse_args(argv)))
     validate = getattr(args, "validate", None)
     return args if validate is None else validate(parser)
+
+
+def ray_flag() -> Any:
+    """The ``--ray [ADDRESS]`` flag of a recipe whose units can run as Ray tasks (a field of its
+    flags dataclass, ``ray: str | None = cli.ray_flag()``): absent, ``None`` (this machine's
+    processes); alone, ``"local"`` (start a local Ray); with a value, the address of the cluster
+    to join (``HOST:6379``; ``auto``: the one ``ray start`` runs on this machine)."""
+    return arg(None, "run the units as Ray tasks: --ray alone starts a local Ray, --ray ADDRESS "
+               "joins that cluster (HOST:6379; auto: the one ray start runs here); each task "
+               "asks for --threads CPUs; the results do not depend on it (needs the ray extra; "
+               "docs/scale_out.md)", nargs="?", const="local",
+               default_text="no Ray: this machine's processes")
+
+
+def workers_flag(units: str = "units") -> Any:
+    """The ``--workers N`` flag: how many ``units`` run at once in worker processes of this
+    machine (with ``--ray`` alone: the local Ray's size)."""
+    return arg(1, f"{units} run at once, each in its own process with --threads torch threads "
+               "(the results do not depend on it); with --ray alone, the local Ray's size",
+               type=positive_int)
+
+
+def check_executor(parser: argparse.ArgumentParser, workers: int, ray: str | None) -> None:
+    """``--workers`` and ``--ray`` agree: a cluster's size is its own."""
+    if ray is not None and ray != "local" and workers > 1:
+        parser.error(f"--workers {workers} with --ray {ray}: --workers sizes this machine's "
+                     "processes or a local Ray; a cluster runs as many units at once as its "
+                     "nodes' CPUs allow (ray start --num-cpus)")
+
+
+def make_executor(workers: int, threads: int | None, ray: str | None):
+    """The executor of a recipe's ``--workers``, ``--threads`` (``None``: 1 per unit) and
+    ``--ray`` (:func:`torchrl_bpr.harness.executor.make_executor`; Ray is not imported here)."""
+    from .executor import make_executor as make
+
+    return make(workers, threads or 1, ray)
 
 
 def command_line(recipe: str, argv: Sequence[str] | None = None) -> str:

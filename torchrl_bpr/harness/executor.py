@@ -1,5 +1,5 @@
-"""Where the independent runs of an experiment execute: in this process, or in worker
-processes on this machine's cores.
+"""Where the independent runs of an experiment execute: in this process, in worker processes on
+this machine's cores, or as tasks of a Ray cluster.
 
 An experiment's unit of work (a continual trial, ...) is a top-level function of one item whose
 seed is derived from the item alone, so a run's results do not depend on where or in which
@@ -10,6 +10,11 @@ results in the items' order.
 - :class:`ProcessExecutor`: ``workers`` spawned worker processes, each with ``threads`` torch
   threads (``workers * threads`` should not exceed the cores: oversubscribed OpenMP threads cost
   far more than they give).
+- :class:`RayExecutor`: one Ray task per unit, on a local Ray or a cluster's nodes, each task
+  asking for ``threads`` CPUs and running ``threads`` torch threads; a unit whose worker or node
+  dies is run again (the ``ray`` extra: ``pip install -e ".[ray]"``; ``docs/scale_out.md``).
+
+Ray is imported only when a :class:`RayExecutor` maps its first units.
 
 Example:
     >>> from torchrl_bpr.harness.executor import make_executor
@@ -22,6 +27,7 @@ from __future__ import annotations
 import concurrent.futures
 import multiprocessing
 import pickle
+import sys
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
 
@@ -70,6 +76,13 @@ def _check_picklable(fn: Callable, items: list) -> None:
             "family's solved rule: torchrl_bpr.presets.rules); or run with workers=1") from err
 
 
+def unit_label(item: Any, index: int, count: int) -> str:
+    """``"unit I of N"``, with the item's ``unit_name`` (``"source nav2d-1"``, ``"trial 3"``)
+    where it has one: how a failed or retried unit is named."""
+    name = getattr(item, "unit_name", None)
+    return f"unit {index} of {count}" + (f" ({name})" if name else "")
+
+
 class ProcessExecutor:
     """Units in ``workers`` spawned processes of this machine, ``threads`` torch threads each.
 
@@ -83,9 +96,7 @@ class ProcessExecutor:
     def __init__(self, workers: int, threads: int = 1):
         if int(workers) != workers or workers < 1:
             raise ValueError(f"workers must be a positive integer, got {workers!r}")
-        if int(threads) != threads or threads < 1:
-            raise ValueError(f"threads must be a positive integer, got {threads!r}")
-        self.workers, self.threads = int(workers), int(threads)
+        self.workers, self.threads = int(workers), _threads(threads)
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> list:
         items = list(items)
@@ -105,28 +116,242 @@ class ProcessExecutor:
                 except Exception as err:
                     for f in futures:
                         f.cancel()
-                    raise RuntimeError(f"unit {i} of {len(items)} failed in a worker process: "
-                                       f"{type(err).__name__}: {err}") from err
+                    raise RuntimeError(f"{unit_label(items[i], i, len(items))} failed in a "
+                                       f"worker process: {type(err).__name__}: {err}") from err
             return results
 
     def __repr__(self) -> str:
         return f"ProcessExecutor(workers={self.workers}, threads={self.threads})"
 
 
-def make_executor(workers: int = 1, threads: int = 1) -> SerialExecutor | ProcessExecutor:
-    """:class:`SerialExecutor` for ``workers == 1``, else :class:`ProcessExecutor`."""
+def _threads(threads: int) -> int:
+    if int(threads) != threads or threads < 1:
+        raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    return int(threads)
+
+
+def import_ray():
+    """The ``ray`` module, or a :class:`~torchrl_bpr.envs.MissingExtraError` naming the
+    ``ray`` extra."""
+    try:
+        import ray
+    except ImportError as err:
+        from ..envs import MissingExtraError
+
+        raise MissingExtraError(
+            'running on Ray needs ray: pip install -e ".[ray]" (in the torchrl-bpr checkout; '
+            f"every node of a cluster needs it too). The import failed with: {err}") from err
+    return ray
+
+
+class _AttemptLog:
+    """A Ray actor's state: how many times each unit started (a retried unit starts again)."""
+
+    def __init__(self):
+        self.counts: dict[tuple[int, int], int] = {}
+
+    def start(self, key: tuple[int, int]) -> int:
+        self.counts[key] = self.counts.get(key, 0) + 1
+        return self.counts[key]
+
+    def attempts(self, run: int) -> dict[int, int]:
+        return {i: n for (r, i), n in self.counts.items() if r == run}
+
+
+def _run_on_ray(fn: Callable[[Any], Any], item: Any, key: tuple[int, int], threads: int,
+                families: list, attempts) -> Any:
+    """A Ray task: count the attempt, set the torch threads to the task's CPUs, register the
+    driver's run-time families, run the unit."""
+    if attempts is not None:
+        import ray
+
+        try:
+            ray.get(attempts.start.remote(key))
+        except Exception:  # the count is a record; a lost one must not fail the unit
+            pass
+    _init_worker(threads, families)
+    return fn(item)
+
+
+class RayExecutor:
+    """One Ray task per unit: on a local Ray (``address=None``) or the cluster at ``address``
+    (``"HOST:6379"``, ``"auto"`` for the one ``ray start`` runs on this machine, or a
+    ``ray://`` client address).
+
+    Ray is initialised on the first :meth:`map`, and only where this process has not initialised
+    it already (a caller's ``ray.init(...)`` is used as it is); ``num_cpus`` caps a local Ray's
+    CPUs (default: all of this machine's). Each task asks for ``threads`` CPUs and runs with
+    ``torch.set_num_threads(threads)``, so Ray runs at most CPUs / threads units at once and
+    ``--threads`` and Ray's ``num_cpus`` agree. Task families registered in this process at run
+    time are registered in each task too. The results come back in the items' order.
+
+    Failures: a unit whose worker process or node dies is run again up to ``max_retries`` times
+    (Ray's task retries); so is one that raises one of ``retry_exceptions`` (default
+    ``OSError``: a transient failure of shared storage or the network). Any other exception is
+    raised by the same unit with the same seed every time, so it is not retried. A retry is
+    safe because a unit depends on its item alone: a reuse or sample-size unit starts over, a
+    training unit resumes from its newest checkpoint. A unit that still fails stops the map
+    (the other units are cancelled) with a ``RuntimeError`` naming it (:func:`unit_label`) and
+    its attempts; every unit that ran more than once is listed in :attr:`retried` (and in
+    :meth:`record`, the ``executor`` of a ``results.json``) and said on stderr.
+    """
+
+    def __init__(self, address: str | None = None, threads: int = 1, *,
+                 num_cpus: int | None = None, max_retries: int = 3,
+                 retry_exceptions: Sequence[type[BaseException]] = (OSError,)):
+        if address is not None and (not isinstance(address, str) or not address):
+            raise ValueError(f"address is a Ray cluster's address or None, got {address!r}")
+        if address is not None and num_cpus is not None:
+            raise ValueError("num_cpus sizes a local Ray; a cluster's CPUs are those its nodes "
+                             "were started with (ray start --num-cpus)")
+        if num_cpus is not None and (int(num_cpus) != num_cpus or num_cpus < 1):
+            raise ValueError(f"num_cpus must be a positive integer, got {num_cpus!r}")
+        if int(max_retries) != max_retries or max_retries < 0:
+            raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}")
+        self.address, self.threads = address, _threads(threads)
+        self.num_cpus = None if num_cpus is None else int(num_cpus)
+        self.max_retries = int(max_retries)
+        self.retry_exceptions = tuple(retry_exceptions)
+        #: ``{"unit", "index", "attempts"}`` of every unit that ran more than once, all maps.
+        self.retried: list[dict] = []
+        self.started_ray = False  # whether this executor called ray.init
+        self._ray = None
+        self._task = None
+        self._attempts = None
+        self._runs = 0
+
+    def _start(self):
+        ray = import_ray()
+        if not ray.is_initialized():
+            if self.address is None:
+                ray.init(num_cpus=self.num_cpus)
+            else:
+                ray.init(address=self.address)
+            self.started_ray = True
+        if self._task is None:
+            self._task = ray.remote(_run_on_ray)
+        if self._attempts is None:
+            self._attempts = ray.remote(num_cpus=0)(_AttemptLog).remote()
+        self._ray = ray
+        return ray
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> list:
+        items = list(items)
+        if not items:
+            return []
+        ray = self._start()
+        run, self._runs = self._runs, self._runs + 1
+        n = len(items)
+        families = ray.put(_registered_families())
+        options = dict(num_cpus=self.threads, max_retries=self.max_retries,
+                       retry_exceptions=list(self.retry_exceptions) or False)
+        refs = [self._task.options(name=f"torchrl_bpr {unit_label(item, i, n)}", **options)
+                .remote(fn, item, (run, i), self.threads, families, self._attempts)
+                for i, item in enumerate(items)]
+        where = {ref: i for i, ref in enumerate(refs)}
+        results: list = [None] * n
+        pending = list(refs)
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    i = where[ref]
+                    try:
+                        results[i] = ray.get(ref)
+                    except ray.exceptions.RayError as err:
+                        cause = getattr(err, "cause", None) or err
+                        tries = self._attempt_counts(run).get(i)
+                        raise RuntimeError(
+                            f"{unit_label(items[i], i, n)} failed on Ray after "
+                            f"{tries if tries else 'its'} attempt(s): "
+                            f"{type(cause).__name__}: {cause}") from err
+        except BaseException:
+            for ref in pending:
+                try:
+                    ray.cancel(ref)
+                except Exception:  # already finished, or its worker is gone
+                    pass
+            raise
+        finally:
+            self._record_retries(run, items)
+        return results
+
+    def _attempt_counts(self, run: int) -> dict[int, int]:
+        try:
+            return self._ray.get(self._attempts.attempts.remote(run), timeout=60)
+        except Exception:  # the record is lost, not the results
+            return {}
+
+    def _record_retries(self, run: int, items: list) -> None:
+        for i, count in sorted(self._attempt_counts(run).items()):
+            if count > 1:
+                label = unit_label(items[i], i, len(items))
+                self.retried.append({"unit": label, "index": i, "attempts": count})
+                print(f"note: {label} ran {count} times on Ray (a worker or node died, or a "
+                      "transient error); its result is its last attempt's", file=sys.stderr,
+                      flush=True)
+
+    @property
+    def cpus(self) -> int | None:
+        """The Ray cluster's CPUs, once Ray is initialised (``None`` before)."""
+        if self._ray is None or not self._ray.is_initialized():
+            return None
+        return int(self._ray.cluster_resources().get("CPU", 0))
+
+    @property
+    def workers(self) -> int | None:
+        """How many units run at once: the cluster's CPUs / ``threads`` (``None`` before)."""
+        cpus = self.cpus
+        return None if cpus is None else max(1, cpus // self.threads)
+
+    def record(self) -> dict:
+        """The ``executor`` record of a ``results.json``."""
+        nodes = None
+        if self.cpus is not None:
+            nodes = sum(1 for node in self._ray.nodes() if node.get("Alive"))
+        return {"kind": "ray", "address": self.address or "local", "workers": self.workers,
+                "threads": self.threads, "cpus": self.cpus, "nodes": nodes,
+                "max_retries": self.max_retries,
+                "retry_exceptions": [e.__name__ for e in self.retry_exceptions],
+                "retried": list(self.retried)}
+
+    def shutdown(self) -> None:
+        """Shut Ray down if this executor started it (else leave the caller's Ray running)."""
+        if self.started_ray and self._ray is not None:
+            self._ray.shutdown()
+        self.started_ray, self._task, self._attempts = False, None, None
+
+    def __repr__(self) -> str:
+        return f"RayExecutor(address={self.address!r}, threads={self.threads})"
+
+
+def make_executor(workers: int = 1, threads: int = 1, ray: str | None = None
+                  ) -> SerialExecutor | ProcessExecutor | RayExecutor:
+    """:class:`SerialExecutor` for ``workers == 1``, else :class:`ProcessExecutor`; with
+    ``ray`` (``"local"``: start a local Ray; else the address of a cluster to join), a
+    :class:`RayExecutor`, whose local Ray then has ``workers * threads`` CPUs where
+    ``workers > 1`` (a cluster's size is its own)."""
     if int(workers) != workers or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if ray is not None:
+        if ray != "local" and workers > 1:
+            raise ValueError("workers sizes a local Ray; a cluster runs as many units as its "
+                             "CPUs allow (ray start --num-cpus)")
+        return RayExecutor(None if ray == "local" else ray, threads,
+                           num_cpus=workers * threads if workers > 1 else None)
     return SerialExecutor() if workers == 1 else ProcessExecutor(workers, threads)
 
 
 def describe(executor: Executor) -> dict:
-    """The ``executor`` record of a results.json: kind, workers, threads per worker."""
+    """The ``executor`` record of a results.json: kind, workers, threads per worker (and, for
+    Ray, the address, CPUs, nodes, retry settings and the retried units)."""
+    if hasattr(executor, "record"):
+        return executor.record()
     kind = {"SerialExecutor": "serial", "ProcessExecutor": "processes"}.get(
         type(executor).__name__, type(executor).__name__)
     return {"kind": kind, "workers": int(getattr(executor, "workers", 1)),
             "threads": int(getattr(executor, "threads", torch.get_num_threads()))}
 
 
-__all__: Sequence[str] = ["Executor", "ProcessExecutor", "SerialExecutor", "describe",
-                          "make_executor"]
+__all__: Sequence[str] = ["Executor", "ProcessExecutor", "RayExecutor", "SerialExecutor",
+                          "describe", "import_ray", "make_executor", "unit_label"]
