@@ -30,6 +30,11 @@ override them):
 Writes ``OUT/`` (the library, which records ``--domain`` as given), ``OUT/results.json``
 (each source policy's evaluation; ``docs/results_format.md``) and the trainer checkpoints and
 CSV logs under ``--work`` (default ``OUT/../.work-<family name>``).
+
+The source policies of step 1 train independently, each from its own seed: ``--workers N``
+trains N at once in processes of this machine, ``--ray`` as tasks of a local Ray and
+``--ray HOST:6379`` on a Ray cluster (``--work`` on storage every node sees;
+``docs/scale_out.md``); the library is the same.
 """
 
 import dataclasses
@@ -43,6 +48,7 @@ import torchrl_bpr.envs as envs
 from torchrl_bpr import sources
 from torchrl_bpr.harness import cli
 from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.harness.executor import describe
 from torchrl_bpr.presets import domain_help
 from torchrl_bpr.sources import OBSERVATION_MODELS, training_settings
 
@@ -85,8 +91,11 @@ class Args:
                                   type=cli.non_negative_int, nargs="+", default_text="all")
     seed: int = arg(0, "base seed (source i trains from seed + 1000 i)",
                     type=cli.non_negative_int)
-    threads: int | None = arg(None, "torch.set_num_threads", type=cli.positive_int,
-                              default_text="torch's default")
+    threads: int | None = arg(None, "torch.set_num_threads (of each training unit, too)",
+                              type=cli.positive_int,
+                              default_text="torch's default; 1 per unit with --workers or --ray")
+    workers: int = cli.workers_flag("source policies trained")
+    ray: str | None = cli.ray_flag()
     no_progress: bool = arg(False, "no progress bars")
 
     #: The flags that override the family's SourceTraining.
@@ -94,6 +103,7 @@ class Args:
                                            "num_cells", "eval_episodes", "lr", "eval_every")
 
     def validate(self, parser) -> "Args":
+        cli.check_executor(parser, self.workers, self.ray)
         cli.check_indices(parser, "--tasks", self.tasks,
                           len(envs.get_domain(self.domain).sources),
                           f"{self.domain} source tasks")
@@ -140,14 +150,18 @@ def main(argv=None) -> dict:
                                  training.extend_frames or training.frames // 2,
                                  "each source policy")
 
-    # 3. a policy per new source task (trainer checkpoints make an interrupted run resume)
+    # 3. a policy per new source task (trainer checkpoints make an interrupted run resume),
+    # each a unit of its own (--workers, --ray: several at once)
+    executor = cli.make_executor(args.workers, args.threads, args.ray)
     trained = sources.train_sources(args.domain, training, todo, seed=args.seed, work=work,
-                                    threads=args.threads, progress=not args.no_progress)
+                                    threads=args.threads, progress=not args.no_progress,
+                                    executor=executor)
 
     # 4. each new task's samples under every policy of the library, its model, its held-out
     # evaluation; the library and results.json are saved after every task
+    run_config = {"executor": describe(executor)}
     sources.add_sources(args.domain, library, trained, training, results, seed=args.seed,
-                        out=args.out, command=command)
+                        out=args.out, command=command, run_config=run_config)
 
     # 5. the observation model, chosen on the sources' stored transitions (or fixed), and
     # every task's model refitted with it
@@ -155,7 +169,8 @@ def main(argv=None) -> dict:
                                            args.observation_model)
     if record is not None:
         library.save(args.out)
-        results.update(observation_model=record, config=library.metadata["config"])
+        results.update(observation_model=record,
+                       config={**library.metadata["config"], **run_config})
         sources.write_source_results(args.out, results)
 
     # 6. the held-out evaluation of tasks recorded before it existed

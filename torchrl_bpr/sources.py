@@ -46,6 +46,7 @@ from pathlib import Path
 from . import envs
 from ._io import atomic_write_text
 from .continual import TrainerLearner
+from .harness.executor import Executor, SerialExecutor
 from .library import PolicyLibrary
 from .likelihoods import (
     ModelCandidate,
@@ -81,9 +82,11 @@ __all__ = [
     "run_dir",
     "sample_task",
     "source_learner",
+    "SourceJob",
     "source_name",
     "task_seed",
     "train_source",
+    "train_source_job",
     "train_sources",
     "trainer_config",
     "training_settings",
@@ -290,36 +293,77 @@ def pending_sources(domain: str | TaskFamily, library: PolicyLibrary,
     return todo
 
 
+@dataclasses.dataclass(frozen=True)
+class SourceJob:
+    """One source policy to train (:func:`train_source_job`): what a worker process or a Ray
+    task needs, its checkpoints in ``out_dir``."""
+
+    domain: str
+    training: SourceTraining
+    index: int
+    seed: int
+    out_dir: Path
+    threads: int | None = None
+    progress: bool = False
+
+    @property
+    def unit_name(self) -> str:
+        return f"source {source_name(self.domain, self.index)}"
+
+
+def train_source_job(job: SourceJob) -> tuple[TrainResult, dict, float]:
+    """:func:`train_source` of ``job``: ``(trainer result, selection evaluation, wall
+    seconds)``. Run again (a retry, a restarted driver), it resumes from the newest checkpoint
+    in ``job.out_dir``, which replays the uninterrupted run bit for bit."""
+    family = get_family(job.domain)
+    name, params = source_name(family, job.index), family.sources[job.index]
+    t0 = time.time()
+    result, evaluation = train_source(job.domain, job.training, job.index, seed=job.seed,
+                                      out_dir=job.out_dir, threads=job.threads,
+                                      progress=job.progress)
+    seconds = time.time() - t0
+    print(
+        f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, terminated "
+        f"{evaluation['terminated_rate']:.1f}, solved {evaluation['solved']}, "
+        f"{result.frames} frames, {result.wall_seconds:.0f} s", flush=True
+    )
+    return result, evaluation, seconds
+
+
 def train_sources(domain: str, training: SourceTraining, indices: Sequence[int], *,
                   seed: int, work: Path, threads: int | None = None,
-                  progress: bool = True) -> dict[int, tuple[TrainResult, dict, float]]:
-    """A policy per source index, in order (:func:`train_source`, checkpoints under ``work``):
-    ``{index: (trainer result, selection evaluation, wall seconds)}``."""
+                  progress: bool = True, executor: Executor | None = None,
+                  ) -> dict[int, tuple[TrainResult, dict, float]]:
+    """A policy per source index (:func:`train_source`, checkpoints under ``work``):
+    ``{index: (trainer result, selection evaluation, wall seconds)}``, in the order of
+    ``indices``.
+
+    ``executor`` (:mod:`torchrl_bpr.harness.executor`; default: one after another in this
+    process): each source is a unit of its own (:func:`train_source_job`), trained from its own
+    seed into its own checkpoint folder, so the policies are the same wherever they train
+    (progress bars only in this process). ``work`` must then be a folder every worker sees at
+    the same path (shared storage on a cluster); an interrupted unit, run again, resumes from
+    its checkpoint."""
     family = get_family(domain)
-    trained = {}
-    for i in indices:
-        name, params = source_name(family, i), family.sources[i]
-        t0 = time.time()
-        result, evaluation = train_source(
-            domain, training, i, seed=seed, out_dir=run_dir(work, training, seed, name, i),
-            threads=threads, progress=progress)
-        trained[i] = (result, evaluation, time.time() - t0)
-        print(
-            f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, terminated "
-            f"{evaluation['terminated_rate']:.1f}, solved {evaluation['solved']}, "
-            f"{result.frames} frames, {result.wall_seconds:.0f} s"
-        )
-    return trained
+    serial = executor is None or isinstance(executor, SerialExecutor)
+    work = Path(work).absolute()
+    jobs = [SourceJob(domain, training, i, seed, run_dir(work, training, seed,
+                                                         source_name(family, i), i),
+                      threads=threads, progress=progress and serial) for i in indices]
+    done = (executor or SerialExecutor()).map(train_source_job, jobs)
+    return dict(zip(indices, done))
 
 
 def add_sources(domain: str, library: PolicyLibrary,
                 trained: dict[int, tuple[TrainResult, dict, float]], training: SourceTraining,
-                results: dict, *, seed: int, out: Path, command: str) -> None:
+                results: dict, *, seed: int, out: Path, command: str,
+                run_config: dict | None = None) -> None:
     """Each trained source into the library, in order: ``samples`` transitions of its task
     under every policy (the library's and all the new ones, with exploration noise), its model
     fitted on the first ``model_samples``, its held-out evaluation; the library is saved and
-    ``results`` (its ``sources`` entry, ``domain``, ``recipe``, ``command``, ``config``)
-    written after every task, so a crash loses no finished task."""
+    ``results`` (its ``sources`` entry, ``domain``, ``recipe``, ``command``, ``config``: the
+    library's with ``run_config``, e.g. the executor) written after every task, so a crash
+    loses no finished task."""
     family = get_family(domain)
     policies = library.policies + [result.policy for result, _, _ in trained.values()]
     for i, (result, evaluation, seconds) in trained.items():
@@ -341,7 +385,7 @@ def add_sources(domain: str, library: PolicyLibrary,
         library.save(out)
         results["sources"] = [s for s in results["sources"] if s["name"] != name] + [entry]
         results.update(domain=domain, recipe="train_sources", command=command,
-                       config=library.metadata["config"])
+                       config={**library.metadata["config"], **(run_config or {})})
         write_source_results(out, results)
 
 
