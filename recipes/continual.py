@@ -51,7 +51,7 @@ from torchrl_bpr import envs
 from torchrl_bpr.continual import DEFAULT_WINDOW, ContinualConfig
 from torchrl_bpr.harness import cli, continual, reuse_experiment
 from torchrl_bpr.harness.cli import arg
-from torchrl_bpr.harness.executor import make_executor
+from torchrl_bpr.harness.executor import describe
 from torchrl_bpr.harness.plots import continual_figures
 from torchrl_bpr.harness.results import load_library, load_targets, write_results, wrote_line
 from torchrl_bpr.presets import domain_help
@@ -152,8 +152,8 @@ class Args:
     smoke: bool = arg(False, "tiny budgets (tests, a first look)")
     threads: int = arg(1, "torch threads per process (the machine is shared; the envs are "
                        "tiny)", type=cli.positive_int)
-    workers: int = arg(1, "trials run at once, each in its own process with --threads torch "
-                       "threads (the results do not depend on it)", type=cli.positive_int)
+    workers: int = cli.workers_flag("trials (and the fixed library's units)")
+    ray: str | None = cli.ray_flag()
     no_plots: bool = arg(False, "write no figures")
     quiet: bool = arg(False, "print nothing but warnings")
 
@@ -169,6 +169,7 @@ class Args:
                                            "model_samples", "eval_episodes")
 
     def validate(self, parser) -> "Args":
+        cli.check_executor(parser, self.workers, self.ray)
         if self.window > self.episodes and self.max_learning_phases > 0:
             parser.error(f"--window {self.window}: no decision before k episodes, and a target "
                          f"gets only --episodes {self.episodes}, so no learning phase could "
@@ -246,19 +247,21 @@ def main(argv=None) -> dict:
     continual.stop_at_threshold(learner, threshold)
 
     # 3. the fixed library: BPR (Table 5), our method without learning, the hindsight oracle
+    #    (--workers, --ray: its units at once, as the trials below)
+    executor = cli.make_executor(args.workers, args.threads, args.ray)
     fixed_run = reuse_experiment(
         args.domain, library, targets, episodes=args.episodes, trials=args.trials,
         methods=("ours", "bpr", "oracle"), seed=args.seed, gamma=args.gamma,
         bpr_model_episodes=args.bpr_model_episodes, oracle_episodes=args.oracle_episodes,
-        progress=say)
+        progress=say, executor=executor, library_dir=args.library)
 
     # 4. the continual agent: T independent runs over the targets, their replays, scratch
-    #    (--workers: trials in parallel processes; each depends on its index alone)
+    #    (--workers, --ray: trials at once; each depends on its index alone)
     trials = continual.run_trials(args.domain, args.library, targets, learner, settings,
                                   trials=args.trials, out=args.out, work=args.work,
                                   scratch=not args.no_scratch,
                                   progress=None if args.quiet else print, detector=detector,
-                                  executor=make_executor(args.workers, args.threads))
+                                  executor=executor)
 
     # 5. results.json (with every setting the run depended on) and the plot
     results = continual.continual_results(
@@ -269,6 +272,7 @@ def main(argv=None) -> dict:
         threads=args.threads, command=cli.command_line("recipes/continual.py", argv),
         detector=detector)
     results["config"]["workers"] = args.workers
+    results["config"]["executor"] = describe(executor)
     figures = {} if args.no_plots else continual_figures(results, args.out)
     results["figures"] = {k: v.name for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start

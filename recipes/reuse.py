@@ -17,6 +17,11 @@ target, from the prior, with the identification step), both drawn from ``results
 which records its sha256: read it with ``torchrl_bpr.harness.results.read_results_file``)
 and prints a table like Table 1.
 The library defaults to ``zoo/<domain>``, written by ``recipes/train_sources.py``.
+
+The oracle's evaluation (with its runs), BPR's performance model (with BPR's runs) and each
+other method's runs are independent units, each seeded on its own: ``--workers N`` runs N at
+once in processes of this machine, ``--ray`` as tasks of a local Ray and ``--ray HOST:6379`` on
+a Ray cluster (``docs/scale_out.md``); ``results.json`` is the same but for the timings.
 """
 
 import dataclasses
@@ -36,6 +41,7 @@ from torchrl_bpr.harness import (
     summarise,
 )
 from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.harness.executor import describe
 from torchrl_bpr.harness.plots import BELIEF_EPISODES, reuse_figures
 from torchrl_bpr.harness.results import (
     belief_record,
@@ -93,7 +99,9 @@ class Args:
     gp_mode: str = arg("exact", "a GP's evaluation: exact, or the fast mode certified to 0.01 "
                        "nat per step (for N in the thousands)", choices=["exact", "fast"])
     threads: int = arg(1, "torch threads (the batched env is the bottleneck, and the machine is "
-                       "shared)", type=cli.positive_int)
+                       "shared); of each unit with --workers or --ray", type=cli.positive_int)
+    workers: int = cli.workers_flag("units (the oracle, each method)")
+    ray: str | None = cli.ray_flag()
     no_plots: bool = arg(False, "write no figures")
     quiet: bool = arg(False, "print nothing")
 
@@ -103,6 +111,7 @@ class Args:
     BELIEF_PLOT_EPISODES: ClassVar[int] = BELIEF_EPISODES
 
     def validate(self, parser) -> "Args":
+        cli.check_executor(parser, self.workers, self.ray)
         manifest = cli.check_library(parser, self.domain, self.library)
         if self.observation_model == "paper":
             paper = get_family(self.domain).paper_model
@@ -141,7 +150,9 @@ def main(argv=None) -> dict:
     say(f"observation model: {model_record['setting']} ({model_record['likelihood']}, "
         f"{model_record['samples']} samples per task, {model_record['config']})")
 
-    # 2. every method on every target, K episodes x T trials (the harness)
+    # 2. every method on every target, K episodes x T trials (the harness; --workers, --ray:
+    # the methods' units at once)
+    executor = cli.make_executor(args.workers, args.threads, args.ray)
     run = reuse_experiment(
         args.domain, library, targets, episodes=args.episodes, trials=args.trials,
         methods=args.methods, seed=args.seed, gamma=args.gamma,
@@ -149,13 +160,14 @@ def main(argv=None) -> dict:
         bpr_selection=args.bpr_selection, oracle_episodes=args.oracle_episodes,
         correct_source=args.correct_source, likelihood=likelihood,
         belief_kwargs={"evidence_cap": args.evidence_cap, "floor": args.belief_floor},
-        progress=say)
+        progress=say, executor=executor, library_dir=args.library)
     methods = summarise(run)
 
     # 3. results.json, the belief trajectories, the plots
     results = reuse_results(
         run, methods, library, library_path=args.library, threads=args.threads,
         command=cli.command_line("recipes/reuse.py", argv), observation_model=model_record)
+    results["config"]["executor"] = describe(executor)
     files = {}
     if "ours" in run.logs:
         results["belief_example"], files["beliefs.pt"] = belief_record(run, library,

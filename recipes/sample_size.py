@@ -13,6 +13,11 @@ Writes ``OUT/results.json`` (``docs/results_format.md``; methods ``ours_n<N>`` a
 ``oracle``, plus ``sample_sizes``), ``OUT/returns.png`` (mean return per episode per N, 95%
 bootstrap band over the runs; ``python recipes/replot.py OUT`` redraws it) and prints a table like Table 2. The library (default ``zoo/<domain>``) must store at
 least max(N) transitions per task (``recipes/train_sources.py --samples``).
+
+The oracle (its evaluation and runs) and each N (the fit and the method's runs) are independent
+units, each seeded on its own: ``--workers N`` runs N at once in processes of this machine,
+``--ray`` as tasks of a local Ray and ``--ray HOST:6379`` on a Ray cluster
+(``docs/scale_out.md``); ``results.json`` is the same but for the timings.
 """
 
 import dataclasses
@@ -23,6 +28,7 @@ import torch
 
 from torchrl_bpr.harness import RUN_MODELS, cli, run_observation_model, sample_size_experiment
 from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.harness.executor import describe
 from torchrl_bpr.harness.plots import sample_size_figures
 from torchrl_bpr.harness.results import (
     format_sample_size_tables,
@@ -57,11 +63,15 @@ class Args:
     observation_model: str = arg("library", "the library's observation model kind and "
                                  "settings (as train_sources chose them), or the paper's",
                                  choices=list(RUN_MODELS))
-    threads: int = arg(1, "torch threads", type=cli.positive_int)
+    threads: int = arg(1, "torch threads (of each unit with --workers or --ray)",
+                       type=cli.positive_int)
+    workers: int = cli.workers_flag("units (the oracle, each N)")
+    ray: str | None = cli.ray_flag()
     no_plots: bool = arg(False, "write no figures")
     quiet: bool = arg(False, "print nothing")
 
     def validate(self, parser) -> "Args":
+        cli.check_executor(parser, self.workers, self.ray)
         manifest = cli.check_library(parser, self.domain, self.library)
         # Fail now, not after the smaller sizes have run.
         cli.check_stored_transitions(
@@ -94,11 +104,13 @@ def main(argv=None) -> dict:
     model_record["samples"] = list(args.sizes)
     say(f"observation model: {model_record['setting']} ({model_record['likelihood']}, "
         f"{model_record['config']})")
+    executor = cli.make_executor(args.workers, args.threads, args.ray)
     methods, info, run_config = sample_size_experiment(
         args.domain, library, targets, args.sizes, likelihood=model_record["likelihood"],
         likelihood_config=model_record["config"], episodes=args.episodes, trials=args.trials,
         seed=args.seed, gamma=args.gamma, oracle_episodes=args.oracle_episodes,
-        correct_source=args.correct_source, progress=say)
+        correct_source=args.correct_source, progress=say, executor=executor,
+        library_dir=args.library)
 
     # 3. results.json and the plot
     results = sample_size_results(
@@ -106,6 +118,7 @@ def main(argv=None) -> dict:
         sizes=args.sizes, library_path=args.library, threads=args.threads,
         command=cli.command_line("recipes/sample_size.py", argv),
         observation_model=model_record)
+    results["config"]["executor"] = describe(executor)
     figures = {} if args.no_plots else sample_size_figures(results, args.out)
     results["figures"] = {k: v.name for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start

@@ -300,9 +300,15 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
 
     ``executor`` (:mod:`.executor`; default in this process): where the trials run. A trial
     depends on its index alone, so the results are the same wherever they run; with worker
-    processes, ``progress`` must be picklable (``print``, or ``None``)."""
-    jobs = [_Trial(domain, Path(library_dir), list(targets), learner, settings, r, Path(out),
-                   Path(work), scratch, progress, detector) for r in range(trials)]
+    processes or Ray, ``progress`` must be picklable (``print``, or ``None``), and the trials
+    get the folders as absolute paths (on a Ray cluster, paths every node sees)."""
+    in_process = executor is None or isinstance(executor, SerialExecutor)
+
+    def where(path) -> Path:
+        return Path(path) if in_process else Path(path).absolute()
+
+    jobs = [_Trial(domain, where(library_dir), list(targets), learner, settings, r, where(out),
+                   where(work), scratch, progress, detector) for r in range(trials)]
     done = (executor or SerialExecutor()).map(run_trial, jobs)
     K, n = settings.episodes, len(targets)
     result = ContinualTrials(
@@ -339,6 +345,10 @@ class _Trial:
     scratch: bool
     progress: Callable[[str], None] | None
     detector: Detector | None
+
+    @property
+    def unit_name(self) -> str:
+        return f"trial {self.trial}"
 
 
 @dataclass

@@ -29,9 +29,11 @@ Examples:
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import torch
@@ -58,6 +60,7 @@ from ..rollout import (
     make_batched_env,
     run_episodes,
 )
+from .executor import Executor, SerialExecutor
 from .stats import compare_runs, selection_rates, summarise_returns
 
 __all__ = [
@@ -67,8 +70,11 @@ __all__ = [
     "nearest_source",
     "performance_model",
     "RUN_MODELS",
+    "ReuseUnit",
+    "ReuseUnitResult",
     "refit_likelihood",
     "reuse_experiment",
+    "run_reuse_unit",
     "run_info",
     "run_observation_model",
     "sample_size_experiment",
@@ -180,6 +186,169 @@ def make_selector(
     raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
 
 
+@dataclass
+class ReuseUnit:
+    """One independent unit of :func:`reuse_experiment` or :func:`sample_size_experiment`
+    (:func:`run_reuse_unit`): the oracle's evaluation, one method's runs on every (target,
+    trial), or both.
+
+    A method's runs are one batched env of ``n_targets * trials`` sub-envs seeded ``seed``
+    (sub-env ``i * trials + r`` is target i, trial r) and one selector whose draws are seeded
+    ``seed``; the oracle's evaluation is seeded ``seed + 1`` and BPR's performance model (made
+    in BPR's unit) ``seed + 2``. So each unit's numbers depend on its fields alone, and the
+    units can run in any order and anywhere. They are not split further by target or trial:
+    a selector draws for all its rows from one generator, and a model's batched matrix products
+    differ in the last bits with the batch size, so a split run would not be the same run.
+
+    ``library`` is the :class:`~torchrl_bpr.PolicyLibrary` or the folder it is loaded from (a
+    worker process or a Ray task loads it there). ``oracle``: evaluate every library policy on
+    every target first (its returns are in the result; the oracle's method needs them, or
+    ``oracle_returns``). ``method``: the method to run, or ``None``. ``fit``: refit the
+    observation model first (:meth:`~torchrl_bpr.PolicyLibrary.fitted_likelihood` keyword
+    arguments: ``samples``, ``likelihood``, ``likelihood_config``), a sample-size unit.
+    ``protocol``: the run's settings (:func:`reuse_experiment`'s keyword arguments).
+    """
+
+    domain: str
+    library: Any
+    targets: list[dict]
+    protocol: dict
+    method: str | None = None
+    oracle: bool = False
+    oracle_returns: torch.Tensor | None = None
+    likelihood: TransitionLikelihood | None = None
+    fit: dict | None = None
+
+    @property
+    def unit_name(self) -> str:
+        parts = (["oracle evaluation"] if self.oracle else []) + (
+            [self.method if self.fit is None else f"{self.method} N={self.fit['samples']}"]
+            if self.method else [])
+        return " + ".join(parts)
+
+
+@dataclass
+class ReuseUnitResult:
+    """What a :class:`ReuseUnit` measured: the oracle's returns (when it evaluated them), the
+    method's :class:`~torchrl_bpr.rollout.EpisodeLog`, BPR's performance model and eps_U, the
+    stage timings and a refitted model's fit time."""
+
+    oracle_returns: torch.Tensor | None = None
+    log: EpisodeLog | None = None
+    performance: dict | None = None
+    eps_u: float | None = None
+    seconds: dict[str, float] = field(default_factory=dict)
+    fit_seconds: float | None = None
+
+
+def run_reuse_unit(unit: ReuseUnit) -> ReuseUnitResult:
+    """Run a :class:`ReuseUnit` (in this process, a worker process or a Ray task)."""
+    from ..library import PolicyLibrary
+
+    p, domain, targets = unit.protocol, unit.domain, unit.targets
+    library = (unit.library if isinstance(unit.library, PolicyLibrary)
+               else PolicyLibrary.load(unit.library))
+    out = ReuseUnitResult()
+    oracle_returns = unit.oracle_returns
+    if unit.oracle:
+        t0 = time.perf_counter()
+        oracle_returns = evaluate_policies(
+            domain, targets, library, episodes=p["oracle_episodes"], gamma=p["gamma"],
+            seed=p["seed"] + 1, compact=p["compact"])["returns"]
+        out.oracle_returns = oracle_returns
+        out.seconds["oracle_evaluation"] = time.perf_counter() - t0
+    method = unit.method
+    if method is None:
+        return out
+    likelihood = unit.likelihood
+    if unit.fit is not None:
+        t0 = time.perf_counter()
+        likelihood = library.fitted_likelihood(**unit.fit)
+        out.fit_seconds = time.perf_counter() - t0
+    if method == "bpr":
+        t0 = time.perf_counter()
+        out.performance = performance_model(domain, library, episodes=p["bpr_model_episodes"],
+                                            gamma=p["gamma"], seed=p["seed"] + 2,
+                                            compact=p["compact"])
+        eps_u = p["eps_u"]
+        if eps_u == "auto":
+            out.eps_u = auto_eps_u(out.performance["mean"])
+        elif eps_u is None:
+            out.eps_u = default_eps_u(domain, out.performance["mean"])
+        else:
+            out.eps_u = float(eps_u)
+        out.seconds["bpr_model"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    trials = p["trials"]
+    run_oracle = None
+    if method == "oracle":
+        if oracle_returns is None:
+            raise ValueError("the oracle's unit needs the oracle's evaluation (oracle=True or "
+                             "oracle_returns)")
+        run_oracle = oracle_choice(oracle_returns.mean(-1)).repeat_interleave(trials)
+    selector = make_selector(
+        method, library, performance=out.performance, eps_u=out.eps_u,
+        bpr_selection=p["bpr_selection"], oracle_index=run_oracle, likelihood=likelihood,
+        belief_kwargs=p["belief_kwargs"], tie_break=p["tie_break"])
+    env = make_batched_env(domain, [t for t in targets for _ in range(trials)], seed=p["seed"])
+    out.log = run_episodes(env, selector, p["episodes"], gamma=p["gamma"], seed=p["seed"],
+                           compact=p["compact"])
+    out.seconds[method] = time.perf_counter() - t0
+    return out
+
+
+def _run_units(units: list[ReuseUnit], executor: Executor | None,
+               report: Callable[[ReuseUnit, ReuseUnitResult], Any]) -> list[ReuseUnitResult]:
+    """The units' results, in order; ``report`` is called on each as it comes (in this
+    process: after each unit; elsewhere: once they are all back)."""
+    if executor is None or isinstance(executor, SerialExecutor):
+        results = []
+        for unit in units:
+            results.append(run_reuse_unit(unit))
+            report(unit, results[-1])
+        return results
+    results = executor.map(run_reuse_unit, units)
+    for unit, result in zip(units, results):
+        report(unit, result)
+    return results
+
+
+def _protocol(*, episodes, trials, seed, gamma, bpr_model_episodes, eps_u, bpr_selection,
+              oracle_episodes, correct_source, belief_kwargs, tie_break, compact) -> dict:
+    if correct_source not in ("oracle", "nearest"):
+        raise ValueError(f"correct_source must be 'oracle' or 'nearest', got {correct_source!r}")
+    return dict(episodes=episodes, trials=trials, seed=seed, gamma=gamma,
+                bpr_model_episodes=bpr_model_episodes, eps_u=eps_u, bpr_selection=bpr_selection,
+                oracle_episodes=oracle_episodes, correct_source=correct_source,
+                belief_kwargs=dict(belief_kwargs or {}), tie_break=tie_break, compact=compact)
+
+
+def _run_config(p: dict, methods: Sequence[str], eps: float | None) -> dict:
+    """The ``config`` of a :class:`ReuseRun`."""
+    belief_kwargs = p["belief_kwargs"]
+    return dict(episodes=p["episodes"], trials=p["trials"], methods=list(methods),
+                seed=p["seed"], gamma=p["gamma"], bpr_model_episodes=p["bpr_model_episodes"],
+                eps_u=eps, bpr_selection=p["bpr_selection"],
+                oracle_episodes=p["oracle_episodes"], correct_source=p["correct_source"],
+                tie_break=p["tie_break"], belief_kwargs=dict(belief_kwargs),
+                belief_evidence_cap=belief_kwargs.get("evidence_cap", DEFAULT_EVIDENCE_CAP),
+                belief_floor=belief_kwargs.get("floor", 0.0))
+
+
+def _checked_targets(domain: str, targets: Sequence[dict]) -> list[dict]:
+    targets = [envs.get_domain(domain).check_task(dict(t)) for t in targets]
+    if not targets:
+        raise ValueError("no target tasks")
+    return targets
+
+
+def _unit_library(library, library_dir, executor: Executor | None):
+    """What a unit carries: the library itself in this process, else the folder it is loaded
+    from where there is one (a copy of a large library per unit costs more than a load)."""
+    in_process = executor is None or isinstance(executor, SerialExecutor)
+    return library if in_process or library_dir is None else Path(library_dir).absolute()
+
+
 def reuse_experiment(
     domain: str,
     library,
@@ -201,6 +370,8 @@ def reuse_experiment(
     oracle_returns: torch.Tensor | None = None,
     progress: Callable[[str], Any] | None = None,
     compact: bool | None = None,
+    executor: Executor | None = None,
+    library_dir: str | Path | None = None,
 ) -> ReuseRun:
     """Run ``methods`` on every target for ``episodes`` episodes over ``trials`` trials.
 
@@ -232,79 +403,70 @@ def reuse_experiment(
         progress: called with a line of text after each stage (the recipes print it).
         compact: the episode loop of every stage (:func:`~torchrl_bpr.rollout.play_episodes`;
             ``False``: the full-batch loop, for comparisons; the results are the same).
+        executor: where the units run (:mod:`.executor`; default: one after another in this
+            process): the oracle's evaluation with the oracle's runs, BPR's performance model
+            with BPR's runs, and each other method's runs (:class:`ReuseUnit`). Each unit is
+            seeded on its own, so the run is the same wherever they run.
+        library_dir: the folder ``library`` was loaded from: units that run elsewhere load it
+            there instead of receiving a copy (on a cluster, a path every node sees).
     """
     say = progress or (lambda _msg: None)
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"unknown methods {unknown}; choose from {METHODS}")
-    if correct_source not in ("oracle", "nearest"):
-        raise ValueError(f"correct_source must be 'oracle' or 'nearest', got {correct_source!r}")
-    targets = [envs.get_domain(domain).check_task(dict(t)) for t in targets]
-    if not targets:
-        raise ValueError("no target tasks")
+    p = _protocol(episodes=episodes, trials=trials, seed=seed, gamma=gamma,
+                  bpr_model_episodes=bpr_model_episodes, eps_u=eps_u,
+                  bpr_selection=bpr_selection, oracle_episodes=oracle_episodes,
+                  correct_source=correct_source, belief_kwargs=belief_kwargs,
+                  tie_break=tie_break, compact=compact)
+    targets = _checked_targets(domain, targets)
     n_targets = len(targets)
-    seconds: dict[str, float] = {}
-
-    t0 = time.perf_counter()
-    if oracle_returns is None:
-        oracle_returns = evaluate_policies(domain, targets, library, episodes=oracle_episodes,
-                                           gamma=gamma, seed=seed + 1, compact=compact)["returns"]
-        seconds["oracle_evaluation"] = time.perf_counter() - t0
-        say(f"oracle evaluation: {n_targets} targets x {len(library)} policies x "
-            f"{oracle_episodes} episodes in {seconds['oracle_evaluation']:.1f}s")
-    elif tuple(oracle_returns.shape[:2]) != (n_targets, len(library)):
+    if oracle_returns is not None and tuple(oracle_returns.shape[:2]) != (n_targets, len(library)):
         raise ValueError(f"oracle_returns has shape {tuple(oracle_returns.shape)}, expected "
                          f"[{n_targets}, {len(library)}, E]")
-    oracle_index = oracle_choice(oracle_returns.mean(-1))
     nearest = nearest_source(domain, targets, [t.params for t in library.tasks])
+    source = _unit_library(library, library_dir, executor)
+
+    def unit(method: str | None, **kw) -> ReuseUnit:
+        return ReuseUnit(domain, source, targets, p, method=method,
+                         likelihood=likelihood if method == "ours" else None, **kw)
+
+    evaluate = oracle_returns is None
+    units = [unit("oracle" if "oracle" in methods else None, oracle=True)] if evaluate else []
+    units += [unit(m, oracle_returns=oracle_returns if m == "oracle" else None)
+              for m in methods if not (evaluate and m == "oracle")]
+
+    def report(u: ReuseUnit, r: ReuseUnitResult) -> None:
+        if r.oracle_returns is not None:
+            index = oracle_choice(r.oracle_returns.mean(-1))
+            say(f"oracle evaluation: {n_targets} targets x {len(library)} policies x "
+                f"{oracle_episodes} episodes in {r.seconds['oracle_evaluation']:.1f}s")
+            say(f"oracle choice per target {index.tolist()} (nearest source "
+                f"{nearest.tolist()}); correct source = {correct_source}")
+        if r.performance is not None:
+            say(f"BPR performance model: {len(library)}x{len(library)} pairs x "
+                f"{bpr_model_episodes} episodes in {r.seconds['bpr_model']:.1f}s; eps_U = "
+                f"{r.eps_u:g}")
+        if u.method is not None:
+            say(f"{u.method}: {n_targets} targets x {trials} trials x {episodes} episodes in "
+                f"{r.seconds[u.method]:.1f}s, mean return {r.log.returns.mean():.2f}")
+
+    results = _run_units(units, executor, report)
+    if evaluate:
+        oracle_returns = results[0].oracle_returns
+    oracle_index = oracle_choice(oracle_returns.mean(-1))
     correct = oracle_index if correct_source == "oracle" else nearest
-    say(f"oracle choice per target {oracle_index.tolist()} (nearest source "
-        f"{nearest.tolist()}); correct source = {correct_source}")
-
-    performance, eps = None, None
-    if "bpr" in methods:
-        t0 = time.perf_counter()
-        performance = performance_model(domain, library, episodes=bpr_model_episodes,
-                                        gamma=gamma, seed=seed + 2, compact=compact)
-        if eps_u == "auto":
-            eps = auto_eps_u(performance["mean"])
-        elif eps_u is None:
-            eps = default_eps_u(domain, performance["mean"])
-        else:
-            eps = float(eps_u)
-        seconds["bpr_model"] = time.perf_counter() - t0
-        say(f"BPR performance model: {len(library)}x{len(library)} pairs x {bpr_model_episodes} "
-            f"episodes in {seconds['bpr_model']:.1f}s; eps_U = {eps:g}")
-
-    run_tasks = [t for t in targets for _ in range(trials)]
-    run_oracle = oracle_index.repeat_interleave(trials)
-    logs: dict[str, EpisodeLog] = {}
-    for method in methods:
-        t0 = time.perf_counter()
-        selector = make_selector(
-            method, library, performance=performance, eps_u=eps, bpr_selection=bpr_selection,
-            oracle_index=run_oracle, likelihood=likelihood, belief_kwargs=belief_kwargs,
-            tie_break=tie_break,
-        )
-        env = make_batched_env(domain, run_tasks, seed=seed)
-        logs[method] = run_episodes(env, selector, episodes, gamma=gamma, seed=seed,
-                                    compact=compact)
-        seconds[method] = time.perf_counter() - t0
-        say(f"{method}: {n_targets} targets x {trials} trials x {episodes} episodes in "
-            f"{seconds[method]:.1f}s, mean return {logs[method].returns.mean():.2f}")
-
-    config = dict(episodes=episodes, trials=trials, methods=list(methods), seed=seed,
-                  gamma=gamma, bpr_model_episodes=bpr_model_episodes, eps_u=eps,
-                  bpr_selection=bpr_selection, oracle_episodes=oracle_episodes,
-                  correct_source=correct_source, tie_break=tie_break,
-                  belief_kwargs=dict(belief_kwargs or {}),
-                  belief_evidence_cap=(belief_kwargs or {}).get("evidence_cap",
-                                                                DEFAULT_EVIDENCE_CAP),
-                  belief_floor=(belief_kwargs or {}).get("floor", 0.0))
-    return ReuseRun(domain=domain, targets=targets, episodes=episodes, trials=trials, logs=logs,
+    by_method = {u.method: r for u, r in zip(units, results) if u.method is not None}
+    bpr = by_method.get("bpr")
+    performance, eps = (bpr.performance, bpr.eps_u) if bpr is not None else (None, None)
+    seconds = {key: r.seconds[key] for key in ("oracle_evaluation", "bpr_model")
+               for r in results if key in r.seconds}
+    seconds.update({m: by_method[m].seconds[m] for m in methods})
+    return ReuseRun(domain=domain, targets=targets, episodes=episodes, trials=trials,
+                    logs={m: by_method[m].log for m in methods},
                     oracle_returns=oracle_returns, oracle_index=oracle_index,
                     nearest=nearest, correct_source=correct, performance=performance,
-                    eps_u=eps, config=config, seconds=seconds)
+                    eps_u=eps, config=_run_config(p, methods, eps), seconds=seconds)
 
 
 def summarise(run: ReuseRun, *, seed: int | None = None) -> dict[str, dict]:
@@ -486,34 +648,79 @@ def run_observation_model(domain: str, library, setting: str = "library", *,
 def sample_size_experiment(domain: str, library, targets: Sequence[dict], sizes: Sequence[int], *,
                            likelihood: str | None = None, likelihood_config=None,
                            progress: Callable[[str], None] | None = None,
+                           executor: Executor | None = None,
+                           library_dir: str | Path | None = None,
                            **protocol) -> tuple[dict[str, dict], dict, dict]:
     """The paper's sample-size study (Tables 2 and 4): for each N of ``sizes`` (ascending), the
     library's observation model (or ``likelihood`` with ``likelihood_config``) refitted on the first
     N stored transitions of every task (:meth:`~torchrl_bpr.PolicyLibrary.fitted_likelihood`) and
-    the method run on ``targets`` (:func:`reuse_experiment` with ``protocol``, its keyword
-    arguments); the oracle runs once, with the first N, and its evaluation is reused by the others.
+    the method run on ``targets`` (:func:`reuse_experiment`'s protocol, ``protocol`` its keyword
+    arguments); the oracle runs once, and its evaluation is the reference of every size.
+
+    The units (:class:`ReuseUnit`): the oracle's evaluation with its runs, and per N the fit
+    and the method's runs; ``executor`` and ``library_dir`` as in :func:`reuse_experiment`.
 
     Returns ``(methods, info, config)``: ``ours_n<N>`` per size (with ``fit_seconds`` and
     ``num_samples``) and ``oracle``, the oracle run's :func:`run_info`, and the last run's
     config.
     """
     say = progress or (lambda _msg: None)
-    methods, info, oracle_returns, run = {}, None, None, None
-    for i, n in enumerate(sizes):
-        t0 = time.perf_counter()
-        model = library.fitted_likelihood(n, likelihood=likelihood,
-                                          likelihood_config=likelihood_config)
-        fit_seconds = time.perf_counter() - t0
-        run = reuse_experiment(
-            domain, library, targets, methods=("ours", "oracle") if i == 0 else ("ours",),
-            likelihood=model, oracle_returns=oracle_returns, progress=progress, **protocol)
-        oracle_returns = run.oracle_returns
+    unknown = set(protocol) - set(_PROTOCOL_KEYS)
+    if unknown:
+        raise TypeError(f"sample_size_experiment got unexpected keyword arguments "
+                        f"{sorted(unknown)}; the protocol's are {list(_PROTOCOL_KEYS)}")
+    defaults = {k: v.default for k, v in inspect.signature(reuse_experiment).parameters.items()
+                if k in _PROTOCOL_KEYS}
+    p = _protocol(**{**defaults, **protocol})
+    targets = _checked_targets(domain, targets)
+    sizes = list(sizes)
+    nearest = nearest_source(domain, targets, [t.params for t in library.tasks])
+    source = _unit_library(library, library_dir, executor)
+    fit = {"likelihood": likelihood, "likelihood_config": likelihood_config}
+    units = [ReuseUnit(domain, source, targets, p, method="oracle", oracle=True)]
+    units += [ReuseUnit(domain, source, targets, p, method="ours", fit={"samples": n, **fit})
+              for n in sizes]
+    n_targets, trials, episodes = len(targets), p["trials"], p["episodes"]
+
+    def report(u: ReuseUnit, r: ReuseUnitResult) -> None:
+        if u.oracle:
+            say(f"oracle evaluation: {n_targets} targets x {len(library)} policies x "
+                f"{p['oracle_episodes']} episodes in {r.seconds['oracle_evaluation']:.1f}s; "
+                f"oracle choice per target {oracle_choice(r.oracle_returns.mean(-1)).tolist()} "
+                f"(nearest source {nearest.tolist()})")
+        else:
+            say(f"N = {u.fit['samples']}: fit {r.fit_seconds:.1f}s, {n_targets} targets x "
+                f"{trials} trials x {episodes} episodes in {r.seconds['ours']:.1f}s, mean "
+                f"return {r.log.returns.mean():.2f}")
+
+    oracle, *per_size = _run_units(units, executor, report)
+    oracle_index = oracle_choice(oracle.oracle_returns.mean(-1))
+    correct = oracle_index if p["correct_source"] == "oracle" else nearest
+    methods, info, config = {}, {}, {}
+    for i, (n, r) in enumerate(zip(sizes, per_size)):
+        # the first size's run holds the oracle too, as when each size was one reuse run
+        names = ("ours", "oracle") if i == 0 else ("ours",)
+        logs = {"ours": r.log, **({"oracle": oracle.log} if i == 0 else {})}
+        seconds = {**({"oracle_evaluation": oracle.seconds["oracle_evaluation"]}
+                      if i == 0 else {}),
+                   "ours": r.seconds["ours"], **({"oracle": oracle.seconds["oracle"]}
+                                                 if i == 0 else {})}
+        config = _run_config(p, names, None)
+        run = ReuseRun(domain=domain, targets=targets, episodes=episodes, trials=trials,
+                       logs=logs, oracle_returns=oracle.oracle_returns,
+                       oracle_index=oracle_index, nearest=nearest, correct_source=correct,
+                       performance=None, eps_u=None, config=config, seconds=seconds)
         summary = summarise(run)
-        summary["ours"]["fit_seconds"] = fit_seconds
+        summary["ours"]["fit_seconds"] = r.fit_seconds
         summary["ours"]["num_samples"] = n
         methods[f"ours_n{n}"] = summary["ours"]
-        if "oracle" in summary:
+        if i == 0:
             methods["oracle"] = summary["oracle"]
             info = run_info(run)
-        say(f"N = {n}: fit {fit_seconds:.1f}s, mean return {summary['ours']['mean_return']:.2f}")
-    return methods, info or {}, run.config
+    return methods, info, config
+
+
+#: The protocol's keyword arguments of :func:`reuse_experiment` (:class:`ReuseUnit.protocol`).
+_PROTOCOL_KEYS = ("episodes", "trials", "seed", "gamma", "bpr_model_episodes", "eps_u",
+                  "bpr_selection", "oracle_episodes", "correct_source", "belief_kwargs",
+                  "tie_break", "compact")
