@@ -60,3 +60,113 @@ def test_builtin_families_and_their_solved_rules_pickle():
     for name in BUILTIN_NAMES:
         family = get_family(name)
         assert pickle.loads(pickle.dumps(family)) == family
+
+
+def test_make_executor_asks_for_ray_only_with_ray_and_checks_its_settings():
+    from torchrl_bpr.harness.executor import RayExecutor
+
+    local = make_executor(threads=2, ray="local")
+    assert isinstance(local, RayExecutor) and local.address is None and local.threads == 2
+    assert local.num_cpus is None and make_executor(3, 2, ray="local").num_cpus == 6
+    cluster = make_executor(ray="head:6379")
+    assert cluster.address == "head:6379" and cluster.num_cpus is None
+    # nothing started yet: the record has no cluster facts
+    assert describe(cluster)["kind"] == "ray" and describe(cluster)["workers"] is None
+    with pytest.raises(ValueError, match="workers sizes a local Ray"):
+        make_executor(2, ray="head:6379")
+    with pytest.raises(ValueError, match="num_cpus sizes a local Ray"):
+        RayExecutor("head:6379", num_cpus=4)
+    with pytest.raises(ValueError, match="max_retries must be an integer >= 0"):
+        RayExecutor(max_retries=-1)
+    with pytest.raises(ValueError, match="threads must be a positive integer"):
+        RayExecutor(threads=0)
+
+
+def test_the_ray_and_workers_flags_of_the_recipes():
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("recipe_reuse", root / "recipes" / "reuse.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    base = ["--domain", "cartpole", "--out", "runs/x"]
+    assert recipe.parse_args(base).ray is None and recipe.parse_args(base).workers == 1
+    assert recipe.parse_args([*base, "--ray"]).ray == "local"
+    assert recipe.parse_args([*base, "--ray", "--trials", "2"]).ray == "local"
+    assert recipe.parse_args([*base, "--ray", "10.0.0.1:6379"]).ray == "10.0.0.1:6379"
+    assert recipe.parse_args([*base, "--ray", "--workers", "2"]).workers == 2
+    with pytest.raises(SystemExit) as exit_:
+        recipe.parse_args([*base, "--ray", "head:6379", "--workers", "2"])
+    assert exit_.value.code == 2
+
+
+_NO_RAY_FROM_THE_PACKAGE = r'''
+import importlib.abc, importlib.util, sys, traceback
+
+importers = []
+
+class Watch(importlib.abc.MetaPathFinder):
+    """Records which module asks for ray (torchrl's replay-buffer module looks it up itself)."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "ray":
+            frames = [f.f_globals.get("__name__", "") for f, _ in traceback.walk_stack(None)]
+            importers.append(next(n for n in frames if not n.startswith(("importlib", "_frozen"))
+                                  and n != "__main__"))
+        return None
+
+sys.meta_path.insert(0, Watch())
+if "--hide-ray" in sys.argv:
+    sys.modules["ray"] = None  # as if it were not installed
+import torchrl_bpr, torchrl_bpr.harness, torchrl_bpr.sources, torchrl_bpr.continual
+from torchrl_bpr.harness.executor import describe, make_executor
+assert make_executor().map(abs, [-2]) == [2] and describe(make_executor())["kind"] == "serial"
+make_executor(2)
+make_executor(ray="local")  # built, not started
+own = [n for n in importers if n.startswith("torchrl_bpr")]
+assert not own, own
+if "--hide-ray" in sys.argv:
+    from torchrl_bpr.envs import MissingExtraError
+    try:
+        make_executor(ray="local").map(abs, [1])
+    except MissingExtraError as err:
+        print("ERROR", err)
+print("OK", sorted(set(importers)))
+'''
+
+
+def test_the_default_path_never_imports_ray_and_ray_alone_needs_the_extra():
+    """The package imports ray in two functions of the executor module alone (read from its
+    source); in a fresh interpreter no module of the package looks ray up on import (the import
+    system watched: torchrl's own modules do, where ray is installed), the default path runs
+    with ray hidden from sys.modules, and a RayExecutor's map then names the extra."""
+    import ast
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    package = Path(__file__).resolve().parents[1] / "torchrl_bpr"
+    found = []
+
+    def visit(node, where, path):
+        names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                 [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+        if any(n == "ray" or n.startswith("ray.") for n in names):
+            found.append((path.relative_to(package).as_posix(), where))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            where = node.name
+        for child in ast.iter_child_nodes(node):
+            visit(child, where, path)
+
+    for path in package.rglob("*.py"):
+        visit(ast.parse(path.read_text()), "module level", path)
+    assert sorted(found) == [("harness/executor.py", "_run_on_ray"),
+                             ("harness/executor.py", "import_ray")]
+
+    for hide in ([], ["--hide-ray"]):
+        done = subprocess.run([sys.executable, "-c", _NO_RAY_FROM_THE_PACKAGE, *hide],
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert "OK" in done.stdout
+    assert 'running on Ray needs ray: pip install -e ".[ray]"' in done.stdout
