@@ -90,16 +90,18 @@ REQUIRED = dataclasses.MISSING
 
 def arg(default: Any = REQUIRED, help: str = "", *, type: Callable[[str], Any] | None = None,
         choices: Sequence[Any] | None = None, nargs: str | int | None = None,
-        const: Any = None, default_text: str | None = None) -> Any:
+        const: Any = None, metavar: str | None = None,
+        default_text: str | None = None) -> Any:
     """A recipe flag, as a dataclass field: its ``default`` (:data:`REQUIRED`: the flag must be
     given; a ``bool`` default ``False``: an on/off switch), its ``help`` text and the
-    ``argparse`` settings (``const``: the value of a ``nargs="?"`` flag given without one).
+    ``argparse`` settings (``const``: the value of a ``nargs="?"`` flag given without one;
+    ``metavar``: the value's name in ``--help``).
     ``default_text`` says in words what a ``None`` default stands for (``"the family's
     frames"``): ``--help`` shows it instead of ``None``."""
     if not help:
         raise ValueError("every recipe flag needs a help text")
     metadata = {"help": help, "type": type, "choices": choices, "nargs": nargs, "const": const,
-                "default_text": default_text}
+                "metavar": metavar, "default_text": default_text}
     if default is REQUIRED:
         return dataclasses.field(metadata=metadata)
     if isinstance(default, (list, tuple)):
@@ -136,7 +138,7 @@ def build_parser(cls: type, description: str | None = None) -> argparse.Argument
         if f.default is False:
             action = parser.add_argument(flag, action="store_true", help=meta["help"])
         else:
-            kwargs = {k: meta[k] for k in ("type", "choices", "nargs", "const")
+            kwargs = {k: meta[k] for k in ("type", "choices", "nargs", "const", "metavar")
                       if meta.get(k) is not None}
             if f.default is REQUIRED and f.default_factory is REQUIRED:
                 kwargs["required"] = True
@@ -163,11 +165,13 @@ def ray_flag() -> Any:
     """The ``--ray [ADDRESS]`` flag of a recipe whose units can run as Ray tasks (a field of its
     flags dataclass, ``ray: str | None = cli.ray_flag()``): absent, ``None`` (this machine's
     processes); alone, ``"local"`` (start a local Ray); with a value, the address of the cluster
-    to join (``HOST:6379``; ``auto``: the one ``ray start`` runs on this machine)."""
-    return arg(None, "run the units as Ray tasks: --ray alone starts a local Ray, --ray ADDRESS "
-               "joins that cluster (HOST:6379; auto: the one ray start runs here); each task "
+    to join (``HOST:6379``; ``auto``: the one ``RAY_ADDRESS`` names, else the one ``ray start``
+    runs on this machine)."""
+    return arg(None, "run the units as Ray tasks: --ray alone starts a new local Ray, --ray "
+               "ADDRESS joins that cluster (HOST:6379; auto: RAY_ADDRESS's, else the one ray "
+               "start runs here); each task "
                "asks for --threads CPUs; the results do not depend on it (needs the ray extra; "
-               "docs/scale_out.md)", nargs="?", const="local",
+               "docs/scale_out.md)", nargs="?", const="local", metavar="ADDRESS",
                default_text="no Ray: this machine's processes")
 
 

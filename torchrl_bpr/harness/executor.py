@@ -144,18 +144,23 @@ def import_ray():
     return ray
 
 
-class _AttemptLog:
-    """A Ray actor's state: how many times each unit started (a retried unit starts again)."""
+def _attempt_log_class() -> type:
+    """The class of the Ray actor that counts how many times each unit started (a retried unit
+    starts again). Made in a function, so that it travels to the actor by value: the actor's
+    process imports neither torch nor this package, and starts in milliseconds."""
 
-    def __init__(self):
-        self.counts: dict[tuple[int, int], int] = {}
+    class AttemptLog:
+        def __init__(self):
+            self.counts: dict = {}
 
-    def start(self, key: tuple[int, int]) -> int:
-        self.counts[key] = self.counts.get(key, 0) + 1
-        return self.counts[key]
+        def start(self, key: tuple) -> int:
+            self.counts[key] = self.counts.get(key, 0) + 1
+            return self.counts[key]
 
-    def attempts(self, run: int) -> dict[int, int]:
-        return {i: n for (r, i), n in self.counts.items() if r == run}
+        def attempts(self, run: int) -> dict:
+            return {i: n for (r, i), n in self.counts.items() if r == run}
+
+    return AttemptLog
 
 
 def _run_on_ray(fn: Callable[[Any], Any], item: Any, key: tuple[int, int], threads: int,
@@ -174,9 +179,9 @@ def _run_on_ray(fn: Callable[[Any], Any], item: Any, key: tuple[int, int], threa
 
 
 class RayExecutor:
-    """One Ray task per unit: on a local Ray (``address=None``) or the cluster at ``address``
-    (``"HOST:6379"``, ``"auto"`` for the one ``ray start`` runs on this machine, or a
-    ``ray://`` client address).
+    """One Ray task per unit: on a new local Ray (``address=None``) or the cluster at ``address``
+    (``"HOST:6379"``; ``"auto"``: the one ``RAY_ADDRESS`` names, or else the one ``ray start``
+    runs on this machine).
 
     Ray is initialised on the first :meth:`map`, and only where this process has not initialised
     it already (a caller's ``ray.init(...)`` is used as it is); ``num_cpus`` caps a local Ray's
@@ -223,15 +228,15 @@ class RayExecutor:
     def _start(self):
         ray = import_ray()
         if not ray.is_initialized():
-            if self.address is None:
-                ray.init(num_cpus=self.num_cpus)
+            if self.address is None:  # "local": a new local Ray, whatever RAY_ADDRESS says
+                ray.init(address="local", num_cpus=self.num_cpus)
             else:
                 ray.init(address=self.address)
             self.started_ray = True
         if self._task is None:
             self._task = ray.remote(_run_on_ray)
         if self._attempts is None:
-            self._attempts = ray.remote(num_cpus=0)(_AttemptLog).remote()
+            self._attempts = ray.remote(num_cpus=0)(_attempt_log_class()).remote()
         self._ray = ray
         return ray
 
@@ -300,7 +305,8 @@ class RayExecutor:
 
     @property
     def workers(self) -> int | None:
-        """How many units run at once: the cluster's CPUs / ``threads`` (``None`` before)."""
+        """The number of units that run at once, the cluster's CPUs / ``threads`` (``None``
+        before Ray is initialised)."""
         cpus = self.cpus
         return None if cpus is None else max(1, cpus // self.threads)
 
