@@ -103,6 +103,22 @@ def test_reuse_same_seed_reproduces_exactly(reuse_results, tmp_path):
     assert again["bpr_performance_model"] == results["bpr_performance_model"]
 
 
+@pytest.mark.slow
+def test_reuse_units_in_worker_processes_give_the_in_process_results(reuse_results, tmp_path):
+    """--workers 2: the oracle's, BPR's and each method's units in two spawned processes (the
+    library loaded there from --library), the same results.json but for the timings."""
+    results, out, argv = reuse_results
+    argv = list(argv)
+    argv[argv.index("--out") + 1] = str(tmp_path)
+    load_recipe("reuse").main(argv + ["--workers", "2"])
+    here, there = (json.loads((d / "results.json").read_text()) for d in (out, tmp_path))
+    assert there["config"]["executor"] == {"kind": "processes", "workers": 2, "threads": 1}
+    assert here["config"]["executor"]["kind"] == "serial"
+    for d in (here, there):
+        del d["config"]["executor"], d["figures"]
+    assert strip_timing(here) == strip_timing(there)
+
+
 def test_reuse_method_subset_and_missing_library(library_dir, targets_file, tmp_path, capsys):
     recipe = load_recipe("reuse")
     results = recipe.main(["--domain", "nav2d", "--library", str(library_dir), "--targets",

@@ -134,3 +134,26 @@ def test_a_library_saved_without_transitions_is_remade_by_sampling_and_fitting(t
         for k, v in a.model.items():
             assert torch.equal(v, b.model[k]), k
     assert remade.metadata["observation_model"]["chosen"] == record["chosen"]
+
+
+@pytest.mark.slow
+def test_sources_trained_in_worker_processes_make_the_in_process_library(tmp_path):
+    """--workers 2: each source policy trains in its own process (its checkpoints in its own
+    folder under --work); the library's tensors are those of the run in this process."""
+    recipe = load_recipe()
+    args = ["--domain", "nav2d", "--frames", "400", "--max-frames", "400", "--samples", "60",
+            "--model-samples", "30", "--num-cells", "8", "--eval-episodes", "1",
+            "--observation-model", "family", "--tasks", "0", "1", "--threads", "1",
+            "--no-progress"]
+    here, there = tmp_path / "here" / "nav2d", tmp_path / "there" / "nav2d"
+    recipe.main([*args, "--out", str(here)])
+    results = recipe.main([*args, "--out", str(there), "--workers", "2"])
+    assert results["config"]["executor"] == {"kind": "processes", "workers": 2, "threads": 1}
+    a, b = PolicyLibrary.load(here), PolicyLibrary.load(there)
+    assert a.names == b.names == ["nav2d-0", "nav2d-1"]
+    for x, y in zip(a.tasks, b.tasks):
+        assert all(torch.equal(v, y.policy.state_dict()[k]) for k, v in x.policy.state_dict().items())
+        assert (x.transitions == y.transitions).all()
+        assert torch.equal(x.model["train_x"], y.model["train_x"])
+    assert json.loads((there / "results.json").read_text())["cross_task_returns"] == \
+        json.loads((here / "results.json").read_text())["cross_task_returns"]
