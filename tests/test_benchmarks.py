@@ -111,3 +111,16 @@ def test_reuse_compaction_quick(tmp_path):
     for method, steps in row["steps_compact"].items():
         assert steps["executed_steps"] == steps["recorded_steps"], method
         assert row["steps_full"][method]["executed_steps"] >= steps["executed_steps"]
+
+
+@pytest.mark.slow
+def test_scale_out_quick(tmp_path):
+    pytest.importorskip("ray", reason='the ray extra is not installed (pip install -e ".[ray]")')
+    out = tmp_path / "scale_out.json"
+    load("scale_out").main(["--quick", "--out", str(out)])
+    result = json.loads(out.read_text())
+    assert [r["job"] for r in result["rows"]] == ["reuse", "train_sources"]
+    for r in result["rows"]:
+        assert r["same_results"] and r["retried"] == [] and r["ray_cpus"] == 2
+        assert set(r["seconds"]) == {"in_process", "ray_cold", "ray_warm"}
+        assert r["speedup_warm"] > 0 and r["units"] == (5 if r["job"] == "reuse" else 2)
