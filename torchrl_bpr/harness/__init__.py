@@ -7,7 +7,8 @@
   ``methods`` block of ``results.json``.
 - :func:`sample_size_experiment`: the protocol once per sample size of the observation model.
 - :mod:`.continual`: the continual-learning experiment; :mod:`.results`: the results files;
-  :mod:`.cli`: the recipes' flags.
+  :mod:`.cli`: the recipes' flags; :mod:`.executor`: where the independent units of an
+  experiment run (this process, worker processes, Ray tasks).
 - :func:`toy_library`: a hand-made nav2d library for tests and smoke runs.
 """
 

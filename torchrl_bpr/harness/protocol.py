@@ -12,6 +12,12 @@
 and :func:`summarise` turns it into the ``methods`` block of ``results.json``.
 :func:`sample_size_experiment` runs it once per sample size of the observation model.
 
+Both cut their work into independent units (:class:`ReuseUnit`, run by
+:func:`run_reuse_unit`): the oracle's evaluation with the oracle's runs, BPR's performance model
+with BPR's runs, each other method's runs, each sample size's fit and runs. Each unit seeds
+itself, so an executor (:mod:`.executor`: worker processes, Ray tasks) runs them anywhere, in
+any order, with the numbers of the run in one process.
+
 The correct source is the oracle's choice: what a reuse method should end up acting with,
 defined for every domain without a distance over task parameters of mixed units (Ant's goal
 and gear). The source nearest in parameter space (each parameter scaled by its spread over
