@@ -39,7 +39,8 @@ def probe():
     return linear_gaussian_transitions(MATRICES[1], 9, seed=99)
 
 
-@pytest.mark.parametrize("kind, config", [("gp", {}), ("mlp", {"num_cells": [16], "steps": 20})])
+@pytest.mark.parametrize("kind, config", [("gp", {}), ("gp", {"factor_dtype": "float32"}),
+                                          ("mlp", {"num_cells": [16], "steps": 20})])
 def test_round_trip_predicts_bit_for_bit(tmp_path, kind, config):
     lib = build(kind, **config)
     td = probe()
@@ -47,6 +48,7 @@ def test_round_trip_predicts_bit_for_bit(tmp_path, kind, config):
     actions = [p(td.clone())["action"] for p in lib.policies]
     lib.save(tmp_path / "lib")
     loaded = PolicyLibrary.load(tmp_path / "lib")
+    assert loaded.likelihood_config == lib.likelihood_config
     assert loaded.names == lib.names and loaded.domain == "synthetic"
     assert loaded[0].params == {"matrix": MATRICES[0].tolist()}
     assert torch.equal(loaded.likelihood().log_likelihood(td), ll)

@@ -307,6 +307,135 @@ def test_auto_rank_is_low_on_smooth_data_and_exact_on_rough_data():
     assert torch.equal(auto.log_likelihood(rough[0][:20]), exact.log_likelihood(rough[0][:20]))
 
 
+def _float32_pair(sig, data, **kw):
+    """The exact module and the float32-factor ones (certified, and without a tolerance)."""
+    exact = GPTransitionLikelihood.from_datasets(sig, data, **kw)
+    states = [exact.task_state(j) for j in range(exact.num_tasks)]
+    config = exact.config().to_dict()
+    certified = GPTransitionLikelihood(sig, states, **{**config, "factor_dtype": "float32"})
+    loose = GPTransitionLikelihood(sig, states, **{**config, "factor_dtype": "float32",
+                                                   "variance_tolerance": None})
+    return exact, certified, loose
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(df=4.0), dict(standardise=True), dict(noise=3e-3)])
+def test_float32_factor_agrees_within_its_bound(kw):
+    """factor_dtype="float32": the mean is the exact one; the log-likelihood error stays under its
+    bound (which holds with a margin), and, certified, under the tolerance. With a small noise,
+    transitions are certified by each stage: the first bound, the second, float64."""
+    sig = TransitionSignal(2, 2, targets=("reward", "next_observation"))
+    data = [linear_gaussian_transitions(A, 400, seed=i) for i, A in enumerate(MATRICES)]
+    exact, certified, loose = _float32_pair(sig, data, **kw)
+    td = linear_gaussian_transitions(MATRICES[2], 200, seed=11)
+    x, y = sig.split(td, dtype=torch.float64)
+    ref = exact.log_likelihood_xy(x, y)
+    mean, var = certified.predict(x)
+    assert torch.equal(mean, exact.predict(x)[0])
+    torch.testing.assert_close(var, exact.predict(x)[1], rtol=1e-3, atol=0)  # the estimate
+    ll, first = loose.log_likelihood_and_error_bound_xy(x, y)
+    assert ll.dtype == torch.float64 and (first > 0).all()
+    assert torch.equal(ll, loose.log_likelihood_xy(x, y))
+    error = (ll - ref).abs()
+    assert (error <= first).all() and (error <= first / 10).float().mean() > 0.99
+    ll, bound = certified.log_likelihood_and_error_bound_xy(x, y)
+    # (transitions recomputed in float64 carry a bound of 0 and float64 rounding)
+    assert ((ll - ref).abs() <= bound + 1e-9).all() and (bound <= 0.01).all()
+    over = first > 0.01
+    assert torch.equal(ll[~over], loose.log_likelihood_xy(x, y)[~over])
+    if "noise" in kw:
+        assert (~over).any() and (over & (bound > 0)).any() and (bound == 0).any()
+    assert torch.equal(ll, certified.log_likelihood(td).double())
+    for model in (certified, loose):
+        (group,) = model._groups
+        assert group["L32_T"].dtype == torch.float32
+        assert ("L_T" in group) == (model is certified)  # kept for the exact recomputation
+
+
+def test_float32_factor_falls_back_to_float64_on_ill_conditioned_data():
+    """Clusters of nearly equal inputs with a tiny noise: the float32 error bound is far too wide
+    everywhere, every transition is recomputed exactly, and the result is the exact one."""
+    g = torch.Generator().manual_seed(0)
+    sig = TransitionSignal(2, 1, targets=("reward",), delta=False)
+    centres = torch.randn(30, 3, generator=g, dtype=torch.float64)
+    states = []
+    for j in range(2):
+        x = centres.repeat(10, 1) + 1e-3 * torch.randn(300, 3, generator=g, dtype=torch.float64)
+        states.append({"train_x": x, "train_y": torch.sin(x[:, :1] + j),
+                       "outputscale": torch.ones(1), "lengthscale": torch.tensor([2.0]),
+                       "noise": torch.tensor([1e-6])})
+    x = centres[:20] + 0.01
+    y = torch.sin(x[:, :1])
+    exact = GPTransitionLikelihood(sig, states)
+    certified = GPTransitionLikelihood(sig, states, factor_dtype="float32")
+    loose = GPTransitionLikelihood(sig, states, factor_dtype="float32", variance_tolerance=None)
+    ref = exact.log_likelihood_xy(x, y)
+    ll, bound = loose.log_likelihood_and_error_bound_xy(x, y)
+    assert (bound > 0.01).all() and ((ll - ref).abs() <= bound).all()
+    ll, bound = certified.log_likelihood_and_error_bound_xy(x, y)
+    assert (bound == 0).all()  # the fallback ran for every transition
+    torch.testing.assert_close(ll, ref, rtol=0, atol=1e-9)
+
+
+def test_float32_factor_stacks_with_variance_rank():
+    """Both fast modes: transitions whose low-rank bound is too wide are first recomputed with the
+    float32 factor (fewer need the float64 one), all within the tolerance; tasks the auto rank
+    keeps exact use the float32 factor."""
+    sig = TransitionSignal(2, 2, targets=("reward", "next_observation"))
+    data = [linear_gaussian_transitions(A, 400, seed=i) for i, A in enumerate(MATRICES)]
+    td = linear_gaussian_transitions(MATRICES[2], 200, seed=11)
+    x, y = sig.split(td, dtype=torch.float64)
+    ref = GPTransitionLikelihood.from_datasets(sig, data).log_likelihood_xy(x, y)
+    rank = GPTransitionLikelihood.from_datasets(sig, data, variance_rank=4)
+    both = GPTransitionLikelihood.from_datasets(sig, data, variance_rank=4,
+                                                factor_dtype="float32")
+    assert all("U_top" in g and "L32_T" in g and "L_T" in g for g in both._groups)
+    exact_rows = {}
+    for name, model in (("rank", rank), ("both", both)):
+        ll, bound = model.log_likelihood_and_error_bound_xy(x, y)
+        assert ((ll - ref).abs() <= bound + 1e-9).all() and (bound <= 0.01).all()
+        exact_rows[name] = (bound == 0).float().mean().item()
+    assert exact_rows["rank"] > 0.5 and exact_rows["both"] < 0.1 * exact_rows["rank"]
+    torch.testing.assert_close(both.predict(x)[0], rank.predict(x)[0], rtol=0, atol=0)
+    # Far-apart inputs: no low rank fits, the tasks stay "exact", here with the float32 factor.
+    g = torch.Generator().manual_seed(0)
+    rough_sig = TransitionSignal(8, 2, targets=("reward",), delta=False)
+    rough = [TensorDict(observation=4 * torch.randn(200, 8, generator=g),
+                        action=torch.rand(200, 2, generator=g),
+                        next=TensorDict(reward=torch.randn(200, 1, generator=g),
+                                        observation=torch.zeros(200, 8), batch_size=[200]),
+                        batch_size=[200]) for _ in range(2)]
+    auto = GPTransitionLikelihood.from_datasets(rough_sig, rough, variance_rank="auto",
+                                                factor_dtype="float32")
+    assert [("U_top" in g, "L32_T" in g) for g in auto._groups] == [(False, True)]
+    exact = GPTransitionLikelihood.from_datasets(rough_sig, rough)
+    ll, bound = auto.log_likelihood_and_error_bound_xy(*rough_sig.split(rough[0][:20],
+                                                                        dtype=torch.float64))
+    assert (ll - exact.log_likelihood(rough[0][:20])).abs().max() <= 0.01 and (
+        bound <= 0.01).all()
+
+
+def test_float32_factor_per_output_hyperparameters():
+    """Each output its own hyperparameters (and factor): the bounds hold per output."""
+    sig = TransitionSignal(2, 2, targets=("reward", "next_observation"))
+    data = [linear_gaussian_transitions(A, 300, seed=i) for i, A in enumerate(MATRICES)]
+    states = []
+    for d in data:
+        x, y = sig.split(d, dtype=torch.float64)
+        states.append({"train_x": x, "train_y": y,
+                       "outputscale": torch.tensor([1.0, 2.0, 0.5]),
+                       "lengthscale": torch.tensor([2.0, 1.0, 3.0]),
+                       "noise": torch.tensor([0.1, 0.05, 0.2])})
+    exact = GPTransitionLikelihood(sig, states)
+    loose = GPTransitionLikelihood(sig, states, factor_dtype="float32", variance_tolerance=None)
+    certified = GPTransitionLikelihood(sig, states, factor_dtype="float32")
+    x, y = sig.split(linear_gaussian_transitions(MATRICES[0], 100, seed=5), dtype=torch.float64)
+    ref = exact.log_likelihood_xy(x, y)
+    ll, bound = loose.log_likelihood_and_error_bound_xy(x, y)
+    assert ((ll - ref).abs() <= bound).all()
+    ll, bound = certified.log_likelihood_and_error_bound_xy(x, y)
+    assert ((ll - ref).abs() <= bound + 1e-9).all() and (bound <= 0.01).all()
+
+
 def test_mlp_constant_feature_is_only_centred():
     """A feature constant in a task's data (a goal in the observation) keeps scale 1: another
     value of it moves the prediction by O(1), not by 1e6."""
@@ -419,6 +548,7 @@ def test_mlp_huber_fit_resists_rare_huge_targets():
 @pytest.mark.parametrize("config", [
     GPConfig(), GPConfig(noise=0.05, noise_at="prediction", variance_rank="auto",
                          variance_tolerance=None, fit_hyperparameters=True),
+    GPConfig(factor_dtype="float32", variance_rank=64),
     MLPConfig(), MLPConfig(num_cells=[32], variance="learned", huber_delta=1.0,
                            fit_episode_ends=False),
     MLPConfig(variance=0.01, df=1.0, num_cells=(128, 128)),
@@ -445,6 +575,10 @@ def test_configs_fill_missing_keys_and_refuse_unknown_ones():
 
 def test_configs_check_and_normalise_their_values():
     assert GPConfig(variance_rank=64.0).variance_rank == 64
+    assert GPConfig(factor_dtype=torch.float32).factor_dtype == "float32"
+    for bad in ("float16", "fp32", 32, None, torch.float16):
+        with pytest.raises(ValueError, match="factor_dtype must be 'float64' or 'float32'"):
+            GPConfig(factor_dtype=bad)
     assert type(GPConfig(noise=1).noise) is float
     assert MLPConfig(num_cells=[8, 8]).num_cells == (8, 8)
     for bad, match in [(dict(noise_at="both"), "noise_at"),

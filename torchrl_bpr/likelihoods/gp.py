@@ -41,7 +41,9 @@ about (df + 1) log ``|error|`` nats instead of error^2 / (2 var), so that one su
 outweigh hundreds of ordinary ones. The posterior itself stays the Gaussian GP's. GPyTorch defines (and, with ``fit_hyperparameters=True``, fits) the models; the
 per-step prediction uses one cached Cholesky factor per task (and per output dimension when the
 hyperparameters differ across outputs), checked against GPyTorch's exact predictive in the tests.
-All GP math is float64: transition densities underflow float32.
+All GP math is float64 (transition densities underflow float32), except, with
+``GPConfig(factor_dtype="float32")``, the triangular solve of the predictive variance, whose
+error is bounded and certified as the low-rank mode's (:class:`GPConfig`).
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ from .base import TransitionLikelihood, _split_keys, standardisation
 from .signal import TransitionSignal
 
 NoiseAt = Literal["conditioning", "prediction"]
+FactorDtype = Literal["float64", "float32"]
 _HYPER = ("outputscale", "lengthscale", "noise")
 _SCALING = ("x_scale", "y_mean", "y_std")
 _LOG_2PI = math.log(2 * math.pi)
@@ -71,6 +74,16 @@ AUTO_SPREAD = 0.2
 AUTO_MAX_RANK_FRACTION = 0.25
 AUTO_RANK_STEP = 64
 _EPS = torch.finfo(torch.float64).eps
+# What `_recompute` takes of a group for one of its tasks.
+_TASK_KEYS = ("outputscale", "noise", "L_T", "L32_T")  # and the f32_ constants
+# factor_dtype="float32": the bound on a variance's float32 rounding error is taken at this many
+# standard deviations of its rounding-error model (`_quad_float32`); each transition's bound
+# then fails with probability below 5 exp(-FLOAT32_CONFIDENCE^2 / 2), 6e-14, under that model.
+FLOAT32_CONFIDENCE = 8.0
+_U32 = 2.0**-24  # the unit roundoff of float32
+# Random probes per task that bound |K^-1 k| (`_quad_float32`): more probes, a tighter bound and
+# N * FLOAT32_PROBES more float64 numbers to read per step.
+FLOAT32_PROBES = 64
 
 
 @dataclass(frozen=True)
@@ -85,6 +98,22 @@ class GPConfig(Config):
         0.05
         >>> GPConfig.from_dict({"fit_hyperparameters": True, "fit_iterations": 200}).lengthscale
         2.0
+
+        The float32 factor (``factor_dtype``), each log-likelihood certified within
+        ``variance_tolerance`` (0.01 nat) of the exact one:
+
+        >>> import torch
+        >>> from torchrl_bpr.likelihoods import GPTransitionLikelihood, TransitionSignal
+        >>> sig = TransitionSignal(1, 1, targets=("reward",), delta=False)
+        >>> x = torch.randn(500, 2, generator=torch.Generator().manual_seed(0))
+        >>> task = {"train_x": x, "train_y": torch.sin(x[:, :1]), "outputscale": torch.ones(1),
+        ...         "lengthscale": torch.tensor([2.0]), "noise": torch.tensor([0.1])}
+        >>> exact = GPTransitionLikelihood(sig, [task])
+        >>> fast = GPTransitionLikelihood(sig, [task], config=GPConfig(factor_dtype="float32"))
+        >>> ll, bound = fast.log_likelihood_and_error_bound_xy(x[:50], torch.sin(x[:50, :1]))
+        >>> error = (ll - exact.log_likelihood_xy(x[:50], torch.sin(x[:50, :1]))).abs()
+        >>> bool((error <= bound).all() and (bound <= 0.01).all())
+        True
     """
 
     outputscale: float = 1.0
@@ -117,15 +146,29 @@ class GPConfig(Config):
     df: float | None = None
     """``None``: the Gaussian predictive (the paper). A number: score y under Student's t with
     ``df`` degrees of freedom and the predictive variance as squared scale (module docstring);
-    exact mode only."""
+    not with ``variance_rank``."""
     standardise: bool = False
     """Condition each task's GP on its standardised samples (module docstring), inputs divided by
     their per-dimension std, targets centred and scaled per output; the hyperparameters above
     (and their fit) are then in those units. The paper does not (``False``)."""
     variance_tolerance: float | None = 0.01
-    """In the fast mode, the largest log-likelihood error (nats per task and transition) a result
-    may carry: transitions whose error bound exceeds it are recomputed exactly. ``None``: never
-    recompute (uncertified, faster)."""
+    """In the fast modes (``variance_rank``, ``factor_dtype="float32"``), the largest
+    log-likelihood error (nats per task and transition) a result may carry: transitions whose
+    error bound exceeds it are recomputed exactly. ``None``: never recompute (uncertified,
+    faster)."""
+    factor_dtype: FactorDtype = "float64"
+    """The precision of the Cholesky factor that gives the predictive variance. ``"float64"``:
+    exact. ``"float32"``: the factor is stored and solved in float32, half the bytes read per step
+    (the exact update at B = 1 reads every factor once, and is bound by memory bandwidth from
+    N ~ 1000 on); the mean (``K^-1 Y``), the kernel values and the log-likelihoods stay float64.
+    Each variance comes with a bound on its float32 error (``_quad_float32``: a probabilistic
+    rounding-error bound at ``FLOAT32_CONFIDENCE`` standard deviations) and, as in the rank
+    mode, transitions whose log-likelihood bound exceeds ``variance_tolerance`` are recomputed:
+    first with a tighter bound from a second float32 solve, then exactly in float64. That exact
+    recomputation needs the float64 factor, kept beside the float32 one: certified, a task holds
+    1.5x the factor memory of the exact mode (``variance_tolerance=None``: 0.5x, uncertified).
+    Stacks with ``variance_rank``: transitions whose low-rank bound is too wide try the float32
+    factor before the float64 one, and tasks the rank mode keeps exact use it."""
 
     def __post_init__(self) -> None:
         if self.noise_at not in ("conditioning", "prediction"):
@@ -146,6 +189,12 @@ class GPConfig(Config):
                 raise ValueError("df (Student's t) has no error bound in the fast mode: use "
                                  "variance_rank=None with it")
             object.__setattr__(self, "df", float(self.df))
+        factor_dtype = self.factor_dtype
+        if isinstance(factor_dtype, torch.dtype):
+            factor_dtype = str(factor_dtype).removeprefix("torch.")
+        if factor_dtype not in ("float64", "float32"):
+            raise ValueError(
+                f"factor_dtype must be 'float64' or 'float32', got {self.factor_dtype!r}")
         if tolerance is not None and not tolerance > 0:
             raise ValueError(f"variance_tolerance must be positive or None, got {tolerance}")
         for name in ("outputscale", "lengthscale", "noise", "jitter"):
@@ -161,6 +210,7 @@ class GPConfig(Config):
             fit_iterations=int(self.fit_iterations), fit_lr=float(self.fit_lr),
             variance_rank=rank if rank in (None, "auto") else int(rank),
             variance_tolerance=None if tolerance is None else float(tolerance),
+            factor_dtype=factor_dtype,
         )
         for name, value in normal.items():
             object.__setattr__(self, name, value)
@@ -304,7 +354,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
 
     kind = "gp"
     config_class = GPConfig
-    scoring_fields = ("df",)
+    scoring_fields = ("df", "factor_dtype")
 
     def __init__(
         self,
@@ -456,8 +506,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
         rank = self._config.variance_rank
         N = x.shape[0]
         if rank is None or (rank != "auto" and rank >= N):
-            cache["L_T"] = L.mT.contiguous()[None]
-            return cache
+            return self._cache_factor(cache, L, K, cond)
         # K = U diag(lam) U^T, and k^T K^-1 k = sum_i (u_i^T k)^2 / lam_i. The r leading terms are
         # computed; the rest sum to T / lam' for some lam' in [cond, lam_{r+1}], where
         # T = |k|^2 - sum_top (u_i^T k)^2 (cond lower-bounds every eigenvalue of K + cond I).
@@ -470,8 +519,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
             # (one batched product) instead of one group each.
             rank = min(N, AUTO_RANK_STEP * max(1, math.ceil(rank / AUTO_RANK_STEP)))
             if rank > AUTO_MAX_RANK_FRACTION * N:
-                cache["L_T"] = L.mT.contiguous()[None]
-                return cache
+                return self._cache_factor(cache, L, K, cond)
         w_lo = 1.0 / (lam[..., N - rank - 1] + slack[..., 0])  # [h]
         w_hi = 1.0 / cond.reshape(h)
         cache["U_top"] = U[..., N - rank:].contiguous()[None]  # [1, h, N, r]
@@ -479,6 +527,49 @@ class GPTransitionLikelihood(TransitionLikelihood):
         cache["w_mid"] = (0.5 * (w_lo + w_hi)).reshape(1, h, 1)
         cache["w_half"] = (0.5 * (w_hi - w_lo)).reshape(1, h, 1)
         if self._config.variance_tolerance is not None:
+            cache["L_T"] = L.mT.contiguous()[None]  # for the exact recomputation
+            if self._config.factor_dtype == "float32":  # tried before it
+                self._cache_factor(cache, L, K, cond, exact=False)
+        return cache
+
+    def _cache_factor(self, cache: dict, L: torch.Tensor, K: torch.Tensor, cond: torch.Tensor,
+                      exact: bool = True) -> dict:
+        """Add the factor of the exact variance path to ``cache``: ``L_T`` (float64), or with
+        ``factor_dtype="float32"`` ``L32_T`` and the constants of its error bound (and ``L_T``
+        for the recomputation when certified; with ``exact=False`` the caller holds it)."""
+        if self._config.factor_dtype == "float64":
+            cache["L_T"] = L.mT.contiguous()[None]
+            return cache
+        h, N = L.shape[0], L.shape[-1]
+        cache["L32_T"] = L.mT.float().contiguous()[None]
+        # The per-task constants of the error bound (`_quad_float32`), [1, h, 1] each: with
+        # os the outputscale and c the diagonal added to K (every eigenvalue of K is at least
+        # c), |L|_F = sqrt(tr K) and cmax the largest column norm of L (both rounded up).
+        os_, c = cache["outputscale"], cond.reshape(1, h, 1)
+        trace = K.diagonal(dim1=-2, dim2=-1).sum(-1).reshape(1, h, 1)
+        fro = (trace * (1 + 4 * _EPS)).sqrt()
+        cmax = (L.square().sum(-2).amax(-1).reshape(1, h, 1) * (1 + 4 * N * _EPS)).sqrt()
+        u, lam, grow, norm = _U32, FLOAT32_CONFIDENCE, _grow(N), _norm_factor(N)
+        store = u * fro * os_.sqrt()  # the storage term, but for u |k|
+        cache["f32_w_max"] = (os_ / c).sqrt()  # |w| <= |v| / sqrt(c) <= sqrt(os / c)
+        cache["f32_first"] = store + lam * u * math.sqrt(N + 2) * 2 * os_ * grow
+        cache["f32_d"] = (store + norm * 2 * os_) / c.sqrt()  # |d|, but for u |k| / sqrt(c)
+        cache["f32_d_k"] = u / c.sqrt()
+        cache["f32_last"] = N * N * 2.0**-100 / c  # underflow (2^-150 an operation), many times
+        cache["f32_c_inv_sqrt"] = 1 / c.sqrt()
+        cache["f32_A"] = norm * os_.sqrt() / c.sqrt()  # `_w_bound`
+        cache["f32_B"] = (norm * cmax + u * fro) / c.sqrt()
+        # Probes Z = K^-1 G, G standard normal (drawn from a fixed seed, so the same for every
+        # build): k^T Z = w^T G bounds |w| (`_quad_float32`). Their float64 error is at most
+        # |k| eps_z |Z|_F (the solve's, relative kappa(K) 3N eps64 with kappa(K) <= tr K / c,
+        # and the product's, relative N eps64), added to the bound.
+        G = torch.randn(h, N, FLOAT32_PROBES, dtype=L.dtype,
+                        generator=torch.Generator().manual_seed(0))
+        Z = torch.cholesky_solve(G, L)
+        eps_z = 8 * N * _EPS * (1 + trace / c)
+        cache["f32_Z"] = Z[None]
+        cache["f32_z_err"] = eps_z * Z.square().sum((-2, -1)).sqrt().reshape(1, h, 1)
+        if exact and self._config.variance_tolerance is not None:
             cache["L_T"] = L.mT.contiguous()[None]  # for the exact recomputation
         return cache
 
@@ -517,7 +608,8 @@ class GPTransitionLikelihood(TransitionLikelihood):
         """Predictive mean and variance of y for every task: two ``[n, M, target_dim]`` tensors.
 
         The variance includes ``noise`` (it is the variance the likelihood uses). In the fast
-        mode it is the estimate, never recomputed (certifying needs the observed y).
+        modes (``variance_rank``, ``factor_dtype="float32"``) it is the estimate, never
+        recomputed (certifying needs the observed y).
         """
         x = x.to(torch.float64)
         M, dy = x.shape[0], self.signal.target_dim
@@ -526,8 +618,12 @@ class GPTransitionLikelihood(TransitionLikelihood):
         for group in self._groups:
             kx = self._kernel(group, x)
             mean[group["index"]] = self._mean(group, kx)
-            quad = self._quad_exact(group["L_T"], kx) if "U_top" not in group else \
-                self._quad_low_rank(group, kx)[0]
+            if "U_top" in group:
+                quad = self._quad_low_rank(group, kx)[0]
+            elif "L32_T" in group:
+                quad = self._quad_float32(group, kx, bound=False)[0]
+            else:
+                quad = self._quad_exact(group["L_T"], kx)
             var[group["index"]] = self._variance(group, quad).expand(-1, -1, dy)
             if "y_std" in group:  # back to raw units
                 mean[group["index"]] = mean[group["index"]] * group["y_std"] + group["y_mean"]
@@ -574,6 +670,89 @@ class GPTransitionLikelihood(TransitionLikelihood):
         return quad, half
 
     @staticmethod
+    def _quad_float32(g: dict, kx: torch.Tensor, bound: bool = True):
+        """k^T K^-1 k from the float32 factor, and a bound on its error: ``(q, half, v)``, q and
+        half ``[g, h, M]`` float64, v = L32^-1 k ``[g, h, M, N]`` float32 (``half`` is None
+        without ``bound``).
+
+        Why the bound holds. Let L be the float64 factor (the exact mode's, K = L L^T), v = L^-1 k
+        the exact solution, w = L^-T v = K^-1 k, and v' the float32 one, d = v' - v. Exactly,
+
+            |v'|^2 - |v|^2 = 2 w^T r + |d|^2,   r = L v' - k = phi + e - E v',
+
+        where e = k32 - k (|e| <= u |k|, u = 2^-24), E = L32 - L (|E| <= u |L| entrywise) and
+        phi = L32 v' - k32 is the residual of the float32 substitution itself. The storage
+        terms are bounded outright: |w^T e| <= u |w| |k| and |w^T E v'| <= u |w| |L|_F |v|, with
+        |L|_F^2 = tr K. Row i of phi is a linear combination of the rounding errors of that
+        row's operations, whatever order and blocking the BLAS uses: i - 1 sums and one
+        division (or reciprocal and product), each multiplying an intermediate of size at most
+        S = 2 os (|k_i| <= os; the row of L left of the diagonal has norm
+        sqrt(K_ii - L_ii^2) <= sqrt(os); and |v|^2 = k^T K^-1 k <= k(x, x) = os), and the i - 1
+        products, whose coefficients have squares summing to at most os^2; in all, squared
+        coefficients summing to at most (i + 2) S^2. Under the model of probabilistic
+        rounding-error analysis (Higham & Mary, SIAM J. Sci. Comput. 41(5), 2019: rounding
+        errors independent, mean zero, at most u), Hoeffding's inequality bounds the linear
+        form w^T phi, and the upper tail of a convex Lipschitz function of independent bounded
+        variables (Boucheron, Lugosi & Massart, Concentration Inequalities, 2013, Ch. 6) the
+        norm |phi| = |C xi| (xi the rounding errors: at most E|C xi| + 2 lam u |C| <=
+        u |C|_F + 2 lam u |C|), each but with probability exp(-lam^2 / 2) (twice that for the
+        first):
+
+            |w^T phi| <= lam u |w| sqrt(N + 2) S,
+            |phi| <= u (sqrt(N (N + 5) / 2) + 2 lam sqrt(N + 2)) S,
+
+        lam = ``FLOAT32_CONFIDENCE``. Every eigenvalue of K is at least c (the noise or jitter
+        on its diagonal), so |d| <= |r| / sqrt(c), and |w| <= |v| / sqrt(c) <= sqrt(os / c);
+        tighter, |w| <= |k^T Z| / sqrt(p t) from p = ``FLOAT32_PROBES`` random probes
+        Z = K^-1 G (w^T G is |w| times a standard normal p-vector; by the Chernoff bound of
+        chi^2_p, below sqrt(p t) |w| but with probability exp(-lam^2 / 2)). The float64 sum
+        of squares adds at most N eps64 q. Like that analysis, the bound is first order in u
+        (intermediates are taken at their exact values, O(N u) relatively off; that growth is
+        included), and it is not a worst-case guarantee: the worst case (N u instead of
+        sqrt(N) u per sum, no cancellation between the rows) is ~1e4 times looser than the
+        errors observed and would send nearly every transition to the float64 recomputation
+        at N = 2000. Measured, the bound exceeds the true error 100x and more (the tests check
+        that it holds). ``_w_bound`` tightens |w| with a second solve.
+        """
+        v = torch.linalg.solve_triangular(g["L32_T"], kx.float(), upper=True, left=False)
+        q = v.double().square().sum(-1)
+        if not bound:
+            return q, None, v
+        k_norm = torch.linalg.vector_norm(kx, dim=-1)
+        probe = torch.linalg.vector_norm(kx @ g["f32_Z"], dim=-1)
+        w = torch.minimum(g["f32_w_max"],
+                          torch.addcmul(probe, k_norm, g["f32_z_err"]) / _PROBE_SCALE)
+        return q, GPTransitionLikelihood._f32_half(g, q, k_norm, w), v
+
+    @staticmethod
+    def _f32_half(g: dict, q: torch.Tensor, k_norm: torch.Tensor, w: torch.Tensor
+                  ) -> torch.Tensor:
+        """The bound on |q - k^T K^-1 k| of ``_quad_float32`` given w >= |K^-1 k|."""
+        N = g["L32_T"].shape[-1]
+        d = torch.addcmul(g["f32_d"], k_norm, g["f32_d_k"])
+        half = 2 * w * torch.add(g["f32_first"], k_norm, alpha=_U32)
+        half = torch.addcmul(half, d, d).add_(q, alpha=1.01 * N * _EPS)
+        return half.add_(g["f32_last"])
+
+    @staticmethod
+    def _w_bound(g: dict, k_norm: torch.Tensor, w: torch.Tensor | None) -> torch.Tensor:
+        """A bound on |K^-1 k| from w' = L32^-T v' (``w``, float32, ``[g, h, M, N]``), for a
+        second, tighter ``_f32_half`` (``w=None``: the smallest it can be, at |w'| = 0).
+
+        With psi = L32^T w' - v' (the back substitution's residual, bounded as phi is, its
+        intermediates |v_i| + |L_{>i,i}| |w| <= sqrt(os) + cmax |w|) and E as above,
+        w' - w = L^-T (d + psi - E^T w'), so |w| <= |w'| + (|d| + |psi| + u |L|_F |w|) / sqrt(c):
+        |w| <= (|w'| + A) / (1 - B) when B < 1 (else the first bound stays).
+        """
+        d = torch.addcmul(g["f32_d"], k_norm, g["f32_d_k"])
+        A = torch.addcmul(g["f32_A"], d, g["f32_c_inv_sqrt"])
+        B = g["f32_B"]
+        w_norm = 0.0 if w is None else torch.linalg.vector_norm(w.double(), dim=-1) * (
+            1 + 2 * w.shape[-1] * _EPS)
+        bound = (w_norm + A) / (1 - B).clamp_min(_EPS)
+        return torch.minimum(torch.where(B < 1, bound, torch.inf), g["f32_w_max"])
+
+    @staticmethod
     def _variance(g: dict, quad: torch.Tensor) -> torch.Tensor:
         """Predictive variance of y from k^T K^-1 k: ``[g, M, h]``."""
         return ((g["outputscale"] - quad).clamp_min(0) + g["noise"]).transpose(1, 2)
@@ -599,6 +778,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
 
     def _log_likelihood_and_bound(self, x, y, *, bound: bool):
         tolerance = self._config.variance_tolerance
+        df = self._config.df
         single = len(self._groups) == 1  # the common case: no scatter into an output tensor
         ll_out = None if single else x.new_empty(x.shape[0], self.num_tasks)
         bound_out = x.new_zeros(x.shape[0], self.num_tasks) if bound else None
@@ -607,24 +787,23 @@ class GPTransitionLikelihood(TransitionLikelihood):
             # Standardised tasks score the standardised y and pay the Jacobian (module docstring).
             yt = y if "y_std" not in g else (y - g["y_mean"]) / g["y_std"]
             res2 = (yt - self._mean(g, kx)).square()  # [g, M, d_y]
-            if "U_top" not in g:
-                ll = _gaussian_ll(res2, self._variance(g, self._quad_exact(g["L_T"], kx)),
-                                  self._config.df)
-                err = None
-            else:
-                quad, half = self._quad_low_rank(g, kx)
-                var = self._variance(g, quad)
-                ll = _gaussian_ll(res2, var)
-                need = bound or tolerance is not None
-                err = _ll_error_bound(res2, var, self._variance(g, quad + half),
-                                      self._variance(g, quad - half)) if need else None
+            err = None
+            if "U_top" in g or "L32_T" in g:  # a fast mode: an estimate and its error bound
+                v32, need = None, bound or tolerance is not None
+                if "U_top" in g:
+                    quad, half = self._quad_low_rank(g, kx)
+                else:
+                    quad, half, v32 = self._quad_float32(g, kx, bound=need)
+                if need:
+                    ll, err = self._ll_bound(g, res2, quad, half)
+                else:
+                    ll = _gaussian_ll(res2, self._variance(g, quad), df)
                 if tolerance is not None:
-                    for j, rows in _rows_over(err, tolerance):  # recompute those exactly
-                        var = self._variance(
-                            {k: g[k][j: j + 1] for k in ("outputscale", "noise")},
-                            self._quad_exact(g["L_T"][j], kx[j][:, rows]).unsqueeze(0))
-                        ll[j, rows] = _gaussian_ll(res2[j: j + 1, rows], var)[0]
-                        err[j, rows] = 0.0
+                    for j, rows in _rows_over(err, tolerance):
+                        ll[j, rows], err[j, rows] = self._recompute(g, j, rows, kx, res2, quad,
+                                                                    v32)
+            else:
+                ll = _gaussian_ll(res2, self._variance(g, self._quad_exact(g["L_T"], kx)), df)
             if "log_y_std" in g:
                 ll = ll - g["log_y_std"]
             if bound and err is not None:
@@ -633,6 +812,58 @@ class GPTransitionLikelihood(TransitionLikelihood):
                 return ll.mT, bound_out
             ll_out[:, g["index"]] = ll.mT
         return ll_out, bound_out
+
+    def _ll_bound(self, g: dict, res2, quad, half) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log-likelihoods and their error bounds ``[g, M]`` from quad and its error bound."""
+        # The variances at quad, quad + half and quad - half in one tensor [3, g, M, h].
+        t = g["outputscale"] - torch.stack([quad, quad + half, quad - half])
+        var, lo, hi = (t.clamp_min_(0) + g["noise"]).transpose(-1, -2)
+        df = self._config.df
+        return _gaussian_ll(res2, var, df), _ll_error_bound(res2, var, lo, hi, df)
+
+    def _recompute(self, g: dict, j: int, rows: torch.Tensor, kx, res2, quad, v32):
+        """Log-likelihoods and bounds ``[m]`` of task j's transitions ``rows``, whose first bound
+        exceeded the tolerance: with the float32 factor (after the rank mode), its tighter
+        second bound (``_w_bound``), and exactly in float64 for those still above it."""
+        tolerance, df = self._config.variance_tolerance, self._config.df
+        s = {k: g[k][j: j + 1] for k in g if k.startswith("f32_") or k in _TASK_KEYS}
+        kxj, r2 = kx[j: j + 1, :, rows], res2[j: j + 1, rows]  # [1, h, m, N], [1, m, d_y]
+        ll = r2.new_empty(len(rows))
+        err = r2.new_zeros(len(rows))
+        left = torch.arange(len(rows))  # positions still above the tolerance
+        if "L32_T" in s:
+            if v32 is None:  # the low-rank bound was too wide: try the float32 factor
+                q, half, v = self._quad_float32(s, kxj)
+                ll_, err_ = (t[0] for t in self._ll_bound(s, r2, q, half))
+                ok = err_ <= tolerance
+                ll[ok], err[ok] = ll_[ok], err_[ok]
+                left = left[~ok]
+            else:
+                q, v = quad[j: j + 1, :, rows], v32[j: j + 1, :, rows]
+            if len(left):
+                q, v, kl, rl = q[..., left], v[..., left, :], kxj[..., left, :], r2[:, left]
+                k_norm = torch.linalg.vector_norm(kl, dim=-1)
+                # The second bound, where even its smallest value (|w'| = 0) would pass.
+                floor = self._ll_bound(s, rl, q, self._f32_half(
+                    s, q, k_norm, self._w_bound(s, k_norm, None)))[1][0]
+                tried = (floor <= tolerance).nonzero().flatten()
+                if len(tried):
+                    q, rl, k_norm = q[..., tried], rl[:, tried], k_norm[..., tried]
+                    w = torch.linalg.solve_triangular(s["L32_T"].mT, v[..., tried, :],
+                                                      upper=False, left=False)
+                    half = self._f32_half(s, q, k_norm, self._w_bound(s, k_norm, w))
+                    ll_, err_ = (t[0] for t in self._ll_bound(s, rl, q, half))
+                    ok = err_ <= tolerance
+                    done = left[tried[ok]]
+                    ll[done], err[done] = ll_[ok], err_[ok]
+                    keep = torch.ones(len(left), dtype=torch.bool)
+                    keep[tried[ok]] = False
+                    left = left[keep]
+        if len(left):  # exactly, in float64
+            var = self._variance(s, self._quad_exact(s["L_T"][0], kxj[0][:, left]).unsqueeze(0))
+            ll[left] = _gaussian_ll(r2[:, left], var, df)[0]
+            err[left] = 0.0
+        return ll, err
 
 
 def _gaussian_ll(res2: torch.Tensor, var: torch.Tensor, df: float | None = None
@@ -647,23 +878,52 @@ def _gaussian_ll(res2: torch.Tensor, var: torch.Tensor, df: float | None = None
     return (const - 0.5 * var.log() - 0.5 * (df + 1) * torch.log1p(res2 / (df * var))).sum(-1)
 
 
-def _ll_error_bound(res2, var, var_lo, var_hi) -> torch.Tensor:
+def _ll_error_bound(res2, var, var_lo, var_hi, df: float | None = None) -> torch.Tensor:
     """The largest |log N(r; 0, v) - log N(r; 0, var)| over v in [var_lo, var_hi]: ``[g, M]``.
 
     Per hyperparameter set, f(v) = -(c log v + E / v) / 2 (E the summed squared residuals of the c
     outputs sharing v) rises up to v = E / c and falls after, so its extremes on the interval are
-    at the clamped peak and at an end.
+    at the clamped peak and at an end. With ``df`` (Student's t), each output's term
+    -(log v + (df + 1) log(1 + r^2 / (df v))) / 2 rises up to v = r^2 and falls after; the bound
+    is the sum of the outputs' bounds.
     """
+    if df is not None:
+        peak = torch.minimum(torch.maximum(res2, var_lo), var_hi)
+        v = torch.stack(torch.broadcast_tensors(var, peak, var_lo, var_hi))
+        at, top, f_lo, f_hi = -0.5 * (v.log() + (df + 1) * torch.log1p(res2 / (df * v)))
+        return torch.maximum(top - at, at - torch.minimum(f_lo, f_hi)).sum(-1)
     h = var.shape[-1]
     E = res2.sum(-1, keepdim=True) if h == 1 else res2
     c = res2.shape[-1] if h == 1 else 1
 
-    def f(v):
-        return -0.5 * (c * v.log() + E / v)
-
     peak = torch.minimum(torch.maximum(E / c, var_lo), var_hi)
-    at = f(var)
-    return torch.maximum(f(peak) - at, at - torch.minimum(f(var_lo), f(var_hi))).sum(-1)
+    v = torch.stack([var, peak, var_lo, var_hi])
+    at, top, f_lo, f_hi = -0.5 * (c * v.log() + E / v)
+    return torch.maximum(top - at, at - torch.minimum(f_lo, f_hi)).sum(-1)
+
+
+def _chi2_lower(p: int, lam: float) -> float:
+    """t with P(chi^2_p <= p t) <= exp(-lam^2 / 2), from the Chernoff bound (t e^(1 - t))^(p / 2)."""
+    lo, hi = 1e-300, 1.0
+    for _ in range(200):  # bisection on p / 2 (log t + 1 - t) = -lam^2 / 2, increasing in t < 1
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if p / 2 * (math.log(mid) + 1 - mid) < -lam**2 / 2 else (lo, mid)
+    return lo
+
+
+_PROBE_SCALE = math.sqrt(FLOAT32_PROBES * _chi2_lower(FLOAT32_PROBES, FLOAT32_CONFIDENCE))
+
+
+def _grow(N: int) -> float:
+    """The relative growth, O(N u), of a float32 solve's computed intermediates over exact ones."""
+    return 1 + 2 * (N + 2) * _U32
+
+
+def _norm_factor(N: int) -> float:
+    """|phi| <= _norm_factor(N) S for the residual phi of a float32 triangular solve of size N
+    whose intermediates are at most S (``_quad_float32``)."""
+    lam = FLOAT32_CONFIDENCE
+    return _U32 * (math.sqrt(N * (N + 5) / 2) + 2 * lam * math.sqrt(N + 2)) * _grow(N)
 
 
 def _rows_over(err: torch.Tensor, tolerance: float):
