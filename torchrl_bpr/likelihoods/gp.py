@@ -74,8 +74,8 @@ AUTO_SPREAD = 0.2
 AUTO_MAX_RANK_FRACTION = 0.25
 AUTO_RANK_STEP = 64
 _EPS = torch.finfo(torch.float64).eps
-# What `_recompute` takes of a group for one of its tasks.
-_TASK_KEYS = ("outputscale", "noise", "L_T", "L32_T")  # and the f32_ constants
+# What the recomputation takes of a group for one of its tasks (`_task`), with the f32_ constants.
+_TASK_KEYS = ("outputscale", "noise", "L_T", "L32_T")
 # factor_dtype="float32": the bound on a variance's float32 rounding error is taken at this many
 # standard deviations of its rounding-error model (`_quad_float32`); each transition's bound
 # then fails with probability below 5 exp(-FLOAT32_CONFIDENCE^2 / 2), 6e-14, under that model.
@@ -799,9 +799,9 @@ class GPTransitionLikelihood(TransitionLikelihood):
                 else:
                     ll = _gaussian_ll(res2, self._variance(g, quad), df)
                 if tolerance is not None:
-                    for j, rows in _rows_over(err, tolerance):
-                        ll[j, rows], err[j, rows] = self._recompute(g, j, rows, kx, res2, quad,
-                                                                    v32)
+                    over = err > tolerance
+                    if over.any():
+                        self._recompute(g, over, kx, res2, quad, v32, ll, err)
             else:
                 ll = _gaussian_ll(res2, self._variance(g, self._quad_exact(g["L_T"], kx)), df)
             if "log_y_std" in g:
@@ -821,49 +821,64 @@ class GPTransitionLikelihood(TransitionLikelihood):
         df = self._config.df
         return _gaussian_ll(res2, var, df), _ll_error_bound(res2, var, lo, hi, df)
 
-    def _recompute(self, g: dict, j: int, rows: torch.Tensor, kx, res2, quad, v32):
-        """Log-likelihoods and bounds ``[m]`` of task j's transitions ``rows``, whose first bound
-        exceeded the tolerance: with the float32 factor (after the rank mode), its tighter
-        second bound (``_w_bound``), and exactly in float64 for those still above it."""
-        tolerance, df = self._config.variance_tolerance, self._config.df
-        s = {k: g[k][j: j + 1] for k in g if k.startswith("f32_") or k in _TASK_KEYS}
-        kxj, r2 = kx[j: j + 1, :, rows], res2[j: j + 1, rows]  # [1, h, m, N], [1, m, d_y]
-        ll = r2.new_empty(len(rows))
-        err = r2.new_zeros(len(rows))
-        left = torch.arange(len(rows))  # positions still above the tolerance
-        if "L32_T" in s:
-            if v32 is None:  # the low-rank bound was too wide: try the float32 factor
-                q, half, v = self._quad_float32(s, kxj)
-                ll_, err_ = (t[0] for t in self._ll_bound(s, r2, q, half))
-                ok = err_ <= tolerance
-                ll[ok], err[ok] = ll_[ok], err_[ok]
-                left = left[~ok]
-            else:
-                q, v = quad[j: j + 1, :, rows], v32[j: j + 1, :, rows]
-            if len(left):
-                q, v, kl, rl = q[..., left], v[..., left, :], kxj[..., left, :], r2[:, left]
-                k_norm = torch.linalg.vector_norm(kl, dim=-1)
-                # The second bound, where even its smallest value (|w'| = 0) would pass.
-                floor = self._ll_bound(s, rl, q, self._f32_half(
-                    s, q, k_norm, self._w_bound(s, k_norm, None)))[1][0]
-                tried = (floor <= tolerance).nonzero().flatten()
-                if len(tried):
-                    q, rl, k_norm = q[..., tried], rl[:, tried], k_norm[..., tried]
-                    w = torch.linalg.solve_triangular(s["L32_T"].mT, v[..., tried, :],
-                                                      upper=False, left=False)
-                    half = self._f32_half(s, q, k_norm, self._w_bound(s, k_norm, w))
-                    ll_, err_ = (t[0] for t in self._ll_bound(s, rl, q, half))
-                    ok = err_ <= tolerance
-                    done = left[tried[ok]]
-                    ll[done], err[done] = ll_[ok], err_[ok]
-                    keep = torch.ones(len(left), dtype=torch.bool)
-                    keep[tried[ok]] = False
-                    left = left[keep]
-        if len(left):  # exactly, in float64
-            var = self._variance(s, self._quad_exact(s["L_T"][0], kxj[0][:, left]).unsqueeze(0))
-            ll[left] = _gaussian_ll(r2[:, left], var, df)[0]
-            err[left] = 0.0
-        return ll, err
+    def _recompute(self, g: dict, over, kx, res2, quad, v32, ll, err) -> None:
+        """Recompute, in ``ll`` and ``err`` ``[g, M]``, the transitions ``over`` whose first bound
+        exceeded the tolerance: with the float32 factor (after the rank mode), its tighter second
+        bound (``_w_bound``), and exactly in float64 those still above it."""
+        tolerance = self._config.variance_tolerance
+        if "L32_T" in g:
+            if "U_top" in g:  # the low-rank bound was too wide: the float32 factor first
+                for j, rows in _rows(over):
+                    s = _task(g, j)
+                    kxj, r2 = kx[j: j + 1, :, rows], res2[j: j + 1, rows]
+                    q, half, v = self._quad_float32(s, kxj)
+                    ll_, err_ = self._ll_bound(s, r2, q, half)
+                    ok = err_[0] <= tolerance
+                    ll[j, rows[ok]], err[j, rows[ok]] = ll_[0, ok], err_[0, ok]
+                    over[j, rows[ok]] = False
+                    rest = (~ok).nonzero().flatten()
+                    if len(rest):
+                        self._second_bound(s, j, rows[rest], q[..., rest], v[..., rest, :],
+                                           kxj[..., rest, :], r2[:, rest], over, ll, err)
+            else:  # the second bound, where even its smallest value (|w'| = 0) would pass
+                k_norm = torch.linalg.vector_norm(kx, dim=-1)
+                floor = self._ll_bound(g, res2, quad, self._f32_half(
+                    g, quad, k_norm, self._w_bound(g, k_norm, None)))[1]
+                for j, rows in _rows(over & (floor <= tolerance)):
+                    self._second_bound(_task(g, j), j, rows, quad[j: j + 1, :, rows],
+                                       v32[j: j + 1, :, rows], kx[j: j + 1, :, rows],
+                                       res2[j: j + 1, rows], over, ll, err)
+        if not over.any():
+            return
+        # Exactly, in float64, task by task; one batched solve when every transition of every
+        # task is left (the same numbers, without a Python loop over the tasks).
+        df = self._config.df
+        if over.all():
+            exact = _gaussian_ll(res2, self._variance(g, self._quad_exact(g["L_T"], kx)), df)
+            ll[over], err[over] = exact[over], 0.0
+            return
+        for j, rows in _rows(over):
+            s = _task(g, j)
+            var = self._variance(s, self._quad_exact(s["L_T"][0], kx[j][:, rows]).unsqueeze(0))
+            ll[j, rows] = _gaussian_ll(res2[j: j + 1, rows], var, df)[0]
+            err[j, rows] = 0.0
+
+    def _second_bound(self, s, j, rows, q, v, kx, r2, over, ll, err) -> None:
+        """The second float32 bound (``_w_bound``) of task j's transitions ``rows`` (q, v, kx,
+        r2 theirs); those it certifies leave ``over``."""
+        k_norm = torch.linalg.vector_norm(kx, dim=-1)
+        w = torch.linalg.solve_triangular(s["L32_T"].mT, v, upper=False, left=False)
+        half = self._f32_half(s, q, k_norm, self._w_bound(s, k_norm, w))
+        ll_, err_ = self._ll_bound(s, r2, q, half)
+        ok = err_[0] <= self._config.variance_tolerance
+        done = rows[ok]
+        ll[j, done], err[j, done] = ll_[0, ok], err_[0, ok]
+        over[j, done] = False
+
+
+def _task(g: dict, j: int) -> dict:
+    """Task j of a group, as a group of one (what the recomputation reads)."""
+    return {k: g[k][j: j + 1] for k in g if k.startswith("f32_") or k in _TASK_KEYS}
 
 
 def _gaussian_ll(res2: torch.Tensor, var: torch.Tensor, df: float | None = None
@@ -926,10 +941,9 @@ def _norm_factor(N: int) -> float:
     return _U32 * (math.sqrt(N * (N + 5) / 2) + 2 * lam * math.sqrt(N + 2)) * _grow(N)
 
 
-def _rows_over(err: torch.Tensor, tolerance: float):
-    """(task-in-group, row indices) whose error bound exceeds ``tolerance``; one sync if none."""
-    over = err > tolerance
-    if not over.any():
+def _rows(mask: torch.Tensor):
+    """(task-in-group, row indices) where ``mask`` ``[g, M]`` is set; one sync if nowhere."""
+    if not mask.any():
         return
-    for j in over.any(-1).nonzero().flatten().tolist():
-        yield j, over[j].nonzero().flatten()
+    for j in mask.any(-1).nonzero().flatten().tolist():
+        yield j, mask[j].nonzero().flatten()
