@@ -31,6 +31,19 @@ def test_belief_update_quick(tmp_path):
             assert r["max_abs_ll_error"] < 1e-6  # exact, against the float64 closed form
 
 
+def test_gp_float32_quick(tmp_path):
+    out = tmp_path / "gp32.json"
+    load("gp_float32").main(["--quick", "--out", str(out)])
+    result = json.loads(out.read_text())
+    assert {(r["domain"], r["B"]) for r in result["rows"]} == {
+        (d, B) for d in ("nav2d", "lunarlander") for B in (1, 3)}
+    for r in result["rows"]:
+        assert r["exact_ms"] > 0 and r["float32_ms"] > 0 and r["speedup"] > 0
+        assert r["max_abs_ll_error"] <= r["max_error_bound"] + 1e-9 <= 0.01 + 1e-9
+        assert 0 <= r["recomputed_float64"] <= r["first_bound_over"] <= 1
+        assert "meets_target" not in r  # only rows at the target's N say
+
+
 def test_belief_update_student_t_quick(tmp_path):
     out = tmp_path / "bu_t.json"
     load("belief_update").main(["--quick", "--skip-gp", "--mlp-df", "1", "--out", str(out)])
