@@ -318,7 +318,7 @@ def _float32_pair(sig, data, **kw):
     return exact, certified, loose
 
 
-@pytest.mark.parametrize("kw", [dict(), dict(df=4.0), dict(standardise=True), dict(noise=3e-3)])
+@pytest.mark.parametrize("kw", [dict(), dict(df=4.0), dict(standardise=True), dict(noise=0.01)])
 def test_float32_factor_agrees_within_its_bound(kw):
     """factor_dtype="float32": the mean is the exact one; the log-likelihood error stays under its
     bound (which holds with a margin), and, certified, under the tolerance. With a small noise,
@@ -344,6 +344,8 @@ def test_float32_factor_agrees_within_its_bound(kw):
     assert torch.equal(ll[~over], loose.log_likelihood_xy(x, y)[~over])
     if "noise" in kw:
         assert (~over).any() and (over & (bound > 0)).any() and (bound == 0).any()
+    recomputed = bound == 0
+    torch.testing.assert_close(ll[recomputed], ref[recomputed], rtol=0, atol=1e-9)
     assert torch.equal(ll, certified.log_likelihood(td).double())
     for model in (certified, loose):
         (group,) = model._groups
@@ -353,7 +355,8 @@ def test_float32_factor_agrees_within_its_bound(kw):
 
 def test_float32_factor_falls_back_to_float64_on_ill_conditioned_data():
     """Clusters of nearly equal inputs with a tiny noise: the float32 error bound is far too wide
-    everywhere, every transition is recomputed exactly, and the result is the exact one."""
+    everywhere, so (certified) the tasks keep the float64 factor alone, and the result is the
+    exact one."""
     g = torch.Generator().manual_seed(0)
     sig = TransitionSignal(2, 1, targets=("reward",), delta=False)
     centres = torch.randn(30, 3, generator=g, dtype=torch.float64)
@@ -371,9 +374,9 @@ def test_float32_factor_falls_back_to_float64_on_ill_conditioned_data():
     ref = exact.log_likelihood_xy(x, y)
     ll, bound = loose.log_likelihood_and_error_bound_xy(x, y)
     assert (bound > 0.01).all() and ((ll - ref).abs() <= bound).all()
+    assert [("L32_T" in g, "L_T" in g) for g in certified._groups] == [(False, True)]
     ll, bound = certified.log_likelihood_and_error_bound_xy(x, y)
-    assert (bound == 0).all()  # the fallback ran for every transition
-    torch.testing.assert_close(ll, ref, rtol=0, atol=1e-9)
+    assert (bound == 0).all() and torch.equal(ll, ref)
 
 
 def test_float32_factor_stacks_with_variance_rank():

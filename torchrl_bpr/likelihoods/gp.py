@@ -84,6 +84,9 @@ _U32 = 2.0**-24  # the unit roundoff of float32
 # Random probes per task that bound |K^-1 k| (`_quad_float32`): more probes, a tighter bound and
 # N * FLOAT32_PROBES more float64 numbers to read per step.
 FLOAT32_PROBES = 64
+# Certified, a task keeps the float32 factor if its first bound certifies at least half of this
+# many of its own samples (`_float32_certifies`).
+AUTO_FLOAT32_SAMPLES = 64
 
 
 @dataclass(frozen=True)
@@ -168,7 +171,12 @@ class GPConfig(Config):
     recomputation needs the float64 factor, kept beside the float32 one: certified, a task holds
     1.5x the factor memory of the exact mode (``variance_tolerance=None``: 0.5x, uncertified).
     Stacks with ``variance_rank``: transitions whose low-rank bound is too wide try the float32
-    factor before the float64 one, and tasks the rank mode keeps exact use it."""
+    factor before the float64 one, and tasks the rank mode keeps exact use it. It pays from
+    N ~ 1000 on, on tasks whose noise is not tiny next to the outputscale (docs/performance.md);
+    where it is (a fitted noise of 1e-5 outputscales), no float32 variance can be certified:
+    certified, a task whose first bound would not certify most of its own samples
+    (``AUTO_FLOAT32_SAMPLES`` of them, at a residual of twice their variance) keeps the float64
+    factor alone, as if ``"float64"``."""
 
     def __post_init__(self) -> None:
         if self.noise_at not in ("conditioning", "prediction"):
@@ -454,7 +462,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
         index = len(self._states)
         N, h = state["train_x"].shape[0], state["outputscale"].numel()
         cache = self._factorise(state)
-        key = (N, h, cache["U_top"].shape[-1] if "U_top" in cache else None)
+        key = (N, h, cache["U_top"].shape[-1] if "U_top" in cache else None, "L32_T" in cache)
         self._states.append(state)
         for group in self._groups:
             if group["key"] == key:
@@ -569,9 +577,36 @@ class GPTransitionLikelihood(TransitionLikelihood):
         eps_z = 8 * N * _EPS * (1 + trace / c)
         cache["f32_Z"] = Z[None]
         cache["f32_z_err"] = eps_z * Z.square().sum((-2, -1)).sqrt().reshape(1, h, 1)
-        if exact and self._config.variance_tolerance is not None:
-            cache["L_T"] = L.mT.contiguous()[None]  # for the exact recomputation
+        if self._config.variance_tolerance is not None:
+            if not self._float32_certifies(cache, L, K, cond):  # the float64 factor alone
+                for name in [k for k in cache if k == "L32_T" or k.startswith("f32_")]:
+                    del cache[name]
+            if exact:
+                cache["L_T"] = L.mT.contiguous()[None]  # for the exact recomputation
         return cache
+
+    def _float32_certifies(self, cache: dict, L, K, cond) -> bool:
+        """Whether the float32 factor's first bound certifies most of the task's own samples, at
+        a residual of twice their predictive variance per output; a task where it does not (a
+        noise tiny next to the outputscale) keeps only the float64 factor, as every transition
+        would be recomputed in float64 after the float32 solve."""
+        N = L.shape[-1]
+        idx = torch.linspace(0, N - 1, min(N, AUTO_FLOAT32_SAMPLES)).round().long()
+        m = len(idx)
+        k = K[:, idx].clone()  # k(x_i, X) of the samples i: their rows of K less the diagonal
+        k[:, torch.arange(m), idx] -= cond.reshape(-1, 1)
+        k = k[None]  # [1, h, m, N]
+        v = torch.linalg.solve_triangular(L.mT[None], k, upper=True, left=False)
+        q = v.square().sum(-1)
+        k_norm = torch.linalg.vector_norm(k, dim=-1)
+        probe = torch.linalg.vector_norm(k @ cache["f32_Z"], dim=-1)
+        w = torch.minimum(cache["f32_w_max"],
+                          torch.addcmul(probe, k_norm, cache["f32_z_err"]) / _PROBE_SCALE)
+        half = self._f32_half(cache, q, k_norm, w)
+        var = self._variance(cache, q)  # [1, m, h]
+        res2 = (2 * var).expand(-1, -1, self.signal.target_dim if var.shape[-1] == 1 else -1)
+        err = self._ll_bound(cache, res2, q, half)[1]
+        return bool((err <= self._config.variance_tolerance).double().mean() >= 0.5)
 
     # -- per-task access -----------------------------------------------------------------
     @property
