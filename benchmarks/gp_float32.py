@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import statistics
 import sys
@@ -172,7 +173,7 @@ def main(argv=None):
         cfg["domains"] = tuple(args.domains)
     if args.sizes:
         cfg["sizes"] = tuple(args.sizes)
-    t0 = time.time()
+    t0, load_start = time.time(), os.getloadavg()
     rows = [r for d in cfg["domains"] for N in cfg["sizes"] for r in bench(d, N, cfg)]
     result = {
         "benchmark": "gp_float32", "quick": args.quick, "threads": args.threads,
@@ -181,7 +182,9 @@ def main(argv=None):
         "machine": platform.machine(), "processor": platform.processor(),
         "command": "python benchmarks/gp_float32.py "
                    + " ".join(sys.argv[1:] if argv is None else argv),
-        "wall_seconds": round(time.time() - t0, 1), "note": args.note, "rows": rows,
+        "wall_seconds": round(time.time() - t0, 1), "note": args.note,
+        # the 1-minute load average of the machine (other jobs share it) at the start and end
+        "load_average": [round(load_start[0], 2), round(os.getloadavg()[0], 2)], "rows": rows,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))

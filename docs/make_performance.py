@@ -105,6 +105,57 @@ def _cells(row: dict) -> str:
     return f"hidden {'x'.join(map(str, cells))}" if cells else ""
 
 
+GP_FLOAT32_COMMAND = ("python benchmarks/gp_float32.py --threads 1 "
+                      "--out benchmarks/results/gp_float32.json")
+
+
+def gp_float32(d: dict | None) -> list[str]:
+    """The GP update with the float32 variance factor, certified, against the exact one."""
+    lines = ["## GP belief update with the float32 variance factor "
+             "(`GPConfig(factor_dtype=\"float32\")`), certified to 0.01 nat", ""]
+    if d is None:
+        return lines + [f"Not run yet: `{GP_FLOAT32_COMMAND}`.", ""]
+    target = d["target"]
+    lines += _header(d) + [
+        "One update: the log-likelihood of B transitions under n source GPs and the Bayes step. "
+        "Each repeat times the exact (float64) model, the certified float32 one and the "
+        "uncertified one (`variance_tolerance=None`) back to back; medians over the repeats, "
+        "`x` = exact / certified (the speed-up, measured in this run; uncertified in "
+        "parentheses). `error`: the largest log-likelihood difference (nats) from the exact "
+        "model over 256 transitions and all tasks, `bound` the largest certified bound; of the "
+        "(transition, task) pairs, `first over` is the share whose first float32 bound "
+        "exceeded 0.01 nat, `second` the share a second float32 solve then certified, "
+        "`float64` the share recomputed exactly. `MiB` per task kept for the variance: exact / "
+        "certified (float32 and float64 factors, probes) / uncertified.", ""]
+    if d.get("note"):
+        lines += [d["note"], ""]
+    if "load_average" in d:
+        start, end = d["load_average"]
+        lines += [f"Load average of the 2-core machine at the start and end of the run: "
+                  f"{start:.1f}, {end:.1f} (other jobs shared it).", ""]
+    at = [r for r in d["rows"] if "meets_target" in r]
+    if at:
+        verdicts = "; ".join(f"{r['domain']} B = {r['B']}: x{r['speedup']:.2f} "
+                             f"{'met' if r['meets_target'] else 'missed'}" for r in at)
+        lines += [f"Target, at least {target['speedup']}x the exact update at N = "
+                  f"{target['N']}, certified to {target['tolerance']} nat: {verdicts}.", ""]
+    lines += ["| domain (x, y dims) | N | B | exact ms | float32 ms | x (uncertified) | error | "
+              "bound | first over | second | float64 | MiB | target |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in d["rows"]:
+        mib = r["factor_mib_per_task"]
+        verdict = "" if "meets_target" not in r else ("met" if r["meets_target"] else "missed")
+        lines.append(
+            f"| {r['domain']} ({r['x_dim']}, {r['y_dim']}) | {r['N']} | {r['B']} | "
+            f"{r['exact_ms']:.3f} | {r['float32_ms']:.3f} | {r['speedup']:.2f} "
+            f"({r['speedup_uncertified']:.2f}) | {r['max_abs_ll_error']:.1e} | "
+            f"{r['max_error_bound']:.1e} | {100 * r['first_bound_over']:.0f}% | "
+            f"{100 * r['second_bound']:.0f}% | {100 * r['recomputed_float64']:.0f}% | "
+            f"{mib['exact']:.1f} / {mib['float32']:.1f} / {mib['float32_uncertified']:.1f} | "
+            f"{verdict} |")
+    return lines + [""]
+
+
 def reuse_loop(d: dict | None) -> list[str]:
     lines = ["## Reuse loop: env steps per second in a torchrl Collector", ""]
     if d is None:
@@ -221,6 +272,7 @@ def page() -> str:
              "the ratios (measured in the same process), not the absolute values.", ""]
     for name in BELIEF_UPDATE_FILES:
         lines += belief_update(name, _load(name))
+    lines += gp_float32(_load("gp_float32"))
     lines += reuse_loop(_load("reuse_loop"))
     lines += reuse_compaction(_load("reuse_compaction"))
     for name in TD3_FILES:
