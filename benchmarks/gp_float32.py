@@ -5,21 +5,23 @@ certified to 0.01 nat) against the exact float64 one, in one run.
 
 One update is the log-likelihood of B transitions under n = 4 source GPs and the Bayes step, as
 in ``belief_update.py``. Each repeat times the exact model, the certified float32 one and the
-uncertified one (``variance_tolerance=None``: the float32 solve alone) back to back, on the
-next B transitions of a pool of 256, so that a noisy neighbour slows all three alike; rows
-report the medians over the repeats and ``speedup`` = exact / certified, the ratio of the
-medians. Over the whole pool, ``max_abs_ll_error`` is the largest difference from the exact
-log-likelihoods, ``max_error_bound`` the largest certified bound; of the (transition, task)
-pairs, ``first_bound_over`` is the share whose first bound exceeded 0.01 nat, ``second_bound``
-the share the second bound (a second float32 solve) certified, ``recomputed_float64`` the share
+uncertified one (``variance_tolerance=None``: the float32 solve alone) back to back (in
+alternating order), on the next B transitions of a pool of 256, so that a noisy neighbour slows
+all three alike; rows report the medians over the repeats, and ``speedup``, the median over the
+repeats of exact / certified time (``speedup_of_medians``: the ratio of the medians). Over the
+whole pool, ``max_abs_ll_error`` is the largest difference from the exact log-likelihoods,
+``max_error_bound`` the largest certified bound; of the (transition, task) pairs,
+``first_bound_over`` is the share whose first bound exceeded 0.01 nat, ``second_bound`` the
+share the second bound (a second float32 solve) certified, ``recomputed_float64`` the share
 recomputed exactly. ``factor_mib_per_task`` is what each model keeps per task for the variance.
 
 Domains: ``nav2d`` and ``lunarlander`` are random smooth tasks (``belief_update.gp_tasks``) at the
 dims of those signals, x 4 -> y 1 and x 10 -> y 8, with the paper's hyperparameters (noise 0.1);
 ``nav2d_zoo`` is the committed nav2d library's tasks with their fitted hyperparameters
 (standardised, noise ~5e-5 of an outputscale ~6, Student's t with df 4), conditioned on their
-first N stored transitions, scoring task 1's later transitions: a badly conditioned kernel
-matrix, where float32 cannot be certified.
+first N stored transitions, scoring task 1's last 256 stored ones (inside its conditioning set
+at N = 2000): a badly conditioned kernel matrix, where no float32 variance can be certified and
+the certified mode keeps the float64 factor alone.
 """
 
 from __future__ import annotations
@@ -129,20 +131,24 @@ def bench(domain, N, cfg):
             steps[name] = step
         times = {name: [] for name in models}
         t0 = time.perf_counter()
+        order = list(steps)
         for r in range(cfg["repeats"]):
             k = starts[r % len(starts)]
-            for name, step in steps.items():
+            for name in order if r % 2 == 0 else order[::-1]:  # no method always goes first
                 t = time.perf_counter()
-                step(k=k)
+                steps[name](k=k)
                 times[name].append(time.perf_counter() - t)
             if time.perf_counter() - t0 > cfg["budget_s"]:
                 break
         med = {name: 1e3 * statistics.median(ts) for name, ts in times.items()}
+
+        def paired(name):  # the median of the repeats' own ratios: robust to a slow drift
+            return statistics.median(e / t for e, t in zip(times["exact"], times[name]))
         row = dict(domain=domain, x_dim=sig.input_dim, y_dim=sig.target_dim, N=N, n=n, B=B,
                    df=config.df, repeats=len(times["exact"]), exact_ms=med["exact"],
                    float32_ms=med["float32"], float32_uncertified_ms=med["float32_uncertified"],
-                   speedup=med["exact"] / med["float32"],
-                   speedup_uncertified=med["exact"] / med["float32_uncertified"], **quality)
+                   speedup=paired("float32"), speedup_uncertified=paired("float32_uncertified"),
+                   speedup_of_medians=med["exact"] / med["float32"], **quality)
         if N == TARGET["N"]:
             row["meets_target"] = row["speedup"] >= TARGET["speedup"]
         rows.append(row)

@@ -119,9 +119,10 @@ def gp_float32(d: dict | None) -> list[str]:
     lines += _header(d) + [
         "One update: the log-likelihood of B transitions under n source GPs and the Bayes step. "
         "Each repeat times the exact (float64) model, the certified float32 one and the "
-        "uncertified one (`variance_tolerance=None`) back to back; medians over the repeats, "
-        "`x` = exact / certified (the speed-up, measured in this run; uncertified in "
-        "parentheses). `error`: the largest log-likelihood difference (nats) from the exact "
+        "uncertified one (`variance_tolerance=None`) back to back, in alternating order; "
+        "median times over the repeats, and `x` the median over the repeats of exact / "
+        "certified time (the speed-up, measured in this run; uncertified in parentheses). "
+        "`error`: the largest log-likelihood difference (nats) from the exact "
         "model over 256 transitions and all tasks, `bound` the largest certified bound; of the "
         "(transition, task) pairs, `first over` is the share whose first float32 bound "
         "exceeded 0.01 nat, `second` the share a second float32 solve then certified, "
