@@ -149,7 +149,10 @@ def bench(domain, N, cfg):
                    float32_ms=med["float32"], float32_uncertified_ms=med["float32_uncertified"],
                    speedup=paired("float32"), speedup_uncertified=paired("float32_uncertified"),
                    speedup_of_medians=med["exact"] / med["float32"], **quality)
-        if N == TARGET["N"]:
+        kept = not any("L32_T" in g for g in models["float32"]._groups)
+        if kept:  # every task kept the float64 factor alone: the target does not apply
+            row["kept_float64"] = True
+        elif N == TARGET["N"]:
             row["meets_target"] = row["speedup"] >= TARGET["speedup"]
         rows.append(row)
         print(f"{domain:>11} N={N:5d} B={B:3d}: exact {med['exact']:8.3f} ms, float32 "
@@ -158,6 +161,19 @@ def bench(domain, N, cfg):
               f"first bound over {100 * quality['first_bound_over']:.0f}%, float64 "
               f"{100 * quality['recomputed_float64']:.0f}%", flush=True)
     return rows
+
+
+def _without_note(argv):
+    """The arguments but --note (shown on its own on the page)."""
+    out, skip = [], False
+    for a in argv:
+        if skip or a.startswith("--note="):
+            skip = False
+            continue
+        skip = a == "--note"
+        if not skip:
+            out.append(a)
+    return out
 
 
 def main(argv=None):
@@ -186,8 +202,8 @@ def main(argv=None):
         "config": cfg, "target": dict(TARGET, tolerance=TOLERANCE),
         "torch": torch.__version__, "gpytorch": gpytorch.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
-        "command": "python benchmarks/gp_float32.py "
-                   + " ".join(sys.argv[1:] if argv is None else argv),
+        "command": "python benchmarks/gp_float32.py " + " ".join(_without_note(
+            sys.argv[1:] if argv is None else argv)),
         "wall_seconds": round(time.time() - t0, 1), "note": args.note,
         # the 1-minute load average of the machine (other jobs share it) at the start and end
         "load_average": [round(load_start[0], 2), round(os.getloadavg()[0], 2)], "rows": rows,

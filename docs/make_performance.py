@@ -127,7 +127,9 @@ def gp_float32(d: dict | None) -> list[str]:
         "(transition, task) pairs, `first over` is the share whose first float32 bound "
         "exceeded 0.01 nat, `second` the share a second float32 solve then certified, "
         "`float64` the share recomputed exactly. `MiB` per task kept for the variance: exact / "
-        "certified (float32 and float64 factors, probes) / uncertified.", ""]
+        "certified (float32 and float64 factors, probes) / uncertified. `float64 kept`: every "
+        "task's float32 bound failed on its own samples, so the certified model keeps the "
+        "float64 factor alone (the target does not apply).", ""]
     if d.get("note"):
         lines += [d["note"], ""]
     if "load_average" in d:
@@ -145,7 +147,8 @@ def gp_float32(d: dict | None) -> list[str]:
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in d["rows"]:
         mib = r["factor_mib_per_task"]
-        verdict = "" if "meets_target" not in r else ("met" if r["meets_target"] else "missed")
+        verdict = ("float64 kept" if r.get("kept_float64") else "" if "meets_target" not in r
+                   else "met" if r["meets_target"] else "missed")
         lines.append(
             f"| {r['domain']} ({r['x_dim']}, {r['y_dim']}) | {r['N']} | {r['B']} | "
             f"{r['exact_ms']:.3f} | {r['float32_ms']:.3f} | {r['speedup']:.2f} "

@@ -176,7 +176,9 @@ class GPConfig(Config):
     where it is (a fitted noise of 1e-5 outputscales), no float32 variance can be certified:
     certified, a task whose first bound would not certify most of its own samples
     (``AUTO_FLOAT32_SAMPLES`` of them, at a residual of twice their variance) keeps the float64
-    factor alone, as if ``"float64"``."""
+    factor alone, as if ``"float64"``. Outputs sharing one variance multiply the log-likelihood's
+    sensitivity to it: with 8, more transitions need the second solve, and at B = 16 the
+    certified update was slower than the exact one (docs/performance.md)."""
 
     def __post_init__(self) -> None:
         if self.noise_at not in ("conditioning", "prediction"):
