@@ -292,3 +292,85 @@ def test_carry_over_keeps_the_belief_across_collector_auto_resets():
             assert torch.equal(batch["belief"][env_index, t], batch["next", "belief"][env_index, t - 1])
     transform.forget()
     assert torch.equal(env.reset()["belief"], torch.full((2, 4), 0.25, dtype=torch.float64))
+
+
+# -- the step's fused checks and the Bayes step's op count ----------------------------------------
+def reference_bayes(belief, log_likelihood, evidence_cap, floor=0.0, temperature=1.0):
+    """The update as written before its ops were cut (the rule every stored result was made with)."""
+    if evidence_cap is not None:
+        top = log_likelihood.amax(-1, keepdim=True)
+        capped = (log_likelihood - top).clamp_(min=-evidence_cap)
+        log_likelihood = torch.where(torch.isfinite(top), capped, log_likelihood)
+    log_belief = belief.log()
+    logits = log_belief + (log_likelihood if temperature == 1 else temperature * log_likelihood)
+    impossible = logits.amax(-1, keepdim=True) == float("-inf")
+    posterior = torch.softmax(torch.where(impossible, log_belief, logits), dim=-1)
+    if floor > 0:
+        posterior = (1 - floor) * posterior + floor / posterior.shape[-1]
+    return posterior
+
+
+@pytest.mark.parametrize("evidence_cap", [100.0, 5.0, None])
+@pytest.mark.parametrize("temperature", [1.0, 0.3])
+def test_bayes_update_is_the_reference_rule_bit_for_bit(evidence_cap, temperature):
+    from torchrl_bpr import bayes_update
+
+    g = torch.Generator().manual_seed(0)
+    B, n = 4000, 5
+    belief = torch.softmax(torch.randn(B, n, dtype=torch.float64, generator=g) * 5, -1)
+    belief[torch.rand(B, n, generator=g) < 0.2] = 0  # ruled-out tasks, and some all-zero rows
+    scale = torch.tensor([1.0, 100.0, 1e4, 1e30], dtype=torch.float64)
+    ll = torch.randn(B, n, dtype=torch.float64, generator=g) * scale[torch.randint(0, 4, (B, 1),
+                                                                                   generator=g)]
+    ll[torch.rand(B, n, generator=g) < 0.2] = float("-inf")
+    ll[torch.rand(B, generator=g) < 0.1] = float("-inf")  # rows without evidence
+    ll[torch.rand(B, generator=g) < 0.02, 0] = float("nan")
+    ll[torch.rand(B, generator=g) < 0.02, 1] = float("inf")
+    for floor in (0.0, 0.01):
+        new = bayes_update(belief, ll, evidence_cap=evidence_cap, floor=floor,
+                           temperature=temperature)
+        old = reference_bayes(belief, ll.clone(), evidence_cap, floor, temperature)
+        assert torch.equal(new.isnan(), old.isnan())
+        assert torch.equal(new.nan_to_num(), old.nan_to_num())
+
+
+def pendulum_constant_env(values, **kwargs):
+    env = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(ConstantLikelihood(values), **kwargs))
+    env.set_seed(0)
+    return env
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_nan_or_plus_inf_likelihood_is_refused(bad):
+    env = pendulum_constant_env([bad, 0.0])
+    td = env.reset()
+    td["action"] = torch.zeros(1)
+    with pytest.raises(ValueError, match="returned NaN or \\+inf"):
+        env.step(td)
+
+
+def test_a_nan_observation_is_named_when_the_likelihood_ignores_it():
+    # The likelihood's numbers stay finite: the step's one check still looks at the inputs.
+    env = pendulum_constant_env([0.0, -1.0])
+    td = env.reset()
+    td["observation"][2] = float("nan")
+    td["action"] = torch.zeros(1)
+    with pytest.raises(ValueError, match="NaN or inf in the transition's observation"):
+        env.step(td)
+    td = env.reset()
+    td["action"] = torch.full((1,), float("nan"))  # (an inf action is clipped into the box)
+    with pytest.raises(ValueError, match="NaN or inf in the transition's action"):
+        env.step(td)
+
+
+def test_no_evidence_keeps_the_belief_and_huge_finite_inputs_are_scored():
+    env = pendulum_constant_env([float("-inf"), float("-inf")], prior=torch.tensor([0.3, 0.7]))
+    td = env.reset()
+    td["action"] = torch.zeros(1)
+    out = env.step(td)["next"]
+    torch.testing.assert_close(out["belief"], torch.tensor([0.3, 0.7], dtype=torch.float64))
+    # Inputs whose sum overflows but are all finite are no error (the check's slow path).
+    td = env.reset()
+    td["observation"] = torch.full((3,), 3e38)
+    td["action"] = torch.zeros(1)
+    assert torch.isfinite(env.step(td)["next", "belief"]).all()

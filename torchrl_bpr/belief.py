@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import Literal
 
@@ -56,14 +57,22 @@ def bayes_update(
     """
     if evidence_cap is not None:
         # Relative to the best task, so that huge magnitudes (a glitch's -1e60) keep the
-        # order the cap allows; an all -inf row (no evidence) is left as it is.
+        # order the cap allows. A row whose every likelihood is -inf carries no evidence: its
+        # capped row is 0 (the belief is kept). Every other capped entry is finite or NaN (a NaN
+        # or +inf likelihood, which gives a NaN posterior), so no row of logits is all -inf
+        # unless the belief's is, and the no-evidence case of the rule without cap (below)
+        # cannot arise: fewer ops on the path every env step takes.
         top = log_likelihood.amax(-1, keepdim=True)
         capped = (log_likelihood - top).clamp_(min=-evidence_cap)
-        log_likelihood = torch.where(torch.isfinite(top), capped, log_likelihood)
-    log_belief = belief.log()
-    logits = log_belief + (log_likelihood if temperature == 1 else temperature * log_likelihood)
-    impossible = logits.amax(-1, keepdim=True) == float("-inf")
-    posterior = torch.softmax(torch.where(impossible, log_belief, logits), dim=-1)
+        capped.masked_fill_(top == float("-inf"), 0.0)
+        logits = belief.log() + (capped if temperature == 1 else temperature * capped)
+        posterior = torch.softmax(logits, dim=-1)
+    else:
+        log_belief = belief.log()
+        logits = log_belief + (log_likelihood if temperature == 1
+                               else temperature * log_likelihood)
+        impossible = logits.amax(-1, keepdim=True) == float("-inf")
+        posterior = torch.softmax(torch.where(impossible, log_belief, logits), dim=-1)
     if floor > 0:
         if prior is None:
             prior = torch.full_like(posterior, 1.0 / posterior.shape[-1])
@@ -206,6 +215,7 @@ class BeliefTransform(Transform):
         self.register_buffer("_action_high", torch.empty(0), persistent=False)
         self._action_box_unset = True
         self._keys: tuple[NestedKey, NestedKey] | None = None  # the parent's reset and done keys
+        self._next_key_cache = None  # (likelihood, reward key, next observation key) in a step
         # Consecutive steps in which ruled-out tasks fit better, per env (see the warning).
         # Only a prior with zeros rules tasks out by itself; tracking costs a few ops a step.
         self._track_exclusion = bool((self.prior == 0).any())
@@ -335,7 +345,6 @@ class BeliefTransform(Transform):
     _reset_on_native_autoreset = _reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        lik = self.likelihood
         belief = tensordict.get(self.belief_key, None)
         if belief is None:
             raise KeyError(
@@ -345,13 +354,117 @@ class BeliefTransform(Transform):
         if self._action_box_unset:  # specs are built lazily: the env may step before
             parent = self.parent
             if parent is not None:
-                self._set_action_box(parent.full_action_spec.get(lik.action_key, None))
-        reward = next_tensordict.get(_strip_next(lik.reward_key), None) if lik.signal.uses_reward else None
-        next_obs = (next_tensordict.get(_strip_next(lik.next_observation_key), None)
-                    if lik.signal.uses_next_observation else None)
-        action = tensordict.get(lik.action_key)
-        log_lik, ok = self._score(tensordict.get(lik.observation_key), action, reward, next_obs,
-                                  belief.dtype)
+                self._set_action_box(parent.full_action_spec.get(self.likelihood.action_key, None))
+        reward_key, next_observation_key = self._next_keys()
+        transition = (tensordict.get(self.likelihood.observation_key),
+                      tensordict.get(self.likelihood.action_key),
+                      None if reward_key is None else next_tensordict.get(reward_key, None),
+                      None if next_observation_key is None
+                      else next_tensordict.get(next_observation_key, None))
+        if self.update_every == 1:
+            belief, log_lik = self._update(belief, *transition)
+            next_tensordict.set(self.log_likelihood_key, log_lik)
+            next_tensordict.set(self.belief_key, belief)
+            return next_tensordict
+        done = next_tensordict.get(_strip_next(self._env_keys()[1]), None)
+        belief, log_lik, pending, count = self._update_checked(
+            belief, *transition, tensordict.get(self._pending_key),
+            tensordict.get(self._count_key), done)
+        next_tensordict.set(self.log_likelihood_key, log_lik)
+        next_tensordict.set(self.belief_key, belief)
+        next_tensordict.set(self._pending_key, pending)
+        next_tensordict.set(self._count_key, count)
+        return next_tensordict
+
+    def _update(
+        self,
+        belief: torch.Tensor,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor | None = None,
+        next_observation: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One online step on the transition's tensors: ``(belief after it, log P_j)``, both
+        ``[*B, n]``, with every check of the step (``update_every=1``).
+
+        This is what the transform does after each env step, without the tensordicts: the
+        harness's fast episode loop (:func:`torchrl_bpr.rollout.play_episodes`) calls it
+        directly.
+        The carried belief (``carry_over``) and the rule-out streaks advance as in the step.
+
+        The checks cost one host read: the sum of x, y and the posterior (and, for a one-hot
+        action, whether it is valid) must be finite; otherwise the step is redone with each
+        check on its own, which names the bad input (or, with ``on_nonfinite="skip"``, keeps
+        the belief of the envs whose transition is not finite).
+        """
+        if self.update_every != 1:
+            raise ValueError("BeliefTransform._update is the update_every=1 step; with "
+                             f"update_every={self.update_every} the blocks need the env's done")
+        if self._track_exclusion:  # a prior with zeros: the streaks need their own checks
+            return self._update_checked(belief, observation, action, reward, next_observation,
+                                        depth=2)[:2]
+        lik = self.likelihood
+        if self._action_low.numel():
+            action = torch.clamp(action, self._action_low.to(action), self._action_high.to(action))
+        x, y = lik.transition_xy(observation, action, reward, next_observation, check_one_hot=False)
+        log_lik = self._log_likelihood(x, y).to(belief.dtype)
+        posterior = self._bayes(belief, log_lik)
+        # NaN or inf in x or y, a NaN or +inf likelihood and an incoming belief that is not a
+        # distribution all make this sum non-finite (the posterior is NaN for the last two); so
+        # does an invalid one-hot action.
+        one_hot = lik.signal.discrete and lik.signal.is_one_hot(action, belief.shape[:-1])
+        if posterior.device.type == "cpu":  # a read costs less than an op
+            total = x.sum().item() + y.sum().item() + posterior.sum().item()
+            if one_hot and not lik.signal.valid_one_hot(action).all().item():
+                total = math.nan
+        else:  # one host sync
+            total = x.sum() + y.sum() + posterior.sum()
+            if one_hot:
+                total = total / lik.signal.valid_one_hot(action).all()
+            total = total.item()
+        if not math.isfinite(total):
+            return self._update_checked(belief, observation, action, reward, next_observation,
+                                        depth=2)[:2]
+        if self.carry_over:
+            self._buffers["_carried"] = posterior  # a buffer: skips Module.__setattr__
+        return posterior, log_lik
+
+    def _log_likelihood(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``log P_j`` of ``[*B, d]`` x and y (the module's own ``_log_likelihood_xy`` for a
+        ``[B, d]`` batch, without the reshapes)."""
+        lik = self.likelihood
+        if x.ndim == 2 and self._plain_xy:
+            return lik._log_likelihood_xy(x, y)
+        return lik.log_likelihood_xy(x, y)
+
+    @property
+    def _plain_xy(self) -> bool:
+        """Whether the likelihood's ``log_likelihood_xy`` is the base class's (reshapes around
+        ``_log_likelihood_xy``), so that a 2-D batch can skip it."""
+        return ("log_likelihood_xy" not in vars(self.likelihood)
+                and type(self.likelihood).log_likelihood_xy is TransitionLikelihood.log_likelihood_xy)
+
+    def _next_keys(self) -> tuple[NestedKey | None, NestedKey | None]:
+        """The reward and next-observation keys inside the step's next tensordict (``None``
+        where the signal does not use them)."""
+        keys = self._next_key_cache
+        if keys is None or keys[0] is not self.likelihood:
+            lik = self.likelihood
+            keys = (lik, _strip_next(lik.reward_key) if lik.signal.uses_reward else None,
+                    _strip_next(lik.next_observation_key) if lik.signal.uses_next_observation
+                    else None)
+            self._next_key_cache = keys
+        return keys[1], keys[2]
+
+    def _update_checked(self, belief, observation, action, reward, next_observation,
+                        pending=None, count=None, done=None, *, depth=1):
+        """One step with each check on its own: ``(belief, log P_j, pending, count)``.
+
+        ``depth``: the frames from here up to ``_step``, so that its warnings name the frame
+        they always named."""
+        lik = self.likelihood
+        log_lik, ok = self._score(observation, action, reward, next_observation, belief.dtype,
+                                  stacklevel=3 + depth)
         top = log_lik.max()  # NaN propagates through max
         checks = [torch.isnan(top) | (top == float("inf")), ~(belief.sum(-1) > 0).all()]
         one_hot = lik.signal.discrete and lik.signal.is_one_hot(action, belief.shape[:-1])
@@ -370,22 +483,13 @@ class BeliefTransform(Transform):
                 f"BeliefTransform: the incoming {self.belief_key!r} is not a distribution (a row "
                 "sums to 0 or is NaN); pass the tensordict returned by the env's reset or step")
         if len(flags) > 2 and flags[2]:
-            self._warn_exclusion()
-        next_tensordict.set(self.log_likelihood_key, log_lik)
-        pending = count = done = None
-        if self.update_every > 1:
-            pending, count = tensordict.get(self._pending_key), tensordict.get(self._count_key)
-            done = next_tensordict.get(_strip_next(self._env_keys()[1]), None)
+            self._warn_exclusion(stacklevel=3 + depth)
         belief, pending, count = self._advance(belief, log_lik, ok, pending, count, done)
-        next_tensordict.set(self.belief_key, belief)
         if self.carry_over:
             self._carried = belief
-        if self.update_every > 1:
-            next_tensordict.set(self._pending_key, pending)
-            next_tensordict.set(self._count_key, count)
-        return next_tensordict
+        return belief, log_lik, pending, count
 
-    def _score(self, observation, action, reward, next_observation, dtype):
+    def _score(self, observation, action, reward, next_observation, dtype, stacklevel=3):
         """``log P_j`` of the transitions (``[*B, n]``) and the mask of the finite ones (``None``
         when all are), the action projected into the env's box."""
         lik = self.likelihood
@@ -395,8 +499,9 @@ class BeliefTransform(Transform):
                                  check_one_hot=False)
         ok = None
         if not torch.isfinite(x.sum() + y.sum()):  # one reduction on the common path
-            ok = self._finite_rows(observation, action, reward, next_observation)  # names keys
-        log_lik = lik.log_likelihood_xy(x, y).to(dtype)
+            ok = self._finite_rows(observation, action, reward, next_observation,
+                                   stacklevel=stacklevel)  # names the keys
+        log_lik = self._log_likelihood(x, y).to(dtype)
         if ok is not None:
             log_lik = torch.where(ok.unsqueeze(-1), log_lik, torch.zeros_like(log_lik))
         return log_lik, ok
@@ -449,7 +554,7 @@ class BeliefTransform(Transform):
         self._exclusion_streak = streak.reshape(belief.shape[:-1])
         return (streak >= EXCLUSION_PATIENCE).any()
 
-    def _warn_exclusion(self) -> None:
+    def _warn_exclusion(self, stacklevel: int = 3) -> None:
         if self._warned_exclusion:
             return
         self._warned_exclusion = True
@@ -459,10 +564,11 @@ class BeliefTransform(Transform):
             f"(by more than {EXCLUSION_MARGIN} nats a step): the prior, or evidence that drove "
             "them to 0, may have ruled out the true task; give every task prior mass, or use "
             "floor > 0 so that no task's probability reaches 0",
-            stacklevel=3,
+            stacklevel=stacklevel,
         )
 
-    def _finite_rows(self, *tensors: torch.Tensor | None) -> torch.Tensor | None:
+    def _finite_rows(self, *tensors: torch.Tensor | None, stacklevel: int = 3
+                     ) -> torch.Tensor | None:
         """None when every entry is finite, else a ``[*B]`` mask of the finite rows (or raise)."""
         names = ("observation", "action", "reward", "next observation")
         batch = tensors[0].shape[:-1]
@@ -483,7 +589,8 @@ class BeliefTransform(Transform):
         )
         if self.on_nonfinite == "raise":
             raise ValueError(message + "; pass on_nonfinite='skip' to keep the belief unchanged")
-        warnings.warn(message + ": the belief of those envs is left unchanged", stacklevel=3)
+        warnings.warn(message + ": the belief of those envs is left unchanged",
+                      stacklevel=stacklevel)
         return rows
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

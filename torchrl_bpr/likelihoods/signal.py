@@ -138,6 +138,8 @@ class TransitionSignal:
                 f"action has shape {tuple(action.shape)}: expected {(*batch, self.action_dim)} "
                 f"(batch {tuple(batch)}, action_dim {self.action_dim})"
             )
+        if observation.dtype == action.dtype:  # one conversion of the pair: the same numbers
+            return torch.cat([observation, action], dim=-1).to(dtype)
         return torch.cat([observation.to(dtype), action.to(dtype)], dim=-1)
 
     def targets_of(
