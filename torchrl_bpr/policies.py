@@ -98,3 +98,69 @@ def policy_from_state(config: dict, state_dict: dict, *, name: str = "policy") -
     except RuntimeError as err:
         raise ValueError(f"{name}: weights do not match its config {config}: {err}") from err
     return policy
+
+
+def _action_function(policy):
+    """The action of a policy :func:`make_policy` builds as a plain function of the observation
+    tensor (the same torch ops on the same tensors, without the tensordict modules around
+    them), or ``None`` for any other module.
+
+    The selectors use it (:class:`torchrl_bpr.selector._PolicyActions`), checking it against
+    the module on its first call before relying on it.
+    """
+    if not isinstance(policy, (QValueActor, TensorDictSequential)):
+        return None
+    modules = list(policy.module)
+    if isinstance(policy, QValueActor) and len(modules) == 2:
+        head, qvalue = modules
+        if not (type(head) is TensorDictModule and list(head.in_keys) == ["observation"]
+                and qvalue.action_mask_key is None and qvalue.out_keys[0] == "action"
+                and list(qvalue.in_keys) == list(head.out_keys)):
+            return None
+        net = _layers(head.module)
+        choose = qvalue.action_func_mapping.get(qvalue.action_space)
+        if net is None or choose is None:
+            return None
+        return lambda obs: choose(net(obs))
+    if type(policy) is TensorDictSequential and len(modules) == 2:
+        head, tanh = modules
+        if not (type(head) is TensorDictModule and type(tanh) is TanhModule
+                and list(head.in_keys) == ["observation"] and len(head.out_keys) == 1
+                and list(tanh.in_keys) == list(head.out_keys)
+                and list(tanh.out_keys) == ["action"]):
+            return None
+        net = _layers(head.module)
+        if net is None:
+            return None
+        def act(obs):  # TanhModule.forward's arithmetic
+            feature = net(obs).tanh()
+            if tanh.clamp:
+                eps = torch.finfo(feature.dtype).resolution
+                feature = feature.clamp(-1 + eps, 1 - eps)
+            if tanh.non_trivial:
+                low, high = tanh.action_low, tanh.action_high  # read now: .to() replaces them
+                feature = low + (high - low) * (feature + 1) / 2
+            return feature
+
+        return act
+    return None
+
+
+def _layers(net):
+    """An :class:`~torchrl.modules.MLP` of linear layers and activations as a function, or
+    ``None`` for anything else."""
+    if type(net) is not MLP or net._reshape_out:
+        return None
+    layers = list(net)
+    if not all(type(m) in (nn.Linear, *_ACTIVATIONS.values()) for m in layers):
+        return None
+    if any(m._forward_hooks or m._forward_pre_hooks for m in [net, *layers]):
+        return None
+    calls = [m.forward for m in layers]  # each layer's own computation, without its hooks
+
+    def run(x):
+        for call in calls:
+            x = call(x)
+        return x
+
+    return run

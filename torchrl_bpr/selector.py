@@ -5,9 +5,11 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Literal, Sequence
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
+
+from .policies import _action_function
 
 if TYPE_CHECKING:
     from .library import PolicyLibrary
@@ -26,8 +28,10 @@ def act_with(
                                strict=False)
     if tensordict.batch_dims == 0:
         return policies[int(index)](inputs).get(action_key)
-    flat_index, flat_inputs = index.reshape(-1), inputs.reshape(-1)
-    chosen = torch.unique(flat_index).tolist()
+    flat_index = index.reshape(-1)
+    flat_inputs = inputs if inputs.batch_dims == 1 else inputs.reshape(-1)
+    # The policies chosen, ascending: a set of the indices costs less than torch.unique.
+    chosen = sorted(set(flat_index.tolist()))
     if len(chosen) == 1:
         action = policies[chosen[0]](flat_inputs).get(action_key)
     else:
@@ -39,6 +43,77 @@ def act_with(
                 action = out.new_empty((flat_index.shape[0], *out.shape[1:]))
             action[rows] = out
     return action.reshape(*tensordict.batch_size, *action.shape[1:])
+
+
+class _PolicyActions:
+    """:func:`act_with` for a selector's policies, where each policy that :func:`make_policy
+    <torchrl_bpr.make_policy>` builds runs as a plain function of the observation tensor
+    (:func:`~torchrl_bpr.policies._action_function`: the same ops on the same tensors, without
+    the tensordict modules). Its first call runs the module too and keeps the function only if
+    the two actions are the same bits; any other policy runs as a module.
+
+    ``act`` takes the tensordict, as :func:`act_with`; ``act_rows`` the observation rows and
+    their policy indices (the harness's raw-tensor episode loop).
+    """
+
+    def __init__(self, policies: Sequence[TensorDictModuleBase], action_key: NestedKey,
+                 in_keys: Sequence[NestedKey]):
+        self.policies = policies  # the selector's ModuleList: a replaced entry is seen
+        self.action_key = action_key
+        self.in_keys = list(in_keys)
+        self.functions: dict[int, tuple] = {}  # j -> (policy, its function, None or _UNCHECKED)
+
+    def __getstate__(self):  # the functions are closures: rebuilt after a copy
+        return {**self.__dict__, "functions": {}}
+
+    def act(self, tensordict: TensorDictBase, index: torch.Tensor) -> torch.Tensor:
+        if self.in_keys != ["observation"]:
+            return act_with(self.policies, tensordict, index, self.action_key, self.in_keys)
+        obs = tensordict.get("observation")
+        if tensordict.batch_dims == 0:
+            return self.policy_action(int(index), obs)
+        batch = tensordict.batch_size
+        action = self.act_rows(obs.reshape(-1, *obs.shape[len(batch):]), index.reshape(-1))
+        return action.reshape(*batch, *action.shape[1:])
+
+    def act_rows(self, obs: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """``[M, ...]`` actions of the rows ``obs`` ``[M, d]`` whose policies are ``index``
+        ``[M]``: each chosen policy runs once on its rows, as in :func:`act_with`."""
+        chosen = sorted(set(index.tolist()))
+        if len(chosen) == 1:
+            return self.policy_action(chosen[0], obs)
+        action = None
+        for j in chosen:
+            rows = index == j
+            out = self.policy_action(j, obs[rows])
+            if action is None:
+                action = out.new_empty((index.shape[0], *out.shape[1:]))
+            action[rows] = out
+        return action
+
+    def policy_action(self, j: int, obs: torch.Tensor) -> torch.Tensor:
+        """Policy ``j``'s action for ``obs``."""
+        policy = self.policies[j]
+        entry = self.functions.get(j)
+        if entry is None or entry[0] is not policy:
+            entry = (policy, _UNCHECKED if _action_function(policy) is not None else None)
+            self.functions[j] = entry
+        function = entry[1]
+        if function is not None and function is not _UNCHECKED:
+            return function(obs)
+        td = TensorDict._new_unsafe({"observation": obs}, batch_size=obs.shape[:-1],
+                                    device=obs.device)
+        action = policy(td).get(self.action_key)
+        if function is _UNCHECKED:
+            function = _action_function(policy)
+            same = function(obs)
+            self.functions[j] = (policy, function if (
+                same.shape == action.shape and same.dtype == action.dtype
+                and torch.equal(same, action)) else None)
+        return action
+
+
+_UNCHECKED = object()
 
 
 class BPRActorSelector(TensorDictModuleBase):
@@ -107,6 +182,7 @@ class BPRActorSelector(TensorDictModuleBase):
         self.policy_index_key = policy_index_key
         self.action_key = action_key
         self.generator = generator
+        self._actions = _PolicyActions(self.policies, action_key, policy_in)
 
     def select_index(self, belief: torch.Tensor) -> torch.Tensor:
         """``[*B]`` source-task indices from a ``[*B, n]`` belief."""
@@ -128,7 +204,7 @@ class BPRActorSelector(TensorDictModuleBase):
                 "BeliefTransform to the env"
             )
         index = self.select_index(belief)
-        action = act_with(self.policies, tensordict, index, self.action_key, self._policy_in_keys)
+        action = self._actions.act(tensordict, index)
         tensordict.set(self.policy_index_key, index)
         tensordict.set(self.action_key, action)
         return tensordict

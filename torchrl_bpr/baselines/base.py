@@ -38,7 +38,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.envs.transforms import Transform
 
-from ..selector import act_with
+from ..selector import _PolicyActions, act_with
 
 __all__ = [
     "EpisodicSelector",
@@ -126,6 +126,7 @@ class ReuseSelector(TensorDictModuleBase):
         self.out_keys = [policy_index_key, action_key]
         self.policy_index_key = policy_index_key
         self.action_key = action_key
+        self._actions = _PolicyActions(self.policies, action_key, policy_in)
         self.batch_size: torch.Size | None = None
         self.rows: torch.Tensor | None = None
 
@@ -166,7 +167,7 @@ class ReuseSelector(TensorDictModuleBase):
     # -- acting --------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         index = self.current_index(tensordict)
-        action = act_with(self.policies, tensordict, index, self.action_key, self._policy_in_keys)
+        action = self._actions.act(tensordict, index)
         tensordict.set(self.policy_index_key, index)
         tensordict.set(self.action_key, action)
         return tensordict
