@@ -88,3 +88,143 @@ def test_policy_actions_survive_a_copy_and_a_replaced_policy():
     pols[1] = make_policy(CONFIGS[2])  # a new policy at index 1: its function is rebuilt
     expected = pols[1](TensorDict(observation=obs, batch_size=[5]))["action"]
     assert torch.equal(actions.policy_action(1, obs), expected)
+
+
+# -- the harness's raw-tensor episode step -------------------------------------------------------
+from pathlib import Path  # noqa: E402
+
+from torchrl_bpr.baselines import (  # noqa: E402
+    BeliefSelector,
+    BPRSelector,
+    FixedSelector,
+    OPSDRLSelector,
+    ReuseSelector,
+)
+from torchrl_bpr.harness import toy_library  # noqa: E402
+from torchrl_bpr.harness.results import load_library, load_targets  # noqa: E402
+from torchrl_bpr.rollout import make_batched_env, play_episodes, run_episodes  # noqa: E402
+
+ZOO = Path(__file__).resolve().parents[1] / "zoo"
+NAV_TASKS = [{"goal": g} for g in [(3.0, 0.0), (10.5, 10.0), (-7.0, -7.5), (0.5, 0.5),
+                                   (8.0, -8.0)]]
+FIELDS = ("returns", "discounted", "lengths", "policy_index", "episode", "executed")
+
+
+def same_logs(a, b):
+    for field in FIELDS:
+        x, y = getattr(a, field), getattr(b, field)
+        assert (torch.equal(x, y) if isinstance(x, torch.Tensor) else x == y), field
+    if a.belief is None or b.belief is None:
+        assert a.belief is None and b.belief is None
+    else:  # NaN after each env's last step
+        assert torch.equal(a.belief.isnan(), b.belief.isnan())
+        assert torch.equal(a.belief.nan_to_num(), b.belief.nan_to_num())
+
+
+def runs(domain, make_selector, tasks, episodes, seed=3, **loop):
+    stats = {}
+    env = make_batched_env(domain, tasks, seed=seed)
+    log = run_episodes(env, make_selector(), episodes, seed=seed, **loop)
+    return log, stats
+
+
+def toy_selectors():
+    library = toy_library(samples=40)
+    perf = torch.tensor([[-10.0, -300.0, -300.0, -300.0]] * 4)
+    return {
+        "ours": lambda: BeliefSelector(library),
+        "ours_sample": lambda: BeliefSelector(library, selection="sample"),
+        "ours_floor": lambda: BeliefSelector(library, floor=0.01, temperature=0.5),
+        "bpr": lambda: BPRSelector(library, perf, eps_u=50.0),
+        "ops_drl": lambda: OPSDRLSelector(library),
+        "fixed": lambda: FixedSelector(library, index=torch.tensor([0, 1, 2, 3, 0])),
+    }
+
+
+@pytest.mark.parametrize("method", list(toy_selectors()))
+def test_the_raw_step_is_the_collector_loop_bit_for_bit_on_nav2d(method):
+    make = toy_selectors()[method]
+    # The Collector calls its policy once when it is built: that draw moves the sampling
+    # selector's generator, so its reference is the compacted loop's tensordict step.
+    reference = {"fast": False} if method == "ours_sample" else {"compact": False}
+    collector = run_episodes(make_batched_env("nav2d", NAV_TASKS, seed=3), make(), 3, seed=3,
+                             **reference)
+    stats = {}
+    env = make_batched_env("nav2d", NAV_TASKS, seed=3)
+    for _ in play_episodes(env, make(), 3, seed=3, fast=True, stats=stats):
+        pass
+    assert stats["fast"] and stats["compact"]
+    fast = run_episodes(make_batched_env("nav2d", NAV_TASKS, seed=3), make(), 3, seed=3,
+                        fast=True)
+    for field in ("returns", "discounted", "lengths", "policy_index", "episode"):
+        assert torch.equal(getattr(fast, field), getattr(collector, field)), field
+    if collector.belief is not None:
+        assert torch.equal(fast.belief.isnan(), collector.belief.isnan())
+        assert torch.equal(fast.belief.nan_to_num(), collector.belief.nan_to_num())
+    # The envs that finished stop stepping; the models see only the live ones under "live",
+    # where the raw step is the tensordict step's bit for bit too.
+    assert fast.executed_steps == fast.recorded_steps
+    live = {f: run_episodes(make_batched_env("nav2d", NAV_TASKS, seed=3), make(), 3, seed=3,
+                            fast=f, model_rows="live") for f in (False, True)}
+    same_logs(live[True], live[False])
+
+
+def test_the_raw_step_is_the_collector_loop_on_cartpole():
+    library = load_library("cartpole", ZOO / "cartpole")
+    tasks = [load_targets("cartpole")[i] for i in (0, 3, 5)] * 2
+    logs = {}
+    for name, loop in {"collector": {"compact": False}, "fast": {"fast": True},
+                       "tensordict": {"fast": False}}.items():
+        env = make_batched_env("cartpole", tasks, seed=0)
+        logs[name] = run_episodes(env, BeliefSelector(library), 3, seed=0, **loop)
+    for field in ("returns", "discounted", "lengths", "policy_index", "episode"):
+        assert torch.equal(logs["fast"].__dict__[field], logs["collector"].__dict__[field]), field
+    assert torch.equal(logs["fast"].belief.nan_to_num(), logs["collector"].belief.nan_to_num())
+    same_logs(logs["fast"], logs["tensordict"])
+
+
+class ActsItsOwnWay(FixedSelector):
+    def forward(self, tensordict):
+        return super().forward(tensordict)
+
+
+class NoBelief(ReuseSelector):
+    def current_index(self, tensordict):
+        return torch.zeros(tensordict.batch_size, dtype=torch.long)
+
+
+@pytest.mark.parametrize("case, match", [
+    ("update_every", "update_every=2"),
+    ("selector", "overrides forward"),
+    ("reuse_selector", "neither a BeliefSelector nor an EpisodicSelector"),
+    ("full_batch", "compacted loop"),
+    ("serial", "compacted loop"),
+])
+def test_what_the_raw_step_cannot_reproduce_is_refused(case, match):
+    library = toy_library(samples=20)
+    selector = {"update_every": lambda: BeliefSelector(library, update_every=2),
+                "selector": lambda: ActsItsOwnWay(library, index=0),
+                "reuse_selector": lambda: NoBelief(library)}.get(case, lambda: FixedSelector(
+                    library, index=0))()
+    env = make_batched_env("nav2d", NAV_TASKS[:2], seed=0,
+                           backend="serial" if case == "serial" else "vector")
+    loop = {"compact": False} if case == "full_batch" else {}
+    with pytest.raises(ValueError, match=f"fast=True: .*{match}"):
+        next(play_episodes(env, selector, 1, fast=True, **loop))
+    # Without fast=True the loop runs it the tensordict way.
+    stats = {}
+    env = make_batched_env("nav2d", NAV_TASKS[:2], seed=0,
+                           backend="serial" if case == "serial" else "vector")
+    next(play_episodes(env, selector, 1, stats=stats, **loop))
+    assert not stats["fast"]
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning:gymnasium.utils.passive_env_checker")
+def test_a_nan_in_the_raw_step_is_named():
+    library = toy_library(samples=20)
+    nan = TensorDictModule(lambda o: torch.full((*o.shape[:-1], 2), float("nan")),
+                           ["observation"], ["action"])
+    selector = BeliefSelector([nan] * 4, library.likelihood())
+    env = make_batched_env("nav2d", NAV_TASKS[:2], seed=0)
+    with pytest.raises(ValueError, match="NaN or inf in the transition's action"):
+        next(play_episodes(env, selector, 1, fast=True))

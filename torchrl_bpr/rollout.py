@@ -15,7 +15,9 @@
   ``end_episode`` with the discounted return and ``begin_episode`` for the next one (the env
   is reset, and its next policy call acts with the new choice), then yields the finished
   episodes. The results are bit for bit those of the full-batch loop, a torchrl
-  ``Collector`` over every env (``compact=False`` runs it). The harness (:func:`run_episodes`)
+  ``Collector`` over every env (``compact=False`` runs it). Its step runs on raw tensors where
+  it can (``fast``): the transform's belief update and the chosen source policies' actions
+  without the tensordicts around them, the same numbers. The harness (:func:`run_episodes`)
   and the continual agent both run it.
 - :func:`run_episodes`: K episodes on every env, gathered into an :class:`EpisodeLog`.
 - :func:`evaluate_policies`: every policy on every task, in one batched env.
@@ -151,6 +153,7 @@ def play_episodes(
     max_iterations: int | None = None,
     compact: bool | None = None,
     model_rows: Literal["all", "live"] = "all",
+    fast: bool | None = None,
     stats: dict | None = None,
 ) -> Iterator[list[EpisodeEnd]]:
     """Play ``episodes`` episodes of ``selector`` on every env of the batched ``env``.
@@ -184,8 +187,12 @@ def play_episodes(
             ones frozen, so that each live row's numbers are those of the full-batch loop;
             ``"live"``: on the live envs only (cheaper models, the same results up to the last
             bits: see below).
+        fast: in the compacted loop, ``None`` (default): the raw-tensor step where it applies
+            (see below), else the tensordict step; ``True`` requires it (a ``ValueError`` says
+            why it does not apply); ``False``: the tensordict step.
         stats: a dict the loop fills with ``executed_steps`` (sub-env steps run, all envs
-            together), ``iterations`` (batched steps) and ``compact`` (which loop ran).
+            together), ``iterations`` (batched steps), ``compact`` and ``fast`` (which loop
+            ran).
 
     The compacted loop steps, at each batched step, only the sub-envs whose K episodes are not
     over (an env that finishes its K-th episode leaves the batch; one that finishes an earlier
@@ -209,6 +216,27 @@ def play_episodes(
     :class:`~torchrl_bpr.baselines.BeliefSelector` draws for the acting rows only under
     ``"live"``: the same distribution, other draws.
 
+    The raw-tensor step (``fast``) runs the compacted loop's step without the tensordicts around
+    the modules: the transform's update on the observation, action, reward and next observation
+    tensors (:meth:`~torchrl_bpr.BeliefTransform._update`: the same likelihood call, the same
+    :func:`~torchrl_bpr.bayes_update` with the same evidence cap, floor and temperature, the
+    same checks and errors as its ``_step``), the selector's policy index, and the action of
+    each chosen source policy on the rows that chose it (as
+    :func:`~torchrl_bpr.selector.act_with`); resets still go through the transform's
+    ``_reset``, so ``carry_over``, the prior and the rule-out warning behave as online. Every
+    number is the tensordict step's, bit for bit (the tests check returns, beliefs and policy
+    indices against the ``Collector`` loop on nav2d and cartpole). It applies to
+
+    - a :class:`~torchrl_bpr.baselines.BeliefSelector` (argmax or ``selection="sample"``) or an
+      :class:`~torchrl_bpr.baselines.EpisodicSelector` (every baseline: BPR, PR-DRL, OPS-DRL,
+      the oracle, :class:`~torchrl_bpr.baselines.FixedSelector`) that keeps the base class's
+      ``forward`` and ``current_index``, whose source policies read ``"observation"`` only;
+    - no transform, or a :class:`~torchrl_bpr.BeliefTransform` (a subclass that keeps its
+      ``_step``) with ``update_every=1`` and a likelihood on the env's keys
+      (``"observation"``, ``"action"``, ``("next", "reward")``, ``("next", "observation")``).
+
+    Anything else runs the tensordict step (``fast=None``) or is refused (``fast=True``).
+
     The full-batch loop runs the batch in a torchrl ``Collector`` (one step of every env per
     iteration) until the slowest env has finished; the envs that are done keep stepping, and
     those steps are not recorded.
@@ -224,8 +252,20 @@ def play_episodes(
         if envs_ is None and compact:
             raise ValueError("compact=True needs make_batched_env's vector backend and a selector "
                              "whose transform is None or a BeliefTransform")
+    actor = None
+    if fast is not False:
+        if envs_ is None:
+            reason = "it runs in the compacted loop only (compact=False or an env it cannot compact)"
+        else:
+            actor = _FastActor.of(selector, transform)
+            reason = actor if isinstance(actor, str) else None
+        if reason is not None:
+            actor = None
+            if fast:
+                raise ValueError(f"fast=True: the raw-tensor step does not apply: {reason}")
     stats = {} if stats is None else stats
-    stats.update(compact=envs_ is not None, executed_steps=0, iterations=0)
+    stats.update(compact=envs_ is not None, fast=actor is not None, executed_steps=0,
+                 iterations=0)
     if transform is not None:
         env = TransformedEnv(env, transform, auto_unwrap=True)  # one env: env's transforms + it
     belief_key = getattr(transform, "belief_key", None)
@@ -243,7 +283,7 @@ def play_episodes(
         if envs_ is not None:
             yield from _compacted_loop(env, envs_, selector, transform, K, gamma,
                                        belief_key if record_belief else None, limit, stats,
-                                       model_rows)
+                                       model_rows, actor)
         else:
             yield from _full_batch_loop(env, selector, K, gamma,
                                         belief_key if record_belief else None, limit, stats)
@@ -312,7 +352,7 @@ def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
 
 
 def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, limit, stats,
-                    model_rows):
+                    model_rows, fast):
     """Only the envs whose K episodes are not over step (see :func:`play_episodes`).
 
     The per-env records (episode, returns, discount, episode start) are kept in live order and
@@ -320,25 +360,26 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
     which each finished episode takes its column. With ``model_rows="all"`` the selector and
     the transform act on all B rows: a finished env's row stays as it was (its observation,
     its belief, its last policy choice), and its step is a stand-in (the same observation,
-    reward 0, not done) whose belief update is dropped.
+    reward 0, not done) whose belief update is dropped. ``fast`` (a :class:`_FastActor`) runs
+    the step on raw tensors (:class:`_RawRows`), else through the tensordicts
+    (:class:`_TensorDictRows`).
     """
     B = env.batch_size[0]
     all_rows = model_rows == "all"
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset()  # one full reset, as the collector makes
-    td = td.exclude(*_DONE_KEYS)
+    state = (_RawRows(env, sub_envs, selector, transform, fast) if fast is not None
+             else _TensorDictRows(env, sub_envs, selector, transform))
     rows = torch.arange(B)
     rows_list = list(range(B))
     live = torch.ones(B, dtype=torch.bool)
-    episode = torch.zeros(B, dtype=torch.long)
-    acc = torch.zeros(B, dtype=torch.float64)
-    acc_disc = torch.zeros(B, dtype=torch.float64)
-    discount = torch.ones(B, dtype=torch.float64)
-    start = torch.zeros(B, dtype=torch.long)
+    # Per-env records in live order, as numpy arrays: a step's few float64 adds and products
+    # on them are the torch ones' IEEE results at a fraction of a torch op's dispatch.
+    episode = np.zeros(B, dtype=np.int64)
+    acc = np.zeros(B, dtype=np.float64)
+    acc_disc = np.zeros(B, dtype=np.float64)
+    discount = np.ones(B, dtype=np.float64)
+    start = np.zeros(B, dtype=np.int64)
     index_buf = torch.full((64, B), -1, dtype=torch.long)
     belief_buf = None
-    index_key, action_key = selector.policy_index_key, selector.action_key
-    state_keys = [k for k in getattr(transform, "out_keys", ()) if k in td.keys(True, True)]
     selector.select_rows(None)
     try:
         for iteration in range(limit + 1):
@@ -347,23 +388,12 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
                                    "episodes")
             L = len(rows_list)
             partial = all_rows and L < B
-            with set_exploration_type(ExplorationType.DETERMINISTIC):
-                td = selector(td)
-            action = td.get(action_key)
-            sub_next = sub_envs.step(rows_list, action[rows] if partial else action)
-            next_td = _stand_ins(td, sub_next, rows, B) if partial else sub_next
-            if transform is not None:
-                next_td = transform._step(td, next_td)
-                if partial:  # the finished envs' state stays as it was
-                    mask = live.reshape(B, 1)
-                    for key in state_keys:
-                        old, new = td.get(key), next_td.get(key)
-                        next_td.set(key, torch.where(mask.reshape(B, *[1] * (new.ndim - 1)),
-                                                     new, old))
+            index, action = state.act()
+            step = sub_envs.step(rows_list, action[rows] if partial else action)
+            belief = state.advance(step, rows, live, partial)
             stats["iterations"] = iteration + 1
             stats["executed_steps"] += L
-            reward = sub_next.get("reward").reshape(L).to(torch.float64)
-            done = sub_next.get("done").reshape(L)
+            reward = step.reward.numpy().reshape(L).astype(np.float64)
             acc += reward
             acc_disc += discount * reward
             discount *= gamma
@@ -371,23 +401,29 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
                 index_buf = torch.cat([index_buf, torch.full_like(index_buf, -1)])
                 if belief_buf is not None:
                     belief_buf = torch.cat([belief_buf, torch.full_like(belief_buf, math.nan)])
-            index = td.get(index_key).reshape(-1)
-            index_buf[iteration, rows] = index[rows] if partial else index
+            index = index.reshape(-1)
+            if L == B:  # every env steps: a copy of the row, not a scatter
+                index_buf[iteration] = index
+            else:
+                index_buf[iteration, rows] = index[rows] if partial else index
             if belief_key is not None:
-                belief = next_td.get(belief_key).reshape(next_td.batch_size[0], -1)
+                belief = belief.reshape(belief.shape[0], -1)
                 belief = (belief[rows] if partial else belief).to(torch.float64)
                 if belief_buf is None:
                     belief_buf = torch.full((index_buf.shape[0], B, belief.shape[-1]), math.nan,
                                             dtype=torch.float64)
-                belief_buf[iteration, rows] = belief
-            td = next_td.exclude("reward", *_DONE_KEYS)  # the next step's input
-            if not bool(done.any()):
+                if L == B:
+                    belief_buf[iteration] = belief
+                else:
+                    belief_buf[iteration, rows] = belief
+            if not step.any_done:
                 continue
-            pos = done.nonzero().reshape(-1)
-            envs_done = rows[pos]
+            pos = step.done_rows
+            done = np.zeros(L, dtype=np.bool_)
+            done[pos] = True
             ended = []
-            for p, b in zip(pos.tolist(), envs_done.tolist()):
-                s0 = int(start[p])
+            for p in pos:
+                b, s0 = rows_list[p], int(start[p])
                 ended.append(EpisodeEnd(
                     env=b, episode=int(episode[p]), ret=float(acc[p]),
                     discounted=float(acc_disc[p]), length=iteration + 1 - s0, first_step=s0,
@@ -395,28 +431,31 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
                     belief=None if belief_key is None else
                     belief_buf[s0:iteration + 1, b].clone()))
             finished = torch.zeros(B, dtype=torch.bool)
-            finished[envs_done] = True
-            selector.end_episode(finished, acc_disc[pos])
+            finished[[rows_list[p] for p in pos]] = True
+            selector.end_episode(finished, torch.from_numpy(acc_disc[pos]))
             episode[pos] += 1
             acc[pos] = 0.0
             acc_disc[pos] = 0.0
             discount[pos] = 1.0
             start[pos] = iteration + 1
             again = done & (episode < K)  # live order
+            again_t = torch.from_numpy(again)
             begin = torch.zeros(B, dtype=torch.bool)
-            begin[rows[again]] = True
+            begin[rows[again_t]] = True
             selector.begin_episode(begin)
-            if bool(again.any()):
-                td = _reset_rows(sub_envs, transform, td, begin if all_rows else again,
-                                 rows[again].tolist())
+            if again.any():
+                state.reset(begin if all_rows else again_t, rows[again_t].tolist())
             keep = ~done | again
-            if not bool(keep.all()):  # envs that played their K episodes leave the batch
-                live[rows[~keep]] = False
-                rows, episode, acc, acc_disc, discount, start = (
-                    x[keep] for x in (rows, episode, acc, acc_disc, discount, start))
+            if not keep.all():  # envs that played their K episodes leave the batch
+                keep_t = torch.from_numpy(keep)
+                live[rows[~keep_t]] = False
+                rows = rows[keep_t]
+                episode, acc, acc_disc, discount, start = (
+                    x[keep] for x in (episode, acc, acc_disc, discount, start))
                 rows_list = rows.tolist()
+                keep = keep_t
                 if not all_rows:
-                    td = td[keep]
+                    state.keep(keep)
                     if transform is not None and hasattr(transform, "keep_rows"):
                         transform.keep_rows(keep)
                     selector.select_rows(rows if rows_list else None)
@@ -431,6 +470,192 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
 
 #: The done entries of a step: the compacted loop's next input does not carry them.
 _DONE_KEYS = ("done", "terminated", "truncated")
+
+
+class _TensorDictRows:
+    """The compacted loop's rows through the modules' tensordict interface: the selector
+    called on the tensordict, the transform's ``_step`` and ``_reset``; ``td`` is the next
+    step's input."""
+
+    def __init__(self, env, sub_envs, selector, transform):
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = env.reset()  # one full reset, as the collector makes
+        self.td = td.exclude(*_DONE_KEYS)
+        self.sub_envs, self.selector, self.transform = sub_envs, selector, transform
+        self.state_keys = [k for k in getattr(transform, "out_keys", ())
+                           if k in self.td.keys(True, True)]
+        self.belief_key = getattr(transform, "belief_key", None)
+        self.B = env.batch_size[0]
+
+    def act(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy index and action of every row."""
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            self.td = self.selector(self.td)
+        return self.td.get(self.selector.policy_index_key), self.td.get(self.selector.action_key)
+
+    def advance(self, step: _Step, rows, live, partial) -> torch.Tensor | None:
+        """The rows after the sub-envs' ``step``; returns the belief after it (``None``
+        without a transform)."""
+        td = self.td
+        next_td = step.tensordict()
+        if partial:
+            next_td = _stand_ins(td, next_td, rows, self.B)
+        if self.transform is not None:
+            next_td = self.transform._step(td, next_td)
+            if partial:  # the finished envs' state stays as it was
+                mask = live.reshape(self.B, 1)
+                for key in self.state_keys:
+                    old, new = td.get(key), next_td.get(key)
+                    next_td.set(key, torch.where(mask.reshape(self.B, *[1] * (new.ndim - 1)),
+                                                 new, old))
+        self.td = next_td.exclude("reward", *_DONE_KEYS)
+        return None if self.belief_key is None else next_td.get(self.belief_key)
+
+    def reset(self, mask: torch.Tensor, reset_envs: list[int]) -> None:
+        self.td = _reset_rows(self.sub_envs, self.transform, self.td, mask, reset_envs)
+
+    def keep(self, keep: torch.Tensor) -> None:
+        self.td = self.td[keep]
+
+
+class _RawRows:
+    """The compacted loop's rows as raw tensors: the observation and the belief. The step is
+    the transform's own update of the belief (:meth:`~torchrl_bpr.BeliefTransform._update`, the
+    math and checks of its ``_step``) and the chosen policies' actions (:class:`_FastActor`),
+    without the tensordicts around them; resets go through the transform's ``_reset``. Every
+    number is the tensordict path's (:class:`_TensorDictRows`)."""
+
+    def __init__(self, env, sub_envs, selector, transform, actor: _FastActor):
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = env.reset()  # one full reset, as the collector makes
+        self.obs = td.get("observation")
+        self.belief = None if transform is None else td.get(transform.belief_key)
+        self.sub_envs, self.transform, self.actor = sub_envs, transform, actor
+        self.B = env.batch_size[0]
+        self.action = None
+
+    def act(self) -> tuple[torch.Tensor, torch.Tensor]:
+        index, self.action = self.actor(self.obs, self.belief)
+        return index, self.action
+
+    def advance(self, step: _Step, rows, live, partial) -> torch.Tensor | None:
+        obs, reward = step.observation, step.reward
+        if partial:  # the stand-ins of the finished envs: their observation again, reward 0
+            obs = self.obs.index_put((rows,), obs)
+            reward = reward.new_zeros((self.B, *reward.shape[1:])).index_put((rows,), reward)
+        if self.transform is not None:
+            belief, _ = self.transform._update(self.belief, self.obs, self.action, reward, obs)
+            if partial:  # the finished envs' belief stays as it was
+                belief = torch.where(live.reshape(self.B, 1), belief, self.belief)
+            self.belief = belief
+        self.obs = obs
+        return self.belief
+
+    def reset(self, mask: torch.Tensor, reset_envs: list[int]) -> None:
+        """The rows in ``mask`` reset, as :func:`_reset_rows` does for the tensordict path."""
+        L = mask.shape[0]
+        obs = self.obs.clone()
+        obs[mask] = self.sub_envs.reset(reset_envs)
+        if self.transform is not None:
+            key = self.transform.belief_key
+            td_in = TensorDict({key: self.belief, "_reset": mask.reshape(L, 1)}, batch_size=[L])
+            reset_td = self.transform._reset(td_in, TensorDict({"observation": obs},
+                                                                batch_size=[L]))
+            self.belief = torch.where(mask.reshape(L, 1), reset_td.get(key), self.belief)
+        self.obs = obs
+
+    def keep(self, keep: torch.Tensor) -> None:
+        self.obs = self.obs[keep]
+        if self.belief is not None:
+            self.belief = self.belief[keep]
+
+
+class _FastActor:
+    """The selector's policy index and the chosen source policies' actions from raw tensors:
+    what :class:`~torchrl_bpr.baselines.ReuseSelector`'s ``forward`` (through
+    :func:`~torchrl_bpr.selector.act_with`) computes, each chosen policy run once on the rows
+    that chose it, from the observation alone.
+
+    :meth:`of` builds it for the selectors and transforms it reproduces, or says why not.
+    """
+
+    def __init__(self, selector: ReuseSelector, belief_based: bool):
+        self.selector, self.belief_based = selector, belief_based
+        self.actions = (selector.actor if belief_based else selector)._actions
+
+    @classmethod
+    def of(cls, selector: ReuseSelector, transform) -> _FastActor | str:
+        """The fast actor of ``selector`` (whose transform is ``transform``), or the reason
+        the raw-tensor step cannot reproduce it."""
+        from .baselines import BeliefSelector
+        from .baselines.base import EpisodicSelector
+        from .selector import BPRActorSelector
+
+        kind = type(selector)
+        if isinstance(selector, BeliefSelector):
+            actor = type(selector.actor)
+            if not (kind.forward is BeliefSelector.forward
+                    and kind.current_index is BeliefSelector.current_index
+                    and isinstance(selector.actor, BPRActorSelector)
+                    and actor.forward is BPRActorSelector.forward
+                    and actor.select_index is BPRActorSelector.select_index):
+                return (f"{kind.__name__} overrides how BeliefSelector acts (forward, "
+                        "current_index or its actor's)")
+            belief_based, policy_in = True, selector.actor._policy_in_keys
+        elif isinstance(selector, EpisodicSelector):
+            if not (kind.forward is ReuseSelector.forward
+                    and kind.current_index is EpisodicSelector.current_index):
+                return f"{kind.__name__} overrides forward or current_index"
+            belief_based, policy_in = False, selector._policy_in_keys
+        else:
+            return (f"{kind.__name__} is neither a BeliefSelector nor an EpisodicSelector "
+                    "(the selectors whose actions it reproduces)")
+        if list(policy_in) != ["observation"]:
+            return f"the source policies read {list(policy_in)}, not only 'observation'"
+        if transform is not None:
+            reason = _raw_transform_reason(transform, selector)
+            if reason:
+                return reason
+        elif belief_based:
+            return "a BeliefSelector needs its BeliefTransform"
+        return cls(selector, belief_based)
+
+    def __call__(self, obs: torch.Tensor, belief: torch.Tensor | None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(policy index [L], action [L, ...])`` for the rows ``obs`` ``[L, d]``."""
+        sel = self.selector
+        if self.belief_based:
+            index = sel.actor.select_index(belief)
+        else:
+            index = sel.index.clone() if sel.rows is None else sel.index[sel.rows]
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return index, self.actions.act_rows(obs, index)
+
+
+def _raw_transform_reason(transform, selector) -> str | None:
+    """Why the raw-tensor step cannot reproduce ``transform``'s ``_step`` (``None``: it can)."""
+    if not isinstance(transform, BeliefTransform):
+        return f"the transform is a {type(transform).__name__}, not a BeliefTransform"
+    if type(transform)._step is not BeliefTransform._step:
+        return f"{type(transform).__name__} overrides BeliefTransform._step"
+    if transform.update_every != 1:
+        return f"update_every={transform.update_every} (the raw step updates every step)"
+    lik = transform.likelihood
+    keys = {"observation_key": "observation", "action_key": "action"}
+    if lik.signal.uses_reward:
+        keys["reward_key"] = ("next", "reward")
+    if lik.signal.uses_next_observation:
+        keys["next_observation_key"] = ("next", "observation")
+    wrong = {k: getattr(lik, k) for k, v in keys.items() if getattr(lik, k) != v}
+    if wrong:
+        return f"the likelihood reads other keys than the env's: {wrong}"
+    if getattr(selector, "action_key", "action") != "action":
+        return f"the selector writes its action to {selector.action_key!r}, not 'action'"
+    belief_key = getattr(selector, "belief_key", transform.belief_key)
+    if belief_key != transform.belief_key:
+        return (f"the selector reads the belief from {belief_key!r} and the transform writes "
+                f"{transform.belief_key!r}")
+    return None
 
 
 def _stand_ins(td, sub_next, rows, B):
@@ -466,6 +691,42 @@ def _reset_rows(sub_envs, transform, td, mask, reset_envs):
         else:
             out.set(key, torch.where(mask.reshape(L, *([1] * (value.ndim - 1))), value, old))
     return out
+
+
+class _Step:
+    """One step of some sub-envs, as torchrl's ``GymWrapper`` reads it: the ``[L, ...]``
+    observation and reward tensors, the ended episodes as the envs' flags (the ``[L, 1]`` done
+    tensors are made when asked for)."""
+
+    __slots__ = ("observation", "reward", "_terminated", "_truncated", "any_done")
+
+    def __init__(self, observation, reward, terminated: list, truncated: list):
+        self.observation, self.reward = observation, reward
+        self._terminated, self._truncated = terminated, truncated
+        self.any_done = any(terminated) or any(truncated)
+
+    def _flags(self, flags: list) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(flags, dtype=np.bool_)).reshape(len(flags), 1)
+
+    @property
+    def terminated(self) -> torch.Tensor:
+        return self._flags(self._terminated)
+
+    @property
+    def truncated(self) -> torch.Tensor:
+        return self._flags(self._truncated)
+
+    @property
+    def done_rows(self) -> list[int]:
+        """The rows whose episode ended."""
+        return [i for i, (te, tr) in enumerate(zip(self._terminated, self._truncated))
+                if te or tr]
+
+    def tensordict(self) -> TensorDict:
+        term, trunc = self.terminated, self.truncated
+        return TensorDict._new_unsafe(
+            {"observation": self.observation, "reward": self.reward, "done": term | trunc,
+             "terminated": term, "truncated": trunc}, batch_size=self.observation.shape[:1])
 
 
 class _SubEnvs:
@@ -513,7 +774,7 @@ class _SubEnvs:
                               dtype=self.obs_dtype)
         return obs.to(torch.float32) if self.to_float else obs
 
-    def step(self, rows: list[int], action: torch.Tensor) -> TensorDict:
+    def step(self, rows: list[int], action: torch.Tensor) -> _Step:
         """One step of the sub-envs ``rows`` with ``action`` (``[len(rows), ...]``)."""
         actions = self.action_spec.to_numpy(action, safe=False)
         obs, rewards, terminated, truncated = [], [], [], []
@@ -523,14 +784,9 @@ class _SubEnvs:
             rewards.append(r)
             terminated.append(term)
             truncated.append(trunc)
-        L = len(rows)
         reward = torch.as_tensor(np.asarray(rewards, dtype=np.float64),
-                                 dtype=self.reward_dtype).reshape(L, 1)
-        term = torch.as_tensor(np.asarray(terminated, dtype=np.bool_)).reshape(L, 1)
-        trunc = torch.as_tensor(np.asarray(truncated, dtype=np.bool_)).reshape(L, 1)
-        return TensorDict._new_unsafe(
-            {"observation": self._observations(obs), "reward": reward, "done": term | trunc,
-             "terminated": term, "truncated": trunc}, batch_size=torch.Size([L]))
+                                 dtype=self.reward_dtype).reshape(len(rows), 1)
+        return _Step(self._observations(obs), reward, terminated, truncated)
 
     def reset(self, rows: list[int]) -> torch.Tensor:
         """The reset observations of the sub-envs ``rows`` (``options={}``, as the vector env's
@@ -591,7 +847,8 @@ def run_episodes(env: EnvBase, selector: ReuseSelector, episodes: int, **loop) -
     """:func:`play_episodes` to the end, gathered per env: an :class:`EpisodeLog`.
 
     The arguments, and the keyword arguments ``loop`` (``gamma``, ``seed``, ``record_belief``,
-    ``max_iterations``, ``compact``, ``model_rows``), are those of :func:`play_episodes`.
+    ``max_iterations``, ``compact``, ``model_rows``, ``fast``), are those of
+    :func:`play_episodes`.
     """
     _check_loop(env, episodes)
     B, K = env.batch_size[0], int(episodes)
