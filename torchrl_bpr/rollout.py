@@ -378,7 +378,7 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
     acc_disc = np.zeros(B, dtype=np.float64)
     discount = np.ones(B, dtype=np.float64)
     start = np.zeros(B, dtype=np.int64)
-    index_buf = torch.full((64, B), -1, dtype=torch.long)
+    index_buf = np.full((64, B), -1, dtype=np.int64)  # numpy too: a row's write costs less
     belief_buf = None
     selector.select_rows(None)
     try:
@@ -398,24 +398,24 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
             acc_disc += discount * reward
             discount *= gamma
             if iteration >= index_buf.shape[0]:  # double the buffers
-                index_buf = torch.cat([index_buf, torch.full_like(index_buf, -1)])
+                index_buf = np.concatenate([index_buf, np.full_like(index_buf, -1)])
                 if belief_buf is not None:
-                    belief_buf = torch.cat([belief_buf, torch.full_like(belief_buf, math.nan)])
+                    belief_buf = np.concatenate([belief_buf, np.full_like(belief_buf, math.nan)])
             index = index.reshape(-1)
-            if L == B:  # every env steps: a copy of the row, not a scatter
-                index_buf[iteration] = index
+            if L == B:
+                index_buf[iteration] = index.numpy()
             else:
-                index_buf[iteration, rows] = index[rows] if partial else index
+                index_buf[iteration, rows_list] = (index[rows] if partial else index).numpy()
             if belief_key is not None:
                 belief = belief.reshape(belief.shape[0], -1)
-                belief = (belief[rows] if partial else belief).to(torch.float64)
+                belief = belief[rows] if partial else belief
                 if belief_buf is None:
-                    belief_buf = torch.full((index_buf.shape[0], B, belief.shape[-1]), math.nan,
-                                            dtype=torch.float64)
-                if L == B:
-                    belief_buf[iteration] = belief
+                    belief_buf = np.full((index_buf.shape[0], B, belief.shape[-1]), math.nan,
+                                         dtype=np.float64)
+                if L == B:  # (a float64 copy, as .to(torch.float64))
+                    belief_buf[iteration] = belief.numpy()
                 else:
-                    belief_buf[iteration, rows] = belief
+                    belief_buf[iteration, rows_list] = belief.numpy()
             if not step.any_done:
                 continue
             pos = step.done_rows
@@ -427,9 +427,9 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
                 ended.append(EpisodeEnd(
                     env=b, episode=int(episode[p]), ret=float(acc[p]),
                     discounted=float(acc_disc[p]), length=iteration + 1 - s0, first_step=s0,
-                    policy_index=index_buf[s0:iteration + 1, b].clone(),
+                    policy_index=torch.from_numpy(index_buf[s0:iteration + 1, b].copy()),
                     belief=None if belief_key is None else
-                    belief_buf[s0:iteration + 1, b].clone()))
+                    torch.from_numpy(belief_buf[s0:iteration + 1, b].copy())))
             finished = torch.zeros(B, dtype=torch.bool)
             finished[[rows_list[p] for p in pos]] = True
             selector.end_episode(finished, torch.from_numpy(acc_disc[pos]))
