@@ -1,5 +1,6 @@
-"""Env steps per second of the full policy-reuse loop in a torchrl ``Collector``, against the
-same env driven by one fixed source policy, in one run.
+"""Env steps per second of the full policy-reuse loop, in a torchrl ``Collector`` and in the
+harness's raw-tensor episode loop, against the same env driven by one fixed source policy in a
+``Collector``, in one run.
 
     python benchmarks/reuse_loop.py --out benchmarks/results/reuse_loop.json
 
@@ -8,11 +9,20 @@ For each domain (nav2d, cartpole, lunarlander, ant) and env batch size B (one en
 :func:`~torchrl_bpr.harness.make_batched_env` of B copies of the target task for B > 1):
 
 - ``reuse``: env + :class:`~torchrl_bpr.BeliefTransform` (``carry_over=True``, as the method's
-  Algorithm 1) + :class:`~torchrl_bpr.BPRActorSelector` over a library of n source policies, with
-  GP models (``model="gp"``, N samples per task) and with MLP models (``model="mlp"``);
+  Algorithm 1) + :class:`~torchrl_bpr.BPRActorSelector` over a library of n source policies, in
+  a ``Collector``, with GP models (``model="gp"``, N samples per task) and with MLP models
+  (``model="mlp"``);
+- ``reuse_fast``: the same method ("ours", :class:`~torchrl_bpr.baselines.BeliefSelector`,
+  which builds that transform and selector) in the harness's episode loop
+  (:func:`~torchrl_bpr.rollout.play_episodes` with ``fast=True``, on
+  :func:`~torchrl_bpr.harness.make_batched_env` of B copies of the target, B = 1 included),
+  recording the policy indices and beliefs as the harness does;
+- ``reuse_no_math``: the ``reuse`` loop with the transform's likelihood and Bayes step replaced
+  by nothing (the belief stays the prior): the cost of the transform design's plumbing alone,
+  the ceiling of the ``reuse`` row;
 - ``fixed_policy``: the same env and target task, no transform, driven by one of those source
-  policies (the one the selector picked most often in the warm-up runs, so that both loops see
-  the same kind of trajectories and about as many resets).
+  policies in a ``Collector`` (the one the selector picked most often in the warm-up runs, so
+  that both loops see the same kind of trajectories and about as many resets).
 
 The library is synthetic, so that the benchmark needs no trained zoo: random-weight
 :func:`~torchrl_bpr.make_policy` policies of each domain's dims and architecture, GP models on N
@@ -21,13 +31,18 @@ transitions collected with those policies in their source tasks
 few steps (:meth:`~torchrl_bpr.MLPTransitionLikelihood.from_datasets`). Per-step cost does not
 depend on how good the models or policies are.
 
-Every row has the median steps/s over the repeats (fixed and reuse runs interleaved, so a load
-change on a shared machine hits both), ``ratio_vs_fixed`` (reuse / fixed, target >= 0.8), and a
-per-frame ``breakdown_ms`` (a frame is one step of one env of the batch) from one instrumented run: the base env's ``_step``, the belief
-update (``BeliefTransform._step``) and within it the likelihood call, the policy call (the
-selector) and within it the chosen source policy, and ``other`` = the rest of the collector's
-step (transform plumbing, resets, tensordict bookkeeping). The instrumented run's own total
-(``breakdown_ms["total"]``) sits beside the timed ``ms_per_step``, so the timers' overhead shows.
+Every row has the median steps/s over the repeats (all loops' runs interleaved, their order
+rotated, so a load change on a shared machine hits all of them), ``ratio_vs_fixed`` (reuse /
+fixed; target >= 0.8 at B = 1 and >= 0.9 for B > 1), and a per-frame ``breakdown_ms`` (a frame
+is one step of one env of the batch) from one instrumented run: the env step (the base env's
+``_step``; the sub-envs' step in the harness loop), the belief update (``BeliefTransform._step``,
+or its ``_update`` in the harness loop) and within it the likelihood call, the policy call (the
+selector) and within it the chosen source policy, and ``other`` = the rest of the loop's step
+(transform plumbing, resets, tensordict bookkeeping, the harness's records). The instrumented
+run's own total (``breakdown_ms["total"]``) sits beside the timed ``ms_per_step``, so the
+timers' overhead shows. ``--clock thread`` (default) times by the thread's CPU clock
+(``time.thread_time``: the loops are single-threaded, and the time the process waits for a core
+on a shared machine does not count); ``--clock wall`` by ``time.perf_counter``.
 """
 
 from __future__ import annotations
@@ -35,6 +50,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import platform
 import statistics
 import sys
@@ -55,8 +71,11 @@ from torchrl_bpr import (
     envs,
     make_policy,
 )
+from torchrl_bpr import rollout
+from torchrl_bpr.baselines import BeliefSelector
 from torchrl_bpr.harness import cli, make_batched_env
 from torchrl_bpr.presets import domain_help
+from torchrl_bpr.selector import _PolicyActions
 from torchrl_bpr.sources import transition_signal
 from torchrl_bpr.trainers import collect_transitions
 
@@ -67,7 +86,14 @@ FULL = dict(num_tasks=4, gp_samples=200, mlp_cells=(256, 256), mlp_steps=200, ml
 QUICK = dict(num_tasks=2, gp_samples=20, mlp_cells=(16,), mlp_steps=2, mlp_samples=20,
              frames=40, frames_per_batch=20, warmup_frames=20, repeats=1, policy_cells=(16,),
              batches=(1, 2))
-TARGET_RATIO = 0.8
+TARGET_RATIO = {1: 0.8}  # reuse / fixed at B = 1; TARGET_RATIO_BATCHED for B > 1
+TARGET_RATIO_BATCHED = 0.9
+CLOCKS = {"thread": time.thread_time, "wall": time.perf_counter}
+_clock = CLOCKS["thread"]
+
+
+def target_ratio(B: int) -> float:
+    return TARGET_RATIO.get(B, TARGET_RATIO_BATCHED)
 
 
 # -- the synthetic library -------------------------------------------------------------------
@@ -108,7 +134,15 @@ def build_library(domain: str, cfg: dict, seed: int = 0):
 
 
 # -- the loops -------------------------------------------------------------------------------
-def make_env(domain, target, likelihood=None, seed=0, num_envs=1):
+class NoMathBelief(BeliefTransform):
+    """The transform with its math removed: the step keeps the belief (the prior) and writes
+    zero log-likelihoods, through all of the transform's plumbing."""
+
+    def _update(self, belief, observation, action, reward=None, next_observation=None):
+        return belief, torch.zeros_like(belief)
+
+
+def make_env(domain, target, likelihood=None, seed=0, num_envs=1, transform_class=None):
     """B = 1: :func:`torchrl_bpr.envs.make`; B > 1: the harness's vectorised batch of B copies."""
     if num_envs == 1:
         env = envs.make(domain, **target, seed=seed)
@@ -118,7 +152,7 @@ def make_env(domain, target, likelihood=None, seed=0, num_envs=1):
         env = TransformedEnv(env)
     transform = None
     if likelihood is not None:
-        transform = BeliefTransform(likelihood, carry_over=True)
+        transform = (transform_class or BeliefTransform)(likelihood, carry_over=True)
         env.append_transform(transform)
     return env, transform
 
@@ -144,20 +178,54 @@ def run(env, policy, cfg, num_envs=1, on_timed_start=None) -> dict:
         episodes, index = 0, Counter()
         if on_timed_start is not None:
             on_timed_start()
-        t0 = time.perf_counter()
+        t0, wall0 = _clock(), time.perf_counter()
         for _ in range(batches):
             batch = next(it)
             episodes += int(batch["next", "done"].sum())
             if "policy_index" in batch.keys():
                 index.update(batch["policy_index"].reshape(-1).tolist())
-        seconds = time.perf_counter() - t0
+        seconds, wall = _clock() - t0, time.perf_counter() - wall0
     finally:
         collector.shutdown()
         if not env.is_closed:
             env.close()
     frames = batches * fpb
-    return dict(steps_per_s=frames / seconds, frames=frames, seconds=seconds, episodes=episodes,
-                policy_index_counts={str(k): v for k, v in sorted(index.items())})
+    return dict(steps_per_s=frames / seconds, frames=frames, seconds=seconds, wall_seconds=wall,
+                episodes=episodes, policy_index_counts={str(k): v for k, v in sorted(index.items())})
+
+
+def run_fast(domain, target, likelihood, policies, cfg, num_envs=1, on_timed_start=None) -> dict:
+    """Frames/s of "ours" in the harness's raw-tensor episode loop (``play_episodes(fast=True)``)
+    on ``make_batched_env`` of ``num_envs`` copies of the target, after ``warmup_frames``
+    untimed frames; the timed window ends at the first episode end after ``frames`` frames."""
+    env = make_batched_env(domain, [target] * num_envs, seed=0)
+    stats: dict = {}
+    loop = rollout.play_episodes(env, BeliefSelector(policies, likelihood), 10**9, fast=True,
+                                 stats=stats, max_iterations=10**9)
+    t0 = wall0 = f0 = None
+    episodes, index = 0, Counter()
+    try:
+        for ended in loop:
+            if t0 is None:
+                if stats["executed_steps"] >= cfg["warmup_frames"]:
+                    if on_timed_start is not None:
+                        on_timed_start()
+                    t0, wall0, f0 = _clock(), time.perf_counter(), stats["executed_steps"]
+                    it0 = stats["iterations"]
+                continue
+            episodes += len(ended)
+            for e in ended:  # the policy of each step in the window (of the ended episodes)
+                index.update(e.policy_index[max(0, it0 - e.first_step):].tolist())
+            if stats["executed_steps"] - f0 >= cfg["frames"]:
+                break
+        seconds, wall = _clock() - t0, time.perf_counter() - wall0
+    finally:
+        loop.close()
+    if not stats["fast"]:
+        raise RuntimeError("the harness loop did not run its raw-tensor step")
+    frames = stats["executed_steps"] - f0
+    return dict(steps_per_s=frames / seconds, frames=frames, seconds=seconds, wall_seconds=wall,
+                episodes=episodes, policy_index_counts={str(k): v for k, v in sorted(index.items())})
 
 
 class _Timer:
@@ -166,20 +234,31 @@ class _Timer:
     def __init__(self):
         self.seconds: dict[str, float] = {}
         self._patched: list[tuple[object, str]] = []
+        self._classes: list[tuple[type, str, object]] = []
 
     def wrap(self, obj, name: str, label: str) -> None:
         inner = getattr(obj, name)
         self.seconds.setdefault(label, 0.0)
 
+        object.__setattr__(obj, name, self._timed(inner, label))  # shadows the method
+        self._patched.append((obj, name))
+
+    def wrap_class(self, cls, name: str, label: str) -> None:
+        """Times ``cls.name`` for every instance (restored by :meth:`restore`)."""
+        inner = cls.__dict__[name]
+        self.seconds.setdefault(label, 0.0)
+        setattr(cls, name, self._timed(inner, label))
+        self._classes.append((cls, name, inner))
+
+    def _timed(self, inner, label):
         def timed(*args, **kwargs):
-            t = time.perf_counter()
+            t = _clock()
             try:
                 return inner(*args, **kwargs)
             finally:
-                self.seconds[label] += time.perf_counter() - t
+                self.seconds[label] += _clock() - t
 
-        object.__setattr__(obj, name, timed)  # instance attribute, shadows the method
-        self._patched.append((obj, name))
+        return timed
 
     def zero(self) -> None:
         self.seconds = dict.fromkeys(self.seconds, 0.0)
@@ -188,22 +267,45 @@ class _Timer:
         for obj, name in self._patched:
             object.__delattr__(obj, name)
         self._patched.clear()
+        for cls, name, inner in self._classes:
+            setattr(cls, name, inner)
+        self._classes.clear()
 
 
-def profile(env, policy, cfg, num_envs=1, transform=None, sources=()) -> dict:
+def profile(env, policy, cfg, num_envs=1, transform=None) -> dict:
     """ms per frame of each part of the loop, from one run with timers on the parts."""
     timer = _Timer()
     timer.wrap(env.base_env, "_step", "env_step")
     timer.wrap(policy, "forward", "policy")
     if transform is not None:
         timer.wrap(transform, "_step", "belief_update")
-        timer.wrap(transform.likelihood, "log_likelihood_xy", "likelihood")
-        for p in sources:
-            timer.wrap(p, "forward", "source_policy")
+        timer.wrap(transform.likelihood, "_log_likelihood_xy", "likelihood")
+        timer.wrap(policy._actions, "policy_action", "source_policy")
     try:
         result = run(env, policy, cfg, num_envs, on_timed_start=timer.zero)
     finally:
         timer.restore()
+    return _per_frame(timer, result)
+
+
+def profile_fast(domain, target, likelihood, policies, cfg, num_envs=1) -> dict:
+    """:func:`profile` of the harness loop: timers on the sub-envs' step, the transform's
+    update, the likelihood, the selector's step (index and actions) and the source policies."""
+    timer = _Timer()
+    timer.wrap_class(rollout._SubEnvs, "step", "env_step")
+    timer.wrap_class(rollout._FastActor, "__call__", "policy")
+    timer.wrap_class(BeliefTransform, "_update", "belief_update")
+    timer.wrap(likelihood, "_log_likelihood_xy", "likelihood")
+    timer.wrap_class(_PolicyActions, "policy_action", "source_policy")
+    try:
+        result = run_fast(domain, target, likelihood, policies, cfg, num_envs,
+                          on_timed_start=timer.zero)
+    finally:
+        timer.restore()
+    return _per_frame(timer, result)
+
+
+def _per_frame(timer, result) -> dict:
     frames = result["frames"]
     ms = {k: 1e3 * v / frames for k, v in timer.seconds.items()}
     total = 1e3 / result["steps_per_s"]
@@ -212,8 +314,14 @@ def profile(env, policy, cfg, num_envs=1, transform=None, sources=()) -> dict:
     return {k: round(v, 4) for k, v in ms.items()}
 
 
-def _env_for(domain, target, models, num_envs, kind=None):
-    return make_env(domain, target, models.get(kind), num_envs=num_envs)
+def _env_for(domain, target, models, num_envs, kind=None, transform_class=None):
+    return make_env(domain, target, models.get(kind), num_envs=num_envs,
+                    transform_class=transform_class)
+
+
+#: The runs of one (domain, B), interleaved: (row method, model).
+RUNS = (("fixed_policy", None), ("reuse", "gp"), ("reuse", "mlp"), ("reuse_fast", "gp"),
+        ("reuse_fast", "mlp"), ("reuse_no_math", None))
 
 
 def bench_domain(domain: str, cfg: dict, out: list) -> None:
@@ -228,48 +336,62 @@ def bench_domain(domain: str, cfg: dict, out: list) -> None:
             env, _ = env_for(kind)
             counts = run(env, BPRActorSelector(policies), cfg, B)["policy_index_counts"]
             picked.update({int(k): v for k, v in counts.items()})
+            run_fast(domain, target, models[kind], policies, dict(cfg, frames=cfg["warmup_frames"]),
+                     B)
         fixed_index = picked.most_common(1)[0][0]
         fixed = policies[fixed_index]
 
-        runs = {"fixed_policy": [], "gp": [], "mlp": []}
-        order = list(runs)
-        for r in range(cfg["repeats"]):
-            for name in order[r % 3:] + order[: r % 3]:  # rotate the order between repeats
-                if name == "fixed_policy":
-                    env, _ = env_for()
-                    runs[name].append(run(env, fixed, cfg, B))
-                else:
-                    env, _ = env_for(name)
-                    runs[name].append(run(env, BPRActorSelector(policies), cfg, B))
+        def one(method, model):
+            if method == "fixed_policy":
+                return run(env_for()[0], fixed, cfg, B)
+            if method == "reuse":
+                return run(env_for(model)[0], BPRActorSelector(policies), cfg, B)
+            if method == "reuse_fast":
+                return run_fast(domain, target, models[model], policies, cfg, B)
+            return run(env_for("gp", NoMathBelief)[0], BPRActorSelector(policies), cfg, B)
 
-        env, _ = env_for()
-        breakdown = {"fixed_policy": profile(env, fixed, cfg, B)}
+        runs = {key: [] for key in RUNS}
+        for r in range(cfg["repeats"]):
+            shift = r % len(RUNS)
+            for key in RUNS[shift:] + RUNS[:shift]:  # rotate the order between repeats
+                runs[key].append(one(*key))
+
+        breakdown = {("fixed_policy", None): profile(env_for()[0], fixed, cfg, B)}
         for kind in models:
             env, transform = env_for(kind)
-            breakdown[kind] = profile(env, BPRActorSelector(policies), cfg, B, transform, policies)
+            breakdown["reuse", kind] = profile(env, BPRActorSelector(policies), cfg, B, transform)
+            breakdown["reuse_fast", kind] = profile_fast(domain, target, models[kind], policies,
+                                                         cfg, B)
+        env, transform = env_for("gp", NoMathBelief)
+        breakdown["reuse_no_math", None] = profile(env, BPRActorSelector(policies), cfg, B,
+                                                   transform)
 
         base = dict(domain=domain, n=cfg["num_tasks"], x_dim=signal.input_dim,
                     y_dim=signal.target_dim, B=B, frames_per_batch=_frames_per_batch(cfg, B),
                     target=target)
-        fixed_sps = statistics.median(x["steps_per_s"] for x in runs["fixed_policy"])
-        for name, rs in runs.items():
+        fixed_sps = statistics.median(x["steps_per_s"] for x in runs["fixed_policy", None])
+        for (method, model), rs in runs.items():
             sps = statistics.median(x["steps_per_s"] for x in rs)
-            row = dict(base, method="fixed_policy" if name == "fixed_policy" else "reuse",
-                       model=None if name == "fixed_policy" else name,
+            row = dict(base, method=method, model=model,
                        steps_per_s=sps, ms_per_step=1e3 / sps,
                        steps_per_s_runs=[round(x["steps_per_s"], 1) for x in rs],
-                       frames_per_run=rs[0]["frames"], episodes_per_run=[x["episodes"] for x in rs],
-                       breakdown_ms=breakdown[name])
-            if name == "fixed_policy":
+                       wall_steps_per_s=statistics.median(x["frames"] / x["wall_seconds"]
+                                                          for x in rs),
+                       frames_per_run=rs[-1]["frames"],
+                       episodes_per_run=[x["episodes"] for x in rs],
+                       breakdown_ms=breakdown[method, model])
+            if method == "fixed_policy":
                 row["fixed_policy_index"] = fixed_index
             else:
-                if name == "gp":
+                if model == "gp":
                     row["gp_samples"] = cfg["gp_samples"]
-                else:
+                elif model == "mlp":
                     row["mlp_cells"] = list(cfg["mlp_cells"])
                 row["ratio_vs_fixed"] = sps / fixed_sps
-                row["target_ratio"] = TARGET_RATIO
-                row["meets_target"] = row["ratio_vs_fixed"] >= TARGET_RATIO
+                row["ratio_vs_fixed_runs"] = [round(x["steps_per_s"] / f["steps_per_s"], 3)
+                                              for x, f in zip(rs, runs["fixed_policy", None])]
+                row["target_ratio"] = target_ratio(B)
+                row["meets_target"] = row["ratio_vs_fixed"] >= row["target_ratio"]
                 row["policy_index_counts"] = rs[-1]["policy_index_counts"]
             out.append(row)
             print(_fmt(row), flush=True)
@@ -293,8 +415,12 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=None, help="timed frames per run")
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--batches", type=int, nargs="+", default=None, help="env batch sizes B")
+    p.add_argument("--clock", choices=sorted(CLOCKS), default="thread",
+                   help="the timing clock: the thread's CPU time (default) or wall time")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    global _clock
+    _clock = CLOCKS[args.clock]
     cfg = dict(QUICK if args.quick else FULL)
     for key in ("frames", "repeats", "batches"):
         if getattr(args, key) is not None:
@@ -305,6 +431,8 @@ def main(argv=None):
         bench_domain(domain, cfg, rows)
     result = {
         "benchmark": "reuse_loop", "quick": args.quick, "threads": args.threads,
+        "clock": args.clock, "load_average": [round(x, 2) for x in os.getloadavg()],
+        "cpus": os.cpu_count(),
         "config": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
         "torch": torch.__version__, "torchrl": torchrl.__version__,
         "machine": platform.machine(), "processor": platform.processor(),

@@ -50,18 +50,27 @@ def test_reuse_loop_quick(tmp_path):
     assert {r["domain"] for r in rows} == domains
     batches = set(result["config"]["batches"])
     expected = {(d, B, m) for d in domains for B in batches
-                for m in (("fixed_policy", None), ("reuse", "gp"), ("reuse", "mlp"))}
+                for m in (("fixed_policy", None), ("reuse", "gp"), ("reuse", "mlp"),
+                          ("reuse_fast", "gp"), ("reuse_fast", "mlp"), ("reuse_no_math", None))}
     assert {(r["domain"], r["B"], (r["method"], r["model"])) for r in rows} == expected
     for r in rows:
-        assert r["steps_per_s"] > 0 and r["ms_per_step"] > 0
+        assert r["steps_per_s"] > 0 and r["ms_per_step"] > 0 and r["wall_steps_per_s"] > 0
         parts = r["breakdown_ms"]
         assert {"env_step", "policy", "other", "total"} <= set(parts)
-        if r["method"] == "reuse":
-            assert {"belief_update", "likelihood", "source_policy"} <= set(parts)
-            assert r["ratio_vs_fixed"] > 0 and isinstance(r["meets_target"], bool)
-            assert sum(r["policy_index_counts"].values()) == r["frames_per_run"]
-        else:
+        if r["method"] == "fixed_policy":
             assert 0 <= r["fixed_policy_index"] < r["n"]
+            continue
+        assert {"belief_update", "likelihood", "source_policy"} <= set(parts)
+        assert r["ratio_vs_fixed"] > 0 and isinstance(r["meets_target"], bool)
+        assert r["target_ratio"] == (0.8 if r["B"] == 1 else 0.9)
+        counted = sum(r["policy_index_counts"].values())
+        if r["method"] == "reuse_fast":  # the window's steps of the episodes that ended in it
+            assert 0 < counted <= r["frames_per_run"]
+            assert parts["likelihood"] > 0
+        else:
+            assert counted == r["frames_per_run"]
+        if r["method"] == "reuse_no_math":
+            assert parts["likelihood"] == 0 and set(r["policy_index_counts"]) == {"0"}
 
 
 @pytest.mark.slow
