@@ -105,25 +105,137 @@ def _cells(row: dict) -> str:
     return f"hidden {'x'.join(map(str, cells))}" if cells else ""
 
 
+REUSE_METHODS = {
+    "fixed_policy": "the env driven by one source policy in a torchrl `Collector` (the baseline)",
+    "reuse": "the same env with `BeliefTransform` (`carry_over=True`) + `BPRActorSelector` over "
+             "the n source tasks, in the `Collector`: the transform design",
+    "reuse_fast": "the same method (\"ours\") in the harness's episode loop with its raw-tensor "
+                  "step (`play_episodes(fast=True)`: the transform's update and the chosen "
+                  "policies' actions on tensors, bit for bit the `Collector` loop's), on "
+                  "`make_batched_env` of B copies of the target, recording the policy indices "
+                  "and beliefs",
+    "reuse_no_math": "the `reuse` loop with the transform's likelihood and Bayes step removed "
+                     "(the belief stays the prior): the transform design's plumbing alone",
+}
+
+
 def reuse_loop(d: dict | None) -> list[str]:
-    lines = ["## Reuse loop: env steps per second in a torchrl Collector", ""]
+    lines = ["## Reuse loop: env steps per second, against a plain rollout", ""]
     if d is None:
         return lines + ["Not run yet: `python benchmarks/reuse_loop.py --out "
                         "benchmarks/results/reuse_loop.json`.", ""]
-    lines += _header(d) + [
-        "`fixed_policy`: the env driven by one source policy; `reuse`: the same env with "
-        "BeliefTransform + BPRActorSelector over n = 4 source tasks. Per-step breakdown in ms.", "",
-        "| domain | B | method | model | steps/s | x fixed | env step | belief update "
-        "(likelihood) | policy | other |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in d["rows"]:
+    rows = d["rows"]
+    n = rows[0]["n"] if rows else ""
+    lines += _header(d)
+    lines += [f"- `{m}`: {text}." for m, text in REUSE_METHODS.items()
+              if any(r["method"] == m for r in rows)]
+    clock = {"thread": "the thread's CPU clock (`time.thread_time`: the time spent waiting for "
+                       "a core on the loaded machine does not count)",
+             "wall": "wall time"}.get(d.get("clock", "wall"), d.get("clock"))
+    load = (f" The machine was loaded (load average {d['load_average'][0]:.1f} on "
+            f"{d['cpus']} cores at the end of the run): read medians." if "load_average" in d
+            else "")
+    lines += ["", f"n = {n} source tasks. `x fixed` is the row's steps/s over the fixed-policy "
+              f"rollout's, the median of {d['config']['repeats']} runs of each loop "
+              f"interleaved in one process (their order rotated), timed by {clock}.{load} "
+              "Per-step breakdown in ms from one instrumented run of each loop.", "",
+              "| domain | B | method | model | steps/s | x fixed | target | env step | belief "
+              "update (likelihood) | policy (source policy) | other |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
         b = r["breakdown_ms"]
         belief = (f"{b['belief_update']:.3f} ({b['likelihood']:.3f})" if "belief_update" in b
                   else "")
+        policy = (f"{b['policy']:.3f} ({b['source_policy']:.3f})" if "source_policy" in b
+                  else f"{b['policy']:.3f}")
         ratio = f"{r['ratio_vs_fixed']:.2f}" if "ratio_vs_fixed" in r else ""
+        target = (f"{_target(r):.1f} {'met' if r['ratio_vs_fixed'] >= _target(r) else 'missed'}"
+                  if "ratio_vs_fixed" in r and r["method"] != "reuse_no_math" else "")
         lines.append(f"| {r['domain']} | {r['B']} | {r['method']} | {r['model'] or ''} | "
-                     f"{r['steps_per_s']:.0f} | {ratio} | {b['env_step']:.3f} | {belief} | "
-                     f"{b['policy']:.3f} | {b['other']:.3f} |")
+                     f"{r['steps_per_s']:.0f} | {ratio} | {target} | {b['env_step']:.3f} | "
+                     f"{belief} | {policy} | {b['other']:.3f} |")
+    return lines + [""] + _reuse_targets(rows)
+
+
+def _target(row: dict) -> float:
+    return row.get("target_ratio", 0.8)
+
+
+def _reuse_targets(rows: list[dict]) -> list[str]:
+    """Each target met or missed by the transform and the fast path, and the design's ceiling."""
+    by = {(r["domain"], r["B"], r["method"], r["model"]): r for r in rows}
+    if not any(m == "reuse_fast" for (_, _, m, _) in by):
+        return []
+    domains = list(dict.fromkeys(r["domain"] for r in rows))
+    cases = sorted({(r["domain"], r["B"], r["model"]) for r in rows
+                    if r["method"] in ("reuse", "reuse_fast")},
+                   key=lambda c: (domains.index(c[0]), c[1], c[2]))
+    lines = ["Targets (x fixed >= 0.8 at B = 1, >= 0.9 for a batch); each cell is the median "
+             "ratio, the range of the runs' ratios (each run against the fixed-policy run of "
+             "the same repeat) and whether the median meets the target:", "",
+             "| domain | B | model | target | transform (`reuse`) | fast path (`reuse_fast`) |",
+             "|---|---|---|---|---|---|"]
+    met = {"reuse": 0, "reuse_fast": 0}
+    for domain, B, model in cases:
+        cells = []
+        for method in ("reuse", "reuse_fast"):
+            r = by.get((domain, B, method, model))
+            if r is None:
+                cells.append("")
+                continue
+            ok = r["ratio_vs_fixed"] >= _target(r)
+            met[method] += ok
+            spread = (f" ({_span(r['ratio_vs_fixed_runs'])})" if r.get("ratio_vs_fixed_runs")
+                      else "")
+            cells.append(f"{r['ratio_vs_fixed']:.2f}{spread} {'met' if ok else 'missed'}")
+        target = _target(by.get((domain, B, "reuse", model)) or by[domain, B, "reuse_fast", model])
+        lines.append(f"| {domain} | {B} | {model} | {target:.1f} | {cells[0]} | {cells[1]} |")
+    lines += ["", f"The transform meets {met['reuse']} of {len(cases)} targets, the fast path "
+              f"{met['reuse_fast']} of {len(cases)}."]
+    missed = [by[c[0], c[1], "reuse_fast", c[2]] for c in cases
+              if (c[0], c[1], "reuse_fast", c[2]) in by
+              and by[c[0], c[1], "reuse_fast", c[2]]["ratio_vs_fixed"]
+              < _target(by[c[0], c[1], "reuse_fast", c[2]])]
+    if missed:
+        lines[-1] += (" Where the fast path misses, its likelihood call against its whole "
+                      "step and the fixed-policy step (instrumented runs, ms a frame): " + "; ".join(
+                          f"{r['domain']} B = {r['B']} {r['model']}: likelihood "
+                          f"{r['breakdown_ms']['likelihood']:.3f} of "
+                          f"{r['breakdown_ms']['total']:.3f}, fixed-policy step "
+                          f"{by[r['domain'], r['B'], 'fixed_policy', None]['breakdown_ms']['total']:.3f}"
+                          for r in missed) + ".")
+    ceiling = [r for r in rows if r["method"] == "reuse_no_math"]
+    if ceiling:
+        batches = sorted({r["B"] for r in ceiling})
+
+        def best(method):
+            return ", ".join(
+                f"{max(r['ratio_vs_fixed'] for r in rows if r['method'] == method and r['B'] == B):.2f}"
+                f" at B = {B}" for B in batches)
+
+        per_b = "; ".join(
+            f"B = {B}: {_span([r['ratio_vs_fixed'] for r in ceiling if r['B'] == B])}"
+            for B in batches)
+        low = [r for r in ceiling if r["ratio_vs_fixed"] < _target(r)]
+        verdict = (
+            "That ceiling is itself below the target at " + ", ".join(
+                f"{r['domain']} B = {r['B']}" for r in low) + ": there no model, however cheap, "
+            "lets the transform meet it." if low else
+            "That ceiling is at or above every target: what the transform misses them by is the "
+            "cost of the models inside a `Collector` step, on top of the `Collector`'s and the "
+            "torchrl env's own per-step work, which the fast path does not pay.")
+        lines += ["", "The measured ceiling of the transform design: with no likelihood and no "
+                  "Bayes step at all (`reuse_no_math`), the `Collector` loop with the transform "
+                  f"and the selector ran at {per_b} times the fixed-policy rollout's steps/s "
+                  "(the selector runs its source policies as plain functions, the baseline its "
+                  f"policy module). With its models the transform reached at best {best('reuse')}; "
+                  f"the fast path, with the same models, {best('reuse_fast')}. {verdict}"]
     return lines + [""]
+
+
+def _span(values: list[float]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo:.2f}" if f"{lo:.2f}" == f"{hi:.2f}" else f"{lo:.2f}-{hi:.2f}"
 
 
 TD3_FILES = {
