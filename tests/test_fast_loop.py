@@ -228,3 +228,16 @@ def test_a_nan_in_the_raw_step_is_named():
     env = make_batched_env("nav2d", NAV_TASKS[:2], seed=0)
     with pytest.raises(ValueError, match="NaN or inf in the transition's action"):
         next(play_episodes(env, selector, 1, fast=True))
+
+
+def test_a_module_policy_sees_the_batch_of_a_many_dimensional_observation():
+    def total(obs, sign):
+        return sign * obs.sum((-1, -2)).unsqueeze(-1)
+
+    pols = [TensorDictModule(lambda o, s=s: total(o, s), ["observation"], ["action"])
+            for s in (-1.0, 1.0)]
+    obs = torch.randn(4, 2, 3)
+    belief = torch.tensor([[0.9, 0.1], [0.2, 0.8], [0.6, 0.4], [0.3, 0.7]])
+    out = BPRActorSelector(pols)(TensorDict(observation=obs, belief=belief, batch_size=[4]))
+    sign = torch.tensor([-1.0, 1.0, -1.0, 1.0]).unsqueeze(-1)
+    assert torch.equal(out["action"], sign * obs.sum((-1, -2)).unsqueeze(-1))

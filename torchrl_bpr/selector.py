@@ -71,7 +71,7 @@ class _PolicyActions:
             return act_with(self.policies, tensordict, index, self.action_key, self.in_keys)
         obs = tensordict.get("observation")
         if tensordict.batch_dims == 0:
-            return self.policy_action(int(index), obs)
+            return self.policy_action(int(index), obs, torch.Size([]))
         batch = tensordict.batch_size
         action = self.act_rows(obs.reshape(-1, *obs.shape[len(batch):]), index.reshape(-1))
         return action.reshape(*batch, *action.shape[1:])
@@ -91,8 +91,10 @@ class _PolicyActions:
             action[rows] = out
         return action
 
-    def policy_action(self, j: int, obs: torch.Tensor) -> torch.Tensor:
-        """Policy ``j``'s action for ``obs``."""
+    def policy_action(self, j: int, obs: torch.Tensor, batch_size: torch.Size | None = None
+                      ) -> torch.Tensor:
+        """Policy ``j``'s action for ``obs`` (``batch_size``: its batch, default its first
+        dimension)."""
         policy = self.policies[j]
         entry = self.functions.get(j)
         if entry is None or entry[0] is not policy:
@@ -101,8 +103,8 @@ class _PolicyActions:
         function = entry[1]
         if function is not None and function is not _UNCHECKED:
             return function(obs)
-        td = TensorDict._new_unsafe({"observation": obs}, batch_size=obs.shape[:-1],
-                                    device=obs.device)
+        td = TensorDict._new_unsafe({"observation": obs}, device=obs.device,
+                                    batch_size=obs.shape[:1] if batch_size is None else batch_size)
         action = policy(td).get(self.action_key)
         if function is _UNCHECKED:
             function = _action_function(policy)
