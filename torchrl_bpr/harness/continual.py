@@ -298,8 +298,9 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
     (:func:`novelty_detectors`): the novelty test of every trial (each agent a copy), instead
     of one derived per trial.
 
-    ``executor`` (:mod:`.executor`; default in this process): where the trials run. A trial
-    depends on its index alone, so the results are the same wherever they run; with worker
+    ``executor`` (:mod:`torchrl_bpr.harness.executor`; default in this process): where the
+    trials run. A trial depends on its index alone, so the results are the same wherever they
+    run; with worker
     processes or Ray, ``progress`` must be picklable (``print``, or ``None``), and the trials
     get the folders as absolute paths (on a Ray cluster, paths every node sees)."""
     in_process = executor is None or isinstance(executor, SerialExecutor)
