@@ -384,6 +384,15 @@ def _paper(method: str, domain: str = "lunarlander") -> str:
     return f"{mean:.2f} +- {spread:.2f}"
 
 CONTINUAL_NOTES = {
+    "cartpole": (
+        "Ten trials, the paper's protocol. A learning phase started on F' = 8 in every trial, "
+        "after the burn-in episode and the two-episode window, and never on F' = -8: there the "
+        "library's own policies already balance the pole for the whole episode (BPR's final "
+        "return on that target is the maximum), so the target is not novel for this library. "
+        "Each new policy beat the bar (the best library policy's return measured on the "
+        "target, or the window mean) at its first evaluation, and its entry was the one the "
+        "belief settled on, after learning and in the replay of the grown library."
+    ),
     "lunarlander": (
         "One trial. A learning phase trains a fixed 200k frames (`--max-frames 200000`; the "
         "sources' rule, on until a mean return of 200 up to 800k, would take up to three hours "

@@ -300,8 +300,7 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
 
     ``executor`` (:mod:`torchrl_bpr.harness.executor`; default in this process): where the
     trials run. A trial depends on its index alone, so the results are the same wherever they
-    run; with worker
-    processes or Ray, ``progress`` must be picklable (``print``, or ``None``), and the trials
+    run; with worker processes or Ray, ``progress`` must be picklable (``print``, or ``None``), and the trials
     get the folders as absolute paths (on a Ray cluster, paths every node sees)."""
     in_process = executor is None or isinstance(executor, SerialExecutor)
 
