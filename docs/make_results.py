@@ -384,6 +384,16 @@ def _paper(method: str, domain: str = "lunarlander") -> str:
     return f"{mean:.2f} +- {spread:.2f}"
 
 CONTINUAL_NOTES = {
+    "nav2d": (
+        "Ten trials, the paper's protocol, without the scratch baseline (`--no-scratch`: Table 5 "
+        "has BPR and ours only, and scratch doubles a trial's training). A learning phase "
+        "started on every far target in every trial, after the burn-in episode and the "
+        "two-episode window; each new policy reached its goal in every evaluation episode (the "
+        "family's rule) and beat the bar at 8k or 12k frames, and every new entry was the one "
+        "the belief settled on, in the reuse episodes after learning and in the replay of the "
+        "grown library. BPR's standard error is over its 7 distinct runs of the 40 (the env "
+        "and policies are deterministic, so most of its trials repeat one another)."
+    ),
     "cartpole": (
         "Ten trials, the paper's protocol. A learning phase started on F' = 8 in every trial, "
         "after the burn-in episode and the two-episode window, and never on F' = -8: there the "
