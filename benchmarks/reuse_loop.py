@@ -70,8 +70,8 @@ from torchrl_bpr import (
     MLPTransitionLikelihood,
     envs,
     make_policy,
+    rollout,
 )
-from torchrl_bpr import rollout
 from torchrl_bpr.baselines import BeliefSelector
 from torchrl_bpr.harness import cli, make_batched_env
 from torchrl_bpr.presets import domain_help
