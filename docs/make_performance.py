@@ -305,6 +305,11 @@ TD3_FILES = {
         "Pendulum, two seeds, with stable-baselines3",
         "python benchmarks/td3_throughput.py --seeds 0 1 --envs Pendulum-v1 "
         "--out benchmarks/results/td3_throughput_pendulum_seeds.json"),
+    "td3_throughput_plain_pendulum": (
+        "Pendulum, three seeds, `TD3Config(update=\"plain\")` against stable-baselines3",
+        "python benchmarks/td3_throughput.py --envs Pendulum-v1 --seeds 0 1 2 --frames 5000 "
+        "--methods ours ours_plain sb3 "
+        "--out benchmarks/results/td3_throughput_plain_pendulum.json"),
 }
 
 
@@ -321,6 +326,15 @@ def td3(name: str, d: dict | None) -> list[str]:
             continue
         lines.append(f"| {r['env']} | {r['method']} | {r['seed']} | {r['frames']} | {r['fps']:.1f} "
                      f"| {r['ours_speedup']:.2f} | {r['eval_return']:.1f} |")
+    versus = [r for r in d["rows"] if r["method"] == "sb3" and "ours_plain_speedup" in r]
+    if versus:
+        speedups = sorted(r["ours_plain_speedup"] for r in versus)
+        median = speedups[len(speedups) // 2]
+        lines += ["", "Target: the plain update's frames/s at least 1.2x stable-baselines3's: per "
+                  "seed " + ", ".join(f"x{r['ours_plain_speedup']:.2f}" for r in versus)
+                  + f", median x{median:.2f}, **{'met' if median >= 1.2 else 'missed'}** (the "
+                  "eval returns are in the table; 5k frames is before Pendulum is solved, at "
+                  "about 7-8k)."]
     return lines + [""]
 
 
