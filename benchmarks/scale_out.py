@@ -33,9 +33,9 @@ from pathlib import Path
 import torch
 import torchrl
 
+from torchrl_bpr.harness.results import without_timings
+
 ROOT = Path(__file__).resolve().parents[1]
-TIMING = {"wall_seconds", "seconds", "stage_seconds", "fit_seconds", "train_wall_seconds",
-          "total_wall_seconds"}
 FULL = dict(
     reuse=["--domain", "cartpole", "--library", str(ROOT / "zoo" / "cartpole"), "--trials", "10",
            "--episodes", "10", "--bpr-model-episodes", "20", "--oracle-episodes", "5",
@@ -61,14 +61,6 @@ def load_recipe(name: str):
     spec.loader.exec_module(module)
     return module
 
-
-def numbers(obj):
-    if isinstance(obj, dict):
-        return {k: numbers(v) for k, v in obj.items()
-                if k not in TIMING and k not in ("command", "executor")}
-    if isinstance(obj, list):
-        return [numbers(v) for v in obj]
-    return obj
 
 
 def same_library(a: Path, b: Path) -> bool:
@@ -110,7 +102,7 @@ def bench(job: str, args: list[str], tmp: Path, threads: int, cpus: int) -> dict
     finally:
         ray.shutdown()
     results = {k: json.loads((p / "results.json").read_text()) for k, p in where.items()}
-    same = all(numbers(results[k]) == numbers(results["in_process"])
+    same = all(without_timings(results[k]) == without_timings(results["in_process"])
                for k in ("ray_cold", "ray_warm"))
     if job == "train_sources":
         same = same and all(same_library(where["in_process"], where[k])

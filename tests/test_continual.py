@@ -31,7 +31,7 @@ from torchrl_bpr.continual import (
 )
 from torchrl_bpr.harness import evaluate_policies, goal_policy, goal_policy_config
 from torchrl_bpr.harness.continual import clears_threshold
-from torchrl_bpr.harness.results import validate_results
+from torchrl_bpr.harness.results import validate_results, without_timings
 from torchrl_bpr.presets import get_family, registry
 from torchrl_bpr.trainers import TD3Config, collect_mixed_transitions
 from torchrl_bpr.trainers._common import derive_seed
@@ -445,10 +445,7 @@ def test_continual_trials_in_worker_processes_give_the_serial_results(library_di
     serial = recipe.main([*common, "--out", str(tmp_path / "serial")])
     parallel = recipe.main([*common, "--out", str(tmp_path / "parallel"), "--workers", "2"])
     assert parallel["config"]["workers"] == 2 and serial["config"]["workers"] == 1
-    def timeless(methods):  # wall times differ, nothing else may
-        return json.dumps({m: {k: v for k, v in d.items() if k != "seconds"}
-                           for m, d in methods.items()})
-    assert timeless(parallel["methods"]) == timeless(serial["methods"])
+    assert without_timings(parallel["methods"]) == without_timings(serial["methods"])
     for a, b in zip(serial["runs"], parallel["runs"]):
         assert a["returns"] == b["returns"] and a["learning"][0]["eval_return"] == \
             b["learning"][0]["eval_return"]

@@ -19,10 +19,9 @@ ray = pytest.importorskip("ray", reason='the ray extra is not installed (pip ins
 
 from torchrl_bpr import PolicyLibrary  # noqa: E402
 from torchrl_bpr.harness.executor import RayExecutor, describe  # noqa: E402
+from torchrl_bpr.harness.results import without_timings  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-TIMING = {"wall_seconds", "seconds", "stage_seconds", "fit_seconds", "train_wall_seconds",
-          "total_wall_seconds"}
 # A tiny nav2d source library: two sources, 1600 frames each (checkpoints every 400).
 SOURCES = ["--domain", "nav2d", "--frames", "1600", "--max-frames", "1600", "--samples", "120",
            "--model-samples", "60", "--num-cells", "16", "--eval-episodes", "1",
@@ -39,16 +38,6 @@ def load_recipe(name: str):
     return module
 
 
-def numbers(obj):
-    """A results.json without what may differ between executors: timings, the command line and
-    the executor's record."""
-    if isinstance(obj, dict):
-        return {k: numbers(v) for k, v in obj.items()
-                if k not in TIMING and k not in ("command", "executor")}
-    if isinstance(obj, list):
-        return [numbers(v) for v in obj]
-    return obj
-
 
 def assert_same_library(a: Path, b: Path) -> None:
     left, right = PolicyLibrary.load(a), PolicyLibrary.load(b)
@@ -59,8 +48,8 @@ def assert_same_library(a: Path, b: Path) -> None:
         assert (x.transitions == y.transitions).all(), x.name
         tensors = [k for k, v in x.model.items() if torch.is_tensor(v)]
         assert tensors and all(torch.equal(x.model[k], y.model[k]) for k in tensors), x.name
-    assert numbers(json.loads((a / "results.json").read_text())) == \
-        numbers(json.loads((b / "results.json").read_text()))
+    assert without_timings(json.loads((a / "results.json").read_text())) == \
+        without_timings(json.loads((b / "results.json").read_text()))
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +113,7 @@ def test_reuse_and_sample_size_on_ray_give_the_in_process_results(local_ray, tmp
     assert there["config"]["executor"]["kind"] == "ray"
     assert there["config"]["executor"]["workers"] == 2 and there["config"]["executor"]["retried"] == []
     on_disk = [json.loads((tmp_path / d / "results.json").read_text()) for d in ("here", "ray")]
-    assert numbers(on_disk[0]) == numbers(on_disk[1])
+    assert without_timings(on_disk[0]) == without_timings(on_disk[1])
     # every method's numbers, and the belief trajectories (beliefs.pt, by its sha256)
     assert on_disk[0]["files"] == on_disk[1]["files"]
     assert [m["per_target_mean"] for m in on_disk[0]["methods"].values()] == \
@@ -140,7 +129,7 @@ def test_reuse_and_sample_size_on_ray_give_the_in_process_results(local_ray, tmp
     assert list(there["methods"]) == list(here["methods"]) == ["ours_n50", "oracle", "ours_n100"]
     on_disk = [json.loads((tmp_path / d / "results.json").read_text())
                for d in ("size-here", "size-ray")]
-    assert numbers(on_disk[0]) == numbers(on_disk[1])
+    assert without_timings(on_disk[0]) == without_timings(on_disk[1])
 
 
 @pytest.fixture(scope="module")
@@ -225,6 +214,6 @@ def test_continual_trials_on_ray_give_the_in_process_results(local_ray, tmp_path
     here = recipe.main([*common, "--out", str(tmp_path / "here")])
     there = recipe.main([*common, "--out", str(tmp_path / "ray"), "--ray"])
     assert there["config"]["executor"]["kind"] == "ray"
-    assert numbers(here["methods"]) == numbers(there["methods"])
+    assert without_timings(here["methods"]) == without_timings(there["methods"])
     for a, b in zip(here["runs"], there["runs"]):
         assert a["returns"] == b["returns"]

@@ -28,6 +28,8 @@ from ..library import PolicyLibrary
 from ..presets import get_family, same_family
 
 __all__ = [
+    "TIMING_KEYS",
+    "without_timings",
     "METHOD_NAMES",
     "belief_record",
     "display_name",
@@ -278,6 +280,24 @@ def write_results(results: dict, out_dir: str | os.PathLike, *, files: dict | No
     path = out / "results.json"
     atomic_write_text(path, json.dumps(results, indent=1, allow_nan=False))
     return path
+
+
+#: The results.json keys that measure time, which differ from run to run.
+TIMING_KEYS = frozenset({"wall_seconds", "seconds", "stage_seconds", "fit_seconds",
+                         "train_wall_seconds", "total_wall_seconds"})
+
+
+def without_timings(obj, also: Sequence[str] = ("command", "executor")):
+    """``obj`` (a results.json, or part of one) without what may differ between two runs of the
+    same experiment: its :data:`TIMING_KEYS` and the keys ``also`` (by default the command line
+    and the executor's record), at every depth. Two runs that differ only in where their units
+    ran compare equal after it."""
+    if isinstance(obj, dict):
+        return {k: without_timings(v, also) for k, v in obj.items()
+                if k not in TIMING_KEYS and k not in also}
+    if isinstance(obj, list):
+        return [without_timings(v, also) for v in obj]
+    return obj
 
 
 def read_results_file(out_dir: str | os.PathLike, name: str):
