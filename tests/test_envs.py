@@ -112,6 +112,40 @@ def test_nav2d_known_actions_positions_rewards_and_goal_termination():
         assert terminated == (i == 3) and not truncated
 
 
+def _nav2d_step_numpy(position, goal, action, ctrl_cost_weight=0.1, goal_tolerance=0.5):
+    """The dynamics and reward of Nav2dEnv's docstring in numpy expressions."""
+    action = np.clip(np.asarray(action, dtype=np.float32).reshape(2), -1.0, 1.0)
+    position = (position + action).astype(np.float32)
+    distance = float(np.linalg.norm(position.astype(np.float64) - goal))
+    ctrl_cost = ctrl_cost_weight * float(np.sum(np.square(action, dtype=np.float64)))
+    return position, -distance - ctrl_cost, distance <= goal_tolerance, distance
+
+
+def test_nav2d_step_is_bit_for_bit_its_numpy_expressions():
+    rng = np.random.default_rng(0)
+    for episode in range(40):
+        goal = rng.uniform(-12, 12, 2)
+        env = Nav2dEnv(goal=tuple(goal))
+        env.reset(seed=episode)
+        position = np.zeros(2, dtype=np.float32)
+        for t in range(100):
+            action = (rng.normal(size=2) * rng.choice([1e-3, 1.0, 3.0])).astype(np.float32)
+            if t == 30 and episode % 4 == 0:
+                action[episode % 8 // 4] = np.inf if episode % 8 else -np.inf
+            obs, reward, terminated, truncated, info = env.step(action)
+            position, want_reward, want_terminated, distance = _nav2d_step_numpy(
+                position, goal, action)
+            assert obs.dtype == np.float32 and np.array_equal(obs, position)
+            assert type(reward) is float and reward == want_reward
+            assert type(terminated) is bool and terminated == want_terminated
+            assert info["distance"] == distance and not truncated
+    # NaN actions propagate as numpy's clip propagates them.
+    env = Nav2dEnv(goal=(3.0, 4.0))
+    env.reset(seed=0)
+    obs, reward, terminated, _, _ = env.step(np.array([np.nan, 0.5], dtype=np.float32))
+    assert np.isnan(obs[0]) and obs[1] == 0.5 and math.isnan(reward) and not terminated
+
+
 def test_nav2d_truncates_at_100_steps():
     env = make_gym("nav2d", goal=(10.0, 10.0))
     env.reset(seed=0)

@@ -16,6 +16,8 @@ Examples:
 
 from __future__ import annotations
 
+import math
+import struct
 from typing import Any
 
 import gymnasium as gym
@@ -25,6 +27,13 @@ from gymnasium import spaces
 from ._checks import number, vector
 
 __all__ = ["Nav2dEnv"]
+
+_FLOAT32 = struct.Struct("f")
+
+
+def _to_float32(x: float) -> float:
+    """``x`` rounded to the nearest float32, as a Python float."""
+    return _FLOAT32.unpack(_FLOAT32.pack(x))[0]
 
 
 class Nav2dEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -71,23 +80,35 @@ class Nav2dEnv(gym.Env[np.ndarray, np.ndarray]):
         self.goal_tolerance = number("goal_tolerance", goal_tolerance, non_negative=True)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self._position = np.zeros(2, dtype=np.float32)
+        self._position = (0.0, 0.0)
+        self._offset = np.empty(2)  # p' - goal, for the norm
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         # The start is fixed at the origin, as in the paper: nothing here is random.
-        self._position = np.zeros(2, dtype=np.float32)
-        return self._position.copy(), {"distance": float(np.linalg.norm(self.goal))}
+        self._position = (0.0, 0.0)
+        return np.zeros(2, dtype=np.float32), {"distance": float(np.linalg.norm(self.goal))}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        action = np.clip(np.asarray(action, dtype=np.float32).reshape(2), -1.0, 1.0)
-        # float32 arithmetic, so that an observed transition satisfies s' == s + a exactly.
-        self._position = (self._position + action).astype(np.float32)
-        distance = float(np.linalg.norm(self._position.astype(np.float64) - self.goal))
-        ctrl_cost = self.ctrl_cost_weight * float(np.sum(np.square(action, dtype=np.float64)))
+        # The arithmetic of the numpy expressions in the class docstring, on Python floats (the
+        # env is stepped once per sub-env and step, so its cost is per-call overhead):
+        # clip(a) on float32 values; p + a rounded once to float32 (the exact sum of two
+        # float32s rounded to float64 and then to float32 is their float32 sum); the distance as
+        # np.linalg.norm computes it (sqrt of the float64 dot product); the control cost from
+        # the float64 squares of the float32 action.
+        a = np.asarray(action, dtype=np.float32).reshape(2)
+        a0 = min(max(float(a[0]), -1.0), 1.0)  # np.clip's result, NaN kept
+        a1 = min(max(float(a[1]), -1.0), 1.0)
+        p0 = _to_float32(self._position[0] + a0)
+        p1 = _to_float32(self._position[1] + a1)
+        self._position = (p0, p1)
+        offset = self._offset
+        offset[0], offset[1] = p0 - self.goal[0], p1 - self.goal[1]
+        distance = math.sqrt(offset.dot(offset))
+        ctrl_cost = self.ctrl_cost_weight * (a0 * a0 + a1 * a1)
         reward = -distance - ctrl_cost
         terminated = distance <= self.goal_tolerance
         info = {"distance": distance, "reward_ctrl": -ctrl_cost, "is_success": np.bool_(terminated)}
-        return self._position.copy(), reward, terminated, False, info
+        return np.array(self._position, dtype=np.float32), reward, terminated, False, info
