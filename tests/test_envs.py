@@ -181,6 +181,33 @@ def test_cartpole_extra_force_changes_transition(force, action):
     assert abs(obs1[1] - obs0[1]) > 1e-3
 
 
+def test_cartpole_step_is_bit_for_bit_gymnasiums_under_the_total_force():
+    rng = np.random.default_rng(0)
+    for episode, force in enumerate((0.0, 5.0, -8.0, 3.3)):
+        env, ref = CartPoleForceEnv(force=force), CartPoleEnv()
+        env.reset(seed=episode)
+        ref.reset(seed=episode)
+        for t in range(300):
+            theta, theta_dot = env.state[2], env.state[3]
+            # a balancing push most of the time, a random one otherwise; int and numpy ints
+            action = int(theta + 0.5 * theta_dot > 0) if rng.random() < 0.8 else int(
+                rng.integers(2))
+            action = (action, np.int64(action), np.int32(action))[t % 3]
+            total = (10.0 if action == 1 else -10.0) + force
+            ref.force_mag = abs(total)
+            obs, reward, terminated, _, info = env.step(action)
+            ref_obs, _, ref_terminated, _, _ = ref.step(int(total > 0))
+            assert np.array_equal(env.state, ref.state) and env.state.dtype == np.float64
+            assert obs.dtype == np.float32 and np.array_equal(obs, ref_obs)
+            assert terminated == ref_terminated and info["applied_force"] == total
+            assert reward == (1.0 if abs(env.state[2]) < env.reward_angle else 0.0)
+            if terminated:
+                break
+    for bad in (2, -1, 0.5, "1"):
+        with pytest.raises(AssertionError, match="invalid"):
+            _cartpole_at(CartPoleForceEnv(), (0.0, 0.0, 0.0, 0.0)).step(bad)
+
+
 def test_cartpole_velocity_difference_matches_force_over_mass():
     # Pole upright and at rest: the extra force accelerates the cart by
     # F' / (M (1 - m / (4/3 M))) (cart-pole equations at theta = 0), over tau = 0.02 s.

@@ -73,18 +73,22 @@ class CartPoleForceEnv(CartPoleEnv, EzPickle):
         return (self.force_mag if action == 1 else -self.force_mag) + self.extra_force
 
     def step(self, action: int | np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        assert self.action_space.contains(action), f"{action!r} ({type(action)}) invalid"
+        # An int or a numpy int 0/1 is checked here; the action space checks anything else.
+        if not (type(action) in _INTEGERS and 0 <= action < 2):
+            assert self.action_space.contains(action), f"{action!r} ({type(action)}) invalid"
         assert self.state is not None, "Call reset before using step method."
-        x, x_dot, theta, theta_dot = self.state
+        # Python floats: float64 arithmetic as on numpy's float64 scalars, without their
+        # per-operation cost; cos and sin stay numpy's.
+        x, x_dot, theta, theta_dot = self.state.tolist()
         force = self.applied_force(int(action))
 
         # Same equations of motion as gymnasium's CartPoleEnv.step (Florian 2007), with the
         # total force in place of +-force_mag.
-        costheta = np.cos(theta)
-        sintheta = np.sin(theta)
-        temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
+        costheta = float(np.cos(theta))
+        sintheta = float(np.sin(theta))
+        temp = (force + self.polemass_length * (theta_dot * theta_dot) * sintheta) / self.total_mass
         thetaacc = (self.gravity * sintheta - costheta * temp) / (
-            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass)
+            self.length * (4.0 / 3.0 - self.masspole * (costheta * costheta) / self.total_mass)
         )
         xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
         if self.kinematics_integrator == "euler":
@@ -109,4 +113,7 @@ class CartPoleForceEnv(CartPoleEnv, EzPickle):
         if self.render_mode == "human":
             self.render()
         info: dict[str, Any] = {"applied_force": force}
-        return np.array(self.state, dtype=np.float32), reward, terminated, False, info
+        return self.state.astype(np.float32), reward, terminated, False, info
+
+
+_INTEGERS = (int, np.int64, np.int32)
