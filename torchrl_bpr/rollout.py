@@ -475,7 +475,8 @@ _DONE_KEYS = ("done", "terminated", "truncated")
 class _TensorDictRows:
     """The compacted loop's rows through the modules' tensordict interface: the selector
     called on the tensordict, the transform's ``_step`` and ``_reset``; ``td`` is the next
-    step's input."""
+    step's input. Its steps run without autograd, as a ``Collector``'s do (the source
+    policies' parameters require grad: a graph per step costs time and changes no number)."""
 
     def __init__(self, env, sub_envs, selector, transform):
         with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -487,12 +488,14 @@ class _TensorDictRows:
         self.belief_key = getattr(transform, "belief_key", None)
         self.B = env.batch_size[0]
 
+    @torch.no_grad()
     def act(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The policy index and action of every row."""
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             self.td = self.selector(self.td)
         return self.td.get(self.selector.policy_index_key), self.td.get(self.selector.action_key)
 
+    @torch.no_grad()
     def advance(self, step: _Step, rows, live, partial) -> torch.Tensor | None:
         """The rows after the sub-envs' ``step``; returns the belief after it (``None``
         without a transform)."""
@@ -511,6 +514,7 @@ class _TensorDictRows:
         self.td = next_td.exclude("reward", *_DONE_KEYS)
         return None if self.belief_key is None else next_td.get(self.belief_key)
 
+    @torch.no_grad()
     def reset(self, mask: torch.Tensor, reset_envs: list[int]) -> None:
         self.td = _reset_rows(self.sub_envs, self.transform, self.td, mask, reset_envs)
 
@@ -523,7 +527,8 @@ class _RawRows:
     the transform's own update of the belief (:meth:`~torchrl_bpr.BeliefTransform._update`, the
     math and checks of its ``_step``) and the chosen policies' actions (:class:`_FastActor`),
     without the tensordicts around them; resets go through the transform's ``_reset``. Every
-    number is the tensordict path's (:class:`_TensorDictRows`)."""
+    number is the tensordict path's (:class:`_TensorDictRows`), and, like it, without
+    autograd."""
 
     def __init__(self, env, sub_envs, selector, transform, actor: _FastActor):
         with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -534,10 +539,12 @@ class _RawRows:
         self.B = env.batch_size[0]
         self.action = None
 
+    @torch.no_grad()
     def act(self) -> tuple[torch.Tensor, torch.Tensor]:
         index, self.action = self.actor(self.obs, self.belief)
         return index, self.action
 
+    @torch.no_grad()
     def advance(self, step: _Step, rows, live, partial) -> torch.Tensor | None:
         obs, reward = step.observation, step.reward
         if partial:  # the stand-ins of the finished envs: their observation again, reward 0
@@ -551,6 +558,7 @@ class _RawRows:
         self.obs = obs
         return self.belief
 
+    @torch.no_grad()
     def reset(self, mask: torch.Tensor, reset_envs: list[int]) -> None:
         """The rows in ``mask`` reset, as :func:`_reset_rows` does for the tensordict path."""
         L = mask.shape[0]
