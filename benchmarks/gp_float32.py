@@ -13,7 +13,9 @@ whole pool, ``max_abs_ll_error`` is the largest difference from the exact log-li
 ``max_error_bound`` the largest certified bound; of the (transition, task) pairs,
 ``first_bound_over`` is the share whose first bound exceeded 0.01 nat, ``second_bound`` the
 share the second bound (a second float32 solve) certified, ``recomputed_float64`` the share
-recomputed exactly. ``factor_mib_per_task`` is what each model keeps per task for the variance.
+recomputed exactly. ``factor_mib_per_task`` is what each model keeps per task for the variance
+(after scoring the pool: with the float64 factors the certified mode rebuilt for it, of
+``rebuilt_float64_factors`` tasks).
 
 Domains: ``nav2d`` and ``lunarlander`` are random smooth tasks (``belief_update.gp_tasks``) at the
 dims of those signals, x 4 -> y 1 and x 10 -> y 8, with the paper's hyperparameters (noise 0.1);
@@ -84,10 +86,9 @@ def zoo_problem(n, N, pool):
 
 
 def factor_mib(model) -> float:
-    """MiB per task of what the model keeps for the variance (factors and probes)."""
-    keys = ("L_T", "L32_T", "f32_Z")
-    total = sum(g[k].numel() * g[k].element_size() for g in model._groups for k in keys if k in g)
-    return total / model.num_tasks / 2**20
+    """MiB per task of what the model keeps for the variance (factors, probes and the float64
+    factors rebuilt so far for the exact recomputation)."""
+    return sum(model.factor_nbytes()) / model.num_tasks / 2**20
 
 
 def bench(domain, N, cfg):
@@ -117,6 +118,7 @@ def bench(domain, N, cfg):
         second_bound=(over & (bound > 0)).double().mean().item(),
         recomputed_float64=(bound == 0).double().mean().item(),
         factor_mib_per_task={k: round(factor_mib(m), 2) for k, m in models.items()},
+        rebuilt_float64_factors=len(models["float32"].rebuilt_float64_factors),
     )
     rows = []
     for B in cfg["batches"]:

@@ -350,7 +350,68 @@ def test_float32_factor_agrees_within_its_bound(kw):
     for model in (certified, loose):
         (group,) = model._groups
         assert group["L32_T"].dtype == torch.float32
-        assert ("L_T" in group) == (model is certified)  # kept for the exact recomputation
+        assert "L_T" not in group  # certified, rebuilt when a transition needs it
+
+
+def test_float32_factor_keeps_half_the_memory_and_rebuilds_the_float64_factor():
+    """Certified, the float32 mode stores the float32 factor and its probes alone (about half the
+    exact mode's bytes); the float64 factor of the exact recomputation is rebuilt on first use,
+    bit for bit the exact mode's, kept, and gives the exact mode's numbers. Rebuilding leaves
+    the task states, the (empty) state_dict, ``.to()`` and ``expand`` as they were."""
+    from torchrl_bpr.likelihoods.gp import FLOAT32_PROBES
+
+    sig = TransitionSignal(2, 2, targets=("reward", "next_observation"))
+    data = [linear_gaussian_transitions(A, 400, seed=i) for i, A in enumerate(MATRICES)]
+    exact, certified, loose = _float32_pair(sig, data, noise=0.01)
+    N, n = 400, exact.num_tasks
+    assert exact.factor_nbytes() == [8 * N * N] * n
+    assert certified.factor_nbytes() == loose.factor_nbytes() == [
+        4 * N * N + 8 * N * FLOAT32_PROBES] * n  # 0.66x here, 0.53x at N = 2000
+    assert certified.rebuilt_float64_factors == []
+    before = {k: v.clone() for k, v in certified.state_dict().items()}
+    states = [certified.task_state(j) for j in range(n)]
+
+    x, y = sig.split(linear_gaussian_transitions(MATRICES[2], 200, seed=11), dtype=torch.float64)
+    ref = exact.log_likelihood_xy(x, y)
+    ll, bound = certified.log_likelihood_and_error_bound_xy(x, y)
+    recomputed = bound == 0
+    assert recomputed.any() and (bound <= 0.01).all()
+    rebuilt = certified.rebuilt_float64_factors
+    assert rebuilt == sorted(set(recomputed.any(0).nonzero().flatten().tolist()))
+    (g_exact,), (g32,) = exact._groups, certified._groups
+    for j in rebuilt:
+        assert torch.equal(certified._exact_factor(g32, j), g_exact["L_T"][j])
+    assert certified.factor_nbytes() == [
+        4 * N * N + 8 * N * FLOAT32_PROBES + (8 * N * N if j in rebuilt else 0) for j in range(n)]
+    # (a solve of some of the rows may round unlike one of all of them: 1e-12 nat apart)
+    torch.testing.assert_close(ll[recomputed], ref[recomputed], rtol=0, atol=1e-9)
+    # The exact recomputation of every transition (the float32 bounds all skipped): the exact
+    # mode's numbers, from rebuilt factors.
+    everything = certified._groups[0]
+    over = torch.ones(n, x.shape[0], dtype=torch.bool)
+    kx = certified._kernel(everything, x)
+    res2 = (y - certified._mean(everything, kx)).square()
+    out, err = torch.empty(n, x.shape[0], dtype=torch.float64), torch.ones(n, x.shape[0],
+                                                                          dtype=torch.float64)
+    certified._recompute({k: v for k, v in everything.items() if k != "L32_T"}, over, kx, res2,
+                         None, None, out, err)
+    assert certified.rebuilt_float64_factors == list(range(n)) and (err == 0).all()
+    torch.testing.assert_close(out.mT, ref, rtol=0, atol=1e-9)
+    # A second call uses the kept factors: the same numbers.
+    assert torch.equal(certified.log_likelihood_and_error_bound_xy(x, y)[0], ll)
+    # What a checkpoint holds is unchanged, and rebuilds the same module.
+    assert certified.state_dict().keys() == before.keys()
+    for j in range(n):
+        assert all(torch.equal(v, states[j][k]) for k, v in certified.task_state(j).items())
+    again = GPTransitionLikelihood.from_task_states(sig, states, config=certified.config())
+    assert again.rebuilt_float64_factors == []
+    assert torch.equal(again.log_likelihood_and_error_bound_xy(x, y)[0], ll)
+    assert torch.equal(certified.to(torch.float64).to("cpu").log_likelihood_xy(x, y),
+                       certified.log_likelihood_xy(x, y))
+    # Expanding keeps the rebuilt factors with their tasks.
+    certified.expand(states[0])
+    assert certified.rebuilt_float64_factors == list(range(n))
+    assert torch.equal(certified.log_likelihood_and_error_bound_xy(x, y)[0][:, :n], ll)
 
 
 def test_float32_factor_falls_back_to_float64_on_ill_conditioned_data():
@@ -391,7 +452,7 @@ def test_float32_factor_stacks_with_variance_rank():
     rank = GPTransitionLikelihood.from_datasets(sig, data, variance_rank=4)
     both = GPTransitionLikelihood.from_datasets(sig, data, variance_rank=4,
                                                 factor_dtype="float32")
-    assert all("U_top" in g and "L32_T" in g and "L_T" in g for g in both._groups)
+    assert all("U_top" in g and "L32_T" in g and "L_T" not in g for g in both._groups)
     exact_rows = {}
     for name, model in (("rank", rank), ("both", both)):
         ll, bound = model.log_likelihood_and_error_bound_xy(x, y)

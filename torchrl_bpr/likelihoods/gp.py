@@ -75,7 +75,7 @@ AUTO_MAX_RANK_FRACTION = 0.25
 AUTO_RANK_STEP = 64
 _EPS = torch.finfo(torch.float64).eps
 # What the recomputation takes of a group for one of its tasks (`_task`), with the f32_ constants.
-_TASK_KEYS = ("outputscale", "noise", "L_T", "L32_T")
+_TASK_KEYS = ("outputscale", "noise", "L32_T")
 # factor_dtype="float32": the bound on a variance's float32 rounding error is taken at this many
 # standard deviations of its rounding-error model (`_quad_float32`); each transition's bound
 # then fails with probability below 5 exp(-FLOAT32_CONFIDENCE^2 / 2), 6e-14, under that model.
@@ -167,9 +167,12 @@ class GPConfig(Config):
     Each variance comes with a bound on its float32 error (``_quad_float32``: a probabilistic
     rounding-error bound at ``FLOAT32_CONFIDENCE`` standard deviations) and, as in the rank
     mode, transitions whose log-likelihood bound exceeds ``variance_tolerance`` are recomputed:
-    first with a tighter bound from a second float32 solve, then exactly in float64. That exact
-    recomputation needs the float64 factor, kept beside the float32 one: certified, a task holds
-    1.5x the factor memory of the exact mode (``variance_tolerance=None``: 0.5x, uncertified).
+    first with a tighter bound from a second float32 solve, then exactly in float64. A task
+    keeps only the float32 factor and its bound's probes (about half the factor memory of the
+    exact mode): the float64 factor of that exact recomputation is rebuilt from the task's
+    samples and hyperparameters (the same kernel matrix and Cholesky factorisation as the
+    exact mode's, so the same numbers) the first time one of its transitions needs it, and
+    kept from then on (``rebuilt_float64_factors``, ``factor_nbytes``).
     Stacks with ``variance_rank``: transitions whose low-rank bound is too wide try the float32
     factor before the float64 one, and tasks the rank mode keeps exact use it. It pays from
     N ~ 1000 on, on tasks whose noise is not tiny next to the outputscale (docs/performance.md);
@@ -383,6 +386,8 @@ class GPTransitionLikelihood(TransitionLikelihood):
         # batched computation without padding: expanding the library never changes the
         # arithmetic of the tasks already in it.
         self._groups: list[dict] = []
+        # Float64 factors rebuilt on demand by the certified float32 mode, by task index.
+        self._float64_factors: dict[int, torch.Tensor] = {}
         for state in states:
             self._add(state)
 
@@ -476,17 +481,19 @@ class GPTransitionLikelihood(TransitionLikelihood):
         self._groups.append({"key": key, "tasks": [index], "index": torch.tensor([index]),
                              **cache})
 
-    def _factorise(self, state: dict) -> dict:
-        """The per-task cache: scaled inputs, Cholesky factor of K, K^-1 Y (batch of one), and in
-        the fast mode the leading eigenpairs of K with the bounds of the rest of its spectrum."""
-        x, y = state["train_x"], state["train_y"]
+    def _kernel_factor(self, state: dict):
+        """``(scale, xs, sq, K, cond, L)`` of a task: its kernel's input scale, its scaled inputs
+        ``[h, N, dx]`` and their squared norms, its kernel matrix with the diagonal ``cond``
+        added, and the float64 Cholesky factor of that. One computation for the construction
+        and for the lazy rebuild of the float64 factor (``_exact_factor``), so that the rebuilt
+        factor is the constructed one, bit for bit."""
+        x = state["train_x"]
         os_, ls, noise = state["outputscale"], state["lengthscale"], state["noise"]
         h = os_.numel()
         # The kernel's input scale: the lengthscale, per input dimension when standardised.
         scale = ls.reshape(h, 1, 1)
         if "x_scale" in state:
             scale = scale * state["x_scale"].reshape(1, 1, -1)
-            y = (y - state["y_mean"]) / state["y_std"]
         xs = x.unsqueeze(0) / scale  # [h, N, dx]
         sq = (xs * xs).sum(-1)  # [h, N]
         d2 = (sq.unsqueeze(-1) + sq.unsqueeze(-2) - 2 * xs @ xs.mT).clamp_min_(0)
@@ -500,6 +507,50 @@ class GPTransitionLikelihood(TransitionLikelihood):
                 "the GP kernel matrix is not positive definite (duplicate samples with tiny "
                 "noise?): raise `noise` or `jitter`"
             )
+        return scale, xs, sq, K, cond, L
+
+    def _exact_factor(self, g: dict, j: int) -> torch.Tensor:
+        """The float64 factor ``L^T`` ``[h, N, N]`` of task j of group g: the stored one, or, in
+        the certified float32 mode (which stores only the float32 factor), rebuilt from the
+        task's state on first use and cached (``rebuilt_float64_factors``)."""
+        if "L_T" in g:
+            return g["L_T"][j]
+        index = g["tasks"][j]
+        factor = self._float64_factors.get(index)
+        if factor is None:
+            L = self._kernel_factor(self._states[index])[-1]
+            factor = self._float64_factors[index] = L.mT.contiguous()
+        return factor
+
+    @property
+    def rebuilt_float64_factors(self) -> list[int]:
+        """The tasks whose float64 factor the certified float32 mode has rebuilt (and now keeps,
+        ``N^2`` float64 numbers per hyperparameter set each) for transitions no float32 bound
+        certified."""
+        return sorted(self._float64_factors)
+
+    def factor_nbytes(self) -> list[int]:
+        """Bytes each task keeps for its predictive variance: Cholesky factors (float64,
+        float32, and a rebuilt float64 one), eigenpairs and the float32 bound's probes."""
+        out = [0] * self.num_tasks
+        for g in self._groups:
+            for k in ("L_T", "L32_T", "U_top", "f32_Z"):
+                if k in g:
+                    for j, index in enumerate(g["tasks"]):
+                        out[index] += g[k][j].numel() * g[k].element_size()
+        for index, factor in self._float64_factors.items():
+            out[index] += factor.numel() * factor.element_size()
+        return out
+
+    def _factorise(self, state: dict) -> dict:
+        """The per-task cache: scaled inputs, Cholesky factor of K, K^-1 Y (batch of one), and in
+        the fast mode the leading eigenpairs of K with the bounds of the rest of its spectrum."""
+        x, y = state["train_x"], state["train_y"]
+        os_, noise = state["outputscale"], state["noise"]
+        h = os_.numel()
+        if "x_scale" in state:
+            y = (y - state["y_mean"]) / state["y_std"]
+        scale, xs, sq, K, cond, L = self._kernel_factor(state)
         # alpha = K^-1 Y: one column block per hyperparameter set ([h, N, d_y] if shared by all
         # outputs, else [d_y, N, 1] with each output's own factor).
         rhs = y.unsqueeze(0) if h == 1 else y.mT.unsqueeze(-1)
@@ -536,17 +587,19 @@ class GPTransitionLikelihood(TransitionLikelihood):
         cache["w_top"] = (1.0 / lam[..., N - rank:]).unsqueeze(-2)[None]  # [1, h, 1, r]
         cache["w_mid"] = (0.5 * (w_lo + w_hi)).reshape(1, h, 1)
         cache["w_half"] = (0.5 * (w_hi - w_lo)).reshape(1, h, 1)
-        if self._config.variance_tolerance is not None:
-            cache["L_T"] = L.mT.contiguous()[None]  # for the exact recomputation
-            if self._config.factor_dtype == "float32":  # tried before it
-                self._cache_factor(cache, L, K, cond, exact=False)
+        if self._config.variance_tolerance is not None:  # the exact recomputation's factor
+            if self._config.factor_dtype == "float32":  # the float32 one tried before it
+                return self._cache_factor(cache, L, K, cond)
+            cache["L_T"] = L.mT.contiguous()[None]
         return cache
 
-    def _cache_factor(self, cache: dict, L: torch.Tensor, K: torch.Tensor, cond: torch.Tensor,
-                      exact: bool = True) -> dict:
+    def _cache_factor(self, cache: dict, L: torch.Tensor, K: torch.Tensor, cond: torch.Tensor
+                      ) -> dict:
         """Add the factor of the exact variance path to ``cache``: ``L_T`` (float64), or with
-        ``factor_dtype="float32"`` ``L32_T`` and the constants of its error bound (and ``L_T``
-        for the recomputation when certified; with ``exact=False`` the caller holds it)."""
+        ``factor_dtype="float32"`` ``L32_T`` and the constants of its error bound. Certified,
+        the float64 factor of the recomputation is not kept but rebuilt when a transition
+        needs it (``_exact_factor``); a task whose float32 bound would not certify its own
+        samples keeps ``L_T`` alone."""
         if self._config.factor_dtype == "float64":
             cache["L_T"] = L.mT.contiguous()[None]
             return cache
@@ -579,12 +632,11 @@ class GPTransitionLikelihood(TransitionLikelihood):
         eps_z = 8 * N * _EPS * (1 + trace / c)
         cache["f32_Z"] = Z[None]
         cache["f32_z_err"] = eps_z * Z.square().sum((-2, -1)).sqrt().reshape(1, h, 1)
-        if self._config.variance_tolerance is not None:
-            if not self._float32_certifies(cache, L, K, cond):  # the float64 factor alone
-                for name in [k for k in cache if k == "L32_T" or k.startswith("f32_")]:
-                    del cache[name]
-            if exact:
-                cache["L_T"] = L.mT.contiguous()[None]  # for the exact recomputation
+        if self._config.variance_tolerance is not None and not self._float32_certifies(
+                cache, L, K, cond):  # the float64 factor alone
+            for name in [k for k in cache if k == "L32_T" or k.startswith("f32_")]:
+                del cache[name]
+            cache["L_T"] = L.mT.contiguous()[None]
         return cache
 
     def _float32_certifies(self, cache: dict, L, K, cond) -> bool:
@@ -890,13 +942,14 @@ class GPTransitionLikelihood(TransitionLikelihood):
         # Exactly, in float64, task by task; one batched solve when every transition of every
         # task is left (the same numbers, without a Python loop over the tasks).
         df = self._config.df
-        if over.all():
+        if over.all() and "L_T" in g:
             exact = _gaussian_ll(res2, self._variance(g, self._quad_exact(g["L_T"], kx)), df)
             ll[over], err[over] = exact[over], 0.0
             return
         for j, rows in _rows(over):
             s = _task(g, j)
-            var = self._variance(s, self._quad_exact(s["L_T"][0], kx[j][:, rows]).unsqueeze(0))
+            L_T = self._exact_factor(g, j)
+            var = self._variance(s, self._quad_exact(L_T, kx[j][:, rows]).unsqueeze(0))
             ll[j, rows] = _gaussian_ll(res2[j: j + 1, rows], var, df)[0]
             err[j, rows] = 0.0
 
