@@ -803,15 +803,25 @@ class GPTransitionLikelihood(TransitionLikelihood):
         at N = 2000. Measured, the bound exceeds the true error 100x and more (the tests check
         that it holds). ``_w_bound`` tightens |w| with a second solve.
         """
-        v = torch.linalg.solve_triangular(g["L32_T"], kx.float(), upper=True, left=False)
+        v = _solve_float32(g["L32_T"], kx.float(), forward=True)
         q = v.double().square().sum(-1)
         if not bound:
             return q, None, v
         k_norm = torch.linalg.vector_norm(kx, dim=-1)
-        probe = torch.linalg.vector_norm(kx @ g["f32_Z"], dim=-1)
-        w = torch.minimum(g["f32_w_max"],
-                          torch.addcmul(probe, k_norm, g["f32_z_err"]) / _PROBE_SCALE)
+        w = GPTransitionLikelihood._probe_w(g, kx, k_norm, range(kx.shape[0]))
         return q, GPTransitionLikelihood._f32_half(g, q, k_norm, w), v
+
+    @staticmethod
+    def _probe_w(g: dict, kx: torch.Tensor, k_norm: torch.Tensor, tasks) -> torch.Tensor:
+        """w >= |K^-1 k| ``[g, h, M]`` for each transition: from the probes (``_quad_float32``)
+        for the ``tasks`` (indices in the group), task by task, so that a task's bound is the
+        same whichever others are computed with it; ``f32_w_max`` for the other tasks."""
+        w = g["f32_w_max"].expand(k_norm.shape).clone()
+        for j in tasks:
+            probe = torch.linalg.vector_norm(kx[j] @ g["f32_Z"][j], dim=-1)
+            w[j] = torch.minimum(g["f32_w_max"][j], torch.addcmul(
+                probe, k_norm[j], g["f32_z_err"][j]) / _PROBE_SCALE)
+        return w
 
     @staticmethod
     def _f32_half(g: dict, q: torch.Tensor, k_norm: torch.Tensor, w: torch.Tensor
@@ -881,12 +891,15 @@ class GPTransitionLikelihood(TransitionLikelihood):
                 v32, need = None, bound or tolerance is not None
                 if "U_top" in g:
                     quad, half = self._quad_low_rank(g, kx)
-                else:
+                elif bound or not need:
                     quad, half, v32 = self._quad_float32(g, kx, bound=need)
-                if need:
-                    ll, err = self._ll_bound(g, res2, quad, half)
-                else:
+                else:  # certified, unreported: the probes only where they are needed
+                    quad, _, v32 = self._quad_float32(g, kx, bound=False)
+                    ll, err = self._float32_staged(g, kx, res2, quad)
+                if not need:
                     ll = _gaussian_ll(res2, self._variance(g, quad), df)
+                elif err is None:
+                    ll, err = self._ll_bound(g, res2, quad, half)
                 if tolerance is not None:
                     over = err > tolerance
                     if over.any():
@@ -901,6 +914,21 @@ class GPTransitionLikelihood(TransitionLikelihood):
                 return ll.mT, bound_out
             ll_out[:, g["index"]] = ll.mT
         return ll_out, bound_out
+
+    def _float32_staged(self, g: dict, kx, res2, quad) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log-likelihoods and error bounds ``[g, M]`` of the float32 factor's first bound,
+        taking |K^-1 k| at its largest value (``f32_w_max``, no probes) for every task whose
+        transitions that already certifies, and the probes' bound for the others: the same
+        transitions are certified as with the probes everywhere (their bound is the smaller),
+        and a task whose transitions are all far within the tolerance (one output, B = 1)
+        skips reading its probes."""
+        k_norm = torch.linalg.vector_norm(kx, dim=-1)
+        ll, err = self._ll_bound(g, res2, quad, self._f32_half(g, quad, k_norm, g["f32_w_max"]))
+        over = (err > self._config.variance_tolerance).any(-1)
+        if over.any():
+            w = self._probe_w(g, kx, k_norm, over.nonzero().flatten().tolist())
+            err = self._ll_bound(g, res2, quad, self._f32_half(g, quad, k_norm, w))[1]
+        return ll, err
 
     def _ll_bound(self, g: dict, res2, quad, half) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-likelihoods and their error bounds ``[g, M]`` from quad and its error bound."""
@@ -957,13 +985,21 @@ class GPTransitionLikelihood(TransitionLikelihood):
         """The second float32 bound (``_w_bound``) of task j's transitions ``rows`` (q, v, kx,
         r2 theirs); those it certifies leave ``over``."""
         k_norm = torch.linalg.vector_norm(kx, dim=-1)
-        w = torch.linalg.solve_triangular(s["L32_T"].mT, v, upper=False, left=False)
+        w = _solve_float32(s["L32_T"], v, forward=False)
         half = self._f32_half(s, q, k_norm, self._w_bound(s, k_norm, w))
         ll_, err_ = self._ll_bound(s, r2, q, half)
         ok = err_[0] <= self._config.variance_tolerance
         done = rows[ok]
         ll[j, done], err[j, done] = ll_[0, ok], err_[0, ok]
         over[j, done] = False
+
+
+def _solve_float32(L32_T: torch.Tensor, b: torch.Tensor, forward: bool) -> torch.Tensor:
+    """L32^-1 b_i (``forward``) or L32^-T b_i of each row b_i of ``b`` ``[..., M, N]``, as rows:
+    solved with the rows as column right-hand sides, which the float32 BLAS does faster than
+    the row form (2x at M = 3, 1.2x at M = 16 with N = 2000; the same at M = 1)."""
+    A = L32_T.mT if forward else L32_T  # L32 (lower), or L32^T (upper)
+    return torch.linalg.solve_triangular(A, b.mT, upper=not forward, left=True).mT
 
 
 def _task(g: dict, j: int) -> dict:
