@@ -397,6 +397,11 @@ def test_float32_factor_keeps_half_the_memory_and_rebuilds_the_float64_factor():
                          None, None, out, err)
     assert certified.rebuilt_float64_factors == list(range(n)) and (err == 0).all()
     torch.testing.assert_close(out.mT, ref, rtol=0, atol=1e-9)
+    # One transition at a time (the probes read only for tasks the largest |K^-1 k| leaves
+    # over): the transitions certified, and the numbers, of the probes everywhere.
+    for i in range(0, 200, 7):
+        one = certified.log_likelihood_and_error_bound_xy(x[i: i + 1], y[i: i + 1])[0]
+        assert torch.equal(certified.log_likelihood_xy(x[i: i + 1], y[i: i + 1]), one)
     # A second call uses the kept factors: the same numbers.
     assert torch.equal(certified.log_likelihood_and_error_bound_xy(x, y)[0], ll)
     # What a checkpoint holds is unchanged, and rebuilds the same module.

@@ -84,6 +84,10 @@ _U32 = 2.0**-24  # the unit roundoff of float32
 # Random probes per task that bound |K^-1 k| (`_quad_float32`): more probes, a tighter bound and
 # N * FLOAT32_PROBES more float64 numbers to read per step.
 FLOAT32_PROBES = 64
+# Certified and unreported, the float32 bound of up to this many transitions per call first tries
+# the largest |K^-1 k| and reads the probes only for the tasks it leaves over (`_float32_staged`);
+# with more, most tasks need the probes anyway.
+_STAGED_ROWS = 4
 # Certified, a task keeps the float32 factor if its first bound certifies at least half of this
 # many of its own samples (`_float32_certifies`).
 AUTO_FLOAT32_SAMPLES = 64
@@ -891,7 +895,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
                 v32, need = None, bound or tolerance is not None
                 if "U_top" in g:
                     quad, half = self._quad_low_rank(g, kx)
-                elif bound or not need:
+                elif bound or not need or kx.shape[-2] > _STAGED_ROWS:
                     quad, half, v32 = self._quad_float32(g, kx, bound=need)
                 else:  # certified, unreported: the probes only where they are needed
                     quad, _, v32 = self._quad_float32(g, kx, bound=False)
