@@ -727,8 +727,13 @@ class GPTransitionLikelihood(TransitionLikelihood):
     def _kernel(g: dict, x: torch.Tensor) -> torch.Tensor:
         """k(x, X_j) for every task of the group: ``[g, h, M, N]``."""
         xs = x / g["lengthscale"]  # [g, h, M, dx]
-        d2 = ((xs * xs).sum(-1, keepdim=True) + g["sq"] - 2 * xs @ g["xs"].mT).clamp_min_(0)
-        return g["outputscale"].unsqueeze(-1) * torch.exp(-0.5 * d2)
+        if x.requires_grad:  # the out-of-place form, for autograd
+            d2 = ((xs * xs).sum(-1, keepdim=True) + g["sq"] - 2 * xs @ g["xs"].mT).clamp_min_(0)
+            return g["outputscale"].unsqueeze(-1) * torch.exp(-0.5 * d2)
+        # The same operations in the same order, in place: two [g, h, M, N] buffers, not six.
+        cross = torch.matmul(xs, g["xs"].mT).mul_(2)
+        d2 = ((xs * xs).sum(-1, keepdim=True) + g["sq"]).sub_(cross).clamp_min_(0)
+        return d2.mul_(-0.5).exp_().mul_(g["outputscale"].unsqueeze(-1))
 
     @staticmethod
     def _mean(g: dict, kx: torch.Tensor) -> torch.Tensor:
@@ -748,7 +753,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
         """k^T K^-1 k, ``[..., h, M]``."""
         # Row form of L^-1 k: solves V L^T = kx (~5x faster than the column form on CPU).
         v = torch.linalg.solve_triangular(L_T, kx, upper=True, left=False)
-        return (v * v).sum(-1)
+        return (v * v).sum(-1) if v.requires_grad else v.mul_(v).sum(-1)
 
     @staticmethod
     def _quad_low_rank(g: dict, kx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
