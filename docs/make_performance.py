@@ -413,6 +413,38 @@ def reuse_compaction(d: dict | None) -> list[str]:
     return lines + [""]
 
 
+MAIN_JOB_TARGET = 4.0
+
+
+def main_job(d: dict | None) -> list[str]:
+    """``recipes/reuse.py`` from this tree against the harness of a baseline commit."""
+    if d is None:
+        return []
+    lines = ["## Main job: `recipes/reuse.py` against the harness before compaction", ""] + \
+        _header(d) + ([d["note"], ""] if d.get("note") else []) + [
+        f"Each domain's `recipes/reuse.py --no-plots --threads 1` (10 trials of K = 10 episodes, "
+        f"the committed `zoo/` library) as a subprocess from this tree and from commit "
+        f"`{d['baseline_commit'][:7]}` (the harness before finished runs left the batch: "
+        f"full-batch `Collector` episodes), {d['rows'][0]['repeats']} runs of each, "
+        "interleaved; medians. `harness` is the sum of results.json's `stage_seconds` (the "
+        "oracle's evaluation, BPR's performance model and every method's episodes), `recipe` "
+        "its `wall_seconds` (loading too), `process` the subprocess's wall time (Python's "
+        "start and imports too). `same results`: every method's numbers in the two "
+        "results.json files are equal (timings and step counts aside).", "",
+        "| domain | harness s, baseline | this tree | x | target | recipe x | process x "
+        "| executed = recorded steps | same results |",
+        "|---|---|---|---|---|---|---|---|---|"]
+    for r in d["rows"]:
+        steps = all(s["executed_steps"] == s["recorded_steps"] for s in r["steps_tree"].values())
+        met = "met" if r["x_harness_s"] >= MAIN_JOB_TARGET else "missed"
+        lines.append(
+            f"| {r['domain']} | {r['harness_s_baseline']:.2f} | {r['harness_s_tree']:.2f} | "
+            f"{r['x_harness_s']:.2f} | {MAIN_JOB_TARGET:g} {met} | {r['x_wall_s']:.2f} | "
+            f"{r['x_process_s']:.2f} | {'yes' if steps else 'no'} | "
+            f"{'yes' if r['same_results'] else 'no'} |")
+    return lines + [""]
+
+
 def scale_out_table(d: dict | None) -> list[str]:
     """The scale-out benchmark's rows: in-process against Ray, cold and warm."""
     if d is None:
@@ -459,6 +491,7 @@ def page() -> str:
         lines += belief_update(name, _load(name))
     lines += gp_float32(_load("gp_float32"))
     lines += reuse_loop(_load("reuse_loop"))
+    lines += main_job(_load("main_job"))
     lines += reuse_compaction(_load("reuse_compaction"))
     lines += scale_out(_load("scale_out"))
     for name in TD3_FILES:

@@ -137,6 +137,38 @@ def test_reuse_compaction_quick(tmp_path):
 
 
 @pytest.mark.slow
+def test_main_job_quick_against_this_commit(tmp_path):
+    import shutil
+    import subprocess
+
+    root = BENCH.parent
+    if shutil.which("git") is None or subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True).returncode:
+        pytest.skip("not a git checkout")
+    out = tmp_path / "main_job.json"
+    bench = load("main_job")
+    result = bench.main(["--quick", "--domains", "nav2d", "--baseline", "HEAD", "--out", str(out)])
+    (row,) = json.loads(out.read_text())["rows"]
+    assert result["rows"][0] == row and row["domain"] == "nav2d"
+    assert row["same_results"] and row["harness_s_baseline"] > 0 and row["x_harness_s"] > 0
+    for steps in row["steps_tree"].values():
+        assert steps["executed_steps"] == steps["recorded_steps"]
+
+
+def test_main_job_same_numbers_sees_a_changed_number():
+    bench = load("main_job")
+    a = {"methods": {"ours": {"mean_return": -1.0, "seconds": 2.0, "executed_steps": 5},
+                     "bpr": {"mean_return": -3.0}}}
+    b = {"methods": {"ours": {"mean_return": -1.0, "seconds": 9.0, "executed_steps": 7,
+                              "only_here": 1}, "bpr": {"mean_return": -3.0}}}
+    assert bench.same_numbers(a, b)
+    b["methods"]["bpr"]["mean_return"] = -3.0000001
+    assert not bench.same_numbers(a, b)
+    del b["methods"]["bpr"]
+    assert not bench.same_numbers(a, b)
+
+
+@pytest.mark.slow
 def test_scale_out_quick(tmp_path):
     pytest.importorskip("ray", reason='the ray extra is not installed (pip install -e ".[ray]")')
     out = tmp_path / "scale_out.json"
