@@ -683,8 +683,8 @@ def _learn(
         num_updates, config.batch_size
     )
     totals: dict[str, list[torch.Tensor]] = {}
-    for i in range(num_updates):
-        out = agent.update(samples[i], run_state["updates"])
+    for step_batch in samples.unbind(0):  # views, and cheaper than indexing step by step
+        out = agent.update(step_batch, run_state["updates"])
         run_state["updates"] += 1
         for k, v in out.items():
             totals.setdefault(k, []).append(v)

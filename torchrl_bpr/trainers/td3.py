@@ -251,6 +251,10 @@ def _torchrl_update(loss, optim_actor, optim_critic, target_updater, delay: int,
     return out
 
 
+# In-place versions of the activations whose backward reads only their output.
+_INPLACE_ACTIVATIONS = {torch.nn.ReLU: torch.relu_, torch.nn.Tanh: torch.tanh_}
+
+
 def _linear_layers(params, prefix: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """``[(weight, bias)]`` of an MLP's linear layers, in order, from flat parameter keys
     ``<prefix><i>.weight`` / ``<prefix><i>.bias``."""
@@ -292,11 +296,21 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
                   (lambda d: torch.nn.functional.smooth_l1_loss(d, torch.zeros_like(d),
                                                                 reduction="none")))
 
+    # The hidden activations run in place on the fresh matmul outputs (whose backward does not
+    # read them): one allocation less per layer, same values and gradients.
+    act_ = _INPLACE_ACTIVATIONS.get(type(activation), activation)
+    critic_params = [p for g in optim_critic.param_groups for p in g["params"]]
+    actor_params = [p for g in optim_actor.param_groups for p in g["params"]]
+
+    def zero_grad(params):  # optimizer.zero_grad(set_to_none=True), without its overhead
+        for p in params:
+            p.grad = None
+
     def mlp(layers, x):
         for i, (w, b) in enumerate(layers):
             x = torch.addmm(b, x, w.t())
             if i < len(layers) - 1:
-                x = activation(x)
+                x = act_(x)
         return x
 
     def policy(layers, obs):
@@ -310,7 +324,7 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
             x = torch.baddbmm(b.unsqueeze(-2), x.expand(w.shape[0], *x.shape[-2:]),
                               w.transpose(-1, -2))
             if i < len(layers) - 1:
-                x = activation(x)
+                x = act_(x)
         return x
 
     def update(batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
@@ -319,18 +333,18 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
         with torch.no_grad():
             next_obs = batch["next", "observation"]
             next_act = (policy(target_actor, next_obs) + noise).clamp(min_action, max_action)
-            next_q = critics(target_critic, next_obs, next_act).min(0)[0]  # [B, 1]
+            next_q = critics(target_critic, next_obs, next_act).amin(0)  # [B, 1]
             target = batch["next", "reward"] + gamma * (
                 ~batch["next", "terminated"]).to(next_q.dtype) * next_q
         loss_q = regression(critics(critic, obs, act) - target).sum(0).mean()
-        optim_critic.zero_grad(set_to_none=True)
+        zero_grad(critic_params)
         loss_q.backward()
         optim_critic.step()
         out = {"loss_qvalue": loss_q.detach()}
         if index % delay == 0:
             q1 = critics(critic_1, obs, policy(actor, obs), detach=True)[0]  # Q1 alone
             loss_pi = -q1.mean()
-            optim_actor.zero_grad(set_to_none=True)
+            zero_grad(actor_params)
             loss_pi.backward()
             optim_actor.step()
             with torch.no_grad():
