@@ -553,3 +553,59 @@ def test_plain_td3_update_is_torchrls_update(loss_function):
                                rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="TD3Config.update is one of"):
         TD3Config(update="fast")
+
+
+def test_loop_summed_episode_returns_are_reward_sums():
+    """Without a ``RewardSum`` on the training env, the loop's episode returns are the ones the
+    transform reports (episodes spanning collector batches included)."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.transforms import RewardSum
+
+    from torchrl_bpr.trainers._common import _EpisodeReturns, _sums_own_returns
+
+    env = GymEnv("Pendulum-v1")
+    assert _sums_own_returns(env)
+    env = env.append_transform(RewardSum())
+    env.set_seed(0)
+    collector = Collector(env, None, frames_per_batch=150, total_frames=900)
+    tracker, n_episodes = _EpisodeReturns(), 0
+    try:
+        for batch in collector:
+            done = batch["next", "done"].squeeze(-1)
+            ended = tracker(batch["next", "reward"], done)
+            if done.any():
+                expected = batch["next", "episode_reward"][done].reshape(-1)
+                assert torch.equal(ended, expected)
+                n_episodes += expected.numel()
+            else:
+                assert ended is None
+    finally:
+        collector.shutdown()
+    assert n_episodes == 4  # 200-step episodes over 150-frame batches
+
+
+def test_gaussian_exploration_is_additive_gaussian_module():
+    """The trainers' exploration module draws and projects as ``AdditiveGaussianModule`` does."""
+    from torchrl.data import Bounded
+    from torchrl.modules import AdditiveGaussianModule
+
+    from torchrl_bpr.trainers._common import GaussianExploration
+
+    spec = Bounded(low=-torch.tensor([2.0, 1.0]), high=torch.tensor([2.0, 1.0]), shape=(2,))
+    kwargs = dict(spec=spec, sigma_init=1.0, sigma_end=0.5, annealing_num_steps=10, std=0.7)
+    ours, torchrl = GaussianExploration(**kwargs), AdditiveGaussianModule(**kwargs)
+    assert ours.state_dict().keys() == torchrl.state_dict().keys()
+    for frames in (1, 3, 20):
+        ours.step(frames)
+        torchrl.step(frames)
+        assert torch.equal(ours.sigma, torchrl.sigma)
+        action = torch.rand(16, 2) * 4 - 2
+        out = {}
+        for name, module in (("ours", ours), ("torchrl", torchrl)):
+            torch.manual_seed(frames)
+            out[name] = module(TensorDict(action=action.clone(), batch_size=[16]))["action"]
+        assert torch.equal(out["ours"], out["torchrl"])
+        assert spec.is_in(out["ours"])
+    constant = GaussianExploration(spec=spec, sigma_init=1.0, sigma_end=1.0)
+    constant.step(1000)
+    assert constant.sigma == 1.0

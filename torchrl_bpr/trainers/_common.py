@@ -75,6 +75,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import tensordict
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -244,9 +245,43 @@ def action_half_range(action_spec: Bounded) -> float | torch.Tensor:
     return float(half.flatten()[0]) if bool((half == half.flatten()[0]).all()) else half
 
 
+class GaussianExploration(AdditiveGaussianModule):
+    """:class:`~torchrl.modules.AdditiveGaussianModule` with a cheaper step for a ``Bounded``
+    action spec: the same noise draw, and the noisy action clamped into the bounds (what
+    ``spec.project`` does, without its bounds test first). ``step(frames)`` with a constant sigma
+    (``sigma_init == sigma_end``) applies its idempotent update once instead of ``frames`` times.
+    Same buffers and state dict as the parent, so checkpoints are interchangeable.
+    """
+
+    def _add_noise(self, action: torch.Tensor) -> torch.Tensor:
+        spec = None if self._spec is None else self._spec[self.action_key]
+        if not isinstance(spec, Bounded):
+            return super()._add_noise(action)
+        mean = self.mean.expand(action.shape)
+        std = self.std.expand(action.shape)
+        if not mean.dtype.is_floating_point:
+            mean = mean.to(torch.get_default_dtype())
+        if not std.dtype.is_floating_point:
+            std = std.to(torch.get_default_dtype())
+        noise = torch.normal(mean=mean, std=std)
+        if noise.device != action.device:
+            noise = noise.to(action.device)
+        action = action + noise * self.sigma
+        low, high = spec.space.low, spec.space.high
+        if low.device != action.device:
+            low, high = low.to(action.device), high.to(action.device)
+        return torch.clamp(action, low.expand_as(action), high.expand_as(action))
+
+    def step(self, frames: int = 1) -> None:
+        if frames > 1 and bool(self.sigma_init == self.sigma_end):
+            # sigma <- max(sigma_end, sigma - 0) is idempotent: once is the same as `frames` times
+            frames = 1
+        super().step(frames)
+
+
 def gaussian_exploration(action_spec: Bounded, sigma: float) -> AdditiveGaussianModule:
     """Constant additive Gaussian noise of std ``sigma * half-range``, projected into the bounds."""
-    return AdditiveGaussianModule(
+    return GaussianExploration(
         spec=action_spec,
         sigma_init=1.0,
         sigma_end=1.0,  # constant noise, as in TD3
@@ -490,11 +525,41 @@ def _prune_checkpoints(ckpt_dir: Path, keep: Path) -> None:
 
 def _make_train_env(make_env: Callable[[], EnvBase], seed: int) -> EnvBase:
     env = make_env()
-    if _EPISODE_REWARD not in env.observation_spec.keys():
+    if _EPISODE_REWARD not in env.observation_spec.keys() and not _sums_own_returns(env):
         # RewardSum only feeds the training-return log; it is not stored in the replay buffer.
         env = env.append_transform(RewardSum())  # a TransformedEnv gets it appended: no nesting
     env.set_seed(seed)
     return env
+
+
+def _sums_own_returns(env: EnvBase) -> bool:
+    """Whether the loop sums the training-episode returns itself (:class:`_EpisodeReturns`)
+    instead of a :class:`~torchrl.envs.transforms.RewardSum` on the env: a single unbatched env
+    with one scalar reward, the case where the transform is only per-step overhead."""
+    return (env.batch_size == torch.Size([]) and list(env.reward_keys) == ["reward"]
+            and env.reward_spec.shape == torch.Size([1]) and "done" in env.done_keys)
+
+
+class _EpisodeReturns:
+    """The training-episode returns that :class:`~torchrl.envs.transforms.RewardSum` reports at
+    each ``done`` step of an unbatched env, from the rewards of consecutive collector batches:
+    the same sequential sum in the reward's dtype, restarted after each ``done``."""
+
+    def __init__(self) -> None:
+        self._carry: np.ndarray | None = None  # the open episode's partial sum
+
+    def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor | None:
+        """The returns of the episodes that end in this batch, or ``None`` if none does."""
+        r = reward.reshape(-1).cpu().numpy()
+        carry = r.dtype.type(0) if self._carry is None else self._carry
+        returns, start = [], 0
+        for end in np.flatnonzero(done.reshape(-1).cpu().numpy()):
+            returns.append(np.add.accumulate(np.concatenate(([carry], r[start:end + 1])))[-1])
+            carry, start = r.dtype.type(0), end + 1
+        if start < r.size:
+            carry = np.add.accumulate(np.concatenate(([carry], r[start:])))[-1]
+        self._carry = carry
+        return torch.from_numpy(np.asarray(returns, dtype=r.dtype)) if returns else None
 
 
 def _collector(
@@ -607,6 +672,7 @@ def run_off_policy(
                 total_frames=seg_end - start,
                 init_random_frames=max(0, config.init_random_frames - start),
             )
+            episode_returns = _EpisodeReturns()  # a segment starts with a reset
             t_prev = time.perf_counter()
             try:
                 for batch in collector:
@@ -617,10 +683,15 @@ def run_off_policy(
                     agent.exploration_step(n)
                     scalars = {f"train/{k}": v for k, v in losses.items()}
                     done = batch["next", "done"].squeeze(-1)
-                    if done.any():
-                        scalars["train/episode_return"] = float(
-                            batch["next", _EPISODE_REWARD][done].mean()
-                        )
+                    if _EPISODE_REWARD in batch["next"].keys():
+                        if done.any():
+                            scalars["train/episode_return"] = float(
+                                batch["next", _EPISODE_REWARD][done].mean()
+                            )
+                    else:
+                        ended = episode_returns(batch["next", "reward"], done)
+                        if ended is not None:
+                            scalars["train/episode_return"] = float(ended.mean())
                     now = time.perf_counter()
                     scalars["train/fps"] = n / max(now - t_prev, 1e-9)  # collection + updates
                     t_prev = now
