@@ -609,3 +609,26 @@ def test_gaussian_exploration_is_additive_gaussian_module():
     constant = GaussianExploration(spec=spec, sigma_init=1.0, sigma_end=1.0)
     constant.step(1000)
     assert constant.sigma == 1.0
+
+
+def test_td3_exploration_policy_is_actor_then_noise():
+    """The TD3 collector policy acts as ``TensorDictSequential(actor, noise)``: noisy and
+    projected when exploring, the actor's action when deterministic."""
+    from tensordict.nn import TensorDictSequential
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    from torchrl_bpr.trainers.td3 import _NoisyActor, make_td3_agent
+
+    torch.manual_seed(0)
+    agent = make_td3_agent(lambda: GymEnv("Pendulum-v1"), TD3Config(num_cells=(16, 16)))
+    assert isinstance(agent.exploration_policy, _NoisyActor)
+    reference = TensorDictSequential(agent.policy, agent.components["exploration"])
+    obs = torch.randn(32, 3) * 3
+    for kind in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+        out = {}
+        for name, module in (("ours", agent.exploration_policy), ("reference", reference)):
+            torch.manual_seed(1)
+            with torch.no_grad(), set_exploration_type(kind):
+                out[name] = module(TensorDict(observation=obs, batch_size=[32]))["action"]
+        assert torch.equal(out["ours"], out["reference"])
+        assert out["ours"].abs().max() <= 2.0

@@ -28,14 +28,15 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import Bounded
-from torchrl.envs import EnvBase
-from torchrl.modules import MLP, ValueOperator
+from torchrl.envs import EnvBase, ExplorationType
+from torchrl.envs.utils import exploration_type
+from torchrl.modules import MLP, AdditiveGaussianModule, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
 from torchrl.record.loggers import Logger
 
-from torchrl_bpr.policies import _ACTIVATIONS, make_policy
+from torchrl_bpr.policies import _ACTIVATIONS, _action_function, make_policy
 from torchrl_bpr.trainers._common import (
     OffPolicyAgent,
     OffPolicyConfig,
@@ -206,7 +207,7 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
     optim_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), **adam)
     optim_critic = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), **adam)
     noise = gaussian_exploration(action_spec, config.exploration_sigma)
-    exploration_policy = TensorDictSequential(actor, noise)
+    exploration_policy = _exploration_policy(actor, noise)
 
     if config.update == "plain":
         update = plain_td3_update(loss, optim_actor, optim_critic, config,
@@ -230,6 +231,37 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
             "exploration": noise,
         },
     )
+
+
+class _NoisyActor(TensorDictModuleBase):
+    """``TensorDictSequential(actor, noise)`` as one module call: the actor's own ops on the
+    observation (:func:`torchrl_bpr.policies._action_function`), then ``noise``'s draw and
+    projection when the exploration type is random, as ``AdditiveGaussianModule.forward``
+    decides. Writes only ``"action"`` (not the actor's intermediate ``"param"``)."""
+
+    def __init__(self, actor: TensorDictModuleBase, noise: AdditiveGaussianModule,
+                 act: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = ["observation"], [noise.action_key]
+        self.actor, self.noise = actor, noise
+        self._act = act
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = self._act(tensordict.get("observation"))
+        if exploration_type() in (ExplorationType.RANDOM, None):
+            action = self.noise._add_noise(action)
+        tensordict.set(self.noise.action_key, action)
+        return tensordict
+
+
+def _exploration_policy(actor: TensorDictModuleBase,
+                        noise: AdditiveGaussianModule) -> TensorDictModuleBase:
+    """The collector's policy: ``actor`` then ``noise``, in one module when the actor is a
+    ``make_policy`` deterministic actor (fewer tensordict dispatches per frame)."""
+    act = _action_function(actor)
+    if act is None or noise.action_key != "action":
+        return TensorDictSequential(actor, noise)
+    return _NoisyActor(actor, noise, act)
 
 
 def _torchrl_update(loss, optim_actor, optim_critic, target_updater, delay: int,
