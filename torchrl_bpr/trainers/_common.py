@@ -579,6 +579,9 @@ def _collector(
         init_random_frames=init_random_frames,
         exploration_type=ExplorationType.RANDOM,
         auto_register_policy_transforms=False,
+        # No ("collector", "traj_ids"): the buffer keeps only TRANSITION_KEYS, and the per-step
+        # bookkeeping was about a fifth of a Pendulum frame's collection time.
+        track_traj_ids=False,
     )
 
 
