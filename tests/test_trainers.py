@@ -632,3 +632,40 @@ def test_td3_exploration_policy_is_actor_then_noise():
                 out[name] = module(TensorDict(observation=obs, batch_size=[32]))["action"]
         assert torch.equal(out["ours"], out["reference"])
         assert out["ours"].abs().max() <= 2.0
+
+
+def test_plain_td3_update_fused_adam_step_is_adams():
+    """With ``fused_adam=True`` the plain update steps Adam through ``torch._fused_adam_``
+    directly: the same parameters and optimiser state, bit for bit, as ``Adam.step``."""
+    from torchrl_bpr.trainers.td3 import make_td3_agent
+
+    agents = {}
+    for name in ("direct", "adam_step"):
+        torch.manual_seed(3)
+        agents[name] = make_td3_agent(lambda: GymEnv("Pendulum-v1"),
+                                      TD3Config(num_cells=(16, 16), update="plain"))
+    for opt in ("optimizer_actor", "optimizer_critic"):  # a step hook forces Adam.step
+        agents["adam_step"].components[opt].register_step_pre_hook(lambda *a: None)
+    for agent in agents.values():
+        torch.manual_seed(11)
+        for i in range(6):
+            agent.update(_td3_batch(seed=i), i)
+
+    def same(a, b, where):
+        if isinstance(a, dict):
+            assert a.keys() == b.keys(), where
+            for k in a:
+                same(a[k], b[k], (*where, k))
+        elif isinstance(a, torch.Tensor):
+            assert torch.equal(a, b), where
+        else:
+            assert a == b, where
+
+    for comp in ("loss_module", "optimizer_actor", "optimizer_critic"):
+        same(*(agents[n].components[comp].state_dict() for n in agents), (comp,))
+    # the direct path really ran: Adam.step was called for the first (state-creating) step only
+    calls = []
+    optim = agents["direct"].components["optimizer_critic"]
+    optim.step = lambda *a, _step=optim.step: calls.append(1) or _step(*a)
+    agents["direct"].update(_td3_batch(seed=7), 7)
+    assert calls == []
