@@ -553,3 +553,120 @@ def test_plain_td3_update_is_torchrls_update(loss_function):
                                rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="TD3Config.update is one of"):
         TD3Config(update="fast")
+
+
+def test_loop_summed_episode_returns_are_reward_sums():
+    """Without a ``RewardSum`` on the training env, the loop's episode returns are the ones the
+    transform reports (episodes spanning collector batches included)."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.transforms import RewardSum
+
+    from torchrl_bpr.trainers._common import _EpisodeReturns, _sums_own_returns
+
+    env = GymEnv("Pendulum-v1")
+    assert _sums_own_returns(env)
+    env = env.append_transform(RewardSum())
+    env.set_seed(0)
+    collector = Collector(env, None, frames_per_batch=150, total_frames=900)
+    tracker, n_episodes = _EpisodeReturns(), 0
+    try:
+        for batch in collector:
+            done = batch["next", "done"].squeeze(-1)
+            ended = tracker(batch["next", "reward"], done)
+            if done.any():
+                expected = batch["next", "episode_reward"][done].reshape(-1)
+                assert torch.equal(ended, expected)
+                n_episodes += expected.numel()
+            else:
+                assert ended is None
+    finally:
+        collector.shutdown()
+    assert n_episodes == 4  # 200-step episodes over 150-frame batches
+
+
+def test_gaussian_exploration_is_additive_gaussian_module():
+    """The trainers' exploration module draws and projects as ``AdditiveGaussianModule`` does."""
+    from torchrl.data import Bounded
+    from torchrl.modules import AdditiveGaussianModule
+
+    from torchrl_bpr.trainers._common import GaussianExploration
+
+    spec = Bounded(low=-torch.tensor([2.0, 1.0]), high=torch.tensor([2.0, 1.0]), shape=(2,))
+    kwargs = dict(spec=spec, sigma_init=1.0, sigma_end=0.5, annealing_num_steps=10, std=0.7)
+    ours, torchrl = GaussianExploration(**kwargs), AdditiveGaussianModule(**kwargs)
+    assert ours.state_dict().keys() == torchrl.state_dict().keys()
+    for frames in (1, 3, 20):
+        ours.step(frames)
+        torchrl.step(frames)
+        assert torch.equal(ours.sigma, torchrl.sigma)
+        action = torch.rand(16, 2) * 4 - 2
+        out = {}
+        for name, module in (("ours", ours), ("torchrl", torchrl)):
+            torch.manual_seed(frames)
+            out[name] = module(TensorDict(action=action.clone(), batch_size=[16]))["action"]
+        assert torch.equal(out["ours"], out["torchrl"])
+        assert spec.is_in(out["ours"])
+    constant = GaussianExploration(spec=spec, sigma_init=1.0, sigma_end=1.0)
+    constant.step(1000)
+    assert constant.sigma == 1.0
+
+
+def test_td3_exploration_policy_is_actor_then_noise():
+    """The TD3 collector policy acts as ``TensorDictSequential(actor, noise)``: noisy and
+    projected when exploring, the actor's action when deterministic."""
+    from tensordict.nn import TensorDictSequential
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    from torchrl_bpr.trainers.td3 import _NoisyActor, make_td3_agent
+
+    torch.manual_seed(0)
+    agent = make_td3_agent(lambda: GymEnv("Pendulum-v1"), TD3Config(num_cells=(16, 16)))
+    assert isinstance(agent.exploration_policy, _NoisyActor)
+    reference = TensorDictSequential(agent.policy, agent.components["exploration"])
+    obs = torch.randn(32, 3) * 3
+    for kind in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+        out = {}
+        for name, module in (("ours", agent.exploration_policy), ("reference", reference)):
+            torch.manual_seed(1)
+            with torch.no_grad(), set_exploration_type(kind):
+                out[name] = module(TensorDict(observation=obs, batch_size=[32]))["action"]
+        assert torch.equal(out["ours"], out["reference"])
+        assert out["ours"].abs().max() <= 2.0
+
+
+def test_plain_td3_update_fused_adam_step_is_adams():
+    """With ``fused_adam=True`` the plain update steps Adam through ``torch._fused_adam_``
+    directly: the same parameters and optimiser state, bit for bit, as ``Adam.step``."""
+    from torchrl_bpr.trainers.td3 import make_td3_agent
+
+    agents = {}
+    for name in ("direct", "adam_step"):
+        torch.manual_seed(3)
+        agents[name] = make_td3_agent(lambda: GymEnv("Pendulum-v1"),
+                                      TD3Config(num_cells=(16, 16), update="plain"))
+    for opt in ("optimizer_actor", "optimizer_critic"):  # a step hook forces Adam.step
+        agents["adam_step"].components[opt].register_step_pre_hook(lambda *a: None)
+    for agent in agents.values():
+        torch.manual_seed(11)
+        for i in range(6):
+            agent.update(_td3_batch(seed=i), i)
+
+    def same(a, b, where):
+        if isinstance(a, dict):
+            assert a.keys() == b.keys(), where
+            for k in a:
+                same(a[k], b[k], (*where, k))
+        elif isinstance(a, torch.Tensor):
+            assert torch.equal(a, b), where
+        else:
+            assert a == b, where
+
+    for comp in ("loss_module", "optimizer_actor", "optimizer_critic"):
+        same(*(agents[n].components[comp].state_dict() for n in agents), (comp,))
+    # the direct path really ran: Adam.step was called for the first (state-creating) step only
+    calls = []
+    for name in ("optimizer_critic", "optimizer_actor"):
+        optim = agents["direct"].components[name]
+        optim.step = lambda *a, _step=optim.step, _name=name: calls.append(_name) or _step(*a)
+    agents["direct"].update(_td3_batch(seed=6), 6)  # a critic and an actor step
+    assert calls == []

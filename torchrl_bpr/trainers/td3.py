@@ -28,14 +28,15 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import Bounded
-from torchrl.envs import EnvBase
-from torchrl.modules import MLP, ValueOperator
+from torchrl.envs import EnvBase, ExplorationType
+from torchrl.envs.utils import exploration_type
+from torchrl.modules import MLP, AdditiveGaussianModule, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
 from torchrl.record.loggers import Logger
 
-from torchrl_bpr.policies import _ACTIVATIONS, make_policy
+from torchrl_bpr.policies import _ACTIVATIONS, _action_function, make_policy
 from torchrl_bpr.trainers._common import (
     OffPolicyAgent,
     OffPolicyConfig,
@@ -61,9 +62,11 @@ class TD3Config(OffPolicyConfig):
         update: ``"torchrl"``: each gradient step through :class:`~torchrl.objectives.TD3Loss`'s
             ``value_loss`` / ``actor_loss`` and :class:`~torchrl.objectives.SoftUpdate`;
             ``"plain"``: the same step on the same parameter tensors in plain torch (both
-            critics as one batched matmul per layer, the actor loss through Q1 alone, Polyak
-            by ``torch._foreach_lerp_``), with the loss module, optimisers and checkpoints
-            unchanged. Same math and random draws; fewer TensorDict operations per step.
+            critics as one batched matmul per layer, in-place hidden activations, the actor
+            loss through Q1 alone, Polyak by ``torch._foreach_lerp_``, and with
+            ``fused_adam`` the optimisers' fused kernel called directly), with the loss
+            module, optimisers and checkpoints unchanged. Same math and random draws; fewer
+            TensorDict operations and less Python per step.
 
     Examples:
         >>> TD3Config(total_frames=5000, seed=1).utd_ratio
@@ -206,7 +209,7 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
     optim_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), **adam)
     optim_critic = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), **adam)
     noise = gaussian_exploration(action_spec, config.exploration_sigma)
-    exploration_policy = TensorDictSequential(actor, noise)
+    exploration_policy = _exploration_policy(actor, noise)
 
     if config.update == "plain":
         update = plain_td3_update(loss, optim_actor, optim_critic, config,
@@ -232,6 +235,37 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
     )
 
 
+class _NoisyActor(TensorDictModuleBase):
+    """``TensorDictSequential(actor, noise)`` as one module call: the actor's own ops on the
+    observation (:func:`torchrl_bpr.policies._action_function`), then ``noise``'s draw and
+    projection when the exploration type is random, as ``AdditiveGaussianModule.forward``
+    decides. Writes only ``"action"`` (not the actor's intermediate ``"param"``)."""
+
+    def __init__(self, actor: TensorDictModuleBase, noise: AdditiveGaussianModule,
+                 act: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = ["observation"], [noise.action_key]
+        self.actor, self.noise = actor, noise
+        self._act = act
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = self._act(tensordict.get("observation"))
+        if exploration_type() in (ExplorationType.RANDOM, None):
+            action = self.noise._add_noise(action)
+        tensordict.set(self.noise.action_key, action)
+        return tensordict
+
+
+def _exploration_policy(actor: TensorDictModuleBase,
+                        noise: AdditiveGaussianModule) -> TensorDictModuleBase:
+    """The collector's policy: ``actor`` then ``noise``, in one module when the actor is a
+    ``make_policy`` deterministic actor (fewer tensordict dispatches per frame)."""
+    act = _action_function(actor)
+    if act is None or noise.action_key != "action":
+        return TensorDictSequential(actor, noise)
+    return _NoisyActor(actor, noise, act)
+
+
 def _torchrl_update(loss, optim_actor, optim_critic, target_updater, delay: int,
                     batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
     """One gradient step through torchrl's ``TD3Loss`` and ``SoftUpdate``."""
@@ -249,6 +283,56 @@ def _torchrl_update(loss, optim_actor, optim_critic, target_updater, delay: int,
         target_updater.step()
         out["loss_actor"] = loss_pi.detach()
     return out
+
+
+def _adam_step(optim: torch.optim.Optimizer) -> Callable[[], None]:
+    """``optim.step`` for a single-group ``Adam(fused=True)`` without weight decay, amsgrad or
+    maximize: the same ``torch._fused_adam_`` call on the optimiser's own state (step count,
+    moments), as ``Adam.step`` makes it, without the per-step Python of ``Optimizer.step``.
+    Like ``Adam.step`` it steps the parameters that have a gradient. Falls back to
+    ``optim.step()`` on a step it does not cover: state not yet created (the first step), no
+    gradient at all, a sparse gradient, a tensor learning rate or betas, or step hooks."""
+    groups = optim.param_groups
+    if type(optim) is not torch.optim.Adam or len(groups) != 1:
+        return optim.step
+    group = groups[0]
+    if not group.get("fused") or any(group.get(k) for k in (
+            "amsgrad", "maximize", "capturable", "differentiable", "weight_decay",
+            "decoupled_weight_decay")):
+        return optim.step
+    params = group["params"]
+    from torch.optim import optimizer as _optimizer
+
+    def step() -> None:
+        # Adam steps the parameters that have a gradient (the actor's parameters include the
+        # action bounds, which never get one).
+        stepped = [p for p in params if p.grad is not None]
+        state = optim.state
+        states = [state.get(p) for p in stepped]
+        grads = [p.grad for p in stepped]
+        lr, (beta1, beta2) = group["lr"], group["betas"]
+        if (not stepped or any(st is None or "step" not in st for st in states)
+                or any(g.is_sparse for g in grads)
+                or not isinstance(lr, float) or not isinstance(beta1, float)
+                or optim._optimizer_step_pre_hooks or optim._optimizer_step_post_hooks
+                or _optimizer._global_optimizer_pre_hooks
+                or _optimizer._global_optimizer_post_hooks):
+            optim.step()
+            return
+        steps = [st["step"] for st in states]
+        with torch.no_grad():
+            torch._foreach_add_(steps, 1)
+            torch._fused_adam_(stepped, grads, [st["exp_avg"] for st in states],
+                               [st["exp_avg_sq"] for st in states], [], steps, amsgrad=False,
+                               lr=lr, beta1=beta1, beta2=beta2,
+                               weight_decay=group["weight_decay"], eps=group["eps"],
+                               maximize=False, grad_scale=None, found_inf=None)
+
+    return step
+
+
+# In-place versions of the activations whose backward reads only their output.
+_INPLACE_ACTIVATIONS = {torch.nn.ReLU: torch.relu_, torch.nn.Tanh: torch.tanh_}
 
 
 def _linear_layers(params, prefix: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -272,7 +356,9 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
     actor loss ``-mean_b Q_1(s, pi(s))`` with the critic detached, then
     ``target <- lerp(target, online, tau)`` every ``policy_update_delay`` steps. The two critics
     are one stacked ``[2, in, out]`` matmul per layer; the tensors are the loss module's own, so
-    its optimisers, checkpoints and the actor module see every step.
+    its optimisers, checkpoints and the actor module see every step. ``Adam(fused=True)``
+    optimisers are stepped through :func:`_adam_step` (``Adam.step``'s kernel call, without its
+    Python).
     """
     critic = _linear_layers(loss.qvalue_network_params, "module.")
     target_critic = _linear_layers(loss.target_qvalue_network_params, "module.")
@@ -292,11 +378,23 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
                   (lambda d: torch.nn.functional.smooth_l1_loss(d, torch.zeros_like(d),
                                                                 reduction="none")))
 
+    # The hidden activations run in place on the fresh matmul outputs (whose backward does not
+    # read them): one allocation less per layer, same values and gradients.
+    act_ = _INPLACE_ACTIVATIONS.get(type(activation), activation)
+    critic_params = [p for g in optim_critic.param_groups for p in g["params"]]
+    actor_params = [p for g in optim_actor.param_groups for p in g["params"]]
+
+    critic_step, actor_step = _adam_step(optim_critic), _adam_step(optim_actor)
+
+    def zero_grad(params):  # optimizer.zero_grad(set_to_none=True), without its overhead
+        for p in params:
+            p.grad = None
+
     def mlp(layers, x):
         for i, (w, b) in enumerate(layers):
             x = torch.addmm(b, x, w.t())
             if i < len(layers) - 1:
-                x = activation(x)
+                x = act_(x)
         return x
 
     def policy(layers, obs):
@@ -310,7 +408,7 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
             x = torch.baddbmm(b.unsqueeze(-2), x.expand(w.shape[0], *x.shape[-2:]),
                               w.transpose(-1, -2))
             if i < len(layers) - 1:
-                x = activation(x)
+                x = act_(x)
         return x
 
     def update(batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
@@ -319,20 +417,20 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
         with torch.no_grad():
             next_obs = batch["next", "observation"]
             next_act = (policy(target_actor, next_obs) + noise).clamp(min_action, max_action)
-            next_q = critics(target_critic, next_obs, next_act).min(0)[0]  # [B, 1]
+            next_q = critics(target_critic, next_obs, next_act).amin(0)  # [B, 1]
             target = batch["next", "reward"] + gamma * (
                 ~batch["next", "terminated"]).to(next_q.dtype) * next_q
         loss_q = regression(critics(critic, obs, act) - target).sum(0).mean()
-        optim_critic.zero_grad(set_to_none=True)
+        zero_grad(critic_params)
         loss_q.backward()
-        optim_critic.step()
+        critic_step()
         out = {"loss_qvalue": loss_q.detach()}
         if index % delay == 0:
             q1 = critics(critic_1, obs, policy(actor, obs), detach=True)[0]  # Q1 alone
             loss_pi = -q1.mean()
-            optim_actor.zero_grad(set_to_none=True)
+            zero_grad(actor_params)
             loss_pi.backward()
-            optim_actor.step()
+            actor_step()
             with torch.no_grad():
                 torch._foreach_lerp_(targets, online, tau)
             out["loss_actor"] = loss_pi.detach()
