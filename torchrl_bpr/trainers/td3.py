@@ -289,9 +289,8 @@ def _adam_step(optim: torch.optim.Optimizer) -> Callable[[], None]:
     """``optim.step`` for a single-group ``Adam(fused=True)`` without weight decay, amsgrad or
     maximize: the same ``torch._fused_adam_`` call on the optimiser's own state (step count,
     moments), as ``Adam.step`` makes it, without the per-step Python of ``Optimizer.step``.
-    Like ``Adam.step`` it steps the parameters that have a gradient. Falls back to
-    ``optim.step()`` on a step it does not cover: state not yet created (the first step), no
-    gradient at all, a sparse gradient, a tensor learning rate or betas, or step hooks."""
+    Falls back to ``optim.step()`` on a step it does not cover: state not yet created (the first
+    step), a parameter without gradient, a tensor learning rate, or step hooks registered."""
     groups = optim.param_groups
     if type(optim) is not torch.optim.Adam or len(groups) != 1:
         return optim.step
@@ -304,15 +303,12 @@ def _adam_step(optim: torch.optim.Optimizer) -> Callable[[], None]:
     from torch.optim import optimizer as _optimizer
 
     def step() -> None:
-        # Adam steps the parameters that have a gradient (the actor's parameters include the
-        # action bounds, which never get one).
-        stepped = [p for p in params if p.grad is not None]
         state = optim.state
-        states = [state.get(p) for p in stepped]
-        grads = [p.grad for p in stepped]
+        states = [state.get(p) for p in params]
+        grads = [p.grad for p in params]
         lr, (beta1, beta2) = group["lr"], group["betas"]
-        if (not stepped or any(st is None or "step" not in st for st in states)
-                or any(g.is_sparse for g in grads)
+        if (any(st is None or "step" not in st for st in states)
+                or any(g is None or g.is_sparse for g in grads)
                 or not isinstance(lr, float) or not isinstance(beta1, float)
                 or optim._optimizer_step_pre_hooks or optim._optimizer_step_post_hooks
                 or _optimizer._global_optimizer_pre_hooks
@@ -322,7 +318,7 @@ def _adam_step(optim: torch.optim.Optimizer) -> Callable[[], None]:
         steps = [st["step"] for st in states]
         with torch.no_grad():
             torch._foreach_add_(steps, 1)
-            torch._fused_adam_(stepped, grads, [st["exp_avg"] for st in states],
+            torch._fused_adam_(params, grads, [st["exp_avg"] for st in states],
                                [st["exp_avg_sq"] for st in states], [], steps, amsgrad=False,
                                lr=lr, beta1=beta1, beta2=beta2,
                                weight_decay=group["weight_decay"], eps=group["eps"],
