@@ -19,8 +19,7 @@ policy delay 2):
   its sampling;
 - the top operators of a ``torch.profiler`` trace of ours' updates, by self CPU time;
 - ``ours_plain``: the same for ``TD3Config(update="plain")`` (the gradient step in plain torch;
-  same collector and buffer, so its collection time is ours'); its Adam stages time the step
-  functions the plain update builds (``td3._adam_step``: the fused Adam kernel called directly).
+  same collector and buffer, so its collection time is ours').
 
 The buffers hold the same ``frames`` random transitions of the env. Times are medians of
 ``repeats`` rounds; read the ratios, which come from one process.
@@ -45,7 +44,6 @@ import torchrl
 from torch.profiler import ProfilerActivity, profile
 
 from torchrl_bpr.trainers import TD3Config, make_td3_agent
-from torchrl_bpr.trainers import td3 as td3_module
 from torchrl_bpr.trainers._common import TRANSITION_KEYS, _collector, build_replay_buffer
 
 # The settings of td3_throughput.py, from that file: one definition of the shared TD3 setup.
@@ -95,7 +93,9 @@ class _StageTimer:
     def __init__(self):
         self.seconds: dict[str, float] = {}
 
-    def timed(self, fn, stage: str):
+    def wrap(self, obj, attr: str, stage: str) -> None:
+        fn = getattr(obj, attr)
+
         @functools.wraps(fn)
         def timed(*args, **kwargs):
             t = time.perf_counter()
@@ -104,10 +104,7 @@ class _StageTimer:
             finally:
                 self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t
 
-        return timed
-
-    def wrap(self, obj, attr: str, stage: str) -> None:
-        setattr(obj, attr, self.timed(getattr(obj, attr), stage))
+        setattr(obj, attr, timed)
 
 
 def profile_ours(env_id: str, cfg: dict, data: dict, seed: int, update: str = "torchrl",
@@ -119,25 +116,7 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int, update: str = "t
     torch.manual_seed(seed)
     make_env = functools.partial(_torchrl_env, env_id)
     config = dataclasses.replace(_td3_config(cfg, seed), update=update)
-    timer = _StageTimer()
-    # The plain update steps Adam through the functions td3._adam_step builds (which call
-    # Adam.step on the first step only): time those.
-    adam_optims = []
-    make_adam_step = td3_module._adam_step
-
-    def timed_adam_step(optim):
-        adam_optims.append(optim)
-        stage = "critic_adam_step" if len(adam_optims) == 1 else "actor_adam_step"
-        return timer.timed(make_adam_step(optim), stage)
-
-    td3_module._adam_step = timed_adam_step
-    try:
-        agent = make_td3_agent(make_env, config)
-    finally:
-        td3_module._adam_step = make_adam_step
-    if adam_optims:
-        assert adam_optims == [agent.components["optimizer_critic"],
-                               agent.components["optimizer_actor"]]
+    agent = make_td3_agent(make_env, config)
     n = len(data["reward"])
     batch = TensorDict(
         {
@@ -155,9 +134,9 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int, update: str = "t
     replay_buffer.extend(batch.select(*TRANSITION_KEYS, strict=False))
 
     loss = agent.components["loss_module"]
-    if not adam_optims:  # the torchrl update calls Adam.step
-        timer.wrap(agent.components["optimizer_critic"], "step", "critic_adam_step")
-        timer.wrap(agent.components["optimizer_actor"], "step", "actor_adam_step")
+    timer = _StageTimer()
+    timer.wrap(agent.components["optimizer_critic"], "step", "critic_adam_step")
+    timer.wrap(agent.components["optimizer_actor"], "step", "actor_adam_step")
     if update == "torchrl":  # the plain update calls neither the loss methods nor SoftUpdate
         timer.wrap(loss, "value_loss", "critic_loss_forward")
         timer.wrap(loss, "actor_loss", "actor_loss_forward")
@@ -170,7 +149,7 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int, update: str = "t
         timer.seconds.clear()
         t = time.perf_counter()
         samples = replay_buffer.sample(updates * config.batch_size).reshape(
-            updates, config.batch_size).unbind(0)  # one view per step, as the trainer's loop
+            updates, config.batch_size)
         t_sampled = time.perf_counter()
         for i in range(updates):
             agent.update(samples[i], index)
@@ -187,7 +166,7 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int, update: str = "t
 
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         samples = replay_buffer.sample(updates * config.batch_size).reshape(
-            updates, config.batch_size).unbind(0)
+            updates, config.batch_size)
         for i in range(updates):
             agent.update(samples[i], index)
             index += 1

@@ -285,48 +285,6 @@ def _torchrl_update(loss, optim_actor, optim_critic, target_updater, delay: int,
     return out
 
 
-def _adam_step(optim: torch.optim.Optimizer) -> Callable[[], None]:
-    """``optim.step`` for a single-group ``Adam(fused=True)`` without weight decay, amsgrad or
-    maximize: the same ``torch._fused_adam_`` call on the optimiser's own state (step count,
-    moments), as ``Adam.step`` makes it, without the per-step Python of ``Optimizer.step``.
-    Falls back to ``optim.step()`` on a step it does not cover: state not yet created (the first
-    step), a parameter without gradient, a tensor learning rate, or step hooks registered."""
-    groups = optim.param_groups
-    if type(optim) is not torch.optim.Adam or len(groups) != 1:
-        return optim.step
-    group = groups[0]
-    if not group.get("fused") or any(group.get(k) for k in (
-            "amsgrad", "maximize", "capturable", "differentiable", "weight_decay",
-            "decoupled_weight_decay")):
-        return optim.step
-    params = group["params"]
-    from torch.optim import optimizer as _optimizer
-
-    def step() -> None:
-        state = optim.state
-        states = [state.get(p) for p in params]
-        grads = [p.grad for p in params]
-        lr, (beta1, beta2) = group["lr"], group["betas"]
-        if (any(st is None or "step" not in st for st in states)
-                or any(g is None or g.is_sparse for g in grads)
-                or not isinstance(lr, float) or not isinstance(beta1, float)
-                or optim._optimizer_step_pre_hooks or optim._optimizer_step_post_hooks
-                or _optimizer._global_optimizer_pre_hooks
-                or _optimizer._global_optimizer_post_hooks):
-            optim.step()
-            return
-        steps = [st["step"] for st in states]
-        with torch.no_grad():
-            torch._foreach_add_(steps, 1)
-            torch._fused_adam_(params, grads, [st["exp_avg"] for st in states],
-                               [st["exp_avg_sq"] for st in states], [], steps, amsgrad=False,
-                               lr=lr, beta1=beta1, beta2=beta2,
-                               weight_decay=group["weight_decay"], eps=group["eps"],
-                               maximize=False, grad_scale=None, found_inf=None)
-
-    return step
-
-
 # In-place versions of the activations whose backward reads only their output.
 _INPLACE_ACTIVATIONS = {torch.nn.ReLU: torch.relu_, torch.nn.Tanh: torch.tanh_}
 
@@ -380,8 +338,6 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
     critic_params = [p for g in optim_critic.param_groups for p in g["params"]]
     actor_params = [p for g in optim_actor.param_groups for p in g["params"]]
 
-    critic_step, actor_step = _adam_step(optim_critic), _adam_step(optim_actor)
-
     def zero_grad(params):  # optimizer.zero_grad(set_to_none=True), without its overhead
         for p in params:
             p.grad = None
@@ -419,14 +375,14 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
         loss_q = regression(critics(critic, obs, act) - target).sum(0).mean()
         zero_grad(critic_params)
         loss_q.backward()
-        critic_step()
+        optim_critic.step()
         out = {"loss_qvalue": loss_q.detach()}
         if index % delay == 0:
             q1 = critics(critic_1, obs, policy(actor, obs), detach=True)[0]  # Q1 alone
             loss_pi = -q1.mean()
             zero_grad(actor_params)
             loss_pi.backward()
-            actor_step()
+            optim_actor.step()
             with torch.no_grad():
                 torch._foreach_lerp_(targets, online, tau)
             out["loss_actor"] = loss_pi.detach()
