@@ -151,8 +151,8 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int, update: str = "t
         samples = replay_buffer.sample(updates * config.batch_size).reshape(
             updates, config.batch_size)
         t_sampled = time.perf_counter()
-        for i in range(updates):
-            agent.update(samples[i], index)
+        for step_batch in samples.unbind(0):  # views, as the trainer hands them
+            agent.update(step_batch, index)
             index += 1
         t_done = time.perf_counter()
         sample_s.append((t_sampled - t) / updates)
@@ -167,8 +167,8 @@ def profile_ours(env_id: str, cfg: dict, data: dict, seed: int, update: str = "t
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         samples = replay_buffer.sample(updates * config.batch_size).reshape(
             updates, config.batch_size)
-        for i in range(updates):
-            agent.update(samples[i], index)
+        for step_batch in samples.unbind(0):  # views, as the trainer hands them
+            agent.update(step_batch, index)
             index += 1
     top = [
         {"op": e.key, "self_cpu_ms_per_update": round(e.self_cpu_time_total / 1e3 / updates, 4),

@@ -63,8 +63,7 @@ class TD3Config(OffPolicyConfig):
             ``value_loss`` / ``actor_loss`` and :class:`~torchrl.objectives.SoftUpdate`;
             ``"plain"``: the same step on the same parameter tensors in plain torch (both
             critics as one batched matmul per layer, in-place hidden activations, the actor
-            loss through Q1 alone, Polyak by ``torch._foreach_lerp_``, and with
-            ``fused_adam`` the optimisers' fused kernel called directly), with the loss
+            loss through Q1 alone, Polyak by ``torch._foreach_lerp_``), with the loss
             module, optimisers and checkpoints unchanged. Same math and random draws; fewer
             TensorDict operations and less Python per step.
 
@@ -310,9 +309,7 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
     actor loss ``-mean_b Q_1(s, pi(s))`` with the critic detached, then
     ``target <- lerp(target, online, tau)`` every ``policy_update_delay`` steps. The two critics
     are one stacked ``[2, in, out]`` matmul per layer; the tensors are the loss module's own, so
-    its optimisers, checkpoints and the actor module see every step. ``Adam(fused=True)``
-    optimisers are stepped through :func:`_adam_step` (``Adam.step``'s kernel call, without its
-    Python).
+    its optimisers, checkpoints and the actor module see every step.
     """
     critic = _linear_layers(loss.qvalue_network_params, "module.")
     target_critic = _linear_layers(loss.target_qvalue_network_params, "module.")
