@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import statistics
 import subprocess
 import sys
@@ -134,7 +135,7 @@ def main(argv=None):
             text=True, check=True).stdout.strip(),
         "torch": torch.__version__, "torchrl": torchrl.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
-        "command": "python benchmarks/main_job.py " + " ".join(argv or sys.argv[1:]),
+        "command": shlex.join(["python", "benchmarks/main_job.py", *(argv or sys.argv[1:])]),
         "note": args.note, "rows": rows, "wall_seconds": round(time.perf_counter() - start, 1),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

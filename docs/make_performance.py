@@ -132,7 +132,8 @@ def gp_float32(d: dict | None) -> list[str]:
         "(transition, task) pairs, `first over` is the share whose first float32 bound "
         "exceeded 0.01 nat, `second` the share a second float32 solve then certified, "
         "`float64` the share recomputed exactly. `MiB` per task kept for the variance: exact / "
-        "certified (float32 and float64 factors, probes) / uncertified. `float64 kept`: every "
+        "certified (the float32 factor and its probes, and any float64 factor rebuilt for an exact "
+        "recomputation) / uncertified. `float64 kept`: every "
         "task's float32 bound failed on its own samples, so the certified model keeps the "
         "float64 factor alone (the target does not apply).", ""]
     if d.get("note"):
@@ -140,7 +141,7 @@ def gp_float32(d: dict | None) -> list[str]:
     if "load_average" in d:
         start, end = d["load_average"]
         lines += [f"Load average of the 2-core machine at the start and end of the run: "
-                  f"{start:.1f}, {end:.1f} (other jobs shared it).", ""]
+                  f"{start:.1f}, {end:.1f} (the benchmark itself holds one core).", ""]
     at = [r for r in d["rows"] if "meets_target" in r]
     if at:
         verdicts = "; ".join(f"{r['domain']} B = {r['B']}: x{r['speedup']:.2f} "
@@ -307,9 +308,14 @@ TD3_FILES = {
         "--out benchmarks/results/td3_throughput_pendulum_seeds.json"),
     "td3_throughput_plain_pendulum": (
         "Pendulum, three seeds, `TD3Config(update=\"plain\")` against stable-baselines3",
-        "python benchmarks/td3_throughput.py --envs Pendulum-v1 --seeds 0 1 2 --frames 5000 "
-        "--methods ours ours_plain sb3 "
+        "python benchmarks/td3_throughput.py --envs Pendulum-v1 --seeds 0 1 2 --frames 10000 "
+        "--methods ours_plain sb3 "
         "--out benchmarks/results/td3_throughput_plain_pendulum.json"),
+    "td3_throughput_plain_ant": (
+        "Ant-v5, three seeds, `TD3Config(update=\"plain\")` against stable-baselines3",
+        "python benchmarks/td3_throughput.py --envs Ant-v5 --seeds 0 1 2 --frames 10000 "
+        "--methods ours_plain sb3 "
+        "--out benchmarks/results/td3_throughput_plain_ant.json"),
 }
 
 
@@ -318,23 +324,28 @@ def td3(name: str, d: dict | None) -> list[str]:
     lines = [f"## TD3 source trainer ({title}): frames per second and the return reached", ""]
     if d is None:
         return lines + [f"Not run yet: `{command}`.", ""]
-    lines += _header(d) + ["| env | method | seed | frames | frames/s | x ours | eval return |",
+    # each row's speed-up is against ours, or against ours_plain where ours did not run
+    ref = "ours" if any("ours_speedup" in r for r in d["rows"]) else "ours_plain"
+    lines += _header(d) + [f"| env | method | seed | frames | frames/s | x {ref} | eval return |",
                            "|---|---|---|---|---|---|---|"]
     for r in d["rows"]:
         if "fps" not in r:
             lines.append(f"| {r['env']} | {r['method']} | | | skipped: {r.get('skipped', '')} | | |")
             continue
         lines.append(f"| {r['env']} | {r['method']} | {r['seed']} | {r['frames']} | {r['fps']:.1f} "
-                     f"| {r['ours_speedup']:.2f} | {r['eval_return']:.1f} |")
+                     f"| {r[ref + '_speedup']:.2f} | {r['eval_return']:.1f} |")
     versus = [r for r in d["rows"] if r["method"] == "sb3" and "ours_plain_speedup" in r]
     if versus:
         speedups = sorted(r["ours_plain_speedup"] for r in versus)
         median = speedups[len(speedups) // 2]
-        lines += ["", "Target: the plain update's frames/s at least 1.2x stable-baselines3's: per "
-                  "seed " + ", ".join(f"x{r['ours_plain_speedup']:.2f}" for r in versus)
-                  + f", median x{median:.2f}, **{'met' if median >= 1.2 else 'missed'}** (the "
-                  "eval returns are in the table; 5k frames is before Pendulum is solved, at "
-                  "about 7-8k)."]
+        returns = {m: [r["eval_return"] for r in d["rows"] if r["method"] == m and "fps" in r]
+                   for m in ("ours_plain", "sb3")}
+        spread = "; ".join(f"{m} {min(v):.1f} to {max(v):.1f}" for m, v in returns.items() if v)
+        lines += ["", "Target: the plain update's frames/s at least 1.2x stable-baselines3's at "
+                  "equal returns: per seed " + ", ".join(
+                      f"x{r['ours_plain_speedup']:.2f}" for r in versus)
+                  + f", median x{median:.2f}, **{'met' if median >= 1.2 else 'missed'}**; the "
+                  f"eval returns over the seeds: {spread}."]
     return lines + [""]
 
 
