@@ -29,7 +29,11 @@ Each row has the frames, the wall time of the whole training call (construction 
 ``fps``, ``ours_speedup`` = ours fps / this row's fps (target >= 1.0 against both peers), and the
 mean return of ``eval_episodes`` deterministic evaluation episodes of the final policy, run by
 one evaluation function for all methods (gymnasium env, fixed seeds), so that speed is never
-bought with learning.
+bought with learning. For ``ours``, ``ours_plain`` and ``sb3`` it also has the learning curve
+of the training episodes (exploration noise on): ``training_returns``, each ``(frame, return)``
+(ours: the trainer's logged ``train/episode_return``, the mean of the episodes that ended in a
+collector batch; stable-baselines3: its ``Monitor``'s episodes), and ``learning_curve``, their
+mean in each fifth of the run. Recording them costs nothing the trainers do not already do.
 """
 
 from __future__ import annotations
@@ -66,6 +70,7 @@ from torchrl.envs import (
 )
 from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
+from torchrl.record.loggers import Logger
 
 from torchrl_bpr.trainers import TD3Config, train_td3
 
@@ -77,6 +82,8 @@ FULL = dict(frames=20_000, init_random_frames=1000, frames_per_batch=200, batch_
 QUICK = dict(frames=300, init_random_frames=100, frames_per_batch=100, batch_size=32,
              num_cells=(16,), eval_episodes=1, eval_max_steps=50)
 METHODS = ("ours", "ours_plain", "torchrl_plain", "sb3")
+#: The learning curves' spans: the mean training-episode return in each fifth of a run.
+CURVE_BINS = 5
 
 
 def _torchrl_env(env_id: str):
@@ -120,6 +127,34 @@ def torch_actor(actor):
 
 
 # -- ours ------------------------------------------------------------------------------------
+class EpisodeReturnLog(Logger):
+    """A torchrl logger that keeps the trainer's ``train/episode_return`` scalars in memory:
+    ``(frame, mean return of the training episodes that ended in that collector batch)``."""
+
+    def __init__(self):
+        super().__init__(exp_name="td3_throughput", log_dir="")
+        self.points: list[tuple[int, float]] = []
+
+    def _create_experiment(self):
+        return None
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        if name == "train/episode_return":
+            self.points.append((int(step), float(value)))
+
+    def log_video(self, *args, **kwargs) -> None:
+        pass
+
+    def log_hparams(self, *args, **kwargs) -> None:
+        pass
+
+    def log_histogram(self, *args, **kwargs) -> None:
+        pass
+
+    def __repr__(self) -> str:
+        return "EpisodeReturnLog()"
+
+
 def train_ours(env_id: str, cfg: dict, seed: int, update: str = "torchrl"):
     frames = cfg["frames"]
     config = TD3Config(
@@ -132,8 +167,10 @@ def train_ours(env_id: str, cfg: dict, seed: int, update: str = "torchrl"):
         eval_max_steps=cfg["eval_max_steps"], checkpoint_every=min(10_000, frames), seed=seed,
         update=update,
     )
-    result = train_td3(lambda: _torchrl_env(env_id), config, progress=False)
-    info = {"trainer_wall_seconds": result.wall_seconds, "trainer_eval_return": result.eval_return}
+    log = EpisodeReturnLog()
+    result = train_td3(lambda: _torchrl_env(env_id), config, progress=False, logger=log)
+    info = {"trainer_wall_seconds": result.wall_seconds, "trainer_eval_return": result.eval_return,
+            "training_returns": log.points}
     return torch_actor(result.policy), info
 
 
@@ -246,12 +283,16 @@ def train_sb3(env_id: str, cfg: dict, seed: int):
     env = gym.make(env_id)
     model = make_sb3_td3(env, cfg, seed)
     model.learn(total_timesteps=cfg["frames"])
+    monitor = model.get_env().envs[0]  # stable-baselines3 wraps the env in a Monitor
+    ends = np.cumsum(monitor.get_episode_lengths()).tolist()
+    training_returns = [(int(f), float(r)) for f, r in zip(ends, monitor.get_episode_rewards())]
     env.close()
 
     def act(obs):
         return model.predict(obs, deterministic=True)[0]
     return act, {"sb3": stable_baselines3.__version__,
-                 "updates": int(getattr(model, "_n_updates", -1))}
+                 "updates": int(getattr(model, "_n_updates", -1)),
+                 "training_returns": training_returns}
 
 
 TRAIN = {"ours": train_ours, "ours_plain": functools.partial(train_ours, update="plain"),
@@ -273,6 +314,8 @@ def bench(env_id: str, cfg: dict, seed: int, methods, out: list) -> None:
         returns = evaluate(env_id, act, cfg["eval_episodes"], cfg["eval_max_steps"])
         row.update(wall_seconds=wall, fps=cfg["frames"] / wall,
                    eval_return=statistics.fmean(returns), eval_returns=returns, **info)
+        if "training_returns" in row:
+            row["learning_curve"] = learning_curve(row["training_returns"], cfg["frames"])
         rows[method] = row
     ours_fps = rows["ours"]["fps"] if "fps" in rows.get("ours", {}) else None
     plain_fps = rows["ours_plain"]["fps"] if "fps" in rows.get("ours_plain", {}) else None
@@ -284,6 +327,19 @@ def bench(env_id: str, cfg: dict, seed: int, methods, out: list) -> None:
             row["ours_plain_speedup"] = plain_fps / row["fps"]
         out.append(row)
         print(_fmt(row), flush=True)
+
+
+def learning_curve(points: list[tuple[int, float]], frames: int, bins: int = CURVE_BINS
+                   ) -> list[float | None]:
+    """The mean of the training returns ``(frame, return)`` in each of ``bins`` equal spans of
+    the run (``None`` where no episode ended)."""
+    width = frames / bins
+    sums, counts = [0.0] * bins, [0] * bins
+    for frame, value in points:
+        b = min(bins - 1, max(0, int((frame - 1) // width)))
+        sums[b] += value
+        counts[b] += 1
+    return [s / c if c else None for s, c in zip(sums, counts)]
 
 
 def _fmt(r):

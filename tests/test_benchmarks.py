@@ -104,7 +104,18 @@ def test_td3_throughput_quick(tmp_path):
         assert r["fps"] > 0 and r["wall_seconds"] > 0 and r["ours_speedup"] > 0
         assert r["ours_plain_speedup"] > 0
         assert len(r["eval_returns"]) == result["config"]["eval_episodes"]
+        if r["method"] != "torchrl_plain":  # the learning curve of the training episodes
+            bench = load("td3_throughput")
+            assert len(r["learning_curve"]) == bench.CURVE_BINS
+            assert all(0 < f <= r["frames"] for f, _ in r["training_returns"])
+            assert r["learning_curve"] == bench.learning_curve(r["training_returns"], r["frames"])
         assert math.isfinite(r["eval_return"])
+
+
+def test_td3_learning_curve_bins_the_training_returns():
+    curve = load("td3_throughput").learning_curve(
+        [(150, -3.0), (200, -1.0), (400, -4.0), (1000, 5.0)], 1000)
+    assert curve == [-2.0, -4.0, None, None, 5.0]  # spans of 200 frames, ends included
 
 
 def test_td3_step_profile_quick(tmp_path):
