@@ -346,6 +346,19 @@ def td3(name: str, d: dict | None) -> list[str]:
                       f"x{r['ours_plain_speedup']:.2f}" for r in versus)
                   + f", median x{median:.2f}, **{'met' if median >= 1.2 else 'missed'}**; the "
                   f"eval returns over the seeds: {spread}."]
+    curves = [r for r in d["rows"] if r.get("learning_curve")]
+    if curves:
+        bins = len(curves[0]["learning_curve"])
+        span = curves[0]["frames"] // bins
+        lines += ["", f"Learning curves: the mean return of the training episodes (exploration "
+                  f"noise on) that ended in each {span}-frame span of the run (the first "
+                  f"{d['config']['init_random_frames']} frames are random actions).", "",
+                  "| method | seed | " + " | ".join(
+                      f"to {span * (i + 1)}" for i in range(bins)) + " |",
+                  "|---|---|" + "---|" * bins]
+        for r in sorted(curves, key=lambda r: (r["method"], r["seed"])):
+            cells = " | ".join("" if v is None else f"{v:.1f}" for v in r["learning_curve"])
+            lines.append(f"| {r['method']} | {r['seed']} | {cells} |")
     return lines + [""]
 
 
