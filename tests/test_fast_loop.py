@@ -241,3 +241,21 @@ def test_a_module_policy_sees_the_batch_of_a_many_dimensional_observation():
     out = BPRActorSelector(pols)(TensorDict(observation=obs, belief=belief, batch_size=[4]))
     sign = torch.tensor([-1.0, 1.0, -1.0, 1.0]).unsqueeze(-1)
     assert torch.equal(out["action"], sign * obs.sum((-1, -2)).unsqueeze(-1))
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_the_compacted_loop_runs_without_autograd_and_leaves_grad_mode_to_its_caller(fast):
+    library = toy_library(samples=40)
+    seen = []
+    policy = library.policies[0]
+    hook = policy.register_forward_hook(lambda *_: seen.append(torch.is_grad_enabled()))
+    try:
+        env = make_batched_env("nav2d", NAV_TASKS, seed=3)
+        # the first policy's module runs on its first call, before its plain function is trusted
+        for ended in play_episodes(env, BeliefSelector(library), 2, seed=3, fast=fast):
+            assert torch.is_grad_enabled()  # the caller's mode between the loop's steps
+            for e in ended:
+                assert e.belief is None or not e.belief.requires_grad
+    finally:
+        hook.remove()
+    assert seen and not any(seen)

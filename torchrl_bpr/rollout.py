@@ -277,20 +277,16 @@ def play_episodes(
     limit = max_iterations if max_iterations is not None else K * 100_000
     selector.reset(torch.Size([B]), seed=seed)
     selector.begin_episode(torch.ones(B, dtype=torch.bool))
-    grad = torch.is_grad_enabled()
-    torch.set_grad_enabled(False)  # acting only: no graph through the policies or the model
-    try:
-        if envs_ is not None:
-            yield from _compacted_loop(env, envs_, selector, transform, K, gamma,
-                                       belief_key if record_belief else None, limit, stats,
-                                       model_rows, actor)
-        else:
-            yield from _full_batch_loop(env, selector, K, gamma,
-                                        belief_key if record_belief else None, limit, stats)
-    finally:
-        torch.set_grad_enabled(grad)
+    if envs_ is not None:
+        yield from _compacted_loop(env, envs_, selector, transform, K, gamma,
+                                   belief_key if record_belief else None, limit, stats,
+                                   model_rows, actor)
+    else:
+        yield from _full_batch_loop(env, selector, K, gamma,
+                                    belief_key if record_belief else None, limit, stats)
 
 
+@torch.no_grad()  # as _compacted_loop
 def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
     """Every env steps until the slowest has finished (a torchrl ``Collector``)."""
     B = env.batch_size[0]
@@ -351,6 +347,9 @@ def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
         collector.shutdown()
 
 
+# Acting only, no graph through the policies or the model. As a decorator of a generator,
+# no_grad holds while the loop runs, not across its yields: the caller keeps its grad mode.
+@torch.no_grad()
 def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, limit, stats,
                     model_rows, fast):
     """Only the envs whose K episodes are not over step (see :func:`play_episodes`).
@@ -475,8 +474,7 @@ _DONE_KEYS = ("done", "terminated", "truncated")
 class _TensorDictRows:
     """The compacted loop's rows through the modules' tensordict interface: the selector
     called on the tensordict, the transform's ``_step`` and ``_reset``; ``td`` is the next
-    step's input. Its steps run without autograd, as a ``Collector``'s do (the source
-    policies' parameters require grad: a graph per step costs time and changes no number)."""
+    step's input."""
 
     def __init__(self, env, sub_envs, selector, transform):
         with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -488,14 +486,12 @@ class _TensorDictRows:
         self.belief_key = getattr(transform, "belief_key", None)
         self.B = env.batch_size[0]
 
-    @torch.no_grad()
     def act(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The policy index and action of every row."""
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             self.td = self.selector(self.td)
         return self.td.get(self.selector.policy_index_key), self.td.get(self.selector.action_key)
 
-    @torch.no_grad()
     def advance(self, step: _Step, rows, live, partial) -> torch.Tensor | None:
         """The rows after the sub-envs' ``step``; returns the belief after it (``None``
         without a transform)."""
@@ -514,7 +510,6 @@ class _TensorDictRows:
         self.td = next_td.exclude("reward", *_DONE_KEYS)
         return None if self.belief_key is None else next_td.get(self.belief_key)
 
-    @torch.no_grad()
     def reset(self, mask: torch.Tensor, reset_envs: list[int]) -> None:
         self.td = _reset_rows(self.sub_envs, self.transform, self.td, mask, reset_envs)
 
@@ -527,8 +522,7 @@ class _RawRows:
     the transform's own update of the belief (:meth:`~torchrl_bpr.BeliefTransform._update`, the
     math and checks of its ``_step``) and the chosen policies' actions (:class:`_FastActor`),
     without the tensordicts around them; resets go through the transform's ``_reset``. Every
-    number is the tensordict path's (:class:`_TensorDictRows`), and, like it, without
-    autograd."""
+    number is the tensordict path's (:class:`_TensorDictRows`)."""
 
     def __init__(self, env, sub_envs, selector, transform, actor: _FastActor):
         with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -539,12 +533,10 @@ class _RawRows:
         self.B = env.batch_size[0]
         self.action = None
 
-    @torch.no_grad()
     def act(self) -> tuple[torch.Tensor, torch.Tensor]:
         index, self.action = self.actor(self.obs, self.belief)
         return index, self.action
 
-    @torch.no_grad()
     def advance(self, step: _Step, rows, live, partial) -> torch.Tensor | None:
         obs, reward = step.observation, step.reward
         if partial:  # the stand-ins of the finished envs: their observation again, reward 0
@@ -558,7 +550,6 @@ class _RawRows:
         self.obs = obs
         return self.belief
 
-    @torch.no_grad()
     def reset(self, mask: torch.Tensor, reset_envs: list[int]) -> None:
         """The rows in ``mask`` reset, as :func:`_reset_rows` does for the tensordict path."""
         L = mask.shape[0]
