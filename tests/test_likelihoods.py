@@ -283,6 +283,18 @@ def test_low_rank_error_bound_holds_and_tolerance_is_kept(noise):
         assert recomputed_at[48] < 0.1
 
 
+def _far_apart_datasets():
+    """Two tasks whose inputs lie far apart relative to the lengthscale: the spectrum of K is
+    flat, and no low rank captures it."""
+    g = torch.Generator().manual_seed(0)
+    sig = TransitionSignal(8, 2, targets=("reward",), delta=False)
+    return sig, [TensorDict(observation=4 * torch.randn(200, 8, generator=g),
+                            action=torch.rand(200, 2, generator=g),
+                            next=TensorDict(reward=torch.randn(200, 1, generator=g),
+                                            observation=torch.zeros(200, 8), batch_size=[200]),
+                            batch_size=[200]) for _ in range(2)]
+
+
 def test_auto_rank_is_low_on_smooth_data_and_exact_on_rough_data():
     sig = TransitionSignal(2, 2, targets=("next_observation",))
     smooth = [linear_gaussian_transitions(A, 400, seed=i) for i, A in enumerate(MATRICES)]
@@ -294,13 +306,7 @@ def test_auto_rank_is_low_on_smooth_data_and_exact_on_rough_data():
     assert (auto.log_likelihood(td) - exact.log_likelihood(td)).abs().max() <= 0.01
     # Inputs spread far apart relative to the lengthscale: the spectrum of K is flat, no low
     # rank captures it, so the tasks stay exact (bit for bit).
-    g = torch.Generator().manual_seed(0)
-    rough_sig = TransitionSignal(8, 2, targets=("reward",), delta=False)
-    rough = [TensorDict(observation=4 * torch.randn(200, 8, generator=g),
-                        action=torch.rand(200, 2, generator=g),
-                        next=TensorDict(reward=torch.randn(200, 1, generator=g),
-                                        observation=torch.zeros(200, 8), batch_size=[200]),
-                        batch_size=[200]) for _ in range(2)]
+    rough_sig, rough = _far_apart_datasets()
     auto = GPTransitionLikelihood.from_datasets(rough_sig, rough, variance_rank="auto")
     assert [g["key"][2] for g in auto._groups] == [None]
     exact = GPTransitionLikelihood.from_datasets(rough_sig, rough)
@@ -466,13 +472,7 @@ def test_float32_factor_stacks_with_variance_rank():
     assert exact_rows["rank"] > 0.5 and exact_rows["both"] < 0.1 * exact_rows["rank"]
     torch.testing.assert_close(both.predict(x)[0], rank.predict(x)[0], rtol=0, atol=0)
     # Far-apart inputs: no low rank fits, the tasks stay "exact", here with the float32 factor.
-    g = torch.Generator().manual_seed(0)
-    rough_sig = TransitionSignal(8, 2, targets=("reward",), delta=False)
-    rough = [TensorDict(observation=4 * torch.randn(200, 8, generator=g),
-                        action=torch.rand(200, 2, generator=g),
-                        next=TensorDict(reward=torch.randn(200, 1, generator=g),
-                                        observation=torch.zeros(200, 8), batch_size=[200]),
-                        batch_size=[200]) for _ in range(2)]
+    rough_sig, rough = _far_apart_datasets()
     auto = GPTransitionLikelihood.from_datasets(rough_sig, rough, variance_rank="auto",
                                                 factor_dtype="float32")
     assert [("U_top" in g, "L32_T" in g) for g in auto._groups] == [(False, True)]
