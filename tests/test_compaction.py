@@ -125,6 +125,45 @@ def test_loop_choice_and_its_stats():
                            model_rows="some"))
 
 
+def test_closing_a_batched_env_leaves_the_thread_count(monkeypatch):
+    """torchrl's batched envs raise the process's thread count when they close (a float64
+    reduction then splits otherwise: other numbers in what runs next)."""
+    import gc
+
+    import torchrl
+    from torchrl.envs import SerialEnv
+
+    from torchrl_bpr import envs
+
+    monkeypatch.setattr(torchrl, "_THREAD_POOL_INIT", 4)  # as on a 4-core machine
+    tasks = [{"goal": (3.0, 0.0)}, {"goal": (10.5, 10.0)}]
+    library = toy_library(samples=20)
+    torch.set_num_threads(1)
+    try:
+        plain = SerialEnv(2, [lambda t=t: envs.make("nav2d", **t) for t in tasks])
+        plain.rollout(2)
+        plain.close()
+        assert torch.get_num_threads() == 3  # torchrl's own: min(4, 1 + 2 workers)
+        torch.set_num_threads(1)
+
+        ours = make_batched_env("nav2d", tasks, seed=0, backend="serial")
+        ours.rollout(2)
+        ours.close()
+        assert torch.get_num_threads() == 1
+        dropped = make_batched_env("nav2d", tasks, seed=0, backend="serial")
+        dropped.rollout(2)
+        del dropped  # closed by __del__
+        gc.collect()
+        assert torch.get_num_threads() == 1
+
+        # A user's torchrl SerialEnv through the episode loop, which closes it at the end.
+        user = SerialEnv(2, [lambda t=t: envs.make("nav2d", **t) for t in tasks])
+        run_episodes(user, FixedSelector(library, index=0), 1)
+        assert user.is_closed and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(1)
+
+
 def test_vector_backend_of_every_family_compacts():
     from torchrl_bpr import envs
     from torchrl_bpr.rollout import _SubEnvs

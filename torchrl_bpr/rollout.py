@@ -40,6 +40,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from collections.abc import Iterator, Sequence
@@ -77,6 +78,33 @@ __all__ = [
 ]
 
 
+@contextlib.contextmanager
+def _keeping_num_threads() -> Iterator[None]:
+    """Leaves the process's intra-op thread count as it was on entry.
+
+    torchrl's batched envs (``SerialEnv``, ``ParallelEnv``) set it when they close, to
+    ``min(threads at torchrl's import, threads now + workers)``: they give back what a
+    ``ParallelEnv`` took at start, and a ``SerialEnv``, which took none, raises it. Results depend
+    on the thread count (a float64 reduction splits differently), so a ``--threads 1`` run that
+    closed an env would run what follows with more threads, and other numbers.
+    """
+    threads = torch.get_num_threads()
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
+class _SerialEnv(SerialEnv):
+    """torchrl's ``SerialEnv`` whose ``close`` (explicit or from ``__del__``) keeps the process's
+    thread count (:func:`_keeping_num_threads`)."""
+
+    def close(self, *args, **kwargs):
+        with _keeping_num_threads():
+            return super().close(*args, **kwargs)
+
+
 def make_batched_env(
     domain: str,
     tasks: Sequence[dict[str, Any]],
@@ -103,7 +131,7 @@ def make_batched_env(
         raise ValueError("make_batched_env needs at least one task")
     if backend == "serial":
         fns = [functools.partial(envs.make, domain, **t) for t in tasks]
-        env = SerialEnv(len(tasks), fns)
+        env = _SerialEnv(len(tasks), fns)
     elif backend == "vector":
         fns = [functools.partial(envs.make_gym, domain, **t) for t in tasks]
         vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
@@ -277,13 +305,15 @@ def play_episodes(
     limit = max_iterations if max_iterations is not None else K * 100_000
     selector.reset(torch.Size([B]), seed=seed)
     selector.begin_episode(torch.ones(B, dtype=torch.bool))
-    if envs_ is not None:
-        yield from _compacted_loop(env, envs_, selector, transform, K, gamma,
-                                   belief_key if record_belief else None, limit, stats,
-                                   model_rows, actor)
-    else:
-        yield from _full_batch_loop(env, selector, K, gamma,
-                                    belief_key if record_belief else None, limit, stats)
+    # The loop closes the env at its end: a torchrl batched env would then set the thread count.
+    with _keeping_num_threads():
+        if envs_ is not None:
+            yield from _compacted_loop(env, envs_, selector, transform, K, gamma,
+                                       belief_key if record_belief else None, limit, stats,
+                                       model_rows, actor)
+        else:
+            yield from _full_batch_loop(env, selector, K, gamma,
+                                        belief_key if record_belief else None, limit, stats)
 
 
 @torch.no_grad()  # as _compacted_loop
