@@ -15,7 +15,8 @@ medians of:
 - ``wall_s``: the recipe's own ``wall_seconds`` (loading the library and targets too);
 - ``process_s``: the subprocess's wall time (Python start and imports too);
 
-their ratios baseline / this tree (the speed-up), and ``same_results``: whether each method's
+their ratios baseline / this tree (the speed-up), ``stage_s_tree`` / ``stage_s_baseline`` (each
+stage of ``stage_seconds`` apart: where the time goes), and ``same_results``: whether each method's
 numbers in results.json (every key both trees record, less timings and step counts) are the
 same. The default baseline is the last commit before the harness's compacted loop, whose
 results ``tests/test_compaction.py`` checks bit for bit.
@@ -100,6 +101,10 @@ def bench_domain(domain: str, trees: dict[str, Path], work: Path, repeats: int,
         for name in trees:
             row[f"{key}_{name}"] = round(statistics.median(x[key] for x in runs[name]), 3)
         row[f"x_{key}"] = round(row[f"{key}_baseline"] / row[f"{key}_tree"], 2)
+    for name in trees:  # where the harness's time goes: each stage's median
+        stages = runs[name][0]["results"]["stage_seconds"]
+        row[f"stage_s_{name}"] = {k: round(statistics.median(
+            x["results"]["stage_seconds"][k] for x in runs[name]), 3) for k in stages}
     last = {name: runs[name][-1]["results"] for name in trees}
     row["same_results"] = all(same_numbers(runs["baseline"][i]["results"], x["results"])
                               for i, x in enumerate(runs["tree"]))

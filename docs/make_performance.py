@@ -466,6 +466,33 @@ def main_job(d: dict | None) -> list[str]:
             f"{r['x_harness_s']:.2f} | {MAIN_JOB_TARGET:g} {met} | {r['x_wall_s']:.2f} | "
             f"{r['x_process_s']:.2f} | {'yes' if steps else 'no'} | "
             f"{'yes' if r['same_results'] else 'no'} |")
+    rows = [r for r in d["rows"] if "stage_s_tree" in r]
+    if rows:
+        stages = list(rows[0]["stage_s_tree"])
+        lines += ["", "Where this tree's harness time goes (each stage's median, seconds), and "
+                  f"what {MAIN_JOB_TARGET:g}x would leave for the `ours` episodes once the "
+                  "other stages are paid:", "",
+                  "| domain | " + " | ".join(f"`{k}`" for k in stages)
+                  + f" | {MAIN_JOB_TARGET:g}x needs a harness of | left for `ours` |",
+                  "|---|" + "---|" * (len(stages) + 2)]
+        for r in rows:
+            st = r["stage_s_tree"]
+            need = r["harness_s_baseline"] / MAIN_JOB_TARGET
+            left = need - sum(v for k, v in st.items() if k != "ours")
+            lines.append(f"| {r['domain']} | " + " | ".join(f"{st[k]:.2f}" for k in stages)
+                         + f" | {need:.2f} | {left:.2f} |")
+        for r in rows:
+            st = r["stage_s_tree"]
+            if "oracle" not in st:
+                continue
+            need = r["harness_s_baseline"] / MAIN_JOB_TARGET
+            floor = sum(v for k, v in st.items() if k != "ours") + st["oracle"]
+            if floor > need:
+                lines += ["", f"On {r['domain']}, even `ours` episodes that cost no more than the "
+                          f"oracle's ({st['oracle']:.2f} s: the same envs and steps, one fixed "
+                          "source policy per run, no observation model) would give a harness of "
+                          f"{floor:.2f} s, above the {need:.2f} s of {MAIN_JOB_TARGET:g}x: the "
+                          "other stages, as they run now, already hold it below the target."]
     return lines + [""]
 
 

@@ -164,6 +164,10 @@ def test_main_job_quick_against_this_commit(tmp_path):
     assert row["same_results"] and row["harness_s_baseline"] > 0 and row["x_harness_s"] > 0
     for steps in row["steps_tree"].values():
         assert steps["executed_steps"] == steps["recorded_steps"]
+    for name in ("tree", "baseline"):  # the stages add up to the harness's time
+        stages = row[f"stage_s_{name}"]
+        assert {"ours", "bpr", "oracle"} <= set(stages)
+        assert sum(stages.values()) == pytest.approx(row[f"harness_s_{name}"], abs=0.01)
 
 
 def test_main_job_same_numbers_sees_a_changed_number():
