@@ -214,6 +214,7 @@ def test_check_env_specs_single_env():
 
 
 @pytest.mark.slow
+@pytest.mark.torchrl_batched_env
 def test_parallel_env_inside_outside_and_serial_agree():
     lik = pendulum_likelihood()
     outside = TransformedEnv(ParallelEnv(2, make_pendulum), BeliefTransform(lik))
@@ -243,6 +244,7 @@ def test_parallel_env_inside_outside_and_serial_agree():
     assert not torch.allclose(beliefs[2][-1], beliefs[2][0])  # the belief moved
 
 
+@pytest.mark.torchrl_batched_env
 def test_collector_auto_resets_restore_the_prior():
     lik = synthetic_likelihood("gp")
     env = TransformedEnv(SerialEnv(2, functools.partial(LinearGaussianEnv, MATRICES[1],
@@ -260,6 +262,7 @@ def test_collector_auto_resets_restore_the_prior():
     assert (batch["next", "belief"][batch["step_count"].squeeze(-1) == 5][:, 1] > 0.99).all()
 
 
+@pytest.mark.torchrl_batched_env
 def test_partial_reset_keeps_other_envs_belief():
     lik = synthetic_likelihood("gp")
     env = TransformedEnv(SerialEnv(2, functools.partial(LinearGaussianEnv, MATRICES[0])),
@@ -274,6 +277,7 @@ def test_partial_reset_keeps_other_envs_belief():
     assert torch.equal(td["belief"][1], moved[1])
 
 
+@pytest.mark.torchrl_batched_env
 def test_carry_over_keeps_the_belief_across_collector_auto_resets():
     lik = synthetic_likelihood("gp")
     transform = BeliefTransform(lik, carry_over=True)

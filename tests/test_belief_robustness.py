@@ -127,6 +127,7 @@ def test_an_invalid_one_hot_action_in_the_env_is_refused():
 
 
 # -- partial resets with carry_over ----------------------------------------------------------------
+@pytest.mark.torchrl_batched_env
 def test_a_partial_reset_without_the_belief_keeps_the_other_envs_carried_belief():
     transform = BeliefTransform(synthetic_likelihood("gp"), carry_over=True)
     env = TransformedEnv(SerialEnv(2, functools.partial(LinearGaussianEnv, MATRICES[1])), transform)

@@ -16,6 +16,7 @@ DOCS = Path(__file__).resolve().parent.parent / "docs"
 TUTORIALS = sorted((DOCS / "tutorials").glob("*.py"))
 #: the tutorials that take more than a few seconds (marked slow)
 SLOW_TUTORIALS = ("own_task_family.py", "continual_nav2d.py")
+BATCHED_ENV_TUTORIALS = ("reuse_in_a_collector.py",)  # closes torchrl ParallelEnvs of its own
 DOCTEST_MODULES = [
     "torchrl_bpr.belief",
     "torchrl_bpr.library",
@@ -51,8 +52,13 @@ def _no_warnings(caught):
     assert not shown, "\n".join(shown)
 
 
-@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow)
-                                  if p.name in SLOW_TUTORIALS else p for p in TUTORIALS],
+def _tutorial_marks(p):
+    return [m for m, names in ((pytest.mark.slow, SLOW_TUTORIALS),
+                               (pytest.mark.torchrl_batched_env, BATCHED_ENV_TUTORIALS))
+            if p.name in names]
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=_tutorial_marks(p)) for p in TUTORIALS],
                          ids=lambda p: p.name)
 def test_tutorial_runs(path):
     """Each tutorial runs, and without a warning (none of them filters warnings)."""

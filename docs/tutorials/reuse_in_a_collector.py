@@ -119,6 +119,9 @@ for batch in collector:
                               step=offset + t)
     offset += batch.shape[1]
 collector.shutdown()  # closes the env too
+# Closing a torchrl batched env also sets torch's intra-op thread count (to give back what a
+# ParallelEnv took from the main process), so a script that fixed it with
+# ``torch.set_num_threads`` sets it again here if what follows depends on it.
 
 ######################################################################
 # Reading the log back
