@@ -5,11 +5,12 @@ write or pick, with the same settings, in one run, and the evaluation return eac
 
 Methods, on Pendulum-v1 and Ant-v5 (gymnasium, through torchrl's ``GymEnv`` for the torchrl ones):
 
-- ``ours``: :func:`torchrl_bpr.trainers.train_td3` (no ``out_dir``: nothing written; its own
-  evaluation reduced to one episode at the end, so that it costs about what the other loops'
-  do);
-- ``ours_plain``: the same trainer with ``TD3Config(update="plain")``: each gradient step in
-  plain torch on the loss module's parameters (same math and random draws);
+- ``ours``: :func:`torchrl_bpr.trainers.train_td3` with ``TD3Config(update="torchrl")``, each
+  gradient step through ``TD3Loss`` and ``SoftUpdate`` (no ``out_dir``: nothing written; its
+  own evaluation reduced to one episode at the end, so that it costs about what the other
+  loops' do);
+- ``ours_plain``: the same trainer with ``TD3Config(update="plain")``, its default: each
+  gradient step in plain torch on the loss module's parameters (same math and random draws);
 - ``torchrl_plain``: the loop of torchrl's ``sota-implementations/td3`` example, written here from
   torchrl primitives: ``StepCounter``/``InitTracker``/``DoubleToFloat``/``RewardSum`` transforms,
   ``Collector``, ``TensorDictReplayBuffer`` over ``LazyTensorStorage`` (``prefetch=3`` as the

@@ -99,6 +99,25 @@ def test_family_checks_its_fields():
     t = SourceTraining(frames=100, max_frames=50, samples=10, model_samples=20)
     assert (t.max_frames, t.model_samples) == (100, 10)
     assert "lr" not in t.to_dict() and t.to_dict()["num_cells"] == [256, 256]
+    with pytest.raises(ValueError, match="td3_update is for algo='td3'"):
+        SourceTraining(algo="dqn", td3_update="plain")
+    with pytest.raises(ValueError, match=r"td3_update is one of \('torchrl', 'plain'\)"):
+        SourceTraining(td3_update="fast")
+    assert "td3_update" not in t.to_dict()
+
+
+def test_a_family_pins_its_td3_step_and_others_get_the_trainers_default():
+    from torchrl_bpr.sources import trainer_config
+    from torchrl_bpr.trainers import TD3Config
+
+    assert TD3Config().update == "plain"
+    for name in ("nav2d", "lunarlander", "ant", "humanoid"):  # their recorded sources' step
+        family = get_family(name)
+        assert family.training.td3_update == "torchrl", name
+        assert trainer_config(name, family.training, seed=0).update == "torchrl", name
+    user = dataclasses.replace(get_family("nav2d"), name="nav2d-user", training=dataclasses.replace(
+        get_family("nav2d").training, td3_update=None))
+    assert trainer_config(user, user.training, seed=0).update == "plain"
 
 
 def test_builtin_families_keep_their_settings():

@@ -140,6 +140,8 @@ def trainer_config(domain: str | TaskFamily, training: SourceTraining, *, seed: 
     fpb = cls.frames_per_batch
     extra = {out: getattr(training, key) for key, out in _TRAINER_KEYS.items()
              if getattr(training, key) is not None}
+    if training.td3_update is not None:
+        extra["update"] = training.td3_update
     return cls(
         total_frames=training.frames,
         num_cells=tuple(training.num_cells),

@@ -42,7 +42,9 @@ FAMILY = TaskFamily(
     training=SourceTraining(algo="td3", frames=100_000, max_frames=100_000,
                             num_cells=(256, 256),
                             samples=100_000,  # the largest size of the paper's Table 4
-                            model_samples=50_000, exploration=0.1, eval_episodes=10),
+                            model_samples=50_000, exploration=0.1, eval_episodes=10,
+                            # the step of its recorded sources (docs/results/sources-ant)
+                            td3_update="torchrl"),
     eps_u=20.0,  # returns about -50 (right policy) to -300 (wrong), as the paper's Table 3
     novelty_margin=100.0,  # not measured yet: check against the library's near and far returns
 )

@@ -65,6 +65,9 @@ class SourceTraining:
         keep_best: an unsolved policy is its best-evaluated checkpoint, not its last.
         seed_offsets: ``{source index: offset}`` added to that source's training seed (a
             reseeded source trains in its own checkpoint folder).
+        td3_update: the TD3 gradient step, :attr:`~torchrl_bpr.trainers.TD3Config.update`
+            (``None``: the trainer's default, ``"plain"``); a family whose committed library
+            was trained with ``"torchrl"`` keeps it, so its command rebuilds it bit for bit.
 
     Examples:
         >>> t = SourceTraining(frames=8_000, max_frames=4_000, samples=100)
@@ -90,10 +93,20 @@ class SourceTraining:
     exploration: float = 0.1
     keep_best: bool = False
     seed_offsets: Mapping[int, int] = field(default_factory=dict)
+    td3_update: str | None = None
 
     def __post_init__(self):
         if self.algo not in ("td3", "dqn"):
             raise ValueError(f"SourceTraining.algo must be 'td3' or 'dqn', got {self.algo!r}")
+        if self.td3_update is not None:
+            from torchrl_bpr.trainers.td3 import TD3_UPDATES
+
+            if self.algo != "td3":
+                raise ValueError(f"SourceTraining.td3_update is for algo='td3', not "
+                                 f"{self.algo!r}")
+            if self.td3_update not in TD3_UPDATES:
+                raise ValueError(f"SourceTraining.td3_update is one of {TD3_UPDATES} or None, "
+                                 f"got {self.td3_update!r}")
         for name in ("frames", "eval_episodes", "samples", "model_samples"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:

@@ -48,7 +48,9 @@ FAMILY = TaskFamily(
     training=SourceTraining(algo="td3", frames=150_000, max_frames=150_000,
                             num_cells=(256, 256),
                             samples=100_000,  # the largest size of the paper's Table 4
-                            model_samples=50_000, exploration=0.1, eval_episodes=10),
+                            model_samples=50_000, exploration=0.1, eval_episodes=10,
+                            # the step of its recorded sources (docs/results/sources-humanoid)
+                            td3_update="torchrl"),
     eps_u=100.0,  # returns of about 300 to 1300, spread by falls and the goal bonus
     novelty_margin=400.0,  # about 1300 right, 340 with BPR on the far targets (Table 5)
 )

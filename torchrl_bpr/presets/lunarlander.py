@@ -39,7 +39,9 @@ FAMILY = TaskFamily(
                             extend_frames=25_000, gamma=0.98, lr=1e-3,
                             init_random_frames=10_000, num_cells=(256, 256), samples=2000,
                             model_samples=500, exploration=0.1, eval_episodes=10,
-                            keep_best=True, seed_offsets={2: 2}),
+                            keep_best=True, seed_offsets={2: 2},
+                            # the step its committed library was trained with (rebuilt bit for bit)
+                            td3_update="torchrl"),
     solved=MeanReturnAtLeast(200),
     eps_u=50.0,  # returns span about -200 to +280; a landing's return varies by tens
     novelty_margin=100.0,  # sources solve at 200+, far targets bring them to about -33

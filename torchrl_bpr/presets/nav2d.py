@@ -43,7 +43,9 @@ FAMILY = TaskFamily(
     paper_model=ModelSetting("gp", {}, samples=2000),  # delta 1, l 2, eps^2 0.1, N 2000
     training=SourceTraining(algo="td3", frames=8_000, max_frames=32_000, lr=1e-3,
                             num_cells=(128, 128), samples=2000, model_samples=200,
-                            exploration=0.3, eval_episodes=10),
+                            exploration=0.3, eval_episodes=10,
+                            # the step its committed library was trained with (rebuilt bit for bit)
+                            td3_update="torchrl"),
     solved=TerminatedRateAtLeast(1.0),  # reaches the goal in every episode
     # Returns run from about -40 (right policy) to -1500 (wrong); a target 0.5 off its source
     # moves the right policy's return by a few tens.

@@ -59,13 +59,15 @@ class TD3Config(OffPolicyConfig):
         policy_update_delay: critic steps per actor (and target) step.
         loss_function: critic regression loss, ``"l2"`` (the TD3 paper) or ``"smooth_l1"``.
         fused_adam: use ``torch.optim.Adam(fused=True)`` (fewer kernel launches per step).
-        update: ``"torchrl"``: each gradient step through :class:`~torchrl.objectives.TD3Loss`'s
-            ``value_loss`` / ``actor_loss`` and :class:`~torchrl.objectives.SoftUpdate`;
-            ``"plain"``: the same step on the same parameter tensors in plain torch (both
-            critics as one batched matmul per layer, in-place hidden activations, the actor
-            loss through Q1 alone, Polyak by ``torch._foreach_lerp_``), with the loss
-            module, optimisers and checkpoints unchanged. Same math and random draws; fewer
-            TensorDict operations and less Python per step.
+        update: ``"plain"`` (default): each gradient step on the parameter tensors of
+            :class:`~torchrl.objectives.TD3Loss` in plain torch (both critics as one batched
+            matmul per layer, in-place hidden activations, the actor loss through Q1 alone,
+            Polyak by ``torch._foreach_lerp_``), with the loss module, optimisers and
+            checkpoints unchanged; ``"torchrl"``: the step through ``TD3Loss``'s
+            ``value_loss`` / ``actor_loss`` and :class:`~torchrl.objectives.SoftUpdate`. Same
+            math and random draws (equal to rounding, not bit for bit); ``"plain"`` has fewer
+            TensorDict operations and less Python per step (about 1.3x the frames/s of
+            stable-baselines3's TD3 on Pendulum and Ant, where ``"torchrl"`` ran at 0.7-0.8x).
 
     Examples:
         >>> TD3Config(total_frames=5000, seed=1).utd_ratio
@@ -79,7 +81,7 @@ class TD3Config(OffPolicyConfig):
     policy_update_delay: int = 2
     loss_function: str = "l2"
     fused_adam: bool = True
-    update: str = "torchrl"
+    update: str = "plain"
 
     def __post_init__(self) -> None:
         super().__post_init__()
