@@ -345,7 +345,10 @@ def td3(name: str, d: dict | None) -> list[str]:
                   "equal returns: per seed " + ", ".join(
                       f"x{r['ours_plain_speedup']:.2f}" for r in versus)
                   + f", median x{median:.2f}, **{'met' if median >= 1.2 else 'missed'}**; the "
-                  f"eval returns over the seeds: {spread}."]
+                  f"eval returns over the seeds: {spread}. The plain update is the trainer's "
+                  "default (`TD3Config.update`); the built-in TD3 families pin `\"torchrl\"` "
+                  "(`SourceTraining.td3_update`), the step their recorded sources were trained "
+                  "with, so that their commands rebuild them bit for bit."]
     curves = [r for r in d["rows"] if r.get("learning_curve")]
     if curves:
         bins = len(curves[0]["learning_curve"])
