@@ -268,6 +268,10 @@ def play_episodes(
     The full-batch loop runs the batch in a torchrl ``Collector`` (one step of every env per
     iteration) until the slowest env has finished; the envs that are done keep stepping, and
     those steps are not recorded.
+
+    Either loop closes ``env`` when it ends (or is closed), and then sets torch's intra-op
+    thread count back to what it was when the loop started: closing a torchrl ``SerialEnv`` or
+    ``ParallelEnv`` changes it, and the numbers of what runs next depend on it.
     """
     _check_loop(env, episodes)
     if model_rows not in ("all", "live"):
