@@ -66,8 +66,9 @@ class TD3Config(OffPolicyConfig):
             checkpoints unchanged; ``"torchrl"``: the step through ``TD3Loss``'s
             ``value_loss`` / ``actor_loss`` and :class:`~torchrl.objectives.SoftUpdate`. Same
             math and random draws (equal to rounding, not bit for bit); ``"plain"`` has fewer
-            TensorDict operations and less Python per step (about 1.3x the frames/s of
-            stable-baselines3's TD3 on Pendulum and Ant, where ``"torchrl"`` ran at 0.7-0.8x).
+            TensorDict operations and less Python per step (with it the trainer ran at about
+            1.3x the frames/s of stable-baselines3's TD3 on Pendulum and Ant-v5,
+            ``benchmarks/td3_throughput.py``).
 
     Examples:
         >>> TD3Config(total_frames=5000, seed=1).utd_ratio
