@@ -551,15 +551,19 @@ class _EpisodeReturns:
     def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor | None:
         """The returns of the episodes that end in this batch, or ``None`` if none does."""
         r = reward.reshape(-1).cpu().numpy()
-        carry = r.dtype.type(0) if self._carry is None else self._carry
+        zero = r.dtype.type(0)
+        carry = zero if self._carry is None else self._carry
         returns, start = [], 0
         for end in np.flatnonzero(done.reshape(-1).cpu().numpy()):
-            returns.append(np.add.accumulate(np.concatenate(([carry], r[start:end + 1])))[-1])
-            carry, start = r.dtype.type(0), end + 1
-        if start < r.size:
-            carry = np.add.accumulate(np.concatenate(([carry], r[start:])))[-1]
-        self._carry = carry
+            returns.append(_sequential_sum(carry, r[start:end + 1]))
+            carry, start = zero, end + 1
+        self._carry = _sequential_sum(carry, r[start:])
         return torch.from_numpy(np.asarray(returns, dtype=r.dtype)) if returns else None
+
+
+def _sequential_sum(carry: np.generic, r: np.ndarray) -> np.generic:
+    """``carry + r[0] + r[1] + ...`` added one by one in ``r``'s dtype, as ``RewardSum`` adds."""
+    return np.add.accumulate(np.concatenate(([carry], r)))[-1]
 
 
 def _collector(
