@@ -171,18 +171,25 @@ def train_source(domain: str | TaskFamily, training: SourceTraining, index: int,
         extend_frames=training.extend_frames or training.frames // 2,
         eval_episodes=training.eval_episodes, eval_seed=10_000 + index, out_dir=out_dir,
         progress=progress, success_key=family.success_key, keep_best=training.keep_best,
+        confirm_seed=heldout_seed(index) if training.confirm_heldout else None,
     )
+
+
+def heldout_seed(index: int) -> int:
+    """The first episode seed of source ``index``'s held-out evaluation."""
+    return 20_000 + index
 
 
 def heldout_evaluation(domain: str | TaskFamily, params: dict, policy, training: SourceTraining,
                        index: int) -> dict:
-    """The policy's evaluation in the task ``params`` on episode seeds that chose nothing
+    """The policy's evaluation in the task ``params`` on the held-out episode seeds
     (``20_000 + index``): the selection evaluation (seeds ``10_000 + index``) decided when
     training stopped and, with ``keep_best``, which policy was kept, so its return is biased
-    upwards."""
+    upwards; these seeds chose nothing, except that with ``confirm_heldout`` training went on
+    until the policy solved on them too."""
     family = get_family(domain)
     make_env = functools.partial(envs.make, domain, **params)
-    ev = evaluate_policy(make_env, policy, training.eval_episodes, seed=20_000 + index,
+    ev = evaluate_policy(make_env, policy, training.eval_episodes, seed=heldout_seed(index),
                          success_key=family.success_key)
     ev["solved"] = None if family.solved is None else bool(family.solved(ev))
     return {k: ev[k] for k in ("mean_return", "returns", "terminated_rate", "mean_length",

@@ -20,7 +20,7 @@ from __future__ import annotations
 from . import ant, cartpole, humanoid, lunarlander, nav2d
 from .family import SIGNAL_TARGETS, ModelSetting, SourceTraining, TaskFamily
 from .registry import domain_help, get_family, register_domain, registered_names, same_family
-from .rules import MeanReturnAtLeast, TerminatedRateAtLeast
+from .rules import MeanReturnAtLeast, SuccessRateAtLeast, TerminatedRateAtLeast
 
 for _module in (nav2d, cartpole, lunarlander, ant, humanoid):
     register_domain(_module.FAMILY)
@@ -31,6 +31,7 @@ BUILTIN_NAMES: tuple[str, ...] = tuple(m.FAMILY.name
 __all__ = [
     "BUILTIN_NAMES",
     "MeanReturnAtLeast",
+    "SuccessRateAtLeast",
     "SIGNAL_TARGETS",
     "ModelSetting",
     "SourceTraining",

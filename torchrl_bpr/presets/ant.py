@@ -9,6 +9,7 @@ target list, so that every near target has a close source task (``docs/envs.md``
 from __future__ import annotations
 
 from .family import ModelSetting, SourceTraining, TaskFamily
+from .rules import SuccessRateAtLeast
 
 
 def _goal_and_gear(*rows: tuple[float, float, float]) -> list[dict]:
@@ -37,14 +38,16 @@ FAMILY = TaskFamily(
     success_key="is_success",
     likelihood="mlp",
     likelihood_config={"variance": 0.1},  # the paper's xi^2 on Ant
-    # The paper gives no budget; 100k frames per source make each policy best on its own task.
+    # The paper gives no budget. A source trains 100k frames, then on in steps of 25k (up to
+    # 300k) until it reaches the goal in 9 of 10 episodes on its selection seeds and on its
+    # held-out seeds; the plain TD3 step (the trainer's default).
     paper_model=ModelSetting("mlp", {"variance": 0.1}),  # xi^2 = 0.1, MSE fit
-    training=SourceTraining(algo="td3", frames=100_000, max_frames=100_000,
-                            num_cells=(256, 256),
+    training=SourceTraining(algo="td3", frames=100_000, max_frames=300_000,
+                            extend_frames=25_000, num_cells=(256, 256),
                             samples=100_000,  # the largest size of the paper's Table 4
                             model_samples=50_000, exploration=0.1, eval_episodes=10,
-                            # the step of its recorded sources (docs/results/sources-ant)
-                            td3_update="torchrl"),
+                            keep_best=True, confirm_heldout=True),
+    solved=SuccessRateAtLeast(0.9),
     eps_u=20.0,  # returns about -50 (right policy) to -300 (wrong), as the paper's Table 3
     novelty_margin=100.0,  # not measured yet: check against the library's near and far returns
 )

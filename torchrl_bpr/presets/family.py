@@ -63,6 +63,9 @@ class SourceTraining:
         exploration: noise while collecting them (Gaussian std in action units, or epsilon for
             discrete actions).
         keep_best: an unsolved policy is its best-evaluated checkpoint, not its last.
+        confirm_heldout: training stops only when the policy also solves its task on the
+            held-out episode seeds (``train_until_solved``'s ``confirm_seed``), so that every
+            source passes the ``solved`` rule on seeds its stopping did not select.
         seed_offsets: ``{source index: offset}`` added to that source's training seed (a
             reseeded source trains in its own checkpoint folder).
         td3_update: the TD3 gradient step, :attr:`~torchrl_bpr.trainers.TD3Config.update`
@@ -92,6 +95,7 @@ class SourceTraining:
     model_samples: int = 200
     exploration: float = 0.1
     keep_best: bool = False
+    confirm_heldout: bool = False
     seed_offsets: Mapping[int, int] = field(default_factory=dict)
     td3_update: str | None = None
 

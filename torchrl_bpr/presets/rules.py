@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["MeanReturnAtLeast", "TerminatedRateAtLeast"]
+__all__ = ["MeanReturnAtLeast", "SuccessRateAtLeast", "TerminatedRateAtLeast"]
 
 
 @dataclass(frozen=True)
@@ -39,3 +39,18 @@ class TerminatedRateAtLeast:
 
     def __call__(self, evaluation: dict) -> bool:
         return bool(evaluation["terminated_rate"] >= self.rate)
+
+
+@dataclass(frozen=True)
+class SuccessRateAtLeast:
+    """Solved when at least a share ``rate`` of the evaluation episodes reached the goal (the
+    family's ``success_key`` set on the last step; an episode that ends in a fall does not
+    count, unlike :class:`TerminatedRateAtLeast`)."""
+
+    rate: float
+
+    def __call__(self, evaluation: dict) -> bool:
+        if "success_rate" not in evaluation:
+            raise KeyError("SuccessRateAtLeast reads the evaluation's 'success_rate', which "
+                           "only a family with a success_key records")
+        return bool(evaluation["success_rate"] >= self.rate)

@@ -80,6 +80,7 @@ def train_until_solved(
     progress: bool = False,
     success_key: str | None = None,
     keep_best: bool = False,
+    confirm_seed: int | None = None,
 ) -> tuple[TrainResult, dict]:
     """Train (TD3, or DQN for a :class:`DQNConfig`) for ``config.total_frames``; while the
     deterministic evaluation does not satisfy ``solved``, train on from the checkpoint in
@@ -97,6 +98,11 @@ def train_until_solved(
     would otherwise hand back whatever its last step left; the trainer keeps only its newest
     checkpoint, so the best policy is saved as ``out_dir/best_policy.pt`` (written atomically,
     read back with ``weights_only=True``), and a resumed run compares against it.
+
+    ``confirm_seed``: an evaluation that solves is confirmed on ``eval_episodes`` more
+    episodes seeded from ``confirm_seed`` (recorded as ``evaluation["confirmation"]``), and
+    the task counts as solved only when both do, so that a policy is not stopped on a lucky
+    set of episode seeds.
     """
     train = train_dqn if isinstance(config, DQNConfig) else train_td3
     max_frames = max(max_frames or config.total_frames, config.total_frames)
@@ -120,20 +126,41 @@ def train_until_solved(
                     "policy_config": result.policy_config,
                     "evaluation": evaluation}
             _save_best(best_path, best)
-        done = solved is None or solved(evaluation)
+        done = _passes(solved, evaluation, make_env, result.policy, confirm_seed,
+                       eval_episodes, success_key, out_dir)
         if done or config.total_frames >= max_frames:
             break
         config = dataclasses.replace(config, total_frames=min(max_frames, config.total_frames + step))
     trained = result.frames
-    if keep_best and not (solved is None or solved(evaluation)) and best["evaluation"]["frames"] != result.frames:
+    if keep_best and not done and best["evaluation"]["frames"] != result.frames:
         policy = make_policy(best["policy_config"])
         policy.load_state_dict(best["state_dict"])
         result = dataclasses.replace(result, policy=policy.eval(), frames=best["evaluation"]["frames"],
                                      eval_return=best["evaluation"]["mean_return"], checkpoint=None)
         evaluation = dict(best["evaluation"])
-    evaluation["solved"] = None if solved is None else bool(solved(evaluation))
+    # a best policy kept in place of an unsolved last one did not pass either
+    evaluation["solved"] = None if solved is None else done
     evaluation["trained_frames"] = trained  # the run's; "frames" is the returned policy's
     return result, evaluation
+
+
+def _passes(solved, evaluation: dict, make_env, policy, confirm_seed: int | None,
+            episodes: int, success_key: str | None, out_dir) -> bool:
+    """Whether ``evaluation`` solves, confirmed on the episodes of ``confirm_seed`` (their
+    evaluation goes into ``evaluation["confirmation"]`` and the log)."""
+    if solved is None:
+        return True
+    if not solved(evaluation):
+        return False
+    if confirm_seed is None:
+        return True
+    confirmation = evaluate_policy(make_env, policy, episodes, seed=confirm_seed,
+                                   success_key=success_key)
+    confirmation["frames"] = evaluation["frames"]
+    confirmation["seed"] = confirm_seed
+    _log_evaluation(out_dir, confirmation)
+    evaluation["confirmation"] = {k: v for k, v in confirmation.items() if k != "returns"}
+    return bool(solved(confirmation))
 
 
 def _log_evaluation(out_dir, evaluation: dict) -> None:
@@ -142,7 +169,7 @@ def _log_evaluation(out_dir, evaluation: dict) -> None:
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     with open(Path(out_dir) / "evaluations.jsonl", "a") as f:
         f.write(json.dumps({k: evaluation[k] for k in ("frames", "mean_return", "terminated_rate",
-                                                        "mean_length", "success_rate")
+                                                        "mean_length", "success_rate", "seed")
                             if k in evaluation}) + "\n")
 
 
