@@ -111,10 +111,13 @@ def test_a_family_pins_its_td3_step_and_others_get_the_trainers_default():
     from torchrl_bpr.trainers import TD3Config
 
     assert TD3Config().update == "plain"
-    for name in ("nav2d", "lunarlander", "ant", "humanoid"):  # their recorded sources' step
+    for name in ("nav2d", "lunarlander", "humanoid"):  # their recorded sources' step
         family = get_family(name)
         assert family.training.td3_update == "torchrl", name
         assert trainer_config(name, family.training, seed=0).update == "torchrl", name
+    ant = get_family("ant")  # its library is trained with the default step
+    assert ant.training.td3_update is None
+    assert trainer_config(ant, ant.training, seed=0).update == "plain"
     user = dataclasses.replace(get_family("nav2d"), name="nav2d-user", training=dataclasses.replace(
         get_family("nav2d").training, td3_update=None))
     assert trainer_config(user, user.training, seed=0).update == "plain"
@@ -128,7 +131,9 @@ def test_builtin_families_keep_their_settings():
     assert cart.training.algo == "dqn" and cart.discrete_actions
     assert cart.solved({"mean_return": 95})
     assert lunar.training.seed_offsets == {2: 2} and lunar.training.keep_best
-    assert get_family("ant").solved is None and get_family("humanoid").likelihood == "mlp"
+    ant = get_family("ant")
+    assert ant.solved({"success_rate": 0.9}) and not ant.solved({"success_rate": 0.8})
+    assert ant.training.confirm_heldout and get_family("humanoid").likelihood == "mlp"
 
 
 # -- the registry -------------------------------------------------------------------------------

@@ -361,6 +361,47 @@ def test_train_until_solved_keeps_the_best_policy(tmp_path, monkeypatch):
                                  keep_best=True)
 
 
+
+def test_train_until_solved_confirms_on_other_seeds(tmp_path, monkeypatch):
+    # The 200-frame policy solves on the selection seeds (0) but not on the confirmation seeds
+    # (7); the 400-frame one on both: with confirm_seed training goes on to 400, without it
+    # stops at 200.
+    import torchrl_bpr.trainers.solve as solve
+    from torchrl_bpr.harness import goal_policy, goal_policy_config
+    from torchrl_bpr.trainers import TrainResult
+
+    def scripted(make_env, config, out_dir=None, progress=False):
+        policy = goal_policy((0.0, 0.0))
+        policy.frames = config.total_frames
+        return TrainResult(policy, goal_policy_config(), 0.0, frames=config.total_frames)
+
+    def evaluate(make_env, policy, episodes, *, seed=0, success_key=None):
+        rate = 1.0 if seed == 0 or policy.frames == 400 else 0.5
+        return {"mean_return": rate, "returns": [rate], "terminated_rate": rate,
+                "mean_length": 1.0}
+
+    monkeypatch.setattr(solve, "train_td3", scripted)
+    monkeypatch.setattr(solve, "evaluate_policy", evaluate)
+    cfg = TD3Config(total_frames=200, frames_per_batch=100)
+    kwargs = dict(solved=lambda ev: ev["terminated_rate"] >= 0.9, max_frames=600,
+                  extend_frames=200, eval_episodes=1)
+    result, ev = solve.train_until_solved(None, cfg, out_dir=tmp_path / "a", confirm_seed=7,
+                                          **kwargs)
+    assert result.frames == 400 and ev["solved"] is True
+    assert ev["confirmation"]["terminated_rate"] == 1.0 and ev["confirmation"]["seed"] == 7
+    log = [json.loads(line) for line in (tmp_path / "a/evaluations.jsonl").read_text().splitlines()]
+    assert [(e["frames"], e.get("seed")) for e in log] == [(200, None), (200, 7), (400, None),
+                                                           (400, 7)]
+    result, ev = solve.train_until_solved(None, cfg, out_dir=tmp_path / "b", **kwargs)
+    assert result.frames == 200 and ev["solved"] is True and "confirmation" not in ev
+    # never confirmed up to the cap: not solved
+    monkeypatch.setattr(solve, "evaluate_policy", lambda *a, seed=0, **k: {
+        "mean_return": 0.0, "returns": [0.0], "terminated_rate": 1.0 if seed == 0 else 0.0,
+        "mean_length": 1.0})
+    result, ev = solve.train_until_solved(None, cfg, out_dir=tmp_path / "c", confirm_seed=7,
+                                          **kwargs)
+    assert result.frames == 600 and ev["solved"] is False
+
 if __name__ == "__main__":
     pytest.main([__file__, "-q"])
 
