@@ -1,19 +1,27 @@
 """The compacted episode loop (finished envs leave the batch) against the full-batch loop.
 
-``data/compaction_reference.json`` holds small nav2d and cartpole reuse runs of the committed
-``zoo/`` libraries, every method, recorded with the full-batch loop of commit 0a092e7 (before
-the compacted loop existed)::
+Small nav2d and cartpole reuse runs of the committed ``zoo/`` libraries, every method, are run
+with both loops in one process and must give the same bits: every return, discounted return,
+episode length, policy index, belief (their sha256) and summary number.
 
-    git worktree add /tmp/base 0a092e7
-    PYTHONPATH=/tmp/base python tests/test_compaction.py --root /tmp/base --out OUT.json
+``data/compaction_reference.json`` holds the same runs recorded with the full-batch loop
+(``compact=False``, one thread) on an AMD EPYC CPU (AVX2)::
 
-The test reruns them with the current loop and needs every return, discounted return,
-episode length, policy index, belief (their sha256) and summary number to be the same bits.
+    python tests/test_compaction.py --out tests/data/compaction_reference.json
+
+and a rerun is compared with it within the determinism contract's tolerance
+(``docs/determinism.md``): the same policy choices, episode lengths, step counts and distinct-run
+counts, the floats within ``RETURN_RTOL``; the beliefs' digests are left out, since their last
+bits differ between CPUs. (The first recording, made with the full-batch loop of commit 0a092e7
+on an AVX-512 CPU, agreed with a rerun on AVX2 within that tolerance except for BPR's count of
+distinct nav2d runs, 7 against 4: its trials differed only in their last bits there, which is
+why copies are now found within a tolerance, ``torchrl_bpr.harness.stats.COPY_RTOL``.)
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import sys
@@ -21,6 +29,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from contract import assert_record_close
 
 from torchrl_bpr.baselines import (
     BeliefSelector,
@@ -62,13 +71,31 @@ def fingerprint(domain: str, root: Path = ROOT, **protocol) -> tuple[dict, dict]
     return json.loads(json.dumps(record)), executed  # the JSON round trip of the stored file
 
 
+@functools.lru_cache(maxsize=None)
+def _compacted_fingerprint(domain: str) -> tuple[dict, dict]:
+    return fingerprint(domain, compact=True)
+
+
 @pytest.mark.parametrize("domain", list(CASES))
-def test_compacted_loop_is_bit_identical_to_the_full_batch_loop_of_0a092e7(domain):
-    reference = json.loads(REFERENCE.read_text())[domain]
-    record, executed = fingerprint(domain)
-    assert record == reference
+def test_compacted_loop_is_bit_identical_to_the_full_batch_loop(domain):
+    record, executed = _compacted_fingerprint(domain)
+    full, full_executed = fingerprint(domain, compact=False)
+    assert record == full
     for name, (ran, recorded) in executed.items():
         assert ran == recorded, name  # finished envs no longer step
+        assert full_executed[name][1] == recorded and full_executed[name][0] >= recorded, name
+
+
+def _without_belief_digests(record: dict) -> dict:
+    logs = {m: {k: v for k, v in log.items() if k != "belief"} for m, log in record["logs"].items()}
+    return {**record, "logs": logs}
+
+
+@pytest.mark.parametrize("domain", list(CASES))
+def test_reuse_run_matches_the_recorded_full_batch_run_within_the_contract(domain):
+    reference = _without_belief_digests(json.loads(REFERENCE.read_text())[domain])
+    record, _ = _compacted_fingerprint(domain)
+    assert_record_close(_without_belief_digests(record), reference)
 
 
 def _toy_runs(selector_fn, library, tasks, **loop):
@@ -179,7 +206,7 @@ def main(argv=None):
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    out = {domain: fingerprint(domain, args.root)[0] for domain in CASES}
+    out = {domain: fingerprint(domain, args.root, compact=False)[0] for domain in CASES}
     args.out.write_text(json.dumps(out, indent=1, sort_keys=True))
 
 

@@ -7,6 +7,7 @@ import math
 import gpytorch
 import pytest
 import torch
+from contract import assert_close_regrouped
 from tensordict import TensorDict
 
 from torchrl_bpr.likelihoods import (
@@ -115,8 +116,10 @@ def test_gp_tasks_of_different_sizes():
 
 @pytest.mark.parametrize("kind", ["gp", "mlp"])
 @pytest.mark.parametrize("targets", [("reward",), ("next_observation",), ("reward", "next_observation")])
-def test_expand_leaves_existing_tasks_bitwise(kind, targets):
-    """Adding tasks (1 -> 2 -> 3) changes neither the first task's state nor its numbers."""
+def test_expand_leaves_existing_tasks(kind, targets):
+    """Adding tasks (1 -> 2 -> 3) changes neither the first task's state (bit for bit) nor its
+    numbers (to within the last bits: batched products over 1, 2 or 3 tasks may be blocked
+    differently by the CPU's kernels, which is exact on some CPUs and not on others)."""
     sig = TransitionSignal(2, 2, targets=targets)
     data = datasets(80)
     if kind == "gp":
@@ -129,7 +132,7 @@ def test_expand_leaves_existing_tasks_bitwise(kind, targets):
     for d in data[1:]:
         lik.expand(d)
         for p, b in zip(probes, before):
-            assert torch.equal(lik.log_likelihood(p)[:, :1], b)
+            assert_close_regrouped(lik.log_likelihood(p)[:, :1], b)
     assert lik.num_tasks == 3
     for k, v in state.items():
         new = lik.task_state(0)[k]

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
 import torch
+from contract import RETURN_ATOL, RETURN_RTOL, assert_close_across_machines
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import torchrl_bpr.envs as envs
@@ -22,6 +24,24 @@ COMMITTED = {
     "cartpole": ("mean return >= 95", 10, 95.0),
     "lunarlander": ("mean return >= 200", 10, 200.0),
 }
+# Families whose trajectories are chaotic (Box2D, MuJoCo contacts): a last-bit difference between
+# two CPUs changes an episode, so a recorded mean return reproduces only statistically there
+# (docs/determinism.md); the others' returns reproduce within RETURN_RTOL.
+CHAOTIC = {"lunarlander", "ant", "humanoid"}
+
+
+def assert_reproduces(domain: str, name: str, mean: float, recorded: dict) -> None:
+    """``mean`` (this machine's) against the recorded evaluation ``recorded``: within the
+    contract's tolerance, or for a chaotic family within four standard errors of the difference
+    of two means of its episodes (``returns``)."""
+    expected = recorded["mean_return"]
+    if domain not in CHAOTIC:
+        assert math.isclose(mean, expected, rel_tol=RETURN_RTOL, abs_tol=RETURN_ATOL), (
+            name, mean, expected)
+        return
+    returns = torch.tensor(recorded["returns"], dtype=torch.float64)
+    bound = 4 * returns.std().item() * math.sqrt(2 / returns.numel())
+    assert abs(mean - expected) <= bound, (name, mean, expected, bound)
 
 
 def rollouts(domain, params, policy, episodes, seed):
@@ -55,11 +75,13 @@ def test_committed_library_policies_solve_their_tasks(domain):
         # evaluation must reproduce. (On other seeds LunarLander's returns differ by tens.)
         trajs = rollouts(domain, task.params, task.policy, episodes, seed=10_000 + j)
         mean = sum(t["next", "reward"].sum().item() for t in trajs) / episodes
-        assert abs(mean - recorded[task.name]["mean_return"]) < 1e-3, (task.name, mean)
+        assert_reproduces(domain, task.name, mean, recorded[task.name])
         if least_return is None:
             assert all(t["next", "terminated"][-1].item() for t in trajs), task.name
         elif recorded[task.name]["solved"]:
-            assert mean >= least_return, (task.name, mean)
+            # the recorded evaluation solved; a chaotic family's rerun is checked against it
+            assert recorded[task.name]["mean_return"] >= least_return, task.name
+            assert domain in CHAOTIC or mean >= least_return, (task.name, mean)
         else:  # trained to the recipe's frame cap without solving it: the results page says so
             assert domain not in SOLVED_REQUIRED, f"{task.name} does not solve its task"
     # the observation model scores the library's own samples highest on their own task
@@ -119,9 +141,11 @@ def test_model_check_readme_command_on_every_committed_library(domain, capsys):
 
 # log_likelihood of the first two stored transitions of every task (rows: task 0's two, task 1's
 # two, ...; columns: the library's tasks), computed with one intra-op thread as the tests run
-# (conftest; the kernel sums round differently with more threads) when the libraries' models
-# were refitted with the selected observation model (`python recipes/train_sources.py
-# --domain D --out zoo/D`). Loading a committed library must run the same arithmetic.
+# (conftest) when the libraries' models were refitted with the selected observation model
+# (`python recipes/train_sources.py --domain D --out zoo/D`), on an AVX-512 CPU. Loading a
+# committed library must run the same arithmetic: bit for bit on that CPU, within the
+# contract's LOG_LIKELIHOOD_RTOL on others (docs/determinism.md); the module built from the
+# manifest's keywords is compared bit for bit, in this process.
 RECORDED_LOG_LIKELIHOODS = {
     "cartpole": [
         [32.043471994078956, -87757.10940118037],
@@ -156,7 +180,7 @@ def test_committed_library_likelihoods_are_unchanged(domain):
     lik = library.likelihood()
     ll = torch.cat([lik.log_likelihood(t.transitions[:2]) for t in library.tasks])
     expected = torch.tensor(RECORDED_LOG_LIKELIHOODS[domain], dtype=torch.float64)
-    assert torch.equal(ll, expected), (ll - expected).abs().max()
+    assert_close_across_machines(ll, expected)  # recorded on another CPU
     # and the same module as one built from the manifest's settings given as keywords
     manifest = json.loads((ZOO / domain / "manifest.json").read_text())
     by_keywords = type(lik)(library.signal, [t.model for t in library.tasks],

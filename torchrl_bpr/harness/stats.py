@@ -55,12 +55,19 @@ def _f(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
+#: Two trials of a target are copies when each of their K returns agrees within this relative
+#: tolerance (and as much absolute): a run repeated in another row of a batched env can differ
+#: in its last bits from the first (vector lanes round the tail of a row differently on some
+#: CPUs), and must count once on every machine.
+COPY_RTOL = 1e-6
+
+
 def distinct_runs(returns: torch.Tensor) -> tuple[torch.Tensor, str]:
     """Which (target, trial) runs of ``[n_targets, trials, K]`` returns are distinct.
 
     Returns ``keep``, a ``[n_targets * trials]`` bool mask over the runs in (target, trial)
-    order that drops every trial whose K returns equal, exactly, an earlier trial's of the same
-    target (runs of different targets are never copies), and ``over``: ``"targets"`` when that
+    order that drops every trial whose K returns equal an earlier kept trial's of the same
+    target within :data:`COPY_RTOL` (runs of different targets are never copies), and ``over``: ``"targets"`` when that
     leaves one run per target with ``trials > 1``, else ``"runs"``. The standard errors of
     :func:`summarise_returns` and of the continual harness's final episode are over the kept
     runs.
@@ -71,6 +78,8 @@ def distinct_runs(returns: torch.Tensor) -> tuple[torch.Tensor, str]:
         >>> keep, over = distinct_runs(r)
         >>> keep.tolist(), over
         ([True, False, True, True], 'runs')
+        >>> distinct_runs(torch.tensor([[[-466.66647], [-466.66648]]]))[0].tolist()  # last bits
+        [True, False]
     """
     returns = torch.as_tensor(returns)
     if returns.ndim != 3:
@@ -79,10 +88,15 @@ def distinct_runs(returns: torch.Tensor) -> tuple[torch.Tensor, str]:
     keep = torch.ones(n_targets, trials, dtype=torch.bool)
     for i in range(n_targets):
         for t in range(1, trials):
-            if any(torch.equal(returns[i, t], returns[i, u]) for u in range(t) if keep[i, u]):
+            if any(_copies(returns[i, t], returns[i, u]) for u in range(t) if keep[i, u]):
                 keep[i, t] = False
     over = "targets" if trials > 1 and bool((keep.sum(1) == 1).all()) else "runs"
     return keep.reshape(-1), over
+
+
+def _copies(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return bool(torch.equal(a.isnan(), b.isnan())) and bool(
+        torch.isclose(a, b, rtol=COPY_RTOL, atol=COPY_RTOL, equal_nan=True).all())
 
 
 def standard_error(values: torch.Tensor) -> torch.Tensor:
