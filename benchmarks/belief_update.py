@@ -34,6 +34,7 @@ import torch
 from torch import nn
 from torchrl.modules import MLP
 
+from torchrl_bpr._machine import host_info
 from torchrl_bpr.likelihoods import (
     GPTransitionLikelihood,
     MLPTransitionLikelihood,
@@ -404,6 +405,7 @@ def main(argv=None):
         "benchmark": "belief_update", "quick": args.quick, "threads": args.threads,
         "torch": torch.__version__, "gpytorch": gpytorch.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
+        "host": host_info(),
         "command": "python benchmarks/belief_update.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "wall_seconds": round(time.time() - t0, 1), "note": args.note, "env_step": env_steps,
         "rows": rows,

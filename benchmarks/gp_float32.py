@@ -44,6 +44,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from belief_update import bayes, gp_tasks, signal_for  # noqa: E402
 
+from torchrl_bpr._machine import host_info
 from torchrl_bpr.likelihoods import GPConfig, GPTransitionLikelihood  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -204,6 +205,7 @@ def main(argv=None):
         "config": cfg, "target": dict(TARGET, tolerance=TOLERANCE),
         "torch": torch.__version__, "gpytorch": gpytorch.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
+        "host": host_info(),
         "command": "python benchmarks/gp_float32.py " + " ".join(_without_note(
             sys.argv[1:] if argv is None else argv)),
         "wall_seconds": round(time.time() - t0, 1), "note": args.note,

@@ -40,6 +40,7 @@ from pathlib import Path
 import torch
 import torchrl
 
+from torchrl_bpr._machine import host_info
 from torchrl_bpr.harness.results import without_timings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,6 +141,7 @@ def main(argv=None):
             text=True, check=True).stdout.strip(),
         "torch": torch.__version__, "torchrl": torchrl.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
+        "host": host_info(),
         "command": shlex.join(["python", "benchmarks/main_job.py", *(argv or sys.argv[1:])]),
         "note": args.note, "rows": rows, "wall_seconds": round(time.perf_counter() - start, 1),
     }

@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 import torchrl
 
+from torchrl_bpr._machine import host_info
 from torchrl_bpr.harness import reuse_experiment, summarise
 from torchrl_bpr.harness.results import load_library, load_targets
 
@@ -94,6 +95,7 @@ def main(argv=None):
         "benchmark": "reuse_compaction", "quick": args.quick, "threads": args.threads,
         "config": cfg, "torch": torch.__version__, "torchrl": torchrl.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
+        "host": host_info(),
         "command": "python benchmarks/reuse_compaction.py "
                    + " ".join(sys.argv[1:] if argv is None else argv),
         "wall_seconds": round(time.time() - t0, 1), "rows": rows,

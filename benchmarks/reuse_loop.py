@@ -72,6 +72,7 @@ from torchrl_bpr import (
     make_policy,
     rollout,
 )
+from torchrl_bpr._machine import host_info
 from torchrl_bpr.baselines import BeliefSelector
 from torchrl_bpr.harness import cli, make_batched_env
 from torchrl_bpr.presets import domain_help
@@ -436,6 +437,7 @@ def main(argv=None):
         "config": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
         "torch": torch.__version__, "torchrl": torchrl.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
+        "host": host_info(),
         "command": "python benchmarks/reuse_loop.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "wall_seconds": round(time.time() - t0, 1), "rows": rows,
     }

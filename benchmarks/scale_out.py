@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 import torchrl
 
+from torchrl_bpr._machine import host_info
 from torchrl_bpr.harness.results import without_timings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -165,6 +166,7 @@ def main(argv=None):
         "cpus": args.cpus, "torch": torch.__version__, "torchrl": torchrl.__version__,
         "ray": ray.__version__, "machine": platform.machine(),
         "processor": platform.processor(), "note": args.note,
+        "host": host_info(),
         "command": "python benchmarks/scale_out.py " + " ".join(argv),
         "wall_seconds": round(time.time() - t0, 1), "rows": rows,
     }

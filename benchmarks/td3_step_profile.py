@@ -43,6 +43,7 @@ import torch
 import torchrl
 from torch.profiler import ProfilerActivity, profile
 
+from torchrl_bpr._machine import host_info
 from torchrl_bpr.trainers import TD3Config, make_td3_agent
 from torchrl_bpr.trainers._common import TRANSITION_KEYS, _collector, build_replay_buffer
 
@@ -280,6 +281,7 @@ def main(argv=None):
                                        for k, v in cfg.items()}, **HYPER},
         "torch": torch.__version__, "torchrl": torchrl.__version__,
         "machine": platform.machine(), "processor": platform.processor(),
+        "host": host_info(),
         "command": "python benchmarks/td3_step_profile.py "
                    + " ".join(sys.argv[1:] if argv is None else argv),
         **({"note": args.note} if args.note else {}),

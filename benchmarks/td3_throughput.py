@@ -73,6 +73,7 @@ from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule, ValueOperat
 from torchrl.objectives import SoftUpdate, TD3Loss
 from torchrl.record.loggers import Logger
 
+from torchrl_bpr._machine import host_info
 from torchrl_bpr.trainers import TD3Config, train_td3
 
 ENV_IDS = ("Pendulum-v1", "Ant-v5")
@@ -382,6 +383,7 @@ def main(argv=None):
         "torch": torch.__version__, "torchrl": torchrl.__version__,
         "sb3_installed": sb3_available(),
         "machine": platform.machine(), "processor": platform.processor(),
+        "host": host_info(),
         "command": "python benchmarks/td3_throughput.py "
                    + " ".join(sys.argv[1:] if argv is None else argv),
         "wall_seconds": round(time.time() - t0, 1), "rows": rows,

@@ -293,6 +293,17 @@ def test_docstring_examples(name):
     assert result.attempted > 0 and result.failed == 0
 
 
+def test_reuse_results_record_their_host_and_comparisons_leave_it_out(reuse_results):
+    from torchrl_bpr.harness.results import without_timings
+
+    _, out, _ = reuse_results
+    recorded = json.loads((out / "results.json").read_text())
+    assert recorded["host"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    other = {**recorded, "host": {**recorded["host"], "cpu_capability": "AVX512"}}
+    assert without_timings(other) == without_timings(recorded)
+    assert "host" not in without_timings(recorded)
+
+
 def test_beliefs_file_is_tied_to_its_results_json(reuse_results, tmp_path, monkeypatch):
     from torchrl_bpr.harness import results as results_module
     from torchrl_bpr.harness.results import read_results_file, write_results

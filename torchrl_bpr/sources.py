@@ -45,6 +45,7 @@ from pathlib import Path
 
 from . import envs
 from ._io import atomic_write_text
+from ._machine import host_info
 from .continual import TrainerLearner
 from .harness.executor import Executor, SerialExecutor
 from .library import PolicyLibrary
@@ -284,8 +285,10 @@ def read_source_results(out: Path, library: PolicyLibrary) -> dict:
 
 
 def write_source_results(out: Path, results: dict) -> Path:
-    """Write the library's ``results.json`` atomically; returns its path."""
+    """Write the library's ``results.json`` atomically, with the ``host`` that writes it
+    (:func:`~torchrl_bpr._machine.host_info`); returns its path."""
     path = out / "results.json"
+    results["host"] = host_info()
     atomic_write_text(path, json.dumps(results, indent=1))
     return path
 

@@ -24,6 +24,7 @@ from typing import Any, Sequence
 
 from .. import envs
 from .._io import atomic_torch_save, atomic_write_text, inside, load_torch, sha256_file
+from .._machine import host_info
 from ..library import PolicyLibrary
 from ..presets import get_family, same_family
 
@@ -267,11 +268,14 @@ def write_results(results: dict, out_dir: str | os.PathLike, *, files: dict | No
     sha256 under ``"files"``. A run killed in between leaves the new data files next to the old
     ``results.json``, whose checksums then no longer match: :func:`read_results_file` refuses
     them instead of mixing two runs. The objects must hold only tensors and plain types.
+    ``results.json`` also records where it ran, ``host``
+    (:func:`torchrl_bpr._machine.host_info`), unless ``results`` has one.
     """
     validate_results(results, **validate_kwargs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     results = dict(results)
+    results.setdefault("host", host_info())
     if files:
         results["files"] = {
             name: {"sha256": atomic_torch_save(obj, inside(out, name, what="a results file"))}
@@ -287,10 +291,10 @@ TIMING_KEYS = frozenset({"wall_seconds", "seconds", "stage_seconds", "fit_second
                          "train_wall_seconds", "total_wall_seconds"})
 
 
-def without_timings(obj, also: Sequence[str] = ("command", "executor")):
+def without_timings(obj, also: Sequence[str] = ("command", "executor", "host")):
     """``obj`` (a results.json, or part of one) without what may differ between two runs of the
-    same experiment: its :data:`TIMING_KEYS` and the keys ``also`` (by default the command line
-    and the executor's record), at every depth. Two runs that differ only in where their units
+    same experiment: its :data:`TIMING_KEYS` and the keys ``also`` (by default the command line,
+    the executor's record and the machine's, ``host``), at every depth. Two runs that differ only in where their units
     ran compare equal after it."""
     if isinstance(obj, dict):
         return {k: without_timings(v, also) for k, v in obj.items()
