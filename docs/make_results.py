@@ -113,6 +113,11 @@ def reuse_section(runs: list[dict]) -> list[str]:
         "oracle is the best source policy per target in hindsight. " + over_sentence(
             [(display_name(r["domain"]), r, r["methods"][m]) for r in runs
              for m in REUSE_ORDER if m in r["methods"]]), "",
+        "Our method plays the argmax of its belief, and an exact tie goes to the first index "
+        "(as `torch.argmax`; `BPRActorSelector`): at the uniform prior every source ties, so "
+        "the first step of every target's run uses the first source's policy, which favours "
+        "the targets whose best source is listed first by that one step. The baselines break "
+        "exact ties at random with the run's seed (`tie_break` in each file's `config`).", "",
         "| Domain | " + " | ".join(METHOD_NAMES[m] for m in REUSE_ORDER) + " |",
         "|---|" + "---|" * len(REUSE_ORDER),
     ]
@@ -122,6 +127,7 @@ def reuse_section(runs: list[dict]) -> list[str]:
             s = r["methods"].get(m)
             cells.append(pm(r, s) if s else "-")
         lines.append(f"| {display_name(r['domain'])} | " + " | ".join(cells) + " |")
+    lines += locked_baselines(runs)
     lines += ["", "What the method should achieve, per domain:", "",
               "| Domain | ours vs oracle (of the oracle's magnitude) | correct source | "
               "identification steps (median) | ours > BPR > max(PR-DRL, OPS-DRL) |",
@@ -139,11 +145,11 @@ def reuse_section(runs: list[dict]) -> list[str]:
     for r in runs:
         c = r["config"]
         lines += [
-            f"### {display_name(r['domain'])}", "", cite(_file(r), *REUSE_CITES.get(r["domain"], ())), "",
+            f"### {display_name(r['domain'])}", "", cite(_file(r), *CITES.get(_file(r), ())), "",
             f"`{c['command']}` ({r['episodes']} episodes x {r['trials']} trials x "
             f"{len(r['targets'])} targets, library `{c['library']}`, {r['wall_seconds']:.0f} s on "
             "the 2-core CPU machine)", "",
-            *([REUSE_NOTES[r["domain"]], ""] if r["domain"] in REUSE_NOTES else []),
+            *_note(_file(r)),
             "Mean return per episode index:", "",
             "| episode | " + " | ".join(str(i + 1) for i in range(r["episodes"])) + " |",
             "|---|" + "---|" * r["episodes"],
@@ -154,6 +160,36 @@ def reuse_section(runs: list[dict]) -> list[str]:
                 lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(f"{v:.1f}" for v in per) + " |")
         lines += ["", f"![returns]({r['_dir']}/returns.png)", f"![belief]({r['_dir']}/belief.png)", ""]
     return lines
+
+
+def locked_baselines(runs: list[dict]) -> list[str]:
+    """Why PR-DRL and OPS-DRL give the same numbers on a domain whose returns are positive."""
+    same = [r for r in runs if {"pr_drl", "ops_drl"} <= set(r["methods"])
+            and r["methods"]["pr_drl"]["per_episode_mean"] == r["methods"]["ops_drl"]["per_episode_mean"]
+            and min(r["methods"]["pr_drl"]["per_episode_mean"]) > 0]
+    if not same:
+        return []
+    names = " and ".join(display_name(r["domain"]) for r in same)
+    negative = [display_name(r["domain"]) for r in runs if "pr_drl" in r["methods"]
+                and max(r["methods"]["pr_drl"]["per_episode_mean"]) < 0]
+    steps = ", ".join(
+        f"{100 * r['methods']['pr_drl']['correct_policy_step_rate']:.0f}% of all their steps "
+        f"against {100 * r['methods']['pr_drl']['first_episode_step_rate']:.0f}% of the first "
+        f"episode's on {display_name(r['domain'])}" for r in same)
+    return [
+        "", f"PR-DRL and OPS-DRL have identical rows on {names}, episode by episode: both lock "
+        "onto the first policy they play. Every reuse gain starts at W_j = 0 (the paper's "
+        "Algorithms 2 and 3; for OPS-DRL its change for a fair comparison), and both draw the "
+        "first episode's policy with the same seeded generator (PR-DRL's softmax at nu = 0 is "
+        "uniform, OPS-DRL's bounds all tie and the tie is broken at random), so they play the "
+        "same one. Its return is positive there, so its gain W_j is too, while every untried "
+        "policy's stays 0: OPS-DRL's exploration term, at most sqrt(2 ln 10) in 10 episodes, "
+        "never makes up a gain of the size of these returns, and PR-DRL's softmax weighs it by "
+        "exp(nu W_j) against 1 from the second episode on. So both measure the policy drawn "
+        f"first, and the share of their steps on the correct source stays that of the first "
+        f"episode ({steps})."
+        + (f" Where every return is negative ({', '.join(negative)}), an untried policy's 0 "
+           "beats the gains of those played, and both explore." if negative else "")]
 
 
 ZOO = DOCS.parent / "zoo"
@@ -220,7 +256,7 @@ def sample_size_section(runs: list[dict]) -> list[str]:
                 f"{m[f'ours_n{n}']['identification_steps_median']:g}" for n in sizes) + " | |",
             "| correct source | " + " | ".join(
                 f"{100 * m[f'ours_n{n}']['correct_source_rate']:.0f}%" for n in sizes) + " | |",
-            "", f"![returns]({r['_dir']}/returns.png)", "",
+            "", *_note(_file(r)), f"![returns]({r['_dir']}/returns.png)", "",
         ]
     return lines
 
@@ -270,8 +306,10 @@ def continual_section(runs: list[dict]) -> list[str]:
             f"{_final(r, m.get('scratch'))} | "
             f"{r['replay']['final_return']:.2f} | {_learning_rate(r)} | {_found(m['ours'])} | "
             f"{_steps(m['ours']['identification_steps_median'])} |")
-    lines += ["", "The paper's +- is its table's spread (standard deviation); ours is the standard",
-              "error over distinct runs, as everywhere on this page.", ""]
+    lines += ["", "The paper says its +- are standard errors; its CartPole numbers cannot be "
+              "standard errors over its runs (the section on the sample size, CartPole, gives "
+              "the arithmetic), so this page reads them as a spread (a standard deviation). "
+              "Ours is the standard error over distinct runs, as everywhere on this page.", ""]
     missing = [display_name(domain) for domain in BUILTIN_NAMES
                if domain not in {r["domain"] for r in runs}]
     if missing:
@@ -279,11 +317,10 @@ def continual_section(runs: list[dict]) -> list[str]:
                   "--out DIR`).", ""]
     for r in runs:
         lines += [f"### {display_name(r['domain'])}: {_targets(r)}", "",
-                  cite(_file(r), *CONTINUAL_CITES.get(r["domain"], ())), "",
+                  cite(_file(r), *CITES.get(_file(r), ())), "",
                   f"`{r['config']['command']}` (threshold {r['threshold']:.1f}, window "
                   f"{r['config']['window']} episodes; {_learning_cost(r)})", ""]
-        if r["domain"] in CONTINUAL_NOTES:
-            lines += [CONTINUAL_NOTES[r["domain"]], ""]
+        lines += _note(_file(r))
         lines += ["| target | BPR | ours | scratch |", "|---|---|---|---|"]
         for t in r["per_target"]:
             scratch = t.get("scratch_final")
@@ -293,9 +330,9 @@ def continual_section(runs: list[dict]) -> list[str]:
     return lines
 
 
-# Files a note quotes beside the section's own results.json.
-REUSE_CITES = {"lunarlander": ("zoo/lunarlander/results.json",)}
-CONTINUAL_CITES: dict[str, tuple[str, ...]] = {}
+#: Files a note quotes beside its section's own results file (the key).
+CITES = {"docs/results/reuse-lunarlander/results.json": ("zoo/lunarlander/results.json",),
+         "docs/results/reuse-cartpole/results.json": ("zoo/cartpole/results.json",)}
 
 #: The papers' numbers that the page quotes: the BPR paper's Table 5 LunarLander row, and the
 #: TD3 paper's discount that the sources' notes compare with.
@@ -313,8 +350,8 @@ PAPER = {
         "lunarlander": {100: (186.43, 105.72), 200: (192.43, 125.87), 500: (206.37, 70.66),
                         1000: (237.42, 53.50), 2000: (251.97, 54.57)},
     },
-    # Table 5: the final received return (BPR, our method), mean +- standard deviation as the
-    # paper prints it.
+    # Table 5: the final received return (BPR, our method), mean +- the paper's spread (it
+    # says standard errors; SIZE_NOTES gives why they are not).
     "continual": {"nav2d": {"bpr": (-895.15, 292.44), "ours": (-39.82, 5.39)},
                   "cartpole": {"bpr": (34.0, 10.34), "ours": (96.44, 2.90)},
                   "lunarlander": {"bpr": (-33.25, 87.71), "ours": (-24.96, 5.29)},
@@ -379,12 +416,18 @@ def earlier(name: str, i: int | None = None) -> str:
     return f"{value if i is None else value[i]:g}"
 
 
+def _paper_size(domain: str, n: int) -> str:
+    """The paper's Table 2 "Our method" at sample size ``n``, as the page prints it."""
+    mean, spread = PAPER["sample_size"][domain][n]
+    return f"{mean:.2f} +- {spread:.2f}"
+
+
 def _paper(method: str, domain: str = "lunarlander") -> str:
     mean, spread = PAPER["continual"][domain][method]
     return f"{mean:.2f} +- {spread:.2f}"
 
 CONTINUAL_NOTES = {
-    "nav2d": (
+    "docs/results/continual-nav2d/results.json": (
         "Ten trials, the paper's protocol, without the scratch baseline (`--no-scratch`: Table 5 "
         "has BPR and ours only, and scratch doubles a trial's training). A learning phase "
         "started on every far target in every trial, after the burn-in episode and the "
@@ -394,7 +437,17 @@ CONTINUAL_NOTES = {
         "grown library. BPR's standard error is over its 7 distinct runs of the 40 (the env "
         "and policies are deterministic, so most of its trials repeat one another)."
     ),
-    "cartpole": (
+    "docs/results/continual-nav2d-duplicate/results.json": (
+        "One trial, with the scratch baseline: a check that a target next to a learned one "
+        "reuses the new entry instead of learning again. The targets are the paper's far "
+        "target (0, 10) and (0, 10.3) beside it, in that order. On (0, 10) the first two reuse "
+        "episodes averaged -928.2, below the threshold, and the learning phase's policy reached "
+        "its goal at 8000 frames (evaluation -46.27). On (0, 10.3) no learning phase started, so "
+        "learning ran on 1 of the 2 targets: the new entry, the grown library's best policy "
+        "there, is the one the belief settled on (after 1 step), and it finished at -49.18 "
+        "beside the -49.49 of the scratch policy trained on that target alone."
+    ),
+    "docs/results/continual-cartpole/results.json": (
         "Ten trials, the paper's protocol. A learning phase started on F' = 8 in every trial, "
         "after the burn-in episode and the two-episode window, and never on F' = -8: there the "
         "library's own policies already balance the pole for the whole episode (BPR's final "
@@ -403,7 +456,7 @@ CONTINUAL_NOTES = {
         "target, or the window mean) at its first evaluation, and its entry was the one the "
         "belief settled on, after learning and in the replay of the grown library."
     ),
-    "lunarlander": (
+    "docs/results/continual-lunarlander/results.json": (
         "One trial. A learning phase trains a fixed 200k frames (`--max-frames 200000`; the "
         "sources' rule, on until a mean return of 200 up to 800k, would take up to three hours "
         "a phase here); the new policies evaluate at -102.6 on (0.5, 0.5) and 36.3 on (-0.5, "
@@ -424,7 +477,7 @@ CONTINUAL_NOTES = {
         f"{_paper('ours')}, BPR {_paper('bpr')}. More trials (about 1.5 CPU-hours of "
         "training each) would be needed for a comparison."
     ),
-    "ant": (
+    "docs/results/continual-ant/results.json": (
         "The threshold is the weakest source's own-task return (ant-3, -150.3 over the recipe's "
         "episodes) minus a margin of 100. A policy that reaches a goal scores about -25, but "
         "reusing a source on the first two targets scores -145 to -215, above the threshold, "
@@ -433,7 +486,7 @@ CONTINUAL_NOTES = {
         "-19 to -53. A tighter threshold would learn more often; the runs keep the recipe's "
         "default margin."
     ),
-    "humanoid": (
+    "docs/results/continual-humanoid/results.json": (
         "One trial. The new policies' evaluations at 150k frames were 1148, 1146, 55 and 392 "
         "(targets in the table's order). The one for target (0.25, -0.6) never learned to "
         "stand (every evaluation 54, episodes of 18 steps: a failed TD3 seed); the last swung "
@@ -493,19 +546,22 @@ def _learning_cost(r: dict) -> str:
 
 
 REUSE_NOTES = {
-    "nav2d": (
+    "docs/results/reuse-nav2d/results.json": (
         "The GP observation model is the one selected on the sources' own data (the section "
         "'The observation model' below gives it, why, and the paper's settings beside it), "
         "fitted on N = 200 samples per task, where the paper's Table 1 uses 2000. Every trial "
         "is the same run here (deterministic env and policies), so the standard error is over "
         "the 12 targets, one run each."
     ),
-    "cartpole": (
+    "docs/results/reuse-cartpole/results.json": (
         "The GP observation model is the one selected on the sources' own data (section 'The "
         "observation model' below), fitted on N = 200 samples per task, where the paper's "
-        "Table 1 uses 2000."
+        "Table 1 uses 2000. The sources are DQN policies (the `algo` of the library's "
+        "`config`), where the paper's were most likely REINFORCE's (Source libraries, "
+        "CartPole, below): the method reuses whatever policies the library holds, but the "
+        "policies, and the transitions their models are fitted on, are not the paper's."
     ),
-    "ant": (
+    "docs/results/reuse-ant/results.json": (
         "MLP observation models (signal (s, a, r, s'), eps^2 = 0.1, 2x256 hidden, fitted on "
         "50k transitions per task) on the library of 100k-frame TD3 sources (not committed; "
         "see Source libraries below). The method loses to the oracle mostly in the first "
@@ -519,7 +575,7 @@ REUSE_NOTES = {
         "centred, the models judge the dynamics, at a cost here (-86.23 against "
         f"{earlier('ant_unscaled')})."
     ),
-    "lunarlander": (
+    "docs/results/reuse-lunarlander/results.json": (
         "The GP observation model is the one selected on the sources' own data (section 'The "
         "observation model' below), fitted on N = 500 samples per task (the paper's Table 1: "
         "2000). "
@@ -532,7 +588,7 @@ REUSE_NOTES = {
         f"{earlier('lunar_earlier_ours')} against BPR's {earlier('lunar_earlier_bpr')} and the "
         f"oracle's {earlier('lunar_earlier_oracle')} (commit 617d4b9's results.json)."
     ),
-    "humanoid": (
+    "docs/results/reuse-humanoid/results.json": (
         "MLP reward models (signal (s, a, r), 2x128 hidden, 50k transitions per task) on the "
         "library of 150k-frame TD3 sources (not committed), off the paper in three ways that "
         "all come from the goal bonus of 1000 (`torchrl_bpr/presets/humanoid.py`): fitted by "
@@ -554,7 +610,7 @@ REUSE_NOTES = {
 # How a library was actually made, where the recorded command (the last, assembling run) does not
 # tell the whole story.
 SOURCE_NOTES = {
-    "ant": (
+    "docs/results/sources-ant/results.json": (
         "Not committed (351 MB: 100k transitions per task); the command above remakes it. "
         "A modest budget: 100k TD3 frames per source (the paper gives none), trained as "
         "parallel processes sharing the checkpoints, `python recipes/train_sources.py --domain "
@@ -571,7 +627,7 @@ SOURCE_NOTES = {
         "ant-3: -190 against -265 to -806) and is the most likely model for 58-92% of single "
         "transitions; the belief multiplies these over steps."
     ),
-    "humanoid": (
+    "docs/results/sources-humanoid/results.json": (
         "Not committed (1.1 GB: 100k transitions per task); the command above remakes it. "
         "A modest budget: 150k TD3 frames per source, trained as parallel pairs sharing the "
         "checkpoints, `python recipes/train_sources.py --domain humanoid --tasks I --out "
@@ -589,7 +645,15 @@ SOURCE_NOTES = {
         f"{earlier('humanoid_earlier_models', 1)}% with an earlier build's models, whose check "
         "was not committed)."
     ),
-    "lunarlander": (
+    "zoo/cartpole/results.json": (
+        "DQN policies (`torchrl_bpr/presets/cartpole.py`: `algo=\"dqn\"`, 64x64 Q-networks), "
+        "each trained until it solved its own task (mean return >= 95 of 100). The paper says "
+        "only that it trains the sources of its three GP domains with REINFORCE and TD3; TD3 "
+        "acts in continuous action spaces only, so its CartPole sources were most likely "
+        "REINFORCE's. Either way a source is a policy that solves its task, but which one the "
+        "library holds changes the transitions its models are fitted on, and so the models."
+    ),
+    "zoo/lunarlander/results.json": (
         "Made on this 2-core machine with rl-baselines3-zoo's TD3 settings for "
         "LunarLanderContinuous (gamma 0.98, lr 1e-3, 10k random frames; with the TD3 paper's "
         "0.99, 3e-4 and 1k an earlier library's sources 0 and 2 were unsolved at 300k frames, "
@@ -621,6 +685,29 @@ SOURCE_NOTES = {
 }
 
 
+SIZE_NOTES = {
+    "docs/results/size-cartpole/results.json": (
+        "The paper's row: the paper says its numerical results are presented with standard "
+        f"errors, but {_paper_size('cartpole', 100)} at N = 100 cannot be one over its runs: "
+        "CartPole's returns lie in [0, 100], and n numbers in [0, 100] with mean m have a "
+        "standard error of at most sqrt(m (100 - m) / (n - 1)) (their variance is at most "
+        "m (100 - m)), so that +- needs n <= 3, where the paper averages 10 trials on each of "
+        f"6 targets ({_paper_size('cartpole', 2000)} at N = 2000 needs n <= 16). This page "
+        "reads the paper's +- as a spread of its runs (a standard deviation); the +- of our "
+        "rows is a standard error, which is smaller by the square root of the number of runs."
+    ),
+}
+
+#: The note of each results section, keyed by the file its numbers come from (the first file
+#: of its ``Source:`` line): a note states facts of that run, never of another run of the domain.
+NOTES = {**REUSE_NOTES, **SIZE_NOTES, **CONTINUAL_NOTES, **SOURCE_NOTES}
+
+
+def _note(path: str) -> list[str]:
+    """The lines of the note of the section whose results file is ``path`` (none: ``[]``)."""
+    return [NOTES[path], ""] if path in NOTES else []
+
+
 def sources_section() -> list[str]:
     lines = ["## Source libraries (`zoo/`)", "",
              "Each source policy evaluated deterministically in its own task (10 episodes).", ""]
@@ -630,8 +717,7 @@ def sources_section() -> list[str]:
             files = [*files, "docs/results/heuristic-lunarlander/results.json"]
         lines += [f"### {display_name(r['domain'])}", "", *([cite(*files), ""] if files else []),
                   f"`{r['command']}`", ""]
-        if r["domain"] in SOURCE_NOTES:
-            lines += [SOURCE_NOTES[r["domain"]], ""]
+        lines += _note(files[0]) if files else []
         goal = any("success_rate" in src for src in r["sources"])
         heldout = any("heldout" in src for src in r["sources"])
         if heldout:
@@ -743,6 +829,9 @@ def observation_model_section() -> list[str]:
     rows = [(d, r) for d in BUILTIN_NAMES if d in reuse
             for r in (paper.get(d), reuse[d]) if r is not None]
     zoo = [f"zoo/{d}/results.json" for d in dict(rows) if _zoo_selection(d)]
+    paper_rows = [d for d, r in rows if _model_setting(r) == "paper"]
+    delta = [d for d in paper_rows if _predicts_difference(d)]
+    zoo += [f"zoo/{d}/manifest.json" for d in delta]
     lines = [
         "## The observation model: the paper's settings and the one chosen on source data", "",
         cite(*(_file(r) for _, r in rows), *zoo), "",
@@ -786,6 +875,21 @@ def observation_model_section() -> list[str]:
             + f" | {'-' if oracle is None else pm(r, oracle)} | {gap} | "
             f"{100 * ours['correct_source_rate']:.0f}% | "
             f"{ours['identification_steps_median']:g} | {beats} |")
+    if delta:
+        names = " and ".join(display_name(d) for d in delta)
+        lines += ["", f"*What the paper-settings GPs predict.* On {names}, whose signal is "
+                  "(s, a, s'), every GP predicts y = s' - s where the paper writes y = s' (x = "
+                  "(s, a), y = (r, s')); the libraries record it (`\"delta\": true` in "
+                  "`zoo/<domain>/manifest.json`), and `torchrl_bpr.sources.transition_signal` "
+                  "builds every library so, Ant-Navigation's MLPs included. Under the paper's "
+                  "zero-mean GP this is not a neutral change of variables. Away from a task's "
+                  "samples the posterior mean falls back to the prior mean 0: on y = s' - s that "
+                  "predicts that the state stays where it is, on y = s' that the next state is "
+                  "the origin; near them the mean is pulled towards that prior mean by the "
+                  "noise eps^2 = 0.1. So the models, and the evidence each step gives the belief, differ between the two: these "
+                  "rows are the paper's GP on y = s' - s, and no run with y = s' is committed. "
+                  "(The selected models are standardised: their prior mean is each task's mean "
+                  "of y. 2-D Navigation's signal is the reward, y = r, as in the paper.)"]
     lines += ["", "The models, and why they were chosen:", ""]
     for domain, r in rows:
         record = r.get("observation_model")
@@ -799,6 +903,15 @@ def observation_model_section() -> list[str]:
             text += ". " + _selection_text(selection)
         lines.append(text + ".")
     return lines + [""]
+
+
+def _predicts_difference(domain: str) -> bool:
+    """Whether the committed library ``zoo/<domain>`` predicts s' - s (its signal's ``delta``)."""
+    path = ZOO / domain / "manifest.json"
+    if not path.exists():
+        return False
+    signal = json.loads(path.read_text()).get("signal", {})
+    return bool(signal.get("delta")) and "next_observation" in signal.get("targets", ())
 
 
 def _zoo_selection(domain: str) -> dict | None:
