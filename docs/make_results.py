@@ -691,8 +691,8 @@ SIZE_NOTES = {
         f"errors, but {_paper_size('cartpole', 100)} at N = 100 cannot be one over its runs: "
         "CartPole's returns lie in [0, 100], and n numbers in [0, 100] with mean m have a "
         "standard error of at most sqrt(m (100 - m) / (n - 1)) (their variance is at most "
-        "m (100 - m)), so that +- needs n <= 3, where the paper averages 10 trials on each of "
-        f"6 targets ({_paper_size('cartpole', 2000)} at N = 2000 needs n <= 16). This page "
+        "m (100 - m)), so that +- needs n <= 3, where each paper number averages ten trials on "
+        f"each of 6 targets ({_paper_size('cartpole', 2000)} at N = 2000 needs n <= 16). This page "
         "reads the paper's +- as a spread of its runs (a standard deviation); the +- of our "
         "rows is a standard error, which is smaller by the square root of the number of runs."
     ),

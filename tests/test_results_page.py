@@ -177,3 +177,72 @@ def test_earlier_runs_match_the_files_they_cite():
         checked += 1
     if not checked:
         pytest.skip("no git history here")
+
+
+def misplaced_notes(text: str, notes: dict[str, str]) -> list[str]:
+    """The notes of ``notes`` (results file -> note) that are not in the section whose own file
+    (the first of its ``Source:`` line) is theirs, or that the page does not print once."""
+    problems = []
+    for section in sections(text):
+        body = "\n".join(section["body"])
+        own = section["sources"][0] if section["sources"] else None
+        problems += [f"{section['title']}: the note of {path}" for path, note in notes.items()
+                     if note in body and path != own]
+    problems += [f"{path}: printed {text.count(note)} times" for path, note in notes.items()
+                 if text.count(note) != 1]
+    return problems
+
+
+_COUNTS = {"One": 1, "Two": 2, "Three": 3, "Four": 4, "Five": 5, "Six": 6, "Seven": 7,
+           "Eight": 8, "Nine": 9, "Ten": 10}
+_TRIALS = re.compile(r"\b(\d+|" + "|".join(_COUNTS) + r") trials?\b")
+
+
+def disagreeing_notes(text: str, *, root: Path = ROOT) -> list[str]:
+    """Run sections (``###``) whose prose says a trial count, or a scratch baseline, that their
+    own results file does not have."""
+    problems = []
+    for section in sections(text):
+        if not section["title"].startswith("### ") or not section["sources"]:
+            continue
+        data = json.loads((root / section["sources"][0]).read_text())
+        if "trials" not in data:
+            continue
+        body = _prose(section["body"])
+        for word in _TRIALS.findall(body):
+            if int(_COUNTS.get(word, word) if not word.isdigit() else word) != data["trials"]:
+                problems.append(f"{section['title']}: '{word} trials' (the file: {data['trials']})")
+        scratch = "scratch" in data.get("methods", {})
+        if scratch and "without the scratch baseline" in body:
+            problems.append(f"{section['title']}: says no scratch baseline; the file has one")
+        if not scratch and "with the scratch baseline" in body:
+            problems.append(f"{section['title']}: says a scratch baseline; the file has none")
+    return problems
+
+
+def test_each_note_is_the_note_of_its_own_results_file():
+    """A note is keyed by the results file of its section, not by domain: two runs of one
+    domain (far and near-duplicate targets on 2-D Navigation) each get their own."""
+    module = _make_results()
+    for path in module.NOTES:
+        assert (ROOT / path).is_file(), path
+    assert misplaced_notes(PAGE.read_text(), module.NOTES) == []
+
+
+def test_each_run_section_states_its_own_runs_trials():
+    assert disagreeing_notes(PAGE.read_text()) == []
+
+
+def test_the_note_checks_find_a_note_of_another_file(tmp_path):
+    (tmp_path / "a.json").write_text(json.dumps({"trials": 1, "methods": {"scratch": {}}}))
+    (tmp_path / "b.json").write_text(json.dumps({"trials": 10, "methods": {}}))
+    notes = {"a.json": "One trial, with the scratch baseline.",
+             "b.json": "Ten trials, without the scratch baseline."}
+    good = ("# R\n\n### A\n\nSource: `a.json`\n\n" + notes["a.json"]
+            + "\n\n### B\n\nSource: `b.json`, `a.json`\n\n" + notes["b.json"] + "\n")
+    assert misplaced_notes(good, notes) == [] and disagreeing_notes(good, root=tmp_path) == []
+    swapped = good.replace(notes["a.json"], notes["b.json"], 1)      # A printed B's note
+    assert misplaced_notes(swapped, notes) == [
+        "### A: the note of b.json", "a.json: printed 0 times", "b.json: printed 2 times"]
+    assert disagreeing_notes(swapped, root=tmp_path) == [
+        "### A: 'Ten trials' (the file: 1)", "### A: says no scratch baseline; the file has one"]
