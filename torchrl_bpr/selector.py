@@ -125,6 +125,11 @@ class BPRActorSelector(TensorDictModuleBase):
     it (``selection="sample"``). Only the policies that were picked run, each once on the
     elements that picked it, so a single env costs one policy call.
 
+    Ties: ``"argmax"`` gives an exact tie to the first index, as ``torch.argmax`` does. The
+    belief starts at the uniform prior, where every task ties, so the first step on a target
+    task plays policy 0; the recorded reuse and continual runs were made with this rule. (The
+    baselines break their ties at random: :func:`~torchrl_bpr.baselines.argmax_with_ties`.)
+
     Args:
         policies: a :class:`~torchrl_bpr.PolicyLibrary` or a sequence of policy modules (each
             reads its ``in_keys`` and writes ``action_key``), in the order of the belief.
@@ -147,6 +152,8 @@ class BPRActorSelector(TensorDictModuleBase):
         ...                 belief=torch.tensor([[0.9, 0.1], [0.2, 0.8], [0.6, 0.4]]), batch_size=[3])
         >>> actor(td)["action"].squeeze(-1)
         tensor([-1.,  1., -1.])
+        >>> actor.select_index(torch.full((2, 2), 0.5))     # the uniform prior: policy 0
+        tensor([0, 0])
     """
 
     def __init__(
