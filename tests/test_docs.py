@@ -149,3 +149,29 @@ def test_process_talk_is_recognised(line):
                                   "the possession of", "a tissue", "the red curve"])
 def test_ordinary_words_pass(line):
     assert not PROCESS_TALK.search(line)
+
+
+def test_envs_page_gives_the_humanoid_goal_bonus_of_the_code():
+    """The reward formula on docs/envs.md uses HumanoidNavEnv's default goal bonus."""
+    import inspect
+
+    from torchrl_bpr.envs.humanoid import HumanoidNavEnv
+
+    bonus = inspect.signature(HumanoidNavEnv).parameters["goal_bonus"].default
+    formula = next(line for line in (DOCS / "envs.md").read_text().splitlines()
+                   if line.startswith("Reward `5 [1 < z < 2]"))
+    assert re.search(r"\+ (\d+) \[reached\]", formula).group(1) == f"{bonus:g}"
+
+
+def test_settings_page_quotes_the_committed_paper_gp_run():
+    """docs/settings.md's numbers for the paper's GP on 2-D Navigation are those of the
+    committed paper-settings run it cites."""
+    import json
+
+    path = "docs/results/paper-model-nav2d/results.json"
+    run = json.loads((DOCS.parent / path).read_text())["methods"]
+    paragraph = next(p for p in (DOCS / "settings.md").read_text().split("\n\n") if path in p)
+    text = " ".join(paragraph.split())
+    assert f"ours {run['ours']['mean_return']:.2f} against the oracle's " \
+           f"{run['oracle']['mean_return']:.2f}" in text
+    assert f"median {run['ours']['identification_steps_median']:g} steps" in text
