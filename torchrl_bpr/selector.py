@@ -128,7 +128,7 @@ class BPRActorSelector(TensorDictModuleBase):
     Ties: ``"argmax"`` gives an exact tie to the first index, as ``torch.argmax`` does. The
     belief starts at the uniform prior, where every task ties, so the first step on a target
     task plays policy 0; the recorded reuse and continual runs were made with this rule. (The
-    baselines break their ties at random: :func:`~torchrl_bpr.baselines.argmax_with_ties`.)
+    baselines break their ties at random: :func:`~torchrl_bpr.baselines.base.argmax_with_ties`.)
 
     Args:
         policies: a :class:`~torchrl_bpr.PolicyLibrary` or a sequence of policy modules (each
