@@ -180,7 +180,7 @@ def locked_baselines(runs: list[dict]) -> list[str]:
         "", f"PR-DRL and OPS-DRL have identical rows on {names}, episode by episode: both lock "
         "onto the first policy they play. Every reuse gain starts at W_j = 0 (the paper's "
         "Algorithms 2 and 3; for OPS-DRL its change for a fair comparison), and both draw the "
-        "first episode's policy with the same seeded generator (PR-DRL's softmax at nu = 0 is "
+        "first episode's policy from generators seeded alike (PR-DRL's softmax at nu = 0 is "
         "uniform, OPS-DRL's bounds all tie and the tie is broken at random), so they play the "
         "same one. Its return is positive there, so its gain W_j is too, while every untried "
         "policy's stays 0: OPS-DRL's exploration term, at most sqrt(2 ln 10) in 10 episodes, "

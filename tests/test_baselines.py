@@ -148,6 +148,27 @@ def test_pr_drl_first_episode_uniform_and_seeded_draws():
     assert torch.equal(sel.index, again.index)
 
 
+def test_pr_drl_and_ops_drl_lock_onto_the_same_first_policy_when_returns_are_positive():
+    """With zero initial gains and returns of hundreds (Humanoid-Navigation's), both play the
+    policy drawn first in every episode, and both draw the same one: the results page's
+    identical rows."""
+    batch, all_envs = 64, torch.ones(64, dtype=torch.bool)
+    pr, ops = PRDRLSelector(policies(4)), OPSDRLSelector(policies(4))
+    for sel in (pr, ops):
+        sel.reset([batch], seed=0)
+    first, played = None, []
+    for _ in range(10):
+        for sel in (pr, ops):
+            sel.begin_episode(all_envs)
+        assert torch.equal(pr.index, ops.index)
+        first = pr.index.clone() if first is None else first
+        played.append(pr.index.clone())
+        returns = 200.0 + 100.0 * pr.index.to(torch.float64)
+        for sel in (pr, ops):
+            sel.end_episode(all_envs, returns)
+    assert all(torch.equal(p, first) for p in played) and len(set(first.tolist())) == 4
+
+
 def test_softmax_does_not_overflow():
     p = stable_softmax(torch.tensor([[-1e5, 0.0, -2e4], [1e6, 1e6, 0.0]], dtype=torch.float64))
     assert torch.isfinite(p).all()
