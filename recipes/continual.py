@@ -30,8 +30,11 @@ The comparison, as Table 5 (the *final* received return, episode K):
 Writes ``OUT/results.json`` (``docs/results_format.md``: the common keys plus
 ``per_target``, ``runs``, ``events``), ``OUT/returns.png`` (return per episode per target, the
 learning phases marked; ``python recipes/replot.py OUT`` redraws it from ``results.json``), ``OUT/logs/trial-<r>/`` (torchrl CSV logs and ``events.jsonl``),
-``OUT/libraries/trial-<r>/`` (each grown library) and trainer checkpoints under ``--work``
-(default ``OUT/work``), from which an interrupted run resumes its training.
+``OUT/libraries/trial-<r>/`` (each grown library), ``OUT/trials/`` (each finished trial, written
+as it ends, and the settings they were made with) and trainer checkpoints under ``--work``
+(default ``OUT/work``), from which an interrupted run resumes its training. Runs accumulate: a
+rerun into the same ``OUT`` with the same settings loads the finished trials and runs only the
+others (``--trials N`` larger than before adds trials); one with other settings is refused.
 
 Cost: each trial trains one policy per unknown target plus one ``scratch`` policy per target,
 each with the source policies' budget and "train until solved" rule (nav2d: 8k to 32k TD3
@@ -245,6 +248,9 @@ def main(argv=None) -> dict:
                            argv)
     threshold = detector.threshold  # the performance test: its lowest source bound
     continual.stop_at_threshold(learner, threshold)
+    # the trials of an earlier run into OUT with these settings (refused with others)
+    store = continual.trial_store(args.out, args.domain, args.library, targets, learner,
+                                  settings, scratch=not args.no_scratch, detector=detector)
 
     # 3. the fixed library: BPR (Table 5), our method without learning, the hindsight oracle
     #    (--workers, --ray: its units at once, as the trials below)
@@ -261,7 +267,7 @@ def main(argv=None) -> dict:
                                   trials=args.trials, out=args.out, work=args.work,
                                   scratch=not args.no_scratch,
                                   progress=None if args.quiet else print, detector=detector,
-                                  executor=executor)
+                                  executor=executor, store=store)
 
     # 5. results.json (with every setting the run depended on) and the plot
     results = continual.continual_results(

@@ -684,3 +684,31 @@ def test_recipe_novelty_flags(library_dir, tmp_path):
             recipe.parse_args([*base, *bad])
     assert recipe.family_targets("nav2d", "far")[0] == [dict(t) for t in
                                                         get_family("nav2d").far_targets]
+
+
+@pytest.mark.slow
+def test_recipe_runs_accumulate_trial_by_trial(library_dir, tmp_path):
+    """Each finished trial is stored as it ends: a rerun with --trials 2 into the same --out
+    runs only trial 1 and gives the numbers of a 2-trial run in one go; other settings are
+    refused before any work."""
+    targets = tmp_path / "targets.json"
+    targets.write_text(json.dumps([[0, 10]]))
+    common = ["--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
+              "--episodes", "3", "--smoke", "--frames", "400", "--no-scratch", "--no-plots",
+              "--quiet", "--novelty", "threshold"]
+    recipe = load_recipe("continual")
+    out = tmp_path / "grown"
+    first = recipe.main([*common, "--trials", "1", "--out", str(out)])
+    stored = out / "trials" / "trial-0.pt"
+    written = stored.stat().st_mtime_ns
+    both = recipe.main([*common, "--trials", "2", "--out", str(out)])
+    assert stored.stat().st_mtime_ns == written  # loaded, not run again
+    assert sorted(p.name for p in (out / "trials").iterdir()) == [
+        "settings.json", "trial-0.pt", "trial-1.pt"]
+    assert both["runs"][0]["returns"] == first["runs"][0]["returns"]
+    at_once = recipe.main([*common, "--trials", "2", "--out", str(tmp_path / "at-once")])
+    assert without_timings(both["methods"]) == without_timings(at_once["methods"])
+    assert [r["returns"] for r in both["runs"]] == [r["returns"] for r in at_once["runs"]]
+    with pytest.raises(ValueError, match=r"holds trials of other settings \(settings\.episodes"):
+        recipe.main([*(("4" if a == "3" else a) for a in common), "--trials", "2",
+                     "--out", str(out)])

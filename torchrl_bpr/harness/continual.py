@@ -41,9 +41,11 @@ from pathlib import Path
 import torch
 
 from .. import envs, sources
+from .._io import atomic_torch_save, sha256_file
 from ..continual import (
     ContinualAgent,
     ContinualConfig,
+    EpisodeRecord,
     NoveltyDetector,
     PerformanceNoveltyDetector,
     TargetRun,
@@ -62,6 +64,7 @@ from .executor import Executor, SerialExecutor
 from .protocol import ReuseRun, run_info, summarise
 from .results import format_method_table, format_row_table, target_params, target_vectors
 from .stats import compare_runs, distinct_runs, standard_error, summarise_returns
+from .trial_store import TrialStore, describe_settings
 
 __all__ = [
     "ContinualTrials",
@@ -109,8 +112,9 @@ def clears_threshold(threshold: float, evaluation: dict) -> bool:
 def stop_at_threshold(learner: TrainerLearner, threshold: float) -> None:
     """Give ``learner`` the rule "clears the novelty threshold" where it has no ``solved`` rule.
 
-    Ant and Humanoid have no "solved" of their own: with ``max_frames`` above ``frames``, a new
-    policy then trains on until it clears the threshold, the least a new entry should do."""
+    A family without a "solved" rule of its own (Humanoid): with ``max_frames`` above
+    ``frames``, a new policy then trains on until it clears the threshold, the least a new entry
+    should do."""
     if learner.solved is None:
         learner.solved = functools.partial(clears_threshold, threshold)
 
@@ -286,7 +290,8 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
                work: Path, scratch: bool = True,
                progress: Callable[[str], None] | None = None,
                detector: Detector | None = None,
-               executor: Executor | None = None) -> ContinualTrials:
+               executor: Executor | None = None,
+               store: TrialStore | None = None) -> ContinualTrials:
     """T independent runs of the continual agent over ``targets``, each from the library in
     ``library_dir`` and with its own seed (``derive_seed(settings.seed, "trial", r)``).
 
@@ -301,15 +306,27 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
     ``executor`` (:mod:`torchrl_bpr.harness.executor`; default in this process): where the
     trials run. A trial depends on its index alone, so the results are the same wherever they
     run; with worker processes or Ray, ``progress`` must be picklable (``print``, or ``None``), and the trials
-    get the folders as absolute paths (on a Ray cluster, paths every node sees)."""
+    get the folders as absolute paths (on a Ray cluster, paths every node sees).
+
+    Each finished trial is written to ``out/trials`` as it ends (``store``, default
+    :func:`trial_store`): a rerun with the same settings loads the trials there and runs only
+    the others, one with other settings is refused (``ValueError``) before any work."""
     in_process = executor is None or isinstance(executor, SerialExecutor)
 
     def where(path) -> Path:
         return Path(path) if in_process else Path(path).absolute()
 
+    store = store or trial_store(out, domain, library_dir, targets, learner, settings,
+                                 scratch=scratch, detector=detector)
+    stored = {r: _trial_from_record(store.load(r)) for r in store.finished(trials)}
+    if stored and progress is not None:
+        progress(f"trials {sorted(stored)} loaded from {store.folder}")
     jobs = [_Trial(domain, where(library_dir), list(targets), learner, settings, r, where(out),
-                   where(work), scratch, progress, detector) for r in range(trials)]
-    done = (executor or SerialExecutor()).map(run_trial, jobs)
+                    where(work), scratch, progress, detector, where(store.path(r)))
+            for r in range(trials) if r not in stored]
+    ran = dict(zip((job.trial for job in jobs), (executor or SerialExecutor()).map(run_trial,
+                                                                                  jobs)))
+    done = [stored[r] if r in stored else ran[r] for r in range(trials)]
     K, n = settings.episodes, len(targets)
     result = ContinualTrials(
         ours=torch.zeros(n, trials, K, dtype=torch.float64),
@@ -345,6 +362,7 @@ class _Trial:
     scratch: bool
     progress: Callable[[str], None] | None
     detector: Detector | None
+    record: Path | None = None  # where the finished trial is written (TrialStore.path)
 
     @property
     def unit_name(self) -> str:
@@ -401,10 +419,48 @@ def run_trial(job: _Trial) -> _TrialResult:
                        "solved": learned.solved, "train_seconds": round(learned.wall_seconds, 2)}
         say(f"[target {i}] scratch: {learned.frames} frames, mean return "
             f"{float(scratch[i].mean()):.2f}")
-    return _TrialResult(runs=runs, replay=replay, scratch=scratch, scratch_training=training,
-                        events=[{"trial": r, **e} for e in agent.events],
-                        agent_seconds=agent_seconds,
-                        scratch_seconds=time.perf_counter() - t0)
+    result = _TrialResult(runs=runs, replay=replay, scratch=scratch, scratch_training=training,
+                          events=[{"trial": r, **e} for e in agent.events],
+                          agent_seconds=agent_seconds,
+                          scratch_seconds=time.perf_counter() - t0)
+    if job.record is not None:
+        atomic_torch_save(dataclasses.asdict(result), job.record)
+    return result
+
+
+def trial_store(out: Path, domain: str, library_dir: Path, targets: Sequence[dict],
+                learner: TrainerLearner, settings: ContinualConfig, *, scratch: bool,
+                detector: Detector | None) -> TrialStore:
+    """The :class:`~torchrl_bpr.harness.trial_store.TrialStore` of :func:`run_trials` in
+    ``out/trials``, keyed by :func:`trial_settings`.
+
+    Raises:
+        ValueError: ``out/trials`` holds trials of other settings.
+    """
+    return TrialStore(Path(out) / "trials", trial_settings(
+        domain, library_dir, targets, learner, settings, scratch=scratch, detector=detector))
+
+
+def trial_settings(domain: str, library_dir: Path, targets: Sequence[dict],
+                   learner: TrainerLearner, settings: ContinualConfig, *, scratch: bool,
+                   detector: Detector | None) -> dict:
+    """What a trial of :func:`run_trials` depends on besides its index, as the
+    :class:`~torchrl_bpr.harness.trial_store.TrialStore` records it: the domain, the source
+    library (its manifest's sha256), the targets, the learner, the agent's settings, whether
+    scratch policies are trained and the novelty test."""
+    return describe_settings({
+        "domain": domain, "library_manifest_sha256": sha256_file(Path(library_dir) / "manifest.json"),
+        "targets": list(targets), "learner": learner, "settings": settings.to_dict(),
+        "scratch": scratch, "detector": detector})
+
+
+def _trial_from_record(record: dict) -> _TrialResult:
+    """The :class:`_TrialResult` of a stored trial (``dataclasses.asdict`` of one)."""
+    def target_run(run: dict) -> TargetRun:
+        return TargetRun(**{**run, "episodes": [EpisodeRecord(**e) for e in run["episodes"]]})
+
+    return _TrialResult(**{**record, "runs": [target_run(x) for x in record["runs"]],
+                           "replay": [target_run(x) for x in record["replay"]]})
 
 
 def _grown(detector: Detector, agent: ContinualAgent) -> Detector:

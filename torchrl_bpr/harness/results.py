@@ -269,13 +269,13 @@ def write_results(results: dict, out_dir: str | os.PathLike, *, files: dict | No
     ``results.json``, whose checksums then no longer match: :func:`read_results_file` refuses
     them instead of mixing two runs. The objects must hold only tensors and plain types.
     ``results.json`` also records where it ran, ``host``
-    (:func:`torchrl_bpr._machine.host_info`), unless ``results`` has one.
+    (:func:`torchrl_bpr._machine.host_info`), which is set in ``results`` unless it has one.
     """
     validate_results(results, **validate_kwargs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    results = dict(results)
     results.setdefault("host", host_info())
+    results = dict(results)
     if files:
         results["files"] = {
             name: {"sha256": atomic_torch_save(obj, inside(out, name, what="a results file"))}
