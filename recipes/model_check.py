@@ -24,8 +24,10 @@ from pathlib import Path
 import torch
 
 from torchrl_bpr import PolicyLibrary
+from torchrl_bpr._io import atomic_write_text
 from torchrl_bpr.harness import cli, source_identification
 from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.presets import domain_help, recorded_family
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +35,10 @@ class Args:
     """The flags."""
 
     library: Path = arg(help="the library directory", type=Path)
+    domain: str | None = arg(None, "the library's task family (" + domain_help() + "); needed "
+                             "for a library trained on a MODULE:ATTR family, whose recorded "
+                             "domain is never imported", type=cli.domain,
+                             default_text="the library's, when it is a registered name")
     start: int | None = arg(None, "first held-out transition", type=cli.non_negative_int,
                             default_text="the library's model_samples")
     count: int | None = arg(None, "held-out transitions scored per task",
@@ -47,7 +53,14 @@ class Args:
                            default_text="none")
 
     def validate(self, parser) -> "Args":
-        manifest = cli.check_library(parser, None, self.library)
+        manifest = cli.check_library(parser, self.domain, self.library)
+        domain = self.domain
+        if domain is None:
+            domain = manifest.get("domain")
+            if recorded_family(domain) is None:
+                parser.error(f"--library {self.library} records the domain {domain!r}, which "
+                             "is not a registered family name: pass --domain (a domain read "
+                             "from a file is never imported)")
         start = self.start
         if start is None:  # the first transition no model was fitted on
             config = (manifest.get("metadata") or {}).get("config", {})
@@ -59,7 +72,7 @@ class Args:
             end = start + self.count
             cli.check_stored_transitions(parser, manifest, "--start/--count", end,
                                          f"[{start}, {end})", "pass a smaller --start or --count")
-        return dataclasses.replace(self, start=start)
+        return dataclasses.replace(self, start=start, domain=domain)
 
 
 def parse_args(argv=None) -> Args:
@@ -93,7 +106,8 @@ def main(argv=None) -> dict:
 
     # 3. each source task as a target: the steps until the belief settles on it
     if args.identification_trials:
-        found = source_identification(library, episodes=args.identification_episodes,
+        found = source_identification(library, domain=args.domain,
+                                      episodes=args.identification_episodes,
                                       trials=args.identification_trials)
         for row, ident in zip(rows, found):
             row["identification"] = {k: v for k, v in ident.items() if k != "task"}
@@ -109,8 +123,7 @@ def main(argv=None) -> dict:
         "command": "python recipes/model_check.py " + " ".join(sys.argv[1:] if argv is None else argv),
     }
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1))
+        atomic_write_text(args.out, json.dumps(result, indent=1))
     return result
 
 

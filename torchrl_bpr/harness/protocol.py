@@ -529,8 +529,17 @@ def source_identification(
     per source task: ``identification_steps`` per run (``None`` where the belief does not end
     on the source), their median ``identification_steps_median`` and ``correct_source_rate``.
     This uses source-task data only, so it can judge an observation model without a target.
+    ``domain`` defaults to the library's recorded one when that is a registered name.
     """
-    domain = library.domain if domain is None else domain
+    if domain is None:
+        # The library's recorded domain is data: only a registered name is taken from it.
+        from ..presets import recorded_family
+
+        if recorded_family(library.domain) is None:
+            raise ValueError(f"the library records the domain {library.domain!r}, which is not "
+                             "a registered family name: pass domain= (a recorded "
+                             "'module:ATTR' is never imported)")
+        domain = library.domain
     n = len(library)
     tasks = [dict(t.params) for t in library.tasks for _ in range(trials)]
     env = make_batched_env(domain, tasks, seed=seed)

@@ -25,7 +25,7 @@ from typing import Any, Sequence
 from .. import envs
 from .._io import atomic_torch_save, atomic_write_text, inside, load_torch, sha256_file
 from ..library import PolicyLibrary
-from ..presets import get_family, same_family
+from ..presets import recorded_family, same_family
 
 __all__ = [
     "TIMING_KEYS",
@@ -66,17 +66,15 @@ STDERR_OVER = ("targets", "runs")
 
 
 def display_name(domain: str) -> str:
-    """How tables name a domain: its family's ``display_name``, or ``domain`` itself when it
-    names no family.
+    """How tables name a domain: its registered family's ``display_name``, or ``domain``
+    itself (a ``"module:ATTR"`` read from a ``results.json`` is data, never imported).
 
     Examples:
         >>> display_name("nav2d"), display_name("not-a-family")
         ('2-D Navigation', 'not-a-family')
     """
-    try:
-        return get_family(domain).display_name
-    except ValueError:
-        return domain
+    family = recorded_family(domain)
+    return domain if family is None else family.display_name
 
 
 def read_manifest(domain: str | None, path: str | os.PathLike | None = None) -> dict:

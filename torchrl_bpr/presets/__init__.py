@@ -19,7 +19,14 @@ from __future__ import annotations
 
 from . import ant, cartpole, humanoid, lunarlander, nav2d
 from .family import SIGNAL_TARGETS, ModelSetting, SourceTraining, TaskFamily
-from .registry import domain_help, get_family, register_domain, registered_names, same_family
+from .registry import (
+    domain_help,
+    get_family,
+    recorded_family,
+    register_domain,
+    registered_names,
+    same_family,
+)
 from .rules import MeanReturnAtLeast, SuccessRateAtLeast, TerminatedRateAtLeast
 
 for _module in (nav2d, cartpole, lunarlander, ant, humanoid):
@@ -41,5 +48,6 @@ __all__ = [
     "get_family",
     "register_domain",
     "registered_names",
+    "recorded_family",
     "same_family",
 ]

@@ -4,8 +4,11 @@ A domain is named by a registered name (the five built-ins are registered when
 :mod:`torchrl_bpr.presets` is imported; :func:`register_domain` adds more) or by
 ``"module:ATTR"``, a :class:`~torchrl_bpr.presets.TaskFamily` object ``ATTR`` in a module
 importable from the current working directory: a family in a user's own file needs no
-registration, and a library trained on it records that string so a later recipe call finds
-the family again.
+registration. Resolving ``"module:ATTR"`` imports and runs that module, as a plugin would, so
+it is done only for a spec the user wrote (a recipe's ``--domain``, a call):
+a domain read from a file (a library's ``manifest.json``, a ``results.json``) is data and
+never names code to import. :func:`same_family` compares such a recorded domain with the
+user's as a string, or through the registry (:func:`recorded_family`).
 
 Examples:
     >>> from torchrl_bpr.presets import get_family, registered_names
@@ -17,6 +20,10 @@ Examples:
     Traceback (most recent call last):
         ...
     ValueError: Unknown domain 'pendulum'; valid domains are 'nav2d', 'cartpole', ...
+    >>> recorded_family("cartpole").name, recorded_family("some_module:FAMILY")
+    ('cartpole', None)
+    >>> same_family("cartpole", "torchrl_bpr.presets.cartpole:FAMILY")
+    True
 """
 
 from __future__ import annotations
@@ -27,7 +34,8 @@ import sys
 
 from .family import TaskFamily
 
-__all__ = ["domain_help", "get_family", "register_domain", "registered_names", "same_family"]
+__all__ = ["domain_help", "get_family", "recorded_family", "register_domain", "registered_names",
+           "same_family"]
 
 _FAMILIES: dict[str, TaskFamily] = {}
 
@@ -62,11 +70,14 @@ def get_family(spec: str | TaskFamily) -> TaskFamily:
     """The :class:`TaskFamily` of ``spec``: a registered name, ``"module:ATTR"``, or a family.
 
     ``"module:ATTR"`` imports ``module`` with the current working directory on ``sys.path``
-    (for that import) and returns its attribute ``ATTR`` (dotted names allowed).
+    (for that import) and returns its attribute ``ATTR`` (dotted names allowed): the module's
+    code runs, so pass only a spec the user gave, never one read from a file
+    (:func:`recorded_family`).
 
     Raises:
         ValueError: an unknown name (the message lists the registered ones), a module that
-            does not import, a missing attribute, or an attribute that is not a TaskFamily.
+            does not import (missing, or its code raises, has a syntax error or calls
+            ``sys.exit``), a missing attribute, or an attribute that is not a TaskFamily.
     """
     if isinstance(spec, TaskFamily):
         return spec
@@ -82,15 +93,35 @@ def get_family(spec: str | TaskFamily) -> TaskFamily:
                          "'module:ATTR' naming a TaskFamily in your own module") from None
 
 
-def same_family(a: str | TaskFamily | None, b: str | TaskFamily | None) -> bool:
-    """Whether two domain specs name the same family (a library's recorded domain against a
-    recipe's ``--domain``): equal strings, or specs that resolve to equal families."""
-    if a == b:
+def recorded_family(spec: object) -> TaskFamily | None:
+    """The registered family named ``spec``, else ``None``; nothing is imported.
+
+    This is how a domain read from a file (a library's manifest, a ``results.json``) is looked
+    up: a file someone sent must not make the package import a module it names.
+    """
+    return _FAMILIES.get(spec) if isinstance(spec, str) else None
+
+
+def same_family(recorded: str | TaskFamily | None, given: str | TaskFamily | None) -> bool:
+    """Whether the domain ``recorded`` in a file (a library's ``manifest.json``) names the
+    family the user ``given`` (a recipe's ``--domain``, resolved by :func:`get_family`).
+
+    ``recorded`` is never imported: it matches when it is the same string as ``given``, or a
+    registered name (:func:`recorded_family`) of the family ``given`` resolves to. A library
+    trained with ``--domain my_module:FAMILY`` is thus opened with that same ``--domain``.
+    """
+    if recorded is None or given is None:
+        return False
+    if isinstance(recorded, TaskFamily):
+        recorded_fam = recorded
+    elif recorded == given:
         return True
-    if a is None or b is None:
+    else:
+        recorded_fam = recorded_family(recorded)
+    if recorded_fam is None:
         return False
     try:
-        return get_family(a) == get_family(b)
+        return recorded_fam == get_family(given)
     except ValueError:
         return False
 
@@ -114,6 +145,13 @@ def _from_module(spec: str) -> TaskFamily:
     except ImportError as err:
         raise ValueError(f"domain {spec!r}: cannot import the module {module_name!r} from "
                          f"{cwd}: {err}") from err
+    except (Exception, SystemExit) as err:
+        # The module's own code failed (a SyntaxError, an exception, a sys.exit): a usage
+        # error naming it, not a traceback from inside the import or a silent exit.
+        where = (f" ({err.filename}, line {err.lineno})"
+                 if isinstance(err, SyntaxError) and err.filename else "")
+        raise ValueError(f"domain {spec!r}: importing the module {module_name!r} failed"
+                         f"{where}: {type(err).__name__}: {err}") from err
     finally:
         if added:
             sys.path.remove(cwd)
