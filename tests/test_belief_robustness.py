@@ -126,6 +126,50 @@ def test_an_invalid_one_hot_action_in_the_env_is_refused():
         env.step(td)
 
 
+@functools.lru_cache(maxsize=None)
+def cartpole_likelihood():
+    from torchrl_bpr import GPTransitionLikelihood
+
+    sig = TransitionSignal(4, 2, targets=("next_observation",), discrete=True)
+    env = GymEnv("CartPole-v1")
+    env.set_seed(0)
+    data = env.rollout(30).reshape(-1)
+    return GPTransitionLikelihood.from_datasets(sig, [data, data])
+
+
+@pytest.mark.parametrize("action", [torch.tensor(1), torch.tensor([1])])
+def test_an_index_action_on_a_one_hot_env_is_refused(action):
+    # CartPole's OneHot spec would apply an index 1 as action 0 while the likelihood scored 1.
+    env = TransformedEnv(GymEnv("CartPole-v1"), BeliefTransform(cartpole_likelihood()))
+    td = env.reset()
+    td["action"] = action
+    with pytest.raises(ValueError, match="the env takes one-hot actions of 2 entries"):
+        env.step(td)
+    td["action"] = torch.tensor([0, 1])  # the one-hot form is scored as applied
+    assert env.step(td)["next", "belief"].isfinite().all()
+
+
+def test_a_bool_action_on_a_continuous_env_is_refused():
+    library = nav2d_library()
+    env = TransformedEnv(envs.make("nav2d", **envs.get_domain("nav2d").sources[0]),
+                         BeliefTransform(library.likelihood()))
+    td = env.reset()
+    td["action"] = torch.tensor([True, False])
+    with pytest.raises(ValueError, match="floating-point tensor, got dtype torch.bool"):
+        env.step(td)
+
+
+@pytest.mark.parametrize("update_every", [1, 2])
+def test_an_incoming_belief_with_a_negative_entry_is_refused(update_every):
+    transform = BeliefTransform(synthetic_likelihood("gp"), update_every=update_every)
+    env = TransformedEnv(LinearGaussianEnv(MATRICES[0]), transform)
+    td = env.reset()
+    td["belief"] = torch.tensor([0.75, 0.5, -0.5, 0.25], dtype=torch.float64)
+    td["action"] = torch.zeros(2)
+    with pytest.raises(ValueError, match="has a negative entry"):
+        env.step(td)
+
+
 # -- partial resets with carry_over ----------------------------------------------------------------
 @pytest.mark.torchrl_batched_env
 def test_a_partial_reset_without_the_belief_keeps_the_other_envs_carried_belief():

@@ -8,7 +8,7 @@ from typing import Literal
 
 import torch
 from tensordict import NestedKey, TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Composite, OneHot, Unbounded
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _get_reset
 
@@ -214,6 +214,9 @@ class BeliefTransform(Transform):
         self.register_buffer("_action_low", torch.empty(0), persistent=False)
         self.register_buffer("_action_high", torch.empty(0), persistent=False)
         self._action_box_unset = True
+        # Whether the env takes one-hot actions only (its spec is OneHot): it would apply an
+        # index as another action than the one the likelihood scores.
+        self._one_hot_env = False
         self._keys: tuple[NestedKey, NestedKey] | None = None  # the parent's reset and done keys
         self._next_key_cache = None  # (likelihood, reward key, next observation key) in a step
         # Consecutive steps in which ruled-out tasks fit better, per env (see the warning).
@@ -302,6 +305,7 @@ class BeliefTransform(Transform):
         projected into them, as gymnasium and MuJoCo apply it."""
         self._action_box_unset = False
         self._keys = None  # the specs were (re)built: the parent may have changed
+        self._one_hot_env = self.likelihood.signal.discrete and isinstance(action_spec, OneHot)
         if not self.likelihood.signal.discrete and isinstance(action_spec, Bounded):
             dim = self.likelihood.signal.action_dim
             self._action_low = _unbatched(action_spec.space.low, dim)
@@ -404,8 +408,7 @@ class BeliefTransform(Transform):
             return self._update_checked(belief, observation, action, reward, next_observation,
                                         depth=2)[:2]
         lik = self.likelihood
-        if self._action_low.numel():
-            action = torch.clamp(action, self._action_low.to(action), self._action_high.to(action))
+        action = self._applied_action(action, observation.shape[:-1])
         x, y = lik.transition_xy(observation, action, reward, next_observation, check_one_hot=False)
         log_lik = self._log_likelihood(x, y).to(belief.dtype)
         posterior = self._bayes(belief, log_lik)
@@ -466,7 +469,8 @@ class BeliefTransform(Transform):
         log_lik, ok = self._score(observation, action, reward, next_observation, belief.dtype,
                                   stacklevel=3 + depth)
         top = log_lik.max()  # NaN propagates through max
-        checks = [torch.isnan(top) | (top == float("inf")), ~(belief.sum(-1) > 0).all()]
+        checks = [torch.isnan(top) | (top == float("inf")),
+                  ~((belief.sum(-1) > 0) & (belief >= 0).all(-1)).all()]
         one_hot = lik.signal.discrete and lik.signal.is_one_hot(action, belief.shape[:-1])
         if one_hot:
             valid = lik.signal.valid_one_hot(action)
@@ -481,7 +485,8 @@ class BeliefTransform(Transform):
         if flags[1]:
             raise ValueError(
                 f"BeliefTransform: the incoming {self.belief_key!r} is not a distribution (a row "
-                "sums to 0 or is NaN); pass the tensordict returned by the env's reset or step")
+                "sums to 0, is NaN or has a negative entry); pass the tensordict returned by "
+                "the env's reset or step")
         if len(flags) > 2 and flags[2]:
             self._warn_exclusion(stacklevel=3 + depth)
         belief, pending, count = self._advance(belief, log_lik, ok, pending, count, done)
@@ -493,8 +498,7 @@ class BeliefTransform(Transform):
         """``log P_j`` of the transitions (``[*B, n]``) and the mask of the finite ones (``None``
         when all are), the action projected into the env's box."""
         lik = self.likelihood
-        if self._action_low.numel():
-            action = torch.clamp(action, self._action_low.to(action), self._action_high.to(action))
+        action = self._applied_action(action, observation.shape[:-1])
         x, y = lik.transition_xy(observation, action, reward, next_observation,
                                  check_one_hot=False)
         ok = None
@@ -505,6 +509,26 @@ class BeliefTransform(Transform):
         if ok is not None:
             log_lik = torch.where(ok.unsqueeze(-1), log_lik, torch.zeros_like(log_lik))
         return log_lik, ok
+
+    def _applied_action(self, action: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+        """``action`` as the env applies it: a continuous one projected into the action box;
+        a form the env would apply as another action than the one scored is refused."""
+        sig = self.likelihood.signal
+        if sig.discrete:
+            if self._one_hot_env and not sig.is_one_hot(action, batch):
+                raise ValueError(
+                    f"BeliefTransform: the env takes one-hot actions of {sig.action_dim} entries "
+                    f"(a OneHot spec), but the action has shape {tuple(action.shape)} and dtype "
+                    f"{action.dtype} for batch {tuple(batch)}: the env would not apply it as the "
+                    "index it reads as; pass a one-hot action (torch.nn.functional.one_hot)")
+            return action
+        if not action.is_floating_point():
+            raise ValueError(
+                f"BeliefTransform: a continuous action must be a floating-point tensor, got "
+                f"dtype {action.dtype} (shape {tuple(action.shape)})")
+        if self._action_low.numel():
+            action = torch.clamp(action, self._action_low.to(action), self._action_high.to(action))
+        return action
 
     def _advance(self, belief, log_lik, ok, pending, count, done):
         """One step of the filter, online and offline: ``(belief, pending, count)`` after it."""
