@@ -34,7 +34,8 @@ CSV logs under ``--work`` (default ``OUT/../.work-<family name>``).
 The source policies of step 1 train independently, each from its own seed: ``--workers N``
 trains N at once in processes of this machine, ``--ray`` as tasks of a local Ray and
 ``--ray HOST:6379`` on a Ray cluster (``--work`` on storage every node sees;
-``docs/scale_out.md``); the library is the same.
+``docs/scale_out.md``); the library is the same. A run holds a lock on ``--out`` (the file
+``.OUT.lock`` beside it) until it ends: a second run into the same ``--out`` is refused.
 """
 
 import dataclasses
@@ -46,6 +47,7 @@ import torch
 
 import torchrl_bpr.envs as envs
 from torchrl_bpr import sources
+from torchrl_bpr._io import InUseError, exclusive_lock
 from torchrl_bpr.harness import cli
 from torchrl_bpr.harness.cli import arg
 from torchrl_bpr.harness.executor import describe
@@ -125,8 +127,22 @@ def parse_args(argv=None) -> Args:
     return cli.parse(Args, argv, __doc__)
 
 
+def lock_file(out: Path) -> Path:
+    """The lock a run holds on ``out`` (a hidden sibling: a library save replaces ``out``)."""
+    return out.parent / f".{out.name}.lock"
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    # Two runs into one --out would each save the library it read, losing the other's sources.
+    try:
+        with exclusive_lock(lock_file(args.out), f"--out {args.out}"):
+            return run(args, argv)
+    except InUseError as err:
+        raise SystemExit(f"train_sources.py: error: {err}") from None
+
+
+def run(args: Args, argv=None) -> dict:
     if args.threads is not None:  # the model fits and the selection too, not only the trainers
         torch.set_num_threads(args.threads)
     family = envs.get_domain(args.domain)

@@ -6,17 +6,20 @@ crash leaves the old file or the new one. Reads of :func:`torch.save` files go t
 :func:`load_torch`, which never unpickles objects (``weights_only=True``): a file saved by this
 package holds only plain types (dicts, lists, tuples, str, numbers, ``None``) and tensors.
 Checksum files (:func:`write_checksums`, :func:`verify_checksums`) tie a folder's content to a
-small JSON written after it is complete.
+small JSON written after it is complete. :func:`exclusive_lock` keeps two runs from writing
+one folder at once.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import pickle
 import uuid
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -162,3 +165,47 @@ def inside(folder: Path, rel: Any, *, what: str) -> Path:
     if not file.resolve().is_relative_to(folder.resolve()):
         raise ValueError(f"{what} names {rel!r}, which leads outside {folder} (a symlink)")
     return file
+
+
+class InUseError(RuntimeError):
+    """Another process holds the lock of :func:`exclusive_lock`."""
+
+
+@contextlib.contextmanager
+def exclusive_lock(file: str | os.PathLike, what: str) -> Iterator[Path]:
+    """Hold an exclusive lock on ``file`` (created if missing) for the ``with`` block.
+
+    The lock is the OS's (``flock``): it goes with the process, so a run that exits, raises or
+    is killed releases it, and no stale lock is left to clear by hand. The file itself stays
+    (removing it would let two runs lock two different files of one name); it holds the pid
+    of the last holder, for the message.
+
+    Raises:
+        InUseError: another process holds it; the message names ``what``, the file and the
+            holder's pid.
+
+    Examples:
+        >>> import tempfile, os
+        >>> lock = os.path.join(tempfile.mkdtemp(), ".out.lock")
+        >>> with exclusive_lock(lock, "the folder out"):
+        ...     with exclusive_lock(lock, "the folder out"):
+        ...         pass
+        Traceback (most recent call last):
+            ...
+        torchrl_bpr._io.InUseError: the folder out is in use by another run (pid ...
+    """
+    file = Path(file)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(file, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 64).decode("ascii", "replace").strip() or "unknown"
+            raise InUseError(f"{what} is in use by another run (pid {holder} holds the lock "
+                             f"{file}): wait for it to end, or write elsewhere") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield file
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
