@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import re
+import subprocess
 import sys
 from pathlib import Path
 
@@ -109,3 +110,88 @@ def test_a_domain_module_that_fails_to_import_is_a_usage_error(tmp_path, monkeyp
     err = capsys.readouterr().err
     assert "--domain" in err and "bpr_hostile_broken" in err
     assert re.search(says, err), err
+
+
+# -- two train_sources runs into one --out ------------------------------------------------------
+class _Started(Exception):
+    """Raised where the recipe's work would begin."""
+
+
+def test_a_second_train_sources_run_into_one_out_is_refused(tmp_path, monkeypatch, capsys):
+    train_sources = load_recipe("train_sources")
+
+    def started(*args, **kwargs):
+        raise _Started
+
+    monkeypatch.setattr(train_sources.sources, "open_library", started)
+    out = tmp_path / "zoo" / "nav2d"
+    argv = ["--domain", "nav2d", "--out", str(out), "--tasks", "1"]
+    lock = train_sources.lock_file(out)
+    lock.parent.mkdir(parents=True)
+    # another run holds the lock: refused before any work, naming --out and the holder
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import fcntl, os, sys, time; fd = os.open(sys.argv[1], "
+         "os.O_RDWR | os.O_CREAT); fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'4242'); "
+         "print('held', flush=True); time.sleep(60)", str(lock)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(SystemExit) as exit_info:
+            train_sources.main(argv)
+        message = str(exit_info.value.code)
+        assert f"--out {out} is in use by another run (pid 4242" in message
+    finally:
+        holder.kill()  # a crash: the OS releases the lock with the process
+        holder.wait()
+    # the lock went with the killed holder; this run takes it (and releases it on its error)
+    with pytest.raises(_Started):
+        train_sources.main(argv)
+    with pytest.raises(_Started):
+        train_sources.main(argv)
+
+
+# -- PolicyLibrary.save touches only what it made ------------------------------------------------
+def test_save_keeps_the_users_folders_named_like_its_temporary_ones(tmp_path):
+    path = toy_library(samples=20).save(tmp_path / "zoo")
+    backups = [".zoo.old-backup2023", ".zoo.tmp-mine", ".zoo.old-1234abcd"]
+    for name in backups:  # a user's copies of the library, one named exactly like a save's
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "notes.txt").write_text("mine")
+    toy_library(samples=20).save(path)
+    toy_library(samples=20).save(tmp_path / "zoo")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["zoo", *backups])
+    assert all((tmp_path / name / "notes.txt").read_text() == "mine" for name in backups)
+    # with the library gone, a user's complete copy is not put in its place either
+    import shutil
+
+    shutil.copytree(path, tmp_path / ".zoo.old-feedbeef")
+    shutil.rmtree(path)
+    toy_library(samples=20).save(path)
+    assert (tmp_path / ".zoo.old-feedbeef" / "manifest.json").is_file()
+
+
+def test_save_refuses_an_empty_user_folder_and_a_results_symlink(tmp_path):
+    path = toy_library(samples=20).save(tmp_path / "lib")
+    (path / "my-notes").mkdir()
+    with pytest.raises(FileExistsError, match="my-notes/"):
+        toy_library(samples=20).save(path)
+    assert (path / "my-notes").is_dir()
+    (path / "my-notes").rmdir()
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not the library's")
+    (path / "results.json").symlink_to(secret)
+    with pytest.raises(FileExistsError, match=r"results.json \(a symlink\)"):
+        toy_library(samples=20).save(path)
+    assert (path / "results.json").is_symlink()
+
+
+def test_a_manifest_whose_num_transitions_does_not_match_the_file_names_it(tmp_path):
+    from torchrl_bpr import PolicyLibrary
+
+    path = toy_library(samples=20).save(tmp_path / "lib")
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest["tasks"][1]["num_transitions"] = 25
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"task 'goal\(-9,9\)' transitions .*tasks/001/transitions.pt"
+                                         r"\) does not hold the 25 transitions"):
+        PolicyLibrary.load(path)

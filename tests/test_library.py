@@ -257,6 +257,8 @@ def _interrupted_save(tmp_path, *, new_complete=True):
     new = build(n=3).save(tmp_path / "new")
     if not new_complete:
         (new / "manifest.json").unlink()  # killed before the manifest was written
+    for folder in (path, new):  # what the save writes into both before its renames
+        (folder / library_module.SAVE_MARKER).write_text(library_module.FORMAT + "\n")
     os.replace(path, tmp_path / ".lib.old-1234abcd")
     os.replace(new, tmp_path / ".lib.tmp-5678abcd")
     return path

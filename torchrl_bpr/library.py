@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Mapping
@@ -12,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
@@ -36,6 +38,12 @@ MANIFEST = "manifest.json"
 #: ``recipes/train_sources.py`` writes its ``results.json`` there.
 LIBRARY_EXTRAS = ("results.json",)
 _TASK_FILES = ("policy", "model", "transitions")
+#: The file a save writes first into its temporary folder, and into the old library before it
+#: moves it aside (and removes before the new library is put in place): only a
+#: ``.NAME.tmp-*`` / ``.NAME.old-*`` sibling holding it was made by a save, and only those are
+#: ever moved or removed; a user's own ``.NAME.old-backup`` is left alone.
+SAVE_MARKER = ".torchrl_bpr-library"
+_SAVE_SIBLING = re.compile(r"\.(?P<name>.+)\.(?:tmp|old)-[0-9a-f]{8}")
 
 log = logging.getLogger(__name__)
 
@@ -271,9 +279,11 @@ class PolicyLibrary:
         renames leaves both as hidden siblings, which :meth:`load` and the next save recover
         from). ``path`` must be missing, empty or a library: a directory with any other
         content is refused with ``FileExistsError``, except for the files of
-        :data:`LIBRARY_EXTRAS` (a recipe's ``results.json``), which are carried over into the
-        new library. Leftover temporary siblings of interrupted saves are removed. Returns
-        ``path``.
+        :data:`LIBRARY_EXTRAS` (a recipe's ``results.json``, a regular file: a symlink is
+        refused), which are carried over into the new library; a folder the library does not
+        use (even an empty one) is refused too. Leftover temporary siblings of interrupted
+        saves are removed: only those the save made (they hold :data:`SAVE_MARKER`), never a
+        user's folder of a similar name. Returns ``path``.
         """
         path = Path(path)
         _recover_interrupted_save(path)
@@ -284,6 +294,7 @@ class PolicyLibrary:
         tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
         tmp.mkdir()
         try:
+            _mark(tmp)
             entries, checksums = [], {}
             for i, task in enumerate(self.tasks):
                 files = {"policy": task.policy.state_dict(), "model": task.model}
@@ -316,7 +327,10 @@ class PolicyLibrary:
             fsync_dir(tmp)
             old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
             if path.exists():
+                _mark(path)  # the old copy is the save's to remove
                 os.replace(path, old)
+            # The library itself holds only its own files (the marker names a save's folders).
+            (tmp / SAVE_MARKER).unlink()
             os.replace(tmp, path)
             fsync_dir(path.parent)
             shutil.rmtree(old, ignore_errors=True)
@@ -362,6 +376,14 @@ class PolicyLibrary:
             if "transitions" in objs:
                 data = objs["transitions"]
                 n = entry["num_transitions"]
+                lengths = {k: (v.shape[0] if isinstance(v, torch.Tensor) and v.ndim else None)
+                           for k, v in data.items()} if isinstance(data, dict) else None
+                if not lengths or set(lengths.values()) != {n}:
+                    raise ValueError(
+                        f"the library file for task {name!r} transitions "
+                        f"({path / entry['files']['transitions']}) does not hold the "
+                        f"{n} transitions the manifest records (num_transitions): "
+                        f"{lengths if lengths is not None else type(data).__name__}")
                 transitions = TensorDict(data, batch_size=[n]).unflatten_keys(".")
             lib.tasks.append(SourceTask(
                 name=name, params=entry["params"], policy=policy,
@@ -467,12 +489,21 @@ def _replaceable(path: Path) -> list[str]:
     except ValueError as err:
         raise FileExistsError(f"{path} holds a {MANIFEST} that is not a readable "
                               f"{FORMAT} manifest ({err}): not overwriting it") from err
-    known = {MANIFEST, *LIBRARY_EXTRAS, *manifest["checksums"]}
+    known = {MANIFEST, SAVE_MARKER, *LIBRARY_EXTRAS, *manifest["checksums"]}
     for entry in manifest["tasks"]:
         known.update(entry["files"].values())
-    held = (p.relative_to(path).as_posix() for p in path.rglob("*")
-            if p.is_file() or p.is_symlink())
-    foreign = sorted(rel for rel in held if rel not in known)
+    folders = {parent.as_posix() for rel in known for parent in Path(rel).parents} - {"."}
+    foreign = []
+    for p in path.rglob("*"):
+        rel = p.relative_to(path).as_posix()
+        if p.is_symlink() and rel in LIBRARY_EXTRAS:
+            foreign.append(f"{rel} (a symlink)")  # its target is not the library's to copy
+        elif p.is_dir() and not p.is_symlink():
+            if rel not in folders:
+                foreign.append(f"{rel}/")
+        elif rel not in known:
+            foreign.append(rel)
+    foreign.sort()
     if foreign:
         raise FileExistsError(
             f"{path} holds files that are not the library's: {foreign[:5]}"
@@ -482,12 +513,31 @@ def _replaceable(path: Path) -> list[str]:
     return [name for name in LIBRARY_EXTRAS if (path / name).is_file()]
 
 
+def _mark(folder: Path) -> None:
+    """Record in ``folder`` that a save made it (:data:`SAVE_MARKER`)."""
+    if not (folder / SAVE_MARKER).is_file():
+        atomic_write_text(folder / SAVE_MARKER, FORMAT + "\n")
+
+
 def _save_siblings(path: Path) -> list[Path]:
-    """The temporary directories that saves to ``path`` leave when they are interrupted."""
+    """The temporary directories that saves to ``path`` left when they were interrupted: named
+    ``.NAME.tmp-XXXXXXXX`` / ``.NAME.old-XXXXXXXX`` and holding :data:`SAVE_MARKER` (or, a
+    save killed before it wrote the marker, empty)."""
     if not path.parent.is_dir():
         return []
-    return sorted(p for pattern in (f".{path.name}.tmp-*", f".{path.name}.old-*")
-                  for p in path.parent.glob(pattern) if p.is_dir())
+    found = []
+    for pattern in (f".{path.name}.tmp-*", f".{path.name}.old-*"):
+        for p in path.parent.glob(pattern):
+            match = _SAVE_SIBLING.fullmatch(p.name)
+            if (match is None or match["name"] != path.name or p.is_symlink()
+                    or not p.is_dir()):
+                continue
+            marker = p / SAVE_MARKER
+            ours = (marker.is_file() and not marker.is_symlink()
+                    and marker.read_text(errors="replace").strip() == FORMAT)
+            if ours or not any(p.iterdir()):
+                found.append(p)
+    return sorted(found)
 
 
 def _complete(folder: Path) -> bool:
@@ -522,6 +572,7 @@ def _recover_interrupted_save(path: Path) -> None:
             f"to {path} and delete the others"
         )
     os.replace(chosen, path)
+    (path / SAVE_MARKER).unlink(missing_ok=True)
     fsync_dir(path.parent)
     log.warning("%s: finished an interrupted save (restored %s)", path,
                 "its new library" if chosen in new else "the library it was replacing")
