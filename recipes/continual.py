@@ -86,7 +86,7 @@ class Args:
     episodes: int = arg(10, "K, reuse episodes per target task (paper: 10)",
                         type=cli.positive_int)
     trials: int = arg(10, "independent runs of the agent over the target sequence (paper: 10)",
-                      type=cli.positive_int)
+                      type=cli.trials)
     seed: int = arg(0, "base seed of the trials and the baselines", type=cli.non_negative_int)
     gamma: float = arg(0.99, "discount of the returns BPR learns from (as recipes/reuse.py)",
                        type=cli.discount)
@@ -139,10 +139,10 @@ class Args:
         default_text=FAMILY + "; --frames with --smoke")
     num_cells: list[int] | None = arg(None, "hidden layer sizes of a new policy's networks",
                                       type=cli.positive_int, nargs="+", default_text=FAMILY)
-    samples: int | None = arg(None, "N, transitions of a new task", type=cli.positive_int,
+    samples: int | None = arg(None, "N, transitions of a new task", type=cli.samples,
                               default_text=FAMILY)
     model_samples: int | None = arg(None, "how many of them its model is fitted on",
-                                    type=cli.positive_int, default_text=FAMILY)
+                                    type=cli.samples, default_text=FAMILY)
     eval_episodes: int | None = arg(None, "episodes of the evaluation that decides 'solved'",
                                     type=cli.positive_int, default_text=FAMILY)
     work: Path | None = arg(None, "trainer checkpoints", type=cli.output_dir,
@@ -151,7 +151,7 @@ class Args:
                            "training)")
     smoke: bool = arg(False, "tiny budgets (tests, a first look)")
     threads: int = arg(1, "torch threads per process (the machine is shared; the envs are "
-                       "tiny)", type=cli.positive_int)
+                       "tiny)", type=cli.threads)
     workers: int = cli.workers_flag("trials (and the fixed library's units)")
     ray: str | None = cli.ray_flag()
     no_plots: bool = arg(False, "write no figures")

@@ -48,7 +48,7 @@ class Args:
         2, "runs per source task of the method on the task itself (0: none)",
         type=cli.non_negative_int)
     identification_episodes: int = arg(1, "episodes per such run", type=cli.positive_int)
-    threads: int = arg(1, "torch threads", type=cli.positive_int)
+    threads: int = arg(1, "torch threads", type=cli.threads)
     out: Path | None = arg(None, "JSON file to write the result to", type=cli.output_file,
                            default_text="none")
 

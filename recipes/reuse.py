@@ -66,7 +66,7 @@ class Args:
                               "dicts or flat vectors", default_text="the family's near targets")
     episodes: int = arg(10, "K, episodes per target task", type=cli.positive_int)
     trials: int = arg(10, "trials per target task, each with its own env seed",
-                      type=cli.positive_int)
+                      type=cli.trials)
     methods: list[str] = arg(list(METHODS), "the methods to run", nargs="+",
                              choices=list(METHODS))
     seed: int = arg(0, "seed of the envs and the methods' draws", type=cli.non_negative_int)
@@ -99,7 +99,7 @@ class Args:
     gp_mode: str = arg("exact", "a GP's evaluation: exact, or the fast mode certified to 0.01 "
                        "nat per step (for N in the thousands)", choices=["exact", "fast"])
     threads: int = arg(1, "torch threads (the batched env is the bottleneck, and the machine is "
-                       "shared); of each unit with --workers or --ray", type=cli.positive_int)
+                       "shared); of each unit with --workers or --ray", type=cli.threads)
     workers: int = cli.workers_flag("units (the oracle, each method)")
     ray: str | None = cli.ray_flag()
     no_plots: bool = arg(False, "write no figures")

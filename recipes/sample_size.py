@@ -48,12 +48,12 @@ class Args:
     domain: str = arg(help=domain_help(), type=cli.domain)
     out: Path = arg(help="output directory", type=cli.output_dir)
     sizes: list[int] = arg([100, 200, 500, 1000, 2000], "sample sizes N (Table 2's GP sizes; "
-                           "the NN's, Table 4: 1k to 100k)", type=cli.positive_int, nargs="+")
+                           "the NN's, Table 4: 1k to 100k)", type=cli.samples, nargs="+")
     library: Path | None = arg(None, "library directory", type=Path, default_text="zoo/DOMAIN")
     targets: str | None = arg(None, "target tasks: a JSON file or inline JSON, a list of task "
                               "dicts or flat vectors", default_text="the family's near targets")
     episodes: int = arg(10, "K, episodes per target task", type=cli.positive_int)
-    trials: int = arg(10, "trials per target task", type=cli.positive_int)
+    trials: int = arg(10, "trials per target task", type=cli.trials)
     seed: int = arg(0, "seed of the envs and the method's draws", type=cli.non_negative_int)
     gamma: float = arg(0.99, "discount of the returns", type=cli.discount)
     oracle_episodes: int = arg(5, "episodes per (target, source policy) for the oracle's choice",
@@ -64,7 +64,7 @@ class Args:
                                  "settings (as train_sources chose them), or the paper's",
                                  choices=list(RUN_MODELS))
     threads: int = arg(1, "torch threads (of each unit with --workers or --ray)",
-                       type=cli.positive_int)
+                       type=cli.threads)
     workers: int = cli.workers_flag("units (the oracle, each N)")
     ray: str | None = cli.ray_flag()
     no_plots: bool = arg(False, "write no figures")

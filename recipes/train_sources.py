@@ -71,11 +71,11 @@ class Args:
     max_frames: int | None = arg(
         None, "train on (in steps of frames/2) until the policy solves its task, up to this",
         type=cli.positive_int, default_text=FAMILY)
-    samples: int | None = arg(None, "transitions stored per task", type=cli.positive_int,
+    samples: int | None = arg(None, "transitions stored per task", type=cli.samples,
                               default_text=FAMILY)
     model_samples: int | None = arg(
         None, "transitions the observation model is fitted on (the first ones)",
-        type=cli.positive_int, default_text=FAMILY)
+        type=cli.samples, default_text=FAMILY)
     likelihood: str | None = arg(None, "the observation model's kind", choices=["gp", "mlp"],
                                  default_text="the family's likelihood")
     observation_model: str = arg("selected", "the observation model: chosen on the sources' "
@@ -94,7 +94,7 @@ class Args:
     seed: int = arg(0, "base seed (source i trains from seed + 1000 i)",
                     type=cli.non_negative_int)
     threads: int | None = arg(None, "torch.set_num_threads (of each training unit, too)",
-                              type=cli.positive_int,
+                              type=cli.threads,
                               default_text="torch's default; 1 per unit with --workers or --ray")
     workers: int = cli.workers_flag("source policies trained")
     ray: str | None = cli.ray_flag()

@@ -195,3 +195,42 @@ def test_a_manifest_whose_num_transitions_does_not_match_the_file_names_it(tmp_p
     with pytest.raises(ValueError, match=r"task 'goal\(-9,9\)' transitions .*tasks/001/transitions.pt"
                                          r"\) does not hold the 25 transitions"):
         PolicyLibrary.load(path)
+
+
+# -- huge numbers on the command line ----------------------------------------------------------
+@pytest.fixture(scope="module")
+def cli_library(tmp_path_factory):
+    root = tmp_path_factory.mktemp("hostile_cli")
+    toy_library(samples=60).save(root / "lib")
+    return root
+
+
+HUGE = [
+    ("reuse", ["--seed", str(2**70)], "--seed"),
+    ("reuse", ["--threads", str(2**40)], "--threads"),
+    ("reuse", ["--trials", "1000000000"], "--trials"),
+    ("reuse", ["--episodes", "9" * 5000], "--episodes"),
+    ("reuse", ["--targets", "[[" + "9" * 400 + ", 1]]"], "--targets"),
+    ("reuse", ["--targets", "/dev/zero"], "--targets"),
+    ("sample_size", ["--sizes", str(10**15)], "--sizes"),
+    ("train_sources", ["--samples", str(10**15)], "--samples"),
+    ("train_sources", ["--seed", str(2**70)], "--seed"),
+    ("model_check", ["--threads", str(2**40)], "--threads"),
+]
+
+
+@pytest.mark.parametrize("recipe, extra, flag", HUGE, ids=[f"{r}{e[0]}" for r, e, _ in HUGE])
+def test_huge_numbers_are_usage_errors(cli_library, capsys, recipe, extra, flag):
+    lib, out = str(cli_library / "lib"), str(cli_library / "out")
+    base = {
+        "reuse": ["--domain", "nav2d", "--library", lib, "--out", out],
+        "sample_size": ["--domain", "nav2d", "--library", lib, "--out", out],
+        "train_sources": ["--domain", "nav2d", "--out", str(cli_library / "new")],
+        "model_check": ["--library", lib, "--start", "0", "--count", "10"],
+    }[recipe]
+    with pytest.raises(SystemExit) as exit_info:
+        load_recipe(recipe).parse_args(base + extra)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}" in err or f"{flag}:" in err, err
+    assert len(err) < 2000  # the message names the value, cut short

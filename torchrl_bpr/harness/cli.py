@@ -53,6 +53,10 @@ from .results import load_targets, read_manifest
 
 __all__ = [
     "HelpFormatter",
+    "MAX_INT",
+    "MAX_SAMPLES",
+    "MAX_THREADS",
+    "MAX_TRIALS",
     "REQUIRED",
     "arg",
     "build_parser",
@@ -77,6 +81,9 @@ __all__ = [
     "positive_float_or_none",
     "positive_int",
     "parse",
+    "samples",
+    "threads",
+    "trials",
     "ray_flag",
     "warn_frame_extension",
     "workers_flag",
@@ -229,24 +236,54 @@ def domain(text: str) -> str:
     return text
 
 
-def _int(text: str, low: int) -> int:
+#: The largest value of any integer flag (``2**31 - 1``): seeds, counts and sizes past it are
+#: typing slips, which torch, numpy or the memory would otherwise refuse minutes into a run.
+MAX_INT = 2**31 - 1
+#: The most torch threads a unit may ask for.
+MAX_THREADS = 1024
+#: The most trials per target, and transitions stored per task, a run may ask for: every
+#: (target, trial) run and every stored transition is held in memory at once.
+MAX_TRIALS = 10_000
+MAX_SAMPLES = 10_000_000
+
+
+def _int(text: str, low: int, high: int = MAX_INT) -> int:
     try:
-        value = int(text)
+        # int() of a 5000-digit string is slow and refused past sys's digit limit.
+        value = int(text) if len(text.strip()) <= 30 else None
     except ValueError:
         value = None
     if value is None or value < low:
-        raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r:.60}")
+    if value > high:
+        raise argparse.ArgumentTypeError(f"must be an integer from {low} to {high}, got "
+                                         f"{text!r:.60}")
     return value
 
 
 def positive_int(text: str) -> int:
-    """An integer ``>= 1`` (counts of episodes, trials, frames, threads, ...)."""
+    """An integer from 1 to :data:`MAX_INT` (counts of episodes, frames, ...)."""
     return _int(text, 1)
 
 
 def non_negative_int(text: str) -> int:
-    """An integer ``>= 0`` (seeds, indices, counts where 0 means none)."""
+    """An integer from 0 to :data:`MAX_INT` (seeds, indices, counts where 0 means none)."""
     return _int(text, 0)
+
+
+def threads(text: str) -> int:
+    """A torch thread count: an integer from 1 to :data:`MAX_THREADS`."""
+    return _int(text, 1, MAX_THREADS)
+
+
+def trials(text: str) -> int:
+    """A number of trials per target: an integer from 1 to :data:`MAX_TRIALS`."""
+    return _int(text, 1, MAX_TRIALS)
+
+
+def samples(text: str) -> int:
+    """A number of transitions per task: an integer from 1 to :data:`MAX_SAMPLES`."""
+    return _int(text, 1, MAX_SAMPLES)
 
 
 def _float(text: str) -> float | None:

@@ -138,8 +138,8 @@ def load_targets(domain: str, path: str | os.PathLike | None = None,
     if text is not None:
         path = "the inline JSON"  # what the messages below call it
     try:
-        data = json.loads(text if text is not None else Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as err:
+        data = json.loads(text if text is not None else _read_small_file(Path(path)))
+    except (OSError, UnicodeDecodeError, ValueError) as err:  # JSONDecodeError, digit limits
         raise ValueError(f"cannot read the target tasks from {path}: {err}") from err
     if not isinstance(data, list) or not data:
         raise ValueError(f"{path} must hold a non-empty JSON list of target tasks")
@@ -170,6 +170,22 @@ def load_targets(domain: str, path: str | os.PathLike | None = None,
                     for k, v in task.items()}
         targets.append(task)
     return targets
+
+
+#: The largest targets file :func:`load_targets` reads (a list of tasks is a few kB).
+MAX_TARGETS_BYTES = 1 << 20
+
+
+def _read_small_file(file: Path) -> str:
+    """The text of ``file``, a regular file of at most :data:`MAX_TARGETS_BYTES` (a device
+    such as ``/dev/zero`` would be read until the memory runs out)."""
+    if file.exists() and not file.is_file():
+        raise OSError(f"{file} is not a regular file")
+    with open(file, "rb") as f:
+        data = f.read(MAX_TARGETS_BYTES + 1)
+    if len(data) > MAX_TARGETS_BYTES:
+        raise OSError(f"{file} is over {MAX_TARGETS_BYTES} bytes: not a list of target tasks")
+    return data.decode("utf-8")
 
 
 def target_vectors(domain: str, targets: Sequence[dict]) -> list[list[float]]:
