@@ -78,7 +78,7 @@ class Args:
     policies' settings, the family's ``SourceTraining``; "train until solved" as there)."""
 
     domain: str = arg(help=domain_help(), type=cli.domain)
-    out: Path = arg(help="output directory", type=cli.output_dir)
+    out: Path = arg(help="output directory", type=cli.results_dir)
     library: Path | None = arg(None, "source library", type=Path, default_text="zoo/DOMAIN")
     targets: str | None = arg(None, "target tasks, in order: a JSON file or inline JSON, a list "
                               "of task dicts or flat vectors, or 'near' / 'far' (the family's "

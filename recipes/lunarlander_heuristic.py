@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from gymnasium.envs.box2d.lunar_lander import heuristic
 
+from torchrl_bpr._io import atomic_write_text
 from torchrl_bpr.envs import LunarLanderPowerEnv, get_domain
 from torchrl_bpr.harness import cli
 from torchrl_bpr.harness.cli import arg
@@ -85,8 +86,7 @@ def main(argv=None) -> dict:
     result = {"episodes": args.episodes, "powers": rows,
               "command": "python " + " ".join([sys.argv[0], *(argv or sys.argv[1:])])}
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1))
+        atomic_write_text(args.out, json.dumps(result, indent=1))
     return result
 
 

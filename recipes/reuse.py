@@ -60,7 +60,7 @@ class Args:
     """The flags, with the paper's protocol as defaults (Sections V-A, V-B and the appendix)."""
 
     domain: str = arg(help=domain_help(), type=cli.domain)
-    out: Path = arg(help="output directory", type=cli.output_dir)
+    out: Path = arg(help="output directory", type=cli.results_dir)
     library: Path | None = arg(None, "library directory", type=Path, default_text="zoo/DOMAIN")
     targets: str | None = arg(None, "target tasks: a JSON file or inline JSON, a list of task "
                               "dicts or flat vectors", default_text="the family's near targets")

@@ -46,7 +46,7 @@ class Args:
     """The flags, with the paper's protocol as defaults."""
 
     domain: str = arg(help=domain_help(), type=cli.domain)
-    out: Path = arg(help="output directory", type=cli.output_dir)
+    out: Path = arg(help="output directory", type=cli.results_dir)
     sizes: list[int] = arg([100, 200, 500, 1000, 2000], "sample sizes N (Table 2's GP sizes; "
                            "the NN's, Table 4: 1k to 100k)", type=cli.samples, nargs="+")
     library: Path | None = arg(None, "library directory", type=Path, default_text="zoo/DOMAIN")

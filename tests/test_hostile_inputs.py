@@ -234,3 +234,49 @@ def test_huge_numbers_are_usage_errors(cli_library, capsys, recipe, extra, flag)
     err = capsys.readouterr().err
     assert f"argument {flag}" in err or f"{flag}:" in err, err
     assert len(err) < 2000  # the message names the value, cut short
+
+
+@pytest.mark.parametrize("recipe", ["reuse", "sample_size", "continual"])
+def test_an_experiment_out_that_is_a_library_is_a_usage_error(cli_library, capsys, recipe):
+    lib = str(cli_library / "lib")
+    with pytest.raises(SystemExit) as exit_info:
+        load_recipe(recipe).parse_args(["--domain", "nav2d", "--library", lib, "--out", lib])
+    assert exit_info.value.code == 2
+    assert "--out" in (err := capsys.readouterr().err) and "holds a policy library" in err
+
+
+def test_a_library_results_json_of_another_recipe_is_named(tmp_path):
+    library = toy_library(samples=20)
+    library.save(tmp_path / "lib")
+    (tmp_path / "lib" / "results.json").write_text(json.dumps({"domain": "nav2d",
+                                                                "recipe": "reuse"}))
+    with pytest.raises(ValueError, match="results.json is not the library's training record"):
+        sources.read_source_results(tmp_path / "lib", library)
+
+
+# -- a kill while a figure is drawn ------------------------------------------------------------
+def test_a_kill_while_a_figure_is_drawn_keeps_the_previous_one(tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    from matplotlib.figure import Figure
+
+    from torchrl_bpr.harness.plots import plot_returns
+
+    summaries = {"ours": {"per_episode_mean": [-60.0, -50.0], "per_episode_ci_low": [-62.0, -51.0],
+                          "per_episode_ci_high": [-58.0, -49.0], "distinct_runs": 4}}
+    path = plot_returns(summaries, tmp_path / "returns.png", title="nav2d")
+    before = path.read_bytes()
+    real_savefig = Figure.savefig
+
+    def killed(self, target, *args, **kwargs):
+        real_savefig(self, target, *args, **kwargs)
+        if hasattr(target, "truncate"):
+            target.truncate(10)  # half-written
+        else:
+            Path(target).write_bytes(b"")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Figure, "savefig", killed)
+    with pytest.raises(KeyboardInterrupt):
+        plot_returns(summaries, path, title="nav2d")
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["returns.png"]

@@ -276,7 +276,15 @@ def read_source_results(out: Path, library: PolicyLibrary) -> dict:
     carries ``results.json`` over) and the results write leaves the newest task's entry in the
     task's ``info`` only."""
     path = out / "results.json"
-    results = json.loads(path.read_text()) if path.exists() else {"sources": []}
+    try:
+        results = json.loads(path.read_text()) if path.exists() else {"sources": []}
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{path} is unreadable: {err}; move it away to rebuild it") from err
+    if not isinstance(results, dict) or not isinstance(results.get("sources"), list) or not all(
+            isinstance(s, dict) and "name" in s for s in results["sources"]):
+        raise ValueError(f"{path} is not the library's training record (no 'sources' list of "
+                         "named entries; another recipe's results.json?): move it away, and "
+                         "this recipe rebuilds it from the library")
     recorded = {s["name"] for s in results["sources"]}
     results["sources"] += [{"name": t.name, "params": t.params, **t.info}
                            for t in library.tasks if t.name not in recorded]

@@ -81,6 +81,7 @@ __all__ = [
     "positive_float_or_none",
     "positive_int",
     "parse",
+    "results_dir",
     "samples",
     "threads",
     "trials",
@@ -362,6 +363,17 @@ def output_dir(text: str) -> Path:
     blocking = _blocking_file(path)
     if blocking is not None:
         raise argparse.ArgumentTypeError(f"{text!r} is inside {str(blocking)!r}, which is a file")
+    return path
+
+
+def results_dir(text: str) -> Path:
+    """An experiment's output directory (:func:`output_dir`) that is not a policy library:
+    the experiment's ``results.json`` would replace the library's own."""
+    path = output_dir(text)
+    if (path / "manifest.json").is_file():
+        raise argparse.ArgumentTypeError(
+            f"{text!r} holds a policy library (manifest.json): an experiment writes its "
+            "results.json there, replacing the library's; pass another directory")
     return path
 
 

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import io
 import json
 import math
 import os
@@ -46,6 +47,7 @@ from typing import Sequence
 
 import torch
 
+from .._io import atomic_write_bytes
 from ..rollout import identification_steps
 from .results import METHOD_NAMES, TABLE_ORDER, display_name, read_results_file
 
@@ -431,12 +433,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, Path | None]]
 
 
 def _save(fig, path: str | os.PathLike, *, bottom: float | None = None) -> Path:
-    """Write ``fig`` to ``path`` (its folder made if needed) and close it."""
+    """Write ``fig`` to ``path`` atomically (its folder made if needed) and close it: a run
+    killed while it draws leaves the previous figure, never a truncated one."""
     fig.tight_layout()
     if bottom is not None:
         fig.subplots_adjust(bottom=bottom)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    _pyplot().close(fig)
+    image = io.BytesIO()
+    try:
+        fig.savefig(image, dpi=120, format=path.suffix.lstrip(".") or "png")
+    finally:
+        _pyplot().close(fig)
+    atomic_write_bytes(path, image.getvalue())
     return path
