@@ -18,6 +18,16 @@ def _fails_on_two(x: int) -> int:
     return x * 10
 
 
+def _exits_or_sleeps(x: int) -> int:
+    import sys
+    import time
+
+    if x == 0:
+        sys.exit(3)
+    time.sleep(300)
+    return x
+
+
 def test_make_executor_and_its_record():
     assert isinstance(make_executor(1), SerialExecutor)
     pool = make_executor(2, threads=1)
@@ -45,6 +55,17 @@ def test_process_executor_keeps_order_and_names_the_failed_unit():
     with pytest.raises(RuntimeError, match=r"unit 1 of 3 failed in a worker process: "
                                            r"ValueError: two is not allowed"):
         pool.map(_fails_on_two, [1, 2, 3])
+
+
+@pytest.mark.slow
+def test_process_executor_names_a_unit_that_exits_and_does_not_wait_for_the_others():
+    import time
+
+    started = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"unit 0 of 2 failed in a worker process: "
+                                           r"SystemExit: 3"):
+        ProcessExecutor(2).map(_exits_or_sleeps, [0, 1])
+    assert time.monotonic() - started < 200  # the other unit sleeps 300 s
 
 
 def test_process_executor_refuses_a_lambda_before_starting_workers():

@@ -90,7 +90,9 @@ class ProcessExecutor:
     state they are, and a spawned worker imports the package afresh. ``fn`` and the items must
     therefore be picklable (a top-level function, plain data; checked before any worker
     starts), and task families registered in this process at run time are registered in each
-    worker too. A unit that raises stops the map with that unit's error, its index named.
+    worker too. A unit that raises (or calls ``sys.exit``) stops the map at once: the queued
+    units are cancelled, the running ones ended, and a ``RuntimeError`` names the unit and
+    its error.
     """
 
     def __init__(self, workers: int, threads: int = 1):
@@ -109,19 +111,35 @@ class ProcessExecutor:
                 max_workers=min(self.workers, len(items)), mp_context=context,
                 initializer=_init_worker, initargs=(self.threads, families)) as pool:
             futures = [pool.submit(fn, item) for item in items]
-            results = []
-            for i, future in enumerate(futures):
-                try:
-                    results.append(future.result())
-                except Exception as err:
-                    for f in futures:
-                        f.cancel()
-                    raise RuntimeError(f"{unit_label(items[i], i, len(items))} failed in a "
-                                       f"worker process: {type(err).__name__}: {err}") from err
-            return results
+            concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_EXCEPTION)
+            # Every exception a unit raised, SystemExit included (a unit's sys.exit(3) is its
+            # failure, not this process's exit), is reported at once, naming the unit.
+            failed = next((i for i, f in enumerate(futures)
+                           if f.done() and not f.cancelled() and f.exception() is not None),
+                          None)
+            if failed is not None:
+                _stop_workers(pool, futures)
+                err = futures[failed].exception()
+                raise RuntimeError(f"{unit_label(items[failed], failed, len(items))} failed in "
+                                   f"a worker process: {type(err).__name__}: {err}") from err
+            return [f.result() for f in futures]
 
     def __repr__(self) -> str:
         return f"ProcessExecutor(workers={self.workers}, threads={self.threads})"
+
+
+def _stop_workers(pool: concurrent.futures.ProcessPoolExecutor, futures: list) -> None:
+    """Cancel the queued units and end the running ones: a failed map does not wait for its
+    slowest unit."""
+    for f in futures:
+        f.cancel()
+    terminate = getattr(pool, "terminate_workers", None)  # Python 3.14
+    if terminate is not None:
+        terminate()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _threads(threads: int) -> int:
