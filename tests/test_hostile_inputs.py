@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from torchrl_bpr import sources
 from torchrl_bpr.harness import cli, toy_library
@@ -280,3 +281,32 @@ def test_a_kill_while_a_figure_is_drawn_keeps_the_previous_one(tmp_path, monkeyp
         plot_returns(summaries, path, title="nav2d")
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["returns.png"]
+
+
+# -- best_policy.pt ------------------------------------------------------------------------------
+def _best(mean_return: float, weight: float = 1.0) -> dict:
+    return {"state_dict": {"w": torch.full((2,), weight)}, "policy_config": {"kind": "x"},
+            "evaluation": {"mean_return": mean_return, "frames": 100}}
+
+
+def test_a_tampered_or_damaged_best_policy_file_is_refused(tmp_path):
+    from torchrl_bpr.trainers.solve import _load_best, _save_best
+
+    path = tmp_path / "best_policy.pt"
+    _save_best(path, _best(-50.0))
+    assert _load_best(path)["evaluation"]["mean_return"] == -50.0
+    good = path.read_bytes()
+    # a tampered best: a huge return with zeroed weights
+    torch.save(_best(1e30, weight=0.0), path)
+    with pytest.raises(ValueError, match="best_policy.pt .* does not match its sha256 record"):
+        _load_best(path)
+    # a flipped bit
+    flipped = bytearray(good)
+    flipped[len(flipped) // 2] ^= 1
+    path.write_bytes(bytes(flipped))
+    with pytest.raises(ValueError, match="does not match its sha256 record"):
+        _load_best(path)
+    # a NaN return, even with its checksum recomputed
+    _save_best(path, _best(float("nan")))
+    with pytest.raises(ValueError, match="records the mean return nan, not a finite number"):
+        _load_best(path)

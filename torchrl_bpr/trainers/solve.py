@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from torchrl.envs import EnvBase, ExplorationType, GymLikeEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.utils import set_exploration_type
 
-from torchrl_bpr._io import atomic_torch_save, load_torch
+from torchrl_bpr._io import atomic_torch_save, load_torch, verify_checksums, write_checksums
 from torchrl_bpr.policies import make_policy
 from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult
 from torchrl_bpr.trainers.dqn import DQNConfig, train_dqn
@@ -173,16 +174,32 @@ def _log_evaluation(out_dir, evaluation: dict) -> None:
                             if k in evaluation}) + "\n")
 
 
+#: The sha256 record of ``best_policy.pt``, written after it: a flipped bit or an edited
+#: ``mean_return`` would otherwise make any policy the run's best.
+BEST_RECORD = "best_policy.sha256.json"
+
+
 def _save_best(path: Path, best: dict) -> None:
     # Only plain types and tensors, so that it loads back with weights_only=True.
     atomic_torch_save(best, path)
+    write_checksums(path.parent, BEST_RECORD, [path.name])
 
 
 def _load_best(path: Path | None) -> dict | None:
     if path is None or not path.exists():
         return None
-    best = load_torch(path, "the best-policy file of train_until_solved")
+    what = "the best-policy file of train_until_solved"
+    try:
+        verify_checksums(path.parent, BEST_RECORD, exact=False)
+    except (FileNotFoundError, ValueError) as err:
+        raise ValueError(f"{path} ({what}) does not match its sha256 record: {err}. Delete "
+                         f"it to train on without the best policy so far") from err
+    best = load_torch(path, what)
     if not isinstance(best, dict) or not {"state_dict", "policy_config", "evaluation"} <= set(best):
         raise ValueError(f"{path} is not a best-policy file of train_until_solved: it lacks "
                          "state_dict, policy_config or evaluation")
+    mean = (best["evaluation"] or {}).get("mean_return") if isinstance(
+        best["evaluation"], dict) else None
+    if isinstance(mean, bool) or not isinstance(mean, (int, float)) or not math.isfinite(mean):
+        raise ValueError(f"{path} records the mean return {mean!r}, not a finite number")
     return best
