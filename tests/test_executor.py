@@ -6,6 +6,7 @@ import pytest
 
 from torchrl_bpr.harness.executor import (
     ProcessExecutor,
+    RayExecutor,
     SerialExecutor,
     describe,
     make_executor,
@@ -66,6 +67,16 @@ def test_process_executor_names_a_unit_that_exits_and_does_not_wait_for_the_othe
                                            r"SystemExit: 3"):
         ProcessExecutor(2).map(_exits_or_sleeps, [0, 1])
     assert time.monotonic() - started < 200  # the other unit sleeps 300 s
+
+
+def test_an_unreachable_ray_address_fails_within_the_connect_timeout():
+    import time
+
+    started = time.monotonic()
+    with pytest.raises(ConnectionError, match=r"cannot reach the Ray cluster at 127.0.0.1:1 "
+                                              r"within 10 s \(ConnectionRefusedError"):
+        RayExecutor("127.0.0.1:1").map(abs, [1])
+    assert time.monotonic() - started < 30
 
 
 def test_process_executor_refuses_a_lambda_before_starting_workers():

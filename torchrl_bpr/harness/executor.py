@@ -27,6 +27,7 @@ from __future__ import annotations
 import concurrent.futures
 import multiprocessing
 import pickle
+import socket
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
@@ -142,6 +143,26 @@ def _stop_workers(pool: concurrent.futures.ProcessPoolExecutor, futures: list) -
     pool.shutdown(wait=True, cancel_futures=True)
 
 
+#: How long a cluster address may take to accept a connection before the run is refused.
+CONNECT_TIMEOUT_S = 10.0
+
+
+def _check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse a ``HOST:PORT`` that accepts no connection within ``timeout`` seconds: ``ray.init``
+    would retry it for minutes, printing GCS warnings. Other address forms (``ray://``, a
+    bare host) are left to Ray."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or "://" in address or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ConnectionError(
+            f"cannot reach the Ray cluster at {address} within {timeout:g} s "
+            f"({type(err).__name__}: {err}): start it there (ray start --head --port "
+            f"{port}), or check the address") from err
+
+
 def _threads(threads: int) -> int:
     if int(threads) != threads or threads < 1:
         raise ValueError(f"threads must be a positive integer, got {threads!r}")
@@ -208,6 +229,9 @@ class RayExecutor:
     ``--threads`` and Ray's ``num_cpus`` agree. Task families registered in this process at run
     time are registered in each task too. The results come back in the items' order.
 
+    A cluster ``HOST:PORT`` that accepts no connection within :data:`CONNECT_TIMEOUT_S`
+    seconds is a ``ConnectionError`` naming it, before Ray is imported.
+
     Failures: a unit whose worker process or node dies is run again up to ``max_retries`` times
     (Ray's task retries); so is one that raises one of ``retry_exceptions`` (default
     ``OSError``: a transient failure of shared storage or the network). Any other exception is
@@ -244,6 +268,8 @@ class RayExecutor:
         self._runs = 0
 
     def _start(self):
+        if self._ray is None and self.address not in (None, "auto"):
+            _check_reachable(self.address)
         ray = import_ray()
         if not ray.is_initialized():
             if self.address is None:  # "local": a new local Ray, whatever RAY_ADDRESS says
