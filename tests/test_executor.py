@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import io
+
 import pytest
 
+from torchrl_bpr.harness import cli
 from torchrl_bpr.harness.executor import (
     ProcessExecutor,
     RayExecutor,
@@ -77,6 +82,11 @@ def test_an_unreachable_ray_address_fails_within_the_connect_timeout():
                                               r"within 10 s \(ConnectionRefusedError"):
         RayExecutor("127.0.0.1:1").map(abs, [1])
     assert time.monotonic() - started < 30
+    # the recipes check it while they parse their flags
+    parser = argparse.ArgumentParser(prog="recipe", exit_on_error=False)
+    with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()) as err:
+        cli.check_executor(parser, 1, "127.0.0.1:1")
+    assert "--ray 127.0.0.1:1: cannot reach the Ray cluster" in err.getvalue()
 
 
 def test_process_executor_refuses_a_lambda_before_starting_workers():

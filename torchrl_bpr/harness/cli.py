@@ -192,11 +192,19 @@ def workers_flag(units: str = "units") -> Any:
 
 
 def check_executor(parser: argparse.ArgumentParser, workers: int, ray: str | None) -> None:
-    """``--workers`` and ``--ray`` agree: a cluster's size is its own."""
+    """``--workers`` and ``--ray`` agree (a cluster's size is its own), and a ``--ray
+    HOST:PORT`` accepts connections (within ``CONNECT_TIMEOUT_S``)."""
     if ray is not None and ray != "local" and workers > 1:
         parser.error(f"--workers {workers} with --ray {ray}: --workers sizes this machine's "
                      "processes or a local Ray; a cluster runs as many units at once as its "
                      "nodes' CPUs allow (ray start --num-cpus)")
+    if ray not in (None, "local", "auto"):
+        from .executor import _check_reachable
+
+        try:
+            _check_reachable(ray)
+        except ConnectionError as err:
+            parser.error(f"--ray {ray}: {err}")
 
 
 def make_executor(workers: int, threads: int | None, ray: str | None):
