@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import io
+
 import pytest
 
+from torchrl_bpr.harness import cli
 from torchrl_bpr.harness.executor import (
     ProcessExecutor,
+    RayExecutor,
     SerialExecutor,
     describe,
     make_executor,
@@ -16,6 +22,16 @@ def _fails_on_two(x: int) -> int:
     if x == 2:
         raise ValueError("two is not allowed")
     return x * 10
+
+
+def _exits_or_sleeps(x: int) -> int:
+    import sys
+    import time
+
+    if x == 0:
+        sys.exit(3)
+    time.sleep(300)
+    return x
 
 
 def test_make_executor_and_its_record():
@@ -45,6 +61,32 @@ def test_process_executor_keeps_order_and_names_the_failed_unit():
     with pytest.raises(RuntimeError, match=r"unit 1 of 3 failed in a worker process: "
                                            r"ValueError: two is not allowed"):
         pool.map(_fails_on_two, [1, 2, 3])
+
+
+@pytest.mark.slow
+def test_process_executor_names_a_unit_that_exits_and_does_not_wait_for_the_others():
+    import time
+
+    started = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"unit 0 of 2 failed in a worker process: "
+                                           r"SystemExit: 3"):
+        ProcessExecutor(2).map(_exits_or_sleeps, [0, 1])
+    assert time.monotonic() - started < 200  # the other unit sleeps 300 s
+
+
+def test_an_unreachable_ray_address_fails_within_the_connect_timeout():
+    import time
+
+    started = time.monotonic()
+    with pytest.raises(ConnectionError, match=r"cannot reach the Ray cluster at 127.0.0.1:1 "
+                                              r"within 10 s \(ConnectionRefusedError"):
+        RayExecutor("127.0.0.1:1").map(abs, [1])
+    assert time.monotonic() - started < 30
+    # the recipes check it while they parse their flags
+    parser = argparse.ArgumentParser(prog="recipe", exit_on_error=False)
+    with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()) as err:
+        cli.check_executor(parser, 1, "127.0.0.1:1")
+    assert "--ray 127.0.0.1:1: cannot reach the Ray cluster" in err.getvalue()
 
 
 def test_process_executor_refuses_a_lambda_before_starting_workers():

@@ -27,6 +27,7 @@ from __future__ import annotations
 import concurrent.futures
 import multiprocessing
 import pickle
+import socket
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
@@ -90,7 +91,9 @@ class ProcessExecutor:
     state they are, and a spawned worker imports the package afresh. ``fn`` and the items must
     therefore be picklable (a top-level function, plain data; checked before any worker
     starts), and task families registered in this process at run time are registered in each
-    worker too. A unit that raises stops the map with that unit's error, its index named.
+    worker too. A unit that raises (or calls ``sys.exit``) stops the map at once: the queued
+    units are cancelled, the running ones ended, and a ``RuntimeError`` names the unit and
+    its error.
     """
 
     def __init__(self, workers: int, threads: int = 1):
@@ -109,19 +112,55 @@ class ProcessExecutor:
                 max_workers=min(self.workers, len(items)), mp_context=context,
                 initializer=_init_worker, initargs=(self.threads, families)) as pool:
             futures = [pool.submit(fn, item) for item in items]
-            results = []
-            for i, future in enumerate(futures):
-                try:
-                    results.append(future.result())
-                except Exception as err:
-                    for f in futures:
-                        f.cancel()
-                    raise RuntimeError(f"{unit_label(items[i], i, len(items))} failed in a "
-                                       f"worker process: {type(err).__name__}: {err}") from err
-            return results
+            concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_EXCEPTION)
+            # Every exception a unit raised, SystemExit included (a unit's sys.exit(3) is its
+            # failure, not this process's exit), is reported at once, naming the unit.
+            failed = next((i for i, f in enumerate(futures)
+                           if f.done() and not f.cancelled() and f.exception() is not None),
+                          None)
+            if failed is not None:
+                _stop_workers(pool, futures)
+                err = futures[failed].exception()
+                raise RuntimeError(f"{unit_label(items[failed], failed, len(items))} failed in "
+                                   f"a worker process: {type(err).__name__}: {err}") from err
+            return [f.result() for f in futures]
 
     def __repr__(self) -> str:
         return f"ProcessExecutor(workers={self.workers}, threads={self.threads})"
+
+
+def _stop_workers(pool: concurrent.futures.ProcessPoolExecutor, futures: list) -> None:
+    """Cancel the queued units and end the running ones: a failed map does not wait for its
+    slowest unit."""
+    for f in futures:
+        f.cancel()
+    terminate = getattr(pool, "terminate_workers", None)  # Python 3.14
+    if terminate is not None:
+        terminate()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
+#: How long a cluster address may take to accept a connection before the run is refused.
+CONNECT_TIMEOUT_S = 10.0
+
+
+def _check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse a ``HOST:PORT`` that accepts no connection within ``timeout`` seconds: ``ray.init``
+    would retry it for minutes, printing GCS warnings. Other address forms (``ray://``, a
+    bare host) are left to Ray."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or "://" in address or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ConnectionError(
+            f"cannot reach the Ray cluster at {address} within {timeout:g} s "
+            f"({type(err).__name__}: {err}): start it there (ray start --head --port "
+            f"{port}), or check the address") from err
 
 
 def _threads(threads: int) -> int:
@@ -190,6 +229,9 @@ class RayExecutor:
     ``--threads`` and Ray's ``num_cpus`` agree. Task families registered in this process at run
     time are registered in each task too. The results come back in the items' order.
 
+    A cluster ``HOST:PORT`` that accepts no connection within :data:`CONNECT_TIMEOUT_S`
+    seconds is a ``ConnectionError`` naming it, before Ray is imported.
+
     Failures: a unit whose worker process or node dies is run again up to ``max_retries`` times
     (Ray's task retries); so is one that raises one of ``retry_exceptions`` (default
     ``OSError``: a transient failure of shared storage or the network). Any other exception is
@@ -226,6 +268,8 @@ class RayExecutor:
         self._runs = 0
 
     def _start(self):
+        if self._ray is None and self.address not in (None, "auto"):
+            _check_reachable(self.address)
         ray = import_ray()
         if not ray.is_initialized():
             if self.address is None:  # "local": a new local Ray, whatever RAY_ADDRESS says
