@@ -9,6 +9,7 @@ import shutil
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import torchrl_bpr.library as library_module
 from torchrl_bpr import (
@@ -377,3 +378,53 @@ def test_qvalue_policy_breaks_exact_ties_into_one_action():
         torch.nn.init.zeros_(p)  # every Q-value ties
     action = policy(TensorDict(observation=torch.randn(5, 4), batch_size=[5]))["action"]
     assert (action.sum(-1) == 1).all() and (action[:, 0] == 1).all()
+
+
+def test_selector_sampling_follows_the_exploration_type():
+    # torchrl's convention (EGreedyModule): explore under RANDOM or with no type set, act
+    # greedily under DETERMINISTIC / MODE / MEAN.
+    selector = BPRActorSelector(build(n=2), selection="sample",
+                                generator=torch.Generator().manual_seed(0))
+    belief = torch.tensor([0.25, 0.75], dtype=torch.float64).expand(2000, 2)
+    td = TensorDict(observation=torch.zeros(2000, 2), belief=belief, batch_size=[2000])
+    for kind in (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN):
+        with set_exploration_type(kind):
+            assert (selector(td.clone())["policy_index"] == 1).all()
+    with set_exploration_type(ExplorationType.RANDOM):
+        drawn = selector(td.clone())["policy_index"].float().mean().item()
+    assert abs(drawn - 0.75) < 0.04
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        forced = selector.select_index(belief, sample=True).float().mean().item()
+    assert abs(forced - 0.75) < 0.04
+
+
+def test_save_refuses_a_policy_load_could_not_rebuild(tmp_path):
+    from tensordict.nn import TensorDictModule
+
+    hand_made = TensorDictModule(lambda s: -s, in_keys=["observation"], out_keys=["action"])
+    lib = build(n=1)
+    lib.expand("hand-made", {}, hand_made, {"kind": "hand-made"},
+               linear_gaussian_transitions(MATRICES[1], 60, seed=1))
+    with pytest.raises(ValueError, match=r"cannot save task 'hand-made'.*kind must be one of"):
+        lib.save(tmp_path / "lib")
+    assert not (tmp_path / "lib").exists()
+    wrong_size = build(n=1)
+    wrong_size.tasks[0].policy_config = {**CFG, "num_cells": [32]}
+    with pytest.raises(ValueError, match="cannot save task 'task0'.*weights do not match"):
+        wrong_size.save(tmp_path / "lib")
+    assert not (tmp_path / "lib").exists()
+
+
+def test_loaded_policies_are_frozen_and_the_belief_builds_no_graph(tmp_path):
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_bpr import BeliefTransform
+    from torchrl_bpr.synthetic import LinearGaussianEnv
+
+    lib = PolicyLibrary.load(build(n=2).save(tmp_path / "lib"))
+    assert not any(p.requires_grad for policy in lib.policies for p in policy.parameters())
+    env = TransformedEnv(LinearGaussianEnv(MATRICES[0], max_steps=5),
+                         BeliefTransform(lib.likelihood()))
+    rollout = env.rollout(5, BPRActorSelector(lib))
+    assert not rollout["action"].requires_grad
+    assert not rollout["next", "belief"].requires_grad

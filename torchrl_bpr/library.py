@@ -274,8 +274,14 @@ class PolicyLibrary:
         :data:`LIBRARY_EXTRAS` (a recipe's ``results.json``), which are carried over into the
         new library. Leftover temporary siblings of interrupted saves are removed. Returns
         ``path``.
+
+        A task whose policy :meth:`load` could not rebuild (a policy config of a kind other
+        than :func:`~torchrl_bpr.make_policy`'s, or weights that do not fit its config) is
+        refused with a ``ValueError`` naming it, before anything is written.
         """
         path = Path(path)
+        for task in self.tasks:
+            _check_policy_loads(task)
         _recover_interrupted_save(path)
         extras = _replaceable(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -335,6 +341,9 @@ class PolicyLibrary:
         saying it is malformed. When ``path`` is missing because a save to it was
         interrupted between its two renames, the save is finished first (its complete new
         library is put in place, else the old one is put back).
+
+        The policies come back frozen (``requires_grad=False``), as acting needs no gradient;
+        ``library.policies[j].requires_grad_(True)`` makes one trainable again.
         """
         path = Path(path)
         _recover_interrupted_save(path)
@@ -358,6 +367,9 @@ class PolicyLibrary:
                 for kind, rel in entry["files"].items()
             }
             policy = policy_from_state(entry["policy_config"], objs["policy"], name=f"task {name!r} policy")
+            # Acting, not training: frozen weights keep autograd out of every rollout (the
+            # belief would otherwise build a graph through the actions).
+            policy.requires_grad_(False)
             transitions = None
             if "transitions" in objs:
                 data = objs["transitions"]
@@ -375,6 +387,18 @@ class PolicyLibrary:
     def __repr__(self) -> str:
         return (f"PolicyLibrary(domain={self.domain!r}, likelihood={self.likelihood_kind!r}, "
                 f"tasks={self.names}, signal={self.signal})")
+
+
+def _check_policy_loads(task: SourceTask) -> None:
+    """Raise a ``ValueError`` if :meth:`PolicyLibrary.load` could not rebuild ``task``'s policy
+    from its config and weights."""
+    try:
+        policy_from_state(task.policy_config, task.policy.state_dict(),
+                          name=f"task {task.name!r} policy")
+    except ValueError as err:
+        raise ValueError(
+            f"cannot save task {task.name!r}: load would not rebuild its policy ({err}); a "
+            "saved policy is one torchrl_bpr.make_policy builds from its config") from err
 
 
 def _write(file: Path, obj: Any) -> str:

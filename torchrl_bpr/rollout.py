@@ -631,6 +631,7 @@ class _FastActor:
                     and kind.current_index is BeliefSelector.current_index
                     and isinstance(selector.actor, BPRActorSelector)
                     and actor.forward is BPRActorSelector.forward
+                    and actor.act is BPRActorSelector.act
                     and actor.select_index is BPRActorSelector.select_index):
                 return (f"{kind.__name__} overrides how BeliefSelector acts (forward, "
                         "current_index or its actor's)")
@@ -658,7 +659,7 @@ class _FastActor:
         """``(policy index [L], action [L, ...])`` for the rows ``obs`` ``[L, d]``."""
         sel = self.selector
         if self.belief_based:
-            index = sel.actor.select_index(belief)
+            index = sel.actor.select_index(belief, sample=sel.actor.selection == "sample")
         else:
             index = sel.index.clone() if sel.rows is None else sel.index[sel.rows]
         with set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -8,6 +8,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 from .policies import _action_function
 
@@ -186,14 +187,40 @@ class BPRActorSelector(TensorDictModuleBase):
         self.generator = generator
         self._actions = _PolicyActions(self.policies, action_key, policy_in)
 
-    def select_index(self, belief: torch.Tensor) -> torch.Tensor:
-        """``[*B]`` source-task indices from a ``[*B, n]`` belief."""
+    def select_index(self, belief: torch.Tensor, *, sample: bool | None = None) -> torch.Tensor:
+        """``[*B]`` source-task indices from a ``[*B, n]`` belief.
+
+        ``selection="sample"`` draws from the belief only while exploring, as torchrl's
+        exploration modules (``EGreedyModule``) do: under
+        ``set_exploration_type(ExplorationType.RANDOM)`` or with no exploration type set (a
+        collector's default is RANDOM); under ``DETERMINISTIC``, ``MODE`` or ``MEAN`` (an
+        evaluation) it takes the argmax. ``sample`` overrides that choice (``True``: draw,
+        ``False``: argmax, whatever the exploration type).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict.nn import TensorDictModule
+            >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+            >>> const = TensorDictModule(lambda o: o, ["observation"], ["action"])
+            >>> actor = BPRActorSelector([const, const], selection="sample",
+            ...                          generator=torch.Generator().manual_seed(0))
+            >>> belief = torch.tensor([[0.1, 0.9]]).expand(1000, 2)
+            >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+            ...     actor.select_index(belief).sum().item()
+            1000
+            >>> with set_exploration_type(ExplorationType.RANDOM):
+            ...     0.85 < actor.select_index(belief).float().mean().item() < 0.95
+            True
+        """
         if belief.shape[-1] != len(self.policies):
             raise ValueError(
                 f"belief has {belief.shape[-1]} entries but the selector holds "
                 f"{len(self.policies)} policies"
             )
-        if self.selection == "argmax":
+        if sample is None:
+            sample = self.selection == "sample" and exploration_type() in (
+                ExplorationType.RANDOM, None)
+        if not sample:
             return belief.argmax(-1)
         flat = belief.reshape(-1, belief.shape[-1])
         return torch.multinomial(flat, 1, generator=self.generator).reshape(belief.shape[:-1])
@@ -205,7 +232,11 @@ class BPRActorSelector(TensorDictModuleBase):
                 f"BPRActorSelector reads {self.belief_key!r}, not in the tensordict: append a "
                 "BeliefTransform to the env"
             )
-        index = self.select_index(belief)
+        return self.act(tensordict, self.select_index(belief))
+
+    def act(self, tensordict: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
+        """Write ``index`` (``[*B]`` policy indices) and the action of policy ``index[b]`` for
+        every batch element b into ``tensordict``."""
         action = self._actions.act(tensordict, index)
         tensordict.set(self.policy_index_key, index)
         tensordict.set(self.action_key, action)

@@ -50,7 +50,8 @@ class BeliefSelector(ReuseSelector):
         likelihood: the observation model over the source tasks (default: the library's).
 
     Keyword Args:
-        selection: ``"argmax"`` (the paper) or ``"sample"``, as :class:`~torchrl_bpr.BPRActorSelector`.
+        selection: ``"argmax"`` (the paper) or ``"sample"``, as :class:`~torchrl_bpr.BPRActorSelector`;
+            ``"sample"`` draws under any exploration type (the method's rule).
         carry_belief: keep the belief across the episodes of a target (Algorithm 1; default).
         belief_key: the belief's key.
         **belief_kwargs: more :class:`~torchrl_bpr.BeliefTransform` arguments (``update_every``...).
@@ -99,7 +100,10 @@ class BeliefSelector(ReuseSelector):
         self.actor.generator = self.generator  # for selection="sample"
 
     def current_index(self, tensordict: TensorDictBase) -> torch.Tensor:
-        return self.actor.select_index(tensordict.get(self.belief_key))
+        return self.actor.select_index(tensordict.get(self.belief_key),
+                                       sample=self.actor.selection == "sample")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.actor(tensordict)
+        # The method's rule, whatever the exploration type: the harness's loops run the source
+        # policies under DETERMINISTIC, and selection="sample" is the method that draws.
+        return self.actor.act(tensordict, self.current_index(tensordict))
