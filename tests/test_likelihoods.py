@@ -363,7 +363,7 @@ def test_float32_factor_keeps_half_the_memory_and_rebuilds_the_float64_factor():
     """Certified, the float32 mode stores the float32 factor and its probes alone (about half the
     exact mode's bytes); the float64 factor of the exact recomputation is rebuilt on first use,
     bit for bit the exact mode's, kept, and gives the exact mode's numbers. Rebuilding leaves
-    the task states, the (empty) state_dict, ``.to()`` and ``expand`` as they were."""
+    the task states, the state_dict (the task states), ``.to()`` and ``expand`` as they were."""
     from torchrl_bpr.likelihoods.gp import FLOAT32_PROBES
 
     sig = TransitionSignal(2, 2, targets=("reward", "next_observation"))

@@ -80,7 +80,8 @@ def _atomic(file: Path, write) -> str:
 
 
 def load_torch(file: str | os.PathLike, what: str | None = None) -> Any:
-    """:func:`torch.load` ``file`` with ``weights_only=True`` (no code runs on load).
+    """:func:`torch.load` ``file`` with ``weights_only=True`` (no code runs on load), its
+    tensors on the CPU.
 
     Raises ``ValueError`` naming the file (and ``what`` it holds) when it does not load, which
     includes a file that holds pickled objects other than plain types and tensors.
@@ -90,7 +91,8 @@ def load_torch(file: str | os.PathLike, what: str | None = None) -> Any:
     if not file.is_file():
         raise FileNotFoundError(f"the file of {label} is missing")
     try:
-        return torch.load(file, weights_only=True)
+        # Onto the CPU whatever device the tensors were saved from: the caller moves them.
+        return torch.load(file, weights_only=True, map_location="cpu")
     except pickle.UnpicklingError as err:
         # torch's message suggests weights_only=False, which is what must not happen here.
         detail = next((line for line in str(err).splitlines() if "WeightsUnpickler" in line), "")

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
@@ -332,7 +333,8 @@ class PolicyLibrary:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> PolicyLibrary:
+    def load(cls, path: str | os.PathLike, *,
+             device: torch.device | str | None = None) -> PolicyLibrary:
         """Read a library written by :meth:`save`, checking every file against the manifest.
 
         Files load with ``torch.load(weights_only=True)``: no code in them runs. A manifest
@@ -344,6 +346,10 @@ class PolicyLibrary:
 
         The policies come back frozen (``requires_grad=False``), as acting needs no gradient;
         ``library.policies[j].requires_grad_(True)`` makes one trainable again.
+
+        The files load onto the CPU (wherever they were saved from); ``device`` then moves
+        the policies and the observation model there (as ``module.to(device)``); the stored
+        task states and transitions stay on the CPU.
         """
         path = Path(path)
         _recover_interrupted_save(path)
@@ -382,6 +388,11 @@ class PolicyLibrary:
             ))
         if lib.tasks:
             lib.likelihood()  # validate the models now, with a message naming the problem
+        if device is not None:
+            for task in lib.tasks:
+                task.policy.to(device)
+            if lib._likelihood is not None:
+                lib._likelihood.to(device)
         return lib
 
     def __repr__(self) -> str:

@@ -8,6 +8,7 @@ from typing import Any, Sequence
 import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torch import nn
 
 from .._config import Config
 from .signal import TransitionSignal
@@ -29,6 +30,22 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
 
     Its settings are a frozen :attr:`config_class` dataclass (:meth:`config`), given as
     ``config=`` or, field by field, as keywords.
+
+    It is a torch module like torchrl's: the task states are its buffers (``tasks.<j>.<name>``
+    in ``state_dict()``, an MLP's layer lists as ``tasks.<j>.weights.<i>``), ``load_state_dict``
+    takes the states of as many tasks of the same shapes and rebuilds what is computed from
+    them, and ``.to(device)`` (or ``.cuda()``, ``.cpu()``) moves every tensor it holds, the
+    cached factors and stacked weights too; the outputs are on that device. Its precision is
+    the model's (float64 for the GP, float32 for the MLP, whatever the inputs' dtype): a
+    ``.to(dtype)`` that would change it raises ``TypeError``.
+
+    Examples:
+        >>> from torchrl_bpr.harness import toy_library
+        >>> lik = toy_library(samples=20).likelihood()
+        >>> sorted(k for k in lik.state_dict() if k.startswith("tasks.0."))
+        ['tasks.0.lengthscale', 'tasks.0.noise', 'tasks.0.outputscale', 'tasks.0.train_x', 'tasks.0.train_y']
+        >>> lik.to("meta").tasks[0].train_x.device
+        device(type='meta')
     """
 
     kind: str = ""
@@ -64,6 +81,56 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
             in_keys.append(next_observation_key)
         self.in_keys = in_keys
         self.out_keys = [out_key]
+        #: One module per task, whose buffers are its state (:meth:`task_state`).
+        self.tasks = nn.ModuleList()
+        self._device = torch.device("cpu")
+        self.register_load_state_dict_post_hook(_rebuild_after_load)
+
+    # -- torch module ----------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        """The device of the module's tensors (and of its outputs)."""
+        return self._device
+
+    def _apply(self, fn, recurse: bool = True):
+        # nn.Module.to / cuda / cpu / double ... all come here: check the precision first,
+        # then move the buffers (torch) and the tensors computed from them (the subclass).
+        moved = fn(torch.zeros((), dtype=self._dtype))
+        if moved.dtype != self._dtype:
+            raise TypeError(
+                f"{type(self).__name__} computes in {self._dtype} (its numbers are defined in "
+                f"that precision; inputs of any dtype are converted): it can move between "
+                f"devices but not become {moved.dtype}")
+        super()._apply(fn, recurse)
+        # The cache keeps its dtypes (the GP's float32 factor is float32 by design).
+        device = self._device = moved.device
+        self._apply_to_cache(lambda t: t.to(device))
+        return self
+
+    def _apply_to_cache(self, fn) -> None:
+        """Apply ``fn`` (a move to a device) to every tensor the module computed from its task
+        states."""
+
+    def _rebuild(self) -> None:
+        """Recompute what the module derives from its task states (after ``load_state_dict``)."""
+
+    def _add_task_state(self, state: dict) -> None:
+        """Keep a checked task state as the buffers of a new entry of :attr:`tasks`."""
+        self.tasks.append(_TaskState(state))
+
+    def _state(self, index: int) -> dict:
+        """Task ``index``'s state (its buffers, not copies)."""
+        return self.tasks[index].state()
+
+    def _to_device(self, state: dict) -> dict:
+        """``state`` with its tensors on the module's device; the first task's state sets that
+        device (a module is built where its data is, then moved with ``.to``)."""
+        if not len(self.tasks):
+            found = []
+            map_tensors(found.append, state)
+            if found:
+                self._device = found[0].device
+        return map_tensors(lambda t: t.to(self._device), state)
 
     # -- per-task models -----------------------------------------------------------------
     @property
@@ -194,6 +261,45 @@ def standardisation(t: torch.Tensor, *, eps: float = 1e-6) -> tuple[torch.Tensor
     """
     std = t.std(0, unbiased=False)
     return t.mean(0), torch.where(std > eps, std, torch.ones_like(std))
+
+
+def map_tensors(fn, obj):
+    """``obj`` (nested dicts, lists and tuples) with ``fn`` applied to each tensor in it."""
+    if isinstance(obj, torch.Tensor):
+        return fn(obj)
+    if isinstance(obj, dict):
+        return {k: map_tensors(fn, v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(map_tensors(fn, v) for v in obj)
+    return obj
+
+
+class _TaskState(nn.Module):
+    """One task's state as buffers: a tensor entry is a buffer, a list of tensors (an MLP's
+    layers) a child module whose buffers are named ``0``, ``1``, ..."""
+
+    def __init__(self, state: dict):
+        super().__init__()
+        self._layout: list[tuple[str, int | None]] = []
+        for key, value in state.items():
+            if isinstance(value, (list, tuple)):
+                entries = nn.Module()
+                for i, t in enumerate(value):
+                    entries.register_buffer(str(i), t)
+                self.add_module(key, entries)
+                self._layout.append((key, len(value)))
+            else:
+                self.register_buffer(key, value)
+                self._layout.append((key, None))
+
+    def state(self) -> dict:
+        return {key: self._buffers[key] if n is None
+                else [self._modules[key]._buffers[str(i)] for i in range(n)]
+                for key, n in self._layout}
+
+
+def _rebuild_after_load(module: TransitionLikelihood, incompatible_keys) -> None:
+    module._rebuild()
 
 
 def _split_keys(keys: dict) -> dict:

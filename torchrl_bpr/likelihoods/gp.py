@@ -57,7 +57,7 @@ import torch
 from tensordict import TensorDictBase
 
 from .._config import Config
-from .base import TransitionLikelihood, _split_keys, standardisation
+from .base import TransitionLikelihood, _split_keys, map_tensors, standardisation
 from .signal import TransitionSignal
 
 NoiseAt = Literal["conditioning", "prediction"]
@@ -385,7 +385,6 @@ class GPTransitionLikelihood(TransitionLikelihood):
         super().__init__(signal, **keys)
         self._config = config
         self._check_not_empty(states)
-        self._states: list[dict] = []
         # Tasks are grouped by (N, number of hyperparameter sets) so that each group is one
         # batched computation without padding: expanding the library never changes the
         # arithmetic of the tasks already in it.
@@ -469,21 +468,34 @@ class GPTransitionLikelihood(TransitionLikelihood):
         return {"train_x": x, "train_y": y, **hyper, **scaling}
 
     def _add(self, state: dict) -> None:
-        state = self._check_state(state)
-        index = len(self._states)
-        N, h = state["train_x"].shape[0], state["outputscale"].numel()
+        state = self._check_state(self._to_device(state))
         cache = self._factorise(state)
+        self._add_task_state(state)
+        self._group(len(self.tasks) - 1, state, cache)
+
+    def _group(self, index: int, state: dict, cache: dict) -> None:
+        """Put task ``index``'s cache into the group of its shape."""
+        N, h = state["train_x"].shape[0], state["outputscale"].numel()
         key = (N, h, cache["U_top"].shape[-1] if "U_top" in cache else None, "L32_T" in cache)
-        self._states.append(state)
         for group in self._groups:
             if group["key"] == key:
                 for name, value in cache.items():
                     group[name] = torch.cat([group[name], value])
                 group["tasks"].append(index)
-                group["index"] = torch.tensor(group["tasks"])
+                group["index"] = torch.tensor(group["tasks"], device=self.device)
                 return
-        self._groups.append({"key": key, "tasks": [index], "index": torch.tensor([index]),
-                             **cache})
+        self._groups.append({"key": key, "tasks": [index],
+                             "index": torch.tensor([index], device=self.device), **cache})
+
+    def _rebuild(self) -> None:
+        self._groups, self._float64_factors = [], {}
+        for index in range(self.num_tasks):
+            state = self._check_state(self._state(index))
+            self._group(index, state, self._factorise(state))
+
+    def _apply_to_cache(self, fn) -> None:
+        self._groups = map_tensors(fn, self._groups)
+        self._float64_factors = map_tensors(fn, self._float64_factors)
 
     def _kernel_factor(self, state: dict):
         """``(scale, xs, sq, K, cond, L)`` of a task: its kernel's input scale, its scaled inputs
@@ -522,7 +534,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
         index = g["tasks"][j]
         factor = self._float64_factors.get(index)
         if factor is None:
-            L = self._kernel_factor(self._states[index])[-1]
+            L = self._kernel_factor(self._state(index))[-1]
             factor = self._float64_factors[index] = L.mT.contiguous()
         return factor
 
@@ -631,7 +643,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
         # |k| eps_z |Z|_F (the solve's, relative kappa(K) 3N eps64 with kappa(K) <= tr K / c,
         # and the product's, relative N eps64), added to the bound.
         G = torch.randn(h, N, FLOAT32_PROBES, dtype=L.dtype,
-                        generator=torch.Generator().manual_seed(0))
+                        generator=torch.Generator().manual_seed(0)).to(L.device)
         Z = torch.cholesky_solve(G, L)
         eps_z = 8 * N * _EPS * (1 + trace / c)
         cache["f32_Z"] = Z[None]
@@ -649,10 +661,10 @@ class GPTransitionLikelihood(TransitionLikelihood):
         noise tiny next to the outputscale) keeps only the float64 factor, as every transition
         would be recomputed in float64 after the float32 solve."""
         N = L.shape[-1]
-        idx = torch.linspace(0, N - 1, min(N, AUTO_FLOAT32_SAMPLES)).round().long()
+        idx = torch.linspace(0, N - 1, min(N, AUTO_FLOAT32_SAMPLES)).round().long().to(K.device)
         m = len(idx)
         k = K[:, idx].clone()  # k(x_i, X) of the samples i: their rows of K less the diagonal
-        k[:, torch.arange(m), idx] -= cond.reshape(-1, 1)
+        k[:, torch.arange(m, device=K.device), idx] -= cond.reshape(-1, 1)
         k = k[None]  # [1, h, m, N]
         v = torch.linalg.solve_triangular(L.mT[None], k, upper=True, left=False)
         q = v.square().sum(-1)
@@ -669,10 +681,10 @@ class GPTransitionLikelihood(TransitionLikelihood):
     # -- per-task access -----------------------------------------------------------------
     @property
     def num_tasks(self) -> int:
-        return len(self._states)
+        return len(self.tasks)
 
     def task_state(self, index: int) -> dict:
-        return {k: v.clone() for k, v in self._states[index].items()}
+        return {k: v.clone() for k, v in self._state(index).items()}
 
     def gpytorch_model(self, index: int):
         """Task ``index`` as GPyTorch models ``(model, likelihood)`` in eval mode (float64).
@@ -685,7 +697,7 @@ class GPTransitionLikelihood(TransitionLikelihood):
         A standardised task's models are those of its standardised data: they take
         ``x / x_scale`` and predict ``(y - y_mean) / y_std``.
         """
-        s = self._states[index]
+        s = self._state(index)
         cond = s["noise"] if self._config.noise_at == "conditioning" else torch.full_like(
             s["noise"], self._config.jitter)
         x, y = s["train_x"], s["train_y"]

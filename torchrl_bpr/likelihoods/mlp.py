@@ -58,7 +58,7 @@ from torch import nn
 from torchrl.modules import MLP
 
 from .._config import Config
-from .base import TransitionLikelihood, _split_keys, standardisation
+from .base import TransitionLikelihood, _split_keys, map_tensors, standardisation
 from .signal import TransitionSignal
 
 _ACTIVATIONS = {"relu": (nn.ReLU, torch.relu), "tanh": (nn.Tanh, torch.tanh),
@@ -433,7 +433,6 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         # its numbers stay those of the libraries fitted before ensembles existed.
         self._plain = config.ensemble == 1 and not self._hetero
         self._check_not_empty(states)
-        self._states: list[dict] = []
         self._stacked: dict[str, list[torch.Tensor] | torch.Tensor] | None = None
         for state in states:
             self._add(state)
@@ -517,8 +516,20 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         return out
 
     def _add(self, state: dict) -> None:
-        state = self._check_state(state)
-        self._states.append(state)
+        state = self._check_state(self._to_device(state))
+        self._add_task_state(state)
+        self._stack(state)
+
+    def _rebuild(self) -> None:
+        self._stacked = None
+        for index in range(self.num_tasks):
+            self._stack(self._check_state(self._state(index)))
+
+    def _apply_to_cache(self, fn) -> None:
+        self._stacked = map_tensors(fn, self._stacked)
+
+    def _stack(self, state: dict) -> None:
+        """Append a checked task state's evaluation tensors to the stacked ones."""
         if self._plain:
             new = {k: [t.unsqueeze(0) for t in v] if isinstance(v, list) else v.unsqueeze(0)
                    for k, v in _evaluation_tensors(state, self._config.df).items()}
@@ -540,10 +551,10 @@ class MLPTransitionLikelihood(TransitionLikelihood):
 
     @property
     def num_tasks(self) -> int:
-        return len(self._states)
+        return len(self.tasks)
 
     def task_state(self, index: int) -> dict:
-        s = self._states[index]
+        s = self._state(index)
         return {k: ([t.clone() for t in v] if isinstance(v, list) else v.clone()) for k, v in s.items()}
 
     def _hidden(self, x: torch.Tensor) -> torch.Tensor:
@@ -567,7 +578,8 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         docstring). Student's t (``df``) reports its squared scale as the variance."""
         if self._plain:
             mean = self.predict(x)
-            var = torch.stack([s["variance"] for s in self._states])[:, None]
+            var = torch.stack([self._state(j)["variance"]
+                               for j in range(self.num_tasks)])[:, None]
             return mean, var.expand_as(mean)
         mean, log_var = self._moments(x)
         return mean, log_var.exp().expand_as(mean)
@@ -646,7 +658,7 @@ def _evaluation_tensors(state: dict, df: float | None = None) -> dict:
     else:
         log_norm = var.numel() * (math.lgamma((df + 1) / 2) - math.lgamma(df / 2)) - 0.5 * (
             var.numel() * math.log(math.pi * df) + var.log().sum())
-        out["neg_half_df1"] = torch.full((1, var.numel()), -(df + 1) / 2)
+        out["neg_half_df1"] = torch.full((1, var.numel()), -(df + 1) / 2, device=var.device)
         out["inv_df_var"] = (1.0 / (df * var)).float().reshape(1, -1)
     out["log_norm"] = log_norm.float().reshape(1)
     return out
