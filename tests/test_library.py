@@ -428,3 +428,16 @@ def test_loaded_policies_are_frozen_and_the_belief_builds_no_graph(tmp_path):
     rollout = env.rollout(5, BPRActorSelector(lib))
     assert not rollout["action"].requires_grad
     assert not rollout["next", "belief"].requires_grad
+
+
+def test_an_env_of_another_family_is_named_by_the_library_family():
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_bpr import BeliefTransform
+    from torchrl_bpr.synthetic import LinearGaussianEnv
+
+    lib = build(n=2)  # domain "synthetic", 2-D observations
+    env = TransformedEnv(LinearGaussianEnv(torch.eye(3)), BeliefTransform(lib.likelihood()))
+    with pytest.raises(ValueError, match="'synthetic' library's likelihood was built for "
+                                         "observation_dim 2: is the env of the library's task"):
+        env.observation_spec

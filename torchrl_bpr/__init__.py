@@ -49,7 +49,7 @@ __all__ = [
     "register_domain",
 ]
 
-_LAZY = ("envs", "trainers", "baselines", "harness", "continual", "sources")
+_LAZY = ("envs", "trainers", "baselines", "harness", "continual", "sources", "zoo")
 
 
 def __getattr__(name):

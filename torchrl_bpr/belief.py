@@ -261,9 +261,12 @@ class BeliefTransform(Transform):
                     f"are {list(observation_spec.keys(True, True))}"
                 )
             if spec.shape[-1:] != (sig.observation_dim,):
+                of = (f"the {lik.family!r} library's likelihood" if lik.family is not None
+                      else "the likelihood")
                 raise ValueError(
-                    f"BeliefTransform: the env's {key!r} spec has shape {tuple(spec.shape)} but the "
-                    f"likelihood was built for observation_dim {sig.observation_dim}"
+                    f"BeliefTransform: the env's {key!r} spec has shape {tuple(spec.shape)} but "
+                    f"{of} was built for observation_dim {sig.observation_dim}: is the env of "
+                    f"the library's task family?"
                 )
         shape, device = observation_spec.shape, observation_spec.device
         for key, spec in self._state_specs(shape, device).items():

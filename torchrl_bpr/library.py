@@ -149,6 +149,7 @@ class PolicyLibrary:
                 )
             except (ValueError, KeyError, TypeError) as err:
                 raise ValueError(f"the library's transition models do not load: {err}") from err
+            self._likelihood.family = self.domain
         return self._likelihood
 
     def fit_model(self, transitions: TensorDictBase) -> dict:

@@ -54,6 +54,9 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
     scoring_fields: tuple[str, ...] = ()
     #: The frozen dataclass of the settings shared by all tasks.
     config_class: type[Config] = Config
+    #: The task family of the library the module came from (``PolicyLibrary.domain``), named
+    #: by the errors of an env of another family.
+    family: str | None = None
     _config: Config
 
     def __init__(
