@@ -69,10 +69,11 @@ def test_tutorial_runs(path):
     _no_warnings(caught)
 
 
-def test_readme_snippet_runs_without_warnings(monkeypatch):
-    """The README's first code block (reuse on nav2d in a torchrl Collector) runs quietly."""
+def test_readme_snippet_runs_without_warnings(monkeypatch, tmp_path):
+    """The README's first code block (reuse on nav2d in a torchrl Collector) runs quietly, from
+    any working directory (the built-in library comes from torchrl_bpr.zoo)."""
     code = README.read_text().split("```python\n", 1)[1].split("```", 1)[0]
-    monkeypatch.chdir(README.parent)
+    monkeypatch.chdir(tmp_path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         exec(compile(code, str(README), "exec"), {"__name__": "readme"})

@@ -440,4 +440,4 @@ def test_an_env_of_another_family_is_named_by_the_library_family():
     env = TransformedEnv(LinearGaussianEnv(torch.eye(3)), BeliefTransform(lib.likelihood()))
     with pytest.raises(ValueError, match="'synthetic' library's likelihood was built for "
                                          "observation_dim 2: is the env of the library's task"):
-        env.observation_spec
+        _ = env.observation_spec
