@@ -156,6 +156,7 @@ class PolicyLibrary:
                 )
             except (ValueError, KeyError, TypeError) as err:
                 raise ValueError(f"the library's transition models do not load: {err}") from err
+            self._likelihood.family = self.domain
         return self._likelihood
 
     def fit_model(self, transitions: TensorDictBase) -> dict:
@@ -284,8 +285,14 @@ class PolicyLibrary:
         use (even an empty one) is refused too. Leftover temporary siblings of interrupted
         saves are removed: only those the save made (they hold :data:`SAVE_MARKER`), never a
         user's folder of a similar name. Returns ``path``.
+
+        A task whose policy :meth:`load` could not rebuild (a policy config of a kind other
+        than :func:`~torchrl_bpr.make_policy`'s, or weights that do not fit its config) is
+        refused with a ``ValueError`` naming it, before anything is written.
         """
         path = Path(path)
+        for task in self.tasks:
+            _check_policy_loads(task)
         _recover_interrupted_save(path)
         extras = _replaceable(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -340,7 +347,8 @@ class PolicyLibrary:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> PolicyLibrary:
+    def load(cls, path: str | os.PathLike, *,
+             device: torch.device | str | None = None) -> PolicyLibrary:
         """Read a library written by :meth:`save`, checking every file against the manifest.
 
         Files load with ``torch.load(weights_only=True)``: no code in them runs. A manifest
@@ -349,6 +357,13 @@ class PolicyLibrary:
         saying it is malformed. When ``path`` is missing because a save to it was
         interrupted between its two renames, the save is finished first (its complete new
         library is put in place, else the old one is put back).
+
+        The policies come back frozen (``requires_grad=False``), as acting needs no gradient;
+        ``library.policies[j].requires_grad_(True)`` makes one trainable again.
+
+        The files load onto the CPU (wherever they were saved from); ``device`` then moves
+        the policies and the observation model there (as ``module.to(device)``); the stored
+        task states and transitions stay on the CPU.
         """
         path = Path(path)
         _recover_interrupted_save(path)
@@ -372,6 +387,9 @@ class PolicyLibrary:
                 for kind, rel in entry["files"].items()
             }
             policy = policy_from_state(entry["policy_config"], objs["policy"], name=f"task {name!r} policy")
+            # Acting, not training: frozen weights keep autograd out of every rollout (the
+            # belief would otherwise build a graph through the actions).
+            policy.requires_grad_(False)
             transitions = None
             if "transitions" in objs:
                 data = objs["transitions"]
@@ -392,11 +410,28 @@ class PolicyLibrary:
             ))
         if lib.tasks:
             lib.likelihood()  # validate the models now, with a message naming the problem
+        if device is not None:
+            for task in lib.tasks:
+                task.policy.to(device)
+            if lib._likelihood is not None:
+                lib._likelihood.to(device)
         return lib
 
     def __repr__(self) -> str:
         return (f"PolicyLibrary(domain={self.domain!r}, likelihood={self.likelihood_kind!r}, "
                 f"tasks={self.names}, signal={self.signal})")
+
+
+def _check_policy_loads(task: SourceTask) -> None:
+    """Raise a ``ValueError`` if :meth:`PolicyLibrary.load` could not rebuild ``task``'s policy
+    from its config and weights."""
+    try:
+        policy_from_state(task.policy_config, task.policy.state_dict(),
+                          name=f"task {task.name!r} policy")
+    except ValueError as err:
+        raise ValueError(
+            f"cannot save task {task.name!r}: load would not rebuild its policy ({err}); a "
+            "saved policy is one torchrl_bpr.make_policy builds from its config") from err
 
 
 def _write(file: Path, obj: Any) -> str:
