@@ -111,13 +111,14 @@ def test_a_family_pins_its_td3_step_and_others_get_the_trainers_default():
     from torchrl_bpr.trainers import TD3Config
 
     assert TD3Config().update == "plain"
-    for name in ("nav2d", "lunarlander", "humanoid"):  # their recorded sources' step
+    for name in ("nav2d", "lunarlander"):  # their committed libraries' step
         family = get_family(name)
         assert family.training.td3_update == "torchrl", name
         assert trainer_config(name, family.training, seed=0).update == "torchrl", name
-    ant = get_family("ant")  # its library is trained with the default step
-    assert ant.training.td3_update is None
-    assert trainer_config(ant, ant.training, seed=0).update == "plain"
+    for name in ("ant", "humanoid"):  # their libraries are trained with the default step
+        family = get_family(name)
+        assert family.training.td3_update is None, name
+        assert trainer_config(family, family.training, seed=0).update == "plain", name
     user = dataclasses.replace(get_family("nav2d"), name="nav2d-user", training=dataclasses.replace(
         get_family("nav2d").training, td3_update=None))
     assert trainer_config(user, user.training, seed=0).update == "plain"
@@ -134,6 +135,12 @@ def test_builtin_families_keep_their_settings():
     ant = get_family("ant")
     assert ant.solved({"success_rate": 0.9}) and not ant.solved({"success_rate": 0.8})
     assert ant.training.confirm_heldout and get_family("humanoid").likelihood == "mlp"
+    humanoid = get_family("humanoid")
+    assert humanoid.solved({"success_rate": 1.0}) and humanoid.training.confirm_heldout
+    # the target-tuned observation model is a labelled variant, not the family's own
+    tuned = get_family("torchrl_bpr.presets.humanoid:TARGET_TUNED")
+    assert tuned.name == "humanoid-target-tuned" and tuned.sources == humanoid.sources
+    assert humanoid.likelihood_config == {"variance": 1.0} != tuned.likelihood_config
 
 
 # -- the registry -------------------------------------------------------------------------------

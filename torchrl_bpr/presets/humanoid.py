@@ -6,7 +6,10 @@ Task lists from the paper's Experiments section (near targets include the source
 
 from __future__ import annotations
 
+import dataclasses
+
 from .family import ModelSetting, SourceTraining, TaskFamily
+from .rules import SuccessRateAtLeast
 
 
 def _goal_and_radius(*rows: tuple[float, float, float]) -> list[dict]:
@@ -39,19 +42,30 @@ FAMILY = TaskFamily(
     discrete_actions=False,
     success_key="is_success",
     likelihood="mlp",
-    # 128x128 reward models keep a belief update under 10% of an env step. The rest is about
-    # the rare goal bonus of 1000: a Huber fit without the episode-ending steps, and Student's t
-    # noise, under which one step every model misses moves the belief by almost nothing.
-    likelihood_config={"variance": 0.01, "df": 1.0, "num_cells": (128, 128),
-                       "huber_delta": 0.3, "steps": 30_000, "fit_episode_ends": False},
+    likelihood_config={"variance": 1.0},  # the paper's xi^2 on Humanoid
     paper_model=ModelSetting("mlp", {"variance": 1.0}),  # xi^2 = 1, MSE fit
-    training=SourceTraining(algo="td3", frames=150_000, max_frames=150_000,
-                            num_cells=(256, 256),
+    # A source trains 150k frames, then on in steps of 25k (up to 300k) until it reaches its
+    # goal in 9 of 10 episodes on its selection seeds and on its held-out seeds; the plain TD3
+    # step (the trainer's default).
+    training=SourceTraining(algo="td3", frames=150_000, max_frames=300_000,
+                            extend_frames=25_000, num_cells=(256, 256),
                             samples=100_000,  # the largest size of the paper's Table 4
                             model_samples=50_000, exploration=0.1, eval_episodes=10,
-                            # the step of its recorded sources (docs/results/sources-humanoid)
-                            td3_update="torchrl"),
+                            keep_best=True, confirm_heldout=True),
+    solved=SuccessRateAtLeast(0.9),
     eps_u=100.0,  # returns of about 300 to 1300, spread by falls and the goal bonus
     novelty_margin=400.0,  # about 1300 right, 340 with BPR on the far targets (Table 5)
 )
 # fmt: on
+
+#: The observation model that was tuned while looking at the 12 near targets' results
+#: (``--domain torchrl_bpr.presets.humanoid:TARGET_TUNED``), kept as a labelled variant beside
+#: the model the selection chooses on source data: 128x128 reward models (a belief update under
+#: 10% of an env step), a Huber fit without the episode-ending steps and Student's t noise, under
+#: which one step that every model misses (the rare goal bonus of 1000) moves the belief by
+#: almost nothing.
+TARGET_TUNED = dataclasses.replace(
+    FAMILY, name="humanoid-target-tuned",
+    display_name="Humanoid-Navigation (target-tuned model)",
+    likelihood_config={"variance": 0.01, "df": 1.0, "num_cells": (128, 128),
+                       "huber_delta": 0.3, "steps": 30_000, "fit_episode_ends": False})
