@@ -235,7 +235,8 @@ def test_continual_on_a_user_family(user_dir, monkeypatch):
 @pytest.mark.slow
 def test_model_check_on_a_user_family(user_dir, monkeypatch):
     monkeypatch.chdir(user_dir)
-    result = load_recipe("model_check").main(["--library", "lib", "--count", "50"])
+    result = load_recipe("model_check").main(["--library", "lib", "--count", "50",
+                                              "--domain", "bpr_test_user_families:PENDULUM"])
     assert result["start"] == 60 and result["models"] == ["pendulum-gravity-0",
                                                           "pendulum-gravity-1"]
     for i, row in enumerate(result["tasks"]):
