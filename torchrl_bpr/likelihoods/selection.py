@@ -8,7 +8,7 @@ models, and tested on the task's later stored transitions, which no model saw. T
 
 - **identification**: windows of ``window`` held-out transitions of task j (the stored
   transitions are a shuffled mix of every library policy's steps) are filtered from the uniform
-  prior with :func:`~torchrl_bpr.belief.bayes_update` (with the belief's evidence cap), as a
+  prior with :func:`~torchrl_bpr.bayes.bayes_update` (with the belief's evidence cap), as a
   target task would be if it were task j: the share of windows that end on j
   (``correct_rate``), and the median step from which the belief's argmax stays on j;
 - **calibration**: the held-out log predictive density of each task's own model,
@@ -56,6 +56,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from ..bayes import DEFAULT_EVIDENCE_CAP, bayes_update
 from .signal import TransitionSignal
 
 __all__ = [
@@ -203,7 +204,7 @@ def select_model(
     heldout_samples: int | None = 1000,
     window: int = 10,
     rate_tolerance: float = 0.01,
-    evidence_cap: float | None = 100.0,
+    evidence_cap: float | None = DEFAULT_EVIDENCE_CAP,
     task_names: Sequence[str] | None = None,
     progress=None,
 ) -> ModelSelection:
@@ -317,8 +318,6 @@ def _identification(lls: Sequence[torch.Tensor], window: int, evidence_cap) -> d
     """Filter windows of each task's held-out log-likelihoods from the uniform prior: the share
     ending on the task, and the median step (1-based) from which the argmax stays on it
     (``window + 1`` for a window that does not end on it)."""
-    from ..belief import bayes_update  # the belief module imports the likelihoods
-
     n = lls[0].shape[-1]
     steps, correct = [], []
     for j, ll in enumerate(lls):
