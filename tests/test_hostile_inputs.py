@@ -13,9 +13,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_bpr import sources
+from torchrl_bpr import envs, sources
 from torchrl_bpr.harness import cli, toy_library
-from torchrl_bpr.harness.results import display_name, read_manifest
+from torchrl_bpr.harness.results import display_name, load_targets, read_manifest
+from torchrl_bpr.presets import get_family
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -235,6 +236,42 @@ def test_huge_numbers_are_usage_errors(cli_library, capsys, recipe, extra, flag)
     err = capsys.readouterr().err
     assert f"argument {flag}" in err or f"{flag}:" in err, err
     assert len(err) < 2000  # the message names the value, cut short
+
+
+# -- absurd finite task parameters -------------------------------------------------------------
+ABSURD = [
+    ("nav2d", {"goal": [1e308, 0.0]}, "goal", r"\[-100, 100\] \(each component\), got \[1e\+308, 0\]"),
+    ("cartpole", {"force": 1e30}, "force", r"\[-20, 20\], got 1e\+30"),
+    ("lunarlander", {"power": [0.0, 3.0]}, "power", r"\[-1, 1\] \(each component\), got \[0, 3\]"),
+    ("ant", {"goal": [1.0, 1.0], "gear": 1e6}, "gear", r"\[1, 1000\], got 1e\+06"),
+    ("humanoid", {"goal": [-50.0, 0.5], "radius": 0.3}, "goal", r"\[-20, 20\] .*got \[-50, 0.5\]"),
+    ("humanoid", {"goal": [0.5, 0.5], "radius": 1e9}, "radius", r"\[0.01, 10\], got 1e\+09"),
+]
+
+
+@pytest.mark.parametrize("domain, task, name, shown", ABSURD,
+                         ids=[f"{d}-{n}" for d, _, n, _ in ABSURD])
+def test_absurd_finite_task_parameters_are_refused_naming_the_range(domain, task, name, shown):
+    message = rf"{domain} task parameter '{name}' must lie in {shown}"
+    with pytest.raises(ValueError, match=rf"^target 0 in the inline JSON: {message}"):
+        load_targets(domain, json.dumps([task]))  # the recipes' --targets
+    with pytest.raises(ValueError, match=message):
+        get_family(domain).check_task(task)  # reuse_experiment, ContinualAgent.run
+    if domain in ("nav2d", "cartpole"):  # no optional simulator needed
+        with pytest.raises(ValueError, match=message):
+            envs.make(domain, **task)
+        with pytest.raises(ValueError, match=message):
+            envs.make_gym(domain, **task)
+
+
+def test_an_absurd_target_is_a_usage_error_of_the_recipes(cli_library, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        load_recipe("reuse").parse_args(["--domain", "nav2d", "--library", str(cli_library / "lib"),
+                                         "--out", str(cli_library / "out"),
+                                         "--targets", '[{"goal": [10, 1e308]}]'])
+    assert exit_info.value.code == 2
+    assert "--targets: target 0 in the inline JSON: nav2d task parameter 'goal' must lie in " \
+        "[-100, 100]" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("recipe", ["reuse", "sample_size", "continual"])

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -104,6 +105,34 @@ def test_family_checks_its_fields():
     with pytest.raises(ValueError, match=r"td3_update is one of \('torchrl', 'plain'\)"):
         SourceTraining(td3_update="fast")
     assert "td3_update" not in t.to_dict()
+
+
+def test_param_ranges_are_checked_and_refuse_the_familys_own_tasks_outside_them():
+    base = dict(name="p", env_id="Pendulum-v1", param_names=("g",), sources=[{"g": 2.0}],
+                signal=("next_observation",), observation_dim=3, action_dim=1,
+                discrete_actions=False)
+    family = TaskFamily(**base, param_ranges={"g": (0.0, 30.0)})
+    assert family.param_ranges == {"g": (0.0, 30.0)}
+    assert family.check_task({"g": 30.0}) == {"g": 30.0}  # the range is closed
+    with pytest.raises(ValueError, match=r"p task parameter 'g' must lie in \[0, 30\], got 1e\+30"):
+        family.check_task({"g": 1e30})
+    with pytest.raises(ValueError, match=r"p task parameter 'g' must lie in \[0, 30\], got -1"):
+        envs.make(family, g=-1.0)
+    with pytest.raises(ValueError, match=r"'g' must lie in \[0, 1\]"):
+        TaskFamily(**base, param_ranges={"g": (0.0, 1.0)})  # its source g=2 is outside
+    with pytest.raises(ValueError, match=r"names 'G', which is not one of the parameters"):
+        TaskFamily(**base, param_ranges={"G": (0.0, 1.0)})
+    for bad in [(5.0, 5.0), (1.0,), (0.0, float("nan")), ("0", "30")]:
+        with pytest.raises(ValueError, match=r"param_ranges\['g'\] must be \(low, high\)"):
+            TaskFamily(**base, param_ranges={"g": bad})
+
+
+def test_every_builtin_family_bounds_every_parameter():
+    for name in ("nav2d", "cartpole", "lunarlander", "ant", "humanoid"):
+        family = get_family(name)
+        assert set(family.param_ranges) == set(family.param_names), name
+        for low, high in family.param_ranges.values():
+            assert math.isfinite(low) and math.isfinite(high), name
 
 
 def test_a_family_pins_its_td3_step_and_others_get_the_trainers_default():

@@ -61,6 +61,17 @@ def _task_kwargs(family: TaskFamily, task_params: dict[str, Any]) -> dict[str, A
     return {**family.gym_kwargs(), **kwargs}
 
 
+def _in_range(family: TaskFamily, task_params: dict[str, Any], env):
+    """``env``, once its task parameters lie in the family's ``param_ranges``; checked after the
+    constructor, whose own checks (finite, ``> 0``) name a value first."""
+    try:
+        family.check_ranges(task_params)
+    except ValueError:
+        env.close()
+        raise
+    return env
+
+
 def make_gym(domain: str | TaskFamily, **task_params: Any) -> gym.Env:
     """Builds the raw gymnasium env of a task (with gymnasium's usual wrappers).
 
@@ -79,7 +90,8 @@ def make_gym(domain: str | TaskFamily, **task_params: Any) -> gym.Env:
     """
     family = get_family(domain)
     family.register_env()
-    return gym.make(family.env_id, **_task_kwargs(family, task_params))
+    env = gym.make(family.env_id, **_task_kwargs(family, task_params))
+    return _in_range(family, task_params, env)
 
 
 def make(
@@ -116,7 +128,8 @@ def make(
     """
     family = get_family(domain)
     family.register_env()
-    base = GymEnv(family.env_id, device=device, **_task_kwargs(family, task_params))
+    base = _in_range(family, task_params,
+                     GymEnv(family.env_id, device=device, **_task_kwargs(family, task_params)))
     env = base
     if any(spec.dtype == torch.float64 for spec in base.observation_spec.values(True, True)):
         env = TransformedEnv(base, DoubleToFloat())

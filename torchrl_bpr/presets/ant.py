@@ -50,5 +50,6 @@ FAMILY = TaskFamily(
     solved=SuccessRateAtLeast(0.9),
     eps_u=20.0,  # returns about -50 (right policy) to -300 (wrong), as the paper's Table 3
     novelty_margin=100.0,  # not measured yet: check against the library's near and far returns
+    param_ranges={"goal": (-20.0, 20.0), "gear": (1.0, 1000.0)},  # gymnasium's Ant: gear 150
 )
 # fmt: on

@@ -30,4 +30,7 @@ FAMILY = TaskFamily(
     solved=MeanReturnAtLeast(95),  # of 100
     eps_u=10.0,  # returns in [0, 100]; a 0.5 N change moves a good policy by a few steps
     novelty_margin=25.0,  # near targets return 92-100, far ones 29-78 per episode
+    # Twice the cart's own push (force_mag 10 N): past +-10 N no action stops the cart; beyond
+    # +-20 N every episode ends within a few steps whatever the policy does.
+    param_ranges={"force": (-20.0, 20.0)},
 )

@@ -28,6 +28,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 __all__ = ["SIGNAL_TARGETS", "ModelSetting", "SourceTraining", "TaskFamily"]
 
 #: The parts of a transition an observation model can predict (``TransitionSignal.targets``).
@@ -222,6 +224,13 @@ class TaskFamily:
         eps_u: BPR's eps_U in return units (``None``: 10% of the spread of its mu_U table).
         novelty_margin: the continual agent's threshold margin below ``U_min`` in return
             units (``None``: a quarter of the largest own-task return's size, at least 1).
+        param_ranges: ``{param_name: (low, high)}``, the values a parameter's every component
+            may take (closed; ``-math.inf`` / ``math.inf`` leave a side open). A finite value
+            far outside what the env's dynamics handle (a goal at 1e308, a force of 1e30)
+            builds an env that runs until a reward overflows, so every task the family lists
+            and every task that reaches :meth:`check_task` or :func:`torchrl_bpr.envs.make`
+            is checked against them. A parameter without a range is not checked (default:
+            none); the env constructor's own checks (finite, ``> 0``) hold as well.
     """
 
     name: str
@@ -246,6 +255,7 @@ class TaskFamily:
     solved: Callable[[dict], bool] | None = None
     eps_u: float | None = None
     novelty_margin: float | None = None
+    param_ranges: Mapping[str, tuple[float, float]] = field(default_factory=dict)
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or ":" in self.name:
@@ -256,6 +266,7 @@ class TaskFamily:
         set_("signal", tuple(self.signal))
         if not self.param_names:
             raise ValueError(f"{self.name}: param_names is empty")
+        set_("param_ranges", self._ranges(self.param_ranges))
         if not self.signal or any(t not in SIGNAL_TARGETS for t in self.signal):
             raise ValueError(f"{self.name}: signal must name some of {SIGNAL_TARGETS}, got "
                              f"{self.signal}")
@@ -307,15 +318,52 @@ class TaskFamily:
         as ``"goal_tolerance"``) would reach the env constructor, or be dropped from the
         recorded target, so it is refused.
 
+        Each value must lie in its ``param_ranges`` (:meth:`check_ranges`).
+
         Raises:
-            ValueError: naming the missing and the unknown keys, or the misshapen value.
+            ValueError: naming the missing and the unknown keys, the misshapen value, or the
+                value outside its range.
 
         Examples:
             >>> from torchrl_bpr.presets import get_family
             >>> get_family("nav2d").check_task({"goal": [1, 2]})
             {'goal': (1, 2)}
+            >>> get_family("nav2d").check_task({"goal": [1e308, 2]})
+            Traceback (most recent call last):
+                ...
+            ValueError: nav2d task parameter 'goal' must lie in [-100, 100] (each component), got [1e+308, 2]
         """
         return self._task(task, "task", like=self.sources[0])
+
+    def check_ranges(self, task: Mapping[str, Any]) -> None:
+        """Every parameter of ``task`` that has a ``param_ranges`` entry lies in it, component
+        by component. Values that are not numbers, or not finite, are left to the shape checks
+        of :meth:`check_task` and the env constructor, which name them so.
+
+        Raises:
+            ValueError: naming the parameter, the value and the range.
+
+        Examples:
+            >>> from torchrl_bpr.presets import get_family
+            >>> get_family("cartpole").check_ranges({"force": 1e30})
+            Traceback (most recent call last):
+                ...
+            ValueError: cartpole task parameter 'force' must lie in [-20, 20], got 1e+30
+        """
+        for name, (low, high) in self.param_ranges.items():
+            if name not in task:
+                continue
+            value = task[name]
+            try:
+                components = np.asarray(value, dtype=np.float64).ravel()
+            except (TypeError, ValueError, OverflowError):
+                continue
+            if np.any((components < low) | (components > high)):  # NaN compares False
+                each = " (each component)" if np.ndim(value) else ""
+                shown = (f"[{', '.join(f'{v:g}' for v in components)}]" if np.ndim(value)
+                         else f"{float(components[0]):g}")
+                raise ValueError(f"{self.name} task parameter {name!r} must lie in "
+                                 f"[{low:g}, {high:g}]{each}, got {shown}")
 
     def _task(self, task: Any, what: str, like: dict | None = None) -> dict[str, Any]:
         if not isinstance(task, Mapping):
@@ -339,7 +387,26 @@ class TaskFamily:
             if not ok:
                 raise ValueError(f"{self.name} task parameter {name!r} must be {shape}, got "
                                  f"{value!r}")
+        self.check_ranges(task)
         return {k: tuple(v) if isinstance(v, list) else v for k, v in task.items()}
+
+    def _ranges(self, ranges: Any) -> dict[str, tuple[float, float]]:
+        if not isinstance(ranges, Mapping):
+            raise ValueError(f"{self.name}: param_ranges is a dict of {{param_name: (low, "
+                             f"high)}}, got {ranges!r}")
+        out = {}
+        for name, bounds in ranges.items():
+            if name not in self.param_names:
+                raise ValueError(f"{self.name}: param_ranges names {name!r}, which is not one "
+                                 f"of the parameters {self.param_names}")
+            ok = (isinstance(bounds, (tuple, list)) and len(bounds) == 2
+                  and all(isinstance(b, numbers.Real) and not isinstance(b, bool)
+                          and not math.isnan(b) for b in bounds) and bounds[0] < bounds[1])
+            if not ok:
+                raise ValueError(f"{self.name}: param_ranges[{name!r}] must be (low, high) "
+                                 f"numbers with low < high, got {bounds!r}")
+            out[name] = (float(bounds[0]), float(bounds[1]))
+        return out
 
     def as_vector(self, task: dict[str, Any]) -> tuple[float, ...]:
         """A task dict flattened to floats in ``param_names`` order (results files, plots).

@@ -55,6 +55,7 @@ FAMILY = TaskFamily(
     solved=SuccessRateAtLeast(0.9),
     eps_u=100.0,  # returns of about 300 to 1300, spread by falls and the goal bonus
     novelty_margin=400.0,  # about 1300 right, 340 with BPR on the far targets (Table 5)
+    param_ranges={"goal": (-20.0, 20.0), "radius": (0.01, 10.0)},  # 1 cm: a step's travel
 )
 # fmt: on
 

@@ -45,5 +45,8 @@ FAMILY = TaskFamily(
     solved=MeanReturnAtLeast(200),
     eps_u=50.0,  # returns span about -200 to +280; a landing's return varies by tens
     novelty_margin=100.0,  # sources solve at 200+, far targets bring them to about -33
+    # The engines take clip(command + power, -1, 1): a shift of +-1 leaves the policy half of
+    # each engine's command range, +-2 none of it.
+    param_ranges={"power": (-1.0, 1.0)},
 )
 # fmt: on

@@ -52,5 +52,7 @@ FAMILY = TaskFamily(
     eps_u=50.0,
     # Near targets cost the library at most ~230 below U_min, far ones ~600 or more.
     novelty_margin=250.0,
+    # A step moves at most 1 per axis from (0, 0): in 100 steps the agent reaches |x|, |y| <= 100.
+    param_ranges={"goal": (-100.0, 100.0)},
 )
 # fmt: on
