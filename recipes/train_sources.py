@@ -27,6 +27,11 @@ override them):
    models of a library from its stored transitions without training anything;
 6. evaluate every source policy in every source task (the cross-task return matrix).
 
+A library's sources are trained alike: a run that would train new tasks into a library with
+other settings than its tasks were trained with (each task records its own, ``training`` in its
+``results.json`` entry) is refused before any work, naming the settings and their recorded
+values; run the command that made the library again (the same flags) to resume it.
+
 Writes ``OUT/`` (the library, which records ``--domain`` as given), ``OUT/results.json``
 (each source policy's evaluation; ``docs/results_format.md``) and the trainer checkpoints and
 CSV logs under ``--work`` (default ``OUT/../.work-<family name>``).
@@ -109,10 +114,11 @@ class Args:
         cli.check_indices(parser, "--tasks", self.tasks,
                           len(envs.get_domain(self.domain).sources),
                           f"{self.domain} source tasks")
-        cli.check_new_library_dir(parser, self.domain, self.out)
+        manifest = cli.check_new_library_dir(parser, self.domain, self.out)
+        training = training_settings(self.domain, **{k: getattr(self, k) for k in Args.TRAINING})
+        if manifest is not None:
+            self.check_resumed_training(parser, manifest, training)
         if self.observation_model == "selected":
-            training = training_settings(
-                self.domain, **{k: getattr(self, k) for k in Args.TRAINING})
             if training.samples <= training.model_samples:
                 parser.error(
                     f"--observation-model selected scores the candidate models on stored "
@@ -121,6 +127,48 @@ class Args:
                     "--samples, fit on fewer --model-samples, or pass --observation-model "
                     "family (or paper)")
         return self
+
+
+    def check_resumed_training(self, parser, manifest: dict, training) -> None:
+        """New tasks of the library in ``--out`` train with the settings of those it holds."""
+        family = envs.get_domain(self.domain)
+        tasks = [t for t in manifest["tasks"] if isinstance(t, dict)]
+        held = {t.get("name") for t in tasks}
+        indices = range(len(family.sources)) if self.tasks is None else self.tasks
+        new = [n for n in (sources.source_name(family, i) for i in indices) if n not in held]
+        if not new:  # nothing to train: the run refits and completes what is recorded
+            return
+        config = (manifest.get("metadata") or {}).get("config")
+        try:
+            recorded = {t.get("name"): sources.recorded_training(
+                t.get("info") if isinstance(t.get("info"), dict) else {}, config) for t in tasks}
+        except ValueError as err:
+            parser.error(f"--out {self.out}: {err}")
+        differences = sources.training_differences(recorded, training)
+        if not differences:
+            return
+        parts = []
+        for key, (old, value) in differences.items():
+            flag = "--" + key.replace("_", "-") if key in Args.TRAINING else None
+            by_value: dict[str, list[str]] = {}
+            for name, v in old.items():
+                by_value.setdefault(_shown(v, flag), []).append(name)
+            was = "; ".join(f"{v} ({', '.join(names)})" for v, names in by_value.items())
+            parts.append(f"{flag or key} {_shown(value, flag)} (recorded: {was})"
+                         + ("" if flag else " [no flag: the family's SourceTraining]"))
+        parser.error(f"--out {self.out}: this run would train {', '.join(new)} with other "
+                     f"settings than the library's tasks were trained with: {', '.join(parts)}. "
+                     "A library's sources are trained alike: give the recorded values again "
+                     "(the command that made the library), or train into another --out")
+
+
+def _shown(value, flag: str | None) -> str:
+    """A setting's value as the message shows it: a flag's as typed, ``unset`` for ``None``."""
+    if value is None:
+        return "unset (leave the flag out)" if flag else "unset"
+    if flag and isinstance(value, (list, tuple)):
+        return " ".join(map(str, value))
+    return repr(value) if isinstance(value, str) else str(value)
 
 
 def parse_args(argv=None) -> Args:

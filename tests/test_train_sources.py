@@ -13,7 +13,7 @@ import torch
 
 import torchrl_bpr.envs as envs
 from torchrl_bpr import PolicyLibrary
-from torchrl_bpr.presets import get_family, registry
+from torchrl_bpr.presets import SourceTraining, get_family, registry
 from torchrl_bpr.trainers import evaluate_policy
 
 RECIPE = Path(__file__).resolve().parent.parent / "recipes" / "train_sources.py"
@@ -181,3 +181,108 @@ def test_sources_trained_in_worker_processes_make_the_in_process_library(tmp_pat
         assert torch.equal(x.model["train_x"], y.model["train_x"])
     assert json.loads((there / "results.json").read_text())["cross_task_returns"] == \
         json.loads((here / "results.json").read_text())["cross_task_returns"]
+
+
+# -- a library resumed with other training settings ----------------------------------------------
+SMALL = ["--frames", "400", "--max-frames", "400", "--samples", "30", "--model-samples", "20",
+         "--num-cells", "16", "--eval-episodes", "1", "--lr", "0.001"]
+
+
+def _legacy_library(out: Path) -> dict:
+    """A nav2d library of sources 0 and 1 as train_sources saved it before each task recorded
+    its own settings: those of the run are only in the top-level ``config``. Returns them."""
+    from torchrl_bpr.harness import toy_library
+    from torchrl_bpr.sources import training_settings
+
+    recipe = load_recipe()
+    flags = recipe.parse_args(["--domain", "nav2d", "--out", str(out.parent / "unused"), *SMALL])
+    config = {**training_settings("nav2d", **{k: getattr(flags, k) for k in recipe.Args.TRAINING}
+                                  ).to_dict(), "likelihood": "gp", "likelihood_config": {}}
+    toy = toy_library(samples=30)
+    library = PolicyLibrary(toy.signal, likelihood="gp", domain="nav2d",
+                            metadata={"command": "train_sources.py ...", "config": config})
+    for i, task in enumerate(toy.tasks[:2]):
+        library.expand(f"nav2d-{i}", task.params, task.policy, task.policy_config,
+                       task.transitions, info={"frames": 400, "seed": 1000 * i})
+    library.save(out)
+    return config
+
+
+def test_a_resume_with_other_settings_keeps_each_tasks_own_and_refuses_new_tasks(tmp_path, capsys,
+                                                                               monkeypatch):
+    recipe = load_recipe()
+    out = tmp_path / "zoo" / "nav2d"
+    config = _legacy_library(out)
+    base = ["--domain", "nav2d", "--out", str(out), "--no-progress"]
+    # the same flags again: new tasks may train (the documented resume)
+    assert recipe.parse_args([*base, *SMALL, "--tasks", "0", "1", "2"]).tasks == [0, 1, 2]
+    # other settings with new tasks to train: a usage error before any work, naming the flags
+    # and the recorded values
+    other = [*SMALL[:-1], "0.0003", "--num-cells", "64", "64"]
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.parse_args([*base, *other, "--tasks", "2"])
+    assert exit_info.value.code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "this run would train nav2d-2 with other settings than the library's tasks" in err
+    assert "--num-cells 64 64 (recorded: 16 (nav2d-0, nav2d-1))" in err
+    assert "--lr 0.0003 (recorded: 0.001 (nav2d-0, nav2d-1))" in err
+    # without the flags: the family's settings, which differ from the recorded ones too
+    with pytest.raises(SystemExit):
+        recipe.parse_args(base)
+    err = " ".join(capsys.readouterr().err.split()).split("error: ")[1]
+    assert "would train nav2d-2, nav2d-3" in err and "--frames 8000 (recorded: 400" in err
+    assert "--lr" not in err  # the family's lr is the recorded one
+    # the family's settings changed since (one without a flag): named as a setting
+    nav2d = get_family("nav2d")
+    changed = dataclasses.replace(nav2d, training=dataclasses.replace(nav2d.training,
+                                                                      keep_best=True))
+    with monkeypatch.context() as mp:
+        mp.setitem(registry._FAMILIES, "nav2d", changed)
+        with pytest.raises(SystemExit):
+            recipe.parse_args([*base, *SMALL, "--tasks", "2"])
+    err = " ".join(capsys.readouterr().err.split()).split("error: ")[1]
+    assert ": keep_best True (recorded: False (nav2d-0, nav2d-1)) [no flag: the family's " \
+        "SourceTraining]. A library's sources are trained alike" in err
+    # nothing new to train: the run refits, and results.json keeps each task's own settings
+    results = recipe.main([*base, *other, "--tasks", "0", "1", "--observation-model", "family"])
+    assert results["config"]["lr"] == 0.0003  # the run's settings
+    recorded = {k: v for k, v in config.items() if not k.startswith("likelihood")}
+    assert [s["training"] for s in results["sources"]] == [recorded, recorded]
+    on_disk = json.loads((out / "results.json").read_text())
+    assert [s["training"] for s in on_disk["sources"]] == [recorded, recorded]
+    # the library keeps them too, so the next run compares with them, not the last config
+    assert [t.info["training"] for t in PolicyLibrary.load(out).tasks] == [recorded, recorded]
+    assert PolicyLibrary.load(out).metadata["config"]["lr"] == 0.0003
+    assert recipe.parse_args([*base, *SMALL, "--tasks", "2"]).tasks == [2]
+    with pytest.raises(SystemExit):
+        recipe.parse_args([*base, *other, "--tasks", "2"])
+    assert "--lr 0.0003 (recorded: 0.001 (nav2d-0, nav2d-1))" in capsys.readouterr().err
+
+
+def test_a_new_source_records_its_training_settings(tmp_path):
+    from torchrl_bpr import sources
+    from torchrl_bpr.harness.toy import goal_policy, goal_policy_config
+    from torchrl_bpr.trainers import TrainResult
+
+    out = tmp_path / "nav2d"
+    config = _legacy_library(out)
+    training = SourceTraining(**{k: v for k, v in config.items() if not k.startswith("lik")})
+    library = sources.open_library("nav2d", out, training)
+    results = sources.read_source_results(out, library)
+    goal = get_family("nav2d").sources[2]["goal"]
+    trained = {2: (TrainResult(goal_policy(goal), goal_policy_config(), -50.0, frames=400),
+                   {"mean_return": -50.0, "returns": [-50.0], "terminated_rate": 1.0,
+                    "solved": True}, 1.0)}
+    sources.add_sources("nav2d", library, trained, training, results, seed=0, out=out,
+                        command="train_sources.py ...")
+    entries = json.loads((out / "results.json").read_text())["sources"]
+    assert [s["name"] for s in entries] == ["nav2d-0", "nav2d-1", "nav2d-2"]
+    assert all(s["training"] == training.to_dict() for s in entries)
+    assert PolicyLibrary.load(out)[2].info["training"] == training.to_dict()
+    # a record of another shape is named, not read as settings
+    library = PolicyLibrary.load(out)
+    library.tasks[0].info["training"] = {"frames": -1}
+    library.save(out)
+    with pytest.raises(ValueError, match=r"library task 'nav2d-0': the recorded training "
+                                         r"settings \{'frames': -1\} are not a SourceTraining"):
+        sources.open_library("nav2d", out, training)

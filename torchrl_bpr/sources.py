@@ -14,7 +14,8 @@ learning phases (and its scratch baseline) come from the same pieces.
 The source library's steps, as ``recipes/train_sources.py`` runs them:
 :func:`training_settings` (the family's settings and the overrides), :func:`open_library`
 (a new library, or the one in ``out`` to resume), :func:`read_source_results` (what
-``results.json`` recorded so far), :func:`pending_sources`, :func:`train_sources` (a policy per
+``results.json`` recorded so far), :func:`pending_sources` (with :func:`training_differences`:
+new tasks train only with the settings of the tasks already there), :func:`train_sources` (a policy per
 task), :func:`add_sources` (samples, model, ``expand``, ``save``),
 :func:`fit_observation_model` (the observation model chosen on the sources' stored
 transitions, :mod:`torchrl_bpr.likelihoods.selection`, or a fixed setting),
@@ -40,8 +41,9 @@ import dataclasses
 import functools
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from . import envs
 from ._io import atomic_write_text
@@ -69,6 +71,7 @@ from .trainers import (
 
 __all__ = [
     "OBSERVATION_MODELS",
+    "REFIT_SETTINGS",
     "add_sources",
     "complete_transitions",
     "fit_observation_model",
@@ -80,6 +83,7 @@ __all__ = [
     "open_library",
     "pending_sources",
     "read_source_results",
+    "recorded_training",
     "run_dir",
     "sample_task",
     "source_learner",
@@ -90,6 +94,7 @@ __all__ = [
     "train_source_job",
     "train_sources",
     "trainer_config",
+    "training_differences",
     "training_settings",
     "transition_signal",
     "write_source_results",
@@ -101,6 +106,11 @@ __all__ = [
 OBSERVATION_MODELS = ("selected", "paper", "family")
 #: Held-out transitions per task that score each candidate model.
 SELECTION_HELDOUT = 1000
+
+#: The settings every run refits each task's observation model with
+#: (:func:`fit_observation_model` on the first ``model_samples`` of every task), so tasks first
+#: fitted with other values of them are still alike.
+REFIT_SETTINGS = ("model_samples",)
 
 #: What the trainers take from :class:`~torchrl_bpr.presets.SourceTraining` where it sets them.
 _TRAINER_KEYS = {"lr": "lr", "gamma": "gamma", "init_random_frames": "init_random_frames",
@@ -248,12 +258,71 @@ def training_settings(domain: str | TaskFamily, **overrides) -> SourceTraining:
     return dataclasses.replace(get_family(domain).training, **changes)
 
 
+def recorded_training(info: Mapping[str, Any], config: Mapping[str, Any] | None = None
+                      ) -> dict | None:
+    """The training settings (:meth:`~torchrl_bpr.presets.SourceTraining.to_dict`) a library
+    task was trained with: its ``info["training"]``, else, for a task recorded before per-task
+    settings existed, the library's ``config`` (``metadata["config"]``: the settings of the run
+    that saved it); ``None`` where neither records any.
+
+    Raises:
+        ValueError: the record does not make a :class:`~torchrl_bpr.presets.SourceTraining`.
+
+    Examples:
+        >>> recorded_training({}, {"frames": 8000, "lr": 0.001, "likelihood": "gp"})["lr"]
+        0.001
+        >>> recorded_training({"training": {"frames": 400}}, {"frames": 8000})["frames"]
+        400
+    """
+    record = info.get("training", config)
+    if record is None:
+        return None
+    fields = {f.name for f in dataclasses.fields(SourceTraining)}
+    try:
+        return SourceTraining(**{k: v for k, v in record.items() if k in fields}).to_dict()
+    except (AttributeError, TypeError, ValueError) as err:
+        raise ValueError(f"the recorded training settings {record!r} are not a SourceTraining: "
+                         f"{err}") from None
+
+
+def training_differences(recorded: Mapping[str, dict | None], training: SourceTraining
+                         ) -> dict[str, tuple[dict[str, Any], Any]]:
+    """Where ``training`` differs from the settings the library's tasks were trained with
+    (``{task name: recorded_training(...)}``; ``None``: unknown, not compared):
+    ``{setting: ({task name: its value}, the value of training)}``, over every
+    :class:`~torchrl_bpr.presets.SourceTraining` field but :data:`REFIT_SETTINGS`. A setting a
+    record leaves out is its default (``to_dict`` leaves out the unset ones).
+
+    Examples:
+        >>> t = SourceTraining(frames=8_000, lr=1e-3)
+        >>> recorded = {"nav2d-0": t.to_dict(), "nav2d-1": None}
+        >>> training_differences(recorded, dataclasses.replace(t, lr=3e-4, model_samples=50))
+        {'lr': ({'nav2d-0': 0.001}, 0.0003)}
+    """
+    def values(t: SourceTraining) -> dict[str, Any]:
+        return {f.name: getattr(t, f.name) for f in dataclasses.fields(SourceTraining)
+                if f.name not in REFIT_SETTINGS}
+
+    new = values(training)
+    out: dict[str, tuple[dict[str, Any], Any]] = {}
+    for name, record in recorded.items():
+        if record is None:
+            continue
+        for key, value in values(SourceTraining(**record)).items():
+            if value != new[key]:
+                out.setdefault(key, ({}, new[key]))[0][name] = value
+    return out
+
+
 def open_library(domain: str, out: Path, training: SourceTraining, *,
                  likelihood: str | None = None, command: str = "") -> PolicyLibrary:
     """The library of ``domain`` to grow: the one saved in ``out`` (an interrupted or partial
     run resumes it, keeping the tasks it has), else a new one with the family's observation
     model (``likelihood`` replaces its kind; the family's settings hold only for its own kind).
-    Its metadata records ``command`` and ``config``: ``training`` with the likelihood."""
+    Its metadata records ``command`` and ``config``: ``training`` with the likelihood, the
+    settings of this run; each task's ``info["training"]`` keeps those it was trained with
+    (:func:`recorded_training`: a library recorded before per-task settings existed gets its
+    old ``config`` as every task's)."""
     family = get_family(domain)
     signal = transition_signal(domain)
     likelihood = likelihood or family.likelihood
@@ -262,6 +331,13 @@ def open_library(domain: str, out: Path, training: SourceTraining, *,
         library = PolicyLibrary.load(out)
         if not same_family(library.domain, domain) or library.signal != signal:
             raise ValueError(f"{out} holds a library of another domain or signal: {library}")
+        for task in library.tasks:
+            try:
+                recorded = recorded_training(task.info, library.metadata.get("config"))
+            except ValueError as err:
+                raise ValueError(f"{out}: library task {task.name!r}: {err}") from None
+            if recorded is not None:
+                task.info["training"] = recorded
     else:
         library = PolicyLibrary(signal, likelihood=likelihood,
                                 likelihood_config=likelihood_config, domain=domain)
@@ -275,7 +351,8 @@ def read_source_results(out: Path, library: PolicyLibrary) -> dict:
     """The library's ``results.json`` so far (``{"sources": []}`` when there is none), with an
     entry for every task of ``library`` it lacks: a run stopped between a library save (which
     carries ``results.json`` over) and the results write leaves the newest task's entry in the
-    task's ``info`` only."""
+    task's ``info`` only. An entry without ``training`` gets the task's recorded one
+    (:func:`open_library`)."""
     path = out / "results.json"
     try:
         results = json.loads(path.read_text()) if path.exists() else {"sources": []}
@@ -289,6 +366,10 @@ def read_source_results(out: Path, library: PolicyLibrary) -> dict:
     recorded = {s["name"] for s in results["sources"]}
     results["sources"] += [{"name": t.name, "params": t.params, **t.info}
                            for t in library.tasks if t.name not in recorded]
+    trained_with = {t.name: t.info["training"] for t in library.tasks if "training" in t.info}
+    for entry in results["sources"]:
+        if "training" not in entry and entry["name"] in trained_with:
+            entry["training"] = trained_with[entry["name"]]
     return results
 
 
@@ -399,7 +480,8 @@ def add_sources(domain: str, library: PolicyLibrary,
     """Each trained source into the library, in order: ``samples`` transitions of its task
     under every policy (the library's and all the new ones, with exploration noise), its model
     fitted on the first ``model_samples``, its held-out evaluation; the library is saved and
-    ``results`` (its ``sources`` entry, ``domain``, ``recipe``, ``command``, ``config``: the
+    ``results`` (its ``sources`` entry, with the ``training`` settings it was trained with, in
+    the task's ``info`` too; ``domain``, ``recipe``, ``command``, ``config``: the
     library's with ``run_config``, e.g. the executor) written after every task, so a crash
     loses no finished task."""
     family = get_family(domain)
@@ -412,6 +494,7 @@ def add_sources(domain: str, library: PolicyLibrary,
             "name": name,
             "params": params,
             "seed": task_seed(training, seed, i),
+            "training": training.to_dict(),
             "frames": result.frames,
             "train_wall_seconds": round(result.wall_seconds, 1),
             "total_wall_seconds": round(seconds, 1),

@@ -416,14 +416,15 @@ def check_library(parser: argparse.ArgumentParser, domain: str | None,
 
 
 def check_new_library_dir(parser: argparse.ArgumentParser, domain: str, path: Path,
-                          flag: str = "--out") -> None:
+                          flag: str = "--out") -> dict | None:
     """``path`` can receive a library of ``domain``: new, empty, or a library of ``domain`` to
-    resume (``PolicyLibrary.save`` would refuse anything else, but only after the training)."""
+    resume (``PolicyLibrary.save`` would refuse anything else, but only after the training).
+    Returns the manifest of the library to resume, ``None`` for a new one."""
     if not path.is_dir():
-        return
+        return None
     if (path / "manifest.json").exists():
-        check_library(parser, domain, path, flag)
-    elif any(path.iterdir()):
+        return check_library(parser, domain, path, flag)
+    if any(path.iterdir()):
         parser.error(f"{flag} {path}: the directory exists, is not empty and holds no policy "
                      "library; not overwriting it")
 
