@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -13,6 +14,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import torchrl_bpr.envs as envs
 from torchrl_bpr import PolicyLibrary
+from torchrl_bpr.trainers import collect_mixed_transitions
 
 ZOO = Path(__file__).resolve().parent.parent / "zoo"
 # Domains whose every committed source policy solves its task (the solved rule); a domain
@@ -84,11 +86,24 @@ def test_committed_library_policies_solve_their_tasks(domain):
             assert domain in CHAOTIC or mean >= least_return, (task.name, mean)
         else:  # trained to the recipe's frame cap without solving it: the results page says so
             assert domain not in SOLVED_REQUIRED, f"{task.name} does not solve its task"
-    # the observation model scores the library's own samples highest on their own task
+    # the observation model scores the library's own samples highest on their own task (a
+    # library committed without its transitions: 200 fresh ones of each task)
     lik = library.likelihood()
     for j, task in enumerate(library.tasks):
-        ll = lik.log_likelihood(task.transitions[:200]).sum(0)
+        ll = lik.log_likelihood(own_samples(domain, library, j, 200)).sum(0)
         assert ll.argmax().item() == j, (task.name, ll)
+
+
+def own_samples(domain: str, library: PolicyLibrary, j: int, n: int):
+    """The first ``n`` stored transitions of task ``j``, or ``n`` sampled as the source recipe
+    samples them (under every library policy, with the family's exploration noise) when the
+    library was committed without its transitions."""
+    task = library.tasks[j]
+    if task.transitions is not None:
+        return task.transitions[:n]
+    make_env = functools.partial(envs.make, domain, **task.params)
+    return collect_mixed_transitions(make_env, library.policies, n, seed=j,
+                                     exploration_sigma=envs.get_domain(domain).training.exploration)
 
 
 def test_model_check_recipe_on_committed_library(tmp_path, capsys):
