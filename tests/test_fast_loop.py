@@ -259,3 +259,39 @@ def test_the_compacted_loop_runs_without_autograd_and_leaves_grad_mode_to_its_ca
     finally:
         hook.remove()
     assert seen and not any(seen)
+
+
+def test_each_loop_records_the_log_likelihoods_the_belief_used():
+    """``record_log_likelihood``: each step's ``log P_j`` as the belief's update computed it,
+    the same numbers in every loop, and the belief is their Bayes update."""
+    library = toy_library(samples=40)
+    ends = {}
+    for name, loop in {"collector": {"compact": False}, "fast": {"fast": True},
+                       "tensordict": {"fast": False}, "live": {"model_rows": "live"}}.items():
+        env = make_batched_env("nav2d", NAV_TASKS[:3], seed=3)
+        selector = BeliefSelector(library, evidence_cap=None)  # the exact product rule
+        ends[name] = [e for batch in play_episodes(env, selector, 2, seed=3,
+                                                   record_log_likelihood=True, **loop)
+                      for e in batch]
+    reference = ends["fast"]
+    assert len(reference) == 6
+    for e in reference:
+        assert e.log_likelihood.shape == (e.length, len(library)) == e.belief.shape
+        assert e.log_likelihood.dtype == torch.float64 and torch.isfinite(e.log_likelihood).all()
+        # belief_t ∝ belief_{t-1} P_j
+        posterior = torch.softmax(e.belief[:-1].log() + e.log_likelihood[1:], -1)
+        assert torch.allclose(posterior, e.belief[1:], atol=1e-9)
+    for name in ("collector", "tensordict", "live"):
+        key = {(e.env, e.episode): e for e in ends[name]}
+        for e in reference:
+            other = key[(e.env, e.episode)].log_likelihood
+            if name == "live":  # other batch sizes: the same up to the last bits
+                assert torch.allclose(other, e.log_likelihood, rtol=1e-6, atol=1e-6)
+            else:
+                assert torch.equal(other, e.log_likelihood), name
+    plain = [e for batch in play_episodes(make_batched_env("nav2d", NAV_TASKS[:1], seed=3),
+                                          BeliefSelector(library), 1, seed=3) for e in batch]
+    assert plain[0].log_likelihood is None  # off by default
+    with pytest.raises(ValueError, match="computes no likelihood"):
+        next(play_episodes(make_batched_env("nav2d", NAV_TASKS[:1], seed=3),
+                           FixedSelector(library, index=0), 1, record_log_likelihood=True))

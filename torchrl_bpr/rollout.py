@@ -158,6 +158,9 @@ class EpisodeEnd:
         first_step: the collector iteration of the episode's first step.
         policy_index: ``[length]`` the policy acted with at each step.
         belief: ``[length, n]`` the belief after each step's update, or ``None``.
+        log_likelihood: ``[length, n]`` ``log P_j`` of each step's transition under every
+            source model, as the belief's update computed it (the transform's
+            ``log_likelihood_key``), or ``None`` (``play_episodes(record_log_likelihood=False)``).
     """
 
     env: int
@@ -168,6 +171,7 @@ class EpisodeEnd:
     first_step: int
     policy_index: torch.Tensor
     belief: torch.Tensor | None = None
+    log_likelihood: torch.Tensor | None = None
 
 
 def play_episodes(
@@ -181,6 +185,7 @@ def play_episodes(
     max_iterations: int | None = None,
     compact: bool | None = None,
     model_rows: Literal["all", "live"] = "all",
+    record_log_likelihood: bool = False,
     fast: bool | None = None,
     stats: dict | None = None,
 ) -> Iterator[list[EpisodeEnd]]:
@@ -206,6 +211,9 @@ def play_episodes(
         record_belief: record ``("next", belief)`` at every step (default: when the selector's
             transform has a ``belief_key``).
         max_iterations: a guard against envs that never end (default ``episodes * 100_000``).
+        record_log_likelihood: record each step's ``log P_j`` (``EpisodeEnd.log_likelihood``:
+            the numbers the belief's update used, not computed again); needs a
+            :class:`~torchrl_bpr.BeliefTransform`.
         compact: ``None`` (default): the compacted loop where it applies (the vector backend
             of :func:`make_batched_env`, a selector with no transform or a
             :class:`~torchrl_bpr.BeliefTransform`), else the full-batch loop; ``True``
@@ -305,6 +313,10 @@ def play_episodes(
         record_belief = belief_key is not None
     if record_belief and belief_key is None:
         raise ValueError("record_belief=True but the selector's transform keeps no belief")
+    log_key = getattr(transform, "log_likelihood_key", None) if record_log_likelihood else None
+    if record_log_likelihood and log_key is None:
+        raise ValueError("record_log_likelihood=True but the selector's transform computes no "
+                         "likelihood (it is not a BeliefTransform)")
     B, K = env.batch_size[0], int(episodes)
     limit = max_iterations if max_iterations is not None else K * 100_000
     selector.reset(torch.Size([B]), seed=seed)
@@ -314,14 +326,15 @@ def play_episodes(
         if envs_ is not None:
             yield from _compacted_loop(env, envs_, selector, transform, K, gamma,
                                        belief_key if record_belief else None, limit, stats,
-                                       model_rows, actor)
+                                       model_rows, actor, log_key)
         else:
             yield from _full_batch_loop(env, selector, K, gamma,
-                                        belief_key if record_belief else None, limit, stats)
+                                        belief_key if record_belief else None, limit, stats,
+                                        log_key)
 
 
 @torch.no_grad()  # as _compacted_loop
-def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
+def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats, log_key=None):
     """Every env steps until the slowest has finished (a torchrl ``Collector``)."""
     B = env.batch_size[0]
     collector = Collector(
@@ -335,6 +348,7 @@ def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
     start = torch.zeros(B, dtype=torch.long)  # iteration of each env's current episode start
     index_log: list[torch.Tensor] = []
     belief_log: list[torch.Tensor] = []
+    log_lik_log: list[torch.Tensor] = []
     try:
         for iteration, batch in enumerate(collector):
             if iteration >= limit:
@@ -352,6 +366,8 @@ def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
             index_log.append(step.get(selector.policy_index_key).reshape(B))
             if belief_key is not None:
                 belief_log.append(step.get(("next", belief_key)).reshape(B, -1).to(torch.float64))
+            if log_key is not None:
+                log_lik_log.append(step.get(("next", log_key)).reshape(B, -1).to(torch.float64))
             finished = done & active
             if not finished.any():
                 continue
@@ -359,6 +375,7 @@ def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
             first = int(start[rows].min())  # one stack of the steps since the oldest start
             indices = torch.stack(index_log[first:])
             beliefs = torch.stack(belief_log[first:]) if belief_key is not None else None
+            log_liks = torch.stack(log_lik_log[first:]) if log_key is not None else None
             ended = []
             for b in rows.tolist():
                 s0 = int(start[b])
@@ -366,7 +383,8 @@ def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
                     env=b, episode=int(episode[b]), ret=float(acc[b]),
                     discounted=float(acc_disc[b]), length=iteration + 1 - s0, first_step=s0,
                     policy_index=indices[s0 - first:, b],
-                    belief=None if beliefs is None else beliefs[s0 - first:, b]))
+                    belief=None if beliefs is None else beliefs[s0 - first:, b],
+                    log_likelihood=None if log_liks is None else log_liks[s0 - first:, b]))
             selector.end_episode(finished, acc_disc[finished])
             episode[finished] += 1
             acc[finished] = 0.0
@@ -385,7 +403,7 @@ def _full_batch_loop(env, selector, K, gamma, belief_key, limit, stats):
 # no_grad holds while the loop runs, not across its yields: the caller keeps its grad mode.
 @torch.no_grad()
 def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, limit, stats,
-                    model_rows, fast):
+                    model_rows, fast, log_key=None):
     """Only the envs whose K episodes are not over step (see :func:`play_episodes`).
 
     The per-env records (episode, returns, discount, episode start) are kept in live order and
@@ -413,6 +431,7 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
     start = np.zeros(B, dtype=np.int64)
     index_buf = np.full((64, B), -1, dtype=np.int64)  # numpy too: a row's write costs less
     belief_buf = None
+    log_lik_buf = None
     selector.select_rows(None)
     try:
         for iteration in range(limit + 1):
@@ -434,6 +453,9 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
                 index_buf = np.concatenate([index_buf, np.full_like(index_buf, -1)])
                 if belief_buf is not None:
                     belief_buf = np.concatenate([belief_buf, np.full_like(belief_buf, math.nan)])
+                if log_lik_buf is not None:
+                    log_lik_buf = np.concatenate([log_lik_buf,
+                                                  np.full_like(log_lik_buf, math.nan)])
             index = index.reshape(-1)
             if L == B:
                 index_buf[iteration] = index.numpy()
@@ -449,6 +471,14 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
                     belief_buf[iteration] = belief.numpy()
                 else:
                     belief_buf[iteration, rows_list] = belief.numpy()
+            if log_key is not None:
+                log_lik = state.log_likelihood
+                log_lik = log_lik.reshape(log_lik.shape[0], -1).to(torch.float64)
+                log_lik = log_lik[rows] if partial else log_lik
+                if log_lik_buf is None:
+                    log_lik_buf = np.full((index_buf.shape[0], B, log_lik.shape[-1]), math.nan,
+                                          dtype=np.float64)
+                log_lik_buf[iteration, rows_list] = log_lik.numpy()
             if not step.any_done:
                 continue
             pos = step.done_rows
@@ -462,7 +492,9 @@ def _compacted_loop(env, sub_envs, selector, transform, K, gamma, belief_key, li
                     discounted=float(acc_disc[p]), length=iteration + 1 - s0, first_step=s0,
                     policy_index=torch.from_numpy(index_buf[s0:iteration + 1, b].copy()),
                     belief=None if belief_key is None else
-                    torch.from_numpy(belief_buf[s0:iteration + 1, b].copy())))
+                    torch.from_numpy(belief_buf[s0:iteration + 1, b].copy()),
+                    log_likelihood=None if log_key is None else
+                    torch.from_numpy(log_lik_buf[s0:iteration + 1, b].copy())))
             finished = torch.zeros(B, dtype=torch.bool)
             finished[[rows_list[p] for p in pos]] = True
             selector.end_episode(finished, torch.from_numpy(acc_disc[pos]))
@@ -518,6 +550,8 @@ class _TensorDictRows:
         self.state_keys = [k for k in getattr(transform, "out_keys", ())
                            if k in self.td.keys(True, True)]
         self.belief_key = getattr(transform, "belief_key", None)
+        self.log_likelihood_key = getattr(transform, "log_likelihood_key", None)
+        self.log_likelihood = None  # the last step's log P_j, [B, n] (a BeliefTransform's)
         self.B = env.batch_size[0]
 
     def act(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -541,6 +575,8 @@ class _TensorDictRows:
                     old, new = td.get(key), next_td.get(key)
                     next_td.set(key, torch.where(mask.reshape(self.B, *[1] * (new.ndim - 1)),
                                                  new, old))
+        if self.log_likelihood_key is not None:
+            self.log_likelihood = next_td.get(self.log_likelihood_key)
         self.td = next_td.exclude("reward", *_DONE_KEYS)
         return None if self.belief_key is None else next_td.get(self.belief_key)
 
@@ -566,6 +602,7 @@ class _RawRows:
         self.sub_envs, self.transform, self.actor = sub_envs, transform, actor
         self.B = env.batch_size[0]
         self.action = None
+        self.log_likelihood = None  # the last step's log P_j, [B, n]
 
     def act(self) -> tuple[torch.Tensor, torch.Tensor]:
         index, self.action = self.actor(self.obs, self.belief)
@@ -577,7 +614,8 @@ class _RawRows:
             obs = self.obs.index_put((rows,), obs)
             reward = reward.new_zeros((self.B, *reward.shape[1:])).index_put((rows,), reward)
         if self.transform is not None:
-            belief, _ = self.transform._update(self.belief, self.obs, self.action, reward, obs)
+            belief, self.log_likelihood = self.transform._update(self.belief, self.obs,
+                                                                 self.action, reward, obs)
             if partial:  # the finished envs' belief stays as it was
                 belief = torch.where(live.reshape(self.B, 1), belief, self.belief)
             self.belief = belief
