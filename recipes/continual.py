@@ -51,7 +51,7 @@ from typing import ClassVar
 import torch
 
 from torchrl_bpr import envs
-from torchrl_bpr.continual import DEFAULT_WINDOW, ContinualConfig
+from torchrl_bpr.continual import DEFAULT_WINDOW, NOVELTY_TESTS, ContinualConfig
 from torchrl_bpr.harness import cli, continual, reuse_experiment
 from torchrl_bpr.harness.cli import arg
 from torchrl_bpr.harness.executor import describe
@@ -95,8 +95,10 @@ class Args:
                        type=cli.discount)
     novelty: str | None = arg(
         None, "the novelty test: 'performance' (the reused source's own-task performance "
-        "model, bounds from source data) or 'threshold' (U_min - margin)",
-        choices=("performance", "threshold"),
+        "model, bounds from source data), 'threshold' (U_min - margin), 'likelihood' (the "
+        "settled source's model on the target's transitions, bounds from source data) or "
+        "'combined' (performance or likelihood)",
+        choices=NOVELTY_TESTS,
         default_text="threshold with --margin or --threshold, else performance")
     window: int = arg(DEFAULT_WINDOW, "k, episodes whose mean return is compared with the "
                       "threshold", type=cli.positive_int)
@@ -181,9 +183,9 @@ class Args:
         if novelty is None:
             given = self.margin is not None or self.threshold is not None
             novelty = "threshold" if given else "performance"
-        if novelty == "performance" and (self.margin is not None or self.threshold is not None):
+        if novelty != "threshold" and (self.margin is not None or self.threshold is not None):
             parser.error("--margin and --threshold are settings of --novelty threshold")
-        burn = self.burn_in if novelty == "performance" else 0
+        burn = self.burn_in if novelty != "threshold" else 0
         if self.window + burn > self.episodes and self.max_learning_phases > 0:
             parser.error(f"--window {self.window} after --burn-in {burn}: a target gets only "
                          f"--episodes {self.episodes}, so no learning phase could start")
@@ -246,7 +248,9 @@ def main(argv=None) -> dict:
     if args.detect_only:
         return detect_only(args, settings, library, targets, target_set, detectors, say, start,
                            argv)
-    threshold = detector.threshold  # the performance test: its lowest source bound
+    # the stopping rule is in return units: the performance test's lowest source bound where
+    # the test is not the threshold test
+    threshold = (detector if args.novelty == "threshold" else perf).threshold
     continual.stop_at_threshold(learner, threshold)
     # the trials of an earlier run into OUT with these settings (refused with others)
     store = continual.trial_store(args.out, args.domain, args.library, targets, learner,

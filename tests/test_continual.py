@@ -18,9 +18,11 @@ from tensordict import TensorDict
 import torchrl_bpr.continual as continual
 from torchrl_bpr import PolicyLibrary, TransitionSignal, envs
 from torchrl_bpr.continual import (
+    CombinedNoveltyDetector,
     ContinualAgent,
     ContinualConfig,
     LearnedPolicy,
+    LikelihoodNoveltyDetector,
     NoveltyDetector,
     PerformanceNoveltyDetector,
     TrainerLearner,
@@ -651,6 +653,108 @@ def test_agent_with_the_performance_test_learns_far_not_near(library_dir, tmp_pa
             ContinualConfig(**bad)
 
 
+# -- the likelihood novelty test ----------------------------------------------------------------
+def test_likelihood_detector_bounds_come_from_the_source_episodes():
+    own = torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [10.0] * 6])
+    table = torch.tensor([[3.5, -60.5], [-25.0, 10.0]])  # [source task, model]
+    d = LikelihoodNoveltyDetector.from_source_log_likelihoods(own, table, quantile=0.25,
+                                                              window=2, burn_in=1)
+    # source 0's window means 1.5 ... 5.5: their 0.25-quantile is 2.5; source 1's is 10.
+    assert d.low.tolist() == pytest.approx([2.5, 10.0])
+    # the nearest other model costs source 0's episodes 64 nats a step, source 1's 35
+    assert d.derivation["nearest_gaps"] == pytest.approx([64.0, 35.0])
+    assert d.margin == pytest.approx(3.5)
+    assert d.bounds.tolist() == pytest.approx([-1.0, 6.5])
+    # the burn-in is not tested; each window is held to its settled sources' bounds
+    assert [d.update(0.0, source=1, log_likelihood=x) for x in (-99.0, 7.0, 6.5, 5.0)] == [
+        False, False, False, True]
+    assert d.window_log_likelihood == pytest.approx(5.75) and d.threshold == pytest.approx(6.5)
+    d.reset()
+    assert not any(d.update(0.0, source=0, log_likelihood=-0.9) for _ in range(10))
+    d.reset()
+    for x, j in ((0.0, 0), (0.0, 0), (0.0, 1)):
+        d.update(-1.0, source=j, log_likelihood=x)
+    assert d.threshold == pytest.approx((-1.0 + 6.5) / 2) and d.window_mean == -1.0
+    # the target's numbers never move a bound; a learned entry's come from its own episodes
+    assert d.bounds.tolist() == pytest.approx([-1.0, 6.5])
+    d.add_source([7.0, 9.0, 7.0, 9.0, 7.0])  # window means all 8.0
+    assert d.num_sources == 3 and d.bounds[2] == pytest.approx(8.0 - 3.5)
+    json.dumps(d.record(), allow_nan=False)
+    assert d.record()["quantile"] == 0.25 and d.record()["bounds"][2] == pytest.approx(4.5)
+    # without a table (or with one source) there is no margin
+    assert LikelihoodNoveltyDetector.from_source_log_likelihoods(own[:1], table[:1, :1]).margin == 0
+    with pytest.raises(ValueError, match="mean log-likelihood"):
+        d.update(0.0, source=0)
+    with pytest.raises(ValueError, match="source must be a library index"):
+        d.update(0.0, source=3, log_likelihood=1.0)
+    with pytest.raises(ValueError, match="episodes >= max"):
+        LikelihoodNoveltyDetector.from_source_log_likelihoods(own[:, :1])
+    with pytest.raises(ValueError, match="margin"):
+        LikelihoodNoveltyDetector([0.0], margin=-1.0)
+    # the combined test: either of the two
+    p = PerformanceNoveltyDetector([-60.0, -40.0], [0.0, 0.0], z=2.0, spread=10.0)
+    both = CombinedNoveltyDetector(p, LikelihoodNoveltyDetector(d.low[:2], margin=d.margin))
+    flags = [both.update(r, source=1, log_likelihood=x)
+             for r, x in ((-900.0, -99.0), (-41.0, 7.0), (-41.0, 5.0), (-90.0, 9.0))]
+    assert flags == [False, False, True, True] and both.reason().startswith("performance")
+    assert both.threshold == p.threshold and both.window_mean == p.window_mean
+    with pytest.raises(ValueError, match="share window and burn_in"):
+        CombinedNoveltyDetector(p, LikelihoodNoveltyDetector([0.0, 0.0], margin=0.0, burn_in=0))
+
+
+def test_agent_passes_the_settled_sources_log_likelihood_to_the_test(library_dir):
+    library = PolicyLibrary.load(library_dir)
+    seen = []
+
+    class Recorded(LikelihoodNoveltyDetector):
+        def update(self, episode_return, source=None, log_likelihood=None):
+            seen.append((episode_return, source, log_likelihood))
+            return super().update(episode_return, source=source, log_likelihood=log_likelihood)
+
+    own = continual.own_task_log_likelihoods("nav2d", library, episodes=2)
+    assert own["log_likelihood"].shape == (2, 2, 2)
+    statistic = torch.stack([own["log_likelihood"][j, :, j] for j in range(2)])
+    # each source's own model explains its own task better than the other model does
+    assert (statistic.mean(-1) > own["log_likelihood"].mean(1).flip(-1).diagonal()).all()
+    detector = Recorded.from_source_log_likelihoods(statistic, own["log_likelihood"].mean(1),
+                                                    window=2)
+    agent = ContinualAgent("nav2d", library, ScriptedLearner(), novelty="likelihood",
+                           detector=detector, max_learning_phases=0, hindsight_episodes=0)
+    far, near = agent.run([FAR, NEAR], episodes=4)
+    assert len(seen) == 8
+    for (ret, source, x), e in zip(seen, far.episodes + near.episodes):
+        assert e.log_likelihood.shape == (e.length, 2) and ret == e.ret
+        assert source == int(e.belief[-1].argmax())
+        assert x == float(e.log_likelihood[:, source].mean())
+    bounds = agent.detector.bounds
+    # the far target's transitions lie far below the settled model's own level, the near's not
+    assert all(x < bounds[j] for _, j, x in seen[1:4])
+    assert all(x > bounds[j] for _, j, x in seen[5:])
+
+
+def test_agent_with_the_likelihood_test_learns_far_not_near(library_dir):
+    library = PolicyLibrary.load(library_dir)
+    agent = ContinualAgent("nav2d", library, ScriptedLearner(), samples=100,
+                           exploration_sigma=0.3, novelty="likelihood", novelty_episodes=2,
+                           seed=3, hindsight_episodes=0)
+    assert isinstance(agent.detector, LikelihoodNoveltyDetector)
+    far, near = agent.run([FAR, NEAR], episodes=5)
+    assert far.learned and far.detected_after == 3 and not near.learned
+    assert agent.detector.num_sources == 3  # the new entry's own-task bound
+    assert agent.detector.bounds[2] < agent.detector.low[2]
+    assert agent.hparams()["novelty_detector"]["kind"] == "likelihood"
+    switch = next(e for e in agent.events if e["event"] == "phase_switch")
+    assert "log-likelihood" in switch["reason"]
+    combined = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), ScriptedLearner(),
+                              samples=100, exploration_sigma=0.3, novelty="combined",
+                              novelty_episodes=2, seed=3, hindsight_episodes=0)
+    assert combined.run([FAR], episodes=5)[0].learned
+    assert combined.detector.num_sources == 3 == combined.detector.performance.num_sources
+    for bad in (dict(novelty="likelihood", margin=3.0), dict(novelty="combined", threshold=1.0)):
+        with pytest.raises(ValueError, match="settings of novelty"):
+            ContinualConfig(**bad)
+
+
 def test_recipe_detect_only_reports_each_detector(library_dir, tmp_path):
     targets = tmp_path / "targets.json"
     targets.write_text(json.dumps([[0, 10], [10.5, 10]]))
@@ -662,11 +766,20 @@ def test_recipe_detect_only_reports_each_detector(library_dir, tmp_path):
     assert json.loads((out / "results.json").read_text()) == on_disk
     validate_results(on_disk, required_methods=["reuse"])
     assert on_disk["mode"] == "detect_only" and on_disk["config"]["novelty"] == "performance"
-    assert set(on_disk["novelty"]) == {"threshold", "performance"}
+    assert set(on_disk["novelty"]) == {"threshold", "performance", "likelihood", "combined"}
     assert on_disk["novelty"]["performance"]["how"].endswith("source data only")
+    assert on_disk["novelty"]["likelihood"]["how"].endswith("source data only")
     far, near = on_disk["per_target"]
-    assert far["detected_after"] == {"threshold": [2, 2], "performance": [3, 3]}
-    assert near["detected_after"] == {"threshold": [None, None], "performance": [None, None]}
+    assert far["detected_after"] == {"threshold": [2, 2], "performance": [3, 3],
+                                     "likelihood": [3, 3], "combined": [3, 3]}
+    assert near["detected_after"] == {name: [None, None] for name in on_disk["novelty"]}
+    # The likelihood test's statistic per episode: far below the sources' own level on the far
+    # target, once the belief has settled
+    bounds = on_disk["novelty"]["likelihood"]["bounds"]
+    for t, novel in ((far, True), (near, False)):
+        for sources, stats in zip(t["settled_source"], t["settled_log_likelihood"]):
+            assert len(stats) == 4 and all(isinstance(x, float) for x in stats)
+            assert all((x < bounds[j]) == novel for x, j in zip(stats[1:], sources[1:]))
     assert on_disk["detection"]["performance"] == {"learning_phases": 2, "runs": 4, "rate": 0.5,
                                                    "detected_after": [3, 3]}
     assert not (out / "libraries").exists()
@@ -678,7 +791,10 @@ def test_recipe_novelty_flags(library_dir, tmp_path):
     assert recipe.parse_args(base).novelty == "performance"
     assert recipe.parse_args([*base, "--margin", "100"]).novelty == "threshold"
     assert recipe.parse_args([*base, "--targets", "near"]).targets == "near"
+    for test in ("likelihood", "combined"):
+        assert recipe.parse_args([*base, "--novelty", test]).novelty == test
     for bad in (["--novelty", "performance", "--threshold", "-3"], ["--novelty", "x"],
+                ["--novelty", "likelihood", "--margin", "3"],
                 ["--episodes", "2"], ["--novelty-quantile", "0.5"]):
         with pytest.raises(SystemExit):
             recipe.parse_args([*base, *bad])

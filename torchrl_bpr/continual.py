@@ -125,7 +125,8 @@ from torchrl.record.loggers import CSVLogger, Logger
 from . import envs
 from ._config import Config
 from .baselines import BeliefSelector
-from .baselines.base import ReuseSelector
+from .baselines.base import FixedSelector, ReuseSelector
+from .belief import BeliefTransform
 from .library import PolicyLibrary, SourceTask
 from .rollout import evaluate_policies, identification_steps, make_batched_env, play_episodes
 from .trainers import (
@@ -140,19 +141,27 @@ from .trainers._common import derive_seed
 __all__ = [
     "DEFAULT_WINDOW",
     "ContinualAgent",
+    "CombinedNoveltyDetector",
     "ContinualConfig",
+    "Detector",
     "EpisodeRecord",
     "LearnedPolicy",
+    "LikelihoodNoveltyDetector",
+    "NOVELTY_TESTS",
     "NoveltyDetector",
     "PerformanceNoveltyDetector",
     "TargetRun",
     "TrainerLearner",
     "default_margin",
+    "episode_log_likelihood",
     "evaluate_policy",
     "novelty_threshold",
+    "likelihood_detector",
+    "own_task_log_likelihoods",
     "own_task_returns",
     "performance_detector",
     "settled_source",
+    "source_detector",
 ]
 
 log = logging.getLogger(__name__)
@@ -251,12 +260,21 @@ class NoveltyDetector:
             return None
         return sum(self.returns[-self.window:]) / self.window
 
-    def update(self, episode_return: float, source: int | None = None) -> bool:
+    #: the threshold is one for all sources: it knows none
+    num_sources = None
+
+    def update(self, episode_return: float, source: int | None = None,
+               log_likelihood: float | None = None) -> bool:
         """Record one episode's return; ``True`` when the window mean is below the threshold
-        (``source``, the settled source, is not used: the threshold is one for all)."""
+        (``source``, the settled source, and ``log_likelihood`` are not used)."""
         self.returns.append(float(episode_return))
         mean = self.window_mean
         return mean is not None and mean < self.threshold
+
+    def reason(self) -> str:
+        """Why the last decision was novel, in words."""
+        return f"mean return {self.window_mean:.2f} of the last episodes < threshold " \
+               f"{self.threshold:.2f}"
 
     def record(self) -> dict:
         """The threshold and its window (JSON-friendly)."""
@@ -310,6 +328,65 @@ def performance_detector(domain: str, library: PolicyLibrary, *, episodes: int =
     detector.derivation.update(performance_episodes=int(episodes),
                                performance_table=perf["undiscounted_mean"].tolist())
     return detector
+
+
+def episode_log_likelihood(log_likelihood: torch.Tensor | None, source: int) -> float | None:
+    """The mean per-step ``log P_source`` of an episode (nats per transition) from its
+    ``[L, n]`` per-step log-likelihoods (``None`` without them).
+
+    Examples:
+        >>> episode_log_likelihood(torch.tensor([[-1.0, -9.0], [-3.0, -7.0]]), 1)
+        -8.0
+    """
+    if log_likelihood is None:
+        return None
+    return float(torch.as_tensor(log_likelihood, dtype=torch.float64)[:, int(source)].mean())
+
+
+class _ScoredFixedSelector(FixedSelector):
+    """A :class:`~torchrl_bpr.baselines.FixedSelector` whose transitions the library's models
+    score as it plays (a :class:`~torchrl_bpr.BeliefTransform` that only observes: the policy
+    does not read its belief)."""
+
+    def __init__(self, policies, likelihood, *, index):
+        super().__init__(policies, index=index)
+        self.likelihood = likelihood
+
+    def make_transform(self) -> BeliefTransform:
+        return BeliefTransform(self.likelihood)
+
+
+def own_task_log_likelihoods(domain: str, library: PolicyLibrary, *, episodes: int = 20,
+                             seed: int = 0, sources: Sequence[int] | None = None) -> dict:
+    """Each source policy j on its own task j, ``episodes`` episodes, its transitions scored by
+    every model of the library (the per-step ``log P_i`` the belief would use).
+
+    Returns ``{"log_likelihood": [s, episodes, n], "returns": [s, episodes]}`` for the
+    ``s`` sources (default all): entry ``[j, e, i]`` is the mean per-step log-likelihood
+    (nats per transition) of episode e of source j under model i. One env per episode (env
+    ``e`` of source j seeded ``derive_seed(seed, "own-likelihood", j) + e``). Source tasks
+    only.
+    """
+    sources = list(range(len(library))) if sources is None else [int(j) for j in sources]
+    if int(episodes) != episodes or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes}")
+    if not sources or any(not 0 <= j < len(library) for j in sources):
+        raise ValueError(f"sources must be library indices in [0, {len(library)}), got "
+                         f"{sources}")
+    out = torch.zeros(len(sources), int(episodes), len(library), dtype=torch.float64)
+    returns = torch.zeros(len(sources), int(episodes), dtype=torch.float64)
+    for s, j in enumerate(sources):
+        seed_j = derive_seed(seed, "own-likelihood", j)
+        env = make_batched_env(domain, [dict(library.tasks[j].params)] * int(episodes),
+                               seed=seed_j)
+        selector = _ScoredFixedSelector(library.policies, library.likelihood(), index=j)
+        with contextlib.closing(play_episodes(env, selector, 1, seed=seed_j,
+                                              record_log_likelihood=True)) as loop:
+            for finished in loop:
+                for e in finished:
+                    out[s, e.env] = e.log_likelihood.mean(0)
+                    returns[s, e.env] = e.ret
+    return {"log_likelihood": out, "returns": returns}
 
 
 class PerformanceNoveltyDetector:
@@ -453,9 +530,17 @@ class PerformanceNoveltyDetector:
             return float(bounds.min())
         return float(bounds[torch.tensor(s)].mean())
 
-    def update(self, episode_return: float, source: int | None = None) -> bool:
+    @property
+    def num_sources(self) -> int:
+        return self.mean.numel()
+
+    reason = NoveltyDetector.reason
+
+    def update(self, episode_return: float, source: int | None = None,
+               log_likelihood: float | None = None) -> bool:
         """Record one episode (its return and the source the belief settled on); ``True`` when
-        the window mean after the burn-in is below its sources' mean bound."""
+        the window mean after the burn-in is below its sources' mean bound (``log_likelihood``
+        is not used)."""
         if source is None or not 0 <= int(source) < self.mean.numel():
             raise ValueError(f"source must be a library index in [0, {self.mean.numel()}), "
                              f"got {source!r}")
@@ -470,6 +555,336 @@ class PerformanceNoveltyDetector:
                 "z": self.z, "spread": self.spread, "own_mean": self.mean.tolist(),
                 "own_std": self.std.tolist(), "bounds": self.bounds.tolist(),
                 **self.derivation}
+
+
+def likelihood_detector(domain: str, library: PolicyLibrary, *, episodes: int = 20,
+                        seed: int = 0, quantile: float = 0.05, spread_fraction: float = 0.1,
+                        window: int = DEFAULT_WINDOW, burn_in: int = 1
+                        ) -> LikelihoodNoveltyDetector:
+    """:meth:`LikelihoodNoveltyDetector.from_source_log_likelihoods` of the library's sources:
+    each source policy in its own task, ``episodes`` episodes
+    (:func:`own_task_log_likelihoods`). Source tasks only."""
+    own = own_task_log_likelihoods(domain, library, episodes=episodes, seed=seed)
+    n = len(library)
+    statistic = torch.stack([own["log_likelihood"][j, :, j] for j in range(n)])
+    table = own["log_likelihood"].mean(1)
+    detector = LikelihoodNoveltyDetector.from_source_log_likelihoods(
+        statistic, table, quantile=quantile, spread_fraction=spread_fraction, window=window,
+        burn_in=burn_in)
+    detector.derivation.update(likelihood_episodes=int(episodes),
+                               log_likelihood_table=table.tolist())
+    return detector
+
+
+class LikelihoodNoveltyDetector:
+    """Flags a task as new when the settled source's model explains its transitions clearly
+    worse than it explains the source's own task.
+
+    The observation model's evidence beside the return test (module docstring, "The likelihood
+    test"): per episode, the mean per-step log-likelihood ``l_e`` (nats per transition) of its
+    transitions under the model of the source the belief settled on, ``j_e``
+    (:func:`episode_log_likelihood`, the numbers the belief's update used). After ``burn_in``
+    episodes of a reuse phase, the mean of the last ``window`` of them is compared with the
+    mean of their sources' bounds ``low[j] - margin``.
+
+    Args:
+        low: ``[n]`` per source j, the q-quantile of the statistic over windows of its own-task
+            episodes (:meth:`from_source_log_likelihoods`).
+
+    Keyword Args:
+        margin: nats per transition below ``low`` that still count as known (the floor for
+            deterministic sources, whose own-task statistic has no spread).
+        window: k, episodes averaged per decision.
+        burn_in: the first episodes of each reuse phase, not tested (the belief settles in them).
+        derivation: how ``low`` and ``margin`` were set (recorded in ``results.json``).
+
+    ``window_mean`` is the mean *return* of the tested window (the learning phase's bar starts
+    from it); the test itself is on ``window_log_likelihood`` and ``threshold`` (nats per
+    transition).
+
+    Examples:
+        >>> d = LikelihoodNoveltyDetector([1.0, 30.0], margin=2.0, window=2, burn_in=1)
+        >>> d.bounds.tolist()
+        [-1.0, 28.0]
+        >>> [d.update(-50.0, source=0, log_likelihood=x) for x in (-90.0, 0.5, -0.5, -4.0)]
+        [False, False, False, True]
+        >>> d.window_log_likelihood, d.threshold
+        (-2.25, -1.0)
+        >>> d = LikelihoodNoveltyDetector.from_source_log_likelihoods(
+        ...     [[1.0, 1.0, 1.0], [3.0, 3.0, 3.0]], [[1.0, -39.0], [-97.0, 3.0]], window=2)
+        >>> d.low.tolist(), d.margin  # deterministic sources: a tenth of the nearest gap, 40
+        ([1.0, 3.0], 4.0)
+    """
+
+    kind = "likelihood"
+
+    def __init__(self, low, *, margin: float, window: int = DEFAULT_WINDOW, burn_in: int = 1,
+                 derivation: dict | None = None):
+        low = torch.as_tensor(low, dtype=torch.float64).reshape(-1)
+        if low.numel() == 0 or not torch.isfinite(low).all():
+            raise ValueError(f"low must be [n] finite numbers with n >= 1, got {low.tolist()}")
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a finite number >= 0, got {margin}")
+        if int(window) != window or window < 1:
+            raise ValueError(f"window must be a positive integer, got {window}")
+        if int(burn_in) != burn_in or burn_in < 0:
+            raise ValueError(f"burn_in must be a non-negative integer, got {burn_in}")
+        self.low, self.margin = low, float(margin)
+        self.window, self.burn_in = int(window), int(burn_in)
+        self.derivation = dict(derivation or {})
+        self.returns: list[float] = []
+        self.sources: list[int] = []
+        self.log_likelihoods: list[float] = []
+
+    @staticmethod
+    def window_statistics(statistic: torch.Tensor, window: int) -> torch.Tensor:
+        """``[n, E - window + 1]``: the means of ``window`` consecutive own-task episodes (the
+        test's statistic as the sources' own tasks give it)."""
+        return statistic.unfold(-1, int(window), 1).mean(-1)
+
+    @classmethod
+    def from_source_log_likelihoods(cls, own_log_likelihoods, table=None, *,
+                                    quantile: float = 0.05, spread_fraction: float = 0.1,
+                                    window: int = DEFAULT_WINDOW, burn_in: int = 1
+                                    ) -> LikelihoodNoveltyDetector:
+        """The detector of the library's own data (module docstring, "The likelihood test").
+
+        Args:
+            own_log_likelihoods: ``[n, E]`` per source j, the mean per-step log-likelihood under
+                model j of each of E episodes of policy j in its own task j (E >= ``window``).
+            table: ``[n, n]`` entry ``[j, i]``: the mean of that statistic over the same
+                episodes of source j under model i (its diagonal is ``own``'s mean); sets the
+                margin. ``None`` (or one source): no margin.
+
+        Keyword Args:
+            quantile: q: ``low[j]`` is the q-quantile of source j's window means.
+            spread_fraction: ``margin = spread_fraction * min_j gap_j``, ``gap_j`` how far
+                source j's own episodes fall under the best model of another source
+                (``table[j, j] - max_{i != j} table[j, i]``).
+
+        Why the nearest other source: a known task moved to its nearest known neighbour costs
+        its statistic ``gap_j``, the least drop that certainly marks another task; a target
+        that costs the settled model a tenth of the smallest such drop (BPR's ``auto_eps_u``
+        fraction of the return table's range, here of the likelihood table's nearest gap) is
+        one the library knows. The table's full range would be set by the farthest pair of
+        sources, whose models differ by 10^5 nats a step on CartPole.
+        """
+        own = torch.as_tensor(own_log_likelihoods, dtype=torch.float64)
+        if own.ndim != 2 or own.shape[1] < max(2, int(window)):
+            raise ValueError(f"own_log_likelihoods must be [n_sources, episodes >= max(2, "
+                             f"window={window})], got {tuple(own.shape)}")
+        n = own.shape[0]
+        if not torch.isfinite(own).all():
+            raise ValueError("own_log_likelihoods must be finite")
+        if not 0.0 < quantile < 0.5:
+            raise ValueError(f"quantile must be in (0, 0.5), got {quantile}")
+        if not (math.isfinite(spread_fraction) and spread_fraction >= 0):
+            raise ValueError(f"spread_fraction must be a finite number >= 0, got "
+                             f"{spread_fraction}")
+        gaps = None
+        if table is not None:
+            table = torch.as_tensor(table, dtype=torch.float64)
+            if table.shape != (n, n) or not torch.isfinite(table).all():
+                raise ValueError(f"table must be [{n}, {n}] finite numbers (source task x "
+                                 f"model), got {tuple(table.shape)}")
+            if n > 1:
+                others = table.masked_fill(torch.eye(n, dtype=torch.bool), -math.inf)
+                gaps = table.diagonal() - others.max(-1).values
+        margin = 0.0 if gaps is None else max(0.0, spread_fraction * float(gaps.min()))
+        windows = cls.window_statistics(own, window)
+        low = windows.quantile(quantile, dim=-1)
+        derivation = {
+            "quantile": float(quantile), "spread_fraction": float(spread_fraction),
+            "source_episodes": int(own.shape[1]), "own_mean": own.mean(-1).tolist(),
+            "own_std": own.std(-1, unbiased=False).tolist(),
+            "nearest_gaps": None if gaps is None else gaps.tolist(),
+            "how": (f"bound = q{quantile:g} of the means of {int(window)} consecutive own-task "
+                    "episodes of each source (mean per-step log-likelihood under its own model, "
+                    f"nats per transition) - margin; margin = {spread_fraction:g} x the least "
+                    "drop of a source's own episodes under another source's best model; "
+                    "source data only"),
+        }
+        return cls(low, margin=margin, window=window, burn_in=burn_in, derivation=derivation)
+
+    @property
+    def num_sources(self) -> int:
+        return self.low.numel()
+
+    @property
+    def bounds(self) -> torch.Tensor:
+        """``[n]`` per source: ``low - margin`` (nats per transition)."""
+        return self.low - self.margin
+
+    def add_source(self, log_likelihoods) -> None:
+        """A new library entry's own-task statistic (``[E]``: its policy in its task, under its
+        model), its bound the q-quantile of its window means (``derivation["quantile"]``, or
+        the lowest window mean without one) less the margin."""
+        x = torch.as_tensor(log_likelihoods, dtype=torch.float64).reshape(-1)
+        if x.numel() < self.window or not torch.isfinite(x).all():
+            raise ValueError(f"log_likelihoods must be at least window={self.window} finite "
+                             f"numbers, got {log_likelihoods}")
+        windows = self.window_statistics(x[None], self.window)[0]
+        q = self.derivation.get("quantile")
+        low = windows.min() if q is None else windows.quantile(q)
+        self.low = torch.cat([self.low, low[None]])
+
+    def reset(self) -> None:
+        """Forget the episodes (a new reuse phase; its first ``burn_in`` are skipped again)."""
+        self.returns, self.sources, self.log_likelihoods = [], [], []
+
+    def _tested(self) -> tuple[list[float], list[int], list[float]]:
+        b, k = self.burn_in, self.window
+        return (self.returns[b:][-k:], self.sources[b:][-k:], self.log_likelihoods[b:][-k:])
+
+    @property
+    def window_mean(self) -> float | None:
+        """Mean return of the last ``window`` episodes after the burn-in (``None`` before)."""
+        r, _, _ = self._tested()
+        return None if len(r) < self.window else sum(r) / self.window
+
+    @property
+    def window_log_likelihood(self) -> float | None:
+        """Mean of the tested window's per-episode log-likelihoods (``None`` before k)."""
+        _, _, x = self._tested()
+        return None if len(x) < self.window else sum(x) / self.window
+
+    @property
+    def threshold(self) -> float:
+        """The bound of the current window (the mean of its sources' bounds, nats per
+        transition); before the first decision, the lowest source bound."""
+        _, s, _ = self._tested()
+        bounds = self.bounds
+        if len(s) < self.window:
+            return float(bounds.min())
+        return float(bounds[torch.tensor(s)].mean())
+
+    def update(self, episode_return: float, source: int | None = None,
+               log_likelihood: float | None = None) -> bool:
+        """Record one episode (its return, settled source and mean per-step log-likelihood
+        under that source's model); ``True`` when the window's log-likelihood after the burn-in
+        is below its sources' mean bound."""
+        if source is None or not 0 <= int(source) < self.num_sources:
+            raise ValueError(f"source must be a library index in [0, {self.num_sources}), "
+                             f"got {source!r}")
+        if log_likelihood is None or not math.isfinite(log_likelihood):
+            raise ValueError("the likelihood test needs the episode's mean log-likelihood under "
+                             f"its settled source's model, got {log_likelihood!r}")
+        self.returns.append(float(episode_return))
+        self.sources.append(int(source))
+        self.log_likelihoods.append(float(log_likelihood))
+        x = self.window_log_likelihood
+        return x is not None and x < self.threshold
+
+    def reason(self) -> str:
+        """Why the last decision was novel, in words."""
+        return (f"mean log-likelihood {self.window_log_likelihood:.2f} nats per transition of "
+                f"the last episodes < bound {self.threshold:.2f}")
+
+    def record(self) -> dict:
+        """The bounds and how they were set (JSON-friendly)."""
+        return {"kind": self.kind, "window": self.window, "burn_in": self.burn_in,
+                "margin": self.margin, "low": self.low.tolist(), "bounds": self.bounds.tolist(),
+                **self.derivation}
+
+
+class CombinedNoveltyDetector:
+    """The return test and the likelihood test together: novel when ``rule="either"`` of them
+    says so (or ``"both"``).
+
+    Its ``window_mean`` and ``threshold`` are the return test's (the learning phase's bar and
+    stopping rule are in return units).
+
+    Examples:
+        >>> p = PerformanceNoveltyDetector([-60.0], [0.0], z=2.0, spread=10.0, burn_in=0)
+        >>> l = LikelihoodNoveltyDetector([1.0], margin=2.0, burn_in=0)
+        >>> d = CombinedNoveltyDetector(p, l)
+        >>> [d.update(-61.0, source=0, log_likelihood=x) for x in (0.0, -8.0)]
+        [False, True]
+        >>> d.reason()
+        'likelihood: mean log-likelihood -4.00 nats per transition of the last episodes < bound -1.00'
+    """
+
+    kind = "combined"
+
+    def __init__(self, performance: PerformanceNoveltyDetector,
+                 likelihood: LikelihoodNoveltyDetector, *, rule: str = "either"):
+        if rule not in ("either", "both"):
+            raise ValueError(f"rule must be 'either' or 'both', got {rule!r}")
+        if (performance.window, performance.burn_in) != (likelihood.window, likelihood.burn_in):
+            raise ValueError("the two tests must share window and burn_in, got "
+                             f"{(performance.window, performance.burn_in)} and "
+                             f"{(likelihood.window, likelihood.burn_in)}")
+        if performance.mean.numel() != likelihood.num_sources:
+            raise ValueError(f"the return test knows {performance.mean.numel()} sources, the "
+                             f"likelihood test {likelihood.num_sources}")
+        self.performance, self.likelihood, self.rule = performance, likelihood, rule
+        self.window, self.burn_in = performance.window, performance.burn_in
+        self._fired: tuple[bool, bool] = (False, False)
+
+    @property
+    def num_sources(self) -> int:
+        return self.likelihood.num_sources
+
+    @property
+    def window_mean(self) -> float | None:
+        return self.performance.window_mean
+
+    @property
+    def threshold(self) -> float:
+        return self.performance.threshold
+
+    def reset(self) -> None:
+        self.performance.reset()
+        self.likelihood.reset()
+        self._fired = (False, False)
+
+    def update(self, episode_return: float, source: int | None = None,
+               log_likelihood: float | None = None) -> bool:
+        """Both tests on the episode; the rule of their decisions."""
+        self._fired = (self.performance.update(episode_return, source=source),
+                       self.likelihood.update(episode_return, source=source,
+                                              log_likelihood=log_likelihood))
+        return any(self._fired) if self.rule == "either" else all(self._fired)
+
+    def reason(self) -> str:
+        parts = [f"{d.kind}: {d.reason()}" for d, fired in
+                 zip((self.performance, self.likelihood), self._fired) if fired]
+        return "; ".join(parts)
+
+    def record(self) -> dict:
+        return {"kind": self.kind, "window": self.window, "burn_in": self.burn_in,
+                "rule": self.rule, "performance": self.performance.record(),
+                "likelihood": self.likelihood.record()}
+
+
+Detector = (NoveltyDetector | PerformanceNoveltyDetector | LikelihoodNoveltyDetector
+            | CombinedNoveltyDetector)
+
+#: ``ContinualConfig.novelty``'s tests
+NOVELTY_TESTS = ("performance", "threshold", "likelihood", "combined")
+
+
+def source_detector(domain: str, library: PolicyLibrary, config: ContinualConfig) -> Detector:
+    """The novelty test of ``config.novelty`` whose bounds come from the library's sources
+    (``"performance"``, ``"likelihood"`` or ``"combined"``), with ``config``'s window, burn-in,
+    quantile, spread and episodes, seeded by ``derive_seed(config.seed, "novelty")``."""
+    seed = derive_seed(config.seed, "novelty")
+    if config.novelty not in ("performance", "likelihood", "combined"):
+        raise ValueError(f"{config.novelty!r} is not a test of the sources' own data")
+    performance = likelihood = None
+    if config.novelty in ("performance", "combined"):
+        performance = performance_detector(
+            domain, library, episodes=config.novelty_episodes, seed=seed, gamma=config.gamma,
+            quantile=config.novelty_quantile, spread_fraction=config.novelty_spread,
+            window=config.window, burn_in=config.burn_in)
+    if config.novelty in ("likelihood", "combined"):
+        likelihood = likelihood_detector(
+            domain, library, episodes=config.novelty_episodes, seed=seed,
+            quantile=config.novelty_quantile, spread_fraction=config.novelty_spread,
+            window=config.window, burn_in=config.burn_in)
+    if config.novelty == "combined":
+        return CombinedNoveltyDetector(performance, likelihood)
+    return performance if likelihood is None else likelihood
 
 
 # -- the learning phase's trainer ----------------------------------------------------------------
@@ -591,6 +1006,8 @@ class EpisodeRecord:
         policy_index: ``[length]`` library policy acted with at each step.
         belief: ``[length, library_size]`` the belief after each step (``None`` without one).
         window_mean: the novelty detector's window mean after the episode (``None`` before k).
+        log_likelihood: ``[length, library_size]`` each step's ``log P_j`` under every source
+            model, as the belief's update computed it (``None`` without a belief).
     """
 
     episode: int
@@ -602,6 +1019,7 @@ class EpisodeRecord:
     policy_index: torch.Tensor
     belief: torch.Tensor | None
     window_mean: float | None = None
+    log_likelihood: torch.Tensor | None = None
 
 
 @dataclass
@@ -709,9 +1127,11 @@ class ContinualConfig(Config):
 
     novelty: str | None = None
     """The novelty test, ``"performance"`` (:class:`PerformanceNoveltyDetector`, the reused
-    source's own-task performance model) or ``"threshold"`` (:class:`NoveltyDetector`,
-    ``U_min - margin``); ``None``: ``"threshold"`` when ``threshold`` or ``margin`` is given,
-    else ``"performance"``."""
+    source's own-task performance model), ``"threshold"`` (:class:`NoveltyDetector`,
+    ``U_min - margin``), ``"likelihood"`` (:class:`LikelihoodNoveltyDetector`, the settled
+    source's model on the target's transitions) or ``"combined"``
+    (:class:`CombinedNoveltyDetector`: the performance or the likelihood test); ``None``:
+    ``"threshold"`` when ``threshold`` or ``margin`` is given, else ``"performance"``."""
     threshold: float | None = None
     """``novelty="threshold"``'s threshold; ``None``: :func:`novelty_threshold` of the library's
     own-task returns (:func:`own_task_returns`) with ``margin``."""
@@ -748,16 +1168,18 @@ class ContinualConfig(Config):
     """Episodes per policy to find the best library policy of a target that was reused without
     learning (``correct_source``; 0 skips it)."""
     burn_in: int = 1
-    """``novelty="performance"``: the first episodes of each reuse phase that are not tested."""
+    """The tests of the sources' own data (performance, likelihood, combined): the first
+    episodes of each reuse phase that are not tested."""
     novelty_quantile: float = 0.05
-    """``novelty="performance"``: q, the share of the sources' own-task episodes below the
-    bound (sets z)."""
+    """The tests of the sources' own data: q, the share of the sources' own-task episodes (the
+    likelihood test: windows of them) below the bound (sets z; the likelihood test's ``low``)."""
     novelty_spread: float = 0.1
-    """``novelty="performance"``: the spread floor as a fraction of the source performance
-    table's range (BPR's ``auto_eps_u``)."""
+    """The tests of the sources' own data: the spread floor as a fraction of the source
+    performance table's range (BPR's ``auto_eps_u``); the likelihood test's margin as the same
+    fraction of the least drop of a source's own episodes under another source's model."""
     novelty_episodes: int = 20
-    """``novelty="performance"``: episodes per (source task, policy) of its performance model,
-    and of a new entry's own-task statistics."""
+    """The tests of the sources' own data: episodes per (source task, policy) of the performance
+    model, per source of the likelihood test's own-task statistic, and of a new entry's."""
     beat_episodes: int = 3
     """Episodes per library policy on the target that measure the return a new policy must
     beat (the learning phase's bar, :meth:`ContinualAgent.learn`); 0: the window mean alone."""
@@ -773,11 +1195,11 @@ class ContinualConfig(Config):
         if novelty is None:
             given = self.threshold is not None or self.margin is not None
             novelty = "threshold" if given else "performance"
-        if novelty not in ("performance", "threshold"):
-            raise ValueError(f"novelty must be 'performance' or 'threshold', got {novelty!r}")
-        if novelty == "performance" and (self.threshold is not None or self.margin is not None):
-            raise ValueError("threshold and margin are settings of novelty='threshold'; the "
-                             "performance test derives its bounds from the sources")
+        if novelty not in NOVELTY_TESTS:
+            raise ValueError(f"novelty must be one of {NOVELTY_TESTS}, got {novelty!r}")
+        if novelty != "threshold" and (self.threshold is not None or self.margin is not None):
+            raise ValueError(f"threshold and margin are settings of novelty='threshold'; the "
+                             f"{novelty} test derives its bounds from the sources")
         if int(self.burn_in) != self.burn_in or self.burn_in < 0:
             raise ValueError(f"burn_in must be a non-negative integer, got {self.burn_in}")
         if not 0.0 < self.novelty_quantile < 0.5:
@@ -849,7 +1271,7 @@ class ContinualAgent:
         logger: Logger | None = None,
         log_dir: str | Path | None = None,
         progress: Callable[[str], Any] | None = None,
-        detector: NoveltyDetector | PerformanceNoveltyDetector | None = None,
+        detector: Detector | None = None,
         **settings,
     ):
         config = ContinualConfig.resolve(config, settings)
@@ -867,13 +1289,12 @@ class ContinualAgent:
                 raise ValueError(f"the detector is a {detector.kind!r} one with window "
                                  f"{detector.window}, the config asks for {config.novelty!r} "
                                  f"with window {config.window}")
-            if isinstance(detector, PerformanceNoveltyDetector) and (
-                    detector.mean.numel() != len(library)):
-                raise ValueError(f"the detector knows {detector.mean.numel()} sources, the "
+            if detector.num_sources not in (None, len(library)):
+                raise ValueError(f"the detector knows {detector.num_sources} sources, the "
                                  f"library has {len(library)}")
             self.detector = copy.deepcopy(detector)
             self.detector.reset()
-            self._config = (config if config.novelty == "performance" else dataclasses.replace(
+            self._config = (config if config.novelty != "threshold" else dataclasses.replace(
                 config, threshold=self.detector.threshold))
         elif config.novelty == "threshold":
             threshold, margin = config.threshold, config.margin
@@ -888,11 +1309,7 @@ class ContinualAgent:
             self._config = dataclasses.replace(config, threshold=self.detector.threshold,
                                                margin=margin)
         else:
-            self.detector = performance_detector(
-                domain, library, episodes=config.novelty_episodes,
-                seed=derive_seed(config.seed, "novelty"), gamma=config.gamma,
-                quantile=config.novelty_quantile, spread_fraction=config.novelty_spread,
-                window=config.window, burn_in=config.burn_in)
+            self.detector = source_detector(domain, library, config)
             self._config = config
         self.library_dir = None if library_dir is None else Path(library_dir)
         self.work_dir = None if work_dir is None else Path(work_dir)
@@ -978,12 +1395,15 @@ class ContinualAgent:
                         episode=len(run.episodes))
             with contextlib.closing(self._play(task, selector, seed=seed,
                                                max_episodes=episodes - len(run.episodes))) as eps:
-                for ret, disc, length, index, belief in eps:
-                    flagged = self.detector.update(ret, source=settled_source(belief, index))
+                for ret, disc, length, index, belief, log_lik in eps:
+                    source = settled_source(belief, index)
+                    flagged = self.detector.update(
+                        ret, source=source, log_likelihood=episode_log_likelihood(log_lik, source))
                     record = EpisodeRecord(
                         episode=len(run.episodes), segment=segment, library_size=len(self.library),
                         ret=ret, discounted=disc, length=length, policy_index=index,
-                        belief=belief, window_mean=self.detector.window_mean)
+                        belief=belief, window_mean=self.detector.window_mean,
+                        log_likelihood=log_lik)
                     run.episodes.append(record)
                     self._log_episode(i, record)
                     if flagged and len(run.learning) < self.max_learning_phases:
@@ -994,7 +1414,8 @@ class ContinualAgent:
             if run.detected_after is None:
                 run.detected_after = len(run.episodes)
             self._event("phase_switch", to="learning", target=i, episode=len(run.episodes),
-                        window_mean=self.detector.window_mean, threshold=self.threshold)
+                        window_mean=self.detector.window_mean, threshold=self.threshold,
+                        reason=self.detector.reason())
             run.learning.append(self.learn(task, target_index=i,
                                            window_mean=self.detector.window_mean,
                                            detected_after=len(run.episodes)))
@@ -1082,11 +1503,7 @@ class ContinualAgent:
             name, dict(task), learned.policy, learned.policy_config, data, model=model,
             info=_jsonable(info))
         index = len(self.library) - 1
-        if isinstance(self.detector, PerformanceNoveltyDetector):  # its own-task statistics
-            own = evaluate_policies(self.domain, [dict(task)], [learned.policy],
-                                    episodes=self._config.novelty_episodes,
-                                    seed=derive_seed(self.seed, "novelty", target_index, m))
-            self.detector.add_source(own["returns"][0, 0])
+        self._grow_detector(task, index, target_index=target_index, phase=m)
         saved = None
         if self.library_dir is not None:
             saved = str(self.library.save(self.library_dir))
@@ -1106,21 +1523,45 @@ class ContinualAgent:
         return record
 
     # -- internals -----------------------------------------------------------------------
+    def _grow_detector(self, task: dict, index: int, *, target_index: int, phase: int) -> None:
+        """The new entry's own-task statistics, for the tests whose bounds are per source: its
+        policy's returns in its task (the return test), and its episodes there under its model
+        (the likelihood test)."""
+        detector = self.detector
+        parts = ((detector.performance, detector.likelihood)
+                 if isinstance(detector, CombinedNoveltyDetector) else (detector,))
+        for part in parts:
+            if isinstance(part, PerformanceNoveltyDetector):
+                own = evaluate_policies(self.domain, [dict(task)], [self.library.policies[index]],
+                                        episodes=self._config.novelty_episodes,
+                                        seed=derive_seed(self.seed, "novelty", target_index, phase))
+                part.add_source(own["returns"][0, 0])
+            elif isinstance(part, LikelihoodNoveltyDetector):
+                own = own_task_log_likelihoods(
+                    self.domain, self.library, episodes=self._config.novelty_episodes,
+                    seed=derive_seed(self.seed, "novelty-likelihood", target_index, phase),
+                    sources=[index])
+                part.add_source(own["log_likelihood"][0, :, index])
+
     def _play(self, task: dict, selector: ReuseSelector, *, seed: int, max_episodes: int
-              ) -> Iterator[tuple[float, float, int, torch.Tensor, torch.Tensor | None]]:
+              ) -> Iterator[tuple]:
         """Episodes of ``selector`` on ``task`` (:func:`~torchrl_bpr.rollout.play_episodes`,
         one env), one at a time.
 
-        Yields ``(return, discounted return, length, policy_index [L], belief [L, n] or None)``
-        after each episode. The belief transform keeps the belief across episode ends.
+        Yields ``(return, discounted return, length, policy_index [L], belief [L, n],
+        log-likelihood [L, n])`` after each episode (the last two ``None`` without a belief):
+        the per-step log-likelihoods are those the belief's update computed. The belief
+        transform keeps the belief across episode ends.
         """
         env = make_batched_env(self.domain, [dict(task)], seed=seed)
         loop = play_episodes(env, selector, max_episodes, gamma=self.gamma, seed=seed,
-                             max_iterations=1_000_000)
+                             max_iterations=1_000_000,
+                             record_log_likelihood=isinstance(selector, BeliefSelector))
         with contextlib.closing(loop):
             for finished in loop:
                 for e in finished:
-                    yield e.ret, e.discounted, e.length, e.policy_index, e.belief
+                    yield (e.ret, e.discounted, e.length, e.policy_index, e.belief,
+                           e.log_likelihood)
 
     def _finish(self, run: TargetRun, task: dict) -> None:
         """The correct source of the last reuse phase and its identification steps."""
@@ -1189,8 +1630,7 @@ _LIBRARY_EVENTS = ("phase_switch", "new_entry", "rejected_entry")
 def _describe(event: dict) -> str:
     kind, t = event["event"], event.get("target")
     if kind == "phase_switch" and event["to"] == "learning":
-        return (f"[target {t}] episode {event['episode']}: mean return {event['window_mean']:.2f} "
-                f"of the last episodes < threshold {event['threshold']:.2f}: learning phase")
+        return f"[target {t}] episode {event['episode']}: {event['reason']}: learning phase"
     if kind == "phase_switch":
         return f"[target {t}] back to reuse with {event['library_size']} library tasks"
     if kind == "new_entry":

@@ -7,8 +7,8 @@ trials (each followed by a replay of its grown library, and the scratch baseline
   overrides (a new policy trains as the source policies did).
 - :func:`novelty`: the source policies' own-task returns, the margin and the threshold.
 - :func:`stop_at_threshold`: a learning phase's stopping rule where the family has none.
-- :func:`novelty_detectors`: both novelty tests of the library (the threshold and the
-  performance test), built once for all trials.
+- :func:`novelty_detectors`: every novelty test of the library (the threshold, performance,
+  likelihood and combined tests), built once for all trials.
 - :func:`detect_only` / :func:`detection_results`: the reuse episodes alone, and at which
   episode each novelty test would start a learning phase (``recipes/continual.py
   --detect-only``): the detectors measured without training.
@@ -43,18 +43,20 @@ import torch
 from .. import envs, sources
 from .._io import atomic_torch_save, sha256_file
 from ..continual import (
+    CombinedNoveltyDetector,
     ContinualAgent,
     ContinualConfig,
+    Detector,
     EpisodeRecord,
     NoveltyDetector,
-    PerformanceNoveltyDetector,
     TargetRun,
     TrainerLearner,
     default_margin,
+    episode_log_likelihood,
     novelty_threshold,
     own_task_returns,
-    performance_detector,
     settled_source,
+    source_detector,
 )
 from ..library import PolicyLibrary
 from ..presets import SourceTraining
@@ -131,22 +133,24 @@ def novelty(domain: str, library: PolicyLibrary, *, episodes: int, seed: int,
     return own, margin, threshold
 
 
-Detector = NoveltyDetector | PerformanceNoveltyDetector
-
-
 def novelty_detectors(domain: str, library: PolicyLibrary, settings: ContinualConfig, *,
                       threshold: float) -> dict[str, Detector]:
-    """``{"threshold": NoveltyDetector, "performance": PerformanceNoveltyDetector}`` with
-    ``settings``' window (and, for the performance test, its burn-in, quantile, spread and
-    episodes; its performance model seeded with ``derive_seed(settings.seed, "novelty")``):
-    the same for every trial, as the sources are."""
+    """Every novelty test of the library, ``{"threshold": NoveltyDetector, "performance":
+    PerformanceNoveltyDetector, "likelihood": LikelihoodNoveltyDetector, "combined":
+    CombinedNoveltyDetector}``, with ``settings``' window (and, for the tests of the sources'
+    own data, :func:`~torchrl_bpr.continual.source_detector`'s burn-in, quantile, spread,
+    episodes and seed): the same for every trial, as the sources are. The combined test is
+    made of the other two (copies), so its numbers are theirs."""
+    performance = source_detector(domain, library,
+                                  dataclasses.replace(settings, novelty="performance"))
+    likelihood = source_detector(domain, library,
+                                 dataclasses.replace(settings, novelty="likelihood"))
     return {
         "threshold": NoveltyDetector(threshold, settings.window),
-        "performance": performance_detector(
-            domain, library, episodes=settings.novelty_episodes,
-            seed=derive_seed(settings.seed, "novelty"), gamma=settings.gamma,
-            quantile=settings.novelty_quantile, spread_fraction=settings.novelty_spread,
-            window=settings.window, burn_in=settings.burn_in),
+        "performance": performance,
+        "likelihood": likelihood,
+        "combined": CombinedNoveltyDetector(copy.deepcopy(performance),
+                                            copy.deepcopy(likelihood)),
     }
 
 
@@ -156,7 +160,9 @@ def first_detection(detector: Detector, run: TargetRun) -> int | None:
     detector = copy.deepcopy(detector)
     detector.reset()
     for e in run.episodes:
-        if detector.update(e.ret, source=settled_source(e.belief, e.policy_index)):
+        source = settled_source(e.belief, e.policy_index)
+        if detector.update(e.ret, source=source,
+                           log_likelihood=episode_log_likelihood(e.log_likelihood, source)):
             return e.episode + 1
     return None
 
@@ -171,7 +177,9 @@ def detect_only(domain: str, library_dir: Path, targets: Sequence[dict],
     Until a first learning phase, the episodes do not depend on the detector, so one set of
     runs measures every detector exactly. Returns ``{"returns": [n_targets, trials, K],
     "runs": runs[i][r], "detected_after": {name: [n_targets][trials]}, "sources":
-    [n_targets][trials][K]}`` (``sources``: the settled source of each episode)."""
+    [n_targets][trials][K], "log_likelihood": [n_targets][trials][K]}`` (``sources``: the
+    settled source of each episode; ``log_likelihood``: the episode's mean per-step
+    log-likelihood under that source's model)."""
     say = progress or (lambda _msg: None)
     n, K = len(targets), settings.episodes
     returns = torch.zeros(n, trials, K, dtype=torch.float64)
@@ -190,7 +198,11 @@ def detect_only(domain: str, library_dir: Path, targets: Sequence[dict],
                        for i in range(n)] for name, d in detectors.items()}
     sources = [[[settled_source(e.belief, e.policy_index) for e in runs[i][r].episodes]
                 for r in range(trials)] for i in range(n)]
-    return {"returns": returns, "runs": runs, "detected_after": detected, "sources": sources}
+    log_likelihood = [[[episode_log_likelihood(e.log_likelihood, j)
+                        for e, j in zip(runs[i][r].episodes, sources[i][r])]
+                       for r in range(trials)] for i in range(n)]
+    return {"returns": returns, "runs": runs, "detected_after": detected, "sources": sources,
+            "log_likelihood": log_likelihood}
 
 
 def _no_learning(*_args, **_kwargs):
@@ -204,7 +216,9 @@ def detection_results(domain: str, targets: Sequence[dict], detection: dict,
     """``results.json`` of ``--detect-only`` (without ``wall_seconds``): the common keys (the
     reuse episodes as method ``reuse``), ``novelty`` (each detector's thresholds and how they
     were set), ``detection`` (per detector: learning phases started / runs, and per target
-    and trial the episode count at which one would start) and ``per_target``."""
+    and trial the episode count at which one would start) and ``per_target`` (with each
+    episode's settled source and its mean per-step log-likelihood under that source's model,
+    ``settled_log_likelihood``)."""
     vectors = target_vectors(domain, targets)
     returns = detection["returns"]
     n, trials, _ = returns.shape
@@ -237,6 +251,7 @@ def detection_results(domain: str, targets: Sequence[dict], detection: dict,
                                for name in detectors},
             "returns": returns[i].tolist(),
             "settled_source": detection["sources"][i],
+            "settled_log_likelihood": detection["log_likelihood"][i],
         } for i, vec in enumerate(vectors)],
     }
 
@@ -465,7 +480,7 @@ def _trial_from_record(record: dict) -> _TrialResult:
 
 def _grown(detector: Detector, agent: ContinualAgent) -> Detector:
     """The detector of ``agent`` (its sources grown with the library) for the replay."""
-    return agent.detector if isinstance(detector, PerformanceNoveltyDetector) else detector
+    return detector if isinstance(detector, NoveltyDetector) else agent.detector
 
 
 def final_stats(returns: torch.Tensor) -> dict:
