@@ -102,12 +102,14 @@ class Args:
         default_text="threshold with --margin or --threshold, else performance")
     window: int = arg(DEFAULT_WINDOW, "k, episodes whose mean return is compared with the "
                       "threshold", type=cli.positive_int)
-    burn_in: int = arg(1, "--novelty performance: first episodes of a reuse phase not tested",
+    burn_in: int = arg(1, "--novelty performance, likelihood, combined: first episodes of a "
+                       "reuse phase not tested",
                        type=cli.non_negative_int)
-    novelty_quantile: float = arg(0.05, "--novelty performance: q, the share of the sources' "
-                                  "own-task episodes below the bound", type=cli.finite_float)
-    novelty_episodes: int = arg(20, "--novelty performance: episodes per (source task, policy) "
-                                "of its performance model", type=cli.positive_int)
+    novelty_quantile: float = arg(0.05, "--novelty performance, likelihood, combined: q, the "
+                                  "share of the sources' own-task episodes below the bound", type=cli.finite_float)
+    novelty_episodes: int = arg(20, "--novelty performance, likelihood, combined: episodes "
+                                "per (source task, policy) of the performance model, per "
+                                "source of the likelihood test", type=cli.positive_int)
     beat_episodes: int = arg(3, "episodes per library policy on the target that measure the "
                              "return a new policy must beat (0: the window mean alone)",
                              type=cli.non_negative_int)

@@ -6,9 +6,12 @@ The :class:`ContinualAgent` faces target tasks one after the other with one libr
    (:class:`~torchrl_bpr.baselines.BeliefSelector`: a :class:`~torchrl_bpr.BeliefTransform`
    with ``carry_over=True`` on the target env and :class:`~torchrl_bpr.BPRActorSelector` as the
    policy) plays episodes inside a torchrl :class:`~torchrl.collectors.Collector`.
-2. **Novelty check** after every episode (:class:`PerformanceNoveltyDetector`, the default, or
-   :class:`NoveltyDetector`, ``ContinualConfig.novelty="threshold"``): the mean undiscounted
-   return of the last ``window`` (k) episodes of the phase is compared with a bound.
+2. **Novelty check** after every episode (:class:`PerformanceNoveltyDetector`, the default,
+   :class:`NoveltyDetector`, ``ContinualConfig.novelty="threshold"``,
+   :class:`LikelihoodNoveltyDetector`, ``"likelihood"``, or :class:`CombinedNoveltyDetector`,
+   ``"combined"``): the mean undiscounted return (or, for the likelihood test, the settled
+   source's per-step log-likelihood) of the last ``window`` (k) episodes of the phase is
+   compared with a bound.
 3. **Learning phase** when it is below. First the return the new policy must beat is
    measured on the target: each library policy plays ``beat_episodes`` episodes there, and the
    bar is the best policy's mean return (or the window mean, if that is higher). A new policy
@@ -71,6 +74,38 @@ with, from the source tasks only (no target return enters):
 A learned entry gets its ``m`` and ``s`` from ``novelty_episodes`` episodes of its policy in its
 task. ``PerformanceNoveltyDetector.record()`` (``results.json``'s ``novelty``) holds the bounds,
 z, c and how they were set.
+
+The likelihood test (:class:`LikelihoodNoveltyDetector`, ``novelty="likelihood"``): the
+observation model's own evidence. A reused source on a task it knows should explain the
+transitions about as well as it explains its own task's. Per episode e, ``l_e`` is the mean
+per-step log-likelihood (nats per transition) of its transitions under model ``j_e``: the
+``log P_j`` the belief's update computed at each step
+(:func:`~torchrl_bpr.rollout.play_episodes`'s ``record_log_likelihood``, not computed again).
+After the burn-in, a learning phase starts when::
+
+    (1/k) sum_{e in last k} l_e  <  (1/k) sum_{e in last k} [ low_{j_e} - margin ],
+
+from the source tasks only (:func:`own_task_log_likelihoods`: ``novelty_episodes`` episodes of
+each source policy j in its own task j, every model scoring them):
+
+- ``low_j`` = the q-quantile of the means of k consecutive own-task episodes of source j under
+  model j (the test's statistic as source j's own task gives it);
+- ``margin = novelty_spread * min_j gap_j``, ``gap_j = L[j, j] - max_{i != j} L[j, i]``,
+  ``L[j, i]`` the mean statistic of source j's own episodes under model i: the least drop that
+  moving a known task to its nearest known neighbour costs. It is the floor where a source's
+  own statistic has no spread (nav2d is deterministic), and a tenth of the nearest drop, not of
+  the table's range, because the log-likelihoods of far pairs of models lie 10^5 nats a step
+  apart on CartPole.
+
+A learned entry gets its ``low`` from ``novelty_episodes`` episodes of its policy in its task
+under its model (the margin stays). The combined test (:class:`CombinedNoveltyDetector`,
+``novelty="combined"``) starts a learning phase when either test does; its bar and stopping
+rule are the return test's. On the sources' own data (``benchmarks/novelty_sources.py``: each
+source task as the target of the full library, where a learning phase is a false alarm, and of
+the library without that source, where it is a detection) the likelihood test, the return test
+and their combination under either rule made no false alarm and detected every left-out
+source on nav2d and CartPole, so the rule that detects more, "either", was kept and the return
+test stays the default (``docs/results.md`` has the near and far targets).
 
 Choice of the threshold test's threshold (``novelty="threshold"``, :class:`NoveltyDetector`,
 :func:`novelty_threshold`, ``TaskFamily.novelty_margin``), kept for comparison. The
