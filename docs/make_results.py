@@ -979,7 +979,8 @@ def novelty_section() -> list[str]:
         return []
     order = {d: i for i, d in enumerate(BUILTIN_NAMES)}
     runs.sort(key=lambda r: (order.get(r["domain"], len(order)), r["target_set"] != "near"))
-    tests = [k for k in ("threshold", "performance") if any(k in r["detection"] for r in runs)]
+    tests = [k for k in ("threshold", "performance", "likelihood", "combined")
+             if any(k in r["detection"] for r in runs)]
     lines = [
         "## When a learning phase starts: the novelty tests on near and far targets", "",
         cite(*(_file(r) for r in runs)), "",
@@ -989,7 +990,12 @@ def novelty_section() -> list[str]:
         "the last 2 episodes below U_min - margin (`TaskFamily.novelty_margin`). *performance*: "
         "after a first episode of burn-in, the mean return of the last 2 episodes below the "
         "settled source's own-task mean - z x its spread, z and the spread floor set from the "
-        "sources' own returns only (`torchrl_bpr.continual`, docs/concepts.md). On the near "
+        "sources' own returns only (`torchrl_bpr.continual`, docs/concepts.md). *likelihood*: "
+        "after the burn-in, the mean per-step log-likelihood of the last 2 episodes under the "
+        "settled source's model below the q-quantile of that source's own-task windows, less "
+        "half the least drop a source's own episodes suffer under another source's model; "
+        "*combined*: performance or likelihood (the `novelty-likelihood-*` rows; a `-` where "
+        "a run predates the test). On the near "
         "targets the library suffices (no phase should start); on the far ones every run "
         "should start one where the library's best policy falls below the sources' own level.",
         "",
@@ -1018,7 +1024,16 @@ def novelty_section() -> list[str]:
         "source 2, whose own-task return is itself unreliable (its spread in the file's "
         "`novelty.performance.own_std`), so the performance test's bound lies low and misses "
         "both far targets; both tests fire on some near targets where the library's reuse "
-        "scores far below the sources' own level.", ""]
+        "scores far below the sources' own level. The likelihood test's drop grows with the "
+        "square of the dynamics' change under CartPole's GP models (about 500 nats a step "
+        "half a unit of force off a source, 2 x 10^4 at the far targets, 2 x 10^5 between the "
+        "two sources), so half the sources' gap lies above both far targets and the test "
+        "misses +8, which the performance test finds; on 2-D Navigation it stays quiet on "
+        "every near target and fires on every far one. On the sources' own tasks "
+        "(`benchmarks/novelty_sources.py`: each source task as the target, and each source "
+        "left out of the library) no test raised a false alarm and the performance, "
+        "likelihood and combined tests found every left-out source on both domains, so the "
+        "performance test stays the default.", ""]
 
 
 def belief_rule_section() -> list[str]:

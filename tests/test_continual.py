@@ -658,7 +658,8 @@ def test_likelihood_detector_bounds_come_from_the_source_episodes():
     own = torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [10.0] * 6])
     table = torch.tensor([[3.5, -60.5], [-25.0, 10.0]])  # [source task, model]
     d = LikelihoodNoveltyDetector.from_source_log_likelihoods(own, table, quantile=0.25,
-                                                              window=2, burn_in=1)
+                                                              margin_fraction=0.1, window=2,
+                                                              burn_in=1)
     # source 0's window means 1.5 ... 5.5: their 0.25-quantile is 2.5; source 1's is 10.
     assert d.low.tolist() == pytest.approx([2.5, 10.0])
     # the nearest other model costs source 0's episodes 64 nats a step, source 1's 35
@@ -683,6 +684,8 @@ def test_likelihood_detector_bounds_come_from_the_source_episodes():
     assert d.record()["quantile"] == 0.25 and d.record()["bounds"][2] == pytest.approx(4.5)
     # without a table (or with one source) there is no margin
     assert LikelihoodNoveltyDetector.from_source_log_likelihoods(own[:1], table[:1, :1]).margin == 0
+    halfway = LikelihoodNoveltyDetector.from_source_log_likelihoods(own, table)  # the default
+    assert halfway.margin == pytest.approx(17.5) and halfway.record()["margin_fraction"] == 0.5
     with pytest.raises(ValueError, match="mean log-likelihood"):
         d.update(0.0, source=0)
     with pytest.raises(ValueError, match="source must be a library index"):

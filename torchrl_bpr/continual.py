@@ -90,12 +90,17 @@ each source policy j in its own task j, every model scoring them):
 
 - ``low_j`` = the q-quantile of the means of k consecutive own-task episodes of source j under
   model j (the test's statistic as source j's own task gives it);
-- ``margin = novelty_spread * min_j gap_j``, ``gap_j = L[j, j] - max_{i != j} L[j, i]``,
-  ``L[j, i]`` the mean statistic of source j's own episodes under model i: the least drop that
-  moving a known task to its nearest known neighbour costs. It is the floor where a source's
-  own statistic has no spread (nav2d is deterministic), and a tenth of the nearest drop, not of
-  the table's range, because the log-likelihoods of far pairs of models lie 10^5 nats a step
-  apart on CartPole.
+- ``margin = f * min_j gap_j``, ``gap_j = L[j, j] - max_{i != j} L[j, i]``, ``L[j, i]`` the
+  mean statistic of source j's own episodes under model i: the least drop that moving a known
+  task to its nearest known neighbour costs, and f = :data:`LIKELIHOOD_MARGIN_FRACTION` = 0.5:
+  a target the settled model explains closer to its own level than halfway to its nearest
+  neighbour's is known. It is the floor where a source's own statistic has no spread (nav2d is
+  deterministic). The nearest gap, not the table's range, because the log-likelihoods of far
+  pairs of models lie 10^5 nats a step apart on CartPole. Half, as measured on source data
+  (``benchmarks/novelty_sources.py``, below): on nav2d every left-out source is still detected
+  with f up to 0.5 and one in four is missed from 0.6; a tenth (BPR's ``auto_eps_u`` fraction)
+  would flag the goals half a unit off a source as new (the per-step log-likelihood of nav2d's
+  GP models drops 4 to 6 nats there).
 
 A learned entry gets its ``low`` from ``novelty_episodes`` episodes of its policy in its task
 under its model (the margin stays). The combined test (:class:`CombinedNoveltyDetector`,
@@ -175,6 +180,7 @@ from .trainers._common import derive_seed
 
 __all__ = [
     "DEFAULT_WINDOW",
+    "LIKELIHOOD_MARGIN_FRACTION",
     "ContinualAgent",
     "CombinedNoveltyDetector",
     "ContinualConfig",
@@ -203,6 +209,9 @@ log = logging.getLogger(__name__)
 
 #: k, the number of episodes whose mean return is compared with the threshold.
 DEFAULT_WINDOW = 2
+#: The likelihood test's margin as a fraction of the least gap between a source's own level and
+#: its episodes' level under the nearest other source's model: halfway (module docstring).
+LIKELIHOOD_MARGIN_FRACTION = 0.5
 
 
 # -- novelty detection ---------------------------------------------------------------------------
@@ -593,7 +602,8 @@ class PerformanceNoveltyDetector:
 
 
 def likelihood_detector(domain: str, library: PolicyLibrary, *, episodes: int = 20,
-                        seed: int = 0, quantile: float = 0.05, spread_fraction: float = 0.1,
+                        seed: int = 0, quantile: float = 0.05,
+                        margin_fraction: float = LIKELIHOOD_MARGIN_FRACTION,
                         window: int = DEFAULT_WINDOW, burn_in: int = 1
                         ) -> LikelihoodNoveltyDetector:
     """:meth:`LikelihoodNoveltyDetector.from_source_log_likelihoods` of the library's sources:
@@ -604,7 +614,7 @@ def likelihood_detector(domain: str, library: PolicyLibrary, *, episodes: int = 
     statistic = torch.stack([own["log_likelihood"][j, :, j] for j in range(n)])
     table = own["log_likelihood"].mean(1)
     detector = LikelihoodNoveltyDetector.from_source_log_likelihoods(
-        statistic, table, quantile=quantile, spread_fraction=spread_fraction, window=window,
+        statistic, table, quantile=quantile, margin_fraction=margin_fraction, window=window,
         burn_in=burn_in)
     detector.derivation.update(likelihood_episodes=int(episodes),
                                log_likelihood_table=table.tolist())
@@ -647,8 +657,8 @@ class LikelihoodNoveltyDetector:
         (-2.25, -1.0)
         >>> d = LikelihoodNoveltyDetector.from_source_log_likelihoods(
         ...     [[1.0, 1.0, 1.0], [3.0, 3.0, 3.0]], [[1.0, -39.0], [-97.0, 3.0]], window=2)
-        >>> d.low.tolist(), d.margin  # deterministic sources: a tenth of the nearest gap, 40
-        ([1.0, 3.0], 4.0)
+        >>> d.low.tolist(), d.margin  # deterministic sources: half the nearest gap, 40
+        ([1.0, 3.0], 20.0)
     """
 
     kind = "likelihood"
@@ -679,7 +689,8 @@ class LikelihoodNoveltyDetector:
 
     @classmethod
     def from_source_log_likelihoods(cls, own_log_likelihoods, table=None, *,
-                                    quantile: float = 0.05, spread_fraction: float = 0.1,
+                                    quantile: float = 0.05,
+                                    margin_fraction: float = LIKELIHOOD_MARGIN_FRACTION,
                                     window: int = DEFAULT_WINDOW, burn_in: int = 1
                                     ) -> LikelihoodNoveltyDetector:
         """The detector of the library's own data (module docstring, "The likelihood test").
@@ -693,15 +704,15 @@ class LikelihoodNoveltyDetector:
 
         Keyword Args:
             quantile: q: ``low[j]`` is the q-quantile of source j's window means.
-            spread_fraction: ``margin = spread_fraction * min_j gap_j``, ``gap_j`` how far
+            margin_fraction: ``margin = margin_fraction * min_j gap_j``, ``gap_j`` how far
                 source j's own episodes fall under the best model of another source
                 (``table[j, j] - max_{i != j} table[j, i]``).
 
         Why the nearest other source: a known task moved to its nearest known neighbour costs
-        its statistic ``gap_j``, the least drop that certainly marks another task; a target
-        that costs the settled model a tenth of the smallest such drop (BPR's ``auto_eps_u``
-        fraction of the return table's range, here of the likelihood table's nearest gap) is
-        one the library knows. The table's full range would be set by the farthest pair of
+        its statistic ``gap_j``, the least drop that marks another task; the bound lies
+        halfway down the smallest such drop (:data:`LIKELIHOOD_MARGIN_FRACTION`), so a target
+        that the settled model explains closer to its own level than to a neighbour's is one
+        the library knows. The table's full range would be set by the farthest pair of
         sources, whose models differ by 10^5 nats a step on CartPole.
         """
         own = torch.as_tensor(own_log_likelihoods, dtype=torch.float64)
@@ -713,9 +724,9 @@ class LikelihoodNoveltyDetector:
             raise ValueError("own_log_likelihoods must be finite")
         if not 0.0 < quantile < 0.5:
             raise ValueError(f"quantile must be in (0, 0.5), got {quantile}")
-        if not (math.isfinite(spread_fraction) and spread_fraction >= 0):
-            raise ValueError(f"spread_fraction must be a finite number >= 0, got "
-                             f"{spread_fraction}")
+        if not (math.isfinite(margin_fraction) and margin_fraction >= 0):
+            raise ValueError(f"margin_fraction must be a finite number >= 0, got "
+                             f"{margin_fraction}")
         gaps = None
         if table is not None:
             table = torch.as_tensor(table, dtype=torch.float64)
@@ -725,17 +736,17 @@ class LikelihoodNoveltyDetector:
             if n > 1:
                 others = table.masked_fill(torch.eye(n, dtype=torch.bool), -math.inf)
                 gaps = table.diagonal() - others.max(-1).values
-        margin = 0.0 if gaps is None else max(0.0, spread_fraction * float(gaps.min()))
+        margin = 0.0 if gaps is None else max(0.0, margin_fraction * float(gaps.min()))
         windows = cls.window_statistics(own, window)
         low = windows.quantile(quantile, dim=-1)
         derivation = {
-            "quantile": float(quantile), "spread_fraction": float(spread_fraction),
+            "quantile": float(quantile), "margin_fraction": float(margin_fraction),
             "source_episodes": int(own.shape[1]), "own_mean": own.mean(-1).tolist(),
             "own_std": own.std(-1, unbiased=False).tolist(),
             "nearest_gaps": None if gaps is None else gaps.tolist(),
             "how": (f"bound = q{quantile:g} of the means of {int(window)} consecutive own-task "
                     "episodes of each source (mean per-step log-likelihood under its own model, "
-                    f"nats per transition) - margin; margin = {spread_fraction:g} x the least "
+                    f"nats per transition) - margin; margin = {margin_fraction:g} x the least "
                     "drop of a source's own episodes under another source's best model; "
                     "source data only"),
         }
@@ -915,8 +926,7 @@ def source_detector(domain: str, library: PolicyLibrary, config: ContinualConfig
     if config.novelty in ("likelihood", "combined"):
         likelihood = likelihood_detector(
             domain, library, episodes=config.novelty_episodes, seed=seed,
-            quantile=config.novelty_quantile, spread_fraction=config.novelty_spread,
-            window=config.window, burn_in=config.burn_in)
+            quantile=config.novelty_quantile, window=config.window, burn_in=config.burn_in)
     if config.novelty == "combined":
         return CombinedNoveltyDetector(performance, likelihood)
     return performance if likelihood is None else likelihood
@@ -1209,9 +1219,8 @@ class ContinualConfig(Config):
     """The tests of the sources' own data: q, the share of the sources' own-task episodes (the
     likelihood test: windows of them) below the bound (sets z; the likelihood test's ``low``)."""
     novelty_spread: float = 0.1
-    """The tests of the sources' own data: the spread floor as a fraction of the source
-    performance table's range (BPR's ``auto_eps_u``); the likelihood test's margin as the same
-    fraction of the least drop of a source's own episodes under another source's model."""
+    """``novelty="performance"``: the spread floor as a fraction of the source performance
+    table's range (BPR's ``auto_eps_u``)."""
     novelty_episodes: int = 20
     """The tests of the sources' own data: episodes per (source task, policy) of the performance
     model, per source of the likelihood test's own-task statistic, and of a new entry's."""
