@@ -27,7 +27,7 @@ from torchrl_bpr import PolicyLibrary
 from torchrl_bpr._io import atomic_write_text
 from torchrl_bpr.harness import cli, source_identification
 from torchrl_bpr.harness.cli import arg
-from torchrl_bpr.presets import domain_help, recorded_family
+from torchrl_bpr.presets import domain_help
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,14 +53,7 @@ class Args:
                            default_text="none")
 
     def validate(self, parser) -> "Args":
-        manifest = cli.check_library(parser, self.domain, self.library)
-        domain = self.domain
-        if domain is None:
-            domain = manifest.get("domain")
-            if recorded_family(domain) is None:
-                parser.error(f"--library {self.library} records the domain {domain!r}, which "
-                             "is not a registered family name: pass --domain (a domain read "
-                             "from a file is never imported)")
+        domain, manifest = cli.check_library_domain(parser, self.domain, self.library)
         start = self.start
         if start is None:  # the first transition no model was fitted on
             config = (manifest.get("metadata") or {}).get("config", {})

@@ -16,7 +16,9 @@ target, from the prior, with the identification step), both drawn from ``results
 (``python recipes/replot.py OUT`` redraws them), ``OUT/beliefs.pt`` (every run's belief trajectory; written before ``results.json``,
 which records its sha256: read it with ``torchrl_bpr.harness.results.read_results_file``)
 and prints a table like Table 1.
-The library defaults to ``zoo/<domain>``, written by ``recipes/train_sources.py``.
+The library defaults to ``zoo/<domain>``, written by ``recipes/train_sources.py``; with
+``--library DIR``, ``--domain`` defaults to the family its manifest records (a registered name:
+a library of a ``MODULE:ATTR`` family needs its ``--domain``).
 
 The oracle's evaluation (with its runs), BPR's performance model (with BPR's runs) and each
 other method's runs are independent units, each seeded on its own: ``--workers N`` runs N at
@@ -55,11 +57,14 @@ from torchrl_bpr.harness.results import (
 from torchrl_bpr.presets import domain_help, get_family
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class Args:
     """The flags, with the paper's protocol as defaults (Sections V-A, V-B and the appendix)."""
 
-    domain: str = arg(help=domain_help(), type=cli.domain)
+    domain: str | None = arg(None, domain_help() + "; needed without --library, or for a "
+                             "library trained on a MODULE:ATTR family, whose recorded domain is "
+                             "never imported", type=cli.domain,
+                             default_text="the --library's, when it is a registered name")
     out: Path = arg(help="output directory", type=cli.results_dir)
     library: Path | None = arg(None, "library directory", type=Path, default_text="zoo/DOMAIN")
     targets: str | None = arg(None, "target tasks: a JSON file or inline JSON, a list of task "
@@ -112,21 +117,22 @@ class Args:
 
     def validate(self, parser) -> "Args":
         cli.check_executor(parser, self.workers, self.ray)
-        manifest = cli.check_library(parser, self.domain, self.library)
+        domain, manifest = cli.check_library_domain(parser, self.domain, self.library)
         if self.observation_model == "paper":
-            paper = get_family(self.domain).paper_model
+            paper = get_family(domain).paper_model
             if paper is None:
-                parser.error(f"--observation-model paper: {self.domain} has no paper_model")
+                parser.error(f"--observation-model paper: {domain} has no paper_model")
             if paper.samples is not None:
                 cli.check_stored_transitions(
                     parser, manifest, "--observation-model paper",
                     paper.samples, "the paper's model", "retrain the library with more --samples")
-        targets = cli.check_targets(parser, self.domain, self.targets)
+        targets = cli.check_targets(parser, domain, self.targets)
         belief_target = self.belief_target
         if belief_target is None:
             belief_target = min(self.BELIEF_PLOT_TARGET, len(targets) - 1)
         cli.check_indices(parser, "--belief-target", belief_target, len(targets), "targets")
-        return dataclasses.replace(self, library=self.library or Path("zoo") / self.domain,
+        return dataclasses.replace(self, domain=domain,
+                                   library=self.library or Path("zoo") / domain,
                                    belief_target=belief_target)
 
 

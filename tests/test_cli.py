@@ -268,3 +268,26 @@ def test_model_check_default_count_needs_a_transition_past_start(recipes, files,
     with pytest.raises(SystemExit) as exit_info:
         recipes["model_check"].parse_args(["--library", str(files / "lib"), "--start", "60"])
     assert exit_info.value.code == 2 and "--start 60" in capsys.readouterr().err
+
+
+def test_reuse_takes_its_domain_from_the_librarys_manifest(recipes, files, capsys, tmp_path):
+    reuse = recipes["reuse"]
+    out = str(tmp_path / "out")
+    args = reuse.parse_args(["--library", str(files / "lib"), "--out", out, "--quiet"])
+    assert args.domain == "nav2d" and args.library == files / "lib"
+    # without a library there is nothing to read the domain from (zoo/DOMAIN needs it)
+    with pytest.raises(SystemExit) as exit_info:
+        reuse.parse_args(["--out", out])
+    assert exit_info.value.code == 2 and "--domain is required" in capsys.readouterr().err
+    # a manifest that records no domain names the flag to pass
+    unnamed = tmp_path / "unnamed"
+    toy_library(samples=20).save(unnamed)
+    manifest = json.loads((unnamed / "manifest.json").read_text())
+    manifest.pop("domain")
+    (unnamed / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(SystemExit) as exit_info:
+        reuse.parse_args(["--library", str(unnamed), "--out", out])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "records no domain: pass --domain" in err
+    assert reuse.parse_args(["--domain", "nav2d", "--library", str(unnamed),
+                             "--out", out]).domain == "nav2d"

@@ -70,6 +70,10 @@ def test_a_recorded_domain_is_never_imported(planted):
     with pytest.raises(SystemExit) as exit_info:
         model_check.parse_args(["--library", str(root / "lib"), "--start", "0"])
     assert exit_info.value.code == 2
+    # and so does reuse
+    with pytest.raises(SystemExit) as exit_info:
+        load_recipe("reuse").parse_args(["--library", str(root / "lib"), "--out", "out"])
+    assert exit_info.value.code == 2
     assert not marker.exists() and not any(m.startswith(PAYLOAD) for m in sys.modules)
     # the user's own --domain runs the user's module, as a plugin would
     assert cli.domain(spec) == spec and marker.exists()

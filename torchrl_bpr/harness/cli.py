@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence, TypeVar
 
 from .. import envs
-from ..presets import domain_help, get_family
+from ..presets import domain_help, get_family, recorded_family
 from .results import load_targets, read_manifest
 
 __all__ = [
@@ -63,6 +63,7 @@ __all__ = [
     "check_executor",
     "check_indices",
     "check_library",
+    "check_library_domain",
     "check_new_library_dir",
     "check_stored_transitions",
     "check_targets",
@@ -413,6 +414,32 @@ def check_library(parser: argparse.ArgumentParser, domain: str | None,
         return read_manifest(domain, path)
     except (FileNotFoundError, ValueError) as err:
         parser.error(f"{flag}: {err}")
+
+
+def check_library_domain(parser: argparse.ArgumentParser, domain: str | None,
+                         path: str | os.PathLike | None,
+                         flag: str = "--library") -> tuple[str, dict]:
+    """The task family and the manifest of a recipe's ``--domain`` and ``--library``.
+
+    Without ``domain`` (``--domain`` left out), the family is the one the manifest of the
+    library at ``path`` records, when that is a registered family name
+    (:func:`~torchrl_bpr.presets.recorded_family`): a domain read from a file is never imported,
+    so a library of a ``MODULE:ATTR`` family needs its ``--domain``, and so does a recipe given
+    neither flag (the library's default, ``zoo/DOMAIN``, needs the domain).
+    """
+    if domain is not None:
+        return domain, check_library(parser, domain, path, flag)
+    if path is None:
+        parser.error(f"--domain is required without {flag} (a library whose manifest records a "
+                     "registered family name gives its domain)")
+    manifest = check_library(parser, None, path, flag)
+    recorded = manifest.get("domain")
+    if recorded_family(recorded) is None:
+        what = ("records no domain" if recorded is None
+                else f"records the domain {recorded!r}, which is not a registered family name")
+        parser.error(f"{flag} {path} {what}: pass --domain (a domain read from a file is never "
+                     "imported)")
+    return recorded, manifest
 
 
 def check_new_library_dir(parser: argparse.ArgumentParser, domain: str, path: Path,
