@@ -69,14 +69,16 @@ def test_tutorial_runs(path):
     _no_warnings(caught)
 
 
-def test_readme_snippet_runs_without_warnings(monkeypatch, tmp_path):
-    """The README's first code block (reuse on nav2d in a torchrl Collector) runs quietly, from
-    any working directory (the built-in library comes from torchrl_bpr.zoo)."""
-    code = README.read_text().split("```python\n", 1)[1].split("```", 1)[0]
+@pytest.mark.parametrize("page", [README, DOCS / "concepts.md"], ids=lambda p: p.name)
+def test_first_snippet_runs_without_warnings(monkeypatch, tmp_path, page):
+    """The first code block of the README and of the concepts page (reuse on nav2d in a torchrl
+    Collector) runs quietly (torchrl's FutureWarnings included), from any working directory (the
+    built-in library comes from torchrl_bpr.zoo)."""
+    code = page.read_text().split("```python\n", 1)[1].split("```", 1)[0]
     monkeypatch.chdir(tmp_path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        exec(compile(code, str(README), "exec"), {"__name__": "readme"})
+        exec(compile(code, str(page), "exec"), {"__name__": "snippet"})
     _no_warnings(caught)
 
 
