@@ -1,12 +1,25 @@
 from __future__ import annotations
 
 import functools
+import warnings
 
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
-from torchrl.envs import GymEnv, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import (
+    Compose,
+    DoubleToFloat,
+    GymEnv,
+    InitTracker,
+    ObservationNorm,
+    ParallelEnv,
+    RewardScaling,
+    RewardSum,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
+)
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_bpr import (
@@ -16,6 +29,7 @@ from torchrl_bpr import (
     MLPTransitionLikelihood,
     TransitionLikelihood,
     TransitionSignal,
+    TransformOrderWarning,
 )
 from torchrl_bpr.synthetic import LinearGaussianEnv, linear_gaussian_transitions
 
@@ -378,3 +392,109 @@ def test_no_evidence_keeps_the_belief_and_huge_finite_inputs_are_scored():
     td["observation"] = torch.full((3,), 3e38)
     td["action"] = torch.zeros(1)
     assert torch.isfinite(env.step(td)["next", "belief"]).all()
+
+
+def _norm(**kwargs):
+    return ObservationNorm(loc=torch.tensor([0.5, -0.5, 0.0]), scale=torch.tensor(2.0),
+                           in_keys=["observation"], **kwargs)
+
+
+@pytest.mark.parametrize("make, order, key", [
+    (lambda: RewardScaling(loc=0.0, scale=2.0), "before", "reward"),
+    (_norm, "before", "observation"),
+    # the observation at t is read from the root tensordict, after every transform
+    (_norm, "after", "observation"),
+], ids=["reward-scaling-before", "observation-norm-before", "observation-norm-after"])
+def test_a_transform_that_changes_what_the_belief_scores_warns_once(make, order, key,
+                                                                   monkeypatch):
+    belief = BeliefTransform(ConstantLikelihood([0.0, -1.0]))
+    checks = []
+    check = belief._check_order
+    monkeypatch.setattr(belief, "_check_order", lambda: checks.append(1) or check())
+    chain = [make(), belief] if order == "before" else [belief, make()]
+    env = TransformedEnv(GymEnv("Pendulum-v1"), Compose(*chain))
+    name = type(chain[0 if order == "before" else 1]).__name__
+    with pytest.warns(TransformOrderWarning,
+                      match=f"{name} {order} it in the env's transforms changes '{key}'.*"
+                            "Put the BeliefTransform first") as record:
+        env.rollout(2)
+    assert len(record) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TransformOrderWarning)
+        before = len(checks)
+        env.append_transform(StepCounter())  # the specs are rebuilt: the chain checked again
+        env.rollout(2)
+        assert len(checks) > before
+
+
+def test_a_transform_inserted_before_the_belief_later_warns():
+    env = TransformedEnv(GymEnv("Pendulum-v1"), BeliefTransform(ConstantLikelihood([0.0, -1.0])))
+    env.rollout(2)
+    env.insert_transform(0, RewardScaling(loc=1.0, scale=1.0))
+    with pytest.warns(TransformOrderWarning, match="RewardScaling before it.*'reward'"):
+        env.rollout(2)
+    # an inner TransformedEnv kept as the base env is before the belief too
+    inner = TransformedEnv(GymEnv("Pendulum-v1"), RewardScaling(loc=1.0, scale=1.0))
+    with pytest.warns(TransformOrderWarning, match="RewardScaling before it.*'reward'"):
+        TransformedEnv(inner, BeliefTransform(ConstantLikelihood([0.0, -1.0])),
+                       auto_unwrap=False).rollout(2)
+
+
+@pytest.mark.parametrize("chain", [
+    lambda b: [StepCounter(), RewardSum(), InitTracker(), b],  # keys of their own
+    lambda b: [DoubleToFloat(), b],  # a cast keeps the values
+    lambda b: [b, RewardScaling(loc=0.0, scale=2.0)],  # the reward is read before it
+    lambda b: [_norm(out_keys=["observation_norm"]), b, _norm(out_keys=["obs_after"])],
+], ids=["counters-before", "cast-before", "reward-scaling-after", "norm-to-own-key"])
+def test_transforms_that_leave_the_scored_keys_alone_do_not_warn(chain):
+    belief = BeliefTransform(ConstantLikelihood([0.0, -1.0]))
+    env = TransformedEnv(GymEnv("Pendulum-v1"), Compose(*chain(belief)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TransformOrderWarning)
+        td = env.rollout(3)
+    assert td["next", "belief"].shape == (3, 2)
+
+
+def test_a_reward_transform_does_not_warn_when_the_signal_ignores_the_reward():
+    belief = BeliefTransform(synthetic_likelihood("gp"))  # scores the next observation only
+    env = TransformedEnv(LinearGaussianEnv(MATRICES[0]),
+                         Compose(RewardScaling(loc=0.0, scale=2.0), belief))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TransformOrderWarning)
+        env.rollout(2, random_actor())
+
+
+def test_where_a_transform_sits_decides_what_the_belief_scores():
+    """What the warning rests on, on the built-in nav2d library (a GP of the reward given the
+    observation and action): a reward scaled before the belief changes it, after it does not;
+    an observation normalised after it changes it too (the observation at t is read after
+    every transform)."""
+    from torchrl.envs.utils import step_mdp
+
+    import torchrl_bpr as bpr
+
+    library = bpr.zoo.load("nav2d")
+
+    def beliefs(before=(), after=()):
+        belief = BeliefTransform(library.likelihood())
+        env = TransformedEnv(bpr.envs.make("nav2d", goal=(10.5, 10.0), seed=0),
+                             Compose(*before, belief, *after))
+        actions = torch.rand(8, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+        td, out = env.reset(), []
+        for action in actions:
+            td["action"] = action
+            td = env.step(td)
+            out.append(td["next", "belief"])
+            td = step_mdp(td)
+        return torch.stack(out)
+
+    def norm():
+        return ObservationNorm(loc=torch.tensor([1.0, -2.0]), scale=torch.tensor(0.5),
+                               in_keys=["observation"])
+
+    plain = beliefs()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TransformOrderWarning)
+        assert (beliefs(before=[RewardScaling(0.0, 2.0)]) - plain).abs().max() > 0.1
+        assert (beliefs(after=[norm()]) - plain).abs().max() > 1e-4
+    assert torch.equal(beliefs(after=[RewardScaling(0.0, 2.0)]), plain)

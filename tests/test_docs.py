@@ -82,6 +82,20 @@ def test_first_snippet_runs_without_warnings(monkeypatch, tmp_path, page):
     _no_warnings(caught)
 
 
+def test_concepts_snippets_run_without_warnings(monkeypatch, tmp_path):
+    """Every code block of the concepts page runs, and quietly (a block that shows a warning
+    records it itself)."""
+    page = DOCS / "concepts.md"
+    blocks = re.findall(r"```python\n(.*?)```", page.read_text(), re.S)
+    assert len(blocks) > 1
+    monkeypatch.chdir(tmp_path)
+    for code in blocks:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            exec(compile(code, str(page), "exec"), {"__name__": "snippet"})
+        _no_warnings(caught)
+
+
 def test_there_is_a_tutorial():
     assert TUTORIALS
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import importlib
 
-from .belief import BeliefTransform, bayes_update
+from .belief import BeliefTransform, TransformOrderWarning, bayes_update
 from .library import PolicyLibrary, SourceTask
 from .likelihoods import (
     GPConfig,
@@ -44,6 +44,7 @@ __all__ = [
     "TaskFamily",
     "TransitionLikelihood",
     "TransitionSignal",
+    "TransformOrderWarning",
     "bayes_update",
     "make_policy",
     "register_domain",

@@ -7,9 +7,9 @@ import warnings
 from typing import Literal
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.data import Bounded, Composite, OneHot, Unbounded
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import Compose, DTypeCastTransform, Transform, TransformedEnv
 from torchrl.envs.transforms.utils import _get_reset
 
 from .likelihoods.base import TransitionLikelihood
@@ -80,6 +80,12 @@ def bayes_update(
     return posterior
 
 
+class TransformOrderWarning(UserWarning):
+    """A transform of the env's chain changes a key that the belief's likelihood reads, so the
+    belief scores other numbers than its models were fitted on (see
+    :class:`BeliefTransform`, "the order of the transforms")."""
+
+
 class BeliefTransform(Transform):
     """Keeps the belief over n source tasks for every env of a batch.
 
@@ -132,9 +138,16 @@ class BeliefTransform(Transform):
     probability 0, a warning is raised (once) when, for :data:`EXCLUSION_PATIENCE` steps in a
     row, tasks with probability 0 explain the transitions better than every task left.
 
-    The transform reads the observation at t from the root tensordict, after all transforms,
-    and the next observation from the base env's output, after the inner transforms only: keep
-    it the outermost transform that changes observations (or give the likelihood raw keys).
+    The order of the transforms: the transform reads the observation at t from the root
+    tensordict, after every transform of the env's chain, and the reward and next observation
+    from the base env's output after the transforms before it only. A transform that writes one
+    of those keys where the belief sees it (an ``ObservationNorm`` on ``"observation"``
+    anywhere, a ``RewardScaling`` before the belief) changes what is scored, and a
+    :class:`TransformOrderWarning` naming it and the key is raised once when the env's specs
+    are built; dtype casts (``DoubleToFloat``) and transforms that write keys of their own
+    (``StepCounter``, ``RewardSum``, an ``ObservationNorm`` with ``out_keys`` of its own) do
+    not. Put the belief first, write transformed values to keys of their own, or fit the models
+    on transitions of the transformed env.
 
     Examples:
         >>> import torch
@@ -225,6 +238,7 @@ class BeliefTransform(Transform):
         self.register_buffer("_exclusion_streak", torch.empty(0, dtype=torch.int64),
                              persistent=False)
         self._warned_exclusion = False
+        self._warned_order: set[tuple[str, NestedKey]] = set()
 
     def forget(self) -> None:
         """Drop the carried belief (``carry_over=True``): the next reset sets the prior."""
@@ -255,6 +269,7 @@ class BeliefTransform(Transform):
         return specs
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        self._check_order()
         sig, lik = self.likelihood.signal, self.likelihood
         for key, name in ((lik.observation_key, "observation"),):
             spec = observation_spec.get(key, None)
@@ -278,6 +293,46 @@ class BeliefTransform(Transform):
             shape=(*shape, self.num_tasks), dtype=self.prior.dtype, device=device
         )
         return observation_spec
+
+    def _check_order(self) -> None:
+        """Warn (:class:`TransformOrderWarning`, once per transform class and key) about the
+        transforms of the env's chain that change a key the likelihood reads where the belief
+        sees it: the observation after any transform, the reward and next observation after
+        those before the belief. Runs whenever the env builds its specs, so a transform
+        inserted or appended later is seen too."""
+        try:
+            env = self.container
+        except AttributeError:  # not attached to an env
+            return
+        chain = _chain(env) if env is not None else []
+        if not any(t is self for t in chain):
+            return
+        lik = self.likelihood
+        observation = unravel_key(lik.observation_key)
+        read_before = {observation}
+        if lik.signal.uses_reward:
+            read_before.add(unravel_key(_strip_next(lik.reward_key)))
+        if lik.signal.uses_next_observation:
+            read_before.add(unravel_key(_strip_next(lik.next_observation_key)))
+        position = next(i for i, t in enumerate(chain) if t is self)
+        for i, t in enumerate(chain):
+            if i == position or isinstance(t, DTypeCastTransform):
+                continue  # a cast keeps the values (to the precision the models work in)
+            where = "before" if i < position else "after"
+            for key in sorted(_written_keys(t) & (read_before if i < position else {observation}),
+                              key=str):
+                if (type(t).__name__, key) in self._warned_order:
+                    continue
+                self._warned_order.add((type(t).__name__, key))
+                read = ("reads the observation at t after every transform of the chain"
+                        if key == observation else f"reads {key!r} after the transforms before it")
+                warnings.warn(
+                    f"BeliefTransform: {type(t).__name__} {where} it in the env's transforms "
+                    f"changes {key!r}, which the likelihood reads (the belief {read}): the belief "
+                    "then scores other numbers than its models were fitted on. Put the "
+                    "BeliefTransform first, let the transform write a key of its own "
+                    "(out_keys=...), or fit the models on transitions of the transformed env",
+                    TransformOrderWarning, stacklevel=2)
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         sig, key = self.likelihood.signal, self.likelihood.action_key
@@ -697,6 +752,33 @@ class BeliefTransform(Transform):
                 value = value.transpose(time_dim, -2)
             tensordict.set(key, value)
         return tensordict
+
+
+def _chain(env) -> list[Transform]:
+    """Every transform of a ``TransformedEnv``'s chain, innermost first: a base env that is a
+    ``TransformedEnv`` itself (``auto_unwrap=False``) contributes its own, nested ``Compose``
+    their members."""
+
+    def flat(transform) -> list[Transform]:
+        if isinstance(transform, Compose):
+            return [t for member in transform.transforms for t in flat(member)]
+        return [transform]
+
+    chain: list[Transform] = []
+    while isinstance(env, TransformedEnv):
+        chain = flat(env.transform) + chain
+        env = env.base_env
+    return chain
+
+
+def _written_keys(transform: Transform) -> set[NestedKey]:
+    """The keys ``transform`` writes on the way out (its ``out_keys``); none when torchrl
+    cannot tell them without the env's specs."""
+    try:
+        keys = transform.out_keys or []
+    except (AttributeError, KeyError, RuntimeError):
+        return set()
+    return {unravel_key(k) for k in keys}
 
 
 def _unbatched(bound: torch.Tensor, dim: int) -> torch.Tensor:
