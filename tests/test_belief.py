@@ -27,9 +27,9 @@ from torchrl_bpr import (
     BPRActorSelector,
     GPTransitionLikelihood,
     MLPTransitionLikelihood,
+    TransformOrderWarning,
     TransitionLikelihood,
     TransitionSignal,
-    TransformOrderWarning,
 )
 from torchrl_bpr.synthetic import LinearGaussianEnv, linear_gaussian_transitions
 
