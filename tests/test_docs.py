@@ -5,8 +5,12 @@ from __future__ import annotations
 import doctest
 import importlib
 import importlib.util
+import os
 import re
 import runpy
+import signal
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -67,6 +71,28 @@ def test_tutorial_runs(path):
         warnings.simplefilter("always")
         runpy.run_path(str(path), run_name="__main__")
     _no_warnings(caught)
+
+
+@pytest.mark.slow
+def test_collector_tutorial_exits_as_a_script(tmp_path):
+    """The collector tutorial, run as a script, ends: its MultiSyncCollector is shut down so
+    that torchrl's weight-synchronisation objects do not block the interpreter's exit."""
+    path = DOCS / "tutorials" / "reuse_in_a_collector.py"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(README.parent), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    proc = subprocess.Popen([sys.executable, str(path)], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)  # its workers too are ended on a hang
+    try:
+        out, _ = proc.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
+        pytest.fail(f"{path.name} did not exit within 300 s; its output:\n{out[-3000:]}")
+    assert proc.returncode == 0, out[-3000:]
+    # the MultiSyncCollector's part ran: each target's own source policy acted
+    assert "target (10.5, 10.0): policy 0 acted in" in out
+    assert "target (-7.0, -7.5): policy 2 acted in" in out
 
 
 @pytest.mark.parametrize("page", [README, DOCS / "concepts.md"], ids=lambda p: p.name)

@@ -5,9 +5,11 @@ Reuse in a collector, with parallel envs and a logger
 **What you will learn**: how to run the committed 2-D Navigation library (``zoo/nav2d``) on
 target tasks with the plain torchrl machinery: a :class:`~torchrl.collectors.Collector`, a
 :class:`~torchrl.envs.ParallelEnv` whose workers are different target tasks, each with its own
-:class:`~torchrl_bpr.BeliefTransform`, and a torchrl logger
+:class:`~torchrl_bpr.BeliefTransform`, a torchrl logger
 (:class:`~torchrl.record.loggers.CSVLogger`) that records the belief's entropy and the chosen
-policy per step, read back afterwards to see when the belief settles.
+policy per step, read back afterwards to see when the belief settles, and a
+:class:`~torchrl.collectors.MultiSyncCollector` with one collector process per target, shut
+down so that the script exits.
 
 **Prerequisites**: the synthetic tutorial (``synthetic_reuse.py``). Runs in a few seconds on a
 CPU; the test suite executes this file (``tests/test_docs.py``).
@@ -19,9 +21,11 @@ import tempfile
 from pathlib import Path
 
 import torch
-from torchrl.collectors import Collector
+import torch.multiprocessing as mp
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import ParallelEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 import torchrl_bpr as bpr
 
@@ -157,3 +161,36 @@ for i, (goal, right) in enumerate(zip(goals, [0, 2])):
     print(f"  settled on source task {right} ({library.names[right]}) after {steps} steps "
           "in its episodes")
     assert steps and max(steps) <= 5
+
+######################################################################
+# One collector process per target: MultiSyncCollector
+# ----------------------------------------------------
+# A :class:`~torchrl.collectors.MultiSyncCollector` runs a collector in each of its worker
+# processes, each with its own env (here a target task with its own belief, as above) and its
+# own copy of the selector, and hands back their batches together, ``[2, T]``, one row per
+# worker. It takes no start method: it starts its workers with torch.multiprocessing's
+# (``spawn`` unless one is set), so, for the reason given for the ``ParallelEnv`` above, we set
+# ``fork`` for it and put the previous one back afterwards. The selector's weights never change
+# here; ``SharedMemWeightSyncScheme(atomic=True)``, the default from torchrl 0.16 on, gives each
+# worker a copy of its own (torchrl 0.15 warns unless told which).
+#
+# End it with ``collector.shutdown()`` and then ``del collector``. torchrl 0.15's collector
+# otherwise leaves its weight-synchronisation objects to the interpreter's exit, where their
+# ``__del__`` waits on a queue: the script prints everything and then hangs (with any policy, a
+# plain ``nn.Linear`` on Pendulum too). ``tests/test_docs.py`` runs this file as a script and
+# checks that it exits.
+
+previous_start_method = mp.get_start_method(allow_none=True)
+mp.set_start_method("fork", force=True)
+collector = MultiSyncCollector(
+    [functools.partial(target_env, goal, seed) for seed, goal in enumerate(goals)], actor,
+    frames_per_batch=40, total_frames=80, auto_register_policy_transforms=False,
+    weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+chosen = torch.cat([batch["policy_index"] for batch in collector], -1)  # [2, 40]
+collector.shutdown()
+del collector
+mp.set_start_method(previous_start_method, force=True)
+for goal, right, row in zip(goals, [0, 2], chosen):
+    print(f"target {goal}: policy {right} acted in {(row == right).float().mean():.0%} of the "
+          "steps")
+    assert (row == right).float().mean() > 0.8
