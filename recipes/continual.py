@@ -29,7 +29,8 @@ The comparison, as Table 5 (the *final* received return, episode K):
 
 Writes ``OUT/results.json`` (``docs/results_format.md``: the common keys plus
 ``per_target``, ``runs``, ``events``), ``OUT/returns.png`` (return per episode per target, the
-learning phases marked; ``python recipes/replot.py OUT`` redraws it from ``results.json``), ``OUT/logs/trial-<r>/`` (torchrl CSV logs and ``events.jsonl``),
+learning phases marked; ``python recipes/replot.py OUT`` redraws it from ``results.json``), ``OUT/logs/trial-<r>/`` (torchrl CSV logs, or with ``--logger tensorboard`` / ``wandb``
+that logger's, and ``events.jsonl``),
 ``OUT/libraries/trial-<r>/`` (each grown library), ``OUT/trials/`` (each finished trial, written
 as it ends, and the settings they were made with) and trainer checkpoints under ``--work``
 (default ``OUT/work``), from which an interrupted run resumes its training. Runs accumulate: a
@@ -159,6 +160,8 @@ class Args:
     ray: str | None = cli.ray_flag()
     no_plots: bool = arg(False, "write no figures")
     quiet: bool = arg(False, "print nothing but warnings")
+    logger: str = cli.logger_flag("the agent (OUT/logs/trial-<r>) and of each new policy's "
+                                  "training (under --work)")
 
     #: --smoke's training budget (SourceTraining fields) and protocol.
     SMOKE: ClassVar[dict] = dict(frames=600, num_cells=[16], samples=60, model_samples=60,
@@ -173,6 +176,7 @@ class Args:
 
     def validate(self, parser) -> "Args":
         cli.check_executor(parser, self.workers, self.ray)
+        cli.check_logger(parser, self.logger)
         if self.window > self.episodes and self.max_learning_phases > 0:
             parser.error(f"--window {self.window}: no decision before k episodes, and a target "
                          f"gets only --episodes {self.episodes}, so no learning phase could "
@@ -217,7 +221,8 @@ def main(argv=None) -> dict:
     targets, target_set = family_targets(args.domain, args.targets)
     training = continual.training_settings(args.domain, smoke=Args.SMOKE if args.smoke else None,
                                            **{k: getattr(args, k) for k in Args.TRAINING})
-    learner = source_learner(args.domain, training, args.threads)
+    learner = dataclasses.replace(source_learner(args.domain, training, args.threads),
+                                  logger=cli.logger_type(args.logger))
     say(f"library {args.library}: {library.names}; {len(targets)} targets; new policies: "
         f"{training.algo} {learner.config.total_frames}-{learner.max_frames} frames")
     cli.warn_frame_extension(learner.config.total_frames, learner.max_frames,
@@ -267,7 +272,8 @@ def main(argv=None) -> dict:
                                   trials=args.trials, out=args.out, work=args.work,
                                   scratch=not args.no_scratch,
                                   progress=None if args.quiet else print, detector=detector,
-                                  executor=executor, store=store)
+                                  executor=executor, store=store,
+                                  logger=cli.logger_type(args.logger))
 
     # 5. results.json (with every setting the run depended on) and the plot
     results = continual.continual_results(

@@ -29,7 +29,8 @@ override them):
 
 Writes ``OUT/`` (the library, which records ``--domain`` as given), ``OUT/results.json``
 (each source policy's evaluation; ``docs/results_format.md``) and the trainer checkpoints and
-CSV logs under ``--work`` (default ``OUT/../.work-<family name>``).
+logs under ``--work`` (default ``OUT/../.work-<family name>``; torchrl's CSVLogger, or with
+``--logger tensorboard`` / ``wandb`` that logger).
 
 The source policies of step 1 train independently, each from its own seed: ``--workers N``
 trains N at once in processes of this machine, ``--ray`` as tasks of a local Ray and
@@ -99,6 +100,7 @@ class Args:
     workers: int = cli.workers_flag("source policies trained")
     ray: str | None = cli.ray_flag()
     no_progress: bool = arg(False, "no progress bars")
+    logger: str = cli.logger_flag("each source policy's training (under --work)")
 
     #: The flags that override the family's SourceTraining.
     TRAINING: ClassVar[tuple[str, ...]] = ("frames", "max_frames", "samples", "model_samples",
@@ -106,6 +108,7 @@ class Args:
 
     def validate(self, parser) -> "Args":
         cli.check_executor(parser, self.workers, self.ray)
+        cli.check_logger(parser, self.logger)
         cli.check_indices(parser, "--tasks", self.tasks,
                           len(envs.get_domain(self.domain).sources),
                           f"{self.domain} source tasks")
@@ -171,7 +174,7 @@ def run(args: Args, argv=None) -> dict:
     executor = cli.make_executor(args.workers, args.threads, args.ray)
     trained = sources.train_sources(args.domain, training, todo, seed=args.seed, work=work,
                                     threads=args.threads, progress=not args.no_progress,
-                                    executor=executor)
+                                    executor=executor, logger=cli.logger_type(args.logger))
 
     # 4. each new task's samples under every policy of the library, its model, its held-out
     # evaluation; the library and results.json are saved after every task

@@ -1,5 +1,8 @@
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import pytest
 import torch
 from torchrl.envs.transforms import _base as _transforms_base
@@ -35,3 +38,25 @@ def _threads_unchanged(request):
     torch.set_num_threads(threads)
     if request.node.get_closest_marker("torchrl_batched_env") is None:
         assert after == threads, f"the test changed torch's thread count from {threads} to {after}"
+
+
+@pytest.fixture
+def stand_in_logger(monkeypatch):
+    """The recipes' ``--logger tensorboard`` runs as if its package were installed, torchrl's
+    TensorboardLogger replaced by a CSVLogger named ``fake-tensorboard`` (what the trainers
+    would log to it); the fixture is the list of ``(type, log folder)`` of each logger made."""
+    from torchrl.record.loggers import CSVLogger
+
+    import torchrl_bpr.trainers._common as common
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda package, *a: (
+        find_spec("json") if package == "tensorboard" else find_spec(package, *a)))
+    made = []
+
+    def get_logger(logger_type, logger_name, experiment_name):
+        made.append((logger_type, Path(logger_name)))
+        return CSVLogger(exp_name=f"fake-{logger_type}", log_dir=logger_name, video_format="pt")
+
+    monkeypatch.setattr(common, "get_logger", get_logger)
+    return made

@@ -291,3 +291,24 @@ def test_reuse_takes_its_domain_from_the_librarys_manifest(recipes, files, capsy
     assert exit_info.value.code == 2 and "records no domain: pass --domain" in err
     assert reuse.parse_args(["--domain", "nav2d", "--library", str(unnamed),
                              "--out", out]).domain == "nav2d"
+
+
+@pytest.mark.parametrize("name", ["train_sources", "continual"])
+def test_logger_flag_names_the_package_it_needs(recipes, files, capsys, monkeypatch, name):
+    recipe = recipes[name]
+    argv = base_argv(name, files)
+    assert recipe.parse_args(argv).logger == "csv"  # the trainers' CSVLogger, as before
+    assert cli.logger_type("csv") is None
+    find_spec = importlib.util.find_spec
+    installed = {"tensorboard": True, "wandb": False}
+    monkeypatch.setattr(importlib.util, "find_spec", lambda package, *a: (
+        (find_spec("json") if installed[package] else None) if package in installed
+        else find_spec(package, *a)))
+    assert recipe.parse_args([*argv, "--logger", "tensorboard"]).logger == "tensorboard"
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.parse_args([*argv, "--logger", "wandb"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2
+    assert "--logger wandb needs the wandb package" in err and "pip install wandb" in err
+    with pytest.raises(SystemExit):
+        recipe.parse_args([*argv, "--logger", "mlflow"])  # not one of the choices

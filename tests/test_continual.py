@@ -712,3 +712,48 @@ def test_recipe_runs_accumulate_trial_by_trial(library_dir, tmp_path):
     with pytest.raises(ValueError, match=r"holds trials of other settings \(settings\.episodes"):
         recipe.main([*(("4" if a == "3" else a) for a in common), "--trials", "2",
                      "--out", str(out)])
+
+
+def test_the_learners_logger_leaves_the_trial_settings_alone(library_dir, monkeypatch):
+    """TrainerLearner.logger reaches the trainer, and the trials' settings (what a rerun
+    compares) do not depend on it: a logger changes no result."""
+    from torchrl_bpr.harness.continual import trial_settings
+
+    calls = []
+    monkeypatch.setattr(continual, "train_until_solved",
+                        lambda *a, **k: calls.append(k["logger"]) or (_ for _ in ()).throw(
+                            RuntimeError("stop")))
+    cfg = TD3Config(total_frames=200, frames_per_batch=100)
+    learner = TrainerLearner(cfg, logger="wandb")
+    with pytest.raises(RuntimeError, match="stop"):
+        learner(None, seed=0, out_dir="unused")
+    assert calls == ["wandb"]
+    settings = ContinualConfig(episodes=3)
+    with_logger, plain = (trial_settings("nav2d", library_dir, [[0, 10]], lrn, settings,
+                                         scratch=False, detector=None)
+                          for lrn in (learner, dataclasses.replace(learner, logger=None)))
+    assert with_logger == plain and learner.logger == "wandb"
+
+
+@pytest.mark.slow
+def test_recipe_logs_the_agent_and_its_learner_to_the_logger_flag(library_dir, tmp_path,
+                                                                  stand_in_logger):
+    made = stand_in_logger
+    targets = tmp_path / "targets.json"
+    targets.write_text(json.dumps([[0, 10]]))
+    out = tmp_path / "out"
+    argv = ["--domain", "nav2d", "--library", str(library_dir), "--targets", str(targets),
+            "--out", str(out), "--trials", "1", "--episodes", "3", "--smoke", "--frames", "400",
+            "--admit-worse", "--novelty", "threshold", "--no-scratch", "--no-plots", "--quiet"]
+    first = load_recipe("continual").main([*argv, "--logger", "tensorboard"])
+    assert first["runs"][0]["learned"]
+    agent_log = out / "logs" / "trial-0"
+    assert ("tensorboard", agent_log) in made
+    assert len((agent_log / "fake-tensorboard" / "scalars" / "continual" / "return.csv")
+               .read_text().splitlines()) == 3
+    assert not (agent_log / "continual").exists()  # not the default CSV logger
+    trainer_logs = [p for kind, p in made if p != agent_log]
+    assert len(trainer_logs) == 1 and list((trainer_logs[0] / "fake-tensorboard").rglob("*.csv"))
+    # the finished trial is the same with another logger: a rerun loads it
+    again = load_recipe("continual").main(argv)
+    assert again["runs"][0]["returns"] == first["runs"][0]["returns"]

@@ -181,3 +181,17 @@ def test_sources_trained_in_worker_processes_make_the_in_process_library(tmp_pat
         assert torch.equal(x.model["train_x"], y.model["train_x"])
     assert json.loads((there / "results.json").read_text())["cross_task_returns"] == \
         json.loads((here / "results.json").read_text())["cross_task_returns"]
+
+
+@pytest.mark.slow
+def test_the_logger_flag_reaches_each_source_policys_trainer(tmp_path, stand_in_logger):
+    made = stand_in_logger
+    out, work = tmp_path / "zoo" / "nav2d", tmp_path / "work"
+    load_recipe().main(["--domain", "nav2d", "--out", str(out), "--work", str(work),
+                        "--frames", "400", "--max-frames", "400", "--samples", "120",
+                        "--model-samples", "60", "--num-cells", "16", "--eval-episodes", "1",
+                        "--observation-model", "family", "--tasks", "0", "--no-progress",
+                        "--logger", "tensorboard"])
+    assert made == [("tensorboard", work / "nav2d-0")]  # one logger for the run
+    scalars = list((work / "nav2d-0" / "fake-tensorboard" / "scalars").rglob("*.csv"))
+    assert scalars and not (work / "nav2d-0" / "logs").exists()  # not the default CSV logger

@@ -327,7 +327,7 @@ def test_train_until_solved_keeps_the_best_policy(tmp_path, monkeypatch):
 
     goals = {200: (1.0, 1.0), 400: (-1.0, -1.0), 600: (0.5, 0.5)}
 
-    def scripted(make_env, config, out_dir=None, progress=False):
+    def scripted(make_env, config, out_dir=None, progress=False, logger=None):
         frames = config.total_frames
         return TrainResult(goal_policy(goals[frames]), goal_policy_config(), 0.0, frames=frames)
 
@@ -362,6 +362,40 @@ def test_train_until_solved_keeps_the_best_policy(tmp_path, monkeypatch):
 
 
 
+def test_train_until_solved_makes_a_named_logger_once_for_all_its_runs(tmp_path, monkeypatch):
+    """A logger type name ("tensorboard") is made into one torchrl logger for the first run
+    and every extension; None leaves each run its own CSV logger in out_dir."""
+    import torchrl_bpr.trainers.solve as solve
+    from torchrl_bpr import envs
+    from torchrl_bpr.harness import goal_policy, goal_policy_config
+    from torchrl_bpr.trainers import TrainResult
+
+    seen, made = [], []
+
+    def scripted(make_env, config, out_dir=None, progress=False, logger=None):
+        seen.append(logger)
+        return TrainResult(goal_policy((1.0, 1.0)), goal_policy_config(), 0.0,
+                           frames=config.total_frames)
+
+    def make_logger(kind, out_dir, algo):
+        made.append((kind, out_dir, algo))
+        return object()
+
+    monkeypatch.setattr(solve, "train_td3", scripted)
+    monkeypatch.setattr(solve, "make_logger", make_logger)
+    make_env = functools.partial(envs.make, "nav2d", goal=(1.0, 1.0))
+    cfg = TD3Config(total_frames=200, frames_per_batch=100)
+    never = lambda ev: False  # noqa: E731
+    solve.train_until_solved(make_env, cfg, solved=never, max_frames=600, extend_frames=200,
+                             eval_episodes=1, out_dir=tmp_path, logger="tensorboard")
+    assert made == [("tensorboard", tmp_path, "td3")]
+    assert len(seen) == 3 and all(logger is seen[0] for logger in seen) and seen[0] is not None
+    seen.clear()
+    solve.train_until_solved(make_env, cfg, solved=never, max_frames=400, extend_frames=200,
+                             eval_episodes=1, out_dir=tmp_path / "csv")
+    assert seen == [None, None] and len(made) == 1
+
+
 def test_train_until_solved_confirms_on_other_seeds(tmp_path, monkeypatch):
     # The 200-frame policy solves on the selection seeds (0) but not on the confirmation seeds
     # (7); the 400-frame one on both: with confirm_seed training goes on to 400, without it
@@ -370,7 +404,7 @@ def test_train_until_solved_confirms_on_other_seeds(tmp_path, monkeypatch):
     from torchrl_bpr.harness import goal_policy, goal_policy_config
     from torchrl_bpr.trainers import TrainResult
 
-    def scripted(make_env, config, out_dir=None, progress=False):
+    def scripted(make_env, config, out_dir=None, progress=False, logger=None):
         policy = goal_policy((0.0, 0.0))
         policy.frames = config.total_frames
         return TrainResult(policy, goal_policy_config(), 0.0, frames=config.total_frames)

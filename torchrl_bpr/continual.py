@@ -512,6 +512,8 @@ class TrainerLearner:
         progress: the trainer's progress bar.
         keep_best: a policy that never satisfies the rule is its best-evaluated checkpoint,
             not its last (:func:`~torchrl_bpr.trainers.train_until_solved`).
+        logger: the trainer's logger, a torchrl ``get_logger`` type (``"tensorboard"``,
+            ``"wandb"``); ``None``: its CSV logger beside the checkpoints. It changes no result.
     """
 
     config: OffPolicyConfig
@@ -521,6 +523,7 @@ class TrainerLearner:
     eval_episodes: int = 5
     progress: bool = False
     keep_best: bool = False
+    logger: str | None = None
 
     @property
     def algo(self) -> str:
@@ -550,7 +553,7 @@ class TrainerLearner:
                 make_env, config, solved=solved, max_frames=self.max_frames,
                 extend_frames=self.extend_frames, eval_episodes=self.eval_episodes,
                 eval_seed=derive_seed(seed, "evaluate"), out_dir=out_dir, progress=self.progress,
-                keep_best=self.keep_best or beat is not None,
+                keep_best=self.keep_best or beat is not None, logger=self.logger,
             )
         solved = evaluation["solved"]
         return LearnedPolicy(

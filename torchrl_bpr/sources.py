@@ -157,12 +157,14 @@ def trainer_config(domain: str | TaskFamily, training: SourceTraining, *, seed: 
 
 def train_source(domain: str | TaskFamily, training: SourceTraining, index: int, *,
                  seed: int = 0, out_dir: Path, threads: int | None = None,
-                 progress: bool = True) -> tuple[TrainResult, dict]:
+                 progress: bool = True, logger: str | None = None) -> tuple[TrainResult, dict]:
     """Source ``index`` of the family trained for ``frames``, then on in steps of
     ``extend_frames`` (default ``frames // 2``) until the family's ``solved`` rule holds or
     ``max_frames`` (with ``keep_best``, an unsolved source is its best-evaluated policy).
     Returns the trainer's result and the selection evaluation (episode seeds
-    ``10_000 + index``); checkpoints in ``out_dir`` make an interrupted run resume."""
+    ``10_000 + index``); checkpoints in ``out_dir`` make an interrupted run resume.
+    ``logger``: the trainer's, a torchrl ``get_logger`` type (``None``: its CSV logger in
+    ``out_dir``)."""
     family = get_family(domain)
     make_env = functools.partial(envs.make, domain, **family.sources[index])
     return train_until_solved(
@@ -172,7 +174,7 @@ def train_source(domain: str | TaskFamily, training: SourceTraining, index: int,
         extend_frames=training.extend_frames or training.frames // 2,
         eval_episodes=training.eval_episodes, eval_seed=10_000 + index, out_dir=out_dir,
         progress=progress, success_key=family.success_key, keep_best=training.keep_best,
-        confirm_seed=heldout_seed(index) if training.confirm_heldout else None,
+        confirm_seed=heldout_seed(index) if training.confirm_heldout else None, logger=logger,
     )
 
 
@@ -343,6 +345,7 @@ class SourceJob:
     out_dir: Path
     threads: int | None = None
     progress: bool = False
+    logger: str | None = None  # the trainer's: a torchrl get_logger type, None its CSV logger
 
     @property
     def unit_name(self) -> str:
@@ -358,7 +361,7 @@ def train_source_job(job: SourceJob) -> tuple[TrainResult, dict, float]:
     t0 = time.time()
     result, evaluation = train_source(job.domain, job.training, job.index, seed=job.seed,
                                       out_dir=job.out_dir, threads=job.threads,
-                                      progress=job.progress)
+                                      progress=job.progress, logger=job.logger)
     seconds = time.time() - t0
     print(
         f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, terminated "
@@ -371,7 +374,7 @@ def train_source_job(job: SourceJob) -> tuple[TrainResult, dict, float]:
 def train_sources(domain: str, training: SourceTraining, indices: Sequence[int], *,
                   seed: int, work: Path, threads: int | None = None,
                   progress: bool = True, executor: Executor | None = None,
-                  ) -> dict[int, tuple[TrainResult, dict, float]]:
+                  logger: str | None = None) -> dict[int, tuple[TrainResult, dict, float]]:
     """A policy per source index (:func:`train_source`, checkpoints under ``work``):
     ``{index: (trainer result, selection evaluation, wall seconds)}``, in the order of
     ``indices``.
@@ -381,13 +384,14 @@ def train_sources(domain: str, training: SourceTraining, indices: Sequence[int],
     seed into its own checkpoint folder, so the policies are the same wherever they train
     (progress bars only in this process). ``work`` must then be a folder every worker sees at
     the same path (shared storage on a cluster); an interrupted unit, run again, resumes from
-    its checkpoint."""
+    its checkpoint. ``logger``: the trainers' (:func:`train_source`)."""
     family = get_family(domain)
     serial = executor is None or isinstance(executor, SerialExecutor)
     work = Path(work).absolute()
     jobs = [SourceJob(domain, training, i, seed, run_dir(work, training, seed,
                                                          source_name(family, i), i),
-                      threads=threads, progress=progress and serial) for i in indices]
+                      threads=threads, progress=progress and serial, logger=logger)
+            for i in indices]
     done = (executor or SerialExecutor()).map(train_source_job, jobs)
     return dict(zip(indices, done))
 

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import math
 import os
 import sys
@@ -53,6 +54,7 @@ from .results import load_targets, read_manifest
 
 __all__ = [
     "HelpFormatter",
+    "LOGGERS",
     "MAX_INT",
     "MAX_SAMPLES",
     "MAX_THREADS",
@@ -64,6 +66,7 @@ __all__ = [
     "check_indices",
     "check_library",
     "check_library_domain",
+    "check_logger",
     "check_new_library_dir",
     "check_stored_transitions",
     "check_targets",
@@ -73,6 +76,8 @@ __all__ = [
     "domain_help",
     "finite_float",
     "fraction",
+    "logger_flag",
+    "logger_type",
     "make_executor",
     "non_negative_int",
     "output_dir",
@@ -206,6 +211,38 @@ def check_executor(parser: argparse.ArgumentParser, workers: int, ray: str | Non
             _check_reachable(ray)
         except ConnectionError as err:
             parser.error(f"--ray {ray}: {err}")
+
+
+#: The recipes' ``--logger`` choices: torchrl's loggers, each with the package it needs beyond
+#: torchrl (``None``: none).
+LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}
+
+
+def logger_flag(what: str) -> Any:
+    """The ``--logger {csv,tensorboard,wandb}`` flag: the torchrl logger of ``what``."""
+    return arg("csv", f"the torchrl logger of {what}: csv (a CSVLogger beside the checkpoints), "
+               "tensorboard or wandb (TensorboardLogger, WandbLogger: need their package); the "
+               "results do not depend on it", choices=list(LOGGERS))
+
+
+def check_logger(parser: argparse.ArgumentParser, kind: str) -> None:
+    """The package ``--logger kind`` needs is installed (else the run would fail at its first
+    training, minutes in)."""
+    package = LOGGERS[kind]
+    if package is not None and importlib.util.find_spec(package) is None:
+        parser.error(f"--logger {kind} needs the {package} package, which is not installed "
+                     f"(pip install {package})")
+
+
+def logger_type(kind: str) -> str | None:
+    """The trainers' ``logger`` argument of ``--logger kind``: ``None`` for csv (their own
+    CSVLogger, where they always wrote), else the torchrl ``get_logger`` type.
+
+    Examples:
+        >>> logger_type("csv") is None, logger_type("tensorboard")
+        (True, 'tensorboard')
+    """
+    return None if kind == "csv" else kind
 
 
 def make_executor(workers: int, threads: int | None, ray: str | None):

@@ -59,7 +59,7 @@ from ..continual import (
 from ..library import PolicyLibrary
 from ..presets import SourceTraining
 from ..rollout import evaluate_policies
-from ..trainers._common import derive_seed
+from ..trainers._common import derive_seed, make_logger
 from .executor import Executor, SerialExecutor
 from .protocol import ReuseRun, run_info, summarise
 from .results import format_method_table, format_row_table, target_params, target_vectors
@@ -291,7 +291,8 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
                progress: Callable[[str], None] | None = None,
                detector: Detector | None = None,
                executor: Executor | None = None,
-               store: TrialStore | None = None) -> ContinualTrials:
+               store: TrialStore | None = None,
+               logger: str | None = None) -> ContinualTrials:
     """T independent runs of the continual agent over ``targets``, each from the library in
     ``library_dir`` and with its own seed (``derive_seed(settings.seed, "trial", r)``).
 
@@ -310,7 +311,11 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
 
     Each finished trial is written to ``out/trials`` as it ends (``store``, default
     :func:`trial_store`): a rerun with the same settings loads the trials there and runs only
-    the others, one with other settings is refused (``ValueError``) before any work."""
+    the others, one with other settings is refused (``ValueError``) before any work.
+
+    ``logger``: the agent's logger of each trial in ``out/logs/trial-<r>``, a torchrl
+    ``get_logger`` type (``None``: the agent's CSV logger); the learner has its own
+    (``TrainerLearner.logger``)."""
     in_process = executor is None or isinstance(executor, SerialExecutor)
 
     def where(path) -> Path:
@@ -322,7 +327,7 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
     if stored and progress is not None:
         progress(f"trials {sorted(stored)} loaded from {store.folder}")
     jobs = [_Trial(domain, where(library_dir), list(targets), learner, settings, r, where(out),
-                    where(work), scratch, progress, detector, where(store.path(r)))
+                    where(work), scratch, progress, detector, where(store.path(r)), logger)
             for r in range(trials) if r not in stored]
     ran = dict(zip((job.trial for job in jobs), (executor or SerialExecutor()).map(run_trial,
                                                                                   jobs)))
@@ -363,6 +368,7 @@ class _Trial:
     progress: Callable[[str], None] | None
     detector: Detector | None
     record: Path | None = None  # where the finished trial is written (TrialStore.path)
+    logger: str | None = None  # the agent's: a torchrl get_logger type, None its CSV logger
 
     @property
     def unit_name(self) -> str:
@@ -394,11 +400,13 @@ def run_trial(job: _Trial) -> _TrialResult:
     seed_r = derive_seed(settings.seed, "trial", r)
     trial_work = job.work / f"seed-{settings.seed}" / f"trial-{r}"
     t0 = time.perf_counter()
+    log_dir = job.out / "logs" / f"trial-{r}"
     agent = ContinualAgent(
         domain, PolicyLibrary.load(job.library_dir), learner,
         config=dataclasses.replace(settings, seed=seed_r),
         library_dir=job.out / "libraries" / f"trial-{r}", work_dir=trial_work,
-        log_dir=job.out / "logs" / f"trial-{r}", detector=job.detector, progress=say)
+        log_dir=log_dir, detector=job.detector, progress=say,
+        logger=None if job.logger is None else make_logger(job.logger, log_dir, "continual"))
     runs = agent.run(targets)
     replayer = ContinualAgent(domain, agent.library, learner, config=dataclasses.replace(
         settings, max_learning_phases=0, seed=derive_seed(seed_r, "replay"),
@@ -447,7 +455,10 @@ def trial_settings(domain: str, library_dir: Path, targets: Sequence[dict],
     """What a trial of :func:`run_trials` depends on besides its index, as the
     :class:`~torchrl_bpr.harness.trial_store.TrialStore` records it: the domain, the source
     library (its manifest's sha256), the targets, the learner, the agent's settings, whether
-    scratch policies are trained and the novelty test."""
+    scratch policies are trained and the novelty test. The learner's logger is left out: it
+    changes no result."""
+    if getattr(learner, "logger", None) is not None:
+        learner = dataclasses.replace(learner, logger=None)
     return describe_settings({
         "domain": domain, "library_manifest_sha256": sha256_file(Path(library_dir) / "manifest.json"),
         "targets": list(targets), "learner": learner, "settings": settings.to_dict(),

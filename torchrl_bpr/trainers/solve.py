@@ -14,10 +14,11 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase, ExplorationType, GymLikeEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.utils import set_exploration_type
+from torchrl.record.loggers import Logger
 
 from torchrl_bpr._io import atomic_torch_save, load_torch, verify_checksums, write_checksums
 from torchrl_bpr.policies import make_policy
-from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult
+from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult, make_logger
 from torchrl_bpr.trainers.dqn import DQNConfig, train_dqn
 from torchrl_bpr.trainers.td3 import train_td3
 
@@ -82,6 +83,7 @@ def train_until_solved(
     success_key: str | None = None,
     keep_best: bool = False,
     confirm_seed: int | None = None,
+    logger: Logger | str | None = None,
 ) -> tuple[TrainResult, dict]:
     """Train (TD3, or DQN for a :class:`DQNConfig`) for ``config.total_frames``; while the
     deterministic evaluation does not satisfy ``solved``, train on from the checkpoint in
@@ -104,6 +106,10 @@ def train_until_solved(
     episodes seeded from ``confirm_seed`` (recorded as ``evaluation["confirmation"]``), and
     the task counts as solved only when both do, so that a policy is not stopped on a lucky
     set of episode seeds.
+
+    ``logger``: the trainer's (``make_logger``: ``None``, its CSV logger in ``out_dir``; a
+    torchrl ``get_logger`` type name such as ``"tensorboard"``, made once here, so that the
+    first run and its extensions log to one experiment; or a torchrl ``Logger``).
     """
     train = train_dqn if isinstance(config, DQNConfig) else train_td3
     max_frames = max(max_frames or config.total_frames, config.total_frames)
@@ -115,8 +121,10 @@ def train_until_solved(
         raise ValueError("keep_best saves the best policy next to the checkpoints: give out_dir")
     best_path = None if out_dir is None else Path(out_dir) / "best_policy.pt"
     best = _load_best(best_path) if keep_best else None
+    if isinstance(logger, str):
+        logger = make_logger(logger, out_dir, "dqn" if isinstance(config, DQNConfig) else "td3")
     while True:
-        result = train(make_env, config, out_dir=out_dir, progress=progress)
+        result = train(make_env, config, out_dir=out_dir, progress=progress, logger=logger)
         evaluation = evaluate_policy(
             make_env, result.policy, eval_episodes, seed=eval_seed, success_key=success_key
         )
