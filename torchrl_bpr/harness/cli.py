@@ -213,8 +213,8 @@ def check_executor(parser: argparse.ArgumentParser, workers: int, ray: str | Non
             parser.error(f"--ray {ray}: {err}")
 
 
-#: The recipes' ``--logger`` choices: torchrl's loggers, each with the package it needs beyond
-#: torchrl (``None``: none).
+#: The recipes' ``--logger`` choices, torchrl's loggers, each with the package it needs beyond
+#: torchrl (``None`` where it needs none).
 LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}
 
 
@@ -288,8 +288,8 @@ def domain(text: str) -> str:
 MAX_INT = 2**31 - 1
 #: The most torch threads a unit may ask for.
 MAX_THREADS = 1024
-#: The most trials per target, and transitions stored per task, a run may ask for: every
-#: (target, trial) run and every stored transition is held in memory at once.
+#: The most trials per target, and transitions stored per task, a run may ask for (every
+#: (target, trial) run and every stored transition is held in memory at once).
 MAX_TRIALS = 10_000
 MAX_SAMPLES = 10_000_000
 
