@@ -268,3 +268,47 @@ def test_model_check_default_count_needs_a_transition_past_start(recipes, files,
     with pytest.raises(SystemExit) as exit_info:
         recipes["model_check"].parse_args(["--library", str(files / "lib"), "--start", "60"])
     assert exit_info.value.code == 2 and "--start 60" in capsys.readouterr().err
+
+
+def test_reuse_takes_its_domain_from_the_librarys_manifest(recipes, files, capsys, tmp_path):
+    reuse = recipes["reuse"]
+    out = str(tmp_path / "out")
+    args = reuse.parse_args(["--library", str(files / "lib"), "--out", out, "--quiet"])
+    assert args.domain == "nav2d" and args.library == files / "lib"
+    # without a library there is nothing to read the domain from (zoo/DOMAIN needs it)
+    with pytest.raises(SystemExit) as exit_info:
+        reuse.parse_args(["--out", out])
+    assert exit_info.value.code == 2 and "--domain is required" in capsys.readouterr().err
+    # a manifest that records no domain names the flag to pass
+    unnamed = tmp_path / "unnamed"
+    toy_library(samples=20).save(unnamed)
+    manifest = json.loads((unnamed / "manifest.json").read_text())
+    manifest.pop("domain")
+    (unnamed / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(SystemExit) as exit_info:
+        reuse.parse_args(["--library", str(unnamed), "--out", out])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "records no domain: pass --domain" in err
+    assert reuse.parse_args(["--domain", "nav2d", "--library", str(unnamed),
+                             "--out", out]).domain == "nav2d"
+
+
+@pytest.mark.parametrize("name", ["train_sources", "continual"])
+def test_logger_flag_names_the_package_it_needs(recipes, files, capsys, monkeypatch, name):
+    recipe = recipes[name]
+    argv = base_argv(name, files)
+    assert recipe.parse_args(argv).logger == "csv"  # the trainers' CSVLogger, as before
+    assert cli.logger_type("csv") is None
+    find_spec = importlib.util.find_spec
+    installed = {"tensorboard": True, "wandb": False}
+    monkeypatch.setattr(importlib.util, "find_spec", lambda package, *a: (
+        (find_spec("json") if installed[package] else None) if package in installed
+        else find_spec(package, *a)))
+    assert recipe.parse_args([*argv, "--logger", "tensorboard"]).logger == "tensorboard"
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.parse_args([*argv, "--logger", "wandb"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2
+    assert "--logger wandb needs the wandb package" in err and "pip install wandb" in err
+    with pytest.raises(SystemExit):
+        recipe.parse_args([*argv, "--logger", "mlflow"])  # not one of the choices

@@ -5,8 +5,12 @@ from __future__ import annotations
 import doctest
 import importlib
 import importlib.util
+import os
 import re
 import runpy
+import signal
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -69,15 +73,53 @@ def test_tutorial_runs(path):
     _no_warnings(caught)
 
 
-def test_readme_snippet_runs_without_warnings(monkeypatch, tmp_path):
-    """The README's first code block (reuse on nav2d in a torchrl Collector) runs quietly, from
-    any working directory (the built-in library comes from torchrl_bpr.zoo)."""
-    code = README.read_text().split("```python\n", 1)[1].split("```", 1)[0]
+@pytest.mark.slow
+def test_collector_tutorial_exits_as_a_script(tmp_path):
+    """The collector tutorial, run as a script, ends: its MultiSyncCollector is shut down so
+    that torchrl's weight-synchronisation objects do not block the interpreter's exit."""
+    path = DOCS / "tutorials" / "reuse_in_a_collector.py"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(README.parent), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    proc = subprocess.Popen([sys.executable, str(path)], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)  # its workers too are ended on a hang
+    try:
+        out, _ = proc.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
+        pytest.fail(f"{path.name} did not exit within 300 s; its output:\n{out[-3000:]}")
+    assert proc.returncode == 0, out[-3000:]
+    # the MultiSyncCollector's part ran: each target's own source policy acted
+    assert "target (10.5, 10.0): policy 0 acted in" in out
+    assert "target (-7.0, -7.5): policy 2 acted in" in out
+
+
+@pytest.mark.parametrize("page", [README, DOCS / "concepts.md"], ids=lambda p: p.name)
+def test_first_snippet_runs_without_warnings(monkeypatch, tmp_path, page):
+    """The first code block of the README and of the concepts page (reuse on nav2d in a torchrl
+    Collector) runs quietly (torchrl's FutureWarnings included), from any working directory (the
+    built-in library comes from torchrl_bpr.zoo)."""
+    code = page.read_text().split("```python\n", 1)[1].split("```", 1)[0]
     monkeypatch.chdir(tmp_path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        exec(compile(code, str(README), "exec"), {"__name__": "readme"})
+        exec(compile(code, str(page), "exec"), {"__name__": "snippet"})
     _no_warnings(caught)
+
+
+def test_concepts_snippets_run_without_warnings(monkeypatch, tmp_path):
+    """Every code block of the concepts page runs, and quietly (a block that shows a warning
+    records it itself)."""
+    page = DOCS / "concepts.md"
+    blocks = re.findall(r"```python\n(.*?)```", page.read_text(), re.S)
+    assert len(blocks) > 1
+    monkeypatch.chdir(tmp_path)
+    for code in blocks:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            exec(compile(code, str(page), "exec"), {"__name__": "snippet"})
+        _no_warnings(caught)
 
 
 def test_there_is_a_tutorial():

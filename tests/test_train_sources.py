@@ -286,3 +286,17 @@ def test_a_new_source_records_its_training_settings(tmp_path):
     with pytest.raises(ValueError, match=r"library task 'nav2d-0': the recorded training "
                                          r"settings \{'frames': -1\} are not a SourceTraining"):
         sources.open_library("nav2d", out, training)
+
+
+@pytest.mark.slow
+def test_the_logger_flag_reaches_each_source_policys_trainer(tmp_path, stand_in_logger):
+    made = stand_in_logger
+    out, work = tmp_path / "zoo" / "nav2d", tmp_path / "work"
+    load_recipe().main(["--domain", "nav2d", "--out", str(out), "--work", str(work),
+                        "--frames", "400", "--max-frames", "400", "--samples", "120",
+                        "--model-samples", "60", "--num-cells", "16", "--eval-episodes", "1",
+                        "--observation-model", "family", "--tasks", "0", "--no-progress",
+                        "--logger", "tensorboard"])
+    assert made == [("tensorboard", work / "nav2d-0")]  # one logger for the run
+    scalars = list((work / "nav2d-0" / "fake-tensorboard" / "scalars").rglob("*.csv"))
+    assert scalars and not (work / "nav2d-0" / "logs").exists()  # not the default CSV logger

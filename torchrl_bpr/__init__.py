@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import importlib
 
-from .belief import BeliefTransform, bayes_update
+from .belief import BeliefTransform, TransformOrderWarning, bayes_update
 from .library import PolicyLibrary, SourceTask
 from .likelihoods import (
     GPConfig,
@@ -42,6 +42,7 @@ __all__ = [
     "SourceTask",
     "SourceTraining",
     "TaskFamily",
+    "TransformOrderWarning",
     "TransitionLikelihood",
     "TransitionSignal",
     "bayes_update",

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import math
 import os
 import sys
@@ -48,11 +49,12 @@ from pathlib import Path
 from typing import Any, Callable, Sequence, TypeVar
 
 from .. import envs
-from ..presets import domain_help, get_family
+from ..presets import domain_help, get_family, recorded_family
 from .results import load_targets, read_manifest
 
 __all__ = [
     "HelpFormatter",
+    "LOGGERS",
     "MAX_INT",
     "MAX_SAMPLES",
     "MAX_THREADS",
@@ -63,6 +65,8 @@ __all__ = [
     "check_executor",
     "check_indices",
     "check_library",
+    "check_library_domain",
+    "check_logger",
     "check_new_library_dir",
     "check_stored_transitions",
     "check_targets",
@@ -72,6 +76,8 @@ __all__ = [
     "domain_help",
     "finite_float",
     "fraction",
+    "logger_flag",
+    "logger_type",
     "make_executor",
     "non_negative_int",
     "output_dir",
@@ -207,6 +213,38 @@ def check_executor(parser: argparse.ArgumentParser, workers: int, ray: str | Non
             parser.error(f"--ray {ray}: {err}")
 
 
+#: The recipes' ``--logger`` choices, torchrl's loggers, each with the package it needs beyond
+#: torchrl (``None`` where it needs none).
+LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}
+
+
+def logger_flag(what: str) -> Any:
+    """The ``--logger {csv,tensorboard,wandb}`` flag: the torchrl logger of ``what``."""
+    return arg("csv", f"the torchrl logger of {what}: csv (a CSVLogger beside the checkpoints), "
+               "tensorboard or wandb (TensorboardLogger, WandbLogger: need their package); the "
+               "results do not depend on it", choices=list(LOGGERS))
+
+
+def check_logger(parser: argparse.ArgumentParser, kind: str) -> None:
+    """The package ``--logger kind`` needs is installed (else the run would fail at its first
+    training, minutes in)."""
+    package = LOGGERS[kind]
+    if package is not None and importlib.util.find_spec(package) is None:
+        parser.error(f"--logger {kind} needs the {package} package, which is not installed "
+                     f"(pip install {package})")
+
+
+def logger_type(kind: str) -> str | None:
+    """The trainers' ``logger`` argument of ``--logger kind``: ``None`` for csv (their own
+    CSVLogger, where they always wrote), else the torchrl ``get_logger`` type.
+
+    Examples:
+        >>> logger_type("csv") is None, logger_type("tensorboard")
+        (True, 'tensorboard')
+    """
+    return None if kind == "csv" else kind
+
+
 def make_executor(workers: int, threads: int | None, ray: str | None):
     """The executor of a recipe's ``--workers``, ``--threads`` (``None``: 1 per unit) and
     ``--ray`` (:func:`torchrl_bpr.harness.executor.make_executor`; Ray is not imported here)."""
@@ -250,8 +288,8 @@ def domain(text: str) -> str:
 MAX_INT = 2**31 - 1
 #: The most torch threads a unit may ask for.
 MAX_THREADS = 1024
-#: The most trials per target, and transitions stored per task, a run may ask for: every
-#: (target, trial) run and every stored transition is held in memory at once.
+#: The most trials per target, and transitions stored per task, a run may ask for (every
+#: (target, trial) run and every stored transition is held in memory at once).
 MAX_TRIALS = 10_000
 MAX_SAMPLES = 10_000_000
 
@@ -413,6 +451,32 @@ def check_library(parser: argparse.ArgumentParser, domain: str | None,
         return read_manifest(domain, path)
     except (FileNotFoundError, ValueError) as err:
         parser.error(f"{flag}: {err}")
+
+
+def check_library_domain(parser: argparse.ArgumentParser, domain: str | None,
+                         path: str | os.PathLike | None,
+                         flag: str = "--library") -> tuple[str, dict]:
+    """The task family and the manifest of a recipe's ``--domain`` and ``--library``.
+
+    Without ``domain`` (``--domain`` left out), the family is the one the manifest of the
+    library at ``path`` records, when that is a registered family name
+    (:func:`~torchrl_bpr.presets.recorded_family`): a domain read from a file is never imported,
+    so a library of a ``MODULE:ATTR`` family needs its ``--domain``, and so does a recipe given
+    neither flag (the library's default, ``zoo/DOMAIN``, needs the domain).
+    """
+    if domain is not None:
+        return domain, check_library(parser, domain, path, flag)
+    if path is None:
+        parser.error(f"--domain is required without {flag} (a library whose manifest records a "
+                     "registered family name gives its domain)")
+    manifest = check_library(parser, None, path, flag)
+    recorded = manifest.get("domain")
+    if recorded_family(recorded) is None:
+        what = ("records no domain" if recorded is None
+                else f"records the domain {recorded!r}, which is not a registered family name")
+        parser.error(f"{flag} {path} {what}: pass --domain (a domain read from a file is never "
+                     "imported)")
+    return recorded, manifest
 
 
 def check_new_library_dir(parser: argparse.ArgumentParser, domain: str, path: Path,
