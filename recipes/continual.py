@@ -56,8 +56,8 @@ from torchrl_bpr.continual import DEFAULT_WINDOW, NOVELTY_TESTS, ContinualConfig
 from torchrl_bpr.harness import cli, continual, reuse_experiment
 from torchrl_bpr.harness.cli import arg
 from torchrl_bpr.harness.executor import describe
-from torchrl_bpr.harness.plots import continual_figures
-from torchrl_bpr.harness.results import load_library, load_targets, write_results, wrote_line
+from torchrl_bpr.harness.plots import continual_figures, wrote_line
+from torchrl_bpr.harness.results import load_library, load_targets, write_results
 from torchrl_bpr.presets import domain_help
 from torchrl_bpr.sources import source_learner
 

@@ -44,7 +44,7 @@ from torchrl_bpr.harness import (
 )
 from torchrl_bpr.harness.cli import arg
 from torchrl_bpr.harness.executor import describe
-from torchrl_bpr.harness.plots import BELIEF_EPISODES, reuse_figures
+from torchrl_bpr.harness.plots import BELIEF_EPISODES, reuse_figures, wrote_line
 from torchrl_bpr.harness.results import (
     belief_record,
     format_reuse_tables,
@@ -52,7 +52,6 @@ from torchrl_bpr.harness.results import (
     load_targets,
     reuse_results,
     write_results,
-    wrote_line,
 )
 from torchrl_bpr.presets import domain_help, get_family
 

@@ -29,14 +29,13 @@ import torch
 from torchrl_bpr.harness import RUN_MODELS, cli, run_observation_model, sample_size_experiment
 from torchrl_bpr.harness.cli import arg
 from torchrl_bpr.harness.executor import describe
-from torchrl_bpr.harness.plots import sample_size_figures
+from torchrl_bpr.harness.plots import sample_size_figures, wrote_line
 from torchrl_bpr.harness.results import (
     format_sample_size_tables,
     load_library,
     load_targets,
     sample_size_results,
     write_results,
-    wrote_line,
 )
 from torchrl_bpr.presets import domain_help
 

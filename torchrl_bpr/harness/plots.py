@@ -50,10 +50,11 @@ import torch
 from .._io import atomic_write_bytes
 from ..rollout import identification_steps
 from .results import METHOD_NAMES, TABLE_ORDER, display_name, read_results_file
+from .stats import summarise_returns
 
 __all__ = ["BELIEF_EPISODES", "HAS_MATPLOTLIB", "belief_figure", "continual_figures",
            "draw_figures", "main", "plot_belief", "plot_continual", "plot_returns", "redraw",
-           "reuse_figures", "sample_size_figures"]
+           "reuse_figures", "sample_size_figures", "wrote_line"]
 
 HAS_MATPLOTLIB = importlib.util.find_spec("matplotlib") is not None
 
@@ -254,8 +255,6 @@ def plot_continual(results: dict, path: str | os.PathLike) -> Path | None:
     phases (``per_target[*].detected_after``)."""
     if not HAS_MATPLOTLIB:
         return None
-    from .stats import summarise_returns
-
     plt = _pyplot()
     from matplotlib.patches import Patch
     from matplotlib.ticker import MaxNLocator
@@ -446,3 +445,11 @@ def _save(fig, path: str | os.PathLike, *, bottom: float | None = None) -> Path:
         _pyplot().close(fig)
     atomic_write_bytes(path, image.getvalue())
     return path
+
+
+def wrote_line(path: Path, seconds: float, *, plots: bool = True) -> str:
+    """The recipes' last line: the results file, whether plots were left out for want of
+    matplotlib (when ``plots`` were asked for) and the wall time."""
+    missing = plots and not HAS_MATPLOTLIB
+    return (f"\nwrote {path}" + (" (no plots: matplotlib is not installed)" if missing else "")
+            + f" in {seconds:.1f}s")

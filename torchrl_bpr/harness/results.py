@@ -48,7 +48,6 @@ __all__ = [
     "target_vectors",
     "validate_results",
     "write_results",
-    "wrote_line",
 ]
 
 #: How the paper's tables name the methods.
@@ -362,16 +361,6 @@ def format_method_table(by_domain: dict[str, dict[str, dict]], order: Sequence[s
     rows = [[display_name(d), *(_pm(methods[m]) if m in methods else "-" for m in present)]
             for d, methods in by_domain.items()]
     return _table(header, rows)
-
-
-def wrote_line(path: Path, seconds: float, *, plots: bool = True) -> str:
-    """The recipes' last line: the results file, whether plots were left out for want of
-    matplotlib (when ``plots`` were asked for) and the wall time."""
-    from .plots import HAS_MATPLOTLIB  # plots imports this module
-
-    missing = plots and not HAS_MATPLOTLIB
-    return (f"\nwrote {path}" + (" (no plots: matplotlib is not installed)" if missing else "")
-            + f" in {seconds:.1f}s")
 
 
 def format_row_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
