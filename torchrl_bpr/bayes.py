@@ -37,8 +37,8 @@ def bayes_update(
     then ``posterior ∝ belief * P^temperature``, then ``(1 - floor) * posterior + floor * prior``
     (``prior`` defaults to uniform). A row in which every task with positive belief has zero
     likelihood carries no evidence and keeps its belief (before the floor). This is what
-    :class:`BeliefTransform` applies after each step; ``evidence_cap=None, floor=0`` is the
-    paper's rule.
+    :class:`~torchrl_bpr.BeliefTransform` applies after each step; ``evidence_cap=None,
+    floor=0`` is the paper's rule.
 
     Examples:
         >>> import torch

@@ -304,7 +304,7 @@ class NoveltyDetector:
             return None
         return sum(self.returns[-self.window:]) / self.window
 
-    #: the threshold is one for all sources: it knows none
+    #: None, since the threshold is one for all sources
     num_sources = None
 
     def update(self, episode_return: float, source: int | None = None,
@@ -1216,17 +1216,19 @@ class ContinualConfig(Config):
     """Episodes per policy to find the best library policy of a target that was reused without
     learning (``correct_source``; 0 skips it)."""
     burn_in: int = 1
-    """The tests of the sources' own data (performance, likelihood, combined): the first
-    episodes of each reuse phase that are not tested."""
+    """The first episodes of each reuse phase, which the tests of the sources' own data
+    (performance, likelihood, combined) do not test."""
     novelty_quantile: float = 0.05
-    """The tests of the sources' own data: q, the share of the sources' own-task episodes (the
-    likelihood test: windows of them) below the bound (sets z; the likelihood test's ``low``)."""
+    """q, the share of the sources' own-task episodes (for the likelihood test, windows of them)
+    below the bound of the tests of the sources' own data (it sets z, and the likelihood
+    test's ``low``)."""
     novelty_spread: float = 0.1
     """``novelty="performance"``: the spread floor as a fraction of the source performance
     table's range (BPR's ``auto_eps_u``)."""
     novelty_episodes: int = 20
-    """The tests of the sources' own data: episodes per (source task, policy) of the performance
-    model, per source of the likelihood test's own-task statistic, and of a new entry's."""
+    """Episodes of the tests of the sources' own data, per (source task, policy) of the
+    performance model, per source of the likelihood test's own-task statistic, and of a new
+    entry's."""
     beat_episodes: int = 3
     """Episodes per library policy on the target that measure the return a new policy must
     beat (the learning phase's bar, :meth:`ContinualAgent.learn`); 0: the window mean alone."""

@@ -141,10 +141,12 @@ def novelty_detectors(domain: str, library: PolicyLibrary, settings: ContinualCo
     own data, :func:`~torchrl_bpr.continual.source_detector`'s burn-in, quantile, spread,
     episodes and seed): the same for every trial, as the sources are. The combined test is
     made of the other two (copies), so its numbers are theirs."""
+    # the tests of the sources' own data take no threshold or margin (the threshold test's)
+    own = dict(threshold=None, margin=None)
     performance = source_detector(domain, library,
-                                  dataclasses.replace(settings, novelty="performance"))
+                                  dataclasses.replace(settings, novelty="performance", **own))
     likelihood = source_detector(domain, library,
-                                 dataclasses.replace(settings, novelty="likelihood"))
+                                 dataclasses.replace(settings, novelty="likelihood", **own))
     return {
         "threshold": NoveltyDetector(threshold, settings.window),
         "performance": performance,
