@@ -106,6 +106,40 @@ def own_samples(domain: str, library: PolicyLibrary, j: int, n: int):
                                      exploration_sigma=envs.get_domain(domain).training.exploration)
 
 
+#: Libraries whose sources trained until they solved their task on the held-out episode seeds
+#: too (SourceTraining.confirm_heldout); committed light (no transitions).
+CONFIRMED = [d for d in ("ant", "humanoid") if (ZOO / d / "manifest.json").exists()]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("domain", CONFIRMED)
+def test_committed_library_sources_solve_on_their_held_out_seeds(domain):
+    from torchrl_bpr.sources import heldout_seed
+    from torchrl_bpr.trainers import evaluate_policy
+
+    library = PolicyLibrary.load(ZOO / domain)
+    family = envs.get_domain(domain)
+    assert family.training.confirm_heldout and family.solved is not None
+    assert library.names == [f"{domain}-{i}" for i in range(len(family.sources))], (
+        f"zoo/{domain} is incomplete: python recipes/train_sources.py --domain {domain} "
+        f"--out zoo/{domain}")
+    assert all(t.transitions is None for t in library.tasks)  # light: policies and models
+    recorded = {s["name"]: s for s in json.loads((ZOO / domain / "results.json").read_text())
+                ["sources"]}
+    for j, task in enumerate(library.tasks):
+        entry = recorded[task.name]
+        assert entry["solved"] and entry["heldout"]["solved"], task.name
+        assert family.solved(entry) and family.solved(entry["heldout"]), task.name
+        make_env = functools.partial(envs.make, domain, **task.params)
+        again = evaluate_policy(make_env, task.policy, family.training.eval_episodes,
+                                seed=heldout_seed(j), success_key=family.success_key)
+        assert_reproduces(domain, task.name, again["mean_return"], entry["heldout"])
+    lik = library.likelihood()
+    for j, task in enumerate(library.tasks):
+        ll = lik.log_likelihood(own_samples(domain, library, j, 200)).sum(0)
+        assert ll.argmax().item() == j, (task.name, ll)
+
+
 def test_model_check_recipe_on_committed_library(tmp_path, capsys):
     """recipes/model_check.py: the held-out transitions of each nav2d task are most likely
     under that task's own model (its samples past the 200 the GP was fitted on)."""
