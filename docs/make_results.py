@@ -195,7 +195,7 @@ def locked_baselines(runs: list[dict]) -> list[str]:
 ZOO = DOCS.parent / "zoo"
 # Libraries too large to commit (100k transitions per task); their recipe's results.json is
 # copied to docs/results/sources-<domain>/ so that this page does not depend on a local build.
-UNCOMMITTED_LIBRARIES = ("ant", "humanoid")
+UNCOMMITTED_LIBRARIES = ("humanoid",)
 
 
 def source_records() -> list[dict]:
@@ -478,7 +478,8 @@ CONTINUAL_NOTES = {
         "training each) would be needed for a comparison."
     ),
     "docs/results/continual-ant/results.json": (
-        "The threshold is the weakest source's own-task return (ant-3, -150.3 over the recipe's "
+        "Run on the earlier Ant library (Source libraries below), not on the committed "
+        "`zoo/ant`. The threshold is the weakest source's own-task return (ant-3, -150.3 over the recipe's "
         "episodes) minus a margin of 100. A policy that reaches a goal scores about -25, but "
         "reusing a source on the first two targets scores -145 to -215, above the threshold, "
         "so the learning phase started in 1 of those 6 runs; on them the method does no better "
@@ -562,9 +563,10 @@ REUSE_NOTES = {
         "policies, and the transitions their models are fitted on, are not the paper's."
     ),
     "docs/results/reuse-ant/results.json": (
+        "Run on the earlier Ant library (100k-frame TD3 sources, not committed; Source "
+        "libraries below), not on the committed `zoo/ant`, whose rows are not run yet. "
         "MLP observation models (signal (s, a, r, s'), eps^2 = 0.1, 2x256 hidden, fitted on "
-        "50k transitions per task) on the library of 100k-frame TD3 sources (not committed; "
-        "see Source libraries below). The method loses to the oracle mostly in the first "
+        "50k transitions per task). The method loses to the oracle mostly in the first "
         "episode (-103.6 against -82.8) while the belief settles (median 2 steps); after the "
         "last episode it holds the oracle's policy in 99% of the runs. Models of an earlier "
         "build of the same library (the code before commit 0d788c5) divided the constant goal "
@@ -611,7 +613,10 @@ REUSE_NOTES = {
 # tell the whole story.
 SOURCE_NOTES = {
     "docs/results/sources-ant/results.json": (
-        "Not committed (351 MB: 100k transitions per task); the command above remakes it. "
+        "An earlier Ant library, replaced by the committed `zoo/ant` above (its sources were "
+        "trained with the torchrl TD3 step and stopped at 100k frames whether or not they "
+        "solved; the reuse, sample-size and continual Ant rows on this page were run on it). "
+        "Not committed (351 MB: 100k transitions per task). "
         "A modest budget: 100k TD3 frames per source (the paper gives none), trained as "
         "parallel processes sharing the checkpoints, `python recipes/train_sources.py --domain "
         "ant --tasks I --out /tmp/ant-I --work zoo/.work-ant --threads 1 --no-progress`: "
@@ -644,6 +649,20 @@ SOURCE_NOTES = {
         f"transitions (chance: 25%; {earlier('humanoid_earlier_models', 0)}-"
         f"{earlier('humanoid_earlier_models', 1)}% with an earlier build's models, whose check "
         "was not committed)."
+    ),
+    "zoo/ant/results.json": (
+        "Committed light (3.5 MB: policies, models, manifest and evaluations); "
+        "`python recipes/train_sources.py --domain ant --out zoo/ant --threads 1 --workers 2 "
+        "--no-progress` makes it (run as `--tasks 0 1`, then `--tasks 2 3`; the command above "
+        "is the second) and, run on the committed library, samples the 100k transitions per "
+        "task again and refits the models without training. Each source trained 100k TD3 "
+        "frames with the plain TD3 step, then on in steps of 25k until it reached its goal in "
+        "9 of 10 episodes on its selection seeds and on its held-out seeds "
+        "(`torchrl_bpr/presets/ant.py`: `solved=SuccessRateAtLeast(0.9)`, "
+        "`confirm_heldout=True`), two sources at a time on the 2 cores: ant-2 needed 150k "
+        "frames and ant-3 175k. Every policy reaches only its own goal in the cross-task "
+        "table. The observation model was chosen on the sources' held-out transitions "
+        "(`--observation-model selected`): the MLP with Student's t noise (fixed-variance-t)."
     ),
     "zoo/cartpole/results.json": (
         "DQN policies (`torchrl_bpr/presets/cartpole.py`: `algo=\"dqn\"`, 64x64 Q-networks), "
@@ -686,6 +705,10 @@ SOURCE_NOTES = {
 
 
 SIZE_NOTES = {
+    "docs/results/size-ant/results.json": (
+        "Run on the earlier Ant library (Source libraries below), not on the committed "
+        "`zoo/ant`, whose rows are not run yet."
+    ),
     "docs/results/size-cartpole/results.json": (
         "The paper's row: the paper says its numerical results are presented with standard "
         f"errors, but {_paper_size('cartpole', 100)} at N = 100 cannot be one over its runs: "
