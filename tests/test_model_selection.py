@@ -258,6 +258,10 @@ def test_run_observation_model_records_the_model_a_run_uses():
     assert (bound <= 0.01).all()
     with pytest.raises(ValueError, match="2000 samples requested"):
         run_observation_model("nav2d", lib, "paper")
+    light = toy_library(samples=60)
+    light.tasks[1].transitions = None  # as a library saved with transitions=False loads
+    with pytest.raises(ValueError, match=r"tasks \['goal\(-9,9\)'\] store none"):
+        run_observation_model("nav2d", light, "paper")
     with pytest.raises(ValueError, match="one of"):
         run_observation_model("nav2d", lib, "target-tuned")
     # a selected library's record says how it was chosen

@@ -637,8 +637,13 @@ def run_observation_model(domain: str, library, setting: str = "library", *,
             raise ValueError(f"{domain} has no paper_model: the paper sets no observation "
                              "model for it")
         kind, config = paper.likelihood, dict(paper.config)
-        samples = paper.samples or min(t.transitions.shape[0] for t in library.tasks
-                                       if t.transitions is not None)
+        light = [t.name for t in library.tasks if t.transitions is None]
+        if light:
+            raise ValueError(
+                f"the paper's observation model is fitted on the library's stored transitions, "
+                f"but tasks {light} store none (a library saved light): sample them with "
+                f"python recipes/train_sources.py --domain {domain} --out <the library>")
+        samples = paper.samples or min(t.transitions.shape[0] for t in library.tasks)
     if gp_mode == "fast" and kind == "gp":
         config.update(variance_rank="auto", variance_tolerance=0.01)
     elif gp_mode == "fast":
