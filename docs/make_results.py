@@ -389,8 +389,12 @@ EARLIER: dict[str, dict] = {
                               "key": ["per_target", 2, "ours_final"]},
     "humanoid_admit_replay": {"value": 363.2, "commit": "617d4b9", "file": _CONTINUAL_HUMANOID,
                               "key": ["replay", "final_return"]},
-    "ant_unscaled": {"value": -82.89, "source": "the reuse run before commit 0d788c5 (not "
-                     "committed)"},
+    "ant_earlier_ours": {"value": -86.23, "commit": "a7d8475",
+                         "file": "docs/results/reuse-ant/results.json",
+                         "key": ["methods", "ours", "mean_return"]},
+    "ant_earlier_oracle": {"value": -82.84, "commit": "a7d8475",
+                           "file": "docs/results/reuse-ant/results.json",
+                           "key": ["methods", "oracle", "mean_return"]},
     "humanoid_gaussian": {"value": 387.62, "source": "the reuse run of commit 5b5860d (not "
                           "committed)"},
     "lunar_continual_earlier": {"value": [-36.9, -23.84, 50.95, -187.29, 102.12, -84.5, -67.1],
@@ -563,19 +567,17 @@ REUSE_NOTES = {
         "policies, and the transitions their models are fitted on, are not the paper's."
     ),
     "docs/results/reuse-ant/results.json": (
-        "Run on the earlier Ant library (100k-frame TD3 sources, not committed; Source "
-        "libraries below), not on the committed `zoo/ant`, whose rows are not run yet. "
-        "MLP observation models (signal (s, a, r, s'), eps^2 = 0.1, 2x256 hidden, fitted on "
-        "50k transitions per task). The method loses to the oracle mostly in the first "
-        "episode (-103.6 against -82.8) while the belief settles (median 2 steps); after the "
-        "last episode it holds the oracle's policy in 99% of the runs. Models of an earlier "
-        "build of the same library (the code before commit 0d788c5) divided the constant goal "
-        "inputs by a clamped std of 1e-6, "
-        "so every other task's data scored about -1e12 and the goal alone told the tasks "
-        f"apart: the method then scored {earlier('ant_unscaled')} (identification median 1 "
-        "step; that run's results.json was not committed). With constant features only "
-        "centred, the models judge the dynamics, at a cost here (-86.23 against "
-        f"{earlier('ant_unscaled')})."
+        "On the committed `zoo/ant`, whose four sources reach their goal in 9-10 of 10 "
+        "episodes on held-out seeds (Source libraries below), with the observation model "
+        "chosen on the sources' held-out transitions: MLPs with Student's t noise (signal "
+        "(s, a, r, s'), eps^2 = 0.1, df 4, 2x256 hidden, fitted on 50k transitions per task). "
+        "The library sets the ceiling: on the earlier library of 100k-frame sources that "
+        "stopped whether or not they solved, and the family's Gaussian model, the oracle "
+        f"scored {earlier('ant_earlier_oracle')} and the method {earlier('ant_earlier_ours')} "
+        "(commit a7d8475's file). Models of an even earlier build (the code before commit "
+        "0d788c5) divided the constant goal inputs by a clamped std of 1e-6, so every other "
+        "task's data scored about -1e12 and the goal alone told the tasks apart; with constant "
+        "features only centred, the models judge the dynamics."
     ),
     "docs/results/reuse-lunarlander/results.json": (
         "The GP observation model is the one selected on the sources' own data (section 'The "

@@ -82,8 +82,8 @@ def test_validation_reads_old_files_and_checks_the_new_keys():
 
     from torchrl_bpr.harness.results import validate_results
 
-    # reuse-ant was written before the keys existed: still valid
-    old = json.loads((Path(__file__).parents[1] / "docs/results/reuse-ant/results.json")
+    # reuse-humanoid was written before the keys existed: still valid
+    old = json.loads((Path(__file__).parents[1] / "docs/results/reuse-humanoid/results.json")
                      .read_text())
     assert "stderr_over" not in old["methods"]["ours"]
     validate_results(old)
