@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def load_recipe(name: str):
-    spec = importlib.util.spec_from_file_location(f"hostile_recipe_{name}",
+    spec = importlib.util.spec_from_file_location(f"recipe_hostile_{name}",
                                                   ROOT / "recipes" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
