@@ -41,7 +41,7 @@ import torch
 import torchrl
 
 from torchrl_bpr._machine import host_info
-from torchrl_bpr.harness.results import without_timings
+from torchrl_bpr.experiments.results import without_timings
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The harness before finished runs left the batch: full-batch ``Collector`` episodes.

@@ -1,7 +1,7 @@
 """The novelty tests on source data only: leave-one-out over the library's sources.
 
 Two checks, every test measured on the same reuse episodes (``recipes/continual.py
---detect-only``'s harness, :func:`torchrl_bpr.harness.continual.detect_only`):
+--detect-only``'s harness, :func:`torchrl_bpr.experiments.continual_trials.detect_only`):
 
 - **own**: the full library, each source task as the target: a learning phase started there is
   a false alarm (the library holds that task's own policy and model);
@@ -30,7 +30,7 @@ import torch
 
 from torchrl_bpr import PolicyLibrary
 from torchrl_bpr.continual import CombinedNoveltyDetector, ContinualConfig
-from torchrl_bpr.harness import continual
+from torchrl_bpr.experiments import continual_trials
 
 
 def without(library: PolicyLibrary, j: int) -> PolicyLibrary:
@@ -48,14 +48,14 @@ def check(domain: str, library: PolicyLibrary, targets: list[dict], settings: Co
           trials: int, work: Path) -> dict:
     """Every test's detections on ``targets`` with ``library`` (saved to ``work``)."""
     library.save(work)
-    _, _, threshold = continual.novelty(domain, library, episodes=settings.threshold_episodes,
+    _, _, threshold = continual_trials.novelty(domain, library, episodes=settings.threshold_episodes,
                                         seed=settings.seed)
-    detectors = continual.novelty_detectors(domain, library, settings, threshold=threshold)
-    detection = continual.detect_only(domain, work, targets, settings, detectors, trials=trials)
+    detectors = continual_trials.novelty_detectors(domain, library, settings, threshold=threshold)
+    detection = continual_trials.detect_only(domain, work, targets, settings, detectors, trials=trials)
     combined = detectors["combined"]
     both = CombinedNoveltyDetector(combined.performance, combined.likelihood, rule="both")
     detection["detected_after"]["combined-both"] = [
-        [continual.first_detection(both, run) for run in per_target]
+        [continual_trials.first_detection(both, run) for run in per_target]
         for per_target in detection["runs"]]
     return {
         "library": library.names,

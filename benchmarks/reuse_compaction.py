@@ -6,7 +6,7 @@ on the main reuse job's settings, in one run.
 
 For each domain (default nav2d and cartpole, the committed ``zoo/`` libraries and the family's
 near targets, ``recipes/reuse.py``'s defaults: K = 10, 10 trials, BPR's model on 100
-episodes, the oracle on 5), :func:`~torchrl_bpr.harness.reuse_experiment` runs with
+episodes, the oracle on 5), :func:`~torchrl_bpr.experiments.reuse_experiment` runs with
 ``compact=False`` and with ``compact=True``, ``--repeats`` times each, interleaved. Every row has
 the median seconds of each stage (oracle evaluation, BPR's model, each method) and of the
 whole experiment, their ratios full / compacted (the speed-up, measured in this run), each
@@ -28,8 +28,8 @@ import torch
 import torchrl
 
 from torchrl_bpr._machine import host_info
-from torchrl_bpr.harness import reuse_experiment, summarise
-from torchrl_bpr.harness.results import load_library, load_targets
+from torchrl_bpr.experiments import reuse_experiment, summarise
+from torchrl_bpr.experiments.results import load_library, load_targets
 
 ROOT = Path(__file__).resolve().parents[1]
 FULL = dict(episodes=10, trials=10, bpr_model_episodes=100, oracle_episodes=5, targets=None)

@@ -6,7 +6,7 @@ harness's raw-tensor episode loop, against the same env driven by one fixed sour
 
 For each domain (nav2d, cartpole, lunarlander, ant) and env batch size B (one env from
 :func:`torchrl_bpr.envs.make` for B = 1; the harness's vectorised
-:func:`~torchrl_bpr.harness.make_batched_env` of B copies of the target task for B > 1):
+:func:`~torchrl_bpr.experiments.make_batched_env` of B copies of the target task for B > 1):
 
 - ``reuse``: env + :class:`~torchrl_bpr.BeliefTransform` (``carry_over=True``, as the method's
   Algorithm 1) + :class:`~torchrl_bpr.BPRActorSelector` over a library of n source policies, in
@@ -15,7 +15,7 @@ For each domain (nav2d, cartpole, lunarlander, ant) and env batch size B (one en
 - ``reuse_fast``: the same method ("ours", :class:`~torchrl_bpr.baselines.BeliefSelector`,
   which builds that transform and selector) in the harness's episode loop
   (:func:`~torchrl_bpr.rollout.play_episodes` with ``fast=True``, on
-  :func:`~torchrl_bpr.harness.make_batched_env` of B copies of the target, B = 1 included),
+  :func:`~torchrl_bpr.experiments.make_batched_env` of B copies of the target, B = 1 included),
   recording the policy indices and beliefs as the harness does;
 - ``reuse_no_math``: the ``reuse`` loop with the transform's likelihood and Bayes step replaced
   by nothing (the belief stays the prior): the cost of the transform design's plumbing alone,
@@ -74,7 +74,7 @@ from torchrl_bpr import (
 )
 from torchrl_bpr._machine import host_info
 from torchrl_bpr.baselines import BeliefSelector
-from torchrl_bpr.harness import cli, make_batched_env
+from torchrl_bpr.experiments import cli, make_batched_env
 from torchrl_bpr.presets import domain_help
 from torchrl_bpr.selector import _PolicyActions
 from torchrl_bpr.sources import transition_signal

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import torch
 
-from torchrl_bpr.harness.results import METHOD_NAMES, display_name
-from torchrl_bpr.harness.results import TABLE_ORDER as REUSE_ORDER
+from torchrl_bpr.experiments.results import METHOD_NAMES, display_name
+from torchrl_bpr.experiments.results import TABLE_ORDER as REUSE_ORDER
 from torchrl_bpr.presets import BUILTIN_NAMES
 
 DOCS = Path(__file__).resolve().parent
@@ -54,7 +54,7 @@ def error(run: dict, summary: dict, *, final: bool = False) -> dict:
     per_target = torch.tensor(means, dtype=torch.float64)
     ci = None
     if not final:
-        from torchrl_bpr.harness.stats import summarise_returns
+        from torchrl_bpr.experiments.stats import summarise_returns
         seed = run["config"].get("seed", 0)
         ci = summarise_returns(per_target.reshape(n, 1, 1), seed=seed)["ci95"]
     return {"stderr": float(per_target.std(unbiased=True) / math.sqrt(n)), "over": "targets",

@@ -53,11 +53,11 @@ import torch
 
 from torchrl_bpr import envs
 from torchrl_bpr.continual import DEFAULT_WINDOW, NOVELTY_TESTS, ContinualConfig
-from torchrl_bpr.harness import cli, continual, reuse_experiment
-from torchrl_bpr.harness.cli import arg
-from torchrl_bpr.harness.executor import describe
-from torchrl_bpr.harness.plots import continual_figures, wrote_line
-from torchrl_bpr.harness.results import load_library, load_targets, write_results
+from torchrl_bpr.executor import describe
+from torchrl_bpr.experiments import cli, continual_trials, reuse_experiment
+from torchrl_bpr.experiments.cli import arg
+from torchrl_bpr.experiments.plots import continual_figures, wrote_line
+from torchrl_bpr.experiments.results import load_library, load_targets, write_results
 from torchrl_bpr.presets import domain_help
 from torchrl_bpr.sources import source_learner
 
@@ -223,7 +223,7 @@ def main(argv=None) -> dict:
     # 1. the source library, the targets, the learner of new policies (the sources' trainer)
     library = load_library(args.domain, args.library)
     targets, target_set = family_targets(args.domain, args.targets)
-    training = continual.training_settings(args.domain, smoke=Args.SMOKE if args.smoke else None,
+    training = continual_trials.training_settings(args.domain, smoke=Args.SMOKE if args.smoke else None,
                                            **{k: getattr(args, k) for k in Args.TRAINING})
     learner = dataclasses.replace(source_learner(args.domain, training, args.threads),
                                   logger=cli.logger_type(args.logger))
@@ -233,7 +233,7 @@ def main(argv=None) -> dict:
                              learner.extend_frames, "each new policy")
 
     # 2. the novelty tests, from the sources alone: U_min - margin, and the performance test
-    own, margin, threshold = continual.novelty(
+    own, margin, threshold = continual_trials.novelty(
         args.domain, library, episodes=args.threshold_episodes, seed=args.seed,
         margin=args.margin, threshold=args.threshold)
     settings = ContinualConfig(
@@ -245,7 +245,7 @@ def main(argv=None) -> dict:
         burn_in=args.burn_in, novelty_quantile=args.novelty_quantile,
         novelty_episodes=args.novelty_episodes, beat_episodes=args.beat_episodes,
         **({"threshold": threshold, "margin": margin} if args.novelty == "threshold" else {}))
-    detectors = continual.novelty_detectors(args.domain, library, settings, threshold=threshold)
+    detectors = continual_trials.novelty_detectors(args.domain, library, settings, threshold=threshold)
     detector = detectors[args.novelty]
     perf = detectors["performance"]
     say(f"own-task returns {[round(v, 2) for v in own.tolist()]}: threshold {threshold:.2f} "
@@ -258,9 +258,9 @@ def main(argv=None) -> dict:
     # the stopping rule is in return units: the performance test's lowest source bound where
     # the test is not the threshold test
     threshold = (detector if args.novelty == "threshold" else perf).threshold
-    continual.stop_at_threshold(learner, threshold)
+    continual_trials.stop_at_threshold(learner, threshold)
     # the trials of an earlier run into OUT with these settings (refused with others)
-    store = continual.trial_store(args.out, args.domain, args.library, targets, learner,
+    store = continual_trials.trial_store(args.out, args.domain, args.library, targets, learner,
                                   settings, scratch=not args.no_scratch, detector=detector)
 
     # 3. the fixed library: BPR (Table 5), our method without learning, the hindsight oracle
@@ -274,7 +274,7 @@ def main(argv=None) -> dict:
 
     # 4. the continual agent: T independent runs over the targets, their replays, scratch
     #    (--workers, --ray: trials at once; each depends on its index alone)
-    trials = continual.run_trials(args.domain, args.library, targets, learner, settings,
+    trials = continual_trials.run_trials(args.domain, args.library, targets, learner, settings,
                                   trials=args.trials, out=args.out, work=args.work,
                                   scratch=not args.no_scratch,
                                   progress=None if args.quiet else print, detector=detector,
@@ -282,7 +282,7 @@ def main(argv=None) -> dict:
                                   logger=cli.logger_type(args.logger))
 
     # 5. results.json (with every setting the run depended on) and the plot
-    results = continual.continual_results(
+    results = continual_trials.continual_results(
         args.domain, targets, trials, fixed_run, settings, threshold=threshold, own_returns=own,
         training=training, learner=learner, library=library, library_path=args.library,
         threshold_given=args.threshold is not None, bpr_model_episodes=args.bpr_model_episodes,
@@ -295,10 +295,10 @@ def main(argv=None) -> dict:
     results["figures"] = {k: v.name for k, v in figures.items() if v is not None}
     results["wall_seconds"] = time.perf_counter() - start
     path = write_results(results, args.out,
-                         required_methods=list(continual.table_methods(not args.no_scratch)))
+                         required_methods=list(continual_trials.table_methods(not args.no_scratch)))
 
     # 6. Table 5 and the per-target detail
-    say(continual.format_tables(results))
+    say(continual_trials.format_tables(results))
     say(wrote_line(path, results["wall_seconds"], plots=not args.no_plots))
     return results
 
@@ -307,15 +307,15 @@ def detect_only(args: Args, settings: ContinualConfig, library, targets: list[di
                 target_set: str, detectors: dict, say, start: float, argv) -> dict:
     """``--detect-only``: the reuse episodes of every target and trial, no learning and no
     baselines; at which episode each novelty test would start a learning phase."""
-    detection = continual.detect_only(args.domain, args.library, targets, settings, detectors,
+    detection = continual_trials.detect_only(args.domain, args.library, targets, settings, detectors,
                                       trials=args.trials, progress=say)
-    results = continual.detection_results(
+    results = continual_trials.detection_results(
         args.domain, targets, detection, detectors, settings, target_set=target_set,
         expected=TARGET_SETS.get(target_set), library=library, library_path=args.library,
         threads=args.threads, command=cli.command_line("recipes/continual.py", argv))
     results["wall_seconds"] = time.perf_counter() - start
     path = write_results(results, args.out, required_methods=["reuse"])
-    say(continual.format_detection(results))
+    say(continual_trials.format_detection(results))
     say(wrote_line(path, results["wall_seconds"], plots=False))
     return results
 

@@ -26,8 +26,8 @@ from gymnasium.envs.box2d.lunar_lander import heuristic
 
 from torchrl_bpr._io import atomic_write_text
 from torchrl_bpr.envs import LunarLanderPowerEnv, get_domain
-from torchrl_bpr.harness import cli
-from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.experiments import cli
+from torchrl_bpr.experiments.cli import arg
 
 
 @dataclasses.dataclass(frozen=True)

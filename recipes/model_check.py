@@ -11,7 +11,7 @@ the mean log-likelihood under each model j and the share of transitions whose mo
 is i itself: the per-step identification the belief update starts from. Then each source task
 plays the part of a target (``--identification-trials`` runs of ``--identification-episodes``
 episodes of the method, on episode seeds no training or evaluation used): the steps until the
-belief settles on the source itself (:func:`~torchrl_bpr.harness.source_identification`).
+belief settles on the source itself (:func:`~torchrl_bpr.experiments.source_identification`).
 
 Writes ``--out`` (JSON) when given.
 """
@@ -25,8 +25,8 @@ import torch
 
 from torchrl_bpr import PolicyLibrary
 from torchrl_bpr._io import atomic_write_text
-from torchrl_bpr.harness import cli, source_identification
-from torchrl_bpr.harness.cli import arg
+from torchrl_bpr.experiments import cli, source_identification
+from torchrl_bpr.experiments.cli import arg
 from torchrl_bpr.presets import domain_help
 
 

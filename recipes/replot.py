@@ -6,10 +6,10 @@ without rerunning anything.
 Each folder gets the figures its recipe writes, under the same names: ``returns.png`` and
 ``belief.png`` (reuse), ``returns.png`` (sample size, continual; none for a continual
 ``--detect-only`` run). The recipes draw with the same functions
-(:func:`torchrl_bpr.harness.plots.draw_figures`).
+(:func:`torchrl_bpr.experiments.plots.draw_figures`).
 """
 
-from torchrl_bpr.harness.plots import main
+from torchrl_bpr.experiments.plots import main
 
 if __name__ == "__main__":
     main()

@@ -14,7 +14,7 @@ Writes ``OUT/results.json`` (``docs/results_format.md``), ``OUT/returns.png`` (m
 per episode, 95% bootstrap band), ``OUT/belief.png`` (the method's belief on trial 0 of one
 target, from the prior, with the identification step), both drawn from ``results.json``
 (``python recipes/replot.py OUT`` redraws them), ``OUT/beliefs.pt`` (every run's belief trajectory; written before ``results.json``,
-which records its sha256: read it with ``torchrl_bpr.harness.results.read_results_file``)
+which records its sha256: read it with ``torchrl_bpr.experiments.results.read_results_file``)
 and prints a table like Table 1.
 The library defaults to ``zoo/<domain>``, written by ``recipes/train_sources.py``; with
 ``--library DIR``, ``--domain`` defaults to the family its manifest records (a registered name:
@@ -34,7 +34,8 @@ from typing import ClassVar
 import torch
 
 from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP
-from torchrl_bpr.harness import (
+from torchrl_bpr.executor import describe
+from torchrl_bpr.experiments import (
     METHODS,
     RUN_MODELS,
     cli,
@@ -42,10 +43,9 @@ from torchrl_bpr.harness import (
     run_observation_model,
     summarise,
 )
-from torchrl_bpr.harness.cli import arg
-from torchrl_bpr.harness.executor import describe
-from torchrl_bpr.harness.plots import BELIEF_EPISODES, reuse_figures, wrote_line
-from torchrl_bpr.harness.results import (
+from torchrl_bpr.experiments.cli import arg
+from torchrl_bpr.experiments.plots import BELIEF_EPISODES, reuse_figures, wrote_line
+from torchrl_bpr.experiments.results import (
     belief_record,
     format_reuse_tables,
     load_library,

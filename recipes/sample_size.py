@@ -26,11 +26,11 @@ from pathlib import Path
 
 import torch
 
-from torchrl_bpr.harness import RUN_MODELS, cli, run_observation_model, sample_size_experiment
-from torchrl_bpr.harness.cli import arg
-from torchrl_bpr.harness.executor import describe
-from torchrl_bpr.harness.plots import sample_size_figures, wrote_line
-from torchrl_bpr.harness.results import (
+from torchrl_bpr.executor import describe
+from torchrl_bpr.experiments import RUN_MODELS, cli, run_observation_model, sample_size_experiment
+from torchrl_bpr.experiments.cli import arg
+from torchrl_bpr.experiments.plots import sample_size_figures, wrote_line
+from torchrl_bpr.experiments.results import (
     format_sample_size_tables,
     load_library,
     load_targets,

@@ -54,9 +54,9 @@ import torch
 import torchrl_bpr.envs as envs
 from torchrl_bpr import sources
 from torchrl_bpr._io import InUseError, exclusive_lock
-from torchrl_bpr.harness import cli
-from torchrl_bpr.harness.cli import arg
-from torchrl_bpr.harness.executor import describe
+from torchrl_bpr.executor import describe
+from torchrl_bpr.experiments import cli
+from torchrl_bpr.experiments.cli import arg
 from torchrl_bpr.presets import domain_help
 from torchrl_bpr.sources import OBSERVATION_MODELS, training_settings
 

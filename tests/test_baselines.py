@@ -27,7 +27,7 @@ from torchrl_bpr.baselines import (
     running_mean_update,
     stable_softmax,
 )
-from torchrl_bpr.harness import goal_policy, make_batched_env, run_episodes, toy_library
+from torchrl_bpr.experiments import goal_policy, make_batched_env, run_episodes, toy_library
 from torchrl_bpr.presets import get_family
 
 ONE = torch.tensor([True])
@@ -306,7 +306,7 @@ def test_vector_and_serial_backends_agree_on_nav2d():
     assert torch.equal(logs[0].lengths, logs[1].lengths)
 
 
-@pytest.mark.parametrize("name", ["base", "bpr", "pr_drl", "ops_drl", "oracle", "ours"])
+@pytest.mark.parametrize("name", ["bpr", "pr_drl", "ops_drl", "oracle"])
 def test_docstring_examples(name):
     import doctest
     import importlib

@@ -31,7 +31,7 @@ from torchrl_bpr import (
     TransitionLikelihood,
     TransitionSignal,
 )
-from torchrl_bpr.synthetic import LinearGaussianEnv, linear_gaussian_transitions
+from torchrl_bpr.testing.synthetic import LinearGaussianEnv, linear_gaussian_transitions
 
 MATRICES = [torch.eye(2), -torch.eye(2), torch.tensor([[0.0, 1.0], [-1.0, 0.0]]),
             0.5 * torch.eye(2)]

@@ -18,7 +18,7 @@ from torchrl.envs import GymEnv, SerialEnv, Transform, TransformedEnv
 
 from torchrl_bpr import BeliefTransform, PolicyLibrary, TransitionSignal, bayes_update, envs
 from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP, EXCLUSION_PATIENCE
-from torchrl_bpr.synthetic import LinearGaussianEnv
+from torchrl_bpr.testing.synthetic import LinearGaussianEnv
 
 ZOO = Path(__file__).resolve().parents[1] / "zoo"
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_bpr.harness import cli, toy_library
-from torchrl_bpr.harness.results import load_targets
+from torchrl_bpr.experiments import cli, toy_library
+from torchrl_bpr.experiments.results import load_targets
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ("train_sources", "reuse", "sample_size", "continual", "model_check",
@@ -22,7 +22,7 @@ WORK = {
     "train_sources": ("sources",),
     "reuse": ("load_library", "reuse_experiment"),
     "sample_size": ("load_library", "sample_size_experiment"),
-    "continual": ("load_library", "continual", "reuse_experiment"),
+    "continual": ("load_library", "continual_trials", "reuse_experiment"),
     "model_check": ("PolicyLibrary",),
     "lunarlander_heuristic": ("controller_returns",),
 }

@@ -15,7 +15,7 @@ counts, the floats within ``RETURN_RTOL``; the beliefs' digests are left out, si
 bits differ between CPUs. (The first recording, made with the full-batch loop of commit 0a092e7
 on an AVX-512 CPU, agreed with a rerun on AVX2 within that tolerance except for BPR's count of
 distinct nav2d runs, 7 against 4: its trials differed only in their last bits there, which is
-why copies are now found within a tolerance, ``torchrl_bpr.harness.stats.COPY_RTOL``.)
+why copies are now found within a tolerance, ``torchrl_bpr.experiments.stats.COPY_RTOL``.)
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from torchrl_bpr.baselines import (
     OPSDRLSelector,
     PRDRLSelector,
 )
-from torchrl_bpr.harness import reuse_experiment, summarise, toy_library
-from torchrl_bpr.harness.results import load_library, load_targets
+from torchrl_bpr.experiments import reuse_experiment, summarise, toy_library
+from torchrl_bpr.experiments.results import load_library, load_targets
 from torchrl_bpr.rollout import make_batched_env, play_episodes, run_episodes
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,6 +9,7 @@ import doctest
 import functools
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -31,9 +32,9 @@ from torchrl_bpr.continual import (
     novelty_threshold,
     own_task_returns,
 )
-from torchrl_bpr.harness import evaluate_policies, goal_policy, goal_policy_config
-from torchrl_bpr.harness.continual import clears_threshold
-from torchrl_bpr.harness.results import validate_results, without_timings
+from torchrl_bpr.experiments import evaluate_policies, goal_policy, goal_policy_config
+from torchrl_bpr.experiments.continual_trials import clears_threshold
+from torchrl_bpr.experiments.results import validate_results, without_timings
 from torchrl_bpr.presets import get_family, registry
 from torchrl_bpr.trainers import TD3Config, collect_mixed_transitions
 from torchrl_bpr.trainers._common import derive_seed
@@ -617,11 +618,11 @@ def test_performance_detector_thresholds_come_from_the_source_returns_only():
 
 def test_performance_detector_of_a_library_reads_only_its_sources(library_dir, monkeypatch):
     library = PolicyLibrary.load(library_dir)
-    import torchrl_bpr.harness.protocol as protocol
+    where = sys.modules[continual.performance_detector.__module__]
 
     seen = []
-    real = protocol.performance_model
-    monkeypatch.setattr(protocol, "performance_model",
+    real = where.performance_model
+    monkeypatch.setattr(where, "performance_model",
                         lambda domain, lib, **kw: seen.append([t.params for t in lib.tasks])
                         or real(domain, lib, **kw))
     d = continual.performance_detector("nav2d", library, episodes=3)
@@ -836,7 +837,7 @@ def test_recipe_runs_accumulate_trial_by_trial(library_dir, tmp_path):
 def test_the_learners_logger_leaves_the_trial_settings_alone(library_dir, monkeypatch):
     """TrainerLearner.logger reaches the trainer, and the trials' settings (what a rerun
     compares) do not depend on it: a logger changes no result."""
-    from torchrl_bpr.harness.continual import trial_settings
+    from torchrl_bpr.experiments.continual_trials import trial_settings
 
     calls = []
     monkeypatch.setattr(continual, "train_until_solved",

@@ -9,7 +9,7 @@ import torch
 from contract import assert_record_close
 
 from torchrl_bpr._machine import HOST_KEYS, host_info
-from torchrl_bpr.harness.stats import distinct_runs, summarise_returns
+from torchrl_bpr.experiments.stats import distinct_runs, summarise_returns
 
 
 def test_host_info_says_what_the_numbers_depend_on():

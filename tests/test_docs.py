@@ -26,8 +26,10 @@ DOCTEST_MODULES = [
     "torchrl_bpr.library",
     "torchrl_bpr.policies",
     "torchrl_bpr.rollout",
+    "torchrl_bpr.reuse_selector",
     "torchrl_bpr.selector",
-    "torchrl_bpr.synthetic",
+    "torchrl_bpr.testing.synthetic",
+    "torchrl_bpr.testing.toy",
     "torchrl_bpr._config",
     "torchrl_bpr.likelihoods.gp",
     pytest.param("torchrl_bpr.likelihoods.mlp", marks=pytest.mark.slow),
@@ -40,9 +42,9 @@ DOCTEST_MODULES = [
     "torchrl_bpr.presets.family",
     "torchrl_bpr.presets.registry",
     "torchrl_bpr.sources",
-    "torchrl_bpr.harness.results",
-    "torchrl_bpr.harness.cli",
-    "torchrl_bpr.harness.continual",
+    "torchrl_bpr.experiments.results",
+    "torchrl_bpr.experiments.cli",
+    "torchrl_bpr.experiments.continual_trials",
 ]
 
 

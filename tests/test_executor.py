@@ -8,14 +8,14 @@ import io
 
 import pytest
 
-from torchrl_bpr.harness import cli
-from torchrl_bpr.harness.executor import (
+from torchrl_bpr.executor import (
     ProcessExecutor,
     RayExecutor,
     SerialExecutor,
     describe,
     make_executor,
 )
+from torchrl_bpr.experiments import cli
 
 
 def _fails_on_two(x: int) -> int:
@@ -105,7 +105,7 @@ def test_builtin_families_and_their_solved_rules_pickle():
 
 
 def test_make_executor_asks_for_ray_only_with_ray_and_checks_its_settings():
-    from torchrl_bpr.harness.executor import RayExecutor
+    from torchrl_bpr.executor import RayExecutor
 
     local = make_executor(threads=2, ray="local")
     assert isinstance(local, RayExecutor) and local.address is None and local.threads == 2
@@ -161,8 +161,8 @@ class Watch(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, Watch())
 if "--hide-ray" in sys.argv:
     sys.modules["ray"] = None  # as if it were not installed
-import torchrl_bpr, torchrl_bpr.harness, torchrl_bpr.sources, torchrl_bpr.continual
-from torchrl_bpr.harness.executor import describe, make_executor
+import torchrl_bpr, torchrl_bpr.experiments, torchrl_bpr.sources, torchrl_bpr.continual
+from torchrl_bpr.executor import describe, make_executor
 assert make_executor().map(abs, [-2]) == [2] and describe(make_executor())["kind"] == "serial"
 make_executor(2)
 make_executor(ray="local")  # built, not started
@@ -203,8 +203,7 @@ def test_the_default_path_never_imports_ray_and_ray_alone_needs_the_extra():
 
     for path in package.rglob("*.py"):
         visit(ast.parse(path.read_text()), "module level", path)
-    assert sorted(found) == [("harness/executor.py", "_run_on_ray"),
-                             ("harness/executor.py", "import_ray")]
+    assert sorted(found) == [("executor.py", "_run_on_ray"), ("executor.py", "import_ray")]
 
     for hide in ([], ["--hide-ray"]):
         done = subprocess.run([sys.executable, "-c", _NO_RAY_FROM_THE_PACKAGE, *hide],

@@ -100,8 +100,8 @@ from torchrl_bpr.baselines import (  # noqa: E402
     OPSDRLSelector,
     ReuseSelector,
 )
-from torchrl_bpr.harness import toy_library  # noqa: E402
-from torchrl_bpr.harness.results import load_library, load_targets  # noqa: E402
+from torchrl_bpr.experiments import toy_library  # noqa: E402
+from torchrl_bpr.experiments.results import load_library, load_targets  # noqa: E402
 from torchrl_bpr.rollout import make_batched_env, play_episodes, run_episodes  # noqa: E402
 
 ZOO = Path(__file__).resolve().parents[1] / "zoo"

@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from torchrl_bpr import envs, sources
-from torchrl_bpr.harness import cli, toy_library
-from torchrl_bpr.harness.results import display_name, load_targets, read_manifest
+from torchrl_bpr.experiments import cli, toy_library
+from torchrl_bpr.experiments.results import display_name, load_targets, read_manifest
 from torchrl_bpr.presets import get_family
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,7 +81,7 @@ def test_a_recorded_domain_is_never_imported(planted):
 
 
 def test_replot_draws_a_results_file_without_importing_its_domain(planted):
-    from torchrl_bpr.harness import plots
+    from torchrl_bpr.experiments import plots
 
     root, marker = planted
     results = {"domain": f"{PAYLOAD}.evil:FAMILY", "recipe": "sample_size", "episodes": 2,
@@ -301,7 +301,7 @@ def test_a_kill_while_a_figure_is_drawn_keeps_the_previous_one(tmp_path, monkeyp
     pytest.importorskip("matplotlib")
     from matplotlib.figure import Figure
 
-    from torchrl_bpr.harness.plots import plot_returns
+    from torchrl_bpr.experiments.plots import plot_returns
 
     summaries = {"ours": {"per_episode_mean": [-60.0, -50.0], "per_episode_ci_low": [-62.0, -51.0],
                           "per_episode_ci_high": [-58.0, -49.0], "distinct_runs": 4}}

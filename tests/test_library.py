@@ -20,7 +20,7 @@ from torchrl_bpr import (
     TransitionSignal,
     make_policy,
 )
-from torchrl_bpr.synthetic import linear_gaussian_transitions
+from torchrl_bpr.testing.synthetic import linear_gaussian_transitions
 
 MATRICES = [torch.eye(2), -torch.eye(2), torch.tensor([[0.0, 1.0], [-1.0, 0.0]])]
 SIG = TransitionSignal(2, 2, targets=("reward", "next_observation"))
@@ -421,7 +421,7 @@ def test_loaded_policies_are_frozen_and_the_belief_builds_no_graph(tmp_path):
     from torchrl.envs import TransformedEnv
 
     from torchrl_bpr import BeliefTransform
-    from torchrl_bpr.synthetic import LinearGaussianEnv
+    from torchrl_bpr.testing.synthetic import LinearGaussianEnv
 
     lib = PolicyLibrary.load(build(n=2).save(tmp_path / "lib"))
     assert not any(p.requires_grad for policy in lib.policies for p in policy.parameters())
@@ -436,7 +436,7 @@ def test_an_env_of_another_family_is_named_by_the_library_family():
     from torchrl.envs import TransformedEnv
 
     from torchrl_bpr import BeliefTransform
-    from torchrl_bpr.synthetic import LinearGaussianEnv
+    from torchrl_bpr.testing.synthetic import LinearGaussianEnv
 
     lib = build(n=2)  # domain "synthetic", 2-D observations
     env = TransformedEnv(LinearGaussianEnv(torch.eye(3)), BeliefTransform(lib.likelihood()))

@@ -12,7 +12,7 @@ from torch.nn import functional as F
 
 from torchrl_bpr import PolicyLibrary, make_policy
 from torchrl_bpr.likelihoods import MLPConfig, MLPTransitionLikelihood, TransitionSignal, fit_mlp
-from torchrl_bpr.synthetic import linear_gaussian_transitions
+from torchrl_bpr.testing.synthetic import linear_gaussian_transitions
 
 SIG = TransitionSignal(2, 2, targets=("reward", "next_observation"))
 MATRICES = [torch.eye(2), -torch.eye(2), torch.tensor([[0.0, 1.0], [-1.0, 0.0]])]

@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_bpr import PolicyLibrary, sources
-from torchrl_bpr.harness import toy_library
+from torchrl_bpr.experiments import toy_library
 from torchrl_bpr.likelihoods import (
     GPConfig,
     GPTransitionLikelihood,
@@ -244,7 +244,7 @@ def test_mlp_candidates_are_scored_and_recorded():
 
 
 def test_run_observation_model_records_the_model_a_run_uses():
-    from torchrl_bpr.harness import run_observation_model
+    from torchrl_bpr.experiments import run_observation_model
 
     lib = toy_library(samples=60)
     model, record = run_observation_model("nav2d", lib)

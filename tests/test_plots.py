@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_bpr.harness import plots
+from torchrl_bpr.experiments import plots
 from torchrl_bpr.rollout import identification_steps
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,7 +125,7 @@ def test_replot_redraws_committed_run_folders(tmp_path, capsys):
 
 
 def test_replot_reads_beliefs_pt_when_the_example_is_missing(tmp_path):
-    from torchrl_bpr.harness.results import write_results
+    from torchrl_bpr.experiments.results import write_results
 
     (reuse,) = copy_runs(tmp_path, "reuse-nav2d")
     results = json.loads((reuse / "results.json").read_text())

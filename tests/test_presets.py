@@ -14,7 +14,7 @@ import pytest
 
 import torchrl_bpr
 from torchrl_bpr import PolicyLibrary, envs
-from torchrl_bpr.harness.results import validate_results
+from torchrl_bpr.experiments.results import validate_results
 from torchrl_bpr.presets import (
     SourceTraining,
     TaskFamily,

@@ -18,8 +18,8 @@ import torch
 ray = pytest.importorskip("ray", reason='the ray extra is not installed (pip install -e ".[ray]")')
 
 from torchrl_bpr import PolicyLibrary  # noqa: E402
-from torchrl_bpr.harness.executor import RayExecutor, describe  # noqa: E402
-from torchrl_bpr.harness.results import without_timings  # noqa: E402
+from torchrl_bpr.executor import RayExecutor, describe  # noqa: E402
+from torchrl_bpr.experiments.results import without_timings  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # A tiny nav2d source library: two sources, 1600 frames each (checkpoints every 400).

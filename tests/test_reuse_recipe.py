@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_bpr.harness import (
+from torchrl_bpr.experiments import (
     identification_steps,
     nearest_source,
     reuse_experiment,
@@ -22,7 +22,7 @@ from torchrl_bpr.harness import (
     summarise_returns,
     toy_library,
 )
-from torchrl_bpr.harness.results import load_targets, validate_results
+from torchrl_bpr.experiments.results import load_targets, validate_results
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = [[10.5, 10.0], [-7.0, -7.5]]
@@ -261,7 +261,7 @@ def test_results_record_every_target_parameter_by_name(reuse_results, tmp_path):
     on_disk = json.loads((reuse_results[1] / "results.json").read_text())
     assert on_disk["target_params"] == [{"goal": t} for t in TARGETS]
     assert on_disk["targets"] == TARGETS  # the flat vectors stay as they were
-    from torchrl_bpr.harness.results import target_params
+    from torchrl_bpr.experiments.results import target_params
 
     assert target_params("ant", [{"goal": (1.1, 1.1), "gear": 60}]) == [
         {"goal": [1.1, 1.1], "gear": 60.0}]
@@ -284,17 +284,18 @@ def test_validate_results_names_the_problems(reuse_results):
         assert part in message
 
 
-@pytest.mark.parametrize("name", ["protocol", "stats", "results", "plots", "toy", "cli"])
+@pytest.mark.parametrize("name", ["experiments.protocol", "experiments.stats", "experiments.results",
+                                  "experiments.plots", "testing.toy", "experiments.cli"])
 def test_docstring_examples(name):
     import doctest
 
-    module = importlib.import_module(f"torchrl_bpr.harness.{name}")
+    module = importlib.import_module(f"torchrl_bpr.{name}")
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
 
 
 def test_reuse_results_record_their_host_and_comparisons_leave_it_out(reuse_results):
-    from torchrl_bpr.harness.results import without_timings
+    from torchrl_bpr.experiments.results import without_timings
 
     _, out, _ = reuse_results
     recorded = json.loads((out / "results.json").read_text())
@@ -305,8 +306,8 @@ def test_reuse_results_record_their_host_and_comparisons_leave_it_out(reuse_resu
 
 
 def test_beliefs_file_is_tied_to_its_results_json(reuse_results, tmp_path, monkeypatch):
-    from torchrl_bpr.harness import results as results_module
-    from torchrl_bpr.harness.results import read_results_file, write_results
+    from torchrl_bpr.experiments import results as results_module
+    from torchrl_bpr.experiments.results import read_results_file, write_results
 
     _, out, _ = reuse_results
     recorded = json.loads((out / "results.json").read_text())["files"]

@@ -5,8 +5,8 @@ import math
 import torch
 from torchrl.collectors import bootstrap_estimate
 
-from torchrl_bpr.harness.continual import final_stats
-from torchrl_bpr.harness.stats import distinct_runs, summarise_returns
+from torchrl_bpr.experiments.continual_trials import final_stats
+from torchrl_bpr.experiments.stats import distinct_runs, summarise_returns
 
 
 def _old_summary(returns: torch.Tensor, seed: int = 0) -> dict:
@@ -80,7 +80,7 @@ def test_validation_reads_old_files_and_checks_the_new_keys():
 
     import pytest
 
-    from torchrl_bpr.harness.results import validate_results
+    from torchrl_bpr.experiments.results import validate_results
 
     # reuse-humanoid was written before the keys existed: still valid
     old = json.loads((Path(__file__).parents[1] / "docs/results/reuse-humanoid/results.json")

@@ -191,7 +191,7 @@ SMALL = ["--frames", "400", "--max-frames", "400", "--samples", "30", "--model-s
 def _legacy_library(out: Path) -> dict:
     """A nav2d library of sources 0 and 1 as train_sources saved it before each task recorded
     its own settings: those of the run are only in the top-level ``config``. Returns them."""
-    from torchrl_bpr.harness import toy_library
+    from torchrl_bpr.experiments import toy_library
     from torchrl_bpr.sources import training_settings
 
     recipe = load_recipe()
@@ -261,7 +261,7 @@ def test_a_resume_with_other_settings_keeps_each_tasks_own_and_refuses_new_tasks
 
 def test_a_new_source_records_its_training_settings(tmp_path):
     from torchrl_bpr import sources
-    from torchrl_bpr.harness.toy import goal_policy, goal_policy_config
+    from torchrl_bpr.testing.toy import goal_policy, goal_policy_config
     from torchrl_bpr.trainers import TrainResult
 
     out = tmp_path / "nav2d"

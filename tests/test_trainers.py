@@ -304,7 +304,7 @@ def test_collect_transitions_exploration():
 
 def test_evaluate_policy_reads_success_from_info():
     from torchrl_bpr import envs
-    from torchrl_bpr.harness import goal_policy
+    from torchrl_bpr.experiments import goal_policy
     from torchrl_bpr.trainers import evaluate_policy
 
     make_env = functools.partial(envs.make, "nav2d", goal=(2.0, 0.0))
@@ -322,7 +322,7 @@ def test_train_until_solved_keeps_the_best_policy(tmp_path, monkeypatch):
     # the best, and a resumed run still knows the 200-frame one.
     import torchrl_bpr.trainers.solve as solve
     from torchrl_bpr import envs
-    from torchrl_bpr.harness import goal_policy, goal_policy_config
+    from torchrl_bpr.experiments import goal_policy, goal_policy_config
     from torchrl_bpr.trainers import TrainResult
 
     goals = {200: (1.0, 1.0), 400: (-1.0, -1.0), 600: (0.5, 0.5)}
@@ -367,7 +367,7 @@ def test_train_until_solved_makes_a_named_logger_once_for_all_its_runs(tmp_path,
     and every extension; None leaves each run its own CSV logger in out_dir."""
     import torchrl_bpr.trainers.solve as solve
     from torchrl_bpr import envs
-    from torchrl_bpr.harness import goal_policy, goal_policy_config
+    from torchrl_bpr.experiments import goal_policy, goal_policy_config
     from torchrl_bpr.trainers import TrainResult
 
     seen, made = [], []
@@ -401,7 +401,7 @@ def test_train_until_solved_confirms_on_other_seeds(tmp_path, monkeypatch):
     # (7); the 400-frame one on both: with confirm_seed training goes on to 400, without it
     # stops at 200.
     import torchrl_bpr.trainers.solve as solve
-    from torchrl_bpr.harness import goal_policy, goal_policy_config
+    from torchrl_bpr.experiments import goal_policy, goal_policy_config
     from torchrl_bpr.trainers import TrainResult
 
     def scripted(make_env, config, out_dir=None, progress=False, logger=None):

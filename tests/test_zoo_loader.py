@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from torchrl_bpr import PolicyLibrary, TransitionSignal, make_policy, zoo
-from torchrl_bpr.synthetic import linear_gaussian_transitions
+from torchrl_bpr.testing.synthetic import linear_gaussian_transitions
 
 REPO = Path(__file__).resolve().parent.parent
 LOAD = ("import torchrl_bpr as bpr; from torchrl_bpr import zoo; lib = zoo.load('nav2d'); "

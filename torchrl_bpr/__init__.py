@@ -50,7 +50,8 @@ __all__ = [
     "register_domain",
 ]
 
-_LAZY = ("envs", "trainers", "baselines", "harness", "continual", "sources", "zoo")
+_LAZY = ("envs", "trainers", "baselines", "experiments", "harness", "continual", "sources", "zoo",
+         "rollout", "executor", "testing")
 
 
 def __getattr__(name):

@@ -179,7 +179,7 @@ class PolicyLibrary:
                 library is empty.
 
         Examples:
-            >>> from torchrl_bpr.harness import toy_library
+            >>> from torchrl_bpr.experiments import toy_library
             >>> toy_library(samples=40).fitted_likelihood(20).num_tasks
             4
         """
@@ -213,7 +213,7 @@ class PolicyLibrary:
         policies and the stored transitions stay. Returns ``self``.
 
         Examples:
-            >>> from torchrl_bpr.harness import toy_library
+            >>> from torchrl_bpr.experiments import toy_library
             >>> lib = toy_library(samples=40)
             >>> lib.refit_models("gp", {"standardise": True}, samples=20).likelihood_config.standardise
             True

@@ -64,8 +64,15 @@ from torchrl.envs import (
 from torchrl.envs.utils import set_exploration_type
 
 from . import envs
-from .baselines.base import FixedSelector, ReuseSelector, policies_of
 from .belief import BeliefTransform
+from .reuse_selector import (
+    BeliefSelector,
+    EpisodicSelector,
+    FixedSelector,
+    ReuseSelector,
+    policies_of,
+)
+from .selector import BPRActorSelector
 
 __all__ = [
     "EpisodeEnd",
@@ -658,10 +665,6 @@ class _FastActor:
     def of(cls, selector: ReuseSelector, transform) -> _FastActor | str:
         """The fast actor of ``selector`` (whose transform is ``transform``), or the reason
         the raw-tensor step cannot reproduce it."""
-        from .baselines import BeliefSelector
-        from .baselines.base import EpisodicSelector
-        from .selector import BPRActorSelector
-
         kind = type(selector)
         if isinstance(selector, BeliefSelector):
             actor = type(selector.actor)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal, Sequence
+from typing import Literal, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -10,10 +10,8 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from .library import PolicyLibrary
 from .policies import _action_function
-
-if TYPE_CHECKING:
-    from .library import PolicyLibrary
 
 
 def act_with(
@@ -129,7 +127,7 @@ class BPRActorSelector(TensorDictModuleBase):
     Ties: ``"argmax"`` gives an exact tie to the first index, as ``torch.argmax`` does. The
     belief starts at the uniform prior, where every task ties, so the first step on a target
     task plays policy 0; the recorded reuse and continual runs were made with this rule. (The
-    baselines break their ties at random: :func:`~torchrl_bpr.baselines.base.argmax_with_ties`.)
+    baselines break their ties at random: :func:`~torchrl_bpr.reuse_selector.argmax_with_ties`.)
 
     Args:
         policies: a :class:`~torchrl_bpr.PolicyLibrary` or a sequence of policy modules (each

@@ -49,7 +49,7 @@ from . import envs
 from ._io import atomic_write_text
 from ._machine import host_info
 from .continual import TrainerLearner
-from .harness.executor import Executor, SerialExecutor
+from .executor import Executor, SerialExecutor
 from .library import PolicyLibrary
 from .likelihoods import (
     ModelCandidate,
@@ -460,7 +460,7 @@ def train_sources(domain: str, training: SourceTraining, indices: Sequence[int],
     ``{index: (trainer result, selection evaluation, wall seconds)}``, in the order of
     ``indices``.
 
-    ``executor`` (:mod:`torchrl_bpr.harness.executor`; default: one after another in this
+    ``executor`` (:mod:`torchrl_bpr.executor`; default: one after another in this
     process): each source is a unit of its own (:func:`train_source_job`), trained from its own
     seed into its own checkpoint folder, so the policies are the same wherever they train
     (progress bars only in this process). ``work`` must then be a folder every worker sees at

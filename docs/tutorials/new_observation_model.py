@@ -42,7 +42,7 @@ from torchrl.envs.utils import check_env_specs
 import torchrl_bpr as bpr
 from torchrl_bpr._config import Config
 from torchrl_bpr.likelihoods import LIKELIHOODS, TransitionLikelihood
-from torchrl_bpr.synthetic import LinearGaussianEnv, linear_gaussian_transitions
+from torchrl_bpr.testing.synthetic import LinearGaussianEnv, linear_gaussian_transitions
 
 torch.manual_seed(0)
 
@@ -154,7 +154,7 @@ class LinearGaussianLikelihood(TransitionLikelihood):
 ######################################################################
 # Fitting it on source tasks
 # --------------------------
-# Four tasks ``s' = s + A_j a + noise`` (:mod:`torchrl_bpr.synthetic`). The signal predicts the
+# Four tasks ``s' = s + A_j a + noise`` (:mod:`torchrl_bpr.testing.synthetic`). The signal predicts the
 # next observation from (s, a); ``delta`` (the default) makes the target ``s' - s = A_j a``,
 # which a linear model fits exactly up to the noise.
 

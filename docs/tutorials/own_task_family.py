@@ -111,7 +111,7 @@ print(f"correct source rate {ours['correct_source_rate']:.2f}, identification af
 # ``beliefs.pt`` holds every run's belief trajectory; the last belief of each target's first
 # trial says which source task the target was taken for.
 
-from torchrl_bpr.harness.results import read_results_file  # noqa: E402
+from torchrl_bpr.experiments.results import read_results_file  # noqa: E402
 
 beliefs = read_results_file("reuse", "beliefs.pt")
 for i, target in enumerate(results["target_params"]):

@@ -23,7 +23,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 
 import torchrl_bpr as bpr
-from torchrl_bpr.synthetic import LinearGaussianEnv, linear_gaussian_transitions
+from torchrl_bpr.testing.synthetic import LinearGaussianEnv, linear_gaussian_transitions
 
 torch.manual_seed(0)
 

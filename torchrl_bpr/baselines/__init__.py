@@ -7,17 +7,23 @@
 - :class:`BeliefSelector`: "ours", the per-step belief of :class:`~torchrl_bpr.BeliefTransform`.
 
 Each is a :class:`ReuseSelector`: a torchrl policy writing ``"policy_index"`` and ``"action"``,
-with ``reset`` / ``begin_episode`` / ``end_episode`` hooks that :mod:`torchrl_bpr.harness` calls
+with ``reset`` / ``begin_episode`` / ``end_episode`` hooks that :mod:`torchrl_bpr.experiments` calls
 between episodes, and an optional env transform (:meth:`ReuseSelector.make_transform`).
 """
 
 from __future__ import annotations
 
-from .base import EpisodicSelector, FixedSelector, ReuseSelector, act_with, argmax_with_ties
-from .bpr import BPRSelector, auto_eps_u, default_eps_u
+from ..reuse_selector import (
+    BeliefSelector,
+    EpisodicSelector,
+    FixedSelector,
+    ReuseSelector,
+    act_with,
+    argmax_with_ties,
+)
+from .bpr import BPRSelector, auto_eps_u, default_eps_u, performance_model
 from .ops_drl import OPSDRLSelector
 from .oracle import OracleSelector, oracle_choice
-from .ours import BeliefSelector
 from .pr_drl import PRDRLSelector, running_mean_update, stable_softmax
 
 __all__ = [
@@ -34,6 +40,7 @@ __all__ = [
     "auto_eps_u",
     "default_eps_u",
     "oracle_choice",
+    "performance_model",
     "running_mean_update",
     "stable_softmax",
 ]

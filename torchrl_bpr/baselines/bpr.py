@@ -2,7 +2,7 @@
 
 Observation model: ``P(U | tau, pi) = N(U; mu_U[tau, pi], eps_U^2)``, with ``mu_U[tau, pi]`` the
 mean (discounted) return of source policy pi on source task tau over 100 episodes (the paper;
-:func:`torchrl_bpr.harness.performance_model` estimates it) and eps_U chosen by hand. After each
+:func:`torchrl_bpr.experiments.performance_model` estimates it) and eps_U chosen by hand. After each
 episode, played with policy pi_t and returning U_t, the belief over the source tasks is
 
     beta_t(tau) = N(U_t; mu_U[tau, pi_t], eps_U^2) beta_{t-1}(tau) / normaliser     (paper Eq. 1)
@@ -46,9 +46,10 @@ from typing import Literal
 import torch
 
 from ..presets import get_family
-from .base import EpisodicSelector
+from ..reuse_selector import EpisodicSelector
+from ..rollout import evaluate_policies
 
-__all__ = ["BPRSelector", "auto_eps_u", "default_eps_u"]
+__all__ = ["BPRSelector", "auto_eps_u", "default_eps_u", "performance_model"]
 
 Selection = Literal["expected_return", "probability_of_improvement", "argmax"]
 
@@ -182,3 +183,24 @@ class BPRSelector(EpisodicSelector):
 
     def choose(self, mask: torch.Tensor) -> torch.Tensor:
         return self._argmax(self.scores(self.log_belief[mask].exp()))
+
+
+def performance_model(
+    domain: str, library, *, episodes: int = 100, gamma: float = 0.99, seed: int = 0,
+    max_batch: int = 256, compact: bool | None = None,
+) -> dict:
+    """BPR's table: the discounted return of every source policy on every source task.
+
+    Returns ``{"mean": [n_tasks, n_policies], "std": [...], "undiscounted_mean": [...],
+    "undiscounted_std": [...], "returns": [n_tasks, n_policies, episodes]}`` (``returns``: the
+    undiscounted return of every episode) over ``episodes`` episodes per pair (paper: 100). The
+    source tasks are ``library.tasks[i].params``. The continual agent's performance novelty test
+    reads its diagonal (:meth:`~torchrl_bpr.continual.PerformanceNoveltyDetector.from_source_returns`).
+    """
+    tasks = [dict(t.params) for t in library.tasks]
+    out = evaluate_policies(domain, tasks, library, episodes=episodes, gamma=gamma, seed=seed,
+                            max_batch=max_batch, compact=compact)
+    d, u = out["discounted"], out["returns"]
+    return {"mean": d.mean(-1), "std": d.std(-1, unbiased=False),
+            "undiscounted_mean": u.mean(-1), "undiscounted_std": u.std(-1, unbiased=False),
+            "returns": u, "episodes": episodes}

@@ -8,7 +8,7 @@ with W_j the mean discounted return of policy j on this target and V_j its use c
 starting at zero (the paper's fair-comparison change: the original OPS first plays every
 source policy once), then updates W_j and V_j as PR-DRL does. Exact ties (every arm in the
 first episode) are broken at random by default; see
-:func:`~torchrl_bpr.baselines.base.argmax_with_ties`.
+:func:`~torchrl_bpr.reuse_selector.argmax_with_ties`.
 
 Examples:
     >>> import torch
@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import EpisodicSelector
+from ..reuse_selector import EpisodicSelector
 from .pr_drl import running_mean_update
 
 __all__ = ["OPSDRLSelector"]

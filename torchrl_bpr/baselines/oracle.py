@@ -1,7 +1,7 @@
 """The oracle: the best source policy of each target task, chosen in hindsight (the ceiling).
 
 The harness evaluates every source policy on every target task
-(:func:`torchrl_bpr.harness.evaluate_policies`) and :func:`oracle_choice` keeps the one with
+(:func:`torchrl_bpr.experiments.evaluate_policies`) and :func:`oracle_choice` keeps the one with
 the highest mean return; :class:`OracleSelector` then plays it in every episode. No reuse
 method can beat it in expectation, since each of them plays one of these policies.
 
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import FixedSelector
+from ..reuse_selector import FixedSelector
 
 __all__ = ["OracleSelector", "oracle_choice"]
 

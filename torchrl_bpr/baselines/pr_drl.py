@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import EpisodicSelector
+from ..reuse_selector import EpisodicSelector
 
 __all__ = ["PRDRLSelector", "running_mean_update", "stable_softmax"]
 

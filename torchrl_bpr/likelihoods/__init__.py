@@ -2,16 +2,10 @@
 
 from .base import TransitionLikelihood
 from .gp import GPConfig, GPTransitionLikelihood, fit_hyperparameters, make_gpytorch_model
+from .kinds import LIKELIHOODS
 from .mlp import MLPConfig, MLPTransitionLikelihood, fit_mlp
+from .selection import ModelCandidate, ModelSelection, default_candidates, select_model
 from .signal import TransitionSignal
-
-#: The likelihood kinds by name (a library's ``likelihood``).
-LIKELIHOODS: dict[str, type[TransitionLikelihood]] = {
-    "gp": GPTransitionLikelihood,
-    "mlp": MLPTransitionLikelihood,
-}
-
-from .selection import ModelCandidate, ModelSelection, default_candidates, select_model  # noqa: E402
 
 __all__ = [
     "LIKELIHOODS",

@@ -40,7 +40,7 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
     ``.to(dtype)`` that would change it raises ``TypeError``.
 
     Examples:
-        >>> from torchrl_bpr.harness import toy_library
+        >>> from torchrl_bpr.experiments import toy_library
         >>> lik = toy_library(samples=20).likelihood()
         >>> sorted(k for k in lik.state_dict() if k.startswith("tasks.0."))
         ['tasks.0.lengthscale', 'tasks.0.noise', 'tasks.0.outputscale', 'tasks.0.train_x', 'tasks.0.train_y']

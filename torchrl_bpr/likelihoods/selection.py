@@ -56,7 +56,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from .._config import _plain
 from ..bayes import DEFAULT_EVIDENCE_CAP, bayes_update
+from .kinds import LIKELIHOODS
 from .signal import TransitionSignal
 
 __all__ = [
@@ -92,8 +94,6 @@ class ModelCandidate:
         return ModelCandidate(self.name, self.likelihood, {**base, **self.config})
 
     def to_dict(self) -> dict:
-        from .._config import _plain
-
         return {"name": self.name, "likelihood": self.likelihood,
                 "config": _plain(self.config)}
 
@@ -225,8 +225,6 @@ def select_model(
     Raises:
         ValueError: no candidates, no datasets, or a task without held-out transitions.
     """
-    from . import LIKELIHOODS
-
     if not candidates:
         raise ValueError("select_model needs at least one candidate")
     if not datasets:

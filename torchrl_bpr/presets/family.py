@@ -34,6 +34,9 @@ __all__ = ["SIGNAL_TARGETS", "ModelSetting", "SourceTraining", "TaskFamily"]
 
 #: The parts of a transition an observation model can predict (``TransitionSignal.targets``).
 SIGNAL_TARGETS = ("reward", "next_observation")
+#: The TD3 update steps a source may train with (:attr:`torchrl_bpr.trainers.TD3Config.update`):
+#: torchrl's ``TD3Loss`` and the plain step that computes the same update in fewer calls.
+TD3_UPDATES = ("torchrl", "plain")
 
 
 @dataclass(frozen=True)
@@ -105,8 +108,6 @@ class SourceTraining:
         if self.algo not in ("td3", "dqn"):
             raise ValueError(f"SourceTraining.algo must be 'td3' or 'dqn', got {self.algo!r}")
         if self.td3_update is not None:
-            from torchrl_bpr.trainers.td3 import TD3_UPDATES
-
             if self.algo != "td3":
                 raise ValueError(f"SourceTraining.td3_update is for algo='td3', not "
                                  f"{self.algo!r}")

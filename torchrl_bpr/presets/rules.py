@@ -3,7 +3,7 @@
 A rule reads the evaluation dict of :func:`~torchrl_bpr.trainers.evaluate_policy`
 (``mean_return``, ``terminated_rate``, ...). These are plain frozen dataclasses rather than
 lambdas so that a family, and the learners built from it, can be sent to worker processes
-(:mod:`torchrl_bpr.harness.executor`), and so that two families with the same rule compare
+(:mod:`torchrl_bpr.executor`), and so that two families with the same rule compare
 equal.
 
 Examples:

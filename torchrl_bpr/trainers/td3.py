@@ -37,6 +37,7 @@ from torchrl.objectives import SoftUpdate, TD3Loss
 from torchrl.record.loggers import Logger
 
 from torchrl_bpr.policies import _ACTIVATIONS, _action_function, make_policy
+from torchrl_bpr.presets.family import TD3_UPDATES
 from torchrl_bpr.trainers._common import (
     OffPolicyAgent,
     OffPolicyConfig,
@@ -88,10 +89,6 @@ class TD3Config(OffPolicyConfig):
         super().__post_init__()
         if self.update not in TD3_UPDATES:
             raise ValueError(f"TD3Config.update is one of {TD3_UPDATES}, got {self.update!r}")
-
-
-#: :attr:`TD3Config.update`'s values.
-TD3_UPDATES = ("torchrl", "plain")
 
 
 def td3_policy_config(env: EnvBase, config: TD3Config) -> dict:

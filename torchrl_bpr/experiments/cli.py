@@ -15,7 +15,7 @@ other flags.
 
 Examples:
     >>> import argparse
-    >>> from torchrl_bpr.harness.cli import discount, positive_int
+    >>> from torchrl_bpr.experiments.cli import discount, positive_int
     >>> p = argparse.ArgumentParser(prog="recipe", exit_on_error=False)
     >>> _ = p.add_argument("--trials", type=positive_int)
     >>> _ = p.add_argument("--gamma", type=discount)
@@ -27,7 +27,7 @@ Examples:
     argparse.ArgumentError: argument --trials: must be an integer >= 1, got '0'
 
     >>> import dataclasses
-    >>> from torchrl_bpr.harness.cli import arg, parse
+    >>> from torchrl_bpr.experiments.cli import arg, parse
     >>> @dataclasses.dataclass(frozen=True)
     ... class Args:
     ...     out: str = arg(help="output directory")
@@ -49,6 +49,8 @@ from pathlib import Path
 from typing import Any, Callable, Sequence, TypeVar
 
 from .. import envs
+from ..executor import _check_reachable
+from ..executor import make_executor as _make_executor
 from ..presets import domain_help, get_family, recorded_family
 from .results import load_targets, read_manifest
 
@@ -205,8 +207,6 @@ def check_executor(parser: argparse.ArgumentParser, workers: int, ray: str | Non
                      "processes or a local Ray; a cluster runs as many units at once as its "
                      "nodes' CPUs allow (ray start --num-cpus)")
     if ray not in (None, "local", "auto"):
-        from .executor import _check_reachable
-
         try:
             _check_reachable(ray)
         except ConnectionError as err:
@@ -247,10 +247,8 @@ def logger_type(kind: str) -> str | None:
 
 def make_executor(workers: int, threads: int | None, ray: str | None):
     """The executor of a recipe's ``--workers``, ``--threads`` (``None``: 1 per unit) and
-    ``--ray`` (:func:`torchrl_bpr.harness.executor.make_executor`; Ray is not imported here)."""
-    from .executor import make_executor as make
-
-    return make(workers, threads or 1, ray)
+    ``--ray`` (:func:`torchrl_bpr.executor.make_executor`; Ray is not imported here)."""
+    return _make_executor(workers, threads or 1, ray)
 
 
 def command_line(recipe: str, argv: Sequence[str] | None = None) -> str:

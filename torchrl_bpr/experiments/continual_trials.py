@@ -15,12 +15,12 @@ trials (each followed by a replay of its grown library, and the scratch baseline
 - :func:`run_trials`: the agent's T runs over the targets, their replays and scratch
   (:class:`ContinualTrials`).
 - :func:`continual_results`: ``results.json`` (``docs/results_format.md``, "Continual
-  learning"; its figure is :func:`torchrl_bpr.harness.plots.continual_figures`, drawn from
+  learning"; its figure is :func:`torchrl_bpr.experiments.plots.continual_figures`, drawn from
   it); :func:`format_tables`: Table 5 and the per-target detail.
 
 Examples:
     >>> import torch
-    >>> from torchrl_bpr.harness.continual import clears_threshold, final_stats
+    >>> from torchrl_bpr.experiments.continual_trials import clears_threshold, final_stats
     >>> clears_threshold(-10.0, {"mean_return": -10.0})
     True
     >>> final_stats(torch.tensor([[[0.0, 1.0], [0.0, 3.0]]]))["final_return"]
@@ -58,11 +58,11 @@ from ..continual import (
     settled_source,
     source_detector,
 )
+from ..executor import Executor, SerialExecutor
 from ..library import PolicyLibrary
 from ..presets import SourceTraining
 from ..rollout import evaluate_policies
 from ..trainers._common import derive_seed, make_logger
-from .executor import Executor, SerialExecutor
 from .protocol import ReuseRun, run_info, summarise
 from .results import format_method_table, format_row_table, target_params, target_vectors
 from .stats import compare_runs, distinct_runs, standard_error, summarise_returns
@@ -321,7 +321,7 @@ def run_trials(domain: str, library_dir: Path, targets: Sequence[dict],
     (:func:`novelty_detectors`): the novelty test of every trial (each agent a copy), instead
     of one derived per trial.
 
-    ``executor`` (:mod:`torchrl_bpr.harness.executor`; default in this process): where the
+    ``executor`` (:mod:`torchrl_bpr.executor`; default in this process): where the
     trials run. A trial depends on its index alone, so the results are the same wherever they
     run; with worker processes or Ray, ``progress`` must be picklable (``print``, or ``None``), and the trials
     get the folders as absolute paths (on a Ray cluster, paths every node sees).
@@ -456,7 +456,7 @@ def run_trial(job: _Trial) -> _TrialResult:
 def trial_store(out: Path, domain: str, library_dir: Path, targets: Sequence[dict],
                 learner: TrainerLearner, settings: ContinualConfig, *, scratch: bool,
                 detector: Detector | None) -> TrialStore:
-    """The :class:`~torchrl_bpr.harness.trial_store.TrialStore` of :func:`run_trials` in
+    """The :class:`~torchrl_bpr.experiments.trial_store.TrialStore` of :func:`run_trials` in
     ``out/trials``, keyed by :func:`trial_settings`.
 
     Raises:
@@ -470,7 +470,7 @@ def trial_settings(domain: str, library_dir: Path, targets: Sequence[dict],
                    learner: TrainerLearner, settings: ContinualConfig, *, scratch: bool,
                    detector: Detector | None) -> dict:
     """What a trial of :func:`run_trials` depends on besides its index, as the
-    :class:`~torchrl_bpr.harness.trial_store.TrialStore` records it: the domain, the source
+    :class:`~torchrl_bpr.experiments.trial_store.TrialStore` records it: the domain, the source
     library (its manifest's sha256), the targets, the learner, the agent's settings, whether
     scratch policies are trained and the novelty test. The learner's logger is left out: it
     changes no result."""
@@ -499,7 +499,7 @@ def _grown(detector: Detector, agent: ContinualAgent) -> Detector:
 def final_stats(returns: torch.Tensor) -> dict:
     """Table 5's number: the return of the last (K-th) episode, over targets and trials.
 
-    ``final_stderr`` is over the distinct runs (:func:`~torchrl_bpr.harness.stats.distinct_runs`:
+    ``final_stderr`` is over the distinct runs (:func:`~torchrl_bpr.experiments.stats.distinct_runs`:
     a trial that repeats a target's earlier trial exactly over all K episodes counts once), the
     rule of ``summarise_returns``, whose ``stderr_over`` / ``distinct_runs`` it also returns;
     the mean, ``final_std`` and ``per_target_final`` are over all runs."""

@@ -46,13 +46,13 @@ on that target and its neighbours ever after: the negative transfer the method i
 avoid. ``admit_worse=True`` is the paper's unconditional expansion. Whether a learned entry is
 then identified in the reuse phase after it (``TargetRun.identification_steps``) and in the
 replay of the grown library is reported by the continual experiment
-(:mod:`torchrl_bpr.harness.continual`).
+(:mod:`torchrl_bpr.experiments.continual_trials`).
 
 The performance test (:class:`PerformanceNoveltyDetector`, ``novelty="performance"``), in the
 spirit of BPR+ (Hernandez-Leal et al. 2016): a reused policy on a task it knows should do about
 as well as at home, where the library measured it. For source j let ``m_j`` and ``s_j`` be the
 mean and standard deviation of policy j's undiscounted return in its own task j (the diagonal
-of BPR's performance model, :func:`torchrl_bpr.harness.performance_model`, ``novelty_episodes``
+of BPR's performance model, :func:`torchrl_bpr.experiments.performance_model`, ``novelty_episodes``
 episodes per pair), ``j_e`` the source the belief settled on in episode e (its argmax at the
 episode's last step, :func:`settled_source`) and ``U_e`` the episode's return. The first
 ``burn_in`` (b = 1) episodes of each reuse phase are not tested: the belief settles in them, and
@@ -162,21 +162,21 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.record.loggers import CSVLogger, Logger
 
-from . import envs
-from ._config import Config
-from .baselines import BeliefSelector
-from .baselines.base import FixedSelector, ReuseSelector
-from .belief import BeliefTransform
-from .library import PolicyLibrary, SourceTask
-from .rollout import evaluate_policies, identification_steps, make_batched_env, play_episodes
-from .trainers import (
+from .. import envs
+from .._config import Config
+from ..baselines.bpr import auto_eps_u, performance_model
+from ..belief import BeliefTransform
+from ..library import PolicyLibrary, SourceTask
+from ..reuse_selector import BeliefSelector, FixedSelector, ReuseSelector
+from ..rollout import evaluate_policies, identification_steps, make_batched_env, play_episodes
+from ..trainers import (
     DQNConfig,
     OffPolicyConfig,
     collect_mixed_transitions,
     evaluate_policy,
     train_until_solved,
 )
-from .trainers._common import derive_seed
+from ..trainers._common import derive_seed
 
 __all__ = [
     "DEFAULT_WINDOW",
@@ -360,10 +360,8 @@ def performance_detector(domain: str, library: PolicyLibrary, *, episodes: int =
                          spread_fraction: float = 0.1, window: int = DEFAULT_WINDOW,
                          burn_in: int = 1) -> PerformanceNoveltyDetector:
     """:meth:`PerformanceNoveltyDetector.from_source_returns` of the library's sources: BPR's
-    performance model (:func:`torchrl_bpr.harness.performance_model`, ``episodes`` per source
+    performance model (:func:`torchrl_bpr.experiments.performance_model`, ``episodes`` per source
     task and policy), its undiscounted returns' diagonal and mean table. Source tasks only."""
-    from .harness.protocol import performance_model  # the harness imports this module
-
     perf = performance_model(domain, library, episodes=episodes, gamma=gamma, seed=seed)
     own = torch.stack([perf["returns"][j, j] for j in range(len(library))])
     detector = PerformanceNoveltyDetector.from_source_returns(
@@ -504,8 +502,6 @@ class PerformanceNoveltyDetector:
             spread_fraction: ``spread = spread_fraction * (max - min of performance)``
                 (:func:`~torchrl_bpr.baselines.auto_eps_u`, BPR's eps_U of source data).
         """
-        from .baselines import auto_eps_u
-
         own = torch.as_tensor(own_returns, dtype=torch.float64)
         table = torch.as_tensor(performance, dtype=torch.float64)
         if own.ndim != 2 or own.shape[1] < 2:

@@ -25,7 +25,7 @@ the sources) is recorded beside it (``nearest_source``), and ``correct_source="n
 switches to it; on the paper's near-target lists the two agree.
 
 Examples:
-    >>> from torchrl_bpr.harness import reuse_experiment, summarise, toy_library
+    >>> from torchrl_bpr.experiments import reuse_experiment, summarise, toy_library
     >>> lib = toy_library(samples=60)
     >>> run = reuse_experiment("nav2d", lib, [{"goal": (10.5, 10.0)}, {"goal": (-7.0, -7.5)}],
     ...                        episodes=2, trials=2, bpr_model_episodes=2, oracle_episodes=1)
@@ -55,10 +55,14 @@ from ..baselines import (
     auto_eps_u,
     default_eps_u,
     oracle_choice,
+    performance_model,
 )
 from ..belief import DEFAULT_EVIDENCE_CAP
+from ..executor import Executor, SerialExecutor
+from ..library import PolicyLibrary
 from ..likelihoods.base import TransitionLikelihood
 from ..likelihoods.selection import candidate_summaries
+from ..presets import get_family, recorded_family
 from ..rollout import (
     EpisodeLog,
     evaluate_policies,
@@ -66,7 +70,6 @@ from ..rollout import (
     make_batched_env,
     run_episodes,
 )
-from .executor import Executor, SerialExecutor
 from .stats import compare_runs, selection_rates, summarise_returns
 
 __all__ = [
@@ -90,27 +93,6 @@ __all__ = [
 
 #: The methods of the paper's comparison, in the order of its tables (plus the oracle).
 METHODS = ("ours", "bpr", "pr_drl", "ops_drl", "oracle")
-
-
-def performance_model(
-    domain: str, library, *, episodes: int = 100, gamma: float = 0.99, seed: int = 0,
-    max_batch: int = 256, compact: bool | None = None,
-) -> dict:
-    """BPR's table: the discounted return of every source policy on every source task.
-
-    Returns ``{"mean": [n_tasks, n_policies], "std": [...], "undiscounted_mean": [...],
-    "undiscounted_std": [...], "returns": [n_tasks, n_policies, episodes]}`` (``returns``: the
-    undiscounted return of every episode) over ``episodes`` episodes per pair (paper: 100). The
-    source tasks are ``library.tasks[i].params``. The continual agent's performance novelty test
-    reads its diagonal (:meth:`~torchrl_bpr.continual.PerformanceNoveltyDetector.from_source_returns`).
-    """
-    tasks = [dict(t.params) for t in library.tasks]
-    out = evaluate_policies(domain, tasks, library, episodes=episodes, gamma=gamma, seed=seed,
-                            max_batch=max_batch, compact=compact)
-    d, u = out["discounted"], out["returns"]
-    return {"mean": d.mean(-1), "std": d.std(-1, unbiased=False),
-            "undiscounted_mean": u.mean(-1), "undiscounted_std": u.std(-1, unbiased=False),
-            "returns": u, "episodes": episodes}
 
 
 def nearest_source(domain: str, targets: Sequence[dict], sources: Sequence[dict]) -> torch.Tensor:
@@ -249,8 +231,6 @@ class ReuseUnitResult:
 
 def run_reuse_unit(unit: ReuseUnit) -> ReuseUnitResult:
     """Run a :class:`ReuseUnit` (in this process, a worker process or a Ray task)."""
-    from ..library import PolicyLibrary
-
     p, domain, targets = unit.protocol, unit.domain, unit.targets
     library = (unit.library if isinstance(unit.library, PolicyLibrary)
                else PolicyLibrary.load(unit.library))
@@ -478,8 +458,8 @@ def reuse_experiment(
 def summarise(run: ReuseRun, *, seed: int | None = None) -> dict[str, dict]:
     """The ``methods`` block of ``results.json``: one summary per method run.
 
-    Every method gets :func:`~torchrl_bpr.harness.stats.summarise_returns` and
-    :func:`~torchrl_bpr.harness.stats.selection_rates`; "ours" adds
+    Every method gets :func:`~torchrl_bpr.experiments.stats.summarise_returns` and
+    :func:`~torchrl_bpr.experiments.stats.selection_rates`; "ours" adds
     ``identification_steps_median`` (over the identified runs, the usual median; ``None`` if
     none),
     ``identification_steps`` per run and ``correct_source_rate`` (the fraction of runs whose
@@ -533,8 +513,6 @@ def source_identification(
     """
     if domain is None:
         # The library's recorded domain is data: only a registered name is taken from it.
-        from ..presets import recorded_family
-
         if recorded_family(library.domain) is None:
             raise ValueError(f"the library records the domain {library.domain!r}, which is not "
                              "a registered family name: pass domain= (a recorded "
@@ -589,7 +567,7 @@ def refit_likelihood(library, num_samples: int, **config) -> TransitionLikelihoo
     ``ValueError`` when a task stores fewer transitions, or none.
 
     Examples:
-        >>> from torchrl_bpr.harness import toy_library
+        >>> from torchrl_bpr.experiments import toy_library
         >>> lib = toy_library(samples=40)
         >>> refit_likelihood(lib, 20).num_tasks
         4
@@ -616,13 +594,11 @@ def run_observation_model(domain: str, library, setting: str = "library", *,
     per task, the GP mode and, for the library's model, how it was chosen.
 
     Examples:
-        >>> from torchrl_bpr.harness import toy_library
+        >>> from torchrl_bpr.experiments import toy_library
         >>> model, record = run_observation_model("nav2d", toy_library(samples=40))
         >>> model is None, record["setting"], record["samples"]
         (True, 'library', 40)
     """
-    from ..presets import get_family
-
     if setting not in RUN_MODELS:
         raise ValueError(f"the run's observation model is one of {RUN_MODELS}, got {setting!r}")
     if gp_mode not in ("exact", "fast"):

@@ -17,7 +17,7 @@ results in the items' order.
 Ray is imported only when a :class:`RayExecutor` maps its first units.
 
 Example:
-    >>> from torchrl_bpr.harness.executor import make_executor
+    >>> from torchrl_bpr.executor import make_executor
     >>> make_executor(workers=1).map(abs, [-1, 2, -3])
     [1, 2, 3]
 """
@@ -33,6 +33,9 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
 
 import torch
+
+from .envs import MissingExtraError
+from .presets import BUILTIN_NAMES, get_family, register_domain, registered_names
 
 
 class Executor(Protocol):
@@ -55,15 +58,11 @@ class SerialExecutor:
 
 def _init_worker(threads: int, families: list) -> None:
     torch.set_num_threads(threads)
-    from ..presets import register_domain
-
     for family in families:  # the families registered in the parent at run time
         register_domain(family)
 
 
 def _registered_families() -> list:
-    from ..presets import BUILTIN_NAMES, get_family, registered_names
-
     return [get_family(name) for name in registered_names() if name not in BUILTIN_NAMES]
 
 
@@ -175,8 +174,6 @@ def import_ray():
     try:
         import ray
     except ImportError as err:
-        from ..envs import MissingExtraError
-
         raise MissingExtraError(
             'running on Ray needs ray: pip install -e ".[ray]" (in the torchrl-bpr checkout; '
             f"every node of a cluster needs it too). The import failed with: {err}") from err

@@ -3,11 +3,11 @@
 
 Each experiment's ``results.json`` is assembled here from its runs: :func:`reuse_results`
 (with :func:`belief_record`) and :func:`sample_size_results`; the continual experiment's is
-:func:`torchrl_bpr.harness.continual.continual_results`. :func:`format_reuse_tables` and
+:func:`torchrl_bpr.experiments.continual_trials.continual_results`. :func:`format_reuse_tables` and
 :func:`format_sample_size_tables` print them as the paper's tables.
 
 Examples:
-    >>> from torchrl_bpr.harness.results import format_method_table
+    >>> from torchrl_bpr.experiments.results import format_method_table
     >>> print(format_method_table({"nav2d": {"ours": {"mean_return": -55.3, "stderr": 1.6}}}))
     Method         | Our method
     ---------------+--------------
@@ -27,6 +27,7 @@ from .._io import atomic_torch_save, atomic_write_text, inside, load_torch, sha2
 from .._machine import host_info
 from ..library import PolicyLibrary
 from ..presets import recorded_family, same_family
+from .protocol import run_info
 
 __all__ = [
     "TIMING_KEYS",
@@ -384,12 +385,10 @@ def _experiment(recipe: str, run, methods: dict, config: dict) -> dict:
 
 def reuse_results(run, methods: dict, library: PolicyLibrary, *, library_path: str | os.PathLike,
                   threads: int, command: str, observation_model: dict | None = None) -> dict:
-    """``results.json`` of the reuse recipe from its :class:`~torchrl_bpr.harness.ReuseRun`
-    and ``methods`` (its :func:`~torchrl_bpr.harness.summarise`), without ``belief_example``,
+    """``results.json`` of the reuse recipe from its :class:`~torchrl_bpr.experiments.ReuseRun`
+    and ``methods`` (its :func:`~torchrl_bpr.experiments.summarise`), without ``belief_example``,
     ``figures`` and ``wall_seconds``: the common keys, the run's config with the library and
-    ``command``, and the per-target facts (:func:`~torchrl_bpr.harness.run_info`)."""
-    from .protocol import run_info  # protocol's baselines import what imports this module
-
+    ``command``, and the per-target facts (:func:`~torchrl_bpr.experiments.run_info`)."""
     config = {**run.config, "library": str(library_path), "library_tasks": library.names,
               "threads": threads, "command": command}
     extra = {"observation_model": observation_model} if observation_model else {}
@@ -421,10 +420,10 @@ def sample_size_results(run_config: dict, methods: dict, info: dict, library: Po
                         library_path: str | os.PathLike, threads: int, command: str,
                         observation_model: dict | None = None) -> dict:
     """``results.json`` of the sample-size recipe, from
-    :func:`~torchrl_bpr.harness.sample_size_experiment`'s ``(methods, info, config)``,
+    :func:`~torchrl_bpr.experiments.sample_size_experiment`'s ``(methods, info, config)``,
     without ``figures`` and ``wall_seconds``: the common keys, ``sample_sizes``, the config
     with the likelihood settings (``observation_model``'s, as
-    :func:`~torchrl_bpr.harness.run_observation_model` records them, else the library's), and
+    :func:`~torchrl_bpr.experiments.run_observation_model` records them, else the library's), and
     the oracle run's per-target facts."""
     kind = (observation_model or {}).get("likelihood", library.likelihood_kind)
     settings = (observation_model or {}).get("config", library.likelihood_config.to_dict())

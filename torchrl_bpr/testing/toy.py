@@ -7,7 +7,7 @@ to full-speed moves far from the goal. Its transitions are rollouts of that poli
 task with Gaussian action noise, and the library's GP is fitted on them as for a trained library.
 
 Examples:
-    >>> from torchrl_bpr.harness import toy_library
+    >>> from torchrl_bpr.testing import toy_library
     >>> lib = toy_library(samples=50)
     >>> lib.names, lib[0].transitions.batch_size
     (['goal(10,10)', 'goal(-9,9)', 'goal(-7,-7)', 'goal(8,-8)'], torch.Size([50]))

@@ -1,4 +1,4 @@
-"""The interface every policy-reuse method shares, so that one harness runs them all.
+"""The interface every policy-reuse method shares, so that one episode loop runs them all.
 
 A reuse method is a TensorDict module (a torchrl policy) that writes ``"policy_index"`` and
 ``"action"`` for every env of a batch, plus four hooks the harness calls between episodes:
@@ -16,6 +16,9 @@ played their K episodes from the batch it steps: :meth:`ReuseSelector.select_row
 module which of its envs the next tensordicts hold, and its state stays full-size (the hooks'
 masks are over all envs).
 
+:class:`BeliefSelector` is the method itself behind this interface. Its transform is built with ``carry_over=True``: the paper's Algorithm 1 sets the uniform belief
+once per target task, before its K episodes, and keeps updating it across episode boundaries.
+
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -30,7 +33,7 @@ Examples:
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Literal, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDictBase
@@ -38,9 +41,12 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.envs.transforms import Transform
 
-from ..selector import _PolicyActions, act_with
+from .belief import BeliefTransform
+from .likelihoods.base import TransitionLikelihood
+from .selector import BPRActorSelector, _PolicyActions, act_with
 
 __all__ = [
+    "BeliefSelector",
     "EpisodicSelector",
     "FixedSelector",
     "ReuseSelector",
@@ -297,3 +303,90 @@ class FixedSelector(EpisodicSelector):
 
     def update(self, mask, used, returns) -> None:
         pass  # nothing to learn: the choice is fixed
+
+
+class BeliefSelector(ReuseSelector):
+    """"ours": the scalable-observation-model BPR as a :class:`ReuseSelector`.
+
+    Args:
+        policies: a :class:`~torchrl_bpr.PolicyLibrary` (its likelihood is used unless
+            ``likelihood`` is given) or a sequence of policy modules.
+        likelihood: the observation model over the source tasks (default: the library's).
+
+    Keyword Args:
+        selection: ``"argmax"`` (the paper) or ``"sample"``, as :class:`~torchrl_bpr.BPRActorSelector`;
+            ``"sample"`` draws under any exploration type (the method's rule).
+        carry_belief: keep the belief across the episodes of a target (Algorithm 1; default).
+        belief_key: the belief's key.
+        **belief_kwargs: more :class:`~torchrl_bpr.BeliefTransform` arguments (``update_every``...).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_bpr import PolicyLibrary, TransitionSignal, make_policy
+        >>> cfg = {"kind": "deterministic", "observation_dim": 2, "action_dim": 2,
+        ...        "low": [-1.0, -1.0], "high": [1.0, 1.0], "num_cells": [4]}
+        >>> def data(g):
+        ...     s, a = torch.randn(20, 2), torch.rand(20, 2) * 2 - 1
+        ...     r = -(s + a - torch.tensor(g)).norm(dim=-1, keepdim=True)
+        ...     return TensorDict(observation=s, action=a, next=TensorDict(reward=r, batch_size=[20]),
+        ...                       batch_size=[20])
+        >>> lib = PolicyLibrary(TransitionSignal(2, 2, targets=("reward",)))
+        >>> for g in ((3.0, 0.0), (-3.0, 0.0)):
+        ...     _ = lib.expand(str(g), {"goal": g}, make_policy(cfg), cfg, data(g))
+        >>> ours = BeliefSelector(lib)
+        >>> t = ours.make_transform()
+        >>> type(t).__name__, t.carry_over, ours.in_keys[0]
+        ('BeliefTransform', True, 'belief')
+    """
+
+    name = "ours"
+
+    def __init__(
+        self,
+        policies,
+        likelihood: TransitionLikelihood | None = None,
+        *,
+        selection: Literal["argmax", "sample"] = "argmax",
+        carry_belief: bool = True,
+        belief_key: NestedKey = "belief",
+        **belief_kwargs,
+    ):
+        super().__init__(policies)
+        if likelihood is None:
+            if not hasattr(policies, "likelihood"):
+                raise ValueError("BeliefSelector needs a likelihood, or a PolicyLibrary to take it from")
+            likelihood = policies.likelihood()
+        if likelihood.num_tasks != self.num_policies:
+            raise ValueError(
+                f"the likelihood has {likelihood.num_tasks} source tasks but there are "
+                f"{self.num_policies} policies"
+            )
+        self.likelihood = likelihood
+        self.carry_belief = bool(carry_belief)
+        self.belief_key = belief_key
+        self.belief_kwargs = dict(belief_kwargs)
+        self.actor = BPRActorSelector(
+            list(self.policies), selection=selection, belief_key=belief_key,
+            policy_index_key=self.policy_index_key, action_key=self.action_key,
+        )
+        self.in_keys = list(self.actor.in_keys)
+
+    def make_transform(self) -> BeliefTransform:
+        return BeliefTransform(
+            self.likelihood, carry_over=self.carry_belief, belief_key=self.belief_key,
+            **self.belief_kwargs,
+        )
+
+    def reset(self, batch_size, *, seed: int | None = None) -> None:
+        super().reset(batch_size, seed=seed)
+        self.actor.generator = self.generator  # for selection="sample"
+
+    def current_index(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return self.actor.select_index(tensordict.get(self.belief_key),
+                                       sample=self.actor.selection == "sample")
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # The method's rule, whatever the exploration type: the harness's loops run the source
+        # policies under DETERMINISTIC, and selection="sample" is the method that draws.
+        return self.actor.act(tensordict, self.current_index(tensordict))

@@ -6,7 +6,7 @@ so a committed run folder can be redrawn without rerunning anything:
 - ``returns.png`` (reuse and sample size, :func:`plot_returns`): the mean return per episode of
   each method (or sample size N) with its band, the 95% bootstrap interval of that mean over the
   distinct (target, trial) runs (``per_episode_ci_low`` / ``per_episode_ci_high``,
-  :func:`~torchrl_bpr.harness.stats.summarise_returns`: 2000 resamples, percentile interval).
+  :func:`~torchrl_bpr.experiments.stats.summarise_returns`: 2000 resamples, percentile interval).
   Every domain's return is a sum of rewards: higher is better.
 - ``belief.png`` (reuse, :func:`plot_belief`): the method's belief over the source tasks on one
   run (``belief_example``: trial 0 on one target), from the prior at step 0 through the first
@@ -25,7 +25,7 @@ matplotlib comes with ``pip install -e .``; where it is missing anyway, the func
 ``None`` and write nothing. They use the Agg backend, so they run without a display.
 
 Examples:
-    >>> from torchrl_bpr.harness.plots import HAS_MATPLOTLIB, plot_returns
+    >>> from torchrl_bpr.experiments.plots import HAS_MATPLOTLIB, plot_returns
     >>> summaries = {"ours": {"per_episode_mean": [-60.0, -50.0], "per_episode_ci_low": [-62.0, -51.0],
     ...                       "per_episode_ci_high": [-58.0, -49.0], "distinct_runs": 4}}
     >>> import tempfile, os
@@ -391,7 +391,7 @@ def redraw(run_dir: str | os.PathLike) -> dict[str, Path | None]:
 
     The belief plot comes from ``belief_example``; a file without it takes trial 0 of the
     first target from ``beliefs.pt`` (read with
-    :func:`~torchrl_bpr.harness.results.read_results_file`, which checks its sha256).
+    :func:`~torchrl_bpr.experiments.results.read_results_file`, which checks its sha256).
     """
     run_dir = Path(run_dir)
     results = json.loads((run_dir / "results.json").read_text())
