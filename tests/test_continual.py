@@ -318,7 +318,7 @@ def test_the_learning_phase_must_beat_the_library_best_policy_on_the_target(libr
 
 
 def test_trainer_learner_beat_rule():
-    from torchrl_bpr.continual import _solves_and_beats
+    from torchrl_bpr.continual.learner import _solves_and_beats
     assert _solves_and_beats(None, -10.0, {"mean_return": -9.0})
     assert not _solves_and_beats(None, -10.0, {"mean_return": -10.0})
     assert not _solves_and_beats(lambda ev: False, -10.0, {"mean_return": 0.0})
@@ -840,7 +840,7 @@ def test_the_learners_logger_leaves_the_trial_settings_alone(library_dir, monkey
     from torchrl_bpr.experiments.continual_trials import trial_settings
 
     calls = []
-    monkeypatch.setattr(continual, "train_until_solved",
+    monkeypatch.setattr(continual.learner, "train_until_solved",
                         lambda *a, **k: calls.append(k["logger"]) or (_ for _ in ()).throw(
                             RuntimeError("stop")))
     cfg = TD3Config(total_frames=200, frames_per_batch=100)
