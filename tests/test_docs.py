@@ -45,6 +45,7 @@ DOCTEST_MODULES = [
     "torchrl_bpr.experiments.results",
     "torchrl_bpr.experiments.cli",
     "torchrl_bpr.experiments.continual_trials",
+    "torchrl_bpr.experiments.continual_results",
 ]
 
 
