@@ -293,8 +293,8 @@ def profile_fast(domain, target, likelihood, policies, cfg, num_envs=1) -> dict:
     """:func:`profile` of the harness loop: timers on the sub-envs' step, the transform's
     update, the likelihood, the selector's step (index and actions) and the source policies."""
     timer = _Timer()
-    timer.wrap_class(rollout._SubEnvs, "step", "env_step")
-    timer.wrap_class(rollout._FastActor, "__call__", "policy")
+    timer.wrap_class(rollout.fast._SubEnvs, "step", "env_step")
+    timer.wrap_class(rollout.fast._FastActor, "__call__", "policy")
     timer.wrap_class(BeliefTransform, "_update", "belief_update")
     timer.wrap(likelihood, "_log_likelihood_xy", "likelihood")
     timer.wrap_class(_PolicyActions, "policy_action", "source_policy")

@@ -193,7 +193,7 @@ def test_closing_a_batched_env_leaves_the_thread_count(monkeypatch):
 
 def test_vector_backend_of_every_family_compacts():
     from torchrl_bpr import envs
-    from torchrl_bpr.rollout import _SubEnvs
+    from torchrl_bpr.rollout.fast import _SubEnvs
 
     for domain in ("nav2d", "cartpole", "lunarlander"):
         env = make_batched_env(domain, envs.get_domain(domain).sources[:2], seed=0)

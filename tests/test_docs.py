@@ -26,6 +26,8 @@ DOCTEST_MODULES = [
     "torchrl_bpr.library",
     "torchrl_bpr.policies",
     "torchrl_bpr.rollout",
+    "torchrl_bpr.rollout.episodes",
+    "torchrl_bpr.rollout.switch",
     "torchrl_bpr.reuse_selector",
     "torchrl_bpr.selector",
     "torchrl_bpr.testing.synthetic",
