@@ -295,3 +295,53 @@ def test_each_loop_records_the_log_likelihoods_the_belief_used():
     with pytest.raises(ValueError, match="computes no likelihood"):
         next(play_episodes(make_batched_env("nav2d", NAV_TASKS[:1], seed=3),
                            FixedSelector(library, index=0), 1, record_log_likelihood=True))
+
+
+# -- the switch of the fast paths -----------------------------------------------------------------
+from torchrl_bpr.rollout import fast_paths, fast_paths_enabled  # noqa: E402
+
+
+@pytest.mark.parametrize("method", ["ours", "bpr"])
+def test_the_switch_off_runs_the_collector_loop_with_the_same_returns(method):
+    make = toy_selectors()[method]
+    logs, ran = {}, {}
+    assert fast_paths_enabled()
+    for on in (True, False):
+        with fast_paths(on):
+            stats = {}
+            loop = play_episodes(make_batched_env("nav2d", NAV_TASKS, seed=3), make(), 3, seed=3,
+                                 stats=stats)
+        # The switch is read when the loop is called, not when it first steps.
+        assert len([e for batch in loop for e in batch]) == 3 * len(NAV_TASKS)
+        ran[on] = (stats["compact"], stats["fast"])
+        with fast_paths(on):
+            logs[on] = run_episodes(make_batched_env("nav2d", NAV_TASKS, seed=3), make(), 3,
+                                    seed=3)
+    assert fast_paths_enabled()  # set back at the end of each block
+    assert ran == {True: (True, True), False: (False, False)}
+    reference = run_episodes(make_batched_env("nav2d", NAV_TASKS, seed=3), make(), 3, seed=3,
+                             compact=False)
+    same_logs(logs[False], reference)
+    for field in ("returns", "discounted", "lengths", "policy_index", "episode"):
+        assert torch.equal(getattr(logs[True], field), getattr(reference, field)), field
+    if reference.belief is not None:
+        assert torch.equal(logs[True].belief.isnan(), reference.belief.isnan())
+        assert torch.equal(logs[True].belief.nan_to_num(), reference.belief.nan_to_num())
+    assert logs[True].executed_steps == logs[True].recorded_steps < reference.executed_steps
+
+
+def test_the_switch_leaves_explicit_choices_alone():
+    library = toy_library(samples=20)
+    with fast_paths(False):
+        for loop, expected in (({"fast": True}, (True, True)), ({"compact": True}, (True, False)),
+                               ({"compact": False}, (False, False))):
+            stats = {}
+            next(play_episodes(make_batched_env("nav2d", NAV_TASKS[:2], seed=0),
+                               FixedSelector(library, index=0), 1, stats=stats, **loop))
+            assert (stats["compact"], stats["fast"]) == expected, loop
+    fast_paths(False)  # called alone, it stays set
+    try:
+        assert not fast_paths_enabled()
+    finally:
+        fast_paths(True)
+    assert fast_paths_enabled()
