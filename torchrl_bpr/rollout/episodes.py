@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase, ExplorationType, TransformedEnv
 from ..reuse_selector import FixedSelector, ReuseSelector, policies_of
 from . import switch
 from .batched_env import _keeping_num_threads, make_batched_env
-from .fast import _compacted_loop, choose_paths
+from .fast import _choose_paths, _compacted_loop
 from .records import EpisodeEnd, EpisodeLog
 
 __all__ = [
@@ -101,7 +101,7 @@ def play_episodes(
     thread count back to what it was when the loop started: closing a torchrl ``SerialEnv`` or
     ``ParallelEnv`` changes it, and the numbers of what runs next depend on it.
     """
-    compact, fast = switch.resolve(compact, fast)
+    compact, fast = switch._resolve(compact, fast)
     return _play(env, selector, episodes, gamma, seed, record_belief, max_iterations, compact,
                  model_rows, record_log_likelihood, fast, stats)
 
@@ -113,7 +113,7 @@ def _play(env, selector, episodes, gamma, seed, record_belief, max_iterations, c
     if model_rows not in ("all", "live"):
         raise ValueError(f"model_rows must be 'all' or 'live', got {model_rows!r}")
     transform = selector.make_transform()
-    envs_, actor = choose_paths(env, selector, transform, compact, fast)
+    envs_, actor = _choose_paths(env, selector, transform, compact, fast)
     stats = {} if stats is None else stats
     stats.update(compact=envs_ is not None, fast=actor is not None, executed_steps=0,
                  iterations=0)

@@ -80,7 +80,7 @@ from .records import EpisodeEnd
 from .tensordict_rows import _TensorDictRows
 
 
-def choose_paths(env: EnvBase, selector: ReuseSelector, transform, compact: bool | None,
+def _choose_paths(env: EnvBase, selector: ReuseSelector, transform, compact: bool | None,
             fast: bool | None) -> tuple[_SubEnvs | None, _FastActor | None]:
     """The fast paths that run: the sub-envs of the compacted loop (``None``: the full-batch
     loop) and the raw step's actor (``None``: the tensordict step). ``compact`` and ``fast`` are

@@ -55,7 +55,7 @@ def fast_paths_enabled() -> bool:
     return _enabled
 
 
-def resolve(compact: bool | None, fast: bool | None) -> tuple[bool | None, bool | None]:
+def _resolve(compact: bool | None, fast: bool | None) -> tuple[bool | None, bool | None]:
     """What :func:`~torchrl_bpr.rollout.play_episodes`'s ``compact`` and ``fast`` mean under
     the switch: as given while it is on (``None``: the fast path where it applies); while it is
     off, a ``None`` is ``False`` (the reference path), except ``compact`` beside an explicit
