@@ -45,7 +45,7 @@ from torch.profiler import ProfilerActivity, profile
 
 from torchrl_bpr._machine import host_info
 from torchrl_bpr.trainers import TD3Config, make_td3_agent
-from torchrl_bpr.trainers._common import TRANSITION_KEYS, _collector, build_replay_buffer
+from torchrl_bpr.trainers.loop import TRANSITION_KEYS, _collector, build_replay_buffer
 
 # The settings of td3_throughput.py, from that file: one definition of the shared TD3 setup.
 _spec = importlib.util.spec_from_file_location(

@@ -47,7 +47,7 @@ def stand_in_logger(monkeypatch):
     would log to it); the fixture is the list of ``(type, log folder)`` of each logger made."""
     from torchrl.record.loggers import CSVLogger
 
-    import torchrl_bpr.trainers._common as common
+    import torchrl_bpr.trainers.loop as loop
 
     find_spec = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda package, *a: (
@@ -58,5 +58,5 @@ def stand_in_logger(monkeypatch):
         made.append((logger_type, Path(logger_name)))
         return CSVLogger(exp_name=f"fake-{logger_type}", log_dir=logger_name, video_format="pt")
 
-    monkeypatch.setattr(common, "get_logger", get_logger)
+    monkeypatch.setattr(loop, "get_logger", get_logger)
     return made

@@ -37,7 +37,7 @@ from torchrl_bpr.experiments.continual_trials import clears_threshold
 from torchrl_bpr.experiments.results import validate_results, without_timings
 from torchrl_bpr.presets import get_family, registry
 from torchrl_bpr.trainers import TD3Config, collect_mixed_transitions
-from torchrl_bpr.trainers._common import derive_seed
+from torchrl_bpr.trainers.config import derive_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = [(10.0, 10.0), (-9.0, 9.0)]

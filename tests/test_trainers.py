@@ -181,7 +181,7 @@ class TestTrainer:
 def test_replay_buffer_checkpoint_keeps_filled_rows_and_cursor(tmp_path):
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-    from torchrl_bpr.trainers._common import FilledReplayBufferAdapter
+    from torchrl_bpr.trainers.checkpoints import FilledReplayBufferAdapter
 
     def make():
         return TensorDictReplayBuffer(storage=LazyTensorStorage(10))
@@ -518,11 +518,11 @@ def test_the_adapters_refuse_pickled_payloads(sealed_checkpoint, tmp_path):
     # Defence behind verify_checkpoint: the loaders themselves never unpickle.
     from tensordict import NonTensorData
 
-    from torchrl_bpr.trainers._common import (
+    from torchrl_bpr.trainers.checkpoints import (
         FilledReplayBufferAdapter,
         NoPickleStateDictAdapter,
-        build_replay_buffer,
     )
+    from torchrl_bpr.trainers.loop import build_replay_buffer
 
     _, result = sealed_checkpoint
     marker = tmp_path / "marker"
@@ -549,10 +549,10 @@ def test_the_adapters_refuse_pickled_payloads(sealed_checkpoint, tmp_path):
 
 
 def test_a_run_stopped_before_sealing_resumes_from_the_previous_checkpoint(tmp_path, monkeypatch):
-    import torchrl_bpr.trainers._common as common
+    import torchrl_bpr.trainers.checkpoints as checkpoints
 
     full = train_td3(PENDULUM, TINY_TD3, progress=False)
-    real_seal, calls = common.seal_checkpoint, []
+    real_seal, calls = checkpoints.seal_checkpoint, []
 
     def killed_at_second_seal(path):
         calls.append(path)
@@ -560,7 +560,7 @@ def test_a_run_stopped_before_sealing_resumes_from_the_previous_checkpoint(tmp_p
             raise KeyboardInterrupt("killed")
         return real_seal(path)
 
-    monkeypatch.setattr(common, "seal_checkpoint", killed_at_second_seal)
+    monkeypatch.setattr(checkpoints, "seal_checkpoint", killed_at_second_seal)
     with pytest.raises(KeyboardInterrupt):
         train_td3(PENDULUM, TINY_TD3, out_dir=tmp_path, progress=False)
     monkeypatch.undo()
@@ -636,7 +636,7 @@ def test_loop_summed_episode_returns_are_reward_sums():
     from torchrl.collectors import Collector
     from torchrl.envs.transforms import RewardSum
 
-    from torchrl_bpr.trainers._common import _EpisodeReturns, _sums_own_returns
+    from torchrl_bpr.trainers.loop import _EpisodeReturns, _sums_own_returns
 
     env = GymEnv("Pendulum-v1")
     assert _sums_own_returns(env)
@@ -664,7 +664,7 @@ def test_gaussian_exploration_is_additive_gaussian_module():
     from torchrl.data import Bounded
     from torchrl.modules import AdditiveGaussianModule
 
-    from torchrl_bpr.trainers._common import GaussianExploration
+    from torchrl_bpr.trainers.exploration import GaussianExploration
 
     spec = Bounded(low=-torch.tensor([2.0, 1.0]), high=torch.tensor([2.0, 1.0]), shape=(2,))
     kwargs = dict(spec=spec, sigma_init=1.0, sigma_end=0.5, annealing_num_steps=10, std=0.7)

@@ -19,12 +19,8 @@ Examples:
 
 from __future__ import annotations
 
-from torchrl_bpr.trainers._common import (
-    OffPolicyConfig,
-    TrainResult,
-    seal_checkpoint,
-    verify_checkpoint,
-)
+from torchrl_bpr.trainers.checkpoints import seal_checkpoint, verify_checkpoint
+from torchrl_bpr.trainers.config import OffPolicyConfig, TrainResult
 from torchrl_bpr.trainers.data import (
     SAMPLE_KEYS,
     collect_mixed_transitions,

@@ -15,7 +15,7 @@ from torchrl.data import Bounded, Categorical, OneHot
 from torchrl.envs import EnvBase, ExplorationType
 from torchrl.modules import AdditiveGaussianModule, EGreedyModule
 
-from torchrl_bpr.trainers._common import derive_seed
+from torchrl_bpr.trainers.config import derive_seed
 
 #: Keys of the returned transitions.
 SAMPLE_KEYS = (

@@ -33,12 +33,8 @@ from torchrl.objectives import DQNLoss, HardUpdate
 from torchrl.record.loggers import Logger
 
 from torchrl_bpr.policies import make_policy
-from torchrl_bpr.trainers._common import (
-    OffPolicyAgent,
-    OffPolicyConfig,
-    TrainResult,
-    run_off_policy,
-)
+from torchrl_bpr.trainers.config import OffPolicyAgent, OffPolicyConfig, TrainResult
+from torchrl_bpr.trainers.loop import run_off_policy
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,9 @@ from torchrl.record.loggers import Logger
 
 from torchrl_bpr._io import atomic_torch_save, load_torch, verify_checksums, write_checksums
 from torchrl_bpr.policies import make_policy
-from torchrl_bpr.trainers._common import OffPolicyConfig, TrainResult, make_logger
+from torchrl_bpr.trainers.config import OffPolicyConfig, TrainResult
 from torchrl_bpr.trainers.dqn import DQNConfig, train_dqn
+from torchrl_bpr.trainers.loop import make_logger
 from torchrl_bpr.trainers.td3 import train_td3
 
 

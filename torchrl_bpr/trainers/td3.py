@@ -6,7 +6,7 @@ The agent is the one of ``pytorch/rl:sota-implementations/td3``: a deterministic
 :class:`~torchrl.objectives.TD3Loss` (clipped double-Q, target policy smoothing), Polyak target
 updates with :class:`~torchrl.objectives.SoftUpdate`, delayed actor updates, and Gaussian
 exploration with :class:`~torchrl.modules.AdditiveGaussianModule`. The loop, checkpoints,
-evaluation and logging are shared with the DQN trainer (:mod:`torchrl_bpr.trainers._common`).
+evaluation and logging are shared with the DQN trainer (:mod:`torchrl_bpr.trainers.loop`).
 
 Noise scales are fractions of the action half-range (``max_action`` for symmetric bounds), as in
 the TD3 paper and its reference code: ``exploration_sigma`` is the std of the additive
@@ -38,14 +38,9 @@ from torchrl.record.loggers import Logger
 
 from torchrl_bpr.policies import _ACTIVATIONS, _action_function, make_policy
 from torchrl_bpr.presets.family import TD3_UPDATES
-from torchrl_bpr.trainers._common import (
-    OffPolicyAgent,
-    OffPolicyConfig,
-    TrainResult,
-    action_half_range,
-    gaussian_exploration,
-    run_off_policy,
-)
+from torchrl_bpr.trainers.config import OffPolicyAgent, OffPolicyConfig, TrainResult
+from torchrl_bpr.trainers.exploration import action_half_range, gaussian_exploration
+from torchrl_bpr.trainers.loop import run_off_policy
 
 
 @dataclass(frozen=True)
