@@ -19,6 +19,7 @@ kind ``"qvalue"``), :class:`~torchrl.modules.EGreedyModule` exploration annealed
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -136,6 +137,16 @@ def train_dqn(
     if config.num_threads is not None:
         torch.set_num_threads(config.num_threads)
     torch.manual_seed(config.seed)
+    agent = make_dqn_agent(make_env, config)
+    return run_off_policy(
+        make_env, config, agent, out_dir=out_dir, logger=logger, progress=progress, resume=resume
+    )
+
+
+def make_dqn_agent(make_env: Callable[[], EnvBase], config: DQNConfig) -> OffPolicyAgent:
+    """The Q-network, DQN loss, optimiser, epsilon-greedy exploration and one-gradient-step
+    ``update`` that :func:`train_dqn` drives; seed torch before calling it for reproducible
+    weights."""
     probe = make_env()
     try:
         policy_config = dqn_policy_config(probe, config)
@@ -162,18 +173,9 @@ def train_dqn(
         annealing_num_steps=config.eps_annealing_frames,
     )
     exploration_policy = TensorDictSequential(actor, greedy)
-
-    def update(batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
-        loss_value = loss(batch)["loss"]
-        optimizer.zero_grad(set_to_none=True)
-        loss_value.backward()
-        if config.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
-        optimizer.step()
-        target_updater.step()
-        return {"loss": loss_value.detach()}
-
-    agent = OffPolicyAgent(
+    update = functools.partial(_dqn_update, loss, optimizer, params, target_updater,
+                               config.max_grad_norm)
+    return OffPolicyAgent(
         algo="dqn",
         policy=actor,
         policy_config=policy_config,
@@ -187,6 +189,18 @@ def train_dqn(
             "exploration": greedy,
         },
     )
-    return run_off_policy(
-        make_env, config, agent, out_dir=out_dir, logger=logger, progress=progress, resume=resume
-    )
+
+
+def _dqn_update(loss: DQNLoss, optimizer: torch.optim.Optimizer, params: list[torch.Tensor],
+                target_updater: HardUpdate, max_grad_norm: float | None,
+                batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
+    """One gradient step of ``loss``, its gradient norm clipped to ``max_grad_norm``, then the
+    target updater's step (a hard copy every ``target_update_interval`` of them)."""
+    loss_value = loss(batch)["loss"]
+    optimizer.zero_grad(set_to_none=True)
+    loss_value.backward()
+    if max_grad_norm is not None:
+        torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+    optimizer.step()
+    target_updater.step()
+    return {"loss": loss_value.detach()}

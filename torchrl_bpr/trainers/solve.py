@@ -131,11 +131,8 @@ def train_until_solved(
         )
         evaluation["frames"] = result.frames
         _log_evaluation(out_dir, evaluation)
-        if keep_best and (best is None or evaluation["mean_return"] > best["evaluation"]["mean_return"]):
-            best = {"state_dict": {k: v.clone() for k, v in result.policy.state_dict().items()},
-                    "policy_config": result.policy_config,
-                    "evaluation": evaluation}
-            _save_best(best_path, best)
+        if keep_best:
+            best = _better_best(best, result, evaluation, best_path)
         done = _passes(solved, evaluation, make_env, result.policy, confirm_seed,
                        eval_episodes, success_key, out_dir)
         if done or config.total_frames >= max_frames:
@@ -143,15 +140,31 @@ def train_until_solved(
         config = dataclasses.replace(config, total_frames=min(max_frames, config.total_frames + step))
     trained = result.frames
     if keep_best and not done and best["evaluation"]["frames"] != result.frames:
-        policy = make_policy(best["policy_config"])
-        policy.load_state_dict(best["state_dict"])
-        result = dataclasses.replace(result, policy=policy.eval(), frames=best["evaluation"]["frames"],
-                                     eval_return=best["evaluation"]["mean_return"], checkpoint=None)
-        evaluation = dict(best["evaluation"])
+        result, evaluation = _best_result(result, best)
     # a best policy kept in place of an unsolved last one did not pass either
     evaluation["solved"] = None if solved is None else done
     evaluation["trained_frames"] = trained  # the run's; "frames" is the returned policy's
     return result, evaluation
+
+
+def _better_best(best: dict | None, result: TrainResult, evaluation: dict, path: Path) -> dict:
+    """``best``, or the policy of ``result`` (saved to ``path``) when ``evaluation`` returns
+    more than ``best``'s."""
+    if best is None or evaluation["mean_return"] > best["evaluation"]["mean_return"]:
+        best = {"state_dict": {k: v.clone() for k, v in result.policy.state_dict().items()},
+                "policy_config": result.policy_config,
+                "evaluation": evaluation}
+        _save_best(path, best)
+    return best
+
+
+def _best_result(result: TrainResult, best: dict) -> tuple[TrainResult, dict]:
+    """``result`` with the kept best policy in place of the last one, and its evaluation."""
+    policy = make_policy(best["policy_config"])
+    policy.load_state_dict(best["state_dict"])
+    result = dataclasses.replace(result, policy=policy.eval(), frames=best["evaluation"]["frames"],
+                                 eval_return=best["evaluation"]["mean_return"], checkpoint=None)
+    return result, dict(best["evaluation"])
 
 
 def _passes(solved, evaluation: dict, make_env, policy, confirm_seed: int | None,

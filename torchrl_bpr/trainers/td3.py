@@ -318,11 +318,7 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
     min_action, max_action = loss.min_action, loss.max_action
     policy_noise, noise_clip = loss.policy_noise, loss.noise_clip
     gamma, tau, delay = float(config.gamma), float(config.tau), config.policy_update_delay
-    if loss.loss_function not in ("l2", "smooth_l1"):
-        raise ValueError(f"the plain TD3 update has no loss {loss.loss_function!r}")
-    regression = ((lambda d: d.pow(2)) if loss.loss_function == "l2" else
-                  (lambda d: torch.nn.functional.smooth_l1_loss(d, torch.zeros_like(d),
-                                                                reduction="none")))
+    regression = _regression(loss.loss_function)
 
     # The hidden activations run in place on the fresh matmul outputs (whose backward does not
     # read them): one allocation less per layer, same values and gradients.
@@ -330,30 +326,11 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
     critic_params = [p for g in optim_critic.param_groups for p in g["params"]]
     actor_params = [p for g in optim_actor.param_groups for p in g["params"]]
 
-    def zero_grad(params):  # optimizer.zero_grad(set_to_none=True), without its overhead
-        for p in params:
-            p.grad = None
-
-    def mlp(layers, x):
-        for i, (w, b) in enumerate(layers):
-            x = torch.addmm(b, x, w.t())
-            if i < len(layers) - 1:
-                x = act_(x)
-        return x
-
     def policy(layers, obs):
-        return low + (high - low) * (mlp(layers, obs).tanh() + 1) / 2
+        return low + (high - low) * (_mlp(layers, obs, act_).tanh() + 1) / 2
 
     def critics(layers, obs, act, detach: bool = False):  # [2, B, 1]
-        x = torch.cat([obs, act], -1)
-        for i, (w, b) in enumerate(layers):
-            if detach:
-                w, b = w.detach(), b.detach()
-            x = torch.baddbmm(b.unsqueeze(-2), x.expand(w.shape[0], *x.shape[-2:]),
-                              w.transpose(-1, -2))
-            if i < len(layers) - 1:
-                x = act_(x)
-        return x
+        return _stacked_critics(layers, obs, act, act_, detach)
 
     def update(batch: TensorDictBase, index: int) -> dict[str, torch.Tensor]:
         obs, act = batch["observation"], batch["action"]
@@ -365,14 +342,14 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
             target = batch["next", "reward"] + gamma * (
                 ~batch["next", "terminated"]).to(next_q.dtype) * next_q
         loss_q = regression(critics(critic, obs, act) - target).sum(0).mean()
-        zero_grad(critic_params)
+        _zero_grad(critic_params)
         loss_q.backward()
         optim_critic.step()
         out = {"loss_qvalue": loss_q.detach()}
         if index % delay == 0:
             q1 = critics(critic_1, obs, policy(actor, obs), detach=True)[0]  # Q1 alone
             loss_pi = -q1.mean()
-            zero_grad(actor_params)
+            _zero_grad(actor_params)
             loss_pi.backward()
             optim_actor.step()
             with torch.no_grad():
@@ -381,3 +358,44 @@ def plain_td3_update(loss: TD3Loss, optim_actor: torch.optim.Optimizer,
         return out
 
     return update
+
+
+def _regression(loss_function: str) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The elementwise critic regression loss of ``TD3Loss``'s ``loss_function``, of the
+    difference ``Q - y``."""
+    if loss_function not in ("l2", "smooth_l1"):
+        raise ValueError(f"the plain TD3 update has no loss {loss_function!r}")
+    return ((lambda d: d.pow(2)) if loss_function == "l2" else
+            (lambda d: torch.nn.functional.smooth_l1_loss(d, torch.zeros_like(d),
+                                                          reduction="none")))
+
+
+def _zero_grad(params) -> None:
+    """``optimizer.zero_grad(set_to_none=True)``, without its overhead."""
+    for p in params:
+        p.grad = None
+
+
+def _mlp(layers, x: torch.Tensor, act_) -> torch.Tensor:
+    """The MLP of ``layers`` (``[(weight, bias)]``) on ``x``, ``act_`` between layers."""
+    for i, (w, b) in enumerate(layers):
+        x = torch.addmm(b, x, w.t())
+        if i < len(layers) - 1:
+            x = act_(x)
+    return x
+
+
+def _stacked_critics(layers, obs: torch.Tensor, act: torch.Tensor, act_,
+                     detach: bool = False) -> torch.Tensor:
+    """The critics stacked in ``layers`` (``[(weight [n, in, out], bias [n, out])]``) on
+    ``(obs, act)``, one batched matmul per layer: ``[n, B, 1]``; ``detach``: no gradient to
+    their parameters."""
+    x = torch.cat([obs, act], -1)
+    for i, (w, b) in enumerate(layers):
+        if detach:
+            w, b = w.detach(), b.detach()
+        x = torch.baddbmm(b.unsqueeze(-2), x.expand(w.shape[0], *x.shape[-2:]),
+                          w.transpose(-1, -2))
+        if i < len(layers) - 1:
+            x = act_(x)
+    return x
