@@ -3,7 +3,8 @@
 The pieces (see ``docs/concepts.md``):
 
 - :mod:`torchrl_bpr.likelihoods`: the observation model, ``log P_j(y | x)`` for all source tasks.
-- :class:`BeliefTransform`: the belief over source tasks, a torchrl ``Transform``.
+- :class:`BeliefTransform`: the belief over source tasks, a torchrl ``Transform``; its settings
+  (prior, evidence cap, floor, ...) are a :class:`BeliefConfig`.
 - :class:`BPRActorSelector`: acts with the policy of the most probable source task.
 - :class:`PolicyLibrary`: the source tasks, their policies and models; save, load, expand.
 - :mod:`torchrl_bpr.presets`: task families as data (:class:`TaskFamily`); the five built-ins
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 import importlib
 
-from .belief import BeliefTransform, TransformOrderWarning, bayes_update
+from .belief import BeliefConfig, BeliefTransform, TransformOrderWarning, bayes_update
 from .library import PolicyLibrary, SourceTask
 from .likelihoods import (
     GPConfig,
@@ -33,6 +34,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BPRActorSelector",
+    "BeliefConfig",
     "BeliefTransform",
     "GPConfig",
     "GPTransitionLikelihood",

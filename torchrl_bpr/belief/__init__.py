@@ -1,31 +1,33 @@
-"""The task belief over source tasks, updated by Bayes' rule after every step (paper Eq. 10)."""
+"""The task belief over source tasks, updated by Bayes' rule after every step (paper Eq. 10).
+
+:class:`BeliefTransform` keeps it on an env; its settings are a :class:`BeliefConfig`
+(:mod:`.config`). The checks of the transforms' order (:mod:`.order`), the rule-out warning
+(:mod:`.exclusion`) and the offline filter along a stored rollout (:mod:`.offline`) are modules
+of their own.
+"""
 
 from __future__ import annotations
 
 import math
 import warnings
-from typing import Literal
+from typing import Any
 
 import torch
-from tensordict import NestedKey, TensorDictBase, unravel_key
+from tensordict import NestedKey, TensorDictBase
 from torchrl.data import Bounded, Composite, OneHot, Unbounded
-from torchrl.envs.transforms import Compose, DTypeCastTransform, Transform, TransformedEnv
+from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _get_reset
 
-from .bayes import DEFAULT_EVIDENCE_CAP, bayes_update
-from .likelihoods.base import TransitionLikelihood
+from ..bayes import DEFAULT_EVIDENCE_CAP, bayes_update
+from ..likelihoods.base import TransitionLikelihood
+from .config import BeliefConfig, belief_config
+from .exclusion import EXCLUSION_MARGIN, EXCLUSION_PATIENCE, advance_streak, exclusion_message
+from .keys import _as_tuple, _last, _strip_next, _suffix
+from .offline import filter_rollout
+from .order import TransformOrderWarning, order_conflicts, order_message
 
-#: The rule-out warning is raised when, for this many steps in a row, a task with probability 0 ...
-EXCLUSION_PATIENCE = 20
-#: ... explains the transition better than every task with positive probability by this many nats.
-EXCLUSION_MARGIN = 2.3  # a likelihood ratio of 10 a step
-
-
-class TransformOrderWarning(UserWarning):
-    """A transform of the env's chain changes a key that the belief's likelihood reads, so the
-    belief scores other numbers than its models were fitted on (see
-    :class:`BeliefTransform`, "the order of the transforms")."""
-
+__all__ = ["DEFAULT_EVIDENCE_CAP", "EXCLUSION_MARGIN", "EXCLUSION_PATIENCE", "BeliefConfig",
+           "BeliefTransform", "TransformOrderWarning", "bayes_update"]
 
 class BeliefTransform(Transform):
     """Keeps the belief over n source tasks for every env of a batch.
@@ -44,27 +46,16 @@ class BeliefTransform(Transform):
         likelihood: a :class:`~torchrl_bpr.likelihoods.TransitionLikelihood` over the n source tasks.
 
     Keyword Args:
-        prior: ``[n]`` prior probabilities (default uniform, as the paper).
+        config: the belief's settings, a :class:`BeliefConfig`: ``prior`` (``[n]``, default
+            uniform), ``update_every`` (N0), ``temperature``, ``evidence_cap`` (default
+            :data:`~torchrl_bpr.bayes.DEFAULT_EVIDENCE_CAP`; ``None``: the paper's exact
+            rule), ``floor`` and ``on_nonfinite`` (``"raise"`` or ``"skip"``). Its fields are
+            also accepted as keywords instead (``update_every=3``), which build it; a keyword
+            together with ``config=`` is refused (``TypeError``), so that no setting is
+            silently overridden. Default: the paper's filter with the evidence cap.
         belief_key: where the belief goes (``[*B, n]``, sums to 1).
         log_likelihood_key: where ``log P_j`` of the last transition goes (``[*B, n]``; zero after
             a reset).
-        update_every: N0, the number of steps whose likelihoods are multiplied before the
-            belief is updated (paper: 1). A partial block is applied when the episode ends.
-        temperature: likelihood tempering, ``belief * P^temperature`` (1 = Bayes, as the paper).
-        evidence_cap: the most nats one step can move two tasks apart: each step's
-            log-likelihoods are clipped from below at their maximum minus ``evidence_cap``, so
-            no single transition (an outlier reading, a ``-inf`` likelihood) can rule a task
-            out for good. Default :data:`~torchrl_bpr.bayes.DEFAULT_EVIDENCE_CAP` (100);
-            ``None`` is the paper's exact product rule.
-        floor: after each update, mix ``floor`` of the prior into the belief: the forward filter
-            of a hidden-Markov model in which the task is redrawn from the prior with
-            probability ``floor`` a step, so no task falls below ``floor * prior`` (0 = off, as
-            the paper). It also bounds how far the true task can lead, so one strong misleading
-            step can take the lead from it: with models whose steps carry 10^4 nats it costs
-            ours 15 return points on 2-D Navigation (docs/robustness.md).
-        on_nonfinite: ``"raise"`` (default) raises on NaN or inf in the transition; ``"skip"``
-            warns and leaves the belief of that env unchanged for the step.
-
         carry_over: keep each env's belief across episode ends (the paper's Algorithm 1 sets
             the prior once per target task, before its K episodes). A full reset
             (``env.reset()`` without a ``"_reset"`` mask) or :meth:`forget` starts from the prior
@@ -109,16 +100,12 @@ class BeliefTransform(Transform):
         self,
         likelihood: TransitionLikelihood,
         *,
-        prior: torch.Tensor | None = None,
+        config: BeliefConfig | None = None,
         belief_key: NestedKey = "belief",
         log_likelihood_key: NestedKey = "transition_log_likelihood",
-        update_every: int = 1,
-        temperature: float = 1.0,
-        evidence_cap: float | None = DEFAULT_EVIDENCE_CAP,
-        floor: float = 0.0,
-        on_nonfinite: Literal["raise", "skip"] = "raise",
         carry_over: bool = False,
         dtype: torch.dtype = torch.float64,
+        **settings: Any,
     ):
         if not isinstance(likelihood, TransitionLikelihood):
             raise TypeError(
@@ -127,40 +114,25 @@ class BeliefTransform(Transform):
         n = likelihood.num_tasks
         if n < 1:
             raise ValueError("BeliefTransform needs at least one source task")
-        if int(update_every) != update_every or update_every < 1:
-            raise ValueError(f"update_every must be a positive integer, got {update_every}")
-        if evidence_cap is not None and not evidence_cap > 0:
-            raise ValueError(f"evidence_cap must be positive or None, got {evidence_cap}")
-        if not 0.0 <= floor < 1.0:
-            raise ValueError(f"floor must be in [0, 1), got {floor}")
-        if not temperature > 0:
-            raise ValueError(f"temperature must be positive, got {temperature}")
-        if on_nonfinite not in ("raise", "skip"):
-            raise ValueError(f"on_nonfinite must be 'raise' or 'skip', got {on_nonfinite!r}")
-        if prior is None:
-            prior = torch.full((n,), 1.0 / n, dtype=dtype)
-        prior = torch.as_tensor(prior, dtype=dtype)
-        if prior.shape != (n,) or not torch.isfinite(prior).all() or (prior < 0).any() or (
-            prior.sum() <= 0
-        ):
-            raise ValueError(
-                f"prior must be {n} non-negative finite numbers with a positive sum, got {prior}"
-            )
+        config = belief_config(config, settings, owner="BeliefTransform")
+        # A prior given as a tensor keeps its device (the config holds its values).
+        prior = _prior_tensor(config, n, dtype, getattr(settings.get("prior"), "device", None))
         self._pending_key = _suffix(belief_key, "_pending_log_likelihood")
         self._count_key = _suffix(belief_key, "_steps_since_update")
         out_keys = [belief_key, log_likelihood_key]
-        if update_every > 1:
+        if config.update_every > 1:
             out_keys += [self._pending_key, self._count_key]
         super().__init__(in_keys=list(likelihood.in_keys), out_keys=out_keys)
         self.likelihood = likelihood
+        self.config = config
         self.register_buffer("prior", prior / prior.sum())
         self.belief_key = belief_key
         self.log_likelihood_key = log_likelihood_key
-        self.update_every = int(update_every)
-        self.temperature = float(temperature)
-        self.floor = float(floor)
-        self.evidence_cap = None if evidence_cap is None else float(evidence_cap)
-        self.on_nonfinite = on_nonfinite
+        self.update_every = config.update_every
+        self.temperature = config.temperature
+        self.floor = config.floor
+        self.evidence_cap = config.evidence_cap
+        self.on_nonfinite = config.on_nonfinite
         self.carry_over = bool(carry_over)
         self.num_tasks = n
         self.register_buffer("_carried", torch.empty(0, dtype=dtype), persistent=False)
@@ -239,41 +211,15 @@ class BeliefTransform(Transform):
         """Warn (:class:`TransformOrderWarning`, once per transform class and key) about the
         transforms of the env's chain that change a key the likelihood reads where the belief
         sees it: the observation after any transform, the reward and next observation after
-        those before the belief. Runs whenever the env builds its specs, so a transform
-        inserted or appended later is seen too."""
-        try:
-            env = self.container
-        except AttributeError:  # not attached to an env
-            return
-        chain = _chain(env) if env is not None else []
-        if not any(t is self for t in chain):
-            return
-        lik = self.likelihood
-        observation = unravel_key(lik.observation_key)
-        read_before = {observation}
-        if lik.signal.uses_reward:
-            read_before.add(unravel_key(_strip_next(lik.reward_key)))
-        if lik.signal.uses_next_observation:
-            read_before.add(unravel_key(_strip_next(lik.next_observation_key)))
-        position = next(i for i, t in enumerate(chain) if t is self)
-        for i, t in enumerate(chain):
-            if i == position or isinstance(t, DTypeCastTransform):
-                continue  # a cast keeps the values (to the precision the models work in)
-            where = "before" if i < position else "after"
-            for key in sorted(_written_keys(t) & (read_before if i < position else {observation}),
-                              key=str):
-                if (type(t).__name__, key) in self._warned_order:
-                    continue
-                self._warned_order.add((type(t).__name__, key))
-                read = ("reads the observation at t after every transform of the chain"
-                        if key == observation else f"reads {key!r} after the transforms before it")
-                warnings.warn(
-                    f"BeliefTransform: {type(t).__name__} {where} it in the env's transforms "
-                    f"changes {key!r}, which the likelihood reads (the belief {read}): the belief "
-                    "then scores other numbers than its models were fitted on. Put the "
-                    "BeliefTransform first, let the transform write a key of its own "
-                    "(out_keys=...), or fit the models on transitions of the transformed env",
-                    TransformOrderWarning, stacklevel=2)
+        those before the belief (:func:`~torchrl_bpr.belief.order.order_conflicts`). Runs
+        whenever the env builds its specs, so a transform inserted or appended later is seen
+        too."""
+        for t, key, where in order_conflicts(self, self.likelihood):
+            if (type(t).__name__, key) in self._warned_order:
+                continue
+            self._warned_order.add((type(t).__name__, key))
+            warnings.warn(order_message(t, key, where, self.likelihood), TransformOrderWarning,
+                          stacklevel=2)
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         sig, key = self.likelihood.signal, self.likelihood.action_key
@@ -565,30 +511,15 @@ class BeliefTransform(Transform):
     def _exclusion_check(self, belief: torch.Tensor, log_lik: torch.Tensor) -> torch.Tensor:
         """Advance the per-env streak of steps that ruled-out tasks fit better; True when a
         streak reaches :data:`EXCLUSION_PATIENCE` (a 0-d bool tensor, no host sync)."""
-        out = belief <= 0
-        neg_inf = torch.full_like(log_lik, float("-inf"))
-        best_out = torch.where(out, log_lik, neg_inf).amax(-1)
-        best_in = torch.where(out, neg_inf, log_lik).amax(-1)
-        losing = (best_out > best_in + EXCLUSION_MARGIN).reshape(-1)
-        streak = self._exclusion_streak.reshape(-1)
-        if streak.shape != losing.shape:
-            streak = torch.zeros_like(losing, dtype=torch.int64)
-        streak = torch.where(losing, streak + 1, torch.zeros_like(streak))
-        self._exclusion_streak = streak.reshape(belief.shape[:-1])
-        return (streak >= EXCLUSION_PATIENCE).any()
+        self._exclusion_streak, reached = advance_streak(self._exclusion_streak, belief,
+                                                         log_lik)
+        return reached
 
     def _warn_exclusion(self, stacklevel: int = 3) -> None:
         if self._warned_exclusion:
             return
         self._warned_exclusion = True
-        warnings.warn(
-            f"BeliefTransform: for {EXCLUSION_PATIENCE} steps in a row, source tasks with "
-            f"probability 0 explained the transitions better than every task left in the belief "
-            f"(by more than {EXCLUSION_MARGIN} nats a step): the prior, or evidence that drove "
-            "them to 0, may have ruled out the true task; give every task prior mass, or use "
-            "floor > 0 so that no task's probability reaches 0",
-            stacklevel=stacklevel,
-        )
+        warnings.warn(exclusion_message(), stacklevel=stacklevel)
 
     def _finite_rows(self, *tensors: torch.Tensor | None, stacklevel: int = 3
                      ) -> torch.Tensor | None:
@@ -640,86 +571,7 @@ class BeliefTransform(Transform):
             >>> offline["next", "belief"].shape
             torch.Size([40, 2])
         """
-        names = list(tensordict.names)
-        if "time" not in names:
-            raise ValueError(
-                "BeliefTransform offline: one dimension of the tensordict must be named 'time' "
-                "(env.rollout names it; or call tensordict.refine_names(..., 'time'))")
-        time_dim = names.index("time")
-        lik = self.likelihood
-        missing = [k for k in lik.in_keys if tensordict.get(k, None) is None]
-        if missing:
-            raise KeyError(f"BeliefTransform offline: the rollout lacks the keys {missing}")
-        steps = tensordict.transpose(time_dim, -1) if time_dim != tensordict.batch_dims - 1 \
-            else tensordict
-        action = steps.get(lik.action_key)
-        log_lik, ok = self._score(
-            steps.get(lik.observation_key), action,
-            steps.get(lik.reward_key, None) if lik.signal.uses_reward else None,
-            steps.get(lik.next_observation_key, None) if lik.signal.uses_next_observation
-            else None, self.prior.dtype)  # [*B, T, n]
-        if lik.signal.discrete and lik.signal.is_one_hot(action, log_lik.shape[:-1]):
-            valid = lik.signal.valid_one_hot(action)
-            if not bool(valid.all()):
-                raise lik.signal.one_hot_error(action, valid)
-        top = log_lik.max() if log_lik.numel() else torch.zeros(())
-        if torch.isnan(top) | (top == float("inf")):
-            raise ValueError(f"the likelihood returned NaN or +inf for finite inputs: {log_lik}")
-        done = steps.get(self._env_keys()[1], None)
-        batch, T, n = log_lik.shape[:-2], log_lik.shape[-2], self.num_tasks
-        prior = self.prior.expand(*batch, n)
-        belief = prior.clone()
-        pending = torch.zeros_like(belief) if self.update_every > 1 else None
-        count = (torch.zeros((*batch, 1), dtype=torch.int64, device=belief.device)
-                 if self.update_every > 1 else None)
-        before, after = [], []
-        for t in range(T):
-            before.append(belief)
-            step_done = None if done is None else done[..., t, :].reshape(*batch, 1).bool()
-            belief, pending, count = self._advance(
-                belief, log_lik[..., t, :], None if ok is None else ok[..., t], pending, count,
-                step_done)
-            after.append(belief)
-            if step_done is not None and not self.carry_over:
-                belief = torch.where(step_done, prior, belief)
-                if self.update_every > 1:
-                    pending = torch.where(step_done, torch.zeros_like(pending), pending)
-                    count = torch.where(step_done, torch.zeros_like(count), count)
-        stack = (lambda xs: torch.stack(xs, -2)) if T else (lambda xs: log_lik)
-        out = {self.belief_key: stack(before), ("next", *_as_tuple(self.belief_key)): stack(after),
-               ("next", *_as_tuple(self.log_likelihood_key)): log_lik}
-        for key, value in out.items():
-            if time_dim != tensordict.batch_dims - 1:
-                value = value.transpose(time_dim, -2)
-            tensordict.set(key, value)
-        return tensordict
-
-
-def _chain(env) -> list[Transform]:
-    """Every transform of a ``TransformedEnv``'s chain, innermost first: a base env that is a
-    ``TransformedEnv`` itself (``auto_unwrap=False``) contributes its own, nested ``Compose``
-    their members."""
-
-    def flat(transform) -> list[Transform]:
-        if isinstance(transform, Compose):
-            return [t for member in transform.transforms for t in flat(member)]
-        return [transform]
-
-    chain: list[Transform] = []
-    while isinstance(env, TransformedEnv):
-        chain = flat(env.transform) + chain
-        env = env.base_env
-    return chain
-
-
-def _written_keys(transform: Transform) -> set[NestedKey]:
-    """The keys ``transform`` writes on the way out (its ``out_keys``); none when torchrl
-    cannot tell them without the env's specs."""
-    try:
-        keys = transform.out_keys or []
-    except (AttributeError, KeyError, RuntimeError):
-        return set()
-    return {unravel_key(k) for k in keys}
+        return filter_rollout(self, tensordict)
 
 
 def _unbatched(bound: torch.Tensor, dim: int) -> torch.Tensor:
@@ -728,22 +580,16 @@ def _unbatched(bound: torch.Tensor, dim: int) -> torch.Tensor:
     return rows[0].clone() if bool((rows == rows[0]).all()) else bound.clone()
 
 
-def _as_tuple(key: NestedKey) -> tuple:
-    return key if isinstance(key, tuple) else (key,)
-
-
-def _last(key: NestedKey) -> str:
-    return _as_tuple(key)[-1]
-
-
-def _suffix(key: NestedKey, suffix: str) -> NestedKey:
-    if isinstance(key, tuple):
-        return (*key[:-1], key[-1] + suffix)
-    return key + suffix
-
-
-def _strip_next(key: NestedKey) -> NestedKey:
-    """``("next", k)`` -> ``k``: inside ``_step`` the next tensordict is flat."""
-    if isinstance(key, tuple) and key[0] == "next":
-        return key[1:] if len(key) > 2 else key[1]
-    raise ValueError(f"expected a ('next', ...) key for the next-step entry, got {key!r}")
+def _prior_tensor(config: BeliefConfig, n: int, dtype: torch.dtype, device) -> torch.Tensor:
+    """The ``[n]`` prior of ``config`` (uniform when it has none) in ``dtype``."""
+    if config.prior is None:
+        prior = torch.full((n,), 1.0 / n, dtype=dtype)
+    else:
+        prior = torch.as_tensor(config.prior, dtype=dtype, device=device)
+    if prior.shape != (n,) or not torch.isfinite(prior).all() or (prior < 0).any() or (
+        prior.sum() <= 0
+    ):
+        raise ValueError(
+            f"prior must be {n} non-negative finite numbers with a positive sum, got {prior}"
+        )
+    return prior
