@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_bpr.experiments.results import METHOD_NAMES, display_name
+from torchrl_bpr.experiments.results import METHOD_NAMES, display_name, recorded_belief
 from torchrl_bpr.experiments.results import TABLE_ORDER as REUSE_ORDER
 from torchrl_bpr.presets import BUILTIN_NAMES
 
@@ -815,11 +815,17 @@ def _by_domain(kind: str) -> dict[str, dict]:
     return {r["domain"]: r for r in load(kind)}
 
 
+def _before_cap(cfg: dict) -> bool:
+    """Whether a run was made before the evidence cap existed (it records no cap at all)."""
+    return "belief" not in cfg and "belief_evidence_cap" not in cfg
+
+
 def _belief_rule(r: dict) -> str:
     cfg = r["config"]
-    if "belief_evidence_cap" not in cfg:
+    if _before_cap(cfg):
         return "paper's rule (made before the cap existed)"
-    cap, floor = cfg["belief_evidence_cap"], cfg.get("belief_floor", 0.0)
+    belief = recorded_belief(cfg)
+    cap, floor = belief["evidence_cap"], belief["floor"]
     parts = ["no cap (paper's rule)" if cap is None else f"cap {cap:g} nats"]
     if floor:
         parts.append(f"floor {floor:g}")
@@ -1090,7 +1096,7 @@ def belief_rule_section() -> list[str]:
             lines.append(f"| {name} | {_belief_rule(other)} | " + " | ".join(_ours_cells(other))
                          + f" | {'yes' if same else 'no'} | `{other['config']['command']}` |")
     not_rerun = [display_name(d) for d, r in default.items()
-                 if "belief_evidence_cap" not in r["config"]]
+                 if _before_cap(r["config"])]
     if not_rerun:
         lines += ["", f"Not rerun with the cap: {', '.join(not_rerun)} (their libraries are not "
                   "committed; the reuse rows above were made under the paper's rule)."]

@@ -33,11 +33,13 @@ from typing import ClassVar
 
 import torch
 
+from torchrl_bpr import BeliefConfig
 from torchrl_bpr.belief import DEFAULT_EVIDENCE_CAP
 from torchrl_bpr.executor import describe
 from torchrl_bpr.experiments import (
     METHODS,
     RUN_MODELS,
+    ReuseProtocol,
     cli,
     reuse_experiment,
     run_observation_model,
@@ -158,14 +160,16 @@ def main(argv=None) -> dict:
     # 2. every method on every target, K episodes x T trials (the harness; --workers, --ray:
     # the methods' units at once)
     executor = cli.make_executor(args.workers, args.threads, args.ray)
-    run = reuse_experiment(
-        args.domain, library, targets, episodes=args.episodes, trials=args.trials,
-        methods=args.methods, seed=args.seed, gamma=args.gamma,
+    protocol = ReuseProtocol(
+        episodes=args.episodes, trials=args.trials, seed=args.seed, gamma=args.gamma,
         bpr_model_episodes=args.bpr_model_episodes, eps_u=args.eps_u,
         bpr_selection=args.bpr_selection, oracle_episodes=args.oracle_episodes,
-        correct_source=args.correct_source, likelihood=likelihood,
-        belief_kwargs={"evidence_cap": args.evidence_cap, "floor": args.belief_floor},
-        progress=say, executor=executor, library_dir=args.library)
+        correct_source=args.correct_source)
+    run = reuse_experiment(
+        args.domain, library, targets, protocol=protocol,
+        belief=BeliefConfig(evidence_cap=args.evidence_cap, floor=args.belief_floor),
+        methods=args.methods, likelihood=likelihood, progress=say, executor=executor,
+        library_dir=args.library)
     methods = summarise(run)
 
     # 3. results.json, the belief trajectories, the plots

@@ -27,7 +27,13 @@ from pathlib import Path
 import torch
 
 from torchrl_bpr.executor import describe
-from torchrl_bpr.experiments import RUN_MODELS, cli, run_observation_model, sample_size_experiment
+from torchrl_bpr.experiments import (
+    RUN_MODELS,
+    ReuseProtocol,
+    cli,
+    run_observation_model,
+    sample_size_experiment,
+)
 from torchrl_bpr.experiments.cli import arg
 from torchrl_bpr.experiments.plots import sample_size_figures, wrote_line
 from torchrl_bpr.experiments.results import (
@@ -104,12 +110,13 @@ def main(argv=None) -> dict:
     say(f"observation model: {model_record['setting']} ({model_record['likelihood']}, "
         f"{model_record['config']})")
     executor = cli.make_executor(args.workers, args.threads, args.ray)
+    protocol = ReuseProtocol(episodes=args.episodes, trials=args.trials, seed=args.seed,
+                             gamma=args.gamma, oracle_episodes=args.oracle_episodes,
+                             correct_source=args.correct_source)
     methods, info, run_config = sample_size_experiment(
-        args.domain, library, targets, args.sizes, likelihood=model_record["likelihood"],
-        likelihood_config=model_record["config"], episodes=args.episodes, trials=args.trials,
-        seed=args.seed, gamma=args.gamma, oracle_episodes=args.oracle_episodes,
-        correct_source=args.correct_source, progress=say, executor=executor,
-        library_dir=args.library)
+        args.domain, library, targets, args.sizes, protocol=protocol,
+        likelihood=model_record["likelihood"], likelihood_config=model_record["config"],
+        progress=say, executor=executor, library_dir=args.library)
 
     # 3. results.json and the plot
     results = sample_size_results(

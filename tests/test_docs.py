@@ -23,6 +23,7 @@ SLOW_TUTORIALS = ("own_task_family.py", "continual_nav2d.py")
 BATCHED_ENV_TUTORIALS = ("reuse_in_a_collector.py",)  # closes torchrl ParallelEnvs of its own
 DOCTEST_MODULES = [
     "torchrl_bpr.belief",
+    "torchrl_bpr.belief.config",
     "torchrl_bpr.library",
     "torchrl_bpr.policies",
     "torchrl_bpr.rollout",

@@ -284,7 +284,9 @@ def test_validate_results_names_the_problems(reuse_results):
         assert part in message
 
 
-@pytest.mark.parametrize("name", ["experiments.protocol", "experiments.stats", "experiments.results",
+@pytest.mark.parametrize("name", ["experiments.protocol", "experiments.reuse",
+                                  "experiments.protocol_config", "experiments.observation_model",
+                                  "experiments.stats", "experiments.results",
                                   "experiments.plots", "testing.toy", "experiments.cli"])
 def test_docstring_examples(name):
     import doctest

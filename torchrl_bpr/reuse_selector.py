@@ -41,7 +41,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.envs.transforms import Transform
 
-from .belief import BeliefTransform
+from .belief import BeliefConfig, BeliefTransform
 from .likelihoods.base import TransitionLikelihood
 from .selector import BPRActorSelector, _PolicyActions, act_with
 
@@ -318,7 +318,11 @@ class BeliefSelector(ReuseSelector):
             ``"sample"`` draws under any exploration type (the method's rule).
         carry_belief: keep the belief across the episodes of a target (Algorithm 1; default).
         belief_key: the belief's key.
-        **belief_kwargs: more :class:`~torchrl_bpr.BeliefTransform` arguments (``update_every``...).
+        belief: the belief's settings (:class:`~torchrl_bpr.BeliefConfig`, kept as
+            ``belief_config``; default: the paper's filter with the evidence cap).
+        **belief_kwargs: the settings as keywords instead (``update_every=3``, which build
+            ``belief``; both at once are refused), and the transform's ``log_likelihood_key``
+            and ``dtype``.
 
     Examples:
         >>> import torch
@@ -350,6 +354,7 @@ class BeliefSelector(ReuseSelector):
         selection: Literal["argmax", "sample"] = "argmax",
         carry_belief: bool = True,
         belief_key: NestedKey = "belief",
+        belief: BeliefConfig | None = None,
         **belief_kwargs,
     ):
         super().__init__(policies)
@@ -365,7 +370,7 @@ class BeliefSelector(ReuseSelector):
         self.likelihood = likelihood
         self.carry_belief = bool(carry_belief)
         self.belief_key = belief_key
-        self.belief_kwargs = dict(belief_kwargs)
+        self.belief_config, self._transform_keys = _belief_settings(belief, belief_kwargs)
         self.actor = BPRActorSelector(
             list(self.policies), selection=selection, belief_key=belief_key,
             policy_index_key=self.policy_index_key, action_key=self.action_key,
@@ -374,8 +379,8 @@ class BeliefSelector(ReuseSelector):
 
     def make_transform(self) -> BeliefTransform:
         return BeliefTransform(
-            self.likelihood, carry_over=self.carry_belief, belief_key=self.belief_key,
-            **self.belief_kwargs,
+            self.likelihood, config=self.belief_config, carry_over=self.carry_belief,
+            belief_key=self.belief_key, **self._transform_keys,
         )
 
     def reset(self, batch_size, *, seed: int | None = None) -> None:
@@ -390,3 +395,21 @@ class BeliefSelector(ReuseSelector):
         # The method's rule, whatever the exploration type: the harness's loops run the source
         # policies under DETERMINISTIC, and selection="sample" is the method that draws.
         return self.actor.act(tensordict, self.current_index(tensordict))
+
+
+#: The :class:`~torchrl_bpr.BeliefTransform` keywords a :class:`BeliefSelector` passes on beside
+#: the belief's settings (it sets ``carry_over`` and ``belief_key`` itself).
+_TRANSFORM_KEYS = ("log_likelihood_key", "dtype")
+
+
+def _belief_settings(belief: BeliefConfig | None, kwargs: dict) -> tuple[BeliefConfig, dict]:
+    """``(the belief's settings, the transform's other keywords)`` of a :class:`BeliefSelector`."""
+    fields = BeliefConfig.field_names()
+    unknown = sorted(k for k in kwargs if k not in fields and k not in _TRANSFORM_KEYS)
+    if unknown:
+        raise TypeError(f"BeliefSelector got unknown keyword arguments {unknown}; the belief's "
+                        f"settings are {list(fields)} and the transform's keys "
+                        f"{list(_TRANSFORM_KEYS)} (carry_belief and belief_key set the others)")
+    settings = {k: v for k, v in kwargs.items() if k in fields}
+    keys = {k: v for k, v in kwargs.items() if k in _TRANSFORM_KEYS}
+    return BeliefConfig.resolve(belief, settings), keys

@@ -49,7 +49,13 @@ import torch
 
 from .._io import atomic_write_bytes
 from ..rollout import identification_steps
-from .results import METHOD_NAMES, TABLE_ORDER, display_name, read_results_file
+from .results import (
+    METHOD_NAMES,
+    TABLE_ORDER,
+    display_name,
+    read_results_file,
+    recorded_belief,
+)
 from .stats import summarise_returns
 
 __all__ = ["BELIEF_EPISODES", "HAS_MATPLOTLIB", "belief_figure", "continual_figures",
@@ -331,7 +337,7 @@ def reuse_figures(results: dict, out_dir: str | os.PathLike, *,
     figures = {}
     example = results.get("belief_example")
     if example is not None:
-        prior = (results.get("config", {}).get("belief_kwargs") or {}).get("prior")
+        prior = recorded_belief(results.get("config", {}))["prior"]
         figures["belief"] = plot_belief(
             torch.tensor(example["belief"], dtype=torch.float64),
             torch.tensor(example["episode"]), out_dir / "belief.png",

@@ -25,9 +25,10 @@ from typing import Any, Sequence
 from .. import envs
 from .._io import atomic_torch_save, atomic_write_text, inside, load_torch, sha256_file
 from .._machine import host_info
+from ..belief import BeliefConfig
 from ..library import PolicyLibrary
 from ..presets import recorded_family, same_family
-from .protocol import run_info
+from .reuse import run_info
 
 __all__ = [
     "TIMING_KEYS",
@@ -43,6 +44,7 @@ __all__ = [
     "load_targets",
     "read_manifest",
     "read_results_file",
+    "recorded_belief",
     "reuse_results",
     "sample_size_results",
     "target_params",
@@ -381,6 +383,30 @@ def _experiment(recipe: str, run, methods: dict, config: dict) -> dict:
         "methods": methods,
         "config": config,
     }
+
+
+def recorded_belief(config: dict) -> dict:
+    """The belief settings of the run whose ``results.json`` has ``config``, in
+    :meth:`BeliefConfig.to_dict <torchrl_bpr.BeliefConfig.to_dict>`'s shape, from every shape
+    the files have had: ``config["belief"]`` (written now); the settings given,
+    ``belief_kwargs``, with the evidence cap and the floor, ``belief_evidence_cap`` and
+    ``belief_floor`` (files written before :class:`~torchrl_bpr.BeliefConfig`); and
+    ``belief_kwargs`` alone (files written before the evidence cap existed, which ran the
+    paper's rule: no cap).
+
+    Examples:
+        >>> recorded_belief({"belief_kwargs": {}, "belief_evidence_cap": None,
+        ...                  "belief_floor": 1e-06})["floor"]
+        1e-06
+        >>> recorded_belief({"belief_kwargs": {}})["evidence_cap"] is None
+        True
+    """
+    if "belief" in config:
+        return {**BeliefConfig().to_dict(), **config["belief"]}
+    settings = {**BeliefConfig().to_dict(), **(config.get("belief_kwargs") or {})}
+    settings["evidence_cap"] = config.get("belief_evidence_cap")
+    settings["floor"] = config.get("belief_floor", settings["floor"])
+    return settings
 
 
 def reuse_results(run, methods: dict, library: PolicyLibrary, *, library_path: str | os.PathLike,
