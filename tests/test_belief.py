@@ -23,6 +23,7 @@ from torchrl.envs import (
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_bpr import (
+    BeliefConfig,
     BeliefTransform,
     BPRActorSelector,
     GPTransitionLikelihood,
@@ -498,3 +499,100 @@ def test_where_a_transform_sits_decides_what_the_belief_scores():
         assert (beliefs(before=[RewardScaling(0.0, 2.0)]) - plain).abs().max() > 0.1
         assert (beliefs(after=[norm()]) - plain).abs().max() > 1e-4
     assert torch.equal(beliefs(after=[RewardScaling(0.0, 2.0)]), plain)
+
+
+# -- BeliefConfig: the belief's settings --------------------------------------------------------
+@pytest.mark.parametrize("settings, message", [
+    ({"update_every": 0}, "update_every must be a positive integer"),
+    ({"update_every": 1.5}, "update_every must be a positive integer"),
+    ({"evidence_cap": 0.0}, "evidence_cap must be positive or None"),
+    ({"floor": 1.0}, r"floor must be in \[0, 1\)"),
+    ({"floor": -0.1}, r"floor must be in \[0, 1\)"),
+    ({"temperature": 0.0}, "temperature must be positive"),
+    ({"temperature": float("nan")}, "temperature must be positive"),
+    ({"on_nonfinite": "ignore"}, "on_nonfinite must be 'raise' or 'skip'"),
+    ({"prior": [0.5, -0.5]}, "prior must be non-negative finite numbers"),
+    ({"prior": [0.0, 0.0]}, "prior must be non-negative finite numbers"),
+    ({"prior": [float("nan"), 1.0]}, "prior must be non-negative finite numbers"),
+    ({"prior": []}, "prior must be non-negative finite numbers"),
+    ({"prior": "0.5"}, "prior must be a sequence of numbers"),
+    ({"prior": torch.ones(2, 2)}, "prior must be a 1-D tensor"),
+])
+def test_belief_config_refuses_settings_out_of_range(settings, message):
+    with pytest.raises(ValueError, match=message):
+        BeliefConfig(**settings)
+
+
+def test_belief_config_round_trips_through_json():
+    import json
+
+    config = BeliefConfig(prior=torch.tensor([3.0, 1.0]), update_every=2, temperature=0.5,
+                          evidence_cap=None, floor=1e-6, on_nonfinite="skip")
+    assert config.prior == (3.0, 1.0) and isinstance(config.update_every, int)
+    record = json.loads(json.dumps(config.to_dict(), allow_nan=False))
+    assert record == {"prior": [3.0, 1.0], "update_every": 2, "temperature": 0.5,
+                      "evidence_cap": None, "floor": 1e-6, "on_nonfinite": "skip"}
+    assert BeliefConfig.from_dict(record) == config
+    assert BeliefConfig.from_dict({}) == BeliefConfig()
+    assert BeliefConfig().evidence_cap == 100.0 and BeliefConfig().prior is None
+    with pytest.raises(ValueError, match=r"unknown BeliefConfig keys \['flor'\]"):
+        BeliefConfig.from_dict({"flor": 0.1})
+
+
+@pytest.mark.parametrize("settings", [
+    {},
+    {"evidence_cap": None, "floor": 1e-3},
+    {"prior": [0.1, 0.2, 0.3, 0.4], "temperature": 0.7},
+    {"update_every": 3, "evidence_cap": 5.0},
+])
+def test_belief_transform_with_a_config_is_the_transform_with_keywords_bit_for_bit(settings):
+    lik = synthetic_likelihood("gp")
+
+    def rollout(transform):
+        env = TransformedEnv(LinearGaussianEnv(MATRICES[1], noise_std=0.3, max_steps=7),
+                             transform)
+        env.set_seed(5)
+        return env.rollout(7, random_actor())
+
+    by_keywords = BeliefTransform(lik, **settings)
+    by_config = BeliefTransform(lik, config=BeliefConfig(**settings))
+    assert by_keywords.config == by_config.config == BeliefConfig(**settings)
+    assert torch.equal(by_keywords.prior, by_config.prior)
+    online = [rollout(t) for t in (by_keywords, by_config)]
+    for key in (("next", "belief"), ("next", "transition_log_likelihood")):
+        assert torch.equal(online[0][key], online[1][key])
+    offline = [BeliefTransform(lik, **settings)(online[0].clone()),
+               BeliefTransform(lik, config=BeliefConfig(**settings))(online[0].clone())]
+    assert torch.equal(offline[0]["next", "belief"], offline[1]["next", "belief"])
+
+
+def test_belief_transform_takes_a_config_or_keywords_not_both():
+    lik = synthetic_likelihood("gp")
+    with pytest.raises(TypeError, match="not both"):
+        BeliefTransform(lik, config=BeliefConfig(floor=0.1), update_every=2)
+    with pytest.raises(TypeError, match=r"unknown keyword arguments \['flor'\]"):
+        BeliefTransform(lik, flor=0.1)
+    with pytest.raises(TypeError, match="must be a BeliefConfig"):
+        BeliefTransform(lik, config={"floor": 0.1})
+
+
+def test_belief_selector_builds_its_transform_from_the_config():
+    from torchrl_bpr.baselines import BeliefSelector
+    from torchrl_bpr.testing.toy import toy_library
+
+    library = toy_library(samples=20)
+    config = BeliefConfig(evidence_cap=None, floor=1e-3, update_every=2)
+    by_config = BeliefSelector(library, belief=config)
+    by_keywords = BeliefSelector(library, evidence_cap=None, floor=1e-3, update_every=2,
+                                 dtype=torch.float32)
+    assert by_config.belief_config == by_keywords.belief_config == config
+    for sel, dtype in ((by_config, torch.float64), (by_keywords, torch.float32)):
+        transform = sel.make_transform()
+        assert transform.config == config and transform.carry_over
+        assert transform.prior.dtype == dtype
+    assert BeliefSelector(library).belief_config == BeliefConfig()
+    with pytest.raises(TypeError, match="not both"):
+        BeliefSelector(library, belief=config, floor=0.1)
+    with pytest.raises(TypeError, match=r"unknown keyword arguments \['carry_over'\]"):
+        BeliefSelector(library, carry_over=False)
+

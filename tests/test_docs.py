@@ -177,7 +177,7 @@ def test_user_pages_speak_of_the_project():
     """No user-facing page or code comment talks of issues, sessions or red-teaming (the
     project's history is CHANGELOG.md, the history of runs the results pages)."""
     assert DOCS / "concepts.md" in USER_PAGES and DOCS / "results.md" in USER_PAGES
-    assert README.parent / "torchrl_bpr" / "belief.py" in CODE
+    assert README.parent / "torchrl_bpr" / "belief" / "__init__.py" in CODE
     found = [f"{path.relative_to(README.parent)}:{n}: {line.strip()}"
              for path in USER_PAGES + CODE
              for n, line in enumerate(path.read_text().splitlines(), 1)

@@ -187,6 +187,84 @@ def test_harness_reproducible_and_paired(library_dir):
     assert a.returns("ours").shape == (2, 2, 3)
 
 
+def test_reuse_protocol_and_belief_configs_run_what_the_keywords_run(library_dir):
+    from torchrl_bpr import BeliefConfig, PolicyLibrary
+    from torchrl_bpr.experiments import ReuseProtocol
+    from torchrl_bpr.experiments.results import recorded_belief, without_timings
+
+    lib = PolicyLibrary.load(library_dir)
+    targets = [{"goal": (10.0, 9.5)}, {"goal": (8.0, -7.5)}]
+    settings = dict(episodes=2, trials=2, oracle_episodes=1, seed=3, correct_source="nearest")
+    belief = {"evidence_cap": None, "floor": 1e-3, "update_every": 2}
+    old = reuse_experiment("nav2d", lib, targets, methods=("ours", "oracle"),
+                           belief_kwargs=belief, **settings)
+    new = reuse_experiment("nav2d", lib, targets, methods=("ours", "oracle"),
+                           protocol=ReuseProtocol(**settings), belief=BeliefConfig(**belief))
+    assert without_timings(summarise(old)) == without_timings(summarise(new))
+    assert torch.equal(old.logs["ours"].belief.nan_to_num(), new.logs["ours"].belief.nan_to_num())
+    assert old.config == new.config
+    # each setting recorded once, and each config read back from the record
+    config = new.config
+    assert config["belief"] == BeliefConfig(**belief).to_dict() == recorded_belief(config)
+    assert not {"belief_kwargs", "belief_evidence_cap", "belief_floor"} & set(config)
+    fields = ReuseProtocol.field_names()
+    assert ReuseProtocol.from_dict({k: config[k] for k in fields}) == ReuseProtocol(**settings)
+    assert BeliefConfig.from_dict(config["belief"]) == BeliefConfig(**belief)
+
+
+def test_reuse_experiment_takes_a_config_or_its_keywords_not_both(library_dir):
+    from torchrl_bpr import BeliefConfig, PolicyLibrary
+    from torchrl_bpr.experiments import ReuseProtocol, sample_size_experiment
+
+    lib, targets = PolicyLibrary.load(library_dir), [{"goal": (10.0, 9.5)}]
+    with pytest.raises(TypeError, match="protocol= or as keywords"):
+        reuse_experiment("nav2d", lib, targets, protocol=ReuseProtocol(), episodes=1)
+    with pytest.raises(TypeError, match="belief= or as belief_kwargs="):
+        reuse_experiment("nav2d", lib, targets, belief=BeliefConfig(), belief_kwargs={"floor": 0.1})
+    with pytest.raises(TypeError, match=r"unexpected keyword arguments \['episdes'\]"):
+        reuse_experiment("nav2d", lib, targets, episdes=1)
+    with pytest.raises(TypeError, match=r"belief_kwargs got unknown keyword arguments \['flor'\]"):
+        sample_size_experiment("nav2d", lib, targets, [20], belief_kwargs={"flor": 0.1})
+    with pytest.raises(ValueError, match="correct_source must be 'oracle' or 'nearest'"):
+        reuse_experiment("nav2d", lib, targets, correct_source="closest")
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"episodes": 0}, "episodes must be a positive integer"),
+    ({"trials": 2.5}, "trials must be a positive integer"),
+    ({"oracle_episodes": True}, "oracle_episodes must be a positive integer"),
+    ({"seed": 0.5}, "seed must be an integer"),
+    ({"gamma": 0.0}, r"gamma must be a number in \(0, 1\]"),
+    ({"eps_u": -1.0}, "eps_u must be None, 'auto' or a finite number > 0"),
+    ({"eps_u": "none"}, "eps_u must be None, 'auto' or a finite number > 0"),
+    ({"bpr_selection": "best"}, "bpr_selection must be 'expected_return', "),
+    ({"tie_break": "last"}, "tie_break must be 'random' or 'first'"),
+    ({"compact": "yes"}, "compact must be None, True or False"),
+])
+def test_reuse_protocol_refuses_settings_out_of_range(settings, message):
+    from torchrl_bpr.experiments import ReuseProtocol
+
+    with pytest.raises(ValueError, match=message):
+        ReuseProtocol(**settings)
+
+
+def test_every_committed_results_file_has_a_belief_reader():
+    """The reuse and sample-size files of docs/results hold the belief in every shape it has
+    had; each reads back as a BeliefConfig's record."""
+    from torchrl_bpr import BeliefConfig
+    from torchrl_bpr.experiments.results import recorded_belief
+
+    read = {}
+    for path in sorted((ROOT / "docs" / "results").glob("*/results.json")):
+        results = json.loads(path.read_text())
+        if results.get("recipe") in ("reuse", "sample_size"):
+            read[path.parent.name] = BeliefConfig.from_dict(recorded_belief(results["config"]))
+    assert read["reuse-nav2d"] == BeliefConfig()
+    assert read["floor-nav2d"] == BeliefConfig(evidence_cap=None, floor=1e-6)
+    assert read["paper-rule-nav2d"] == BeliefConfig(evidence_cap=None)
+    assert read["reuse-humanoid"] == BeliefConfig(evidence_cap=None)  # before the cap existed
+
+
 def test_summary_statistics_by_hand():
     returns = torch.tensor([[[-60.0, -50.0], [-40.0, -50.0]], [[-10.0, -10.0], [-30.0, -30.0]]])
     s = summarise_returns(returns, seed=0)
