@@ -17,7 +17,7 @@ import torch
 from tensordict import TensorDict
 
 import torchrl_bpr.continual as continual
-from torchrl_bpr import PolicyLibrary, TransitionSignal, envs
+from torchrl_bpr import BeliefConfig, PolicyLibrary, TransitionSignal, envs
 from torchrl_bpr.continual import (
     CombinedNoveltyDetector,
     ContinualAgent,
@@ -494,7 +494,7 @@ if __name__ == "__main__":
 # -- the settings -------------------------------------------------------------------------------
 def test_continual_config_round_trips_and_refuses_unknown_keys():
     config = ContinualConfig(threshold=-316.0, window=3, samples=60, model_samples=40,
-                             admit_worse=True, belief_kwargs={"evidence_cap": 100.0})
+                             admit_worse=True, belief=BeliefConfig(evidence_cap=50.0))
     data = json.loads(json.dumps(config.to_dict()))
     assert ContinualConfig.from_dict(data) == config
     assert ContinualConfig.from_dict({}) == ContinualConfig()
@@ -503,10 +503,17 @@ def test_continual_config_round_trips_and_refuses_unknown_keys():
         ContinualConfig.from_dict({"windwo": 3})
     with pytest.raises(dataclasses.FrozenInstanceError):
         config.window = 4
-    kwargs = {"floor": 0.0}
-    kept = ContinualConfig(belief_kwargs=kwargs)
-    kwargs["floor"] = 1.0  # the caller's dict is not the config's
-    assert kept.belief_kwargs == {"floor": 0.0}
+    kwargs = {"floor": 0.01}
+    kept = ContinualConfig(belief_kwargs=kwargs)  # the former form of belief=
+    kwargs["floor"] = 0.5  # the caller's dict is not the config's
+    assert kept.belief == BeliefConfig(floor=0.01) and "belief_kwargs" not in kept.to_dict()
+    assert kept.to_dict()["belief"]["floor"] == 0.01
+    # a record of the former form reads as the same settings; both forms at once are refused
+    old = {**kept.to_dict(), "belief_kwargs": {"floor": 0.01}}
+    del old["belief"]
+    assert ContinualConfig.from_dict(old) == kept
+    with pytest.raises(TypeError, match="not both"):
+        ContinualConfig(belief=BeliefConfig(floor=0.1), belief_kwargs={"floor": 0.2})
     for bad, match in [(dict(samples=0), "samples"), (dict(window=2.5), "window"),
                        (dict(episodes=0), "episodes")]:
         with pytest.raises(ValueError, match=match):

@@ -143,7 +143,7 @@ class ContinualAgent:
     admit_worse = _setting("admit_worse")
     gamma = _setting("gamma")
     seed = _setting("seed")
-    belief_kwargs = _setting("belief_kwargs")
+    belief = _setting("belief")
     hindsight_episodes = _setting("hindsight_episodes")
 
     def config(self) -> ContinualConfig:
@@ -189,7 +189,7 @@ class ContinualAgent:
         while len(run.episodes) < episodes:
             self.detector.reset()
             novel = False
-            selector = BeliefSelector(self.library, **self.belief_kwargs)
+            selector = BeliefSelector(self.library, belief=self.belief)
             seed = derive_seed(self.seed, "reuse", i, segment)
             self._event("reuse_phase", target=i, segment=segment, library_size=len(self.library),
                         episode=len(run.episodes))

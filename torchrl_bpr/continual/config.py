@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import InitVar, dataclass, field
+from typing import Any
 
 from .._config import Config
+from ..belief import BeliefConfig
 from .threshold import DEFAULT_WINDOW
 
 #: ``ContinualConfig.novelty``'s tests
@@ -67,8 +71,11 @@ class ContinualConfig(Config):
     """Discount of the recorded discounted returns."""
     seed: int = 0
     """Seeds every env, training run and sample collection (derived per target)."""
-    belief_kwargs: dict = field(default_factory=dict)
-    """More :class:`~torchrl_bpr.BeliefTransform` arguments (JSON values)."""
+    belief: BeliefConfig = field(default_factory=BeliefConfig)
+    """The belief's settings (:class:`~torchrl_bpr.BeliefConfig`; a mapping of its fields is
+    converted)."""
+    belief_kwargs: InitVar[Mapping[str, Any] | None] = None
+    """The belief's settings as keywords, the former form of ``belief`` (not both)."""
     threshold_episodes: int = 5
     """Episodes per policy of :func:`~torchrl_bpr.continual.own_task_returns`, when the threshold
     is derived."""
@@ -94,7 +101,18 @@ class ContinualConfig(Config):
     beat (the learning phase's bar, :meth:`~torchrl_bpr.continual.ContinualAgent.learn`); 0: the
     window mean alone."""
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, belief_kwargs: Mapping[str, Any] | None = None) -> None:
+        belief = self.belief
+        if isinstance(belief, Mapping):
+            belief = BeliefConfig.from_dict(belief)
+        if belief_kwargs:
+            if belief != BeliefConfig():
+                raise TypeError("give the belief's settings as belief= or as belief_kwargs=, "
+                                "not both")
+            belief = BeliefConfig.from_dict(dict(belief_kwargs))
+        if not isinstance(belief, BeliefConfig):
+            raise TypeError(f"belief must be a BeliefConfig, got {type(belief).__name__}")
+        object.__setattr__(self, "belief", belief)
         if self.samples < 1 or (self.model_samples is not None and self.model_samples < 1):
             raise ValueError("samples and model_samples must be positive")
         if self.episodes < 1:
@@ -121,8 +139,7 @@ class ContinualConfig(Config):
         if int(self.beat_episodes) != self.beat_episodes or self.beat_episodes < 0:
             raise ValueError(f"beat_episodes must be a non-negative integer, got "
                              f"{self.beat_episodes}")
-        # Plain Python values (as the agent held them before), and a copy of belief_kwargs:
-        # the frozen config must not change through a dict its caller keeps.
+        # Plain Python values (as the agent held them before).
         normal = dict(
             threshold=None if self.threshold is None else float(self.threshold),
             margin=None if self.margin is None else float(self.margin),
@@ -130,7 +147,7 @@ class ContinualConfig(Config):
             model_samples=None if self.model_samples is None else int(self.model_samples),
             exploration_sigma=float(self.exploration_sigma),
             max_learning_phases=int(self.max_learning_phases), admit_worse=bool(self.admit_worse),
-            gamma=float(self.gamma), seed=int(self.seed), belief_kwargs=dict(self.belief_kwargs),
+            gamma=float(self.gamma), seed=int(self.seed),
             threshold_episodes=int(self.threshold_episodes),
             hindsight_episodes=int(self.hindsight_episodes), novelty=novelty,
             burn_in=int(self.burn_in), novelty_quantile=float(self.novelty_quantile),
@@ -139,3 +156,16 @@ class ContinualConfig(Config):
         )
         for name, value in normal.items():
             object.__setattr__(self, name, value)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**super().to_dict(), "belief": self.belief.to_dict()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ContinualConfig:
+        """As :meth:`Config.from_dict`; a record of the former form, ``belief_kwargs`` (the
+        belief's settings as keywords), is read too."""
+        if isinstance(data, Mapping) and "belief_kwargs" in data:
+            data = dict(data)
+            belief_kwargs = data.pop("belief_kwargs")
+            return dataclasses.replace(super().from_dict(data), belief_kwargs=belief_kwargs)
+        return super().from_dict(data)
