@@ -5,6 +5,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -72,6 +78,65 @@ def test_process_executor_names_a_unit_that_exits_and_does_not_wait_for_the_othe
                                            r"SystemExit: 3"):
         ProcessExecutor(2).map(_exits_or_sleeps, [0, 1])
     assert time.monotonic() - started < 200  # the other unit sleeps 300 s
+
+
+_SLEEP_IN_A_WORKER = """
+import time
+from torchrl_bpr.executor import ProcessExecutor
+
+if __name__ == "__main__":
+    ProcessExecutor(workers=1).map(time.sleep, [120])
+"""
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    with contextlib.suppress(OSError):
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        return state != "Z"
+    return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+def test_a_worker_ends_when_its_parent_is_killed(tmp_path):
+    """A killed parent leaves no worker running its unit on (it would go on writing into the
+    output folder a rerun then shares)."""
+    script = tmp_path / "parent.py"
+    script.write_text(_SLEEP_IN_A_WORKER)
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path)
+    workers = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and parent.poll() is None:
+            # the pool's worker: a child of the parent that is not its resource tracker
+            workers = [c for c in _children(parent.pid)
+                       if "resource_tracker" not in Path(f"/proc/{c}/cmdline").read_text()]
+            if workers and all("spawn_main" in Path(f"/proc/{c}/cmdline").read_text()
+                               for c in workers):
+                break
+            time.sleep(0.2)
+        assert workers, "the worker process did not start"
+        time.sleep(2.0)  # past the worker's initializer
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers), "a worker went on after its parent died"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        for w in workers:  # nothing left behind when the check fails
+            with contextlib.suppress(OSError):
+                os.kill(w, signal.SIGKILL)
 
 
 def test_an_unreachable_ray_address_fails_within_the_connect_timeout():

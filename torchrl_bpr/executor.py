@@ -26,9 +26,12 @@ from __future__ import annotations
 
 import concurrent.futures
 import multiprocessing
+import multiprocessing.connection
+import os
 import pickle
 import socket
 import sys
+import threading
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
 
@@ -57,9 +60,25 @@ class SerialExecutor:
 
 
 def _init_worker(threads: int, families: list) -> None:
+    _exit_with_parent()
     torch.set_num_threads(threads)
     for family in families:  # the families registered in the parent at run time
         register_domain(family)
+
+
+def _exit_with_parent() -> None:
+    """End this worker process when its parent dies (killed, crashed). Left running, a worker
+    would go on with its unit, training and writing into the output folder that a rerun of
+    the same command then shares with it."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _registered_families() -> list:
