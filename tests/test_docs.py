@@ -32,6 +32,7 @@ DOCTEST_MODULES = [
     "torchrl_bpr.testing.toy",
     "torchrl_bpr._config",
     "torchrl_bpr.likelihoods.gp",
+    "torchrl_bpr.likelihoods.gp_config",
     pytest.param("torchrl_bpr.likelihoods.mlp", marks=pytest.mark.slow),
     "torchrl_bpr.likelihoods.signal",
     "torchrl_bpr.trainers.td3",
