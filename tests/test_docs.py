@@ -34,6 +34,8 @@ DOCTEST_MODULES = [
     "torchrl_bpr.likelihoods.gp",
     "torchrl_bpr.likelihoods.gp_config",
     pytest.param("torchrl_bpr.likelihoods.mlp", marks=pytest.mark.slow),
+    "torchrl_bpr.likelihoods.mlp_config",
+    "torchrl_bpr.likelihoods.mlp_fit",
     "torchrl_bpr.likelihoods.signal",
     "torchrl_bpr.trainers.td3",
     "torchrl_bpr.envs._checks",

@@ -17,7 +17,8 @@ FactorDtype = Literal["float64", "float32"]
 
 @dataclass(frozen=True)
 class GPConfig(Config):
-    """Settings of :class:`GPTransitionLikelihood`, shared by all its tasks.
+    """Settings of :class:`~torchrl_bpr.likelihoods.gp.GPTransitionLikelihood`, shared by all its
+    tasks.
 
     The hyperparameters are those given to the tasks added from data (a task's state carries
     its own); the rest shapes how every task is evaluated.
