@@ -225,6 +225,28 @@ def select_model(
     Raises:
         ValueError: no candidates, no datasets, or a task without held-out transitions.
     """
+    fit, heldout = _split_transitions(candidates, datasets, fit_samples, heldout_samples)
+    scores, built = [], {}
+    fitted: dict = {}  # candidates that differ only in how y is scored share one fit
+    for candidate in candidates:
+        scores.append(_score_candidate(candidate, signal, fit, heldout, fitted, built,
+                                       window=window, evidence_cap=evidence_cap,
+                                       progress=progress))
+    chosen = candidates[_choose(scores, rate_tolerance)]
+    # Rebuilt from the stored fit (a factorisation, no refit) rather than keeping every
+    # candidate's module alive.
+    cls, key, config = built[chosen.name]
+    return ModelSelection(chosen=chosen, scores=scores, fit_samples=fit_samples,
+                          model=cls.from_task_states(signal, fitted[key], config=config),
+                          heldout_samples=min(h.shape[0] for h in heldout), window=window,
+                          rate_tolerance=rate_tolerance,
+                          tasks=list(task_names or [f"task-{j}" for j in range(len(datasets))]))
+
+
+def _split_transitions(candidates, datasets, fit_samples: int, heldout_samples: int | None
+                       ) -> tuple[list, list]:
+    """Each task's first ``fit_samples`` transitions and its held-out ones after them; raises
+    when there is nothing to choose from or a task has nothing left to hold out."""
     if not candidates:
         raise ValueError("select_model needs at least one candidate")
     if not datasets:
@@ -236,50 +258,56 @@ def select_model(
             f"none left after the {fit_samples} that fit the model to score it on; store more "
             "(--samples) or fit on fewer (--model-samples)")
     stop = None if heldout_samples is None else fit_samples + heldout_samples
-    fit = [d[:fit_samples] for d in datasets]
-    heldout = [d[fit_samples:stop] for d in datasets]
-    m = min(h.shape[0] for h in heldout)
-    scores, built = [], {}
-    fitted: dict = {}  # candidates that differ only in how y is scored share one fit
-    for candidate in candidates:
-        t0 = time.perf_counter()
-        record = candidate.to_dict()
-        try:
-            cls = LIKELIHOODS[candidate.likelihood]
-            config = cls.config_class.from_dict(candidate.config)
-            key = (candidate.likelihood, repr({k: v for k, v in config.to_dict().items()
-                                               if k not in cls.scoring_fields}))
-            if key in fitted:
-                model = cls.from_task_states(signal, fitted[key], config=config)
-            else:
-                model = cls.from_datasets(signal, fit, config=config)
-                fitted[key] = [model.task_state(j) for j in range(model.num_tasks)]
-            built[candidate.name] = (cls, key, config)
-            fit_seconds = time.perf_counter() - t0
-            with torch.no_grad():
-                lls = [model.log_likelihood(h).double() for h in heldout]  # [m_j, n] each
-        except (ValueError, RuntimeError, torch.linalg.LinAlgError) as err:
-            record.update(score=None, error=f"{type(err).__name__}: {err}")
-            scores.append(record)
-            if progress:
-                progress(f"  {candidate.name}: could not be fitted ({err})")
-            continue
-        own = [ll[:, j] for j, ll in enumerate(lls)]
-        per_task = [_mean(o) for o in own]
-        score = None if any(v is None for v in per_task) else sum(per_task) / len(per_task)
-        record.update(
-            score=score,
-            heldout_log_likelihood=per_task,
-            identification=_identification(lls, window, evidence_cap),
-            fit_seconds=round(fit_seconds, 2),
-        )
-        scores.append(record)
+    return [d[:fit_samples] for d in datasets], [d[fit_samples:stop] for d in datasets]
+
+
+def _score_candidate(candidate: ModelCandidate, signal: TransitionSignal, fit, heldout,
+                     fitted: dict, built: dict, *, window: int, evidence_cap, progress) -> dict:
+    """A candidate's record: fitted on ``fit`` (or rebuilt from the fit of a candidate it
+    differs from only in how y is scored, kept in ``fitted``), scored on ``heldout``; the
+    error instead when it could not be fitted. ``built`` keeps how to rebuild it."""
+    t0 = time.perf_counter()
+    record = candidate.to_dict()
+    try:
+        cls = LIKELIHOODS[candidate.likelihood]
+        config = cls.config_class.from_dict(candidate.config)
+        key = (candidate.likelihood, repr({k: v for k, v in config.to_dict().items()
+                                           if k not in cls.scoring_fields}))
+        if key in fitted:
+            model = cls.from_task_states(signal, fitted[key], config=config)
+        else:
+            model = cls.from_datasets(signal, fit, config=config)
+            fitted[key] = [model.task_state(j) for j in range(model.num_tasks)]
+        built[candidate.name] = (cls, key, config)
+        fit_seconds = time.perf_counter() - t0
+        with torch.no_grad():
+            lls = [model.log_likelihood(h).double() for h in heldout]  # [m_j, n] each
+    except (ValueError, RuntimeError, torch.linalg.LinAlgError) as err:
+        record.update(score=None, error=f"{type(err).__name__}: {err}")
         if progress:
-            ident = record["identification"]
-            progress(f"  {candidate.name}: held-out log-likelihood "
-                     f"{'-' if score is None else f'{score:.3f}'} nats/transition, identifies "
-                     f"{ident['correct_rate']:.0%} of {window}-step windows (median step "
-                     f"{ident['median_steps']}), fit {fit_seconds:.1f} s")
+            progress(f"  {candidate.name}: could not be fitted ({err})")
+        return record
+    own = [ll[:, j] for j, ll in enumerate(lls)]
+    per_task = [_mean(o) for o in own]
+    score = None if any(v is None for v in per_task) else sum(per_task) / len(per_task)
+    record.update(
+        score=score,
+        heldout_log_likelihood=per_task,
+        identification=_identification(lls, window, evidence_cap),
+        fit_seconds=round(fit_seconds, 2),
+    )
+    if progress:
+        ident = record["identification"]
+        progress(f"  {candidate.name}: held-out log-likelihood "
+                 f"{'-' if score is None else f'{score:.3f}'} nats/transition, identifies "
+                 f"{ident['correct_rate']:.0%} of {window}-step windows (median step "
+                 f"{ident['median_steps']}), fit {fit_seconds:.1f} s")
+    return record
+
+
+def _choose(scores: list[dict], rate_tolerance: float) -> int:
+    """The index of the chosen candidate (module docstring's rule), each record marked
+    ``eligible`` or not on the way; raises when no candidate could be fitted."""
     scored = [i for i, s in enumerate(scores) if s.get("score") is not None]
     if not scored:
         raise ValueError("no candidate observation model could be fitted: "
@@ -289,14 +317,7 @@ def select_model(
         s["eligible"] = i in scored and (
             s["identification"]["correct_rate"] >= best_rate - rate_tolerance)
     eligible = [i for i in scored if scores[i]["eligible"]]
-    chosen = candidates[max(eligible, key=lambda i: (scores[i]["score"], -i))]
-    # Rebuilt from the stored fit (a factorisation, no refit) rather than keeping every
-    # candidate's module alive.
-    cls, key, config = built[chosen.name]
-    return ModelSelection(chosen=chosen, scores=scores, fit_samples=fit_samples,
-                          model=cls.from_task_states(signal, fitted[key], config=config),
-                          heldout_samples=m, window=window, rate_tolerance=rate_tolerance,
-                          tasks=list(task_names or [f"task-{j}" for j in range(len(datasets))]))
+    return max(eligible, key=lambda i: (scores[i]["score"], -i))
 
 
 def candidate_summaries(record: dict) -> list[dict]:
