@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+import torchrl_bpr._library_io as library_io
 import torchrl_bpr.library as library_module
 from torchrl_bpr import (
     BPRActorSelector,
@@ -81,7 +82,7 @@ def test_save_replaces_atomically_and_a_crash_keeps_the_old_library(tmp_path, mo
     build(n=2).save(path)
     bigger = build(n=3)
     calls = {"n": 0}
-    real_write = library_module._write
+    real_write = library_io._write
 
     def failing_write(file, obj):
         calls["n"] += 1
@@ -89,7 +90,7 @@ def test_save_replaces_atomically_and_a_crash_keeps_the_old_library(tmp_path, mo
             raise OSError("disk full")
         return real_write(file, obj)
 
-    monkeypatch.setattr(library_module, "_write", failing_write)
+    monkeypatch.setattr(library_io, "_write", failing_write)
     with pytest.raises(OSError, match="disk full"):
         bigger.save(path)
     monkeypatch.undo()
@@ -287,8 +288,8 @@ def test_save_removes_stale_temporary_folders(tmp_path, monkeypatch):
             raise SystemExit("killed")
 
     # a kill also skips the cleanup: rmtree does nothing while the save dies
-    monkeypatch.setattr(library_module.os, "replace", killed_after_first_rename)
-    monkeypatch.setattr(library_module.shutil, "rmtree", lambda *a, **k: None)
+    monkeypatch.setattr(library_io.os, "replace", killed_after_first_rename)
+    monkeypatch.setattr(library_io.shutil, "rmtree", lambda *a, **k: None)
     with pytest.raises(SystemExit):
         build(n=2).save(path)
     monkeypatch.undo()

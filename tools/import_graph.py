@@ -31,7 +31,8 @@ OPTIONAL = ("matplotlib", "ray", "mujoco", "Box2D", "gymnasium.envs.box2d", "pyg
 #: rooms on its own floor or below; ``docs/concepts.md`` draws the same map.
 LAYOUT = {
     # core: what a TorchRL user composes
-    "_config": "core", "_io": "core", "_machine": "core", "bayes": "core", "belief": "core",
+    "_config": "core", "_io": "core", "_library_io": "core", "_machine": "core", "bayes": "core",
+    "belief": "core",
     "selector": "core", "reuse_selector": "core", "library": "core", "policies": "core",
     "likelihoods": "core", "envs": "core", "presets": "core", "rollout": "core",
     "baselines": "core", "zoo": "core",
