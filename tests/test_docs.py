@@ -51,6 +51,7 @@ DOCTEST_MODULES = [
     "torchrl_bpr.experiments.cli",
     "torchrl_bpr.experiments.continual_trials",
     "torchrl_bpr.experiments.continual_results",
+    "torchrl_bpr.experiments.benchmark_record",
 ]
 
 
