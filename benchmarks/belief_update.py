@@ -21,11 +21,8 @@ machine are skipped with the reason recorded.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -34,7 +31,7 @@ import torch
 from torch import nn
 from torchrl.modules import MLP
 
-from torchrl_bpr._machine import host_info
+from torchrl_bpr.experiments.benchmark_record import benchmark_record, write_benchmark
 from torchrl_bpr.likelihoods import (
     GPTransitionLikelihood,
     MLPTransitionLikelihood,
@@ -394,24 +391,17 @@ def main(argv=None):
     if args.mlp_widths:
         cfg["mlp_cells"] = tuple((w, w) for w in args.mlp_widths)
     rows: list[dict] = []
-    t0 = time.time()
+    t0 = time.perf_counter()
     env_steps = env_step_ms(cfg)
     print(env_steps, flush=True)
     if not args.skip_gp:
         bench_gp(cfg, args.gp_domains or (GP_DOMAINS_QUICK if args.quick else tuple(GP_DIMS)), rows)
     if not args.skip_mlp:
         bench_mlp(cfg, rows, df=args.mlp_df)
-    result = {
-        "benchmark": "belief_update", "quick": args.quick, "threads": args.threads,
-        "torch": torch.__version__, "gpytorch": gpytorch.__version__,
-        "machine": platform.machine(), "processor": platform.processor(),
-        "host": host_info(),
-        "command": "python benchmarks/belief_update.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "wall_seconds": round(time.time() - t0, 1), "note": args.note, "env_step": env_steps,
-        "rows": rows,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    result = benchmark_record(
+        "belief_update", argv, started=t0, quick=args.quick, threads=args.threads,
+        gpytorch=gpytorch.__version__, note=args.note, env_step=env_steps, rows=rows)
+    write_benchmark(args.out, result)
     return result
 
 

@@ -29,10 +29,8 @@ the certified mode keeps the float64 factor alone.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import platform
 import statistics
 import sys
 import time
@@ -44,7 +42,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from belief_update import bayes, gp_tasks, signal_for  # noqa: E402
 
-from torchrl_bpr._machine import host_info
+from torchrl_bpr.experiments.benchmark_record import benchmark_record, write_benchmark  # noqa: E402
 from torchrl_bpr.likelihoods import GPConfig, GPTransitionLikelihood  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -166,19 +164,6 @@ def bench(domain, N, cfg):
     return rows
 
 
-def _without_note(argv):
-    """The arguments but --note (shown on its own on the page)."""
-    out, skip = [], False
-    for a in argv:
-        if skip or a.startswith("--note="):
-            skip = False
-            continue
-        skip = a == "--note"
-        if not skip:
-            out.append(a)
-    return out
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, required=True)
@@ -198,22 +183,15 @@ def main(argv=None):
         cfg["domains"] = tuple(args.domains)
     if args.sizes:
         cfg["sizes"] = tuple(args.sizes)
-    t0, load_start = time.time(), os.getloadavg()
+    t0, load_start = time.perf_counter(), os.getloadavg()
     rows = [r for d in cfg["domains"] for N in cfg["sizes"] for r in bench(d, N, cfg)]
-    result = {
-        "benchmark": "gp_float32", "quick": args.quick, "threads": args.threads,
-        "config": cfg, "target": dict(TARGET, tolerance=TOLERANCE),
-        "torch": torch.__version__, "gpytorch": gpytorch.__version__,
-        "machine": platform.machine(), "processor": platform.processor(),
-        "host": host_info(),
-        "command": "python benchmarks/gp_float32.py " + " ".join(_without_note(
-            sys.argv[1:] if argv is None else argv)),
-        "wall_seconds": round(time.time() - t0, 1), "note": args.note,
+    result = benchmark_record(
+        "gp_float32", argv, started=t0, drop=("--note",),  # the note is shown on its own
+        quick=args.quick, threads=args.threads, config=cfg,
+        target=dict(TARGET, tolerance=TOLERANCE), gpytorch=gpytorch.__version__, note=args.note,
         # the 1-minute load average of the machine (other jobs share it) at the start and end
-        "load_average": [round(load_start[0], 2), round(os.getloadavg()[0], 2)], "rows": rows,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+        load_average=[round(load_start[0], 2), round(os.getloadavg()[0], 2)], rows=rows)
+    write_benchmark(args.out, result)
     return result
 
 

@@ -27,8 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import shlex
 import statistics
 import subprocess
 import sys
@@ -37,10 +35,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
 import torchrl
 
-from torchrl_bpr._machine import host_info
+from torchrl_bpr.experiments.benchmark_record import benchmark_record, write_benchmark
 from torchrl_bpr.experiments.results import without_timings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -134,19 +131,14 @@ def main(argv=None):
         work = Path(tmp)
         trees = {"baseline": tree_of(args.baseline, work / "baseline"), "tree": ROOT}
         rows = [bench_domain(d, trees, work, repeats, extra) for d in args.domains]
-    result = {
-        "benchmark": "main_job", "quick": args.quick, "threads": 1, "baseline": args.baseline,
-        "baseline_commit": subprocess.run(
+    result = benchmark_record(
+        "main_job", argv, started=start, quote=True, quick=args.quick, threads=1,
+        baseline=args.baseline,
+        baseline_commit=subprocess.run(
             ["git", "-C", str(ROOT), "rev-parse", args.baseline], capture_output=True,
             text=True, check=True).stdout.strip(),
-        "torch": torch.__version__, "torchrl": torchrl.__version__,
-        "machine": platform.machine(), "processor": platform.processor(),
-        "host": host_info(),
-        "command": shlex.join(["python", "benchmarks/main_job.py", *(argv or sys.argv[1:])]),
-        "note": args.note, "rows": rows, "wall_seconds": round(time.perf_counter() - start, 1),
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
+        torchrl=torchrl.__version__, note=args.note, rows=rows)
+    write_benchmark(args.out, result)
     for row in rows:
         print(f"{row['domain']}: harness x{row['x_harness_s']} ({row['harness_s_baseline']} s -> "
               f"{row['harness_s_tree']} s), recipe x{row['x_wall_s']}, process "

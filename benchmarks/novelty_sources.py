@@ -21,7 +21,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ import torch
 from torchrl_bpr import PolicyLibrary
 from torchrl_bpr.continual import CombinedNoveltyDetector, ContinualConfig
 from torchrl_bpr.experiments import continual_trials
+from torchrl_bpr.experiments.benchmark_record import benchmark_record, write_benchmark
 
 
 def without(library: PolicyLibrary, j: int) -> PolicyLibrary:
@@ -98,10 +98,9 @@ def main(argv=None) -> dict:
                          "own_runs": len(alarms),
                          "detections": sum(d is not None for d in found),
                          "leave_one_out_runs": len(found)}
-    out["summary"] = summary
-    out["wall_seconds"] = time.perf_counter() - start
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=1, allow_nan=False))
+    out = benchmark_record("novelty_sources", argv, started=start, threads=args.threads, **out,
+                           summary=summary)
+    write_benchmark(args.out, out)
     for name, s in summary.items():
         print(f"{args.domain} {name}: false alarms {s['false_alarms']}/{s['own_runs']}, "
               f"leave-one-out detections {s['detections']}/{s['leave_one_out_runs']}")

@@ -18,17 +18,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
 import torchrl
 
-from torchrl_bpr._machine import host_info
 from torchrl_bpr.experiments import reuse_experiment, summarise
+from torchrl_bpr.experiments.benchmark_record import benchmark_record, write_benchmark
 from torchrl_bpr.experiments.results import load_library, load_targets
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,19 +87,12 @@ def main(argv=None):
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = dict(QUICK if args.quick else FULL)
-    t0 = time.time()
+    t0 = time.perf_counter()
     rows = [bench_domain(d, cfg, args.repeats) for d in args.domains]
-    result = {
-        "benchmark": "reuse_compaction", "quick": args.quick, "threads": args.threads,
-        "config": cfg, "torch": torch.__version__, "torchrl": torchrl.__version__,
-        "machine": platform.machine(), "processor": platform.processor(),
-        "host": host_info(),
-        "command": "python benchmarks/reuse_compaction.py "
-                   + " ".join(sys.argv[1:] if argv is None else argv),
-        "wall_seconds": round(time.time() - t0, 1), "rows": rows,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    result = benchmark_record(
+        "reuse_compaction", argv, started=t0, quick=args.quick, threads=args.threads,
+        config=cfg, torchrl=torchrl.__version__, rows=rows)
+    write_benchmark(args.out, result)
     return result
 
 

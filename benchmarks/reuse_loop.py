@@ -49,11 +49,8 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
-import platform
 import statistics
-import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -72,9 +69,9 @@ from torchrl_bpr import (
     make_policy,
     rollout,
 )
-from torchrl_bpr._machine import host_info
 from torchrl_bpr.baselines import BeliefSelector
 from torchrl_bpr.experiments import cli, make_batched_env
+from torchrl_bpr.experiments.benchmark_record import benchmark_record, write_benchmark
 from torchrl_bpr.presets import domain_help
 from torchrl_bpr.selector import _PolicyActions
 from torchrl_bpr.sources import transition_signal
@@ -427,22 +424,16 @@ def main(argv=None):
         if getattr(args, key) is not None:
             cfg[key] = getattr(args, key)
     rows: list[dict] = []
-    t0 = time.time()
+    t0 = time.perf_counter()
     for domain in args.domains:
         bench_domain(domain, cfg, rows)
-    result = {
-        "benchmark": "reuse_loop", "quick": args.quick, "threads": args.threads,
-        "clock": args.clock, "load_average": [round(x, 2) for x in os.getloadavg()],
-        "cpus": os.cpu_count(),
-        "config": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
-        "torch": torch.__version__, "torchrl": torchrl.__version__,
-        "machine": platform.machine(), "processor": platform.processor(),
-        "host": host_info(),
-        "command": "python benchmarks/reuse_loop.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "wall_seconds": round(time.time() - t0, 1), "rows": rows,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    result = benchmark_record(
+        "reuse_loop", argv, started=t0, quick=args.quick, threads=args.threads,
+        clock=args.clock, load_average=[round(x, 2) for x in os.getloadavg()],
+        cpus=os.cpu_count(),
+        config={k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
+        torchrl=torchrl.__version__, rows=rows)
+    write_benchmark(args.out, result)
     return result
 
 

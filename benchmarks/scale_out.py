@@ -24,8 +24,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,7 +31,7 @@ from pathlib import Path
 import torch
 import torchrl
 
-from torchrl_bpr._machine import host_info
+from torchrl_bpr.experiments.benchmark_record import benchmark_record, write_benchmark
 from torchrl_bpr.experiments.results import without_timings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -154,24 +152,14 @@ def main(argv=None):
     cfg = QUICK if args.quick else FULL
     if ray.is_initialized():
         raise SystemExit("the benchmark starts its own local Ray: call it without one")
-    t0 = time.time()
+    t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         rows = [bench(job, cfg[job], Path(tmp), args.threads, args.cpus) for job in args.jobs]
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if "--note" in argv:  # recorded on its own
-        i = argv.index("--note")
-        argv = argv[:i] + argv[i + 2:]
-    result = {
-        "benchmark": "scale_out", "quick": args.quick, "threads": args.threads,
-        "cpus": args.cpus, "torch": torch.__version__, "torchrl": torchrl.__version__,
-        "ray": ray.__version__, "machine": platform.machine(),
-        "processor": platform.processor(), "note": args.note,
-        "host": host_info(),
-        "command": "python benchmarks/scale_out.py " + " ".join(argv),
-        "wall_seconds": round(time.time() - t0, 1), "rows": rows,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    result = benchmark_record(
+        "scale_out", argv, started=t0, drop=("--note",),  # the note is recorded on its own
+        quick=args.quick, threads=args.threads, cpus=args.cpus, torchrl=torchrl.__version__,
+        ray=ray.__version__, note=args.note, rows=rows)
+    write_benchmark(args.out, result)
     return result
 
 

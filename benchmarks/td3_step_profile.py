@@ -30,10 +30,7 @@ from __future__ import annotations
 import argparse
 import functools
 import importlib.util
-import json
-import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -43,7 +40,7 @@ import torch
 import torchrl
 from torch.profiler import ProfilerActivity, profile
 
-from torchrl_bpr._machine import host_info
+from torchrl_bpr.experiments.benchmark_record import benchmark_record, write_benchmark
 from torchrl_bpr.trainers import TD3Config, make_td3_agent
 from torchrl_bpr.trainers.loop import TRANSITION_KEYS, _collector, build_replay_buffer
 
@@ -255,7 +252,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = dict(QUICK if args.quick else FULL)
-    t0 = time.time()
+    t0 = time.perf_counter()
     data = _random_transitions(args.env, cfg["frames"], args.seed)
     rows = {"ours": profile_ours(args.env, cfg, data, args.seed)}
     # TD3Config(update="plain"): the same collector and buffer, so only the update is timed
@@ -275,21 +272,13 @@ def main(argv=None):
         plain_ratios["frame_ms_estimate"] = frame["ours_plain"] / frame["sb3"]
         for m in rows:
             rows[m]["frame_ms_estimate"] = frame[m]
-    result = {
-        "benchmark": "td3_step_profile", "quick": args.quick, "threads": args.threads,
-        "env": args.env, "config": {**{k: list(v) if isinstance(v, tuple) else v
-                                       for k, v in cfg.items()}, **HYPER},
-        "torch": torch.__version__, "torchrl": torchrl.__version__,
-        "machine": platform.machine(), "processor": platform.processor(),
-        "host": host_info(),
-        "command": "python benchmarks/td3_step_profile.py "
-                   + " ".join(sys.argv[1:] if argv is None else argv),
-        **({"note": args.note} if args.note else {}),
-        "wall_seconds": round(time.time() - t0, 1), "rows": rows,
-        "ours_over_sb3_time": ratios, "ours_plain_over_sb3_time": plain_ratios,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    result = benchmark_record(
+        "td3_step_profile", argv, started=t0, quick=args.quick, threads=args.threads,
+        env=args.env, config={**{k: list(v) if isinstance(v, tuple) else v
+                                 for k, v in cfg.items()}, **HYPER},
+        torchrl=torchrl.__version__, **({"note": args.note} if args.note else {}),
+        rows=rows, ours_over_sb3_time=ratios, ours_plain_over_sb3_time=plain_ratios)
+    write_benchmark(args.out, result)
     return result
 
 

@@ -42,10 +42,7 @@ from __future__ import annotations
 import argparse
 import functools
 import importlib.util
-import json
-import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -73,7 +70,7 @@ from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule, ValueOperat
 from torchrl.objectives import SoftUpdate, TD3Loss
 from torchrl.record.loggers import Logger
 
-from torchrl_bpr._machine import host_info
+from torchrl_bpr.experiments.benchmark_record import benchmark_record, write_benchmark
 from torchrl_bpr.trainers import TD3Config, train_td3
 
 ENV_IDS = ("Pendulum-v1", "Ant-v5")
@@ -371,25 +368,17 @@ def main(argv=None):
     if args.init_random_frames is not None:
         cfg["init_random_frames"] = args.init_random_frames
     rows: list[dict] = []
-    t0 = time.time()
+    t0 = time.perf_counter()
     for env_id in args.envs:
         for seed in args.seeds:
             # Rotate the order of the methods between seeds (load drift on a shared machine).
             k = seed % len(args.methods)
             bench(env_id, cfg, seed, args.methods[k:] + args.methods[:k], rows)
-    result = {
-        "benchmark": "td3_throughput", "quick": args.quick, "threads": args.threads,
-        "config": {**{k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()}, **HYPER},
-        "torch": torch.__version__, "torchrl": torchrl.__version__,
-        "sb3_installed": sb3_available(),
-        "machine": platform.machine(), "processor": platform.processor(),
-        "host": host_info(),
-        "command": "python benchmarks/td3_throughput.py "
-                   + " ".join(sys.argv[1:] if argv is None else argv),
-        "wall_seconds": round(time.time() - t0, 1), "rows": rows,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    result = benchmark_record(
+        "td3_throughput", argv, started=t0, quick=args.quick, threads=args.threads,
+        config={**{k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()}, **HYPER},
+        torchrl=torchrl.__version__, sb3_installed=sb3_available(), rows=rows)
+    write_benchmark(args.out, result)
     return result
 
 

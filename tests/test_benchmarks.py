@@ -8,6 +8,14 @@ from pathlib import Path
 
 import pytest
 
+from torchrl_bpr._machine import HOST_KEYS
+from torchrl_bpr.experiments.benchmark_record import (
+    COMMON_KEYS,
+    benchmark_command,
+    benchmark_record,
+    write_benchmark,
+)
+
 BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
 
 
@@ -16,6 +24,37 @@ def load(name):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def test_benchmark_record_has_the_common_keys_and_is_written_atomically(tmp_path):
+    record = benchmark_record("demo", ["--quick", "--out", "x.json"], started=0.0,
+                              quick=True, threads=1, rows=[{"ms": 1.0}])
+    assert list(record)[:len(COMMON_KEYS)] == list(COMMON_KEYS)
+    assert list(record)[len(COMMON_KEYS):] == ["quick", "threads", "rows"]
+    assert record["command"] == "python benchmarks/demo.py --quick --out x.json"
+    assert sorted(record["host"]) == sorted(HOST_KEYS) and record["wall_seconds"] > 0
+    out = tmp_path / "deep" / "demo.json"
+    assert write_benchmark(out, record) == out
+    text = out.read_text()
+    assert text.endswith("}\n") and json.loads(text) == record
+    # a NaN raises before anything is written: the file before stays, no temporary is left
+    with pytest.raises(ValueError, match="JSON compliant"):
+        write_benchmark(out, dict(record, rows=[{"ms": float("nan")}]))
+    with pytest.raises(ValueError, match="JSON compliant"):
+        write_benchmark(out, dict(record, rows=[{"ms": float("inf")}]))
+    assert out.read_text() == text and [p.name for p in out.parent.iterdir()] == ["demo.json"]
+    with pytest.raises(ValueError, match="common keys"):
+        benchmark_record("demo", [], started=0.0, command="mine")
+
+
+def test_benchmark_command_keeps_each_form():
+    argv = ["--quick", "--note", "a quiet machine", "--out", "o.json", "--note=x"]
+    assert benchmark_command("b", argv) == (
+        "python benchmarks/b.py --quick --note a quiet machine --out o.json --note=x")
+    assert benchmark_command("b", argv, drop=("--note",)) == (
+        "python benchmarks/b.py --quick --out o.json")
+    assert benchmark_command("b", argv[:3], quote=True) == (
+        "python benchmarks/b.py --quick --note 'a quiet machine'")
 
 
 def test_belief_update_quick(tmp_path):
