@@ -12,7 +12,8 @@
   :mod:`.protocol`: the names above, where they were imported from before.
 - :mod:`.continual_trials`: the continual-learning experiment; :mod:`.results`: the results
   files; :mod:`.plots`: the figures; :mod:`.stats`: the statistics over trials;
-  :mod:`.cli`: the recipes' flags; :mod:`.trial_store`: finished trials on disk.
+  :mod:`.cli`: the recipes' flags; :mod:`.trial_store`: finished trials on disk;
+  :mod:`.benchmark_record`: the benchmarks' JSON files.
 - :func:`toy_library` (from :mod:`torchrl_bpr.testing`): a hand-made nav2d library for tests
   and smoke runs.
 """
