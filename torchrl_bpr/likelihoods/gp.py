@@ -173,7 +173,11 @@ class GPTransitionLikelihood(TransitionLikelihood):
         cls, signal: TransitionSignal, datasets: Sequence[TensorDictBase], *,
         config: GPConfig | None = None, **kwargs,
     ) -> GPTransitionLikelihood:
-        """Build from one transition tensordict (batch ``[N_j]``) per source task."""
+        """Build from one transition tensordict (batch ``[N_j]``) per source task.
+
+        The fits run on the datasets' device (``[d.to("cuda") for d in datasets]`` fits on a
+        GPU) and the module is built there; ``.to("cpu")`` moves it back.
+        """
         cls._check_not_empty(datasets)
         config, keys = cls._split_settings(config, kwargs)
         states = [_fit_state(signal, d, config, keys) for d in datasets]

@@ -45,16 +45,17 @@ def make_gpytorch_model(
 ):
     """GPyTorch models of one task, one independent GP per output column of ``train_y``.
 
-    Returns ``(model, likelihood)`` in train mode; ``outputscale``, ``lengthscale`` and ``noise``
-    are ``[d_y]`` or ``[1]`` (shared). ``noise`` is the conditioning noise.
+    Returns ``(model, likelihood)`` in train mode, on the dtype and device of ``train_x``;
+    ``outputscale``, ``lengthscale`` and ``noise`` are ``[d_y]`` or ``[1]`` (shared). ``noise``
+    is the conditioning noise.
     """
     dy = train_y.shape[-1]
     x = train_x.unsqueeze(0).expand(dy, *train_x.shape).contiguous()
     y = train_y.mT.contiguous()
     likelihood = gpytorch.likelihoods.GaussianLikelihood(
         batch_shape=torch.Size([dy]), noise_constraint=gpytorch.constraints.GreaterThan(1e-12)
-    ).to(train_x.dtype)
-    model = _IndependentGP(x, y, likelihood).to(train_x.dtype)
+    ).to(train_x)
+    model = _IndependentGP(x, y, likelihood).to(train_x)
     model.covar_module.outputscale = outputscale.expand(dy).to(train_x)
     model.covar_module.base_kernel.lengthscale = lengthscale.expand(dy).reshape(dy, 1, 1).to(train_x)
     likelihood.noise = noise.expand(dy).reshape(dy, 1).to(train_x)
@@ -74,7 +75,9 @@ def fit_hyperparameters(
     """Type-II maximum likelihood of (outputscale, lengthscale, noise) per output dimension.
 
     Adam on GPyTorch's exact marginal log-likelihood, started from the given values, with
-    ``max_cholesky_size`` raised so that the fit is exact at any N. Returns ``[d_y]`` tensors.
+    ``max_cholesky_size`` raised so that the fit is exact at any N. The fit runs on the device
+    of ``train_x`` (a GPU's Cholesky factorisations are the speed-up at large N). Returns
+    ``[d_y]`` tensors there.
     """
     dy = train_y.shape[-1]
     one = torch.ones(dy, dtype=torch.float64)

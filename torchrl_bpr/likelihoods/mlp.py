@@ -147,7 +147,11 @@ class MLPTransitionLikelihood(TransitionLikelihood):
         cls, signal: TransitionSignal, datasets: Sequence[TensorDictBase], *,
         config: MLPConfig | None = None, **kwargs,
     ) -> MLPTransitionLikelihood:
-        """Fit one MLP per transition dataset (batch ``[N_j]``)."""
+        """Fit one MLP per transition dataset (batch ``[N_j]``).
+
+        The fits run on the datasets' device (``[d.to("cuda") for d in datasets]`` fits on a
+        GPU) and the module is built there; ``.to("cpu")`` moves it back.
+        """
         cls._check_not_empty(datasets)
         config, keys = cls._split_settings(config, kwargs)
         states = [_fit_task(signal, d, config, keys) for d in datasets]

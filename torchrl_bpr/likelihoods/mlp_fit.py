@@ -96,6 +96,9 @@ def fit_mlp(
     ``ensemble=E`` fits E networks, member e with seed ``seed + e`` (its initial weights and its
     minibatch order), so member 0 is the network of ``ensemble=1``.
 
+    The fit runs on the device of ``x`` and ``y``, and the state is there; the initial weights
+    and the minibatch order are drawn on the CPU, so they are the same on every device.
+
     The state: ``weights``/``biases`` (torch ``Linear`` layout, ``[out, in]`` and ``[out]``), the
     standardisation ``x_mean``, ``x_std``, ``y_mean``, ``y_std`` (shared by the members), and
     ``variance`` ``[d_y]`` or, heteroscedastic, ``logvar_min``, ``logvar_max`` ``[d_y]``. With
@@ -158,7 +161,7 @@ def _fit_member(xn, yn, y, y_mean, y_std, *, num_cells, activation, variance, st
     net, linears, bounds, optim = _initial_member(
         xn.shape[1], d, hetero, num_cells=num_cells, activation=activation, seed=seed, lr=lr,
         weight_decay=weight_decay, logvar_bounds=logvar_bounds,
-        learn_logvar_bounds=learn_logvar_bounds)
+        learn_logvar_bounds=learn_logvar_bounds, device=xn.device)
     _train(net, optim, xn, yn, generator, steps=steps, batch_size=batch_size, delta=delta,
            bounds=bounds, learn_logvar_bounds=learn_logvar_bounds)
     member = {"weights": [m.weight.detach().clone() for m in linears],
@@ -170,19 +173,22 @@ def _fit_member(xn, yn, y, y_mean, y_std, *, num_cells, activation, variance, st
             residual = net(xn) * y_std + y_mean - y
         member["variance"] = residual.square().mean(0).clamp_min(1e-6)
     else:
-        member["variance"] = torch.full((d,), float(variance))
+        member["variance"] = torch.full((d,), float(variance), device=y.device)
     return member
 
 
 def _initial_member(in_features: int, d: int, hetero: bool, *, num_cells, activation, seed, lr,
-                    weight_decay, logvar_bounds, learn_logvar_bounds):
+                    weight_decay, logvar_bounds, learn_logvar_bounds, device: torch.device):
     """A member before its fit: ``(net, linears, bounds, optim)``, the network at its initial
-    weights (drawn from ``seed``, the global generator left as it was), its linear layers, its
-    log-variance bounds (heteroscedastic; else ``None``) and its Adam optimiser."""
+    weights (drawn on the CPU from ``seed``, the global generator left as it was, then moved to
+    ``device``), its linear layers, its log-variance bounds (heteroscedastic; else ``None``) and
+    its Adam optimiser."""
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         net = MLP(in_features=in_features, out_features=2 * d if hetero else d,
                   num_cells=list(num_cells), activation_class=_ACTIVATIONS[activation][0])
+    if device.type != "cpu":
+        net.to(device)
     linears = [m for m in net.modules() if isinstance(m, nn.Linear)]
     if not hetero:
         optim = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
@@ -191,8 +197,8 @@ def _initial_member(in_features: int, d: int, hetero: bool, *, num_cells, activa
     initial = 0.0 if low < 0.0 < high else (low + high) / 2
     with torch.no_grad():
         linears[-1].bias[d:] = _raw_logvar_for(initial, low, high)
-    bounds = [torch.full((d,), low, requires_grad=learn_logvar_bounds),
-              torch.full((d,), high, requires_grad=learn_logvar_bounds)]
+    bounds = [torch.full((d,), low, requires_grad=learn_logvar_bounds, device=device),
+              torch.full((d,), high, requires_grad=learn_logvar_bounds, device=device)]
     groups = [{"params": list(net.parameters())}]
     if learn_logvar_bounds:
         # Weight decay would pull the bounds towards log-variance 0, not towards small weights.
@@ -207,7 +213,7 @@ def _train(net, optim, xn, yn, generator, *, steps, batch_size, delta, bounds,
     Huber loss."""
     n, done = xn.shape[0], 0
     while done < steps:
-        order = torch.randperm(n, generator=generator)
+        order = torch.randperm(n, generator=generator).to(xn.device)  # the CPU's order
         for start in range(0, n, batch_size):
             idx = order[start:start + batch_size]
             if bounds is not None:

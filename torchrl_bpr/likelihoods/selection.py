@@ -212,7 +212,9 @@ def select_model(
 
     Args:
         signal: what the models predict.
-        datasets: each source task's stored transitions (shuffled, as the library stores them).
+        datasets: each source task's stored transitions (shuffled, as the library stores them);
+            the candidates are fitted and scored on their device, and the chosen ``model`` is
+            there.
         candidates: the models to consider (at least one).
         fit_samples: the first ``fit_samples`` transitions of each task fit its model.
         heldout_samples: how many of the following ones score it (``None``: all the rest).
@@ -281,7 +283,8 @@ def _score_candidate(candidate: ModelCandidate, signal: TransitionSignal, fit, h
         built[candidate.name] = (cls, key, config)
         fit_seconds = time.perf_counter() - t0
         with torch.no_grad():
-            lls = [model.log_likelihood(h).double() for h in heldout]  # [m_j, n] each
+            # [m_j, n] each, on the CPU whatever device the model scored on
+            lls = [model.log_likelihood(h).double().cpu() for h in heldout]
     except (ValueError, RuntimeError, torch.linalg.LinAlgError) as err:
         record.update(score=None, error=f"{type(err).__name__}: {err}")
         if progress:

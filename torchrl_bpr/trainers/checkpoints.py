@@ -20,7 +20,11 @@ buffer contents (only its filled rows, see :class:`FilledReplayBufferAdapter`), 
 state and the run state (frame and update counters, evaluation history, accumulated wall time).
 Only the newest checkpoint is kept. Resuming with a larger ``total_frames`` trains on; the result
 equals a longer uninterrupted run when the old total was a multiple of ``checkpoint_every``.
-Changing any other training field is refused (``resume=False`` starts over).
+Changing any other training field is refused (``resume=False`` starts over), except those of
+where the run happens: ``num_threads`` and ``device``. Every tensor of a checkpoint is on the
+CPU, whatever device the run trains on, so a run resumes on any machine and device (the
+components copy the tensors onto theirs; the RNG state of CUDA devices the machine lacks is
+left out, :class:`DeviceRNGState`); a resume is bit-for-bit on the device of the run only.
 
 Checked checkpoints
 -------------------
@@ -73,6 +77,7 @@ from torchrl.data import TensorDictReplayBuffer
 
 from torchrl_bpr._io import load_torch, verify_checksums, write_checksums
 from torchrl_bpr.trainers.config import OffPolicyAgent, OffPolicyConfig
+from torchrl_bpr.trainers.devices import on_cpu
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +90,8 @@ _CHECKPOINT_NAME = re.compile(r"checkpoint-\d+")
 _CHECKPOINT_SUFFIXES = (".json", ".pt", ".memmap")
 # Config fields that may change between a run and its resumption without changing what the
 # first part of the run did.
-_RESUMABLE_FIELDS = {"total_frames", "eval_every", "eval_episodes", "eval_max_steps", "num_threads"}
+_RESUMABLE_FIELDS = {"total_frames", "eval_every", "eval_episodes", "eval_max_steps", "num_threads",
+                     "device"}
 
 
 @dataclass
@@ -133,7 +139,7 @@ def open_checkpoints(
     """
     checkpoint = Checkpoint(run_state=run_state, config={"algo": agent.algo, **config.to_dict()})
     no_pickle = NoPickleStateDictAdapter()
-    for name, component in {**agent.components, "rng": GlobalRNGState()}.items():
+    for name, component in {**agent.components, "rng": DeviceRNGState()}.items():
         checkpoint.register(
             name, component, adapter=no_pickle if hasattr(component, "load_state_dict") else None
         )
@@ -157,8 +163,9 @@ def open_checkpoints(
     checkpoints = RunCheckpoints(runner, ckpt_dir)
     if existing:
         _check_resumable(runner.resume_path, agent.algo, config)
-        # Restores every component, the RNG state last (RunCheckpointer's contract).
-        runner.restore()
+        # Restores every component, the RNG state last (RunCheckpointer's contract); the
+        # components copy the CPU tensors onto their own device.
+        runner.restore(map_location="cpu")
         checkpoints.last_path = runner.resume_path
         log.info("%s: resumed from %s at frame %d", agent.algo, checkpoints.last_path,
                  run_state["frames"])
@@ -186,7 +193,10 @@ class FilledReplayBufferAdapter(CheckpointAdapter):
         path.mkdir(parents=True, exist_ok=True)
         n = len(component)
         if n:
-            component.storage[:n].memmap(path / "data")
+            rows = component.storage[:n]
+            if rows.device is not None and rows.device.type != "cpu":
+                rows = rows.cpu()  # a checkpoint loads on any machine
+            rows.memmap(path / "data")
         torch.save(
             {
                 "len": n,
@@ -202,6 +212,9 @@ class FilledReplayBufferAdapter(CheckpointAdapter):
         component.empty()
         if state["len"]:
             data = TensorDict.load_memmap(path / "data", allow_pickle=False).clone()
+            device = torch.device(component.storage.device)
+            if data.device != device:
+                data = data.to(device)
             component.storage.set(torch.arange(state["len"]), data)
         component.writer.load_state_dict(state["writer"])
         component.sampler.load_state_dict(state["sampler"])
@@ -214,9 +227,13 @@ class NoPickleStateDictAdapter(StateDictCheckpointAdapter):
     Only the payload this package writes is accepted: the ``state/`` tensordict directory and
     its ``state.json`` schema, read once with ``allow_pickle=False`` before torchrl's loader
     reads it (torchrl calls ``tensordict.load`` without that argument). ``torch.load`` is
-    forced to ``weights_only=True``. Saving is torchrl's, unchanged, so checkpoints keep
-    torchrl's format and ``adapter_id``.
+    forced to ``weights_only=True``. Saving is torchrl's, of the component's state with its
+    tensors on the CPU (a component on a GPU too), so checkpoints keep torchrl's format and
+    ``adapter_id`` and load on any machine.
     """
+
+    def save(self, component, path, *, args, kwargs):
+        return super().save(_CPUState(component), path, args=args, kwargs=kwargs)
 
     def load(self, component, path, *, map_location, tensor_load_kwargs, args, kwargs):
         others = [path / name for name in (self.state_torch, self.state_archive,
@@ -235,6 +252,35 @@ class NoPickleStateDictAdapter(StateDictCheckpointAdapter):
         return super().load(component, path, map_location=map_location,
                             tensor_load_kwargs={**tensor_load_kwargs, "weights_only": True},
                             args=args, kwargs=kwargs)
+
+
+class _CPUState:
+    """``component`` whose ``state_dict`` has its tensors on the CPU (the same object when
+    they are already there)."""
+
+    def __init__(self, component) -> None:
+        self.component = component
+
+    def state_dict(self, *args, **kwargs):
+        return on_cpu(self.component.state_dict(*args, **kwargs))
+
+
+class DeviceRNGState(GlobalRNGState):
+    """torchrl's :class:`~torchrl.checkpoint.GlobalRNGState`, also restored where the CUDA
+    generators it saved are not: a checkpoint of a CUDA machine resumes on a CPU-only one (or
+    one with fewer GPUs) without their states, which a run there does not draw from."""
+
+    def load_state_dict(self, state_dict) -> None:
+        cuda = state_dict.get("torch_cuda")
+        if cuda is not None:
+            kept = list(cuda)[:torch.cuda.device_count()] if torch.cuda.is_available() else []
+            if len(kept) < len(cuda):
+                log.info("the checkpoint's RNG state of %d CUDA device(s) is restored for the "
+                         "%d this machine has", len(cuda), len(kept))
+            state_dict = {k: v for k, v in state_dict.items() if k != "torch_cuda"}
+            if kept:
+                state_dict["torch_cuda"] = kept
+        super().load_state_dict(state_dict)
 
 
 def seal_checkpoint(path: str | Path) -> Path:

@@ -16,6 +16,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 
 from torchrl_bpr._config import Config
+from torchrl_bpr.trainers.devices import check_device
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,13 @@ class OffPolicyConfig(Config):
         seed: seeds torch, the training environments and the evaluation episodes.
         num_threads: ``torch.set_num_threads`` value (process-wide); ``None`` leaves torch's
             setting alone.
+        device: where the networks, their optimisers, the replay buffer and the gradient steps
+            live (``"cpu"``, ``"cuda"``, ``"cuda:1"``); the environments stay on the CPU and the
+            trained policy and checkpoints come back on it
+            (:mod:`~torchrl_bpr.trainers.devices`). Checked when the config is made: a string
+            that names no torch device, or CUDA where ``torch.cuda.is_available()`` is
+            ``False``, is a ``ValueError``. Like ``num_threads``, a setting of where the run
+            happens: a run resumes on another device.
     """
 
     total_frames: int = 20_000
@@ -64,9 +72,11 @@ class OffPolicyConfig(Config):
     checkpoint_every: int = 10_000
     seed: int = 0
     num_threads: int | None = None
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "num_cells", tuple(int(c) for c in self.num_cells))
+        object.__setattr__(self, "device", str(check_device(self.device)))
         for name in ("total_frames", "checkpoint_every"):
             value = getattr(self, name)
             if value <= 0 or value % self.frames_per_batch:

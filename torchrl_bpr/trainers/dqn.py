@@ -35,6 +35,7 @@ from torchrl.record.loggers import Logger
 
 from torchrl_bpr.policies import make_policy
 from torchrl_bpr.trainers.config import OffPolicyAgent, OffPolicyConfig, TrainResult
+from torchrl_bpr.trainers.devices import check_device, is_cpu, to_device
 from torchrl_bpr.trainers.loop import run_off_policy
 
 
@@ -147,6 +148,7 @@ def make_dqn_agent(make_env: Callable[[], EnvBase], config: DQNConfig) -> OffPol
     """The Q-network, DQN loss, optimiser, epsilon-greedy exploration and one-gradient-step
     ``update`` that :func:`train_dqn` drives; seed torch before calling it for reproducible
     weights."""
+    device = check_device(config.device)  # before any work: a clear error for a missing GPU
     probe = make_env()
     try:
         policy_config = dqn_policy_config(probe, config)
@@ -155,6 +157,10 @@ def make_dqn_agent(make_env: Callable[[], EnvBase], config: DQNConfig) -> OffPol
         probe.close()
 
     actor = make_policy(policy_config)
+    # Moved before the loss is made from it: the loss shares its parameters.
+    to_device(device, actor)
+    if not is_cpu(device):
+        action_spec = action_spec.to(device)
     loss = DQNLoss(
         actor,
         loss_function=config.loss_function,
@@ -172,6 +178,7 @@ def make_dqn_agent(make_env: Callable[[], EnvBase], config: DQNConfig) -> OffPol
         eps_end=config.eps_end,
         annealing_num_steps=config.eps_annealing_frames,
     )
+    to_device(device, greedy)
     exploration_policy = TensorDictSequential(actor, greedy)
     update = functools.partial(_dqn_update, loss, optimizer, params, target_updater,
                                config.max_grad_norm)

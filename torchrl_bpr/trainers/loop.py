@@ -19,6 +19,10 @@ seeded training environment, with a checkpoint at every segment end
 (:mod:`torchrl_bpr.trainers.checkpoints` says why and what it holds). A collector batch goes
 through three steps: collect (into the replay buffer), learn (its gradient steps, then the
 exploration's annealing) and, when one is due, evaluate.
+
+On a ``config.device`` other than the CPU, the replay buffer, the collected batches, the
+gradient steps and the policy of the evaluations are there, while the environments stay on the
+CPU (:mod:`torchrl_bpr.trainers.devices`); the returned policy is a CPU copy.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from torchrl.record.loggers import CSVLogger, Logger, generate_exp_name, get_log
 
 from torchrl_bpr.trainers.checkpoints import open_checkpoints
 from torchrl_bpr.trainers.config import OffPolicyAgent, OffPolicyConfig, TrainResult, derive_seed
+from torchrl_bpr.trainers.devices import cpu_policy, is_cpu, placed_env
 
 _has_tqdm = importlib.util.find_spec("tqdm") is not None
 if _has_tqdm:
@@ -80,7 +85,8 @@ def run_off_policy(
     *before* building its networks.
 
     Returns:
-        A :class:`TrainResult` with the trained ``agent.policy``.
+        A :class:`TrainResult` with the trained ``agent.policy`` (in eval mode; on a device
+        other than the CPU, a CPU copy of it).
     """
     out_dir = None if out_dir is None else Path(out_dir)
     replay_buffer = build_replay_buffer(config)
@@ -100,9 +106,8 @@ def run_off_policy(
     finally:
         run.close()
 
-    agent.policy.eval()
     return TrainResult(
-        policy=agent.policy,
+        policy=cpu_policy(agent.policy, agent.policy_config),
         policy_config=dict(agent.policy_config),
         eval_return=run_state["history"][-1]["eval_return"],
         history=[dict(h) for h in run_state["history"]],
@@ -162,7 +167,7 @@ def _start_run(
     progress: bool,
 ) -> _Run:
     """The evaluator, logger and progress bar of a run whose ``run_state`` is restored."""
-    eval_env = make_env()
+    eval_env = placed_env(make_env(), torch.device(config.device))
     evaluator = make_evaluator(eval_env, agent.policy, config)
     eval_seed = derive_seed(config.seed, "eval")
     exp_logger = make_logger(logger, out_dir, agent.algo)
@@ -192,6 +197,7 @@ def _train_segment(make_env: Callable[[], EnvBase], run: _Run) -> None:
         frames_per_batch=config.frames_per_batch,
         total_frames=seg_end - start,
         init_random_frames=max(0, config.init_random_frames - start),
+        device=torch.device(config.device),
     )
     episode_returns = _EpisodeReturns()  # a segment starts with a reset
     t_prev = time.perf_counter()
@@ -335,15 +341,17 @@ def make_logger(logger: Logger | str | None, out_dir: Path | None, algo: str) ->
 
 
 def build_replay_buffer(config: OffPolicyConfig) -> TensorDictReplayBuffer:
-    """Uniform replay over a :class:`~torchrl.data.LazyTensorStorage` of ``config.buffer_size``.
+    """Uniform replay over a :class:`~torchrl.data.LazyTensorStorage` of ``config.buffer_size``
+    on ``config.device``.
 
     No batch size is bound: :func:`run_off_policy` samples all the steps of a batch at once.
     """
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size))
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(config.buffer_size, device=config.device))
 
 
-def _make_train_env(make_env: Callable[[], EnvBase], seed: int) -> EnvBase:
-    env = make_env()
+def _make_train_env(make_env: Callable[[], EnvBase], seed: int, device: torch.device) -> EnvBase:
+    env = placed_env(make_env(), device)
     if _EPISODE_REWARD not in env.observation_spec.keys() and not _sums_own_returns(env):
         # RewardSum only feeds the training-return log; it is not stored in the replay buffer.
         env = env.append_transform(RewardSum())  # a TransformedEnv gets it appended: no nesting
@@ -393,9 +401,16 @@ def _collector(
     frames_per_batch: int,
     total_frames: int,
     init_random_frames: int = 0,
+    device: torch.device | str = "cpu",
 ) -> Collector:
+    """The collector of a training segment: the env where it is (the CPU), the policy and the
+    collected batches on ``device`` (torchrl moves the data between them)."""
+    device = torch.device(device)
+    env = _make_train_env(make_env, seed, device)
+    placement = {} if is_cpu(device) else {
+        "env_device": env.device, "policy_device": device, "storing_device": device}
     return Collector(
-        _make_train_env(make_env, seed),
+        env,
         policy,
         frames_per_batch=frames_per_batch,
         total_frames=total_frames,
@@ -405,4 +420,5 @@ def _collector(
         # No ("collector", "traj_ids"): the buffer keeps only TRANSITION_KEYS, and the per-step
         # bookkeeping was about a fifth of a Pendulum frame's collection time.
         track_traj_ids=False,
+        **placement,
     )

@@ -39,6 +39,7 @@ from torchrl.record.loggers import Logger
 from torchrl_bpr.policies import _ACTIVATIONS, _action_function, make_policy
 from torchrl_bpr.presets.family import TD3_UPDATES
 from torchrl_bpr.trainers.config import OffPolicyAgent, OffPolicyConfig, TrainResult
+from torchrl_bpr.trainers.devices import check_device, is_cpu, to_device
 from torchrl_bpr.trainers.exploration import action_half_range, gaussian_exploration
 from torchrl_bpr.trainers.loop import run_off_policy
 
@@ -165,6 +166,7 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
         >>> sorted(agent.components)[:2]
         ['exploration', 'loss_module']
     """
+    device = check_device(config.device)  # before any work: a clear error for a missing GPU
     probe = make_env()
     try:
         policy_config = td3_policy_config(probe, config)
@@ -173,7 +175,6 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
         probe.close()
 
     actor = make_policy(policy_config)
-    half_range = action_half_range(action_spec)
     obs_dim, act_dim = policy_config["observation_dim"], policy_config["action_dim"]
     qvalue = ValueOperator(
         MLP(
@@ -185,6 +186,12 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
         ),
         in_keys=["observation", "action"],
     )
+    # Built on the CPU, then moved before the loss is made from them: the loss shares the
+    # actor's parameters, and moving the loss itself would give it new ones instead.
+    to_device(device, actor, qvalue)
+    if not is_cpu(device):
+        action_spec = action_spec.to(device)
+    half_range = action_half_range(action_spec)
     loss = TD3Loss(
         actor_network=actor,
         qvalue_network=qvalue,
@@ -203,6 +210,7 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
     optim_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), **adam)
     optim_critic = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), **adam)
     noise = gaussian_exploration(action_spec, config.exploration_sigma)
+    to_device(device, noise)
     exploration_policy = _exploration_policy(actor, noise)
 
     if config.update == "plain":
