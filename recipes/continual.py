@@ -42,6 +42,8 @@ each with the source policies' budget and "train until solved" rule (nav2d: 8k t
 frames, about 75 s per 8k on one free core; cartpole: 40k to 100k DQN frames), so a nav2d trial
 over the four far targets takes about 10-20 minutes; ``--trials 3`` is a third of the paper's 10.
 ``--smoke`` runs the whole pipeline with tiny budgets in seconds (the policies learn nothing).
+``--device cuda`` trains the new policies on a GPU (the environments stay on the CPU); like
+``--threads``, it is one of the settings the stored trials were made with.
 """
 
 import dataclasses
@@ -160,6 +162,8 @@ class Args:
     smoke: bool = arg(False, "tiny budgets (tests, a first look)")
     threads: int = arg(1, "torch threads per process (the machine is shared; the envs are "
                        "tiny)", type=cli.threads)
+    device: str = cli.device_flag("each new policy's training (config.trainer.device in "
+                                  "results.json)")
     workers: int = cli.workers_flag("trials (and the fixed library's units)")
     ray: str | None = cli.ray_flag()
     no_plots: bool = arg(False, "write no figures")
@@ -180,6 +184,7 @@ class Args:
 
     def validate(self, parser) -> "Args":
         cli.check_executor(parser, self.workers, self.ray)
+        cli.check_device(parser, self.device, self.ray)
         cli.check_logger(parser, self.logger)
         if self.window > self.episodes and self.max_learning_phases > 0:
             parser.error(f"--window {self.window}: no decision before k episodes, and a target "
@@ -225,7 +230,8 @@ def main(argv=None) -> dict:
     targets, target_set = family_targets(args.domain, args.targets)
     training = continual_trials.training_settings(args.domain, smoke=Args.SMOKE if args.smoke else None,
                                            **{k: getattr(args, k) for k in Args.TRAINING})
-    learner = dataclasses.replace(source_learner(args.domain, training, args.threads),
+    learner = dataclasses.replace(source_learner(args.domain, training, args.threads,
+                                                 device=args.device),
                                   logger=cli.logger_type(args.logger))
     say(f"library {args.library}: {library.names}; {len(targets)} targets; new policies: "
         f"{training.algo} {learner.config.total_frames}-{learner.max_frames} frames")

@@ -40,7 +40,9 @@ logs under ``--work`` (default ``OUT/../.work-<family name>``; torchrl's CSVLogg
 The source policies of step 1 train independently, each from its own seed: ``--workers N``
 trains N at once in processes of this machine, ``--ray`` as tasks of a local Ray and
 ``--ray HOST:6379`` on a Ray cluster (``--work`` on storage every node sees;
-``docs/scale_out.md``); the library is the same. A run holds a lock on ``--out`` (the file
+``docs/scale_out.md``); the library is the same. ``--device cuda`` trains the policies and
+fits the observation models on a GPU (the environments stay on the CPU; what is saved is on
+the CPU, so the library loads anywhere). A run holds a lock on ``--out`` (the file
 ``.OUT.lock`` beside it) until it ends: a second run into the same ``--out`` is refused.
 """
 
@@ -102,6 +104,8 @@ class Args:
     threads: int | None = arg(None, "torch.set_num_threads (of each training unit, too)",
                               type=cli.threads,
                               default_text="torch's default; 1 per unit with --workers or --ray")
+    device: str = cli.device_flag("the source policies' training and the observation models' "
+                                  "fits")
     workers: int = cli.workers_flag("source policies trained")
     ray: str | None = cli.ray_flag()
     no_progress: bool = arg(False, "no progress bars")
@@ -113,6 +117,7 @@ class Args:
 
     def validate(self, parser) -> "Args":
         cli.check_executor(parser, self.workers, self.ray)
+        cli.check_device(parser, self.device, self.ray)
         cli.check_logger(parser, self.logger)
         cli.check_indices(parser, "--tasks", self.tasks,
                           len(envs.get_domain(self.domain).sources),
@@ -222,18 +227,21 @@ def run(args: Args, argv=None) -> dict:
     executor = cli.make_executor(args.workers, args.threads, args.ray)
     trained = sources.train_sources(args.domain, training, todo, seed=args.seed, work=work,
                                     threads=args.threads, progress=not args.no_progress,
-                                    executor=executor, logger=cli.logger_type(args.logger))
+                                    executor=executor, logger=cli.logger_type(args.logger),
+                                    device=args.device)
 
     # 4. each new task's samples under every policy of the library, its model, its held-out
-    # evaluation; the library and results.json are saved after every task
-    run_config = {"executor": describe(executor)}
+    # evaluation; the library and results.json are saved after every task (the device, like
+    # the executor, is where the run happened: not a training setting of the tasks)
+    run_config = {"executor": describe(executor), "device": args.device}
     sources.add_sources(args.domain, library, trained, training, results, seed=args.seed,
-                        out=args.out, command=command, run_config=run_config)
+                        out=args.out, command=command, run_config=run_config,
+                        device=args.device)
 
     # 5. the observation model, chosen on the sources' stored transitions (or fixed), and
     # every task's model refitted with it
     record = sources.fit_observation_model(args.domain, library, training,
-                                           args.observation_model)
+                                           args.observation_model, device=args.device)
     if record is not None:
         library.save(args.out)
         results.update(observation_model=record,

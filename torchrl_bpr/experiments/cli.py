@@ -52,6 +52,7 @@ from .. import envs
 from ..executor import _check_reachable
 from ..executor import make_executor as _make_executor
 from ..presets import domain_help, get_family, recorded_family
+from ..trainers.devices import check_device as _torch_device
 from .results import load_targets, read_manifest
 
 __all__ = [
@@ -64,6 +65,7 @@ __all__ = [
     "REQUIRED",
     "arg",
     "build_parser",
+    "check_device",
     "check_executor",
     "check_indices",
     "check_library",
@@ -73,6 +75,8 @@ __all__ = [
     "check_stored_transitions",
     "check_targets",
     "command_line",
+    "device",
+    "device_flag",
     "discount",
     "domain",
     "domain_help",
@@ -199,6 +203,23 @@ def workers_flag(units: str = "units") -> Any:
                type=positive_int)
 
 
+def device_flag(what: str) -> Any:
+    """The ``--device`` flag: the torch device ``what`` runs on (the environments stay on the
+    CPU)."""
+    return arg("cpu", f"the torch device of {what}: cpu, cuda or cuda:<index> (the "
+               "environments stay on the CPU, and what is saved is moved there; a GPU's "
+               "numbers differ from the CPU's in their last bits)", type=device)
+
+
+def check_device(parser: argparse.ArgumentParser, device: str, ray: str | None) -> None:
+    """``--device`` other than the CPU runs in this machine's processes only: the recipes' Ray
+    tasks ask for no GPU, so Ray would hide the GPUs from them."""
+    if ray is not None and device != "cpu":
+        parser.error(f"--device {device} with --ray: the Ray tasks ask for CPUs only, and Ray "
+                     "hides the GPUs from tasks that ask for none; train on a GPU in this "
+                     "machine's processes (leave out --ray; --workers N shares the GPU)")
+
+
 def check_executor(parser: argparse.ArgumentParser, workers: int, ray: str | None) -> None:
     """``--workers`` and ``--ray`` agree (a cluster's size is its own), and a ``--ray
     HOST:PORT`` accepts connections (within ``CONNECT_TIMEOUT_S``)."""
@@ -314,6 +335,20 @@ def positive_int(text: str) -> int:
 def non_negative_int(text: str) -> int:
     """An integer from 0 to :data:`MAX_INT` (seeds, indices, counts where 0 means none)."""
     return _int(text, 0)
+
+
+def device(text: str) -> str:
+    """A torch device this process can compute on (:func:`~torchrl_bpr.trainers.devices.
+    check_device`): ``cpu``, or ``cuda`` / ``cuda:<index>`` where ``torch.cuda.is_available()``.
+
+    Examples:
+        >>> device("cpu")
+        'cpu'
+    """
+    try:
+        return str(_torch_device(text.strip()))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def threads(text: str) -> int:

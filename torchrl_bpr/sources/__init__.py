@@ -25,6 +25,10 @@ The pieces are defined in :mod:`torchrl_bpr.sources.training`, the library's ste
 :mod:`torchrl_bpr.sources.build` and the observation model in
 :mod:`torchrl_bpr.sources.observation_model`; every name is importable from here.
 
+Devices: the trainers and the observation models' fits run on the ``device`` the steps are
+given (default the CPU); what they hand back and save is on the CPU. A device is where a run
+happens, not a training setting: it is not in :class:`~torchrl_bpr.presets.SourceTraining`.
+
 Seeds: source ``i`` trains from ``seed + 1000 i`` (plus the family's ``seed_offsets``), is
 selected on episode seeds ``10_000 + i`` and evaluated held-out on ``20_000 + i``.
 

@@ -18,6 +18,7 @@ from .._machine import host_info
 from ..library import PolicyLibrary
 from ..presets import SourceTraining, TaskFamily, get_family, same_family
 from ..trainers import TrainResult, collect_mixed_transitions
+from .observation_model import fit_task_model
 from .training import (
     cross_task_returns,
     heldout_evaluation,
@@ -196,20 +197,21 @@ def pending_sources(domain: str | TaskFamily, library: PolicyLibrary,
 def add_sources(domain: str, library: PolicyLibrary,
                 trained: dict[int, tuple[TrainResult, dict, float]], training: SourceTraining,
                 results: dict, *, seed: int, out: Path, command: str,
-                run_config: dict | None = None) -> None:
+                run_config: dict | None = None, device: str = "cpu") -> None:
     """Each trained source into the library, in order: ``samples`` transitions of its task
     under every policy (the library's and all the new ones, with exploration noise), its model
     fitted on the first ``model_samples``, its held-out evaluation; the library is saved and
     ``results`` (its ``sources`` entry, with the ``training`` settings it was trained with, in
     the task's ``info`` too; ``domain``, ``recipe``, ``command``, ``config``: the
     library's with ``run_config``, e.g. the executor) written after every task, so a crash
-    loses no finished task."""
+    loses no finished task. ``device``: where the models are fitted (they are saved from the
+    CPU)."""
     family = get_family(domain)
     policies = library.policies + [result.policy for result, _, _ in trained.values()]
     for i, (result, evaluation, seconds) in trained.items():
         name, params = source_name(family, i), family.sources[i]
         data = sample_task(domain, params, policies, training, seed=seed + i)
-        model = library.fit_model(data[: training.model_samples])
+        model = fit_task_model(library, data[: training.model_samples], device)
         entry = {
             "name": name,
             "params": params,

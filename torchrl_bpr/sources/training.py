@@ -55,10 +55,12 @@ def run_dir(work: Path, training: SourceTraining, seed: int, name: str, index: i
 
 
 def trainer_config(domain: str | TaskFamily, training: SourceTraining, *, seed: int,
-                   threads: int | None = None) -> OffPolicyConfig:
+                   threads: int | None = None, device: str = "cpu") -> OffPolicyConfig:
     """The :class:`~torchrl_bpr.trainers.TD3Config` (or ``DQNConfig``) of ``training``: a
     first run of ``frames``, logged evaluations every ``eval_every`` (default a quarter of the
-    run) and checkpoints every quarter run, in whole collector batches."""
+    run) and checkpoints every quarter run, in whole collector batches; it trains with
+    ``threads`` torch threads on ``device`` (where the run happens, not a setting of the
+    family)."""
     family = get_family(domain)
     cls = DQNConfig if training.algo == "dqn" else TD3Config
     fpb = cls.frames_per_batch
@@ -72,6 +74,7 @@ def trainer_config(domain: str | TaskFamily, training: SourceTraining, *, seed: 
         eval_max_steps=training.eval_max_steps or family.max_steps,
         seed=seed,
         num_threads=threads,
+        device=device,
         eval_every=max(fpb, training.eval_every or training.frames // 4),
         checkpoint_every=_multiple(training.frames // 4, fpb),
         **extra,
@@ -80,19 +83,20 @@ def trainer_config(domain: str | TaskFamily, training: SourceTraining, *, seed: 
 
 def train_source(domain: str | TaskFamily, training: SourceTraining, index: int, *,
                  seed: int = 0, out_dir: Path, threads: int | None = None,
-                 progress: bool = True, logger: str | None = None) -> tuple[TrainResult, dict]:
+                 progress: bool = True, logger: str | None = None,
+                 device: str = "cpu") -> tuple[TrainResult, dict]:
     """Source ``index`` of the family trained for ``frames``, then on in steps of
     ``extend_frames`` (default ``frames // 2``) until the family's ``solved`` rule holds or
     ``max_frames`` (with ``keep_best``, an unsolved source is its best-evaluated policy).
     Returns the trainer's result and the selection evaluation (episode seeds
     ``10_000 + index``); checkpoints in ``out_dir`` make an interrupted run resume.
     ``logger``: the trainer's, a torchrl ``get_logger`` type (``None``: its CSV logger in
-    ``out_dir``)."""
+    ``out_dir``). ``device``: the trainer's (the returned policy is on the CPU)."""
     family = get_family(domain)
     make_env = functools.partial(envs.make, domain, **family.sources[index])
     return train_until_solved(
         make_env, trainer_config(domain, training, seed=task_seed(training, seed, index),
-                                 threads=threads),
+                                 threads=threads, device=device),
         solved=family.solved, max_frames=training.max_frames,
         extend_frames=training.extend_frames or training.frames // 2,
         eval_episodes=training.eval_episodes, eval_seed=10_000 + index, out_dir=out_dir,
@@ -145,11 +149,12 @@ def cross_task_returns(domain: str | TaskFamily, library: PolicyLibrary, episode
 
 
 def source_learner(domain: str | TaskFamily, training: SourceTraining,
-                   threads: int | None = None) -> TrainerLearner:
+                   threads: int | None = None, device: str = "cpu") -> TrainerLearner:
     """The source policies' trainer as a continual learner
     (:class:`~torchrl_bpr.continual.TrainerLearner`): frames and random frames in whole
     collector batches, trained on in steps of ``frames // 2`` until the family's ``solved``
-    rule holds or ``max_frames`` (``solved=None``: the caller sets the rule)."""
+    rule holds or ``max_frames`` (``solved=None``: the caller sets the rule), with ``threads``
+    torch threads on ``device``."""
     family = get_family(domain)
     fpb = (DQNConfig if training.algo == "dqn" else TD3Config).frames_per_batch
     frames = max(fpb, round(training.frames / fpb) * fpb)
@@ -160,7 +165,8 @@ def source_learner(domain: str | TaskFamily, training: SourceTraining,
     training = dataclasses.replace(training, **rounded)
     # extend_frames is frames // 2 here whatever the sources used: the recorded continual
     # runs were made so.
-    return TrainerLearner(trainer_config(domain, training, seed=0, threads=threads),
+    return TrainerLearner(trainer_config(domain, training, seed=0, threads=threads,
+                                         device=device),
                           solved=family.solved, max_frames=training.max_frames,
                           extend_frames=training.frames // 2,
                           eval_episodes=training.eval_episodes, keep_best=training.keep_best)
@@ -179,6 +185,7 @@ class SourceJob:
     threads: int | None = None
     progress: bool = False
     logger: str | None = None  # the trainer's: a torchrl get_logger type, None its CSV logger
+    device: str = "cpu"  # the trainer's
 
     @property
     def unit_name(self) -> str:
@@ -194,7 +201,8 @@ def train_source_job(job: SourceJob) -> tuple[TrainResult, dict, float]:
     t0 = time.time()
     result, evaluation = train_source(job.domain, job.training, job.index, seed=job.seed,
                                       out_dir=job.out_dir, threads=job.threads,
-                                      progress=job.progress, logger=job.logger)
+                                      progress=job.progress, logger=job.logger,
+                                      device=job.device)
     seconds = time.time() - t0
     print(
         f"[{name}] {params}: eval return {evaluation['mean_return']:.1f}, terminated "
@@ -207,7 +215,8 @@ def train_source_job(job: SourceJob) -> tuple[TrainResult, dict, float]:
 def train_sources(domain: str, training: SourceTraining, indices: Sequence[int], *,
                   seed: int, work: Path, threads: int | None = None,
                   progress: bool = True, executor: Executor | None = None,
-                  logger: str | None = None) -> dict[int, tuple[TrainResult, dict, float]]:
+                  logger: str | None = None,
+                  device: str = "cpu") -> dict[int, tuple[TrainResult, dict, float]]:
     """A policy per source index (:func:`train_source`, checkpoints under ``work``):
     ``{index: (trainer result, selection evaluation, wall seconds)}``, in the order of
     ``indices``.
@@ -217,13 +226,14 @@ def train_sources(domain: str, training: SourceTraining, indices: Sequence[int],
     seed into its own checkpoint folder, so the policies are the same wherever they train
     (progress bars only in this process). ``work`` must then be a folder every worker sees at
     the same path (shared storage on a cluster); an interrupted unit, run again, resumes from
-    its checkpoint. ``logger``: the trainers' (:func:`train_source`)."""
+    its checkpoint. ``logger`` and ``device``: the trainers' (:func:`train_source`)."""
     family = get_family(domain)
     serial = executor is None or isinstance(executor, SerialExecutor)
     work = Path(work).absolute()
     jobs = [SourceJob(domain, training, i, seed, run_dir(work, training, seed,
                                                          source_name(family, i), i),
-                      threads=threads, progress=progress and serial, logger=logger)
+                      threads=threads, progress=progress and serial, logger=logger,
+                      device=device)
             for i in indices]
     done = (executor or SerialExecutor()).map(train_source_job, jobs)
     return dict(zip(indices, done))
