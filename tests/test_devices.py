@@ -4,6 +4,8 @@ meta device here; CUDA where a GPU exists), and PolicyLibrary.load(device=...)."
 from __future__ import annotations
 
 import copy
+import importlib.util
+from pathlib import Path
 
 import pytest
 import torch
@@ -144,3 +146,103 @@ def test_on_cuda_the_numbers_match_the_cpu(name, tmp_path):
     torch.testing.assert_close(out.cpu(), expected, rtol=1e-4, atol=1e-4)
     lib = PolicyLibrary.load(saved_library(tmp_path), device="cuda")
     assert lib.likelihood().device.type == "cuda"
+
+
+# -- fits and recipes on a device -----------------------------------------------------------------
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+FITS = {
+    "gp-hyperparameters": (GPTransitionLikelihood,
+                           GPConfig(fit_hyperparameters=True, fit_iterations=20)),
+    "mlp": CONFIGS["mlp"],
+    "mlp-heteroscedastic": (MLPTransitionLikelihood,
+                            MLPConfig(num_cells=[8], steps=20, variance="heteroscedastic",
+                                      ensemble=2)),
+}
+
+
+@CUDA
+@pytest.mark.parametrize("name", sorted(FITS))
+def test_a_fit_on_cuda_agrees_with_the_cpu_fit(name):
+    """The GP's hyperparameter fit and the MLP's fit run where their data is; on a GPU they
+    give the CPU's model to 1e-5 (relative)."""
+    cls, config = FITS[name]
+    data = [linear_gaussian_transitions(MATRICES[j], 40, seed=j) for j in range(3)]
+    on_cpu = cls.from_datasets(SIG, data, config=config)
+    on_gpu = cls.from_datasets(SIG, [d.to("cuda") for d in data], config=config)
+    assert on_gpu.device.type == "cuda"
+    assert all(t.device.type == "cuda" for t in held_tensors(on_gpu))
+    if name.startswith("gp"):
+        for j in range(3):
+            for key in ("outputscale", "lengthscale", "noise"):
+                torch.testing.assert_close(on_gpu.task_state(j)[key].cpu(),
+                                           on_cpu.task_state(j)[key], rtol=1e-5, atol=0)
+    expected = on_cpu.log_likelihood(probe())
+    torch.testing.assert_close(on_gpu.to("cpu").log_likelihood(probe()), expected,
+                               rtol=1e-5, atol=1e-5)
+
+
+RECIPES = ("train_sources", "continual")
+
+
+def _recipe(name: str):
+    path = Path(__file__).resolve().parents[1] / "recipes" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"devices_recipe_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("name", RECIPES)
+def test_the_recipes_take_a_device_flag(name, capsys):
+    recipe = _recipe(name)
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.main(["--help"])
+    assert exit_info.value.code == 0
+    shown = " ".join(capsys.readouterr().out.split())
+    assert "--device DEVICE the torch device of" in shown and "(default: cpu)" in shown
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.parse_args(["--device", "gpu"])
+    assert exit_info.value.code == 2
+    assert "argument --device: device 'gpu' is not a torch device" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks a machine without CUDA")
+@pytest.mark.parametrize("name", RECIPES)
+def test_device_cuda_without_cuda_is_a_usage_error(name, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        _recipe(name).parse_args(["--device", "cuda"])
+    assert exit_info.value.code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "argument --device: device 'cuda': torch.cuda.is_available() is False" in err
+
+
+@CUDA
+def test_device_cuda_with_ray_is_a_usage_error(tmp_path, capsys):
+    recipe = _recipe("train_sources")
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.parse_args(["--domain", "nav2d", "--out", str(tmp_path / "lib"), "--device",
+                           "cuda", "--ray"])
+    assert exit_info.value.code == 2
+    assert "--device cuda with --ray" in capsys.readouterr().err
+
+
+def test_the_continual_learner_trains_on_the_device():
+    from torchrl_bpr.presets import get_family
+    from torchrl_bpr.sources import source_learner
+
+    training = get_family("nav2d").training
+    assert source_learner("nav2d", training).config.device == "cpu"
+    # continual's results.json records the learner's config as config.trainer
+    assert source_learner("nav2d", training, device="cpu").config.to_dict()["device"] == "cpu"
+
+
+@pytest.mark.slow
+def test_continual_records_the_device_of_its_new_policies(tmp_path):
+    from torchrl_bpr.experiments import toy_library
+
+    toy_library(samples=60).save(tmp_path / "lib")
+    results = _recipe("continual").main([
+        "--domain", "nav2d", "--library", str(tmp_path / "lib"), "--targets", "[[0, 10]]",
+        "--out", str(tmp_path / "out"), "--trials", "1", "--episodes", "2", "--smoke",
+        "--max-learning-phases", "0", "--no-scratch", "--no-plots", "--quiet"])
+    assert results["config"]["trainer"]["device"] == "cpu"

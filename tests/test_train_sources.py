@@ -42,6 +42,10 @@ def test_train_sources_smoke_and_resume(tmp_path):
     assert library[0].model["train_x"].shape == (60, 4)  # fitted on the first 60 samples
     results = json.loads((out / "results.json").read_text())
     assert results["sources"][0]["frames"] == 400
+    # the device is a fact of the run, beside the executor: not a training setting of the tasks
+    assert results["config"]["device"] == "cpu" and results["config"]["executor"]["threads"]
+    assert "device" not in results["sources"][0]["training"]
+    assert "device" not in library.metadata["config"]
     # a second run adds the next task and keeps the first bit for bit
     before = library.likelihood().log_likelihood(library[0].transitions[:10])
     recipe.main([*args[:-2], "0", "1", "--no-progress"])
@@ -300,3 +304,52 @@ def test_the_logger_flag_reaches_each_source_policys_trainer(tmp_path, stand_in_
     assert made == [("tensorboard", work / "nav2d-0")]  # one logger for the run
     scalars = list((work / "nav2d-0" / "fake-tensorboard" / "scalars").rglob("*.csv"))
     assert scalars and not (work / "nav2d-0" / "logs").exists()  # not the default CSV logger
+
+
+# -- devices -------------------------------------------------------------------------------------
+def test_a_device_is_where_a_source_trains_not_a_setting_of_the_family():
+    from torchrl_bpr import sources
+
+    assert "device" not in {f.name for f in dataclasses.fields(SourceTraining)}
+    training = get_family("nav2d").training
+    assert sources.trainer_config("nav2d", training, seed=0).device == "cpu"
+    job = sources.SourceJob("nav2d", training, 0, 0, Path("work"))
+    assert job.device == "cpu" and dataclasses.replace(job, device="cuda").training == training
+
+
+def test_the_fits_on_a_device_take_the_librarys_path_on_the_cpu():
+    """The fits train_sources runs on --device: on the CPU they are the library's own, bit for
+    bit, through the steps that move the data elsewhere (a copy of the library there)."""
+    from torchrl_bpr.experiments import toy_library
+    from torchrl_bpr.sources import observation_model as om
+
+    library = toy_library(samples=40)
+    data = library[0].transitions
+    expected = library.fit_model(data[:20])
+    state = om.fit_task_model(library, data[:20], "cpu")
+    assert state.keys() == expected.keys()
+    assert all(torch.equal(state[k], expected[k]) for k in expected)
+    fitted = library.fitted_likelihood(20)
+    moved = om._fitted_on(library, "cpu", 20, library.likelihood_kind, library.likelihood_config)
+    probe = data[20:30]
+    assert torch.equal(om.cpu_model(moved).log_likelihood(probe), fitted.log_likelihood(probe))
+    assert [t.transitions.shape[0] for t in library.tasks] == [40] * len(library)  # untouched
+    with pytest.raises(ValueError, match="store fewer transitions"):
+        om._fitted_on(library, "cpu", 41, library.likelihood_kind, library.likelihood_config)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_train_sources_on_cuda_saves_a_library_that_loads_on_the_cpu(tmp_path):
+    out = tmp_path / "zoo" / "nav2d"
+    results = load_recipe().main([
+        "--domain", "nav2d", "--out", str(out), "--frames", "400", "--max-frames", "400",
+        "--samples", "120", "--model-samples", "60", "--num-cells", "16", "--eval-episodes", "1",
+        "--tasks", "0", "1", "--no-progress", "--device", "cuda"])
+    assert results["config"]["device"] == "cuda"
+    assert json.loads((out / "results.json").read_text())["config"]["device"] == "cuda"
+    library = PolicyLibrary.load(out)
+    assert all(p.device.type == "cpu" for policy in library.policies for p in policy.parameters())
+    assert all(v.device.type == "cpu" for t in library.tasks for v in t.model.values()
+               if isinstance(v, torch.Tensor))
+    assert library.likelihood().device.type == "cpu"

@@ -707,3 +707,100 @@ def test_td3_exploration_policy_is_actor_then_noise():
                 out[name] = module(TensorDict(observation=obs, batch_size=[32]))["action"]
         assert torch.equal(out["ours"], out["reference"])
         assert out["ours"].abs().max() <= 2.0
+
+
+# -- devices --------------------------------------------------------------------------------------
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@pytest.mark.parametrize("cls", [TD3Config, DQNConfig])
+def test_a_device_that_is_not_one_is_refused_when_the_config_is_made(cls):
+    for bad in ("gpu", "cuda:x", "", 3):
+        with pytest.raises(ValueError, match="is not a torch device"):
+            cls(device=bad)
+    assert cls(device="cpu") == cls() and cls().to_dict()["device"] == "cpu"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks a machine without CUDA")
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_cuda_without_cuda_is_refused_before_any_work(algo):
+    train, cfg, make_env = ALGOS[algo]
+    for device in ("cuda", "cuda:0"):
+        with pytest.raises(ValueError, match=r"torch\.cuda\.is_available\(\) is False"):
+            dataclasses.replace(cfg, device=device)
+    # a config that skipped the check (unpickled elsewhere) fails before the first env exists
+    unchecked = dataclasses.replace(cfg)
+    object.__setattr__(unchecked, "device", "cuda")
+    with pytest.raises(ValueError, match=r"torch\.cuda\.is_available\(\) is False"):
+        train(_CrashAfter(make_env, 1), unchecked, progress=False)
+
+
+def test_an_explicit_cpu_device_is_the_default_bit_for_bit(tmp_path):
+    default = train_td3(PENDULUM, TINY_TD3, out_dir=tmp_path / "default", progress=False)
+    cpu = train_td3(PENDULUM, dataclasses.replace(TINY_TD3, device="cpu"),
+                    out_dir=tmp_path / "cpu", progress=False)
+    assert _same_weights(cpu.policy, default.policy)
+    assert [h["eval_return"] for h in cpu.history] == [h["eval_return"] for h in default.history]
+    assert all(p.device.type == "cpu" for p in cpu.policy.parameters())
+    assert not cpu.policy.training
+
+
+def test_a_checkpoint_resumes_without_the_cuda_rng_state_of_a_gpu_machine():
+    """The RNG state a CUDA machine saved restores on one with fewer (or no) GPUs."""
+    from torchrl.checkpoint import GlobalRNGState
+
+    from torchrl_bpr.trainers.checkpoints import DeviceRNGState
+
+    state = GlobalRNGState().state_dict()
+    extra = torch.cuda.device_count() + 1
+    gpu_state = {**state, "torch_cuda": [torch.zeros(16, dtype=torch.uint8)] * extra}
+    if torch.cuda.is_available():
+        gpu_state["torch_cuda"][:-1] = torch.cuda.get_rng_state_all()
+    expected = torch.rand(3)
+    DeviceRNGState().load_state_dict(gpu_state)
+    assert torch.equal(torch.rand(3), expected)
+
+
+@CUDA
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_a_cuda_run_returns_cpu_weights_and_checkpoints(algo, tmp_path):
+    from torchrl_bpr import PolicyLibrary, TransitionSignal
+
+    train, cfg, make_env = ALGOS[algo]
+    on_gpu = dataclasses.replace(cfg, device="cuda")
+    half = dataclasses.replace(on_gpu, total_frames=200)
+    train(make_env, half, out_dir=tmp_path / "run", progress=False)
+    # every tensor of its checkpoint is on the CPU: the run resumes on the CPU too
+    resumed_on_cpu = train(make_env, dataclasses.replace(cfg), out_dir=tmp_path / "run",
+                           progress=False)
+    assert resumed_on_cpu.frames == cfg.total_frames
+    result = train(make_env, on_gpu, out_dir=tmp_path / "gpu", progress=False)
+    assert result.frames == cfg.total_frames and len(result.history) == 2
+    assert all(t.device.type == "cpu" for t in result.policy.state_dict().values())
+    assert not result.policy.training
+    pc = result.policy_config
+    signal = TransitionSignal(pc["observation_dim"], pc.get("action_dim", pc.get("num_actions")),
+                              discrete=algo == "dqn")
+    library = PolicyLibrary(signal, likelihood="gp")
+    data = collect_transitions(make_env, result.policy, 30)
+    library.expand("task", {}, result.policy, result.policy_config, data)
+    loaded = PolicyLibrary.load(library.save(tmp_path / "lib"))
+    assert _same_weights(loaded.policies[0], result.policy)
+
+
+def test_an_env_of_no_device_is_put_on_the_cpu_for_a_policy_elsewhere():
+    from torchrl_bpr.trainers.devices import placed_env
+
+    env = PENDULUM()
+    assert env.device is None
+    assert placed_env(env, torch.device("cpu")) is env and env.device is None  # unchanged
+    assert placed_env(env, torch.device("meta")).device == torch.device("cpu")
+
+
+def test_the_devices_module_examples_hold():
+    import doctest
+
+    from torchrl_bpr.trainers import devices
+
+    result = doctest.testmod(devices, optionflags=doctest.ELLIPSIS)
+    assert result.attempted and not result.failed
