@@ -3,7 +3,9 @@ collection of a trained policy's transition samples.
 
 Both trainers return a :class:`TrainResult` whose ``policy`` is
 ``torchrl_bpr.policies.make_policy(result.policy_config)`` with trained weights, so a policy
-library can store it as config + ``state_dict``.
+library can store it as config + ``state_dict``. They train on ``config.device`` (``"cpu"``, or
+``"cuda"`` where a GPU is), the environments staying on the CPU; the policy and the
+checkpoints come back on the CPU (:mod:`torchrl_bpr.trainers.devices`).
 
 Examples:
     >>> from torchrl.envs import GymEnv
