@@ -109,6 +109,18 @@ def own_samples(domain: str, library: PolicyLibrary, j: int, n: int):
 #: Libraries whose sources trained until they solved their task on the held-out episode seeds
 #: too (SourceTraining.confirm_heldout); committed light (no transitions).
 CONFIRMED = [d for d in ("ant", "humanoid") if (ZOO / d / "manifest.json").exists()]
+#: Confirmed libraries committed part-way, with the number of their first sources trained so
+#: far (``train_sources --tasks`` goes on from them); every other one holds all its sources.
+PARTIAL = {"humanoid": 2}
+
+
+def test_the_partly_committed_libraries_are_the_ones_listed():
+    for domain in CONFIRMED:
+        library = PolicyLibrary.load(ZOO / domain)
+        count = len(envs.get_domain(domain).sources)
+        assert len(library) == PARTIAL.get(domain, count), (
+            f"zoo/{domain} holds {len(library)} of {count} sources: "
+            f"python recipes/train_sources.py --domain {domain} --out zoo/{domain}")
 
 
 @pytest.mark.slow
@@ -120,9 +132,8 @@ def test_committed_library_sources_solve_on_their_held_out_seeds(domain):
     library = PolicyLibrary.load(ZOO / domain)
     family = envs.get_domain(domain)
     assert family.training.confirm_heldout and family.solved is not None
-    assert library.names == [f"{domain}-{i}" for i in range(len(family.sources))], (
-        f"zoo/{domain} is incomplete: python recipes/train_sources.py --domain {domain} "
-        f"--out zoo/{domain}")
+    # the first sources, in order (a partly committed library: PARTIAL)
+    assert library.names == [f"{domain}-{i}" for i in range(len(library))], library.names
     assert all(t.transitions is None for t in library.tasks)  # light: policies and models
     recorded = {s["name"]: s for s in json.loads((ZOO / domain / "results.json").read_text())
                 ["sources"]}
