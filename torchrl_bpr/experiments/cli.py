@@ -338,8 +338,9 @@ def non_negative_int(text: str) -> int:
 
 
 def device(text: str) -> str:
-    """A torch device this process can compute on (:func:`~torchrl_bpr.trainers.devices.
-    check_device`): ``cpu``, or ``cuda`` / ``cuda:<index>`` where ``torch.cuda.is_available()``.
+    """A torch device this process can compute on
+    (:func:`~torchrl_bpr.trainers.devices.check_device`): ``cpu``, or ``cuda`` /
+    ``cuda:<index>`` where ``torch.cuda.is_available()``.
 
     Examples:
         >>> device("cpu")
