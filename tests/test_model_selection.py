@@ -143,6 +143,42 @@ def test_a_model_that_identifies_less_is_left_out_however_high_its_density():
     json.dumps(record)  # the record is JSON
 
 
+def test_a_model_that_ranks_another_task_first_is_left_out_however_well_it_identifies():
+    """The capped windows can identify a task whose own held-out data are likelier under
+    another task's model; such a candidate is not chosen, and the record says so."""
+    from torchrl_bpr.likelihoods import selection
+
+    def record(name, rate, score, own_first):
+        return {"name": name, "score": score, "own_task_first": own_first,
+                "identification": {"correct_rate": rate}}
+
+    scores = [record("sharp", 0.95, 5.0, False), record("calibrated", 0.80, 1.0, True),
+              record("broad", 0.70, 0.5, True)]
+    # no candidate near the best identification ranks the tasks: the rule among those that do
+    assert selection._choose(scores, 0.01) == 1
+    assert [s["eligible"] for s in scores] == [False, True, False]
+    # one that does within the tolerance wins over a sharper one that does not
+    scores = [record("sharp", 0.95, 5.0, False), record("ok", 0.945, 1.0, True)]
+    assert selection._choose(scores, 0.01) == 1
+    # none ranks the tasks: the rule as before, among all
+    scores = [record("a", 0.9, 1.0, False), record("b", 0.5, 2.0, False)]
+    assert selection._choose(scores, 0.01) == 0
+    # the per-task check itself: task 1's data likelier under model 0
+    lls = [torch.tensor([[0.0, -5.0]] * 3), torch.tensor([[-1.0, -2.0]] * 3)]
+    assert not selection._own_task_first(lls)
+    assert selection._own_task_first([lls[0], torch.tensor([[-3.0, -2.0]] * 3)])
+    assert not selection._own_task_first([lls[0], torch.tensor([[-3.0, float("nan")]] * 3)])
+
+
+def test_selection_records_whether_each_candidate_ranks_the_tasks():
+    # the paper's eps^2 = 0.1 floors targets that vary by 1e-2: its models tell the tasks apart
+    # no better than chance; the fitted ones do
+    cands = [c for c in default_candidates("gp") if c.name in ("paper", "fitted")]
+    record = select_model(SIG, datasets(), cands, fit_samples=80, heldout_samples=40).to_dict()
+    assert [c["own_task_first"] for c in record["candidates"]] == [False, True]
+    assert "rank each task's own model first" in record["criterion"]
+
+
 @pytest.mark.slow
 def test_selection_is_deterministic_and_reads_no_target():
     a = select_model(SIG, datasets(), default_candidates("gp"), fit_samples=80,

@@ -26,6 +26,14 @@ another task fails here however high its average density); among them the highes
 tasks an overconfident model identifies as well as a calibrated one, which is not so on a
 target near a source but not equal to it.
 
+An eligible candidate must also rank each task's own model first on that task's held-out
+transitions, by their mean log-likelihood without the belief's cap (``own_task_first``):
+identification filters through the evidence cap, so a model that gives a few steps (the ones
+that end an episode, say) a density thousands of nats too low can identify well while its
+own task's data are likelier under another task's model. When no candidate within
+``rate_tolerance`` of the best passes, the rule is applied among those that do (and, when none
+does, among all).
+
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -71,7 +79,8 @@ __all__ = [
 ]
 
 #: The rule of :func:`select_model` (module docstring).
-CRITERION = "heldout_log_likelihood among the candidates that identify held-out windows best"
+CRITERION = ("heldout_log_likelihood among the candidates that identify held-out windows best "
+             "and rank each task's own model first on its held-out transitions")
 
 
 @dataclass(frozen=True)
@@ -143,8 +152,8 @@ def default_candidates(likelihood: str, base: Mapping[str, Any] | None = None
 class ModelSelection:
     """What :func:`select_model` chose and why: the chosen candidate and every candidate's
     scores (``name``, ``likelihood``, ``config``, ``score``, ``heldout_log_likelihood`` per
-    task, ``identification`` on held-out windows, ``fit_seconds``; or ``error`` when it could
-    not be fitted)."""
+    task, ``own_task_first``, ``identification`` on held-out windows, ``fit_seconds``; or
+    ``error`` when it could not be fitted)."""
 
     chosen: ModelCandidate
     scores: list[dict]
@@ -188,10 +197,17 @@ class ModelSelection:
         if others:
             text += f"; next {others[0]['name']} with {others[0]['score']:.3f}"
         out = [s for s in self.scores if s.get("score") is not None and not s["eligible"]]
-        if out:
+        unranked = [s for s in out if not s.get("own_task_first", True)]
+        if unranked:
+            text += ("; left out for ranking another task's model first on a task's held-out "
+                     "transitions: " + ", ".join(
+                         f"{s['name']} ({s['identification']['correct_rate']:.1%}, "
+                         f"{s['score']:.3f})" for s in unranked))
+        less = [s for s in out if s.get("own_task_first", True)]
+        if less:
             text += "; left out for identifying less: " + ", ".join(
                 f"{s['name']} ({s['identification']['correct_rate']:.1%}, "
-                f"{s['score']:.3f})" for s in out)
+                f"{s['score']:.3f})" for s in less)
         return text + ")"
 
 
@@ -296,6 +312,7 @@ def _score_candidate(candidate: ModelCandidate, signal: TransitionSignal, fit, h
     record.update(
         score=score,
         heldout_log_likelihood=per_task,
+        own_task_first=_own_task_first(lls),
         identification=_identification(lls, window, evidence_cap),
         fit_seconds=round(fit_seconds, 2),
     )
@@ -315,12 +332,30 @@ def _choose(scores: list[dict], rate_tolerance: float) -> int:
     if not scored:
         raise ValueError("no candidate observation model could be fitted: "
                          + "; ".join(f"{s['name']}: {s.get('error')}" for s in scores))
-    best_rate = max(scores[i]["identification"]["correct_rate"] for i in scored)
+    ranking = [i for i in scored if scores[i].get("own_task_first", True)]
+    eligible = [i for i in _identify_best(scores, scored, rate_tolerance) if i in ranking]
+    if not eligible:  # the rule among the candidates that rank the tasks (or, none: all)
+        eligible = _identify_best(scores, ranking or scored, rate_tolerance)
     for i, s in enumerate(scores):
-        s["eligible"] = i in scored and (
-            s["identification"]["correct_rate"] >= best_rate - rate_tolerance)
-    eligible = [i for i in scored if scores[i]["eligible"]]
+        s["eligible"] = i in eligible
     return max(eligible, key=lambda i: (scores[i]["score"], -i))
+
+
+def _identify_best(scores: list[dict], pool: list[int], rate_tolerance: float) -> list[int]:
+    """The candidates of ``pool`` within ``rate_tolerance`` of its best ``correct_rate``."""
+    best_rate = max(scores[i]["identification"]["correct_rate"] for i in pool)
+    return [i for i in pool
+            if scores[i]["identification"]["correct_rate"] >= best_rate - rate_tolerance]
+
+
+def _own_task_first(lls: Sequence[torch.Tensor]) -> bool:
+    """Whether every task's held-out transitions (``lls[j]``: ``[m_j, n]``) have their highest
+    mean log-likelihood under the task's own model (non-finite means count as lowest)."""
+    for j, ll in enumerate(lls):
+        means = torch.nan_to_num(ll.mean(0), nan=-math.inf)
+        if int(means.argmax()) != j or not math.isfinite(float(means[j])):
+            return False
+    return True
 
 
 def candidate_summaries(record: dict) -> list[dict]:
