@@ -204,8 +204,48 @@ def source_records() -> list[dict]:
              if p.parent.name not in UNCOMMITTED_LIBRARIES]
     paths += sorted(RESULTS.glob("sources-*/results.json"))
     return [{**json.loads(p.read_text()), "_files": [
-        q.relative_to(DOCS.parent).as_posix() for q in (p, p.parent / "model_check.json")
-        if q.exists()]} for p in paths]
+        q.relative_to(DOCS.parent).as_posix() for q in (p, _model_check_path(p)) if q.exists()]}
+        for p in paths]
+
+
+def _model_check_path(sources: Path) -> Path:
+    """The held-out model check of the library whose train_sources results are ``sources``:
+    ``docs/results/model-check-<domain>/results.json`` for a committed library (a library's
+    folder is replaced whole when it is saved again), else ``model_check.json`` beside it."""
+    if sources.parent.parent == ZOO:
+        return RESULTS / f"model-check-{sources.parent.name}" / "results.json"
+    return sources.parent / "model_check.json"
+
+
+def _span(values) -> str:
+    low, high = f"{min(values):.0f}", f"{max(values):.0f}"
+    return low if low == high else f"{low}-{high}"
+
+
+def model_check_lines(path: Path) -> list[str]:
+    """The held-out check of a library's models (``recipes/model_check.py``), in brief."""
+    check = json.loads(path.read_text())
+    tasks = check["tasks"]
+    own_first = sum(max(range(len(t["mean_log_likelihood"])),
+                        key=lambda j: t["mean_log_likelihood"][j]) == i
+                    for i, t in enumerate(tasks))
+    shares = [100 * t["own_model_most_likely"] for t in tasks]
+    lines = [f"Held-out model check, `{check['command']}` (stored transitions from "
+             f"{check['start']} on, which no model was fitted on): the own task's model has the "
+             f"highest mean log-likelihood on {own_first} of {len(tasks)} tasks and is the most "
+             f"likely model for {_span(shares)}% of single transitions "
+             f"(chance: 1 in {len(tasks)})"]
+    found = [t["identification"] for t in tasks if "identification" in t]
+    if found:
+        steps = sorted(s for f in found for s in f["identification_steps"] if s is not None)
+        runs = sum(len(f["identification_steps"]) for f in found)
+        settled = sum(f["correct_source_rate"] * len(f["identification_steps"]) for f in found)
+        median = steps[len(steps) // 2] if steps else None
+        lines[0] += (f"; each source played as a target settles on itself in {settled:.0f} of "
+                     f"{runs} runs, median {median:g} steps" if median is not None else
+                     f"; each source played as a target settles on itself in {settled:.0f} of "
+                     f"{runs} runs")
+    return [lines[0] + ".", ""]
 
 
 def _ci(run: dict, stats: dict) -> str:
@@ -777,6 +817,9 @@ def sources_section() -> list[str]:
                     cells.append(f"**{cell}**" if i == j else cell)
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
             lines.append("")
+        check = next((f for f in files if f.startswith("docs/results/model-check-")), None)
+        if check is not None:
+            lines += model_check_lines(DOCS.parent / check)
         if r["domain"] == "lunarlander":
             lines += heuristic_lines()
     return lines
