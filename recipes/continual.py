@@ -129,6 +129,9 @@ class Args:
         None, "episodes per source policy on its own task, for U_min", type=cli.positive_int,
         default_text="5; 1 with --smoke")
     max_learning_phases: int = arg(1, "learning phases per target", type=cli.non_negative_int)
+    warm_start: bool = arg(False, "start each new policy from the library policy that does best "
+                           "on the target (its weights; DQN: the whole Q-network, TD3: the "
+                           "actor) instead of from scratch")
     admit_worse: bool = arg(False, "expand the library with every new policy, as Algorithm 1, "
                             "even one that evaluates below the reuse episodes that started its "
                             "learning phase")
@@ -232,7 +235,8 @@ def main(argv=None) -> dict:
                                            **{k: getattr(args, k) for k in Args.TRAINING})
     learner = dataclasses.replace(source_learner(args.domain, training, args.threads,
                                                  device=args.device),
-                                  logger=cli.logger_type(args.logger))
+                                  logger=cli.logger_type(args.logger),
+                                  warm_start=args.warm_start)
     say(f"library {args.library}: {library.names}; {len(targets)} targets; new policies: "
         f"{training.algo} {learner.config.total_frames}-{learner.max_frames} frames")
     cli.warn_frame_extension(learner.config.total_frames, learner.max_frames,

@@ -16,7 +16,7 @@ from torchrl_bpr.experiments.results import load_targets
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ("train_sources", "reuse", "sample_size", "continual", "model_check",
-           "lunarlander_heuristic")
+           "lunarlander_heuristic", "warm_start")
 #: The functions each recipe does its work with: none may be reached with a bad flag.
 WORK = {
     "train_sources": ("sources",),
@@ -25,6 +25,7 @@ WORK = {
     "continual": ("load_library", "continual_trials", "reuse_experiment"),
     "model_check": ("PolicyLibrary",),
     "lunarlander_heuristic": ("controller_returns",),
+    "warm_start": ("load_library", "warm_start_trial"),
 }
 
 
@@ -65,6 +66,7 @@ def base_argv(name: str, root: Path) -> list[str]:
         "continual": ["--domain", "nav2d", "--library", lib, "--out", out, "--smoke"],
         "model_check": ["--library", lib, "--start", "0", "--count", "10"],
         "lunarlander_heuristic": [],
+        "warm_start": ["--domain", "nav2d", "--library", lib, "--out", out, "--smoke"],
     }[name]
 
 
@@ -153,6 +155,14 @@ CASES = [
     ("model_check", ["--out", "{root}"], "--out"),
     ("model_check", ["--out", "{root}/file.txt/x.json"], "--out"),
     ("model_check", ["--library", "{root}/missing"], "--library"),
+    ("warm_start", ["--trials", "0"], "--trials"),
+    ("warm_start", ["--beat-episodes", "0"], "--beat-episodes"),
+    ("warm_start", ["--gamma", "5"], "--gamma"),
+    ("warm_start", ["--seed", "-1"], "--seed"),
+    ("warm_start", ["--threads", "0"], "--threads"),
+    ("warm_start", ["--out", "{root}/file.txt"], "--out"),
+    ("warm_start", ["--library", "{root}/missing"], "--library"),
+    ("warm_start", ["--domain", "walker"], "--domain"),
     ("lunarlander_heuristic", ["--episodes", "0"], "--episodes"),
     ("lunarlander_heuristic", ["--episodes", "-2"], "--episodes"),
     ("lunarlander_heuristic", ["--out", "{root}"], "--out"),

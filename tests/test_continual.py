@@ -884,3 +884,74 @@ def test_recipe_logs_the_agent_and_its_learner_to_the_logger_flag(library_dir, t
     # the finished trial is the same with another logger: a rerun loads it
     again = load_recipe("continual").main(argv)
     assert again["runs"][0]["returns"] == first["runs"][0]["returns"]
+
+
+def test_a_learner_that_takes_init_policy_gets_the_library_best_policy(library_dir):
+    """The warm start's weights are those of the library policy that measured best on the
+    target (``library_best_policy``); the record says whether the learner started from it."""
+    class WarmLearner(ScriptedLearner):
+        def __call__(self, make_env, *, seed, out_dir=None, beat=None, init_policy=None):
+            self.init_policy = init_policy
+            learned = super().__call__(make_env, seed=seed, out_dir=out_dir)
+            learned.warm_started = init_policy is not None
+            return learned
+
+    library = PolicyLibrary.load(library_dir)
+    learner = WarmLearner(eval_return=-1.0)
+    agent = ContinualAgent("nav2d", library, learner, threshold=-316.0, samples=60,
+                           exploration_sigma=0.3, beat_episodes=2)
+    record = agent.learn(FAR, target_index=0)
+    assert learner.init_policy is library.policies[record["library_best_policy"]]
+    assert record["warm_started"] is True
+    # with no measured bar there is no best policy to start from
+    blind = ContinualAgent("nav2d", PolicyLibrary.load(library_dir), WarmLearner(eval_return=-1.0),
+                           threshold=-316.0, samples=60, exploration_sigma=0.3, beat_episodes=0)
+    assert blind.learn(FAR, target_index=0)["warm_started"] is False
+    assert blind.learner.init_policy is None
+
+
+def test_trainer_learner_warm_starts_only_when_asked(monkeypatch):
+    from torchrl_bpr.continual import learner as learner_module
+    from torchrl_bpr.trainers import DQNConfig
+    seen = []
+
+    def fake_train_until_solved(make_env, config, **kwargs):
+        seen.append(kwargs["init_policy"])
+        result = type("R", (), {"policy": None, "policy_config": {}, "frames": 0,
+                                "wall_seconds": 0.0})()
+        return result, {"mean_return": 1.0, "solved": None}
+
+    monkeypatch.setattr(learner_module, "train_until_solved", fake_train_until_solved)
+    policy = object()
+    cold = learner_module.TrainerLearner(DQNConfig())(None, seed=0, init_policy=policy)
+    warm = learner_module.TrainerLearner(DQNConfig(), warm_start=True)(
+        None, seed=0, init_policy=policy)
+    assert seen == [None, policy]
+    assert (cold.warm_started, warm.warm_started) == (False, True)
+
+
+def test_warm_start_recipe_smoke(tmp_path, monkeypatch):
+    """Leave-one-out on the committed CartPole library: each source is learned cold and warm
+    with the same seed; a rerun goes on from the stored trial, other settings are refused."""
+    recipe = load_recipe("warm_start")
+    out = tmp_path / "warm"
+    argv = ["--domain", "cartpole", "--library", str(ROOT / "zoo" / "cartpole"),
+            "--out", str(out), "--smoke", "--trials", "1", "--beat-episodes", "2"]
+    result = recipe.main(argv)
+    runs = result["runs"]
+    assert [(r["task"], r["start"]) for r in runs] == [
+        ("cartpole-0", "cold"), ("cartpole-0", "warm"), ("cartpole-1", "cold"),
+        ("cartpole-1", "warm")]
+    assert [r["warm_started"] for r in runs] == [False, True, False, True]
+    assert runs[0]["seed"] == runs[1]["seed"] != runs[2]["seed"]
+    assert [b["policy"] for b in result["bars"]] == [1, 0]  # the other source, never its own
+    assert result["summary"]["pairs"] == 2
+    assert json.loads((out / "results.json").read_text())["runs"] == runs
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a stored trial was trained again")
+
+    monkeypatch.setattr(recipe, "warm_start_trial", no_training)
+    assert recipe.main(argv)["runs"] == runs
+    with pytest.raises(ValueError, match="other settings"):
+        recipe.main([*argv[:-1], "3"])

@@ -804,3 +804,57 @@ def test_the_devices_module_examples_hold():
 
     result = doctest.testmod(devices, optionflags=doctest.ELLIPSIS)
     assert result.attempted and not result.failed
+
+
+def _warm_start_source(config: dict) -> torch.nn.Module:
+    torch.manual_seed(123)
+    return make_policy(config)
+
+
+def test_a_warm_started_dqn_begins_from_the_given_q_network(tmp_path):
+    from torchrl_bpr.trainers.dqn import dqn_policy_config, make_dqn_agent
+    probe = CARTPOLE()
+    source = _warm_start_source(dqn_policy_config(probe, TINY_DQN))
+    probe.close()
+    before = [p.detach().clone() for p in source.parameters()]
+    agent = make_dqn_agent(CARTPOLE, TINY_DQN, init_policy=source)
+    assert _same_weights(agent.policy, source)
+    # the loss's target network is a copy of the same weights, not of the fresh init
+    loss = agent.components["loss_module"]
+    targets = list(loss.target_value_network_params.flatten_keys().values())
+    assert all(torch.equal(t, s) for t, s in zip(targets, before))
+    # training changes the trained copy, never the library's policy
+    warm = train_dqn(CARTPOLE, TINY_DQN, out_dir=tmp_path / "warm", progress=False,
+                     init_policy=source)
+    cold = train_dqn(CARTPOLE, TINY_DQN, out_dir=tmp_path / "cold", progress=False)
+    assert all(torch.equal(p, b) for p, b in zip(source.parameters(), before))
+    assert not _same_weights(warm.policy, cold.policy)
+
+
+def test_a_warm_started_td3_actor_begins_from_the_given_policy_and_its_critics_fresh():
+    from torchrl_bpr.trainers.td3 import td3_policy_config
+    probe = PENDULUM()
+    source = _warm_start_source(td3_policy_config(probe, TINY_TD3))
+    probe.close()
+    torch.manual_seed(TINY_TD3.seed)
+    warm = make_td3_agent(PENDULUM, TINY_TD3, init_policy=source)
+    torch.manual_seed(TINY_TD3.seed)
+    cold = make_td3_agent(PENDULUM, TINY_TD3)
+    assert _same_weights(warm.policy, source) and not _same_weights(cold.policy, source)
+    critic = [c.components["loss_module"].qvalue_network_params.flatten_keys().values()
+              for c in (warm, cold)]
+    assert all(torch.equal(a, b) for a, b in zip(*critic))  # the seeded draws are kept
+
+
+def test_a_warm_start_from_another_architecture_is_refused():
+    from torchrl_bpr.trainers.dqn import make_dqn_agent
+    other = make_policy({"kind": "qvalue", "observation_dim": 4, "num_actions": 2,
+                         "num_cells": [8], "activation": "relu"})
+    with pytest.raises(ValueError, match="architecture.*shape"):
+        make_dqn_agent(CARTPOLE, TINY_DQN, init_policy=other)
+    broken = _warm_start_source({"kind": "qvalue", "observation_dim": 4, "num_actions": 2,
+                                 "num_cells": [16], "activation": "relu"})
+    with torch.no_grad():
+        next(broken.parameters()).fill_(float("nan"))
+    with pytest.raises(ValueError, match="non-finite"):
+        make_dqn_agent(CARTPOLE, TINY_DQN, init_policy=broken)

@@ -23,7 +23,7 @@ from ..rollout import evaluate_policies, identification_steps, make_batched_env,
 from ..trainers import collect_mixed_transitions
 from ..trainers._common import derive_seed
 from .config import ContinualConfig
-from .learner import Learner, _takes_beat
+from .learner import Learner, _takes
 from .likelihood import LikelihoodNoveltyDetector, episode_log_likelihood, own_task_log_likelihoods
 from .novelty import CombinedNoveltyDetector, Detector, settled_source, source_detector
 from .performance import PerformanceNoveltyDetector
@@ -46,7 +46,9 @@ class ContinualAgent:
         domain: the task family (:mod:`torchrl_bpr.envs`).
         library: the :class:`~torchrl_bpr.PolicyLibrary` to reuse and grow.
         learner: ``learner(make_env, *, seed, out_dir) -> LearnedPolicy`` (a
-            :class:`~torchrl_bpr.continual.TrainerLearner`, or any callable with that signature).
+            :class:`~torchrl_bpr.continual.TrainerLearner`, or any callable with that signature;
+            one that also takes ``beat`` and ``init_policy`` gets the library's bar and best
+            policy on the target).
 
     Keyword Args:
         config: the settings (:class:`ContinualConfig`). Its fields are also accepted as
@@ -246,6 +248,14 @@ class ContinualAgent:
         best = int(returns.argmax())
         return float(returns[best]), best
 
+    def _learner_options(self, bar: float | None, best: tuple[float, int] | None) -> dict:
+        """The bar and the library's best policy (a warm start's weights), for a learner that
+        takes them."""
+        options = {} if bar is None or not _takes(self.learner, "beat") else {"beat": bar}
+        if best is not None and _takes(self.learner, "init_policy"):
+            options["init_policy"] = self.library.policies[best[1]]
+        return options
+
     def learn(self, task: dict, *, target_index: int, window_mean: float | None = None,
               detected_after: int | None = None) -> dict:
         """The learning phase on ``task``: measure the bar, train, collect, fit, expand, save.
@@ -253,7 +263,9 @@ class ContinualAgent:
 
         The bar is the higher of ``window_mean`` and :meth:`library_best`. The learner trains
         until its policy beats it (when the learner takes ``beat``, as
-        :class:`~torchrl_bpr.continual.TrainerLearner` does); a policy that does not is discarded
+        :class:`~torchrl_bpr.continual.TrainerLearner` does), from the library's best policy's
+        weights when the learner takes ``init_policy`` and warm-starts (``TrainerLearner``'s
+        ``warm_start``); a policy that does not beat it is discarded
         unless ``admit_worse`` (the record then has ``"learned": False, "rejected": True`` and no
         ``index``).
         """
@@ -265,9 +277,8 @@ class ContinualAgent:
         best = self.library_best(task, target_index=target_index, phase=m)
         candidates = [v for v in (window_mean, None if best is None else best[0]) if v is not None]
         bar = max(candidates) if candidates else None
-        kwargs = {} if bar is None or not _takes_beat(self.learner) else {"beat": bar}
         learned = self.learner(make_env, seed=derive_seed(self.seed, "learn", target_index, m),
-                               out_dir=out_dir, **kwargs)
+                               out_dir=out_dir, **self._learner_options(bar, best))
         t_train = time.perf_counter() - t0
         info = {
             "learned": True, "target_index": target_index, "detected_after": detected_after,
@@ -279,6 +290,7 @@ class ContinualAgent:
             "trained_frames": learned.evaluation.get("trained_frames", learned.frames),
             "eval_return": learned.eval_return,
             "solved": learned.solved, "train_wall_seconds": round(learned.wall_seconds, 2),
+            "warm_started": learned.warm_started,
         }
         if (not self.admit_worse and bar is not None
                 and learned.eval_return <= bar):  # False for a NaN eval_return

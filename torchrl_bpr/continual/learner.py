@@ -22,6 +22,8 @@ from ..trainers._common import derive_seed
 class LearnedPolicy:
     """What a learner returns: the new policy and how it was obtained.
 
+    ``history`` is the trainer's in-run evaluations (``TrainResult.history``: frame, return,
+    wall), ``warm_started`` whether training began from a given policy's weights.
     ``wall_seconds`` is the training wall time, summed over the runs that a resumed learning
     phase was split into (:attr:`torchrl_bpr.trainers.TrainResult.wall_seconds`), so that a
     continual run restarted from its checkpoints reports what its learning phases cost.
@@ -34,6 +36,8 @@ class LearnedPolicy:
     evaluation: dict = field(default_factory=dict)
     solved: bool | None = None
     wall_seconds: float = 0.0
+    warm_started: bool = False
+    history: list = field(default_factory=list)
 
 
 @dataclass
@@ -60,6 +64,9 @@ class TrainerLearner:
             not its last (:func:`~torchrl_bpr.trainers.train_until_solved`).
         logger: the trainer's logger, a torchrl ``get_logger`` type (``"tensorboard"``,
             ``"wandb"``); ``None``: its CSV logger beside the checkpoints. It changes no result.
+        warm_start: start from the ``init_policy`` a call is given (the continual agent gives
+            the library's best policy on the target) instead of a fresh initialisation
+            (:mod:`torchrl_bpr.trainers.warm_start`).
     """
 
     config: OffPolicyConfig
@@ -70,6 +77,7 @@ class TrainerLearner:
     progress: bool = False
     keep_best: bool = False
     logger: str | None = None
+    warm_start: bool = False
 
     @property
     def algo(self) -> str:
@@ -82,6 +90,7 @@ class TrainerLearner:
         seed: int,
         out_dir: str | Path | None = None,
         beat: float | None = None,
+        init_policy: Any = None,
     ) -> LearnedPolicy:
         """Train on ``make_env()``'s task with seed ``seed``; checkpoints go to ``out_dir``.
 
@@ -89,7 +98,11 @@ class TrainerLearner:
         is above it as well as satisfying ``solved``, and a policy that never gets there is
         its best-evaluated checkpoint: a new entry must do better on its task than the
         library it joins (:meth:`~torchrl_bpr.continual.ContinualAgent.learn` measures that
-        return)."""
+        return).
+
+        ``init_policy``: with ``warm_start``, the policy whose weights training starts from;
+        ignored otherwise."""
+        init_policy = init_policy if self.warm_start else None
         config = dataclasses.replace(self.config, seed=int(seed))
         solved = self.solved if beat is None else functools.partial(
             _solves_and_beats, self.solved, float(beat))
@@ -101,23 +114,26 @@ class TrainerLearner:
                 extend_frames=self.extend_frames, eval_episodes=self.eval_episodes,
                 eval_seed=derive_seed(seed, "evaluate"), out_dir=out_dir, progress=self.progress,
                 keep_best=self.keep_best or beat is not None, logger=self.logger,
+                init_policy=init_policy,
             )
         solved = evaluation["solved"]
         return LearnedPolicy(
             policy=result.policy, policy_config=result.policy_config, frames=result.frames,
             eval_return=float(evaluation["mean_return"]), evaluation=evaluation, solved=solved,
-            wall_seconds=result.wall_seconds,
+            wall_seconds=result.wall_seconds, warm_started=init_policy is not None,
+            history=[dict(h) for h in getattr(result, "history", [])],
         )
 
 
-def _takes_beat(learner: Callable) -> bool:
-    """Whether ``learner`` accepts ``beat=`` (a plain ``(make_env, *, seed, out_dir)`` learner
-    does not: it trains as it will, and the bar only decides whether its policy is kept)."""
+def _takes(learner: Callable, keyword: str) -> bool:
+    """Whether ``learner`` accepts the keyword argument ``keyword`` (a plain
+    ``(make_env, *, seed, out_dir)`` learner takes neither ``beat`` nor ``init_policy``: it
+    trains as it will, and the bar only decides whether its policy is kept)."""
     try:
         parameters = inspect.signature(learner).parameters
     except (TypeError, ValueError):
         return False
-    return "beat" in parameters or any(p.kind is p.VAR_KEYWORD for p in parameters.values())
+    return keyword in parameters or any(p.kind is p.VAR_KEYWORD for p in parameters.values())
 
 
 def _solves_and_beats(solved: Callable[[dict], bool] | None, bar: float,

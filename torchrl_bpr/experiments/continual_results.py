@@ -303,6 +303,7 @@ def continual_results(domain: str, targets: Sequence[dict], trials: ContinualTri
             "training": {**training.to_dict(), "likelihood": library.likelihood_kind,
                          "likelihood_config": library.likelihood_config.to_dict()},
             "trainer": learner.config.to_dict(), "max_frames": learner.max_frames,
+            "warm_start": learner.warm_start,
             "smoke": smoke, "library": str(library_path), "library_tasks": library.names,
             "threads": threads, "scratch": scratch, "command": command,
         },

@@ -37,6 +37,7 @@ from torchrl_bpr.policies import make_policy
 from torchrl_bpr.trainers.config import OffPolicyAgent, OffPolicyConfig, TrainResult
 from torchrl_bpr.trainers.devices import check_device, is_cpu, to_device
 from torchrl_bpr.trainers.loop import run_off_policy
+from torchrl_bpr.trainers.warm_start import load_initial_policy
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,7 @@ def train_dqn(
     logger: Logger | str | None = None,
     progress: bool = True,
     resume: bool = True,
+    init_policy: torch.nn.Module | None = None,
 ) -> TrainResult:
     """Train a greedy Q-value source policy with DQN.
 
@@ -121,6 +123,8 @@ def train_dqn(
         logger: torchrl logger, ``get_logger`` type name, or ``None`` (CSV in ``out_dir``).
         progress: show a tqdm progress bar.
         resume: continue from the checkpoint in ``out_dir`` if there is one.
+        init_policy: a Q-value actor of the same architecture whose weights the Q-network (and
+            so its target copy) starts from (:mod:`torchrl_bpr.trainers.warm_start`).
 
     Returns:
         :class:`TrainResult`; ``result.policy`` is ``make_policy(result.policy_config)`` (a greedy
@@ -138,16 +142,18 @@ def train_dqn(
     if config.num_threads is not None:
         torch.set_num_threads(config.num_threads)
     torch.manual_seed(config.seed)
-    agent = make_dqn_agent(make_env, config)
+    agent = make_dqn_agent(make_env, config, init_policy=init_policy)
     return run_off_policy(
         make_env, config, agent, out_dir=out_dir, logger=logger, progress=progress, resume=resume
     )
 
 
-def make_dqn_agent(make_env: Callable[[], EnvBase], config: DQNConfig) -> OffPolicyAgent:
+def make_dqn_agent(make_env: Callable[[], EnvBase], config: DQNConfig,
+                   *, init_policy: torch.nn.Module | None = None) -> OffPolicyAgent:
     """The Q-network, DQN loss, optimiser, epsilon-greedy exploration and one-gradient-step
     ``update`` that :func:`train_dqn` drives; seed torch before calling it for reproducible
-    weights."""
+    weights. ``init_policy``: the Q-network's starting weights (:func:`train_dqn`'s warm
+    start)."""
     device = check_device(config.device)  # before any work: a clear error for a missing GPU
     probe = make_env()
     try:
@@ -157,6 +163,7 @@ def make_dqn_agent(make_env: Callable[[], EnvBase], config: DQNConfig) -> OffPol
         probe.close()
 
     actor = make_policy(policy_config)
+    load_initial_policy(actor, init_policy)  # after the seeded init: the other draws are kept
     # Moved before the loss is made from it: the loss shares its parameters.
     to_device(device, actor)
     if not is_cpu(device):

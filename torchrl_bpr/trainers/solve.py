@@ -85,6 +85,7 @@ def train_until_solved(
     keep_best: bool = False,
     confirm_seed: int | None = None,
     logger: Logger | str | None = None,
+    init_policy: torch.nn.Module | None = None,
 ) -> tuple[TrainResult, dict]:
     """Train (TD3, or DQN for a :class:`DQNConfig`) for ``config.total_frames``; while the
     deterministic evaluation does not satisfy ``solved``, train on from the checkpoint in
@@ -111,6 +112,9 @@ def train_until_solved(
     ``logger``: the trainer's (``make_logger``: ``None``, its CSV logger in ``out_dir``; a
     torchrl ``get_logger`` type name such as ``"tensorboard"``, made once here, so that the
     first run and its extensions log to one experiment; or a torchrl ``Logger``).
+
+    ``init_policy``: the policy whose weights the run starts from (``train_td3``'s and
+    ``train_dqn``'s warm start); the extensions go on from the run's own checkpoint.
     """
     train = train_dqn if isinstance(config, DQNConfig) else train_td3
     max_frames = max(max_frames or config.total_frames, config.total_frames)
@@ -125,7 +129,8 @@ def train_until_solved(
     if isinstance(logger, str):
         logger = make_logger(logger, out_dir, "dqn" if isinstance(config, DQNConfig) else "td3")
     while True:
-        result = train(make_env, config, out_dir=out_dir, progress=progress, logger=logger)
+        result = train(make_env, config, out_dir=out_dir, progress=progress, logger=logger,
+                       **({} if init_policy is None else {"init_policy": init_policy}))
         evaluation = evaluate_policy(
             make_env, result.policy, eval_episodes, seed=eval_seed, success_key=success_key
         )

@@ -42,6 +42,7 @@ from torchrl_bpr.trainers.config import OffPolicyAgent, OffPolicyConfig, TrainRe
 from torchrl_bpr.trainers.devices import check_device, is_cpu, to_device
 from torchrl_bpr.trainers.exploration import action_half_range, gaussian_exploration
 from torchrl_bpr.trainers.loop import run_off_policy
+from torchrl_bpr.trainers.warm_start import load_initial_policy
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,7 @@ def train_td3(
     logger: Logger | str | None = None,
     progress: bool = True,
     resume: bool = True,
+    init_policy: torch.nn.Module | None = None,
 ) -> TrainResult:
     """Train a deterministic source policy with TD3.
 
@@ -133,6 +135,9 @@ def train_td3(
         progress: show a tqdm progress bar.
         resume: continue from the checkpoint in ``out_dir`` if there is one; ``False`` deletes
             it and starts over.
+        init_policy: a policy of the same architecture whose weights the actor starts from (a
+            warm start, :mod:`torchrl_bpr.trainers.warm_start`); the critics start fresh. A
+            resumed run takes its checkpoint's weights instead.
 
     Returns:
         :class:`TrainResult`; ``result.policy`` is ``make_policy(result.policy_config)`` with
@@ -150,15 +155,17 @@ def train_td3(
     if config.num_threads is not None:
         torch.set_num_threads(config.num_threads)
     torch.manual_seed(config.seed)
-    agent = make_td3_agent(make_env, config)
+    agent = make_td3_agent(make_env, config, init_policy=init_policy)
     return run_off_policy(
         make_env, config, agent, out_dir=out_dir, logger=logger, progress=progress, resume=resume
     )
 
 
-def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPolicyAgent:
+def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config,
+                   *, init_policy: torch.nn.Module | None = None) -> OffPolicyAgent:
     """The networks, TD3 loss, optimisers and one-gradient-step ``update`` that
     :func:`train_td3` drives; seed torch before calling it for reproducible weights.
+    ``init_policy``: the actor's starting weights (:func:`train_td3`'s warm start).
 
     Examples:
         >>> from torchrl.envs import GymEnv
@@ -175,17 +182,8 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
         probe.close()
 
     actor = make_policy(policy_config)
-    obs_dim, act_dim = policy_config["observation_dim"], policy_config["action_dim"]
-    qvalue = ValueOperator(
-        MLP(
-            in_features=obs_dim + act_dim,
-            out_features=1,
-            num_cells=list(config.num_cells),
-            # the critic uses the actor's activation, from the same table make_policy reads
-            activation_class=_ACTIVATIONS[config.activation],
-        ),
-        in_keys=["observation", "action"],
-    )
+    load_initial_policy(actor, init_policy)  # after the seeded init: the other draws are kept
+    qvalue = _critic(policy_config, config)
     # Built on the CPU, then moved before the loss is made from them: the loss shares the
     # actor's parameters, and moving the loss itself would give it new ones instead.
     to_device(device, actor, qvalue)
@@ -234,6 +232,17 @@ def make_td3_agent(make_env: Callable[[], EnvBase], config: TD3Config) -> OffPol
             "target_updater": target_updater,
             "exploration": noise,
         },
+    )
+
+
+def _critic(policy_config: dict, config: TD3Config) -> ValueOperator:
+    """A Q(s, a) network of the actor's sizes and activation (from the table make_policy
+    reads)."""
+    obs_dim, act_dim = policy_config["observation_dim"], policy_config["action_dim"]
+    return ValueOperator(
+        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(config.num_cells),
+            activation_class=_ACTIVATIONS[config.activation]),
+        in_keys=["observation", "action"],
     )
 
 
