@@ -42,6 +42,7 @@ DOCTEST_MODULES = [
     "torchrl_bpr.likelihoods.signal",
     "torchrl_bpr.trainers.config",
     "torchrl_bpr.trainers.td3",
+    "torchrl_bpr.trainers.warm_start",
     "torchrl_bpr.envs._checks",
     "torchrl_bpr.envs._extras",
     "torchrl_bpr.envs._factory",
