@@ -230,8 +230,10 @@ def model_check_lines(path: Path) -> list[str]:
                         key=lambda j: t["mean_log_likelihood"][j]) == i
                     for i, t in enumerate(tasks))
     shares = [100 * t["own_model_most_likely"] for t in tasks]
-    lines = [f"Held-out model check, `{check['command']}` (stored transitions from "
-             f"{check['start']} on, which no model was fitted on): the own task's model has the "
+    scored = (f"{check['fresh']} transitions per task sampled afresh, from env seeds no "
+              f"training or sampling used" if check.get("fresh") else
+              f"stored transitions from {check['start']} on, which no model was fitted on")
+    lines = [f"Held-out model check, `{check['command']}` ({scored}): the own task's model has the "
              f"highest mean log-likelihood on {own_first} of {len(tasks)} tasks and is the most "
              f"likely model for {_span(shares)}% of single transitions "
              f"(chance: 1 in {len(tasks)})"]

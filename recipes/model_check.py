@@ -13,6 +13,11 @@ plays the part of a target (``--identification-trials`` runs of ``--identificati
 episodes of the method, on episode seeds no training or evaluation used): the steps until the
 belief settles on the source itself (:func:`~torchrl_bpr.experiments.source_identification`).
 
+``--fresh N`` scores N transitions per task sampled afresh instead, as the source recipe
+samples a task (under every library policy with the family's exploration noise) but from env
+seeds ``40_000 + i``, which no training, evaluation or sampling used: the check of a library
+committed without its transitions.
+
 Writes ``--out`` (JSON) when given.
 """
 
@@ -28,6 +33,11 @@ from torchrl_bpr._io import atomic_write_text
 from torchrl_bpr.experiments import cli, source_identification
 from torchrl_bpr.experiments.cli import arg
 from torchrl_bpr.presets import domain_help
+from torchrl_bpr.sources import sample_task, training_settings
+
+#: The first env seed of ``--fresh``'s samples (task i: FRESH_SEED + i); the source recipe
+#: samples from 0 + i, evaluates from 10_000 + i and 20_000 + i, the identification from 30_000.
+FRESH_SEED = 40_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +54,9 @@ class Args:
     count: int | None = arg(None, "held-out transitions scored per task",
                             type=cli.positive_int,
                             default_text="every stored transition past --start")
+    fresh: int | None = arg(None, "score this many freshly sampled transitions per task instead "
+                            "of stored ones (a library without transitions)",
+                            type=cli.positive_int, default_text="the stored ones")
     identification_trials: int = arg(
         2, "runs per source task of the method on the task itself (0: none)",
         type=cli.non_negative_int)
@@ -54,6 +67,11 @@ class Args:
 
     def validate(self, parser) -> "Args":
         domain, manifest = cli.check_library_domain(parser, self.domain, self.library)
+        if self.fresh is not None:
+            if self.start is not None or self.count is not None:
+                parser.error("--fresh samples its own transitions: --start and --count are "
+                             "settings of the stored ones")
+            return dataclasses.replace(self, domain=domain)
         start = self.start
         if start is None:  # the first transition no model was fitted on
             config = (manifest.get("metadata") or {}).get("config", {})
@@ -83,8 +101,7 @@ def main(argv=None) -> dict:
     # 2. each task's held-out transitions under every task's model
     start, rows = args.start, []
     for i, task in enumerate(library.tasks):
-        held_out = task.transitions[start:] if args.count is None else (
-            task.transitions[start:start + args.count])
+        held_out = held_out_transitions(args, library, i)
         with torch.no_grad():
             ll = likelihood.log_likelihood(held_out)  # [M, n]
         rows.append({
@@ -112,12 +129,24 @@ def main(argv=None) -> dict:
     counts = {row["count"] for row in rows}
     result = {
         "library": str(args.library), "models": library.names, "start": start,
+        **({"fresh": args.fresh, "fresh_seed": FRESH_SEED} if args.fresh else {}),
         "count": counts.pop() if len(counts) == 1 else None, "tasks": rows,
         "command": "python recipes/model_check.py " + " ".join(sys.argv[1:] if argv is None else argv),
     }
     if args.out:
         atomic_write_text(args.out, json.dumps(result, indent=1))
     return result
+
+
+def held_out_transitions(args: Args, library: PolicyLibrary, i: int):
+    """Task ``i``'s transitions to score: stored ones from ``--start``, or ``--fresh`` new ones."""
+    task = library.tasks[i]
+    if args.fresh is None:
+        end = None if args.count is None else args.start + args.count
+        return task.transitions[args.start:end]
+    training = training_settings(args.domain, samples=args.fresh)
+    return sample_task(args.domain, dict(task.params), library.policies, training,
+                       seed=FRESH_SEED + i)
 
 
 if __name__ == "__main__":

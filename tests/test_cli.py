@@ -151,6 +151,8 @@ CASES = [
     ("reuse", ["--targets", "[[1, 2, 3]]"], "--targets"),  # inline: 3 numbers for a goal
     ("reuse", ["--methods", "ours", "bpx"], "--methods"),
     ("train_sources", ["--likelihood", "gpx"], "--likelihood"),
+    ("model_check", ["--fresh", "0"], "--fresh"),
+    ("model_check", ["--fresh", "5"], "--fresh"),  # with the base command's --start/--count
     ("model_check", ["--threads", "0"], "--threads"),
     ("model_check", ["--out", "{root}"], "--out"),
     ("model_check", ["--out", "{root}/file.txt/x.json"], "--out"),
@@ -278,6 +280,20 @@ def test_model_check_default_count_needs_a_transition_past_start(recipes, files,
     with pytest.raises(SystemExit) as exit_info:
         recipes["model_check"].parse_args(["--library", str(files / "lib"), "--start", "60"])
     assert exit_info.value.code == 2 and "--start 60" in capsys.readouterr().err
+
+
+def test_model_check_fresh_samples_score_a_library_without_transitions(recipes, files, tmp_path):
+    """--fresh samples each task anew (seeds no training used), so a light library is checked;
+    the same flags give the same numbers."""
+    from torchrl_bpr import PolicyLibrary
+    PolicyLibrary.load(files / "lib").save(tmp_path / "light", transitions=False)
+    argv = ["--library", str(tmp_path / "light"), "--fresh", "40", "--identification-trials", "0"]
+    result = recipes["model_check"].main(argv)
+    assert result["fresh"] == 40 and result["count"] == 40
+    for i, row in enumerate(result["tasks"]):
+        assert max(range(len(row["mean_log_likelihood"])),
+                   key=row["mean_log_likelihood"].__getitem__) == i
+    assert recipes["model_check"].main(argv)["tasks"] == result["tasks"]
 
 
 def test_reuse_takes_its_domain_from_the_librarys_manifest(recipes, files, capsys, tmp_path):
