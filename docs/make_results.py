@@ -1156,6 +1156,56 @@ def belief_rule_section() -> list[str]:
     return lines + [""]
 
 
+def warm_start_section() -> list[str]:
+    """Learning phases from the library's best policy against from scratch, on the sources
+    alone (``recipes/warm_start.py``)."""
+    runs = load("warm-start")
+    if not runs:
+        return []
+    lines = ["## Learning phases: from the library's best policy or from scratch", "",
+             cite(*(_file(r) for r in runs)), "",
+             "Leave one out on the sources: each source task is the new task of a library of the "
+             "other sources, its bar the best other policy's mean return there. A learning phase "
+             "trains until its policy beats the bar and solves the task (the continual "
+             "learner), from scratch (*cold*) or from the best other policy's weights (*warm*: "
+             "DQN's whole Q-network, TD3's actor), with the same seed. *Frames*: what the phase "
+             "trained, in the learner's steps; *first above the bar*: the first in-run "
+             "evaluation above it.", "",
+             "| family | start | runs | median frames | mean frames | median first above the bar "
+             "| beat the bar | solved | mean training s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        for start in ("cold", "warm"):
+            m = r["summary"].get(start)
+            if m is None:
+                continue
+            first = m["median_first_frame_above_bar"]
+            first = "never" if first is None else f"{first:.0f}"
+            if m["never_above_bar"]:
+                first += f" ({m['never_above_bar']} never)"
+            lines.append(
+                f"| {display_name(r['domain'])} | {start} | {m['runs']} | "
+                f"{m['median_trained_frames']:.0f} | {m['mean_trained_frames']:.0f} | {first} | "
+                f"{100 * m['beats_bar_rate']:.0f}% | {100 * m['solved_rate']:.0f}% | "
+                f"{m['mean_train_wall_seconds']:.0f} |")
+        summary = r["summary"]
+        lines += ["", f"{display_name(r['domain'])}, `{r['command']}`: of {summary['pairs']} "
+                  f"pairs, the warm phase trained fewer frames in {summary['warm_fewer_frames']} "
+                  f"and more in {summary['warm_more_frames']}.", ""]
+    return lines + WARM_START_NOTE
+
+
+#: What the warm-start measurement decided (``TrainerLearner.warm_start``'s default).
+WARM_START_NOTE = [
+    "A warm phase never trained fewer frames than its cold pair, so the learning phases start "
+    "from scratch by default (`recipes/continual.py` without `--warm-start`). On CartPole "
+    "both starts beat the bar at the first in-run evaluation, but the learner's first check "
+    "comes after the whole first budget (40k frames), and there two of the four warm DQN "
+    "runs (whose epsilon-greedy exploration starts at 1, as a cold run's) did not solve the "
+    "task and trained on to the frame cap, one ending below the bar. LunarLander's warm start (TD3: the actor alone, the critics fresh) is not measured "
+    "yet.", ""]
+
+
 def page() -> str:
     lines = [
         "# Results", "",
@@ -1172,6 +1222,7 @@ def page() -> str:
     lines += sample_size_section(load("size"))
     lines += novelty_section()
     lines += continual_section(load("continual"))
+    lines += warm_start_section()
     lines += sources_section()
     return "\n".join(lines).rstrip() + "\n"
 
