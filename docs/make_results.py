@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 from pathlib import Path
 
@@ -239,14 +240,13 @@ def model_check_lines(path: Path) -> list[str]:
              f"(chance: 1 in {len(tasks)})"]
     found = [t["identification"] for t in tasks if "identification" in t]
     if found:
-        steps = sorted(s for f in found for s in f["identification_steps"] if s is not None)
+        steps = [s for f in found for s in f["identification_steps"] if s is not None]
         runs = sum(len(f["identification_steps"]) for f in found)
         settled = sum(f["correct_source_rate"] * len(f["identification_steps"]) for f in found)
-        median = steps[len(steps) // 2] if steps else None
         lines[0] += (f"; each source played as a target settles on itself in {settled:.0f} of "
-                     f"{runs} runs, median {median:g} steps" if median is not None else
-                     f"; each source played as a target settles on itself in {settled:.0f} of "
                      f"{runs} runs")
+        if steps:
+            lines[0] += f", median {statistics.median(steps):g} steps"
     return [lines[0] + ".", ""]
 
 

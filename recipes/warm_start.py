@@ -90,9 +90,9 @@ def main(argv=None) -> dict:
     store = TrialStore(args.out / "trials", describe_settings({
         "domain": args.domain, "library": library.names, "learner": learner, "bars": bars,
         "seed": args.seed}))
-    runs = []
+    runs, finished = [], set(store.finished(args.trials))
     for r in range(args.trials):
-        if r in store.finished(args.trials):
+        if r in finished:
             runs += store.load(r)
             continue
         trial = warm_start_trial(learner, args.domain, library, bars, trial=r, seed=args.seed)

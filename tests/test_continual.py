@@ -918,7 +918,7 @@ def test_trainer_learner_warm_starts_only_when_asked(monkeypatch):
     def fake_train_until_solved(make_env, config, **kwargs):
         seen.append(kwargs["init_policy"])
         result = type("R", (), {"policy": None, "policy_config": {}, "frames": 0,
-                                "wall_seconds": 0.0})()
+                                "wall_seconds": 0.0, "history": []})()
         return result, {"mean_return": 1.0, "solved": None}
 
     monkeypatch.setattr(learner_module, "train_until_solved", fake_train_until_solved)

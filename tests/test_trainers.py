@@ -327,7 +327,8 @@ def test_train_until_solved_keeps_the_best_policy(tmp_path, monkeypatch):
 
     goals = {200: (1.0, 1.0), 400: (-1.0, -1.0), 600: (0.5, 0.5)}
 
-    def scripted(make_env, config, out_dir=None, progress=False, logger=None):
+    def scripted(make_env, config, out_dir=None, progress=False, logger=None,
+                 init_policy=None):
         frames = config.total_frames
         return TrainResult(goal_policy(goals[frames]), goal_policy_config(), 0.0, frames=frames)
 
@@ -372,7 +373,8 @@ def test_train_until_solved_makes_a_named_logger_once_for_all_its_runs(tmp_path,
 
     seen, made = [], []
 
-    def scripted(make_env, config, out_dir=None, progress=False, logger=None):
+    def scripted(make_env, config, out_dir=None, progress=False, logger=None,
+                 init_policy=None):
         seen.append(logger)
         return TrainResult(goal_policy((1.0, 1.0)), goal_policy_config(), 0.0,
                            frames=config.total_frames)
@@ -404,7 +406,8 @@ def test_train_until_solved_confirms_on_other_seeds(tmp_path, monkeypatch):
     from torchrl_bpr.experiments import goal_policy, goal_policy_config
     from torchrl_bpr.trainers import TrainResult
 
-    def scripted(make_env, config, out_dir=None, progress=False, logger=None):
+    def scripted(make_env, config, out_dir=None, progress=False, logger=None,
+                 init_policy=None):
         policy = goal_policy((0.0, 0.0))
         policy.frames = config.total_frames
         return TrainResult(policy, goal_policy_config(), 0.0, frames=config.total_frames)

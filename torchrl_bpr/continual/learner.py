@@ -121,7 +121,7 @@ class TrainerLearner:
             policy=result.policy, policy_config=result.policy_config, frames=result.frames,
             eval_return=float(evaluation["mean_return"]), evaluation=evaluation, solved=solved,
             wall_seconds=result.wall_seconds, warm_started=init_policy is not None,
-            history=[dict(h) for h in getattr(result, "history", [])],
+            history=[dict(h) for h in result.history],
         )
 
 

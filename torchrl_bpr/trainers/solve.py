@@ -130,7 +130,7 @@ def train_until_solved(
         logger = make_logger(logger, out_dir, "dqn" if isinstance(config, DQNConfig) else "td3")
     while True:
         result = train(make_env, config, out_dir=out_dir, progress=progress, logger=logger,
-                       **({} if init_policy is None else {"init_policy": init_policy}))
+                       init_policy=init_policy)
         evaluation = evaluate_policy(
             make_env, result.policy, eval_episodes, seed=eval_seed, success_key=success_key
         )

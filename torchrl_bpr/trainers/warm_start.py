@@ -47,4 +47,4 @@ def load_initial_policy(actor: nn.Module, initial: nn.Module | None) -> None:
                 f"{tuple(target[key].shape)}")
         if value.is_floating_point() and not bool(torch.isfinite(value).all()):
             raise ValueError(f"the initial policy's {key!r} holds non-finite weights")
-    actor.load_state_dict({k: v.detach().clone() for k, v in source.items()}, strict=True)
+    actor.load_state_dict(source, strict=True)  # copied into actor's own tensors
