@@ -363,6 +363,24 @@ def test_train_until_solved_keeps_the_best_policy(tmp_path, monkeypatch):
 
 
 
+def test_a_resumed_train_until_solved_goes_on_from_its_checkpoints_segment(tmp_path):
+    """Run again on a finished run's folder, training on until solved evaluates the newest
+    checkpoint once, not once per segment the first run went through."""
+    from torchrl_bpr.trainers import train_until_solved
+
+    cfg = dataclasses.replace(TINY_TD3, total_frames=200, checkpoint_every=100)
+    never = lambda ev: False  # noqa: E731
+    kwargs = dict(solved=never, max_frames=400, extend_frames=100, eval_episodes=1,
+                  out_dir=tmp_path, progress=False)
+    first, _ = train_until_solved(PENDULUM, cfg, **kwargs)
+    log = tmp_path / "evaluations.jsonl"
+    assert [json.loads(x)["frames"] for x in log.read_text().splitlines()] == [200, 300, 400]
+    again, ev = train_until_solved(PENDULUM, cfg, **kwargs)
+    assert [json.loads(x)["frames"] for x in log.read_text().splitlines()] == [200, 300, 400, 400]
+    assert again.frames == 400 and ev["trained_frames"] == 400
+    assert _same_weights(again.policy, first.policy)
+
+
 def test_train_until_solved_makes_a_named_logger_once_for_all_its_runs(tmp_path, monkeypatch):
     """A logger type name ("tensorboard") is made into one torchrl logger for the first run
     and every extension; None leaves each run its own CSV logger in out_dir."""

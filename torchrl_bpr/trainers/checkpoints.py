@@ -352,6 +352,17 @@ def _check_memmap_sizes(meta_file: Path, meta: Any) -> None:
                              f"a {entry['dtype']} tensor of shape {entry['shape']} ({size} bytes)")
 
 
+def checkpoint_frames(out_dir: str | Path | None) -> int | None:
+    """The frame count of the newest checkpoint of the run in ``out_dir`` (the one a resumed
+    run starts from, by the number in its folder name; not verified here), ``None`` when there
+    is none."""
+    if out_dir is None:
+        return None
+    found = _checkpoint_dirs(Path(out_dir) / _CHECKPOINT_SUBDIR)
+    sealed = [p for p in found if (p / CHECKPOINT_CHECKSUMS).exists()]
+    return int(sealed[-1].name.split("-")[-1]) if sealed else None
+
+
 def _checkpoint_dirs(ckpt_dir: Path) -> list[Path]:
     if not ckpt_dir.is_dir():
         return []

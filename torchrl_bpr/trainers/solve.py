@@ -18,6 +18,7 @@ from torchrl.record.loggers import Logger
 
 from torchrl_bpr._io import atomic_torch_save, load_torch, verify_checksums, write_checksums
 from torchrl_bpr.policies import make_policy
+from torchrl_bpr.trainers.checkpoints import checkpoint_frames
 from torchrl_bpr.trainers.config import OffPolicyConfig, TrainResult
 from torchrl_bpr.trainers.dqn import DQNConfig, train_dqn
 from torchrl_bpr.trainers.loop import make_logger
@@ -128,6 +129,12 @@ def train_until_solved(
     best = _load_best(best_path) if keep_best else None
     if isinstance(logger, str):
         logger = make_logger(logger, out_dir, "dqn" if isinstance(config, DQNConfig) else "td3")
+    # A resumed run goes on from the segment its newest checkpoint is in: the segments before
+    # it were trained and evaluated by the run that wrote it (their evaluations are logged, the
+    # best kept), and re-evaluating the checkpoint once per skipped segment would repeat one.
+    resumed = checkpoint_frames(out_dir) or 0
+    while config.total_frames < min(resumed, max_frames):
+        config = dataclasses.replace(config, total_frames=min(max_frames, config.total_frames + step))
     while True:
         result = train(make_env, config, out_dir=out_dir, progress=progress, logger=logger,
                        init_policy=init_policy)
