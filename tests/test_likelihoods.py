@@ -716,3 +716,26 @@ def test_a_likelihood_with_its_own_keys_fits_and_scores_from_them(cls):
     lik.expand(lik.fit_task(data(-1.0)))
     step = TensorDict(obs=torch.zeros(1), act=torch.ones(1), next=TensorDict(obs=torch.ones(1)))
     assert lik.log_likelihood(step).argmax().item() == 0
+
+
+@pytest.mark.parametrize("kind", ["gp", "mlp"])
+def test_log_likelihood_xy_takes_inputs_of_any_float_dtype(kind):
+    """Tasks of two sizes (two GP groups, scattered into one output): float32 x and y score as
+    the module's own dtype does, and x and y of other batch shapes are refused."""
+    from torchrl_bpr import MLPTransitionLikelihood
+
+    sig = TransitionSignal(2, 2, targets=("next_observation",))
+    data = [linear_gaussian_transitions(MATRICES[0], 100, seed=0),
+            linear_gaussian_transitions(MATRICES[1], 150, seed=1)]
+    if kind == "gp":
+        lik = GPTransitionLikelihood.from_datasets(sig, data)
+        assert len(lik._groups) == 2
+    else:
+        lik = MLPTransitionLikelihood.from_datasets(sig, data, num_cells=(8,), steps=20)
+    td = data[0][:5]
+    x, y = lik.transition_xy(td["observation"], td["action"], None, td["next", "observation"])
+    for other in (torch.float32, torch.float64):
+        torch.testing.assert_close(lik.log_likelihood_xy(x.to(other), y.to(other)),
+                                   lik.log_likelihood_xy(x, y))
+    with pytest.raises(ValueError, match="batch shape"):
+        lik.log_likelihood_xy(x, y[:4])

@@ -204,10 +204,19 @@ class TransitionLikelihood(TensorDictModuleBase, abc.ABC):
         return x, y
 
     def log_likelihood_xy(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """``log P_j(y | x)`` for every task j: ``[*B, n]`` from x ``[*B, input_dim]``, y ``[*B, target_dim]``."""
+        """``log P_j(y | x)`` for every task j: ``[*B, n]`` from x ``[*B, input_dim]``, y
+        ``[*B, target_dim]``, in the module's dtype whatever the inputs' (as
+        :meth:`transition_xy` makes them)."""
+        batch, xy = self._flat_xy(x, y)
+        return self._log_likelihood_xy(*xy).reshape(*batch, self.num_tasks)
+
+    def _flat_xy(self, x: torch.Tensor, y: torch.Tensor):
+        """``(batch shape, (x [M, input_dim], y [M, target_dim]))`` in the module's dtype."""
+        if x.shape[:-1] != y.shape[:-1]:
+            raise ValueError(f"x {tuple(x.shape)} and y {tuple(y.shape)} differ in batch shape")
         batch = x.shape[:-1]
-        out = self._log_likelihood_xy(x.reshape(-1, x.shape[-1]), y.reshape(-1, y.shape[-1]))
-        return out.reshape(*batch, self.num_tasks)
+        return batch, (x.to(self._dtype).reshape(-1, x.shape[-1]),
+                       y.to(self._dtype).reshape(-1, y.shape[-1]))
 
     def log_likelihood_from(
         self,

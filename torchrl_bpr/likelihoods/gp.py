@@ -420,12 +420,9 @@ class GPTransitionLikelihood(TransitionLikelihood):
         recomputed because their fast bound exceeded ``variance_tolerance``) and otherwise the
         largest error the fast mode's variance interval allows.
         """
-        x, y = x.to(torch.float64), y.to(torch.float64)
-        if x.shape[:-1] != y.shape[:-1]:
-            raise ValueError(f"x {tuple(x.shape)} and y {tuple(y.shape)} differ in batch shape")
-        ll, bound = self._log_likelihood_and_bound(
-            x.reshape(-1, x.shape[-1]), y.reshape(-1, y.shape[-1]), bound=True)
-        return ll.reshape(*x.shape[:-1], -1), bound.reshape(*x.shape[:-1], -1)
+        batch, xy = self._flat_xy(x, y)
+        ll, bound = self._log_likelihood_and_bound(*xy, bound=True)
+        return ll.reshape(*batch, -1), bound.reshape(*batch, -1)
 
     def _log_likelihood_and_bound(self, x, y, *, bound: bool):
         tolerance = self._config.variance_tolerance
