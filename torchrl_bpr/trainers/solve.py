@@ -129,12 +129,7 @@ def train_until_solved(
     best = _load_best(best_path) if keep_best else None
     if isinstance(logger, str):
         logger = make_logger(logger, out_dir, "dqn" if isinstance(config, DQNConfig) else "td3")
-    # A resumed run goes on from the segment its newest checkpoint is in: the segments before
-    # it were trained and evaluated by the run that wrote it (their evaluations are logged, the
-    # best kept), and re-evaluating the checkpoint once per skipped segment would repeat one.
-    resumed = checkpoint_frames(out_dir) or 0
-    while config.total_frames < min(resumed, max_frames):
-        config = dataclasses.replace(config, total_frames=min(max_frames, config.total_frames + step))
+    config = _resumed_segment(config, out_dir, step, max_frames)
     while True:
         result = train(make_env, config, out_dir=out_dir, progress=progress, logger=logger,
                        init_policy=init_policy)
@@ -157,6 +152,18 @@ def train_until_solved(
     evaluation["solved"] = None if solved is None else done
     evaluation["trained_frames"] = trained  # the run's; "frames" is the returned policy's
     return result, evaluation
+
+
+def _resumed_segment(config: OffPolicyConfig, out_dir, step: int,
+                     max_frames: int) -> OffPolicyConfig:
+    """``config`` with ``total_frames`` at the end of the segment that the newest checkpoint in
+    ``out_dir`` lies in. The segments before it were trained and evaluated by the run that
+    wrote it (their evaluations logged, the best kept); re-evaluating the checkpoint once per
+    segment it has passed would repeat one evaluation many times."""
+    resumed = checkpoint_frames(out_dir) or 0
+    while config.total_frames < min(resumed, max_frames):
+        config = dataclasses.replace(config, total_frames=min(max_frames, config.total_frames + step))
+    return config
 
 
 def _better_best(best: dict | None, result: TrainResult, evaluation: dict, path: Path) -> dict:
