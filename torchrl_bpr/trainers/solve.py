@@ -96,8 +96,8 @@ def train_until_solved(
     seed; this gives each the budget it needs, within a cap. Returns ``(result, evaluation)``
     with ``evaluation["solved"]`` (``None`` without a ``solved`` criterion),
     ``evaluation["frames"]`` (the returned policy's) and ``evaluation["trained_frames"]`` (the
-    whole run's); ``success_key`` is passed to :func:`evaluate_policy`. Every
-    evaluation is appended to ``out_dir/evaluations.jsonl``.
+    whole run's); ``success_key`` is passed to :func:`evaluate_policy`. Every evaluation is
+    appended to ``out_dir/evaluations.jsonl``; a rerun goes on from the newest checkpoint's.
 
     ``keep_best``: when no evaluation solves, return the policy of the best one (highest mean
     return) instead of the last. A TD3 run whose return swings between evaluations (LunarLander)
