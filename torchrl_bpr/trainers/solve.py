@@ -105,10 +105,9 @@ def train_until_solved(
     checkpoint, so the best policy is saved as ``out_dir/best_policy.pt`` (written atomically,
     read back with ``weights_only=True``), and a resumed run compares against it.
 
-    ``confirm_seed``: an evaluation that solves is confirmed on ``eval_episodes`` more
-    episodes seeded from ``confirm_seed`` (recorded as ``evaluation["confirmation"]``), and
-    the task counts as solved only when both do, so that a policy is not stopped on a lucky
-    set of episode seeds.
+    ``confirm_seed``: an evaluation that solves is confirmed on ``eval_episodes`` more episodes
+    seeded from ``confirm_seed`` (recorded as ``evaluation["confirmation"]``), and the task
+    counts as solved only when both do: no policy is stopped on lucky episode seeds.
 
     ``logger``: the trainer's (``make_logger``: ``None``, its CSV logger in ``out_dir``; a
     torchrl ``get_logger`` type name such as ``"tensorboard"``, made once here, so that the
