@@ -152,7 +152,7 @@ class Args:
                 t.get("info") if isinstance(t.get("info"), dict) else {}, config) for t in tasks}
         except ValueError as err:
             parser.error(f"--out {self.out}: {err}")
-        differences = sources.training_differences(recorded, training)
+        differences = sources.training_differences(recorded, training, domain=self.domain)
         if not differences:
             return
         parts = []

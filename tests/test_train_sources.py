@@ -353,3 +353,21 @@ def test_train_sources_on_cuda_saves_a_library_that_loads_on_the_cpu(tmp_path):
     assert all(v.device.type == "cpu" for t in library.tasks for v in t.model.values()
                if isinstance(v, torch.Tensor))
     assert library.likelihood().device.type == "cpu"
+
+
+def test_a_reseeded_source_leaves_the_others_trained_alike():
+    """seed_offsets is per source: an offset for source 2 differs from nothing recorded for
+    sources 0 and 1, while a changed offset of a recorded source, or any other setting, does."""
+    from torchrl_bpr import sources
+    from torchrl_bpr.presets import SourceTraining
+
+    base = SourceTraining(frames=400)
+    recorded = {"nav2d-0": base.to_dict(), "nav2d-1": base.to_dict()}
+    reseeded = dataclasses.replace(base, seed_offsets={2: 1})
+    assert sources.training_differences(recorded, reseeded, domain="nav2d") == {}
+    assert "seed_offsets" in sources.training_differences(recorded, reseeded)  # no domain
+    moved = dataclasses.replace(base, seed_offsets={1: 1})
+    assert sources.training_differences(recorded, moved, domain="nav2d") == {
+        "seed_offsets": ({"nav2d-1": {1: 0}}, {1: 1})}
+    learned = {"nav2d-learned-0": base.to_dict()}  # not a family source: compared whole
+    assert "seed_offsets" in sources.training_differences(learned, reseeded, domain="nav2d")

@@ -67,13 +67,18 @@ def recorded_training(info: Mapping[str, Any], config: Mapping[str, Any] | None 
                          f"{err}") from None
 
 
-def training_differences(recorded: Mapping[str, dict | None], training: SourceTraining
+def training_differences(recorded: Mapping[str, dict | None], training: SourceTraining, *,
+                         domain: str | TaskFamily | None = None
                          ) -> dict[str, tuple[dict[str, Any], Any]]:
     """Where ``training`` differs from the settings the library's tasks were trained with
     (``{task name: recorded_training(...)}``; ``None``: unknown, not compared):
     ``{setting: ({task name: its value}, the value of training)}``, over every
     :class:`~torchrl_bpr.presets.SourceTraining` field but :data:`REFIT_SETTINGS`. A setting a
     record leaves out is its default (``to_dict`` leaves out the unset ones).
+
+    ``seed_offsets`` is a choice per source: with ``domain`` given, a task's record differs
+    only where its own source's offset does (a source reseeded later leaves the others as
+    they were trained); a task that is not one of the family's sources is compared whole.
 
     Examples:
         >>> t = SourceTraining(frames=8_000, lr=1e-3)
@@ -85,15 +90,29 @@ def training_differences(recorded: Mapping[str, dict | None], training: SourceTr
         return {f.name: getattr(t, f.name) for f in dataclasses.fields(SourceTraining)
                 if f.name not in REFIT_SETTINGS}
 
+    def own_offset(offsets: Mapping[int, int], name: str) -> Mapping[int, int]:
+        index = _source_indices(domain).get(name)
+        return offsets if index is None else {index: offsets.get(index, 0)}
+
     new = values(training)
     out: dict[str, tuple[dict[str, Any], Any]] = {}
     for name, record in recorded.items():
         if record is None:
             continue
         for key, value in values(SourceTraining(**record)).items():
-            if value != new[key]:
+            mine = new[key]
+            if key == "seed_offsets" and domain is not None:
+                value, mine = own_offset(value, name), own_offset(mine, name)
+            if value != mine:
                 out.setdefault(key, ({}, new[key]))[0][name] = value
     return out
+
+
+def _source_indices(domain: str | TaskFamily | None) -> dict[str, int]:
+    if domain is None:
+        return {}
+    family = get_family(domain)
+    return {source_name(family, i): i for i in range(len(family.sources))}
 
 
 def open_library(domain: str, out: Path, training: SourceTraining, *,
@@ -174,7 +193,7 @@ def source_index(domain: str | TaskFamily, name: str, purpose: str = "seed it") 
             seed to ``purpose`` with.
     """
     family = get_family(domain)
-    names = {source_name(family, i): i for i in range(len(family.sources))}
+    names = _source_indices(family)
     if name not in names:
         raise ValueError(f"library task {name!r} is not one of the {family.name} family's source "
                          f"tasks ({', '.join(names)}), so there is no source seed to {purpose} "
