@@ -46,12 +46,14 @@ FAMILY = TaskFamily(
     paper_model=ModelSetting("mlp", {"variance": 1.0}),  # xi^2 = 1, MSE fit
     # A source trains 150k frames, then on in steps of 25k (up to 300k) until it reaches its
     # goal in 9 of 10 episodes on its selection seeds and on its held-out seeds; the plain TD3
-    # step (the trainer's default).
+    # step (the trainer's default). Source 2 trains from seed offset 1: from its first seed it
+    # reached its goal in at most 3 of 10 episodes up to 300k frames (its own task's
+    # evaluations; docs/results.md).
     training=SourceTraining(algo="td3", frames=150_000, max_frames=300_000,
                             extend_frames=25_000, num_cells=(256, 256),
                             samples=100_000,  # the largest size of the paper's Table 4
                             model_samples=50_000, exploration=0.1, eval_episodes=10,
-                            keep_best=True, confirm_heldout=True),
+                            keep_best=True, confirm_heldout=True, seed_offsets={2: 1}),
     solved=SuccessRateAtLeast(0.9),
     eps_u=100.0,  # returns of about 300 to 1300, spread by falls and the goal bonus
     novelty_margin=400.0,  # about 1300 right, 340 with BPR on the far targets (Table 5)
