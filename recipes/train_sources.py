@@ -213,9 +213,6 @@ def run(args: Args, argv=None) -> dict:
     library = sources.open_library(args.domain, args.out, training,
                                    likelihood=args.likelihood, command=command)
     results = sources.read_source_results(args.out, library)
-    # a library saved without its transitions (small enough to commit): sample them again
-    # with its policies (its models are refitted in step 5)
-    sources.complete_transitions(args.domain, library, training, seed=args.seed)
     todo = sources.pending_sources(args.domain, library, args.tasks)
     if todo:
         cli.warn_frame_extension(training.frames, training.max_frames,
@@ -237,6 +234,10 @@ def run(args: Args, argv=None) -> dict:
     sources.add_sources(args.domain, library, trained, training, results, seed=args.seed,
                         out=args.out, command=command, run_config=run_config,
                         device=args.device)
+    # a library saved without its transitions (small enough to commit): sample them again,
+    # under every policy the library now holds, as the run that made it in one go sampled
+    # them (the models are refitted in step 5)
+    sources.complete_transitions(args.domain, library, training, seed=args.seed)
 
     # 5. the observation model, chosen on the sources' stored transitions (or fixed), and
     # every task's model refitted with it

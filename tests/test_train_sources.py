@@ -140,6 +140,32 @@ def test_a_library_saved_without_transitions_is_remade_by_sampling_and_fitting(t
     assert remade.metadata["observation_model"]["chosen"] == record["chosen"]
 
 
+@pytest.mark.slow
+def test_a_light_library_grown_by_another_run_is_the_one_made_in_one_run(tmp_path):
+    """Sources 0 and 1 in one run, or source 0 saved light and source 1 added by a second run
+    (the committed MuJoCo libraries were grown so): the light task's transitions are sampled
+    again under every policy the library ends with, so the two libraries are the same."""
+    recipe = load_recipe()
+    common = ["--domain", "nav2d", "--frames", "400", "--max-frames", "400", "--samples",
+              "90", "--model-samples", "40", "--num-cells", "16", "--eval-episodes", "1",
+              "--no-progress"]
+    work = tmp_path / "work"  # shared: the second build trains nothing it already has
+    recipe.main([*common, "--out", str(tmp_path / "one"), "--work", str(work),
+                 "--tasks", "0", "1"])
+    recipe.main([*common, "--out", str(tmp_path / "first"), "--work", str(work),
+                 "--tasks", "0"])
+    PolicyLibrary.load(tmp_path / "first").save(tmp_path / "grown", transitions=False)
+    recipe.main([*common, "--out", str(tmp_path / "grown"), "--work", str(work),
+                 "--tasks", "0", "1"])
+    one, grown = PolicyLibrary.load(tmp_path / "one"), PolicyLibrary.load(tmp_path / "grown")
+    assert one.names == grown.names == ["nav2d-0", "nav2d-1"]
+    for a, b in zip(one.tasks, grown.tasks):
+        assert torch.equal(a.transitions.to_tensordict().get("observation"),
+                           b.transitions.to_tensordict().get("observation")), a.name
+        for k, v in a.model.items():
+            assert torch.equal(v, b.model[k]), (a.name, k)
+
+
 def test_a_learned_task_is_not_read_as_a_source_index():
     """Seeds derive from the family source index; a continual-learned task has none, and its
     name (``nav2d-learned-0``) must not parse as source 0."""
