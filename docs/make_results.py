@@ -695,11 +695,16 @@ SOURCE_NOTES = {
         "was not committed)."
     ),
     "zoo/ant/results.json": (
-        "Committed light (3.5 MB: policies, models, manifest and evaluations); "
-        "`python recipes/train_sources.py --domain ant --out zoo/ant --threads 1 --workers 2 "
-        "--no-progress` makes it (run as `--tasks 0 1`, then `--tasks 2 3`; the command above "
-        "is the second) and, run on the committed library, samples the 100k transitions per "
-        "task again and refits the models without training. Each source trained 100k TD3 "
+        "Committed light (3.5 MB: policies, models, manifest and evaluations). The command "
+        "above is its remake: run on a copy of the light library (`cp -r zoo/ant "
+        "/work/ant-full`), it samples the 100k transitions per task again under all four "
+        "policies and refits every model without training, and two remakes gave the same "
+        "files. The policies were trained by `python recipes/train_sources.py --domain ant "
+        "--out zoo/ant --threads 1 --workers 2 --no-progress`, run as `--tasks 0 1`, then "
+        "`--tasks 2 3`; the second run left the models of ant-0 and ant-1 as the first had "
+        "fitted them (on transitions sampled under the first two policies; commit 80cf466's "
+        "files), which a remake does not reproduce, so the committed models are now the "
+        "remake's. Each source trained 100k TD3 "
         "frames with the plain TD3 step, then on in steps of 25k until it reached its goal in "
         "9 of 10 episodes on its selection seeds and on its held-out seeds "
         "(`torchrl_bpr/presets/ant.py`: `solved=SuccessRateAtLeast(0.9)`, "
@@ -749,10 +754,6 @@ SOURCE_NOTES = {
 
 
 SIZE_NOTES = {
-    "docs/results/size-ant/results.json": (
-        "Run on the earlier Ant library (Source libraries below), not on the committed "
-        "`zoo/ant`, whose rows are not run yet."
-    ),
     "docs/results/size-cartpole/results.json": (
         "The paper's row: the paper says its numerical results are presented with standard "
         f"errors, but {_paper_size('cartpole', 100)} at N = 100 cannot be one over its runs: "
@@ -906,7 +907,9 @@ def observation_model_section() -> list[str]:
             for r in (paper.get(d), reuse[d]) if r is not None]
     zoo = [f"zoo/{d}/results.json" for d in dict(rows) if _zoo_selection(d)]
     paper_rows = [d for d, r in rows if _model_setting(r) == "paper"]
-    delta = [d for d in paper_rows if _predicts_difference(d)]
+    # the paper-settings GPs (an MLP's output is no GP prior mean)
+    delta = [d for d in paper_rows if _predicts_difference(d)
+             and paper[d]["observation_model"]["likelihood"] == "gp"]
     zoo += [f"zoo/{d}/manifest.json" for d in delta]
     lines = [
         "## The observation model: the paper's settings and the one chosen on source data", "",
@@ -1105,16 +1108,15 @@ def novelty_section() -> list[str]:
         "half a unit of force off a source, 2 x 10^4 at the far targets, 2 x 10^5 between the "
         "two sources), so half the sources' gap lies above both far targets and the test "
         "misses +8, which the performance test finds; on 2-D Navigation it stays quiet on "
-        "every near target and fires on every far one. On Ant-Navigation two of the "
-        "performance test's three near-target phases come from runs whose belief settles on "
-        "a wrong source, source 2, for the whole run (on source 1's own task (1, -1, gear 100) "
-        "in one trial, on (0.9, -0.9, gear 110) in another; their episodes return -203 to "
-        "-317): the models rank source 2's first over the first episode, and the library as "
-        "played there does fall far below source 1's own level, so these phases are the "
-        "models' misses, not the test's; the third is two poor episodes in a row of the right "
-        "source (-132 and -275 on (-1.1, -1.1, gear 190)). Ant's far targets start a phase "
-        "in every run under the performance test; the likelihood test misses the far target "
-        "(-0.9, 0) in all three trials. On the sources' own tasks "
+        "every near target and fires on every far one. On Ant-Navigation one of the "
+        "performance test's two near-target phases comes from a run whose belief settles on "
+        "a wrong source, source 2, for the whole run (on source 1's own task (1, -1, gear "
+        "100); its episodes return -203 to -304): the models rank source 2's first over the "
+        "first episode, and the library as played there does fall far below source 1's own "
+        "level, so that phase is the models' miss, not the test's; the other is two poor "
+        "episodes in a row of the right source (-132 and -275 on (-1.1, -1.1, gear 190)). "
+        "Ant's far targets start a phase in every run under the performance test; the "
+        "likelihood test misses three of the twelve. On the sources' own tasks "
         "(`benchmarks/novelty_sources.py`: each source task as the target, and each source "
         "left out of the library) no test raised a false alarm and the performance, "
         "likelihood and combined tests found every left-out source on both domains, so the "
