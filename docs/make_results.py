@@ -240,14 +240,23 @@ def model_check_lines(path: Path) -> list[str]:
              f"(chance: 1 in {len(tasks)})"]
     found = [t["identification"] for t in tasks if "identification" in t]
     if found:
-        steps = [s for f in found for s in f["identification_steps"] if s is not None]
         runs = sum(len(f["identification_steps"]) for f in found)
         settled = sum(f["correct_source_rate"] * len(f["identification_steps"]) for f in found)
         lines[0] += (f"; each source played as a target settles on itself in {settled:.0f} of "
                      f"{runs} runs")
-        if steps:
-            lines[0] += f", median {statistics.median(steps):g} steps"
+        median = identification_median(check)
+        if median is not None:
+            lines[0] += f", median {median:g} steps"
     return [lines[0] + ".", ""]
+
+
+def identification_median(check: dict) -> float | None:
+    """The median identification steps over every run of a model check (``None``: none
+    identified): the one number of the check's line that its file does not store."""
+    steps = [s for t in check.get("tasks", ()) if isinstance(t, dict)
+             for s in (t.get("identification") or {}).get("identification_steps", ())
+             if s is not None]
+    return statistics.median(steps) if steps else None
 
 
 def _ci(run: dict, stats: dict) -> str:

@@ -114,9 +114,11 @@ def declared(module) -> list[float]:
 
 
 def recomputed(module):
-    """The errors make_results.py recomputes from a file's stored numbers (``error``)."""
+    """The numbers make_results.py recomputes from a file's stored numbers: the errors
+    (``error``) and a model check's median identification steps."""
     def derive(data: dict) -> list[float]:
-        out = []
+        median = module.identification_median(data) if "tasks" in data else None
+        out = [] if median is None else [median]
         for summary in (data.get("methods") or {}).values():
             for final in (False, True):
                 if ("final_stderr" if final else "stderr") in summary and "trials" in data:
