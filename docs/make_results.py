@@ -196,7 +196,7 @@ def locked_baselines(runs: list[dict]) -> list[str]:
 ZOO = DOCS.parent / "zoo"
 # Libraries too large to commit (100k transitions per task); their recipe's results.json is
 # copied to docs/results/sources-<domain>/ so that this page does not depend on a local build.
-UNCOMMITTED_LIBRARIES = ("humanoid",)
+UNCOMMITTED_LIBRARIES: tuple[str, ...] = ()
 
 
 def source_records() -> list[dict]:
@@ -419,6 +419,12 @@ _REUSE_LUNAR = "docs/results/reuse-lunarlander/results.json"
 #: ``git show COMMIT:FILE`` where the history is there). Without: ``source`` says where they
 #: were read, a run whose results.json was never committed.
 EARLIER: dict[str, dict] = {
+    "humanoid_tuned_ours": {"value": 1026.78, "commit": "3b3ac5f", "file": _REUSE_HUMANOID,
+                            "key": ["methods", "ours", "mean_return"]},
+    "humanoid_tuned_oracle": {"value": 1125.6, "commit": "3b3ac5f", "file": _REUSE_HUMANOID,
+                              "key": ["methods", "oracle", "mean_return"]},
+    "humanoid_tuned_steps": {"value": 29.5, "commit": "3b3ac5f", "file": _REUSE_HUMANOID,
+                             "key": ["methods", "ours", "identification_steps_median"]},
     "humanoid_huber1": {"value": 680.19, "commit": "5a56010", "file": _REUSE_HUMANOID,
                         "key": ["methods", "ours", "mean_return"]},
     "lunar_earlier_ours": {"value": 171.04, "commit": "617d4b9", "file": _REUSE_LUNAR,
@@ -543,7 +549,8 @@ CONTINUAL_NOTES = {
         "default margin."
     ),
     "docs/results/continual-humanoid/results.json": (
-        "One trial. The new policies' evaluations at 150k frames were 1148, 1146, 55 and 392 "
+        "Run on the earlier Humanoid library (Source libraries below) with the model tuned "
+        "on the near targets, not on the committed `zoo/humanoid`. One trial. The new policies' evaluations at 150k frames were 1148, 1146, 55 and 392 "
         "(targets in the table's order). The one for target (0.25, -0.6) never learned to "
         "stand (every evaluation 54, episodes of 18 steps: a failed TD3 seed); the last swung "
         "from 1222 at 112k to 392. Both evaluate below the reuse episodes that started their "
@@ -644,21 +651,23 @@ REUSE_NOTES = {
         f"oracle's {earlier('lunar_earlier_oracle')} (commit 617d4b9's results.json)."
     ),
     "docs/results/reuse-humanoid/results.json": (
-        "MLP reward models (signal (s, a, r), 2x128 hidden, 50k transitions per task) on the "
-        "library of 150k-frame TD3 sources (not committed), off the paper in three ways that "
-        "all come from the goal bonus of 1000 (`torchrl_bpr/presets/humanoid.py`): fitted by "
-        "the Huber loss (delta 0.3) for 30k updates, without the ~2% of steps that end an "
-        "episode (`fit_episode_ends=False`), and scored under Student's t noise (df 1, squared "
-        "scale 0.01) instead of the paper's Gaussian with eps^2 = 1. With the paper's Gaussian "
-        f"and MSE the method scored {earlier('humanoid_gaussian')} (commit 5b5860d; its "
-        "results.json was not committed); with Huber 1, 2000 updates and the Gaussian, "
-        f"{earlier('humanoid_huber1')} (commit 5a56010's results.json): a model fitted on the bonus steps predicts 1000 "
-        "inside its own goal region, which a target with a farther goal crosses for a few steps "
-        "without one, and under the Gaussian those steps (and the bonus step itself) outweighed "
-        "everything else, pushing the belief off the right source at the end of successful "
-        "episodes. The settings were chosen on these 12 targets with this seed (exploratory "
-        "runs, docs/settings.md: df 1-2 with squared scale 0.003-0.1 all gave "
-        "1010-1031)."
+        "On the committed `zoo/humanoid`, with the observation model chosen on the sources' "
+        "held-out transitions: reward MLPs with Student's t noise (fixed-variance-t: "
+        "eps^2 = 1, df 4, 2x256 hidden, MSE fit on 50k transitions per task). Chosen on "
+        "source data, it identifies under half of the sources' held-out 10-step windows, as "
+        "every candidate but one that the own-task check left out (Source libraries below), "
+        "and on these targets the belief often settles late or on another source: the "
+        "method falls below BPR here. The earlier run of this section, on an uncommitted "
+        "library of 150k-frame sources with the model tuned while looking at these 12 "
+        "targets (`torchrl_bpr.presets.humanoid:TARGET_TUNED`: 2x128 reward MLPs fitted by "
+        "the Huber loss without the episode-ending steps, Student's t of df 1 and squared "
+        f"scale 0.01), scored {earlier('humanoid_tuned_ours')} against the oracle's "
+        f"{earlier('humanoid_tuned_oracle')}, identification median "
+        f"{earlier('humanoid_tuned_steps')} steps (commit 3b3ac5f's results.json); that "
+        "number was obtained after looking at the targets. With the paper's Gaussian and MSE "
+        f"on that library the method scored {earlier('humanoid_gaussian')} (commit 5b5860d; "
+        "its results.json was not committed); with Huber 1, 2000 updates and the Gaussian, "
+        f"{earlier('humanoid_huber1')} (commit 5a56010's results.json)."
     ),
 }
 
@@ -686,7 +695,9 @@ SOURCE_NOTES = {
         "transitions; the belief multiplies these over steps."
     ),
     "docs/results/sources-humanoid/results.json": (
-        "Not committed (1.1 GB: 100k transitions per task); the command above remakes it. "
+        "An earlier Humanoid library, replaced by the committed `zoo/humanoid` above (the "
+        "size and continual Humanoid rows on this page that say so were run on it). "
+        "Not committed (1.1 GB: 100k transitions per task). "
         "A modest budget: 150k TD3 frames per source, trained as parallel pairs sharing the "
         "checkpoints, `python recipes/train_sources.py --domain humanoid --tasks I --out "
         "/tmp/humanoid-I --work zoo/.work-humanoid --threads 1 --no-progress` (55-65 frames/s "
@@ -721,6 +732,23 @@ SOURCE_NOTES = {
         "frames and ant-3 175k. Every policy reaches only its own goal in the cross-task "
         "table. The observation model was chosen on the sources' held-out transitions "
         "(`--observation-model selected`): the MLP with Student's t noise (fixed-variance-t)."
+    ),
+    "zoo/humanoid/results.json": (
+        "Committed light (policies, models, manifest and evaluations; the 100k transitions "
+        "per task are remade by the command above, on the light library, without training). "
+        "Each source trained 150k TD3 frames with the plain TD3 step, then on in steps of 25k "
+        "until it reached its goal in 9 of 10 episodes on its selection seeds and on its "
+        "held-out seeds (`torchrl_bpr/presets/humanoid.py`: `solved=SuccessRateAtLeast(0.9)`, "
+        "`confirm_heldout=True`), one or two at a time on the 2 cores: humanoid-0 and -1 as "
+        "`--tasks 0 1` (committed first, light), humanoid-2 and -3 afterwards, each as its own "
+        "process sharing the checkpoints, and the command above assembled the library. "
+        "Humanoid-2's first seed (2000) reached its goal in at most 3 of 10 episodes up to "
+        "the 300k cap (its own task's evaluations), so it trains from seed offset 1 "
+        "(`seed_offsets={2: 1}`), which solved at 250k. Every policy reaches only its own goal "
+        "in the cross-task table. The observation model was chosen on the sources' held-out "
+        "transitions (`--observation-model selected`): the reward MLP with Student's t noise "
+        "(fixed-variance-t), which identifies under half of the held-out 10-step windows; "
+        "every candidate does (section 'The observation model')."
     ),
     "zoo/cartpole/results.json": (
         "DQN policies (`torchrl_bpr/presets/cartpole.py`: `algo=\"dqn\"`, 64x64 Q-networks), "
@@ -935,11 +963,10 @@ def observation_model_section() -> list[str]:
         "transitions of each source task; those that identify held-out 10-step windows of the",
         "sources' own data as well as the best (within 1 point) are eligible, and the one with",
         "the highest held-out log-likelihood of each task's own model wins. No target task is",
-        "used. *Family settings*: rows made before the selection existed (their libraries are",
-        "not on the machine that made the others), with the `likelihood_config` of",
-        "`torchrl_bpr/presets/<domain>.py`: Ant's is the paper's eps^2 = 0.1 (MSE, 50k samples",
-        "per task); Humanoid's (Huber loss, episode ends left out, Student's t of df 1 and",
-        "squared scale 0.01, 50k samples) was chosen after looking at these targets. "
+        "used. "
+        + ("*Family settings*: rows made before the selection existed, with the "
+           "`likelihood_config` of `torchrl_bpr/presets/<domain>.py`. "
+           if any(_model_setting(r) == "family" for _, r in rows) else "")
         + over_sentence([(display_name(d), r, r["methods"]["ours"]) for d, r in rows]), "",
         "| Domain | model | N per task | ours | paper's ours | oracle | ours vs oracle | "
         "correct source | identification steps (median) | ours > BPR > max(PR-DRL, OPS-DRL) "

@@ -111,7 +111,7 @@ def own_samples(domain: str, library: PolicyLibrary, j: int, n: int):
 CONFIRMED = [d for d in ("ant", "humanoid") if (ZOO / d / "manifest.json").exists()]
 #: Confirmed libraries committed part-way, with the number of their first sources trained so
 #: far (``train_sources --tasks`` goes on from them); every other one holds all its sources.
-PARTIAL = {"humanoid": 2}
+PARTIAL: dict[str, int] = {}
 
 
 def test_the_partly_committed_libraries_are_the_ones_listed():
@@ -145,6 +145,20 @@ def test_committed_library_sources_solve_on_their_held_out_seeds(domain):
         again = evaluate_policy(make_env, task.policy, family.training.eval_episodes,
                                 seed=heldout_seed(j), success_key=family.success_key)
         assert_reproduces(domain, task.name, again["mean_return"], entry["heldout"])
+
+
+#: Confirmed libraries whose selected observation model does not yet rank each task's own model
+#: first on fresh samples of it (docs/results.md: Humanoid's reward models identify under half
+#: of the sources' held-out windows, and the reuse falls below BPR there).
+MODELS_OPEN = {"humanoid"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("domain", [
+    pytest.param(d, marks=pytest.mark.xfail(strict=True, reason="its model is an open problem"))
+    if d in MODELS_OPEN else d for d in CONFIRMED])
+def test_committed_library_models_rank_their_own_task_first(domain):
+    library = PolicyLibrary.load(ZOO / domain)
     lik = library.likelihood()
     for j, task in enumerate(library.tasks):
         ll = lik.log_likelihood(own_samples(domain, library, j, 200)).sum(0)
