@@ -262,7 +262,9 @@ def test_every_committed_results_file_has_a_belief_reader():
     assert read["reuse-nav2d"] == BeliefConfig()
     assert read["floor-nav2d"] == BeliefConfig(evidence_cap=None, floor=1e-6)
     assert read["paper-rule-nav2d"] == BeliefConfig(evidence_cap=None)
-    assert read["reuse-humanoid"] == BeliefConfig(evidence_cap=None)  # before the cap existed
+    # a Humanoid reuse file written before the cap existed (kept as test data)
+    old = json.loads((ROOT / "tests" / "data" / "reuse_results_before_the_cap.json").read_text())
+    assert BeliefConfig.from_dict(recorded_belief(old["config"])) == BeliefConfig(evidence_cap=None)
 
 
 def test_summary_statistics_by_hand():

@@ -82,8 +82,8 @@ def test_validation_reads_old_files_and_checks_the_new_keys():
 
     from torchrl_bpr.experiments.results import validate_results
 
-    # reuse-humanoid was written before the keys existed: still valid
-    old = json.loads((Path(__file__).parents[1] / "docs/results/reuse-humanoid/results.json")
+    # a Humanoid reuse file written before the keys existed (kept as test data): still valid
+    old = json.loads((Path(__file__).parent / "data" / "reuse_results_before_the_cap.json")
                      .read_text())
     assert "stderr_over" not in old["methods"]["ours"]
     validate_results(old)
