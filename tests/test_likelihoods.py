@@ -18,6 +18,7 @@ from torchrl_bpr.likelihoods import (
     TransitionSignal,
     fit_mlp,
 )
+from torchrl_bpr.likelihoods.mlp_fit import student_t_scale
 from torchrl_bpr.testing.synthetic import linear_gaussian_transitions
 
 SIG = TransitionSignal(2, 2, targets=("reward", "next_observation"))
@@ -546,6 +547,38 @@ def test_mlp_student_t_likelihood_matches_torch(df, variance):
     assert model.config().df == df
 
 
+def test_a_learned_student_t_scale_is_its_maximum_likelihood_and_ignores_rare_outliers():
+    # Residuals 0.1 t_4 and 1% of them 1000 (a bonus no model predicts): the Gaussian's
+    # maximum-likelihood variance (the mean square) is set by the 1%, Student's t scale by the rest.
+    torch.manual_seed(0)
+    t4 = torch.distributions.StudentT(4.0).sample((20000, 1))
+    residual = 0.1 * t4
+    residual[::100] = 1000.0
+    assert residual.square().mean().item() > 1000.0
+    assert student_t_scale(residual, 4.0).sqrt().item() == pytest.approx(0.1, rel=0.05)
+    with pytest.raises(ValueError, match="df"):
+        student_t_scale(residual, 0.0)
+    # fit_mlp's learned variance with df is that scale of its own residuals, the network the
+    # same as without df (df shapes the likelihood, not the fit)
+    x = torch.randn(2000, 2)
+    y = x[:, :1] + 0.1 * t4[:2000]
+    y[::100] = 1000.0
+    fit = dict(num_cells=(16,), steps=200, variance="learned", huber_delta=0.3)
+    gauss, robust = fit_mlp(x, y, **fit), fit_mlp(x, y, df=4.0, **fit)
+    for a, b in zip(gauss["weights"], robust["weights"]):
+        assert torch.equal(a, b)
+    sig = TransitionSignal(1, 1, targets=("reward",))
+    model = MLPTransitionLikelihood(sig, [robust], num_cells=(16,), variance="learned", df=4.0)
+    own = y - model.predict(x)[0]
+    assert gauss["variance"].item() > 1000.0 > 100 * robust["variance"].item()
+
+    def t_loglik(square):
+        return torch.distributions.StudentT(4.0, 0.0, square.sqrt()).log_prob(own.double()).sum()
+
+    best = robust["variance"].double()
+    assert t_loglik(best) > max(t_loglik(best * 1.01), t_loglik(best / 1.01))
+
+
 def test_mlp_student_t_bounds_one_outliers_evidence():
     # Two tasks' models predict 0.0 and 0.4; a goal bonus of 1000 arrives that neither predicts.
     # Under the Gaussian (variance 1) that one step is worth 400 nats to the second model, about
@@ -562,8 +595,6 @@ def test_mlp_student_t_bounds_one_outliers_evidence():
     near = cauchy.log_likelihood_xy(x, torch.tensor([[0.05]]))[0]
     assert (near[0] - near[1]).item() == pytest.approx(math.log1p(0.35**2) - math.log1p(0.05**2),
                                                        rel=1e-4)
-    with pytest.raises(ValueError, match="learned"):
-        MLPTransitionLikelihood(sig, states, num_cells=(), variance="learned", df=1.0)
     with pytest.raises(ValueError, match="df"):
         MLPTransitionLikelihood(sig, states, num_cells=(), df=0.0)
 
@@ -660,7 +691,8 @@ def test_configs_check_and_normalise_their_values():
         with pytest.raises(ValueError, match=match):
             GPConfig(**bad)
     for bad, match in [(dict(activation="gelu"), "activation"), (dict(variance=-1.0), "variance"),
-                       (dict(variance="learned", df=2.0), "learned"), (dict(df=0.0), "df")]:
+                       (dict(df=0.0), "df"),
+                       (dict(variance="heteroscedastic", df=2.0), "heteroscedastic")]:
         with pytest.raises(ValueError, match=match):
             MLPConfig(**bad)
 

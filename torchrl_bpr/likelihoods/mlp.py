@@ -5,7 +5,8 @@ Each source task j has an MLP g_j(x) fitted to its samples by mean squared error
     log P_j(y | x) = sum_d log N(y_d; g_jd(x), variance_jd)
 
 with a fixed variance (paper: 0.1 on Ant, 1 on Humanoid) or, optionally, a learned one: the
-maximum-likelihood variance of each output given the fitted mean (the mean squared residual).
+maximum-likelihood variance of each output given the fitted mean (the mean squared residual;
+under Student's t below, its maximum-likelihood squared scale).
 Inputs and targets are standardised per task for training; the likelihood is always computed in
 the raw target units, so that the n tasks' log-likelihoods stay comparable.
 

@@ -45,11 +45,6 @@ def _check_noise(huber_delta, variance, df, ensemble=1, logvar_bounds=(-10.0, 0.
         return
     if not float(df) > 0:
         raise ValueError(f"df (Student's t degrees of freedom) must be positive, got {df!r}")
-    if variance == "learned":
-        raise ValueError(
-            "variance='learned' is the Gaussian's maximum-likelihood variance (the mean squared "
-            "residual); with df give a fixed squared scale for Student's t"
-        )
     if variance == _HETERO:
         raise ValueError(
             "variance='heteroscedastic' is a Gaussian whose variance the network predicts; "
@@ -71,6 +66,8 @@ class MLPConfig(Config):
         [64, 64]
         >>> MLPConfig.from_dict({"variance": "learned"}).variance
         'learned'
+        >>> MLPConfig(variance="learned", df=4.0).df
+        4.0
         >>> MLPConfig(variance="heteroscedastic", ensemble=5).to_dict()["logvar_bounds"]
         [-10.0, 0.5]
         >>> MLPConfig(variance="heteroscedastic", df=3.0)
@@ -85,8 +82,9 @@ class MLPConfig(Config):
     """The hidden activation, ``"relu"``, ``"tanh"`` or ``"elu"``."""
     variance: float | str = 0.1
     """xi^2, the fixed Gaussian variance of every output (the paper's 0.1 on Ant, 1 on Humanoid),
-    the squared scale of Student's t with ``df``, ``"learned"``: the mean squared residual of each
-    output on the training data (the Gaussian's maximum-likelihood variance; not with ``df``), or
+    the squared scale of Student's t with ``df``, ``"learned"``: each output's maximum-likelihood
+    value on the training data (the Gaussian's is the mean squared residual; with ``df``, Student's
+    t squared scale, :func:`~torchrl_bpr.likelihoods.mlp_fit.student_t_scale`), or
     ``"heteroscedastic"``: the network also predicts a log-variance per output and is fitted by the
     Gaussian negative log-likelihood (module docstring; not with ``df`` or ``huber_delta``)."""
     steps: int = 2000

@@ -66,6 +66,7 @@ def fit_mlp(
     weight_decay: float = MLPConfig.weight_decay,
     seed: int = MLPConfig.seed,
     huber_delta: float | None = MLPConfig.huber_delta,
+    df: float | None = MLPConfig.df,
     ensemble: int = MLPConfig.ensemble,
     logvar_bounds: tuple[float, float] = MLPConfig.logvar_bounds,
     learn_logvar_bounds: bool = MLPConfig.learn_logvar_bounds,
@@ -80,10 +81,11 @@ def fit_mlp(
     the everyday rewards, whose differences tell the tasks apart, stay fitted only to ~1.
 
     ``variance`` is the fixed Gaussian variance (with ``df``: Student's t squared scale) or
-    ``"learned"`` (mean squared residual per output on the training data, floored at 1e-6: the
-    Gaussian's maximum-likelihood variance, so not with Student's t ``df`` of
-    :class:`~torchrl_bpr.likelihoods.mlp.MLPTransitionLikelihood`, which shapes only the
-    likelihood, not the fit).
+    ``"learned"``: each output's maximum-likelihood value given the fitted mean, floored at 1e-6:
+    the mean squared residual on the training data (the Gaussian's), or with ``df`` Student's t
+    squared scale (:func:`student_t_scale`). ``df`` is that of
+    :class:`~torchrl_bpr.likelihoods.mlp.MLPTransitionLikelihood`: it shapes the likelihood and,
+    with a learned variance, its scale, never the network's fit.
 
     ``"heteroscedastic"``: the network has 2 d_y outputs (means, then raw log-variances, in
     standardised units) and is fitted by PETS' loss ``mean((y - mu)^2 / var + log var)`` (twice
@@ -121,7 +123,8 @@ def fit_mlp(
     y_mean, y_std = standardisation(y)
     xn, yn = (x - x_mean) / x_std, (y - y_mean) / y_std
     delta = None if huber_delta is None else float(huber_delta) / y_std  # standardised units
-    settings = dict(num_cells=num_cells, activation=activation, variance=variance, steps=steps,
+    settings = dict(num_cells=num_cells, activation=activation, variance=variance, df=df,
+                    steps=steps,
                     batch_size=batch_size, lr=lr, weight_decay=weight_decay, delta=delta,
                     logvar_bounds=logvar_bounds, learn_logvar_bounds=learn_logvar_bounds)
     members = [_fit_member(xn, yn, y, y_mean, y_std, seed=seed + e, **settings)
@@ -130,6 +133,38 @@ def fit_mlp(
              "x_mean": x_mean, "x_std": x_std, "y_mean": y_mean, "y_std": y_std}
     state.update(members[0] if len(members) == 1 else _stacked_members(members))
     return state
+
+
+def student_t_scale(residual: torch.Tensor, df: float, *, iterations: int = 1000,
+                    tolerance: float = 1e-9) -> torch.Tensor:
+    """The maximum-likelihood squared scale of Student's t with ``df`` degrees of freedom and
+    location 0 for each column of ``residual`` ``[N, d]``: the fixed point of the EM update
+    (Lange, Little and Taylor 1989)
+
+        w_i = (df + 1) / (df + r_i^2 / s2),   s2 <- 1/N sum_i w_i r_i^2,
+
+    which raises the likelihood at every step. It starts from the median squared residual, so
+    that rare huge residuals (a goal bonus every model misses) neither set the starting point nor,
+    down-weighted by w_i ~ s2 / r_i^2, the result.
+
+    Examples:
+        >>> _ = torch.manual_seed(0)
+        >>> r = 0.1 * torch.distributions.StudentT(4.0).sample((20000, 1))
+        >>> r[:100] = 1000.0  # outliers that would set a Gaussian's variance to about 50
+        >>> round(student_t_scale(r, 4.0).sqrt().item(), 2)
+        0.1
+    """
+    if not float(df) > 0:
+        raise ValueError(f"df (Student's t degrees of freedom) must be positive, got {df!r}")
+    r2 = residual.detach().double().square()
+    s2 = r2.median(0).values.clamp_min(1e-12)
+    for _ in range(iterations):
+        new = ((float(df) + 1) * r2 / (float(df) + r2 / s2)).mean(0).clamp_min(1e-12)
+        done = ((new - s2).abs() <= tolerance * s2).all()
+        s2 = new
+        if done:
+            break
+    return s2.to(residual.dtype)
 
 
 def _check_fit_inputs(x, y, activation, huber_delta, variance, ensemble, logvar_bounds) -> None:
@@ -152,7 +187,7 @@ def _stacked_members(members: list[dict]) -> dict:
     return state
 
 
-def _fit_member(xn, yn, y, y_mean, y_std, *, num_cells, activation, variance, steps, batch_size,
+def _fit_member(xn, yn, y, y_mean, y_std, *, num_cells, activation, variance, df, steps, batch_size,
                 lr, weight_decay, seed, delta, logvar_bounds, learn_logvar_bounds) -> dict:
     """One network fitted on the standardised data: its weights, biases and noise entries."""
     hetero = variance == _HETERO
@@ -171,7 +206,8 @@ def _fit_member(xn, yn, y, y_mean, y_std, *, num_cells, activation, variance, st
     elif variance == "learned":
         with torch.no_grad():
             residual = net(xn) * y_std + y_mean - y
-        member["variance"] = residual.square().mean(0).clamp_min(1e-6)
+        square = residual.square().mean(0) if df is None else student_t_scale(residual, df)
+        member["variance"] = square.clamp_min(1e-6)
     else:
         member["variance"] = torch.full((d,), float(variance), device=y.device)
     return member
@@ -253,4 +289,4 @@ def _fit_task(signal: TransitionSignal, dataset: TensorDictBase, config: MLPConf
 
 #: The settings of :class:`MLPConfig` that :func:`fit_mlp` takes.
 _FIT_ARGS = ("num_cells", "activation", "variance", "steps", "batch_size", "lr", "weight_decay",
-             "seed", "huber_delta", "ensemble", "logvar_bounds", "learn_logvar_bounds")
+             "seed", "huber_delta", "df", "ensemble", "logvar_bounds", "learn_logvar_bounds")

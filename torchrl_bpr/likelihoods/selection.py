@@ -116,9 +116,11 @@ _FIT = {"fit_hyperparameters": True, "fit_iterations": 200}
 #: the paper's fixed hyperparameters, the same fitted by marginal likelihood per output, both on
 #: standardised data too, and each scored under Student's t (``-t``; the same fit).
 #: The MLP's: the paper's fixed variance (the family's base settings give it), the same as
-#: Student's t squared scale, its maximum-likelihood value, the same fitted without the steps that end an episode (where a
-#: goal bonus or a fall comes), a learned input-dependent variance (Gaussian NLL) and an
-#: ensemble of five such networks (the moment-matched mixture).
+#: Student's t squared scale, its maximum-likelihood value, the same fitted without the steps
+#: that end an episode (where a goal bonus or a fall comes), both again as Student's t with its
+#: maximum-likelihood scale (the rare steps every model misses then neither set the scale nor,
+#: on held-out data, cost thousands of nats), a learned input-dependent variance (Gaussian NLL)
+#: and an ensemble of five such networks (the moment-matched mixture).
 DEFAULT_CANDIDATES: dict[str, tuple[ModelCandidate, ...]] = {
     "gp": tuple(
         ModelCandidate(name + suffix, "gp", {**config, **extra})
@@ -133,6 +135,9 @@ DEFAULT_CANDIDATES: dict[str, tuple[ModelCandidate, ...]] = {
         ModelCandidate("learned-variance", "mlp", {"variance": "learned"}),
         ModelCandidate("learned-variance-without-episode-ends", "mlp",
                        {"variance": "learned", "fit_episode_ends": False}),
+        ModelCandidate("learned-scale-t", "mlp", {"variance": "learned", "df": ROBUST_DF}),
+        ModelCandidate("learned-scale-t-without-episode-ends", "mlp",
+                       {"variance": "learned", "df": ROBUST_DF, "fit_episode_ends": False}),
         ModelCandidate("heteroscedastic", "mlp", {"variance": "heteroscedastic"}),
         ModelCandidate("heteroscedastic-ensemble", "mlp",
                        {"variance": "heteroscedastic", "ensemble": 5}),
