@@ -427,6 +427,10 @@ EARLIER: dict[str, dict] = {
                              "key": ["methods", "ours", "identification_steps_median"]},
     "humanoid_huber1": {"value": 680.19, "commit": "5a56010", "file": _REUSE_HUMANOID,
                         "key": ["methods", "ours", "mean_return"]},
+    "humanoid_fixed_t_ours": {"value": 707.67, "commit": "15bd800", "file": _REUSE_HUMANOID,
+                              "key": ["methods", "ours", "mean_return"]},
+    "humanoid_fixed_t_steps": {"value": 383, "commit": "15bd800", "file": _REUSE_HUMANOID,
+                               "key": ["methods", "ours", "identification_steps_median"]},
     "lunar_earlier_ours": {"value": 171.04, "commit": "617d4b9", "file": _REUSE_LUNAR,
                            "key": ["methods", "ours", "mean_return"]},
     "lunar_earlier_bpr": {"value": 132.72, "commit": "617d4b9", "file": _REUSE_LUNAR,
@@ -652,12 +656,14 @@ REUSE_NOTES = {
     ),
     "docs/results/reuse-humanoid/results.json": (
         "On the committed `zoo/humanoid`, with the observation model chosen on the sources' "
-        "held-out transitions: reward MLPs with Student's t noise (fixed-variance-t: "
-        "eps^2 = 1, df 4, 2x256 hidden, MSE fit on 50k transitions per task). Chosen on "
-        "source data, it identifies under half of the sources' held-out 10-step windows, as "
-        "every candidate but one that the own-task check left out (Source libraries below), "
-        "and on these targets the belief often settles late or on another source: the "
-        "method falls below BPR here. The earlier run of this section, on an uncommitted "
+        "held-out transitions (Source libraries below): reward MLPs fitted by MSE without the "
+        "episode-ending steps, with Student's t noise of df 4 and its maximum-likelihood "
+        "squared scale (learned-scale-t-without-episode-ends, 2x256 hidden, 50k transitions "
+        "per task). Before the selection had that candidate it chose, on the same sources, "
+        "fixed-variance-t (eps^2 = 1, df 4, MSE on every step), which identified under half "
+        f"of the held-out windows: ours scored {earlier('humanoid_fixed_t_ours')}, below "
+        f"BPR, identification median {earlier('humanoid_fixed_t_steps')} steps (commit "
+        "15bd800's results.json). The earlier run of this section, on an uncommitted "
         "library of 150k-frame sources with the model tuned while looking at these 12 "
         "targets (`torchrl_bpr.presets.humanoid:TARGET_TUNED`: 2x128 reward MLPs fitted by "
         "the Huber loss without the episode-ending steps, Student's t of df 1 and squared "
@@ -746,9 +752,13 @@ SOURCE_NOTES = {
         "the 300k cap (its own task's evaluations), so it trains from seed offset 1 "
         "(`seed_offsets={2: 1}`), which solved at 250k. Every policy reaches only its own goal "
         "in the cross-task table. The observation model was chosen on the sources' held-out "
-        "transitions (`--observation-model selected`): the reward MLP with Student's t noise "
-        "(fixed-variance-t), which identifies under half of the held-out 10-step windows; "
-        "every candidate does (section 'The observation model')."
+        "transitions (`--observation-model selected`): the reward MLP fitted without the "
+        "episode-ending steps, with Student's t noise and its maximum-likelihood scale "
+        "(learned-scale-t-without-episode-ends). The library's first models, chosen before "
+        "the selection had that candidate, were fixed-variance-t's (commit 15bd800); "
+        "the policies are the same. The models were remade by the command above on the light "
+        "copy (`cp -r zoo/humanoid /work/hum-full`), which samples the transitions and refits "
+        "every model without training."
     ),
     "zoo/cartpole/results.json": (
         "DQN policies (`torchrl_bpr/presets/cartpole.py`: `algo=\"dqn\"`, 64x64 Q-networks), "

@@ -147,16 +147,8 @@ def test_committed_library_sources_solve_on_their_held_out_seeds(domain):
         assert_reproduces(domain, task.name, again["mean_return"], entry["heldout"])
 
 
-#: Confirmed libraries whose selected observation model does not yet rank each task's own model
-#: first on fresh samples of it (docs/results.md: Humanoid's reward models identify under half
-#: of the sources' held-out windows, and the reuse falls below BPR there).
-MODELS_OPEN = {"humanoid"}
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("domain", [
-    pytest.param(d, marks=pytest.mark.xfail(strict=True, reason="its model is an open problem"))
-    if d in MODELS_OPEN else d for d in CONFIRMED])
+@pytest.mark.parametrize("domain", CONFIRMED)
 def test_committed_library_models_rank_their_own_task_first(domain):
     library = PolicyLibrary.load(ZOO / domain)
     lik = library.likelihood()
