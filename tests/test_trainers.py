@@ -10,6 +10,7 @@ import functools
 import json
 import logging
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -590,6 +591,18 @@ def test_a_run_stopped_before_sealing_resumes_from_the_previous_checkpoint(tmp_p
     assert _same_weights(resumed.policy, full.policy)
     assert [p.name for p in (tmp_path / "checkpoints").glob("checkpoint-*")] == [
         "checkpoint-000000000400"]
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_a_run_in_a_relative_folder_keeps_its_newest_checkpoint(algo, tmp_path, monkeypatch):
+    # recipes take --out runs/x: the checkpoint torchrl reports is absolute, the folder the
+    # run lists is not, and a save must still remove only the older checkpoints
+    train, cfg, make_env = ALGOS[algo]
+    monkeypatch.chdir(tmp_path)
+    result = train(make_env, cfg, out_dir=Path("runs") / "x", progress=False)
+    kept = sorted(p.name for p in (tmp_path / "runs" / "x" / "checkpoints").glob("checkpoint-*"))
+    assert kept == [f"checkpoint-{cfg.total_frames:012d}"]
+    assert result.checkpoint is not None and Checkpoint.is_checkpoint(result.checkpoint)
 
 
 def test_best_policy_file_runs_no_code(tmp_path):

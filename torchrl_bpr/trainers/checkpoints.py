@@ -383,8 +383,11 @@ def _resumable_checkpoint(ckpt_dir: Path, algo: str) -> Path:
 
 
 def _prune_checkpoints(ckpt_dir: Path, keep: Path) -> None:
+    # torchrl reports the saved path absolute; ckpt_dir may be relative (``--out runs/x``) or
+    # reached through a link, so the paths are compared resolved
+    keep = Path(keep).resolve()
     for old in _checkpoint_dirs(ckpt_dir):
-        if old != keep:
+        if old.resolve() != keep:
             tombstone = old.with_name(f".{old.name}.delete-{uuid.uuid4().hex[:8]}")
             os.replace(old, tombstone)
             shutil.rmtree(tombstone, ignore_errors=True)
