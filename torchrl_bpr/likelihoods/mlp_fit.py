@@ -154,12 +154,13 @@ def student_t_scale(residual: torch.Tensor, df: float, *, iterations: int = 1000
         >>> round(student_t_scale(r, 4.0).sqrt().item(), 2)
         0.1
     """
-    if not float(df) > 0:
+    nu = float(df)
+    if not nu > 0:
         raise ValueError(f"df (Student's t degrees of freedom) must be positive, got {df!r}")
     r2 = residual.detach().double().square()
     s2 = r2.median(0).values.clamp_min(1e-12)
     for _ in range(iterations):
-        new = ((float(df) + 1) * r2 / (float(df) + r2 / s2)).mean(0).clamp_min(1e-12)
+        new = ((nu + 1) * r2 / (nu + r2 / s2)).mean(0).clamp_min(1e-12)
         done = ((new - s2).abs() <= tolerance * s2).all()
         s2 = new
         if done:
